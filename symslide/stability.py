@@ -1,0 +1,170 @@
+"""Tip-over criteria: the force-angle measure, the normal-force criterion and contact conditions."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import model
+from .geometry import EndEffector, GeometryError, support_edges
+
+__all__ = [
+    "ForceAngle",
+    "force_angle",
+    "resultant_wrench",
+    "static_normal_forces",
+    "contact_mask",
+    "mask_bits",
+    "planar_contact_condition",
+    "normal_force_margin",
+    "PLANAR_CONDITIONS",
+]
+
+# The paper's Table "Contact Conditions": discretized beta for the planar system.
+PLANAR_CONDITIONS = {-2: "free flight", -1: "tip-over (wheel 1 in contact)",
+                     1: "tip-over (wheel 2 in contact)", 0: "full contact"}
+
+
+@dataclass
+class ForceAngle:
+    """Force-angle measure over T samples and E tip-over axes.
+
+    Attributes
+    ----------
+    alpha : (T,) array
+        Whole-system measure, min over axes of theta_i ||d_i|| ||f_i*||; negative means a
+        tip-over is in progress.
+    theta : (T, E) array
+        Signed candidate angle about each axis, rad.
+    critical_edge : (T,) int array
+        Index of the axis attaining the minimum.
+    sigma, d_norm, f_star_norm, measure : (T, E) arrays
+        Sign of theta, ||d_i||, ||f_i*|| and theta_i ||d_i|| ||f_i*||.
+    edge_start, edge_end : (E, 3) arrays
+        The axes' end points in B.
+    """
+
+    alpha: np.ndarray
+    theta: np.ndarray
+    critical_edge: np.ndarray
+    sigma: np.ndarray
+    d_norm: np.ndarray
+    f_star_norm: np.ndarray
+    measure: np.ndarray
+    edge_start: np.ndarray
+    edge_end: np.ndarray
+
+
+def _samples(name: str, value) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name}: expected shape (T, 3) or (3,), got {np.shape(value)}")
+    return arr
+
+
+def force_angle(points, f_r, m_r) -> ForceAngle:
+    """The paper's force-angle stability measure, vectorized over samples.
+
+    Parameters
+    ----------
+    points : (N, 3) array_like
+        Contact points in B, counter-clockwise about z_B (``EndEffector.contact_points``).
+    f_r : (T, 3) or (3,) array_like
+        Resultant force f_a - g^B at the CoM, in B.
+    m_r : (T, 3) or (3,) array_like
+        Resultant moment tau_a about the CoM, in B.
+
+    Returns
+    -------
+    ForceAngle
+        ``alpha`` (T,), ``theta`` (T, E), ``critical_edge`` (T,) and the intermediate terms.
+        Edge i joins point i to point i+1 (the last back to the first); with N = 2 the two
+        axes pass through wheel 1 and wheel 2, normal to the plane of motion.
+    """
+    start, end = support_edges(points)
+    f_r, m_r = _samples("f_r", f_r), _samples("m_r", m_r)
+    if len(f_r) != len(m_r) and 1 not in (len(f_r), len(m_r)):
+        raise ValueError(f"f_r has {len(f_r)} samples but m_r has {len(m_r)}")
+    fa = model.numpy_module("force_angle")
+    theta, sigma, d_norm, f_star_norm, measure, *_ = fa.edge_measure(
+        start[:, None, :], end[:, None, :], f_r[None, :, :], m_r[None, :, :]
+    )
+    measure = measure.T
+    critical = np.argmin(measure, axis=1)
+    return ForceAngle(
+        alpha=np.take_along_axis(measure, critical[:, None], axis=1)[:, 0],
+        theta=theta.T, critical_edge=critical, sigma=sigma.T, d_norm=d_norm.T,
+        f_star_norm=f_star_norm.T, measure=measure, edge_start=start, edge_end=end,
+    )
+
+
+def resultant_wrench(log, inertial: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """f_r = f_a - g^B and m_r = tau_a from a log's commanded wrench (paper, eq. fr_mr).
+
+    With ``inertial=True`` the body's measured motion is also taken out (d'Alembert):
+    f_r, m_r become the wrench the contacts must supply, w_a - g - (M nu' + C nu), with nu'
+    from central differences of the logged velocities.
+    """
+    T = log.n_samples
+    quat = log.quaternion()
+    nu = np.hstack([np.einsum("tji,tj->ti", log.rotation(), log.velocity()), log.omega()])
+    J = log.inertia
+    J6 = np.array([J[0, 0], J[1, 1], J[2, 2], J[0, 1], J[0, 2], J[1, 2]])
+    rb = model.function("rigid_body_spatial").map(T)
+    M, Cv, G = rb(nu.T, quat.T, log.mass, J6, np.zeros(3), log.gravity)
+    w = np.hstack([log.cmd_force(), log.cmd_torque()]) - np.asarray(G).T
+    if inertial:
+        nu_dot = np.gradient(nu, log.t, axis=0)
+        M = np.asarray(M).reshape(6, T, 6).transpose(1, 0, 2)  # map stacks horizontally
+        w = w - np.einsum("tij,tj->ti", M, nu_dot) - np.asarray(Cv).T
+    return w[:, :3], w[:, 3:]
+
+
+def static_normal_forces(geometry: EndEffector | np.ndarray, f_r, m_r) -> np.ndarray:
+    """Static normal forces (T, N) in full contact balancing the resultant (f_r, m_r).
+
+    Statically determinate for three wheels; least squares for two (the moment about the
+    wheel line is not balanced); minimum norm for four or more, which equals the solution for
+    equal, linear wheel compliances under a rigid tip.
+    """
+    points = geometry.contact_points if isinstance(geometry, EndEffector) else np.asarray(geometry, float)
+    n = len(points)
+    if not 2 <= n <= 6:
+        raise GeometryError(f"points: static distribution derived for 2 to 6 wheels, got {n}")
+    f_r, m_r = _samples("f_r", f_r), _samples("m_r", m_r)
+    w = np.hstack(np.broadcast_arrays(f_r, m_r))
+    fn = model.function(f"normal_forces_{n}").map(len(w))
+    f_n, _, _ = fn(points.ravel(), w.T)
+    return np.asarray(f_n).T
+
+
+def contact_mask(fn, delta_F: float = 1.0) -> np.ndarray:
+    """Wheels judged in contact by the normal-force criterion: f_ni >= delta_F, (T, N) bool."""
+    fn = np.asarray(fn, dtype=float)
+    return np.nan_to_num(fn, nan=-np.inf) >= delta_F
+
+
+def mask_bits(mask) -> np.ndarray:
+    """The log format's ``contact_mask``: bit i-1 set where wheel i is in contact."""
+    mask = np.atleast_2d(np.asarray(mask, dtype=bool))
+    return (mask * (1 << np.arange(mask.shape[1]))).sum(axis=1).astype(np.int64)
+
+
+def planar_contact_condition(fn, delta_F: float = 1.0) -> np.ndarray:
+    """Discretized beta of the paper's Table "Contact Conditions" from (T, 2) normal forces.
+
+    -2 free flight, -1 only wheel 1 in contact, +1 only wheel 2, 0 full contact.
+    """
+    mask = contact_mask(fn, delta_F)
+    if mask.ndim != 2 or mask.shape[1] != 2:
+        raise ValueError(f"fn: expected shape (T, 2) for the planar system, got {np.shape(fn)}")
+    w1, w2 = mask[:, 0], mask[:, 1]
+    return np.select([w1 & w2, w1, w2], [0, -1, 1], default=-2).astype(np.int64)
+
+
+def normal_force_margin(fn, delta_F: float = 1.0) -> np.ndarray:
+    """min_i f_ni - delta_F per sample: negative where some wheel is judged out of contact."""
+    return np.min(np.asarray(fn, dtype=float), axis=-1) - delta_F
