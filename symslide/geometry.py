@@ -233,7 +233,7 @@ class EndEffector:
 def _collinear(points: np.ndarray) -> bool:
     centred = points - points.mean(axis=0)
     s = np.linalg.svd(centred, compute_uv=False)
-    return bool(s[-1] <= 1e-9 * max(s[0], 1e-300))
+    return bool(len(s) < 2 or s[1] <= 1e-9 * max(s[0], 1e-300))
 
 
 def support_edges(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -247,7 +247,11 @@ def support_edges(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     p = np.asarray(points, dtype=float)
     if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 2:
         raise GeometryError(f"points: expected shape (N, 3) with N >= 2, got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise GeometryError("points: contact points must be finite")
     if p.shape[0] >= 3:
+        if _collinear(p):
+            raise GeometryError(f"points: the {p.shape[0]} contact points are collinear")
         return p, np.roll(p, -1, axis=0)
     d = p[1] - p[0]
     u = np.cross([0.0, 0.0, 1.0], d)

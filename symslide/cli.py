@@ -1,0 +1,231 @@
+"""The ``symslide`` command: derive, stability, study, reproduce."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import runpy
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+__all__ = ["main", "CliError"]
+
+DERIVATIONS = ("force_angle", "planar", "spatial")
+
+
+class CliError(Exception):
+    """A user-facing error: printed to stderr, exit status 2."""
+
+
+def _write_json(path: str | None, payload: dict[str, Any]) -> None:
+    if not path:
+        return
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(payload, indent=2, default=_jsonable) + "\n")
+
+
+def _jsonable(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serializable: {type(value).__name__}")
+
+
+# --- derive ------------------------------------------------------------------------------
+def cmd_derive(args: argparse.Namespace) -> int:
+    from .symbolic.export import REPO
+
+    folder = REPO / "derivations"
+    if not folder.is_dir():
+        raise CliError(
+            f"derive: {folder} not found; deriving needs a source checkout of symslide "
+            "(the installed package already carries the derived model)"
+        )
+    names = args.only or list(DERIVATIONS)
+    unknown = sorted(set(names) - set(DERIVATIONS))
+    if unknown:
+        raise CliError(f"derive: unknown derivation(s) {unknown}; known: {list(DERIVATIONS)}")
+    report = {}
+    for name in names:
+        t0 = time.perf_counter()
+        module = runpy.run_path(str(folder / f"{name}.py"))
+        written = module["derivation"]().write()
+        report[name] = {"seconds": time.perf_counter() - t0, "artifacts": [str(p) for p in written]}
+        print(f"{name}: {len(written)} artifacts in {report[name]['seconds']:.1f} s")
+    _write_json(args.json, report)
+    return 0
+
+
+# --- stability ---------------------------------------------------------------------------
+def cmd_stability(args: argparse.Namespace) -> int:
+    from . import stability
+    from .io import LogError, read_log
+
+    try:
+        log = read_log(args.log)
+    except (LogError, FileNotFoundError) as exc:
+        raise CliError(str(exc)) from None
+    geometry = log.geometry
+    if args.r_d_scale != 1.0 or args.h_scale != 1.0:
+        geometry = geometry.scaled(wheel_distance=args.r_d_scale, tip_height=args.h_scale)
+    f_r, m_r = stability.resultant_wrench(log, inertial=args.inertial)
+    fa = stability.force_angle(geometry.contact_points, f_r, m_r)
+    below = fa.alpha < 0
+    dt = np.diff(log.t, append=log.t[-1])
+    payload: dict[str, Any] = {
+        "log": str(args.log),
+        "geometry": geometry.to_meta(),
+        "wrench": "commanded, d'Alembert (inertial)" if args.inertial else "commanded (paper eq. fr_mr)",
+        "n_samples": int(log.n_samples),
+        "alpha_min": float(fa.alpha.min()),
+        "alpha_min_t": float(log.t[int(np.argmin(fa.alpha))]),
+        "alpha_median": float(np.median(fa.alpha)),
+        "fraction_below_zero": float(below.mean()),
+        "seconds_below_zero": float(dt[below].sum()),
+        "predicted_tipover_intervals": _intervals(log.t, below),
+    }
+    if log.has(*[f"fn_{i + 1}" for i in range(log.n_wheels)]):
+        fn = log.normal_forces()
+        mask = stability.contact_mask(fn, args.delta_f)
+        payload["normal_force_criterion"] = {
+            "delta_F": args.delta_f,
+            "fraction_full_contact": float(mask.all(axis=1).mean()),
+            "fraction_some_wheel_out": float((mask.any(axis=1) & ~mask.all(axis=1)).mean()),
+        }
+    else:
+        payload["normal_force_criterion"] = "skipped: the log has no fn_* columns"
+    if args.figure:
+        _alpha_figure(log.t, fa.alpha, below, args.figure)
+        payload["figure"] = str(args.figure)
+    _write_json(args.json, payload)
+    print(
+        f"{args.log}: alpha min {payload['alpha_min']:.4g} at t = {payload['alpha_min_t']:.2f} s; "
+        f"below zero {100 * payload['fraction_below_zero']:.1f} % of samples in "
+        f"{len(payload['predicted_tipover_intervals'])} interval(s)"
+    )
+    return 0
+
+
+def _intervals(t: np.ndarray, flag: np.ndarray) -> list[list[float]]:
+    edges = np.diff(np.concatenate([[0], flag.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    return [[float(t[a]), float(t[b])] for a, b in zip(starts, stops)]
+
+
+def _alpha_figure(t, alpha, below, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 3))
+    ax.plot(t, alpha, lw=0.8)
+    ax.axhline(0, color="k", lw=0.5)
+    ax.fill_between(t, 0, 1, where=below, color="gold", alpha=0.4, transform=ax.get_xaxis_transform(),
+                    label="alpha < 0")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("alpha")
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --- studies -----------------------------------------------------------------------------
+def cmd_study(args: argparse.Namespace) -> int:
+    from .studies import STUDIES
+
+    if args.name not in STUDIES:
+        raise CliError(f"study: unknown study {args.name!r}; known: {sorted(STUDIES)}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result = STUDIES[args.name].run(out, log_path=Path(args.log) if args.log else None, quick=args.quick)
+    _write_json(args.json, result)
+    print(f"{args.name}: figures and numbers in {out}")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from .studies import run_all
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = run_all(out, quick=args.quick, log_path=Path(args.log) if args.log else None)
+    _write_json(args.json, summary)
+    print(f"reproduce: {out / 'index.html'} and {out / 'summary.json'}")
+    return 0
+
+
+# --- parser ------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="symslide",
+        description="Contact dynamics, tip-over analysis and normal-force control for "
+                    "push-and-slide aerial robots with non-actuated wheels.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    p = sub.add_parser("derive", help="derive the symbolic models and regenerate the library's artifacts",
+                       description="Run the sympy derivations in derivations/ and write the serialized "
+                                   "casadi Functions, generated numpy modules and derivations/out/*.md.")
+    p.add_argument("--only", nargs="+", metavar="NAME", help=f"derive only these ({', '.join(DERIVATIONS)})")
+    p.add_argument("--json", metavar="PATH", help="write timings and artifact paths here")
+    p.set_defaults(func=cmd_derive)
+
+    p = sub.add_parser("stability", help="force-angle measure and contact criterion on a log",
+                       description="Compute the force-angle tip-over stability measure alpha over a log "
+                                   "(CSV or Parquet, symslide log format) from its commanded wrench.")
+    p.add_argument("log", help="log file (NAME.csv or NAME.parquet with NAME.meta.json)")
+    p.add_argument("--json", metavar="PATH", help="write the numbers here")
+    p.add_argument("--figure", metavar="PNG", help="plot alpha over time with the predicted tip-over intervals")
+    p.add_argument("--inertial", action="store_true",
+                   help="subtract the measured inertia (d'Alembert) from the commanded wrench")
+    p.add_argument("--r-d-scale", type=float, default=1.0, help="scale the wheel distance r_d (design what-if)")
+    p.add_argument("--h-scale", type=float, default=1.0, help="scale the tip height h (design what-if)")
+    p.add_argument("--delta-f", type=float, default=1.0, help="contact margin delta_F for the normal-force criterion, N")
+    p.set_defaults(func=cmd_stability)
+
+    p = sub.add_parser("study", help="run one study of the paper", description="Run one study; see `reproduce` for all.")
+    p.add_argument("name", help="study name (force-angle, design-guidelines, ...)")
+    p.add_argument("--out", default="study-out", help="output folder for figures")
+    p.add_argument("--log", help="log to analyse (default: the embedded virtual experiment)")
+    p.add_argument("--quick", action="store_true", help="a smaller, faster version")
+    p.add_argument("--json", metavar="PATH", help="write the study's numbers here")
+    p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser("reproduce", help="run every study and write DIR/index.html and DIR/summary.json",
+                       description="Run every study on the embedded defaults and write an HTML page with "
+                                   "the figures and tables, and summary.json.")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--quick", action="store_true", help="a smaller, faster version")
+    p.add_argument("--log", help="log to analyse instead of the embedded virtual experiment")
+    p.add_argument("--json", metavar="PATH", help="also write the summary here")
+    p.set_defaults(func=cmd_reproduce)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except CliError as exc:
+        print(f"symslide {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except (ValueError, KeyError, FileNotFoundError) as exc:
+        # Library errors (LogError, GeometryError, ...) name the bad input; show them plainly.
+        print(f"symslide {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
