@@ -41,6 +41,17 @@ def rigid_body_program() -> Program:
     return P
 
 
+def kinematics_program() -> Program:
+    theta = sp.Symbol("theta", real=True)
+    nu = sp.Matrix(sp.symbols("v_x v_z omega", real=True))
+    R = rot_y(-theta)
+    v_w = R * (PLANAR_SELECTION * nu)[:3, :]
+    P = Program("kinematics_planar", [("theta", sp.Matrix([theta])), ("nu", nu)],
+                doc="Pose rate (x', z', theta') in the world plane for the planar twist in B.")
+    P.output("pose_dot", sp.Matrix([v_w[0], v_w[2], nu[2]]))
+    return P
+
+
 def _spatial_pose(x, z, theta):
     return sp.Matrix([x, 0, z]), rot_y(-theta)
 
@@ -99,6 +110,7 @@ def normal_force_program() -> Program:
 def derivation() -> Derivation:
     d = Derivation("planar", __file__, "Planar two-wheel system", INTRO)
     rb = d.add(rigid_body_program())
+    d.add(kinematics_program())
     d.add(wheel_contact_program())
     d.add(normal_force_program())
     nu, th, m, J, r_c, g, w = (ca.SX.sym(k, s) for k, s in

@@ -1,0 +1,192 @@
+"""Contact and surface parameters, and the complementarity problem of one time step.
+
+Velocity-level time stepping after Stewart-Trinkle and Anitescu-Potra: with the free velocity
+nu* = nu + h M^-1 (w - C nu - g), the impulses (lambda_n, beta) and the slack s solve
+
+    0 <= lambda_n  _|_  J_n nu+ + phi(gap, lambda_n)           >= 0
+    0 <= beta      _|_  D^T nu+ + E s                          >= 0
+    0 <= s         _|_  lambda_n - E^T beta                    >= 0
+
+with nu+ = nu* + M^-1 (J_n^T lambda_n + D beta). D holds, per wheel, friction directions
+mu_roll cos(phi_j) t1 + mu_lat sin(phi_j) t2: a polygon inscribed in the (anisotropic) Coulomb
+ellipse, so the friction impulse lies in the cone mu * lambda_n. Rigid contact uses
+phi = gamma gap / h (position stabilization: no penetration at the next step when gamma = 1);
+compliant contact regularizes it with the implicit spring-damper
+phi = k gap / (k h + c) + lambda_n / (h (k h + c)), so that f_n = -k gap' - c gap_rate' at the
+end of the step when the wheel is pressed (gap' = gap + h gap_rate').
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .lcp import LCPError, LCPResult, lemke
+
+__all__ = ["Surface", "ContactParams", "ContactProblem", "ContactSolution", "MODES"]
+
+MODES = ("separated", "sticking", "sliding")
+
+
+@dataclass(frozen=True)
+class Surface:
+    """A flat work surface: a point on it and its outward normal (toward the vehicle), in W."""
+
+    point: tuple[float, float, float] = (0.0, 0.0, 2.0)
+    normal: tuple[float, float, float] = (0.0, 0.0, -1.0)
+
+    def __post_init__(self):
+        for key in ("point", "normal"):
+            v = np.asarray(getattr(self, key), dtype=float)
+            if v.shape != (3,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"surface.{key}: expected three finite numbers, got {getattr(self, key)!r}")
+        if np.linalg.norm(self.normal) < 1e-12:
+            raise ValueError(f"surface.normal: zero length {self.normal!r}")
+
+    @property
+    def unit_normal(self) -> np.ndarray:
+        n = np.asarray(self.normal, dtype=float)
+        return n / np.linalg.norm(n)
+
+
+@dataclass(frozen=True)
+class ContactParams:
+    """How wheels meet the surface.
+
+    Parameters
+    ----------
+    mode : {"rigid", "compliant"}
+    stiffness, damping : float or per-wheel sequence
+        Compliant contact: normal stiffness N/m and damping N s/m per wheel.
+    mu_roll, mu_lateral : float or per-wheel sequence
+        Effective Coulomb coefficients along the rolling direction and across it (an omniwheel
+        resists little either way; a plain wheel resists much more across).
+    friction_directions : int
+        Edges of the friction polygon per wheel (spatial; the planar model uses 2).
+    stabilization : float
+        Rigid mode: fraction of the gap closed per step (1: no penetration at the next step).
+    activation_margin : float
+        Wheels with gap below this (m) enter the complementarity problem.
+    """
+
+    mode: str = "rigid"
+    stiffness: float | tuple = 1e4
+    damping: float | tuple = 50.0
+    mu_roll: float | tuple = 0.05
+    mu_lateral: float | tuple = 0.05
+    friction_directions: int = 8
+    stabilization: float = 1.0
+    activation_margin: float = 0.01
+
+    def __post_init__(self):
+        if self.mode not in ("rigid", "compliant"):
+            raise ValueError(f"contact.mode: expected 'rigid' or 'compliant', got {self.mode!r}")
+        for key in ("stiffness", "damping", "mu_roll", "mu_lateral"):
+            v = np.atleast_1d(np.asarray(getattr(self, key), dtype=float))
+            if not np.all(np.isfinite(v)) or np.any(v < 0):
+                raise ValueError(f"contact.{key}: must be finite and >= 0, got {getattr(self, key)!r}")
+        if self.mode == "compliant" and np.any(np.atleast_1d(self.stiffness) <= 0):
+            raise ValueError(f"contact.stiffness: must be > 0 in compliant mode, got {self.stiffness!r}")
+        if self.friction_directions < 2 or self.friction_directions % 2:
+            raise ValueError(f"contact.friction_directions: an even number >= 2, got {self.friction_directions}")
+        if not 0 < self.stabilization <= 1:
+            raise ValueError(f"contact.stabilization: in (0, 1], got {self.stabilization}")
+
+    def per_wheel(self, key: str, n: int) -> np.ndarray:
+        v = np.atleast_1d(np.asarray(getattr(self, key), dtype=float))
+        if v.size == 1:
+            return np.full(n, float(v[0]))
+        if v.size != n:
+            raise ValueError(f"contact.{key}: {v.size} values for {n} wheels")
+        return v
+
+
+@dataclass
+class ContactSolution:
+    """Impulses of one step and what they mean."""
+
+    lambda_n: np.ndarray  # (N,) normal impulses, N s (zero for inactive wheels)
+    friction: np.ndarray  # (N, T) tangential impulses along the tangents, N s
+    nu_next: np.ndarray
+    mode: np.ndarray  # (N,) index into MODES
+    lcp: LCPResult | None
+    residual: float
+
+
+@dataclass
+class ContactProblem:
+    """One step's contact complementarity problem for the wheels whose gap is small.
+
+    ``J_n`` (N, n_dof), ``J_t`` (N, T, n_dof) with T tangents per wheel (2 spatial, 1 planar).
+    """
+
+    M: np.ndarray
+    nu_free: np.ndarray
+    gaps: np.ndarray
+    J_n: np.ndarray
+    J_t: np.ndarray
+    h: float
+    params: ContactParams
+    directions: np.ndarray = field(init=False)  # (N, K, T) friction polygon, mu absorbed
+
+    def __post_init__(self):
+        n = len(self.gaps)
+        n_t = self.J_t.shape[1]
+        if n_t == 1:
+            phi = np.array([0.0, np.pi])
+        else:
+            phi = np.arange(self.params.friction_directions) * 2 * np.pi / self.params.friction_directions
+        mu = np.stack([self.params.per_wheel("mu_roll", n), self.params.per_wheel("mu_lateral", n)], axis=1)
+        unit = np.stack([np.cos(phi), np.sin(phi)], axis=1)[:, :n_t]  # (K, T)
+        self.directions = mu[:, None, :n_t] * unit[None, :, :]
+
+    def solve(self) -> ContactSolution:
+        h, p = self.h, self.params
+        n_all = len(self.gaps)
+        active = np.flatnonzero(self.gaps < p.activation_margin)
+        lam = np.zeros(n_all)
+        fric = np.zeros((n_all, self.J_t.shape[1]))
+        mode = np.zeros(n_all, dtype=np.int64)
+        if len(active) == 0:
+            return ContactSolution(lam, fric, self.nu_free.copy(), mode, None, 0.0)
+        Minv = np.linalg.inv(self.M)
+        k = len(active)
+        K = self.directions.shape[1]
+        Jn = self.J_n[active]  # (k, dof)
+        # D: one generalized column per friction direction of each active wheel.
+        D = np.einsum("ikt,itd->ikd", self.directions[active], self.J_t[active]).reshape(k * K, -1)
+        E = np.kron(np.eye(k), np.ones((K, 1)))  # (kK, k)
+        gap = self.gaps[active]
+        if p.mode == "rigid":
+            phi0 = p.stabilization * gap / h
+            compliance = np.zeros(k)
+        else:
+            stiff = p.per_wheel("stiffness", n_all)[active]
+            damp = p.per_wheel("damping", n_all)[active]
+            denom = stiff * h + damp
+            # Separated wheels only must not cross the surface within the step; pressed ones
+            # follow the implicit spring-damper.
+            phi0 = np.where(gap > 0, gap / h, stiff * gap / denom)
+            compliance = 1.0 / (h * denom)
+        A = np.vstack([Jn, D])  # rows acting on nu+
+        G = A @ Minv @ A.T
+        size = k + k * K + k
+        LM = np.zeros((size, size))
+        LM[: k + k * K, : k + k * K] = G
+        LM[:k, :k] += np.diag(compliance)
+        LM[k:k + k * K, k + k * K:] = E
+        LM[k + k * K:, :k] = np.eye(k)
+        LM[k + k * K:, k:k + k * K] = -E.T
+        q = np.concatenate([Jn @ self.nu_free + phi0, D @ self.nu_free, np.zeros(k)])
+        res = lemke(LM, q)
+        lam_a, beta = res.z[:k], res.z[k:k + k * K]
+        nu_next = self.nu_free + Minv @ (A.T @ np.concatenate([lam_a, beta]))
+        lam[active] = lam_a
+        fric[active] = np.einsum("ik,ikt->it", beta.reshape(k, K), self.directions[active])
+        slack = res.z[k + k * K:]
+        mode[active] = np.where(lam_a <= 0, 0, np.where(slack > 1e-9 * max(1.0, slack.max(initial=0)), 2, 1))
+        return ContactSolution(lam, fric, nu_next, mode, res, res.residual)
+
+
+__all__ += ["LCPError"]

@@ -1,0 +1,236 @@
+"""The vehicle plant: derived rigid-body dynamics and wheel contacts, stepped by complementarity.
+
+A plant is a block with one input (the actuation wrench about O_B, in B, gravity compensation
+included by whoever commands it) and one state; sensors and controllers are separate blocks.
+Both plants use only the derived model (``symslide.model``): no equation is written here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import model
+from ..geometry import EndEffector
+from .contact import MODES, ContactParams, ContactProblem, Surface
+from .lcp import LCPError
+
+__all__ = ["Vehicle", "StepInfo", "SpatialPlant", "PlanarPlant", "SimulationError"]
+
+
+class SimulationError(RuntimeError):
+    """A step failed; the message names the step, the state and the solver's problem data."""
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """Mass properties. ``com_offset`` is the true CoM in B (the body frame is at the nominal one)."""
+
+    mass: float = 4.04
+    inertia: tuple = ((0.0784, 0.0, 0.0), (0.0, 0.0818, 0.0), (0.0, 0.0, 0.1534))
+    com_offset: tuple = (0.0, 0.0, 0.0)
+    gravity: float = 9.81
+
+    def __post_init__(self):
+        if not (np.isfinite(self.mass) and self.mass > 0):
+            raise ValueError(f"vehicle.mass: must be > 0, got {self.mass!r}")
+        J = np.asarray(self.inertia, dtype=float)
+        if J.shape != (3, 3) or not np.allclose(J, J.T) or np.any(np.linalg.eigvalsh(J) <= 0):
+            raise ValueError(f"vehicle.inertia: must be a symmetric positive definite 3x3, got {self.inertia!r}")
+        if not (np.isfinite(self.gravity) and self.gravity >= 0):
+            raise ValueError(f"vehicle.gravity: must be >= 0, got {self.gravity!r}")
+
+    @property
+    def inertia_entries(self) -> np.ndarray:
+        J = np.asarray(self.inertia, dtype=float)
+        return np.array([J[0, 0], J[1, 1], J[2, 2], J[0, 1], J[0, 2], J[1, 2]])
+
+
+@dataclass
+class StepInfo:
+    """Diagnostics of one plant step."""
+
+    normal_forces: np.ndarray  # (N,) N, impulse / h
+    friction_forces: np.ndarray  # (N, T) N, along the wheel tangents
+    gaps: np.ndarray  # (N,) m, at the start of the step
+    mode: np.ndarray  # (N,) index into MODES
+    residual: float  # complementarity residual of the step's LCP
+    lcp_iterations: int
+
+    @property
+    def mode_names(self) -> list[str]:
+        return [MODES[i] for i in self.mode]
+
+
+def _exp_quat(omega_h: np.ndarray) -> np.ndarray:
+    angle = np.linalg.norm(omega_h)
+    if angle < 1e-12:
+        return np.array([1.0, *(0.5 * omega_h)])
+    axis = omega_h / angle
+    return np.array([np.cos(angle / 2), *(np.sin(angle / 2) * axis)])
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+class _Plant:
+    n_dof: int
+
+    def __init__(self, geometry: EndEffector, vehicle: Vehicle = Vehicle(), surface: Surface = Surface(),
+                 contact: ContactParams = ContactParams(), dt: float = 1e-3):
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt: must be > 0, got {dt!r}")
+        self.geometry, self.vehicle, self.surface, self.contact, self.dt = geometry, vehicle, surface, contact, dt
+        contact.per_wheel("stiffness", geometry.n_wheels)  # validates per-wheel lengths now
+
+    def step(self, x: np.ndarray, wrench: np.ndarray, k: int = 0) -> tuple[np.ndarray, StepInfo]:
+        """Advance the state ``x`` by one time step under the actuation ``wrench`` (in B).
+
+        ``k`` is the step index, quoted in error messages.
+        """
+        x = np.asarray(x, dtype=float)
+        wrench = np.asarray(wrench, dtype=float)
+        if not np.all(np.isfinite(wrench)):
+            raise SimulationError(f"step {k}: non-finite actuation wrench {wrench!r}")
+        M, bias = self._dynamics(x)
+        nu = x[-self.n_dof:]
+        nu_free = nu + self.dt * np.linalg.solve(M, wrench - bias)
+        gaps, J_n, J_t = self._contacts(x)
+        problem = ContactProblem(M, nu_free, gaps, J_n, J_t, self.dt, self.contact)
+        try:
+            sol = problem.solve()
+        except LCPError as exc:
+            raise SimulationError(f"step {k} (t = {k * self.dt:.6g} s): contact LCP failed at state "
+                                  f"{x!r} with wrench {wrench!r}: {exc}") from exc
+        x_next = self._integrate(x, sol.nu_next)
+        info = StepInfo(sol.lambda_n / self.dt, sol.friction / self.dt, gaps, sol.mode, sol.residual,
+                        sol.lcp.iterations if sol.lcp else 0)
+        return x_next, info
+
+
+class SpatialPlant(_Plant):
+    """6-DoF vehicle with N wheels. State x = (p_W (3), quat B->W (w, x, y, z), v (3, B), omega (3, B))."""
+
+    n_dof = 6
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._rb = model.function("rigid_body_spatial")
+        self._wheel = model.function("wheel_contact_spatial")
+        self._kin = model.function("kinematics_spatial")
+        self._centres = self.geometry.wheel_centres
+        self._rolling = self.geometry.rolling_directions
+
+    def _dynamics(self, x):
+        v = self.vehicle
+        M, Cv, G = self._rb(x[7:], x[3:7], v.mass, v.inertia_entries, np.asarray(v.com_offset), v.gravity)
+        return np.asarray(M), np.asarray(Cv).ravel() + np.asarray(G).ravel()
+
+    def _contacts(self, x):
+        n = self.geometry.n_wheels
+        gaps, J_n, J_t = np.empty(n), np.empty((n, 6)), np.empty((n, 2, 6))
+        s, nrm = np.asarray(self.surface.point), self.surface.unit_normal
+        for i in range(n):
+            out = self._wheel(x[:3], x[3:7], self._centres[i], self.geometry.wheel_radius, self._rolling[i], s, nrm)
+            gaps[i] = float(out[0])
+            J_n[i] = np.asarray(out[5]).ravel()
+            J_t[i] = np.asarray(out[6])
+        return gaps, J_n, J_t
+
+    def _integrate(self, x, nu_next):
+        # Semi-implicit Euler: positions move with the new velocity; the attitude by the exact
+        # exponential of the new angular velocity over the step.
+        p_dot, _, _ = self._kin(x[3:7], nu_next)
+        p = x[:3] + self.dt * np.asarray(p_dot).ravel()
+        q = _quat_mul(x[3:7], _exp_quat(self.dt * nu_next[3:]))
+        return np.concatenate([p, q / np.linalg.norm(q), nu_next])
+
+    def rotation(self, x) -> np.ndarray:
+        """Rotation B -> W of the state's attitude."""
+        return np.asarray(self._kin(x[3:7], np.zeros(6))[2])
+
+    def resting_state(self, tilt: tuple[float, float] = (0.0, 0.0), standoff: float = 0.0) -> np.ndarray:
+        """A state with the tip plane facing the surface at ``standoff`` (m), tilted by
+        (about x_B, about y_B) in rad, at rest."""
+        n = self.surface.unit_normal
+        z_b = -n  # interaction axis toward the surface
+        # Attitude: z_B along -n, then the tilt about the body axes.
+        ref = np.array([1.0, 0, 0]) if abs(z_b[0]) < 0.9 else np.array([0, 1.0, 0])
+        x_b = ref - z_b * (ref @ z_b)
+        x_b /= np.linalg.norm(x_b)
+        R0 = np.column_stack([x_b, np.cross(z_b, x_b), z_b])
+        q = _rot_to_quat(R0)
+        q = _quat_mul(q, _exp_quat(np.array([tilt[0], 0, 0])))
+        q = _quat_mul(q, _exp_quat(np.array([0, tilt[1], 0])))
+        x = np.concatenate([np.zeros(3), q, np.zeros(6)])
+        gaps, _, _ = self._contacts(x)
+        x[:3] = -n * (gaps.min() - standoff)  # move along -n... toward the surface
+        return x
+
+
+def _rot_to_quat(R: np.ndarray) -> np.ndarray:
+    t = np.trace(R)
+    if t > 0:
+        s = 2 * np.sqrt(1 + t)
+        return np.array([s / 4, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
+    i = int(np.argmax(np.diag(R)))
+    j, k = (i + 1) % 3, (i + 2) % 3
+    s = 2 * np.sqrt(1 + R[i, i] - R[j, j] - R[k, k])
+    q = np.empty(4)
+    q[0] = (R[k, j] - R[j, k]) / s
+    q[1 + i] = s / 4
+    q[1 + j] = (R[j, i] + R[i, j]) / s
+    q[1 + k] = (R[k, i] + R[i, k]) / s
+    return q
+
+
+class PlanarPlant(_Plant):
+    """The paper's planar two-wheel system. State x = (x, z, theta, v_x, v_z, omega), theta and
+    omega about -y; the surface is a line in the world (x, z) plane."""
+
+    n_dof = 3
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.geometry.n_wheels != 2:
+            raise ValueError(f"geometry: the planar plant needs 2 wheels, got {self.geometry.n_wheels}")
+        self._rb = model.function("rigid_body_planar")
+        self._wheel = model.function("wheel_contact_planar")
+        self._kin = model.function("kinematics_planar")
+        self._centres = self.geometry.wheel_centres[:, [0, 2]]
+        s, n = np.asarray(self.surface.point), self.surface.unit_normal
+        if abs(n[1]) > 1e-12 or abs(s[1]) > 1e-12:
+            raise ValueError("surface: the planar plant needs a surface normal and point in the x-z plane")
+        self._s, self._n = s[[0, 2]], n[[0, 2]]
+
+    def _dynamics(self, x):
+        v = self.vehicle
+        J = np.asarray(v.inertia, dtype=float)
+        c = np.asarray(v.com_offset, dtype=float)
+        M, Cv, G = self._rb(x[3:], x[2], v.mass, J[1, 1], c[[0, 2]], v.gravity)
+        return np.asarray(M), np.asarray(Cv).ravel() + np.asarray(G).ravel()
+
+    def _contacts(self, x):
+        gaps, J_n, J_t = np.empty(2), np.empty((2, 3)), np.empty((2, 1, 3))
+        for i in range(2):
+            out = self._wheel(x[:3], self._centres[i], self.geometry.wheel_radius, self._s, self._n)
+            gaps[i] = float(out[0])
+            J_n[i] = np.asarray(out[4]).ravel()
+            J_t[i, 0] = np.asarray(out[5]).ravel()
+        return gaps, J_n, J_t
+
+    def _integrate(self, x, nu_next):
+        pose_dot = np.asarray(self._kin(x[2], nu_next)).ravel()
+        return np.concatenate([x[:3] + self.dt * pose_dot, nu_next])
+
+    def resting_state(self, theta: float = 0.0, standoff: float = 0.0) -> np.ndarray:
+        """Facing the surface (assumed normal -z, above) at body angle ``theta``, at rest."""
+        x = np.array([0.0, 0.0, theta, 0, 0, 0])
+        gaps, _, _ = self._contacts(x)
+        x[1] = -self._n[1] * (gaps.min() - standoff)
+        return x
