@@ -57,6 +57,20 @@ class StepInfo:
     mode: np.ndarray  # (N,) index into MODES
     residual: float  # complementarity residual of the step's LCP
     lcp_iterations: int
+    contact_points: np.ndarray  # (N, 3) in B (planar: y = 0)
+    contact_forces: np.ndarray  # (N, 3) force of the surface on each wheel, in B
+
+    @property
+    def contact_wrench(self) -> np.ndarray:
+        """(6,) total contact wrench at O_B, in B: the paper's w_e."""
+        f = self.contact_forces.sum(axis=0)
+        m = np.cross(self.contact_points, self.contact_forces).sum(axis=0)
+        return np.concatenate([f, m])
+
+    def wrench_at(self, point) -> np.ndarray:
+        """(6,) contact wrench about ``point`` (in B), e.g. an FT sensor's mounting point."""
+        r = self.contact_points - np.asarray(point, dtype=float)
+        return np.concatenate([self.contact_forces.sum(axis=0), np.cross(r, self.contact_forces).sum(axis=0)])
 
     @property
     def mode_names(self) -> list[str]:
@@ -100,7 +114,7 @@ class _Plant:
         M, bias = self._dynamics(x)
         nu = x[-self.n_dof:]
         nu_free = nu + self.dt * np.linalg.solve(M, wrench - bias)
-        gaps, J_n, J_t = self._contacts(x)
+        gaps, J_n, J_t, frames = self._contacts(x)
         problem = ContactProblem(M, nu_free, gaps, J_n, J_t, self.dt, self.contact)
         try:
             sol = problem.solve()
@@ -108,8 +122,11 @@ class _Plant:
             raise SimulationError(f"step {k} (t = {k * self.dt:.6g} s): contact LCP failed at state "
                                   f"{x!r} with wrench {wrench!r}: {exc}") from exc
         x_next = self._integrate(x, sol.nu_next)
-        info = StepInfo(sol.lambda_n / self.dt, sol.friction / self.dt, gaps, sol.mode, sol.residual,
-                        sol.lcp.iterations if sol.lcp else 0)
+        fn, ft = sol.lambda_n / self.dt, sol.friction / self.dt
+        points, normals, tangents = frames
+        forces = fn[:, None] * normals + np.einsum("it,itj->ij", ft, tangents)
+        info = StepInfo(fn, ft, gaps, sol.mode, sol.residual, sol.lcp.iterations if sol.lcp else 0,
+                        points, forces)
         return x_next, info
 
 
@@ -134,13 +151,17 @@ class SpatialPlant(_Plant):
     def _contacts(self, x):
         n = self.geometry.n_wheels
         gaps, J_n, J_t = np.empty(n), np.empty((n, 6)), np.empty((n, 2, 6))
+        points, normals, tangents = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 2, 3))
         s, nrm = np.asarray(self.surface.point), self.surface.unit_normal
         for i in range(n):
-            out = self._wheel(x[:3], x[3:7], self._centres[i], self.geometry.wheel_radius, self._rolling[i], s, nrm)
-            gaps[i] = float(out[0])
-            J_n[i] = np.asarray(out[5]).ravel()
-            J_t[i] = np.asarray(out[6])
-        return gaps, J_n, J_t
+            gap, normal, point, t1, t2, jn, jt = self._wheel(
+                x[:3], x[3:7], self._centres[i], self.geometry.wheel_radius, self._rolling[i], s, nrm)
+            gaps[i] = float(gap)
+            J_n[i] = np.asarray(jn).ravel()
+            J_t[i] = np.asarray(jt)
+            points[i], normals[i] = np.asarray(point).ravel(), np.asarray(normal).ravel()
+            tangents[i] = np.vstack([np.asarray(t1).ravel(), np.asarray(t2).ravel()])
+        return gaps, J_n, J_t, (points, normals, tangents)
 
     def _integrate(self, x, nu_next):
         # Semi-implicit Euler: positions move with the new velocity; the attitude by the exact
@@ -168,7 +189,7 @@ class SpatialPlant(_Plant):
         q = _quat_mul(q, _exp_quat(np.array([tilt[0], 0, 0])))
         q = _quat_mul(q, _exp_quat(np.array([0, tilt[1], 0])))
         x = np.concatenate([np.zeros(3), q, np.zeros(6)])
-        gaps, _, _ = self._contacts(x)
+        gaps = self._contacts(x)[0]
         x[:3] = -n * (gaps.min() - standoff)  # move along -n... toward the surface
         return x
 
@@ -217,12 +238,18 @@ class PlanarPlant(_Plant):
 
     def _contacts(self, x):
         gaps, J_n, J_t = np.empty(2), np.empty((2, 3)), np.empty((2, 1, 3))
+        points, normals, tangents = np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 1, 3))
         for i in range(2):
-            out = self._wheel(x[:3], self._centres[i], self.geometry.wheel_radius, self._s, self._n)
-            gaps[i] = float(out[0])
-            J_n[i] = np.asarray(out[4]).ravel()
-            J_t[i, 0] = np.asarray(out[5]).ravel()
-        return gaps, J_n, J_t
+            gap, normal, point, tangent, jn, jt = self._wheel(
+                x[:3], self._centres[i], self.geometry.wheel_radius, self._s, self._n)
+            gaps[i] = float(gap)
+            J_n[i] = np.asarray(jn).ravel()
+            J_t[i, 0] = np.asarray(jt).ravel()
+            # Embed the plane's (x, z) components in B's 3D axes for the common interface.
+            points[i, [0, 2]] = np.asarray(point).ravel()
+            normals[i, [0, 2]] = np.asarray(normal).ravel()
+            tangents[i, 0, [0, 2]] = np.asarray(tangent).ravel()
+        return gaps, J_n, J_t, (points, normals, tangents)
 
     def _integrate(self, x, nu_next):
         pose_dot = np.asarray(self._kin(x[2], nu_next)).ravel()
@@ -231,6 +258,6 @@ class PlanarPlant(_Plant):
     def resting_state(self, theta: float = 0.0, standoff: float = 0.0) -> np.ndarray:
         """Facing the surface (assumed normal -z, above) at body angle ``theta``, at rest."""
         x = np.array([0.0, 0.0, theta, 0, 0, 0])
-        gaps, _, _ = self._contacts(x)
+        gaps = self._contacts(x)[0]
         x[1] = -self._n[1] * (gaps.min() - standoff)
         return x
