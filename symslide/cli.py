@@ -154,11 +154,14 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from .studies import run_all
+    from .studies import StudyError, run_all
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    summary = run_all(out, quick=args.quick, log_path=Path(args.log) if args.log else None)
+    try:
+        summary = run_all(out, quick=args.quick, log_path=Path(args.log) if args.log else None)
+    except StudyError as exc:
+        raise CliError(f"{exc}; the page {out / 'index.html'} shows what ran and the tracebacks") from None
     _write_json(args.json, summary)
     print(f"reproduce: {out / 'index.html'} and {out / 'summary.json'}")
     return 0

@@ -21,6 +21,7 @@ __all__ = [
     "shade_intervals",
     "plot_series",
     "band_legend_handles",
+    "legend_above",
     "save_figure",
 ]
 
@@ -90,6 +91,11 @@ def plot_series(ax, t, ys, labels: Sequence[str], ylabel: str,
 def band_legend_handles(*bands: dict) -> list[Patch]:
     """Legend entries for band styles such as ``PREDICTED_BAND`` (bands may be absent in a view)."""
     return [Patch(facecolor=b["color"], alpha=b["alpha"], label=b["label"]) for b in bands]
+
+
+def legend_above(ax, **kw) -> None:
+    """Legend in a row just above the panel's right end, clear of the data and of a left title."""
+    ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), borderaxespad=0.1, **kw)
 
 
 def save_figure(fig: Figure, path: Path, quick: bool = False) -> str:

@@ -131,7 +131,7 @@ def plot_alpha(res: dict, path: Path, quick: bool = False) -> str:
             ax.set_ylim(lo - 0.08 * (hi - lo), hi + 0.08 * (hi - lo))
             ax.set_ylabel("α [N·m]")
             ax.set_title(title, loc="left")
-            ax.legend(loc="upper left", ncol=3)
+            figures.legend_above(ax, ncol=3)
         axes[0].set_xlim(t[phase][0], t[phase][-1])
         fig.suptitle("Force-angle measure of the same wrench data on scaled end-effectors "
                      "(grey: sliding window)", fontsize=9)

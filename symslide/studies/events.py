@@ -14,6 +14,7 @@ __all__ = [
     "overlap_matrix",
     "event_scores",
     "sample_scores",
+    "coverage",
     "ratio",
 ]
 
@@ -179,3 +180,17 @@ def sample_scores(predicted, truth, valid=None) -> dict:
     tn = int((~p & ~y & v).sum())
     return {"tp": tp, "fp": fp, "fn": fn, "tn": tn,
             "precision": ratio(tp, tp + fp), "recall": ratio(tp, tp + fn)}
+
+
+def coverage(spans, t, tolerance: float = 0.0, valid=None) -> float | None:
+    """Fraction of the ``valid`` samples whose time lies in some span dilated by ``tolerance``.
+
+    For the true spans this is the precision a prediction placed at random times in the valid
+    samples would reach: the chance level against which an event precision must be read.
+    """
+    t = np.asarray(t, dtype=float)
+    v = np.ones(len(t), dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+    spans = np.asarray(spans, dtype=float).reshape(-1, 2)
+    inside = ((t[:, None] >= spans[None, :, 0] - tolerance)
+              & (t[:, None] < spans[None, :, 1] + tolerance)).any(axis=1)
+    return ratio(int((inside & v).sum()), int(v.sum()))

@@ -238,6 +238,8 @@ def analyse(log: Log, rules: Rules = Rules()) -> dict:
         res["n_true_loss_raw"] = int(len(events.intervals_from_mask(truth)))
         res["n_true_loss"] = int(len(res["true_spans"]))
         res["n_unscored_no_contact"] = int((phase & ~some).sum())
+        # Dense truth makes event precision easy: this is what random predictions would score.
+        res["chance_precision"] = events.coverage(res["true_spans"], t, rules.tolerance, phase)
     return res
 
 
@@ -278,17 +280,18 @@ def plot_measure(res: dict, path: Path, quick: bool = False) -> str:
         fig, (ax_a, ax_r, ax_acc) = figures.stacked_axes(3, row_height=2.0)
         _alpha_panel(ax_a, res, "commanded")
         handles = [ax_a.lines[0], *figures.band_legend_handles(figures.PREDICTED_BAND, figures.TRUE_BAND)]
-        ax_a.legend(handles=handles, loc="upper right", ncol=3)
-        t = res["t"]
+        figures.legend_above(ax_a, handles=handles, ncol=3)
+        t, phase = res["t"], res["phase"]
         for ax in (ax_r, ax_acc):
             figures.shade_intervals(ax, res["true_spans"], color=figures.TRUE_BAND["color"],
                                     alpha=figures.TRUE_BAND["alpha"])
         figures.plot_series(ax_r, t, res["attitude_deg"], ["about $x_B$", "about $y_B$"],
                             "attitude [deg]", colors=["C0", "C1"])
-        ax_r.legend(loc="upper left", ncol=2)
+        figures.legend_above(ax_r, ncol=2)
+        ax_r.set_ylim(*_robust_limits(res["attitude_deg"][phase] if phase.any() else res["attitude_deg"]))
         figures.plot_series(ax_acc, t, res["acc_body"][:, :2], ["along $x_B$", "along $y_B$"],
                             "acceleration [m/s²]", colors=["C0", "C1"], lw=0.7)
-        ax_acc.legend(loc="upper left", ncol=2)
+        figures.legend_above(ax_acc, ncol=2)
         ax_a.set_xlim(t[0], t[-1])
         fig.suptitle("Force-angle stability measure, attitude and acceleration", fontsize=9)
         return figures.save_figure(fig, path, quick)
@@ -304,11 +307,19 @@ def plot_variants(res: dict, path: Path, quick: bool = False) -> str:
             score = ""
             if "precision" in m:
                 score = f"  (precision {_fmt(m['precision'])}, recall {_fmt(m['recall'])})"
-            ax.set_title(f"{_VARIANT_LABELS[name]}{score}", loc="left")
+            ax.set_title(f"{_VARIANT_LABELS[name]}{score}", loc="left", fontsize=8)
         handles = [axes[0].lines[0], *figures.band_legend_handles(figures.PREDICTED_BAND, figures.TRUE_BAND)]
-        axes[0].legend(handles=handles, loc="upper right", ncol=3)
+        # One legend for the figure: the panels' left titles take the space above each panel.
+        fig.legend(handles=handles, loc="outside upper right", ncol=3)
         axes[0].set_xlim(res["t"][0], res["t"][-1])
         return figures.save_figure(fig, path, quick)
+
+
+def _robust_limits(values: np.ndarray) -> tuple[float, float]:
+    """Limits from the 0.5-99.5 percentiles: the pushing phase's small tilts stay readable."""
+    lo, hi = np.percentile(values, [0.5, 99.5])
+    pad = 0.1 * max(hi - lo, 1e-6)
+    return lo - pad, hi + pad
 
 
 def _fmt(x) -> str:
@@ -359,7 +370,9 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False,
             f"while another wheel is in contact. A predicted event is a true positive if it overlaps "
             f"a true event dilated by ±{rules.tolerance:g} s; recall is the fraction of true events "
             f"overlapped by a dilated predicted event. Samples with no wheel in contact "
-            f"({res['n_unscored_no_contact']}) are left out of the sample-level counts.")
+            f"({res['n_unscored_no_contact']}) are left out of the sample-level counts. "
+            f"chance_precision: the fraction of the pushing phase within ±{rules.tolerance:g} s of a "
+            f"true event, i.e. the event precision of predictions at random times.")
     figs = [plot_measure(res, out_dir / "force-angle-measure.png", quick),
             plot_variants(res, out_dir / "force-angle-variants.png", quick)]
     result = {
@@ -374,7 +387,8 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False,
     }
     if res["truth"] is not None:
         result.update({"n_true_loss": res["n_true_loss"], "n_true_loss_raw": res["n_true_loss_raw"],
-                       "true_loss_time_s": float(_dt(t)[res["truth"]].sum())})
+                       "true_loss_time_s": float(_dt(t)[res["truth"]].sum()),
+                       "chance_precision": res["chance_precision"]})
     result.update(notes=notes, figures=figs, command=study_command(NAME, out_dir, log_path, quick))
     return result
 

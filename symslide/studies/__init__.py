@@ -1,0 +1,180 @@
+"""The paper's studies: a registry, and running them all into one folder with a summary page."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+import symslide
+from symslide.studies import design_guidelines, force_angle
+
+__all__ = ["Study", "StudyError", "STUDIES", "jsonable", "run_all", "write_json", "script_main"]
+
+
+@dataclass(frozen=True)
+class Study:
+    """One study: a name (the CLI's), a title (the report's) and the function that runs it.
+
+    ``func(out_dir, *, log_path=None, quick=False)`` writes figures into ``out_dir`` and returns
+    numbers with ``figures`` (file names in ``out_dir``) and ``command`` (how to regenerate).
+    """
+
+    name: str
+    title: str
+    func: Callable[..., dict]
+
+    def run(self, out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> dict:
+        """Run the study into ``out_dir``; return its numbers as plain JSON types."""
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        return jsonable(self.func(out_dir, log_path=None if log_path is None else Path(log_path),
+                                  quick=quick))
+
+
+class StudyError(RuntimeError):
+    """One or more studies failed; raised by ``run_all`` after it has written what it could.
+
+    Attributes
+    ----------
+    failed : list of str
+        Names of the studies that raised.
+    summary : dict
+        The summary that was written, with each error's traceback.
+    """
+
+    def __init__(self, failed: list[str], summary: dict, out_dir: Path):
+        self.failed, self.summary = failed, summary
+        super().__init__(f"{len(failed)} stud{'y' if len(failed) == 1 else 'ies'} failed: "
+                         f"{', '.join(failed)}; tracebacks in {out_dir / 'summary.json'} "
+                         f"and {out_dir / 'index.html'}")
+
+
+STUDIES: dict[str, Study] = {
+    module.NAME: Study(module.NAME, module.TITLE, module.run)
+    for module in (force_angle, design_guidelines)
+}
+
+
+def jsonable(value: Any) -> Any:
+    """``value`` with numpy types, paths and tuples made plain JSON; NaN and inf become None."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return jsonable(value.item())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # strict JSON has no NaN; "undefined" is null
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def write_json(path: Path, payload: Any) -> Path:
+    """Write ``payload`` as strict, indented JSON (creating the folder)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(jsonable(payload), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    return path
+
+
+def _run_one(study: Study, out_dir: Path, log_path: Path | None, quick: bool) -> dict:
+    t0 = time.perf_counter()
+    entry: dict[str, Any] = {"title": study.title}
+    try:
+        entry.update(status="ok", result=study.run(out_dir, log_path=log_path, quick=quick))
+    except Exception as exc:  # noqa: BLE001 - a failing study is recorded, then re-raised in bulk
+        entry.update(
+            status="error",
+            command=force_angle.study_command(study.name, out_dir, log_path, quick),
+            error={"type": type(exc).__name__, "message": str(exc),
+                   "traceback": "".join(traceback.format_exception(exc))},
+        )
+    entry["seconds"] = time.perf_counter() - t0
+    return entry
+
+
+def run_all(out_dir: Path, quick: bool = False, log_path: Path | None = None,
+            progress: bool = True) -> dict:
+    """Run every registered study into ``out_dir``; write ``summary.json`` and ``index.html``.
+
+    Parameters
+    ----------
+    out_dir : Path
+        Folder for all figures, the summary and the page.
+    quick : bool
+        Pass ``quick`` to every study.
+    log_path : Path, optional
+        Log for the studies; the embedded virtual experiment by default.
+    progress : bool
+        Show a tqdm progress bar on stderr.
+
+    Returns
+    -------
+    dict
+        The summary: ``symslide_version``, ``log``, ``quick``, ``studies`` (name -> entry with
+        ``status``, ``seconds`` and ``result`` or ``error``) and ``errors`` (failed names).
+
+    Raises
+    ------
+    StudyError
+        If any study raised; the summary and the page are written first and show the errors.
+    """
+    from tqdm.auto import tqdm
+
+    from symslide.report.html import write_index
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary: dict[str, Any] = {
+        "symslide_version": symslide.__version__,
+        "log": str(log_path) if log_path is not None else f"embedded:{force_angle.DEFAULT_LOG}",
+        "quick": bool(quick),
+        "studies": {},
+        "errors": [],
+    }
+    bar = tqdm(list(STUDIES.values()), desc="studies", unit="study", disable=not progress)
+    for study in bar:
+        bar.set_postfix_str(study.name)
+        entry = _run_one(study, out_dir, log_path, quick)
+        summary["studies"][study.name] = entry
+        if entry["status"] != "ok":
+            summary["errors"].append(study.name)
+    summary = jsonable(summary)
+    write_json(out_dir / "summary.json", summary)
+    write_index(out_dir, summary)
+    if summary["errors"]:
+        raise StudyError(summary["errors"], summary, out_dir)
+    return summary
+
+
+def script_main(name: str, argv: Sequence[str] | None = None) -> int:
+    """Entry point of the thin scripts in ``studies/``: ``--out DIR --log PATH --quick --json PATH``."""
+    study = STUDIES[name]
+    parser = argparse.ArgumentParser(description=study.title)
+    parser.add_argument("--out", default=f"study-out/{name}", help="folder for the figures")
+    parser.add_argument("--log", help="log to analyse (default: the embedded virtual experiment)")
+    parser.add_argument("--quick", action="store_true", help="lower-resolution figures")
+    parser.add_argument("--json", metavar="PATH", help="write the study's numbers here")
+    args = parser.parse_args(argv)
+    try:
+        result = study.run(Path(args.out), log_path=Path(args.log) if args.log else None, quick=args.quick)
+    except (ValueError, KeyError, FileNotFoundError) as exc:
+        # Library errors (LogError, GeometryError) name the bad input; no traceback needed.
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        write_json(Path(args.json), result)
+    print(f"{name}: {', '.join(result['figures'])} in {args.out}")
+    return 0
