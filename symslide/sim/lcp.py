@@ -47,7 +47,8 @@ def complementarity_residual(z: np.ndarray, w: np.ndarray) -> float:
     return float(np.max(np.abs(np.minimum(z, w))))
 
 
-def lemke(M, q, max_iterations: int | None = None, pivot_tol: float = 1e-12) -> LCPResult:
+def lemke(M, q, max_iterations: int | None = None, pivot_tol: float = 1e-12,
+          tie_tol: float = 1e-9) -> LCPResult:
     """Solve the LCP (M, q) with Lemke's complementary pivoting, covering vector of ones.
 
     Ties in the ratio test are broken lexicographically (rows of [b, B^-1] divided by the
@@ -90,8 +91,10 @@ def lemke(M, q, max_iterations: int | None = None, pivot_tol: float = 1e-12) -> 
         basis[row] = col
 
     # First pivot: z0 enters at the row of the most negative q (lexicographic ties).
-    candidates = np.flatnonzero(q == q.min())
-    row = _lexmin(candidates, -np.ones(n), b, A[:, :n])
+    candidates = np.flatnonzero(q <= q.min() + tie_tol * max(1.0, abs(q.min())))
+    # After this pivot row i becomes row_i - row_r: lexicographically positive for all i only
+    # when row r = (q_r, B^-1_r) is the lexicographic minimum.
+    row = _lexmin(candidates, np.ones(n), b, A[:, :n])
     pivot(row, 2 * n)
     entering = n + row  # w_row left the basis: its complement z_row enters
     for it in range(1, max_iterations + 1):
@@ -102,7 +105,9 @@ def lemke(M, q, max_iterations: int | None = None, pivot_tol: float = 1e-12) -> 
             raise LCPError("lemke: ray termination (no solution reachable from this start)",
                            M, q, iteration=it, entering=_name(entering, n))
         ratios = b[rows] / col[rows]
-        best = rows[ratios <= ratios.min() + 1e-14 * max(1.0, abs(ratios.min()))]
+        # Near-ties are ties: floating point splits exact degeneracies (opposite friction
+        # directions give them) and a wrong pick leaves the basis infeasible.
+        best = rows[ratios <= ratios.min() + tie_tol * max(1.0, abs(ratios.min()))]
         # Prefer z0 leaving when it ties: that ends the method.
         z0_rows = best[basis[best] == 2 * n]
         row = int(z0_rows[0]) if len(z0_rows) else _lexmin(best, col, b, A[:, :n])

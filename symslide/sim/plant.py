@@ -92,6 +92,29 @@ def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
+class _Packed:
+    """One casadi Function returning many named blocks as a single flat vector.
+
+    Converting one casadi result to numpy is far cheaper than converting many, so the plant
+    evaluates all of a step's model terms in one call and slices the blocks out.
+    """
+
+    def __init__(self, name: str, inputs: list, blocks: list[tuple[str, object]]):
+        import casadi as ca
+
+        self.layout = []
+        start = 0
+        for key, expr in blocks:
+            shape = (expr.size1(), expr.size2())
+            self.layout.append((key, start, shape))
+            start += shape[0] * shape[1]
+        self.fn = ca.Function(name, inputs, [ca.vertcat(*[ca.vec(e) for _, e in blocks])])
+
+    def __call__(self, *args) -> dict[str, np.ndarray]:
+        flat = np.asarray(self.fn(*args)).ravel()
+        return {key: flat[a:a + r * c].reshape((r, c), order="F") for key, a, (r, c) in self.layout}
+
+
 class _Plant:
     n_dof: int
 
@@ -111,10 +134,9 @@ class _Plant:
         wrench = np.asarray(wrench, dtype=float)
         if not np.all(np.isfinite(wrench)):
             raise SimulationError(f"step {k}: non-finite actuation wrench {wrench!r}")
-        M, bias = self._dynamics(x)
+        M, bias, gaps, J_n, J_t, frames = self._terms(x)
         nu = x[-self.n_dof:]
         nu_free = nu + self.dt * np.linalg.solve(M, wrench - bias)
-        gaps, J_n, J_t, frames = self._contacts(x)
         problem = ContactProblem(M, nu_free, gaps, J_n, J_t, self.dt, self.contact)
         try:
             sol = problem.solve()
@@ -136,32 +158,32 @@ class SpatialPlant(_Plant):
     n_dof = 6
 
     def __init__(self, *args, **kwargs):
+        import casadi as ca
+
         super().__init__(*args, **kwargs)
-        self._rb = model.function("rigid_body_spatial")
-        self._wheel = model.function("wheel_contact_spatial")
         self._kin = model.function("kinematics_spatial")
-        self._centres = self.geometry.wheel_centres
-        self._rolling = self.geometry.rolling_directions
-
-    def _dynamics(self, x):
-        v = self.vehicle
-        M, Cv, G = self._rb(x[7:], x[3:7], v.mass, v.inertia_entries, np.asarray(v.com_offset), v.gravity)
-        return np.asarray(M), np.asarray(Cv).ravel() + np.asarray(G).ravel()
-
-    def _contacts(self, x):
-        n = self.geometry.n_wheels
-        gaps, J_n, J_t = np.empty(n), np.empty((n, 6)), np.empty((n, 2, 6))
-        points, normals, tangents = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 2, 3))
+        rb, wheel = model.function("rigid_body_spatial"), model.function("wheel_contact_spatial")
+        v, g, n = self.vehicle, self.geometry, self.geometry.n_wheels
+        x = ca.SX.sym("x", 13)
+        M, Cv, G = rb(x[7:], x[3:7], v.mass, v.inertia_entries, np.asarray(v.com_offset), v.gravity)
         s, nrm = np.asarray(self.surface.point), self.surface.unit_normal
-        for i in range(n):
-            gap, normal, point, t1, t2, jn, jt = self._wheel(
-                x[:3], x[3:7], self._centres[i], self.geometry.wheel_radius, self._rolling[i], s, nrm)
-            gaps[i] = float(gap)
-            J_n[i] = np.asarray(jn).ravel()
-            J_t[i] = np.asarray(jt)
-            points[i], normals[i] = np.asarray(point).ravel(), np.asarray(normal).ravel()
-            tangents[i] = np.vstack([np.asarray(t1).ravel(), np.asarray(t2).ravel()])
-        return gaps, J_n, J_t, (points, normals, tangents)
+        per_wheel = [wheel(x[:3], x[3:7], g.wheel_centres[i], g.wheel_radius, g.rolling_directions[i], s, nrm)
+                     for i in range(n)]
+        blocks = [("M", M), ("bias", Cv + G)]
+        for k, key in enumerate(["gap", "normal", "point", "t1", "t2", "J_n", "J_t"]):
+            blocks += [(f"{key}{i}", per_wheel[i][k]) for i in range(n)]
+        self._packed = _Packed("plant_terms_spatial", [x], blocks)
+
+    def _terms(self, x):
+        b = self._packed(x)
+        n = self.geometry.n_wheels
+        stack = lambda key: np.stack([b[f"{key}{i}"] for i in range(n)])  # noqa: E731
+        gaps = stack("gap").reshape(n)
+        J_n = stack("J_n").reshape(n, 6)
+        J_t = stack("J_t")
+        frames = (stack("point").reshape(n, 3), stack("normal").reshape(n, 3),
+                  np.concatenate([stack("t1"), stack("t2")], axis=2).transpose(0, 2, 1))
+        return b["M"], b["bias"].ravel(), gaps, J_n, J_t, frames
 
     def _integrate(self, x, nu_next):
         # Semi-implicit Euler: positions move with the new velocity; the attitude by the exact
@@ -189,7 +211,7 @@ class SpatialPlant(_Plant):
         q = _quat_mul(q, _exp_quat(np.array([tilt[0], 0, 0])))
         q = _quat_mul(q, _exp_quat(np.array([0, tilt[1], 0])))
         x = np.concatenate([np.zeros(3), q, np.zeros(6)])
-        gaps = self._contacts(x)[0]
+        gaps = self._terms(x)[2]
         x[:3] = -n * (gaps.min() - standoff)  # move along -n... toward the surface
         return x
 
@@ -217,39 +239,39 @@ class PlanarPlant(_Plant):
     n_dof = 3
 
     def __init__(self, *args, **kwargs):
+        import casadi as ca
+
         super().__init__(*args, **kwargs)
         if self.geometry.n_wheels != 2:
             raise ValueError(f"geometry: the planar plant needs 2 wheels, got {self.geometry.n_wheels}")
-        self._rb = model.function("rigid_body_planar")
-        self._wheel = model.function("wheel_contact_planar")
-        self._kin = model.function("kinematics_planar")
-        self._centres = self.geometry.wheel_centres[:, [0, 2]]
         s, n = np.asarray(self.surface.point), self.surface.unit_normal
         if abs(n[1]) > 1e-12 or abs(s[1]) > 1e-12:
             raise ValueError("surface: the planar plant needs a surface normal and point in the x-z plane")
-        self._s, self._n = s[[0, 2]], n[[0, 2]]
-
-    def _dynamics(self, x):
+        self._kin = model.function("kinematics_planar")
+        rb, wheel = model.function("rigid_body_planar"), model.function("wheel_contact_planar")
         v = self.vehicle
-        J = np.asarray(v.inertia, dtype=float)
-        c = np.asarray(v.com_offset, dtype=float)
-        M, Cv, G = self._rb(x[3:], x[2], v.mass, J[1, 1], c[[0, 2]], v.gravity)
-        return np.asarray(M), np.asarray(Cv).ravel() + np.asarray(G).ravel()
+        J, c = np.asarray(v.inertia, dtype=float), np.asarray(v.com_offset, dtype=float)
+        centres = self.geometry.wheel_centres[:, [0, 2]]
+        x = ca.SX.sym("x", 6)
+        M, Cv, G = rb(x[3:], x[2], v.mass, J[1, 1], c[[0, 2]], v.gravity)
+        per_wheel = [wheel(x[:3], centres[i], self.geometry.wheel_radius, s[[0, 2]], n[[0, 2]]) for i in range(2)]
+        blocks = [("M", M), ("bias", Cv + G)]
+        for k, key in enumerate(["gap", "normal", "point", "tangent", "J_n", "J_t"]):
+            blocks += [(f"{key}{i}", per_wheel[i][k]) for i in range(2)]
+        self._packed = _Packed("plant_terms_planar", [x], blocks)
 
-    def _contacts(self, x):
-        gaps, J_n, J_t = np.empty(2), np.empty((2, 3)), np.empty((2, 1, 3))
+    def _terms(self, x):
+        b = self._packed(x)
+        gaps = np.array([b["gap0"][0, 0], b["gap1"][0, 0]])
+        J_n = np.vstack([b["J_n0"].ravel(), b["J_n1"].ravel()])
+        J_t = np.stack([b["J_t0"].reshape(1, 3), b["J_t1"].reshape(1, 3)])
+        # Embed the plane's (x, z) components in B's 3D axes for the common interface.
         points, normals, tangents = np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 1, 3))
         for i in range(2):
-            gap, normal, point, tangent, jn, jt = self._wheel(
-                x[:3], self._centres[i], self.geometry.wheel_radius, self._s, self._n)
-            gaps[i] = float(gap)
-            J_n[i] = np.asarray(jn).ravel()
-            J_t[i, 0] = np.asarray(jt).ravel()
-            # Embed the plane's (x, z) components in B's 3D axes for the common interface.
-            points[i, [0, 2]] = np.asarray(point).ravel()
-            normals[i, [0, 2]] = np.asarray(normal).ravel()
-            tangents[i, 0, [0, 2]] = np.asarray(tangent).ravel()
-        return gaps, J_n, J_t, (points, normals, tangents)
+            points[i, [0, 2]] = b[f"point{i}"].ravel()
+            normals[i, [0, 2]] = b[f"normal{i}"].ravel()
+            tangents[i, 0, [0, 2]] = b[f"tangent{i}"].ravel()
+        return b["M"], b["bias"].ravel(), gaps, J_n, J_t, (points, normals, tangents)
 
     def _integrate(self, x, nu_next):
         pose_dot = np.asarray(self._kin(x[2], nu_next)).ravel()
@@ -258,6 +280,7 @@ class PlanarPlant(_Plant):
     def resting_state(self, theta: float = 0.0, standoff: float = 0.0) -> np.ndarray:
         """Facing the surface (assumed normal -z, above) at body angle ``theta``, at rest."""
         x = np.array([0.0, 0.0, theta, 0, 0, 0])
-        gaps = self._contacts(x)[0]
-        x[1] = -self._n[1] * (gaps.min() - standoff)
+        gaps = self._terms(x)[2]
+        n = self.surface.unit_normal[[0, 2]]
+        x[[0, 1]] = -n * (gaps.min() - standoff)
         return x
