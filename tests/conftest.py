@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-DERIVATIONS = ("force_angle", "planar", "spatial")
+DERIVATIONS = ("force_angle", "planar", "spatial", "control")
 
 
 @pytest.fixture(scope="session")

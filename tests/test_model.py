@@ -13,7 +13,9 @@ PROGRAMS = [
     ("force_angle", "edge_measure"), ("planar", "rigid_body_planar"), ("planar", "wheel_contact_planar"),
     ("planar", "normal_forces_planar"), ("spatial", "rigid_body_spatial"), ("spatial", "kinematics_spatial"),
     ("spatial", "wheel_contact_spatial"), ("spatial", "normal_forces_3"), ("spatial", "normal_forces_4"),
-    ("spatial", "normal_forces_2"),
+    ("spatial", "normal_forces_2"), ("control", "normal_force_controller_planar"),
+    ("control", "impedance_controller_planar"), ("control", "normal_force_controller_3"),
+    ("control", "normal_force_controller_4"), ("control", "impedance_controller_spatial"),
 ]
 
 
@@ -23,7 +25,7 @@ def _random_inputs(program, rng):
         v = rng.uniform(-2, 2, len(syms))
         if name in ("m", "g", "rho") or all(s.is_positive for s in syms):
             v = rng.uniform(0.2, 3, len(syms))
-        if name == "quat":
+        if name in ("quat", "ref_quat"):
             v /= np.linalg.norm(v)
         values[name] = v
     return values
