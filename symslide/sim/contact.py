@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .lcp import LCPError, LCPResult, lemke
+from .lcp import LCPError, LCPResult, complementarity_residual, solve_lcp
 
 __all__ = ["Surface", "ContactParams", "ContactProblem", "ContactSolution", "MODES"]
 
@@ -151,8 +151,28 @@ class ContactProblem:
         if len(active) == 0:
             return ContactSolution(lam, fric, self.nu_free.copy(), mode, None, 0.0)
         Minv = np.linalg.inv(self.M)
-        k = len(active)
         K = self.directions.shape[1]
+        LM, q, A = self._lcp(active, Minv)
+        try:
+            res = solve_lcp(LM, q)
+        except LCPError as exc:
+            # Lemke can ray-terminate when a wheel in the margin separates while sliding (its
+            # slack must grow while its impulse stays zero). Solve again with only the wheels
+            # a frictionless step loads, then verify the answer on the full problem.
+            res = self._reduced(active, Minv, LM, q, exc)
+        k = len(active)
+        lam_a, beta = res.z[:k], res.z[k:k + k * K]
+        nu_next = self.nu_free + Minv @ (A.T @ np.concatenate([lam_a, beta]))
+        lam[active] = lam_a
+        fric[active] = np.einsum("ik,ikt->it", beta.reshape(k, K), self.directions[active])
+        slack = res.z[k + k * K:]
+        mode[active] = np.where(lam_a <= 0, 0, np.where(slack > 1e-9 * max(1.0, slack.max(initial=0)), 2, 1))
+        return ContactSolution(lam, fric, nu_next, mode, res, res.residual)
+
+    def _lcp(self, active: np.ndarray, Minv: np.ndarray):
+        """The LCP matrix and vector over the wheels ``active``, and the rows acting on nu+."""
+        h, p = self.h, self.params
+        k, K = len(active), self.directions.shape[1]
         Jn = self.J_n[active]  # (k, dof)
         # D: one generalized column per friction direction of each active wheel.
         D = np.einsum("ikt,itd->ikd", self.directions[active], self.J_t[active]).reshape(k * K, -1)
@@ -162,6 +182,7 @@ class ContactProblem:
             phi0 = p.stabilization * gap / h
             compliance = np.zeros(k)
         else:
+            n_all = len(self.gaps)
             stiff = p.per_wheel("stiffness", n_all)[active]
             damp = p.per_wheel("damping", n_all)[active]
             denom = stiff * h + damp
@@ -170,23 +191,41 @@ class ContactProblem:
             phi0 = np.where(gap > 0, gap / h, stiff * gap / denom)
             compliance = 1.0 / (h * denom)
         A = np.vstack([Jn, D])  # rows acting on nu+
-        G = A @ Minv @ A.T
         size = k + k * K + k
         LM = np.zeros((size, size))
-        LM[: k + k * K, : k + k * K] = G
+        LM[: k + k * K, : k + k * K] = A @ Minv @ A.T
         LM[:k, :k] += np.diag(compliance)
         LM[k:k + k * K, k + k * K:] = E
         LM[k + k * K:, :k] = np.eye(k)
         LM[k + k * K:, k:k + k * K] = -E.T
         q = np.concatenate([Jn @ self.nu_free + phi0, D @ self.nu_free, np.zeros(k)])
-        res = lemke(LM, q)
-        lam_a, beta = res.z[:k], res.z[k:k + k * K]
-        nu_next = self.nu_free + Minv @ (A.T @ np.concatenate([lam_a, beta]))
-        lam[active] = lam_a
-        fric[active] = np.einsum("ik,ikt->it", beta.reshape(k, K), self.directions[active])
-        slack = res.z[k + k * K:]
-        mode[active] = np.where(lam_a <= 0, 0, np.where(slack > 1e-9 * max(1.0, slack.max(initial=0)), 2, 1))
-        return ContactSolution(lam, fric, nu_next, mode, res, res.residual)
+        return LM, q, A
+
+    def _reduced(self, active, Minv, LM, q, original: LCPError) -> LCPResult:
+        k, K = len(active), self.directions.shape[1]
+        normal = solve_lcp(LM[:k, :k], q[:k])
+        loaded = np.flatnonzero(normal.z > 0)
+        z = np.zeros(len(q))
+        if len(loaded):
+            sub_lm, sub_q, _ = self._lcp(active[loaded], Minv)
+            sub = solve_lcp(sub_lm, sub_q)
+            m = len(loaded)
+            z[loaded] = sub.z[:m]
+            for j, i in enumerate(loaded):
+                z[k + i * K:k + (i + 1) * K] = sub.z[m + j * K:m + (j + 1) * K]
+                z[k + k * K + i] = sub.z[m + m * K + j]
+        # Unloaded wheels: no impulse; their slack is the largest opposing slip rate.
+        w = LM @ z + q
+        for i in np.setdiff1d(np.arange(k), loaded):
+            rows = slice(k + i * K, k + (i + 1) * K)
+            z[k + k * K + i] = max(0.0, -float(np.min(w[rows])))
+        w = LM @ z + q
+        res = LCPResult(z, w, normal.iterations, complementarity_residual(z, w), "reduced to loaded wheels")
+        scale = max(1.0, float(np.max(np.abs(q))))
+        if res.residual > 1e-9 * scale or np.any(w < -1e-9 * scale):
+            raise LCPError(f"{original}\nreduced problem: residual {res.residual:.3g}, min w {w.min():.3g}",
+                           LM, q) from original
+        return res
 
 
 __all__ += ["LCPError"]

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["LCPError", "LCPResult", "lemke", "solve_lcp_qp", "complementarity_residual"]
+__all__ = ["LCPError", "LCPResult", "lemke", "solve_lcp", "solve_lcp_qp", "complementarity_residual"]
 
 
 class LCPError(RuntimeError):
@@ -138,6 +138,35 @@ def _result(M, q, b, basis, n, iterations) -> LCPResult:
     z = np.maximum(x[n:2 * n], 0.0)
     w = M @ z + q
     return LCPResult(z, w, iterations, complementarity_residual(z, w), "lemke")
+
+
+# Tie tolerances tried in turn. Exact degeneracies (opposite friction directions make many)
+# arrive split by round-off; which tolerance recognizes them as ties depends on the problem's
+# scaling, so a solution is accepted only once it verifies.
+TIE_TOLERANCES = (1e-13, 1e-11, 1e-15, 1e-9)
+
+
+def solve_lcp(M, q, tolerance: float = 1e-9) -> LCPResult:
+    """Lemke's method with verification: retried with other tie tolerances until the solution
+    satisfies the LCP to ``tolerance`` (relative to the data's scale).
+
+    Raises LCPError with the problem data and every attempt's outcome when none verifies.
+    """
+    M = np.asarray(M, dtype=float)
+    q = np.asarray(q, dtype=float).ravel()
+    scale = max(1.0, float(np.max(np.abs(q), initial=0.0)))
+    attempts = []
+    for tie in TIE_TOLERANCES:
+        try:
+            res = lemke(M, q, tie_tol=tie)
+        except LCPError as exc:
+            attempts.append(f"tie_tol {tie:g}: {str(exc).splitlines()[0]}")
+            continue
+        if res.residual <= tolerance * scale and np.all(res.w >= -tolerance * scale):
+            res.method = f"lemke (tie_tol {tie:g})"
+            return res
+        attempts.append(f"tie_tol {tie:g}: residual {res.residual:.3g}, min w {res.w.min():.3g}")
+    raise LCPError("solve_lcp: no attempt verified", M, q, attempts="; ".join(attempts))
 
 
 def solve_lcp_qp(M, q, eps: float = 1e-12, max_iter: int = 20000) -> LCPResult:

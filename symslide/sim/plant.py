@@ -16,7 +16,13 @@ from ..geometry import EndEffector
 from .contact import MODES, ContactParams, ContactProblem, Surface
 from .lcp import LCPError
 
-__all__ = ["Vehicle", "StepInfo", "SpatialPlant", "PlanarPlant", "SimulationError"]
+__all__ = ["Vehicle", "StepInfo", "SpatialPlant", "PlanarPlant", "SimulationError", "rotation",
+           "quaternion_from_rotation"]
+
+
+def rotation(quat) -> np.ndarray:
+    """Rotation B -> W of a unit quaternion (w, x, y, z), from the derived kinematics."""
+    return np.asarray(model.function("kinematics_spatial")(np.asarray(quat, float), np.zeros(6))[2])
 
 
 class SimulationError(RuntimeError):
@@ -214,6 +220,16 @@ class SpatialPlant(_Plant):
         gaps = self._terms(x)[2]
         x[:3] = -n * (gaps.min() - standoff)  # move along -n... toward the surface
         return x
+
+
+def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation matrix, with w >= 0."""
+    return _canonical(_rot_to_quat(np.asarray(R, float)))
+
+
+def _canonical(q: np.ndarray) -> np.ndarray:
+    q = q / np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
 
 
 def _rot_to_quat(R: np.ndarray) -> np.ndarray:

@@ -1,0 +1,64 @@
+"""Controller gains and limits, with the paper's values as defaults."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = ["Gains"]
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Gains of the hybrid motion/force law and the baseline impedance.
+
+    Motion, force and attitude gains follow the baseline impedance controller of the paper's
+    platform (the virtual experiment's metadata); k_n = 0.5, tau_max = 5 N m and delta_F = 1 N
+    are the paper's.
+    """
+
+    k_p: tuple = (20.0, 20.0, 30.0)
+    k_d: tuple = (12.0, 12.0, 15.0)
+    k_R: tuple = (6.0, 6.0, 3.0)
+    k_w: tuple = (0.8, 0.8, 0.5)
+    k_f: float = 0.4
+    k_I: float = 2.0
+    k_n: float | tuple = 0.5
+    tau_max: float | tuple = 5.0
+    delta_F: float = 1.0
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = np.atleast_1d(np.asarray(getattr(self, f.name), dtype=float))
+            if not np.all(np.isfinite(v)):
+                raise ValueError(f"controller.{f.name}: must be finite, got {getattr(self, f.name)!r}")
+            if f.name != "delta_F" and np.any(v < 0):
+                raise ValueError(f"controller.{f.name}: gains must be >= 0, got {getattr(self, f.name)!r}")
+            if f.name in ("k_p", "k_d", "k_R", "k_w") and v.size != 3:
+                raise ValueError(f"controller.{f.name}: three values (x, y, z), got {getattr(self, f.name)!r}")
+        if np.any(np.atleast_1d(self.tau_max) <= 0):
+            raise ValueError(f"controller.tau_max: must be > 0, got {self.tau_max!r}")
+
+    def per_plane(self, n_planes: int) -> np.ndarray:
+        k = np.atleast_1d(np.asarray(self.k_n, dtype=float))
+        if k.size == 1:
+            return np.full(n_planes, k[0])
+        if k.size != n_planes:
+            raise ValueError(f"controller.k_n: {k.size} gains for {n_planes} planes")
+        return k
+
+    def torque_limit(self) -> np.ndarray:
+        return np.broadcast_to(np.asarray(self.tau_max, dtype=float), (3,)).copy()
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], where: str = "controller") -> "Gains":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}

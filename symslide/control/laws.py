@@ -1,0 +1,135 @@
+"""The paper's controllers as blocks: normal-force control and the impedance baseline.
+
+Each calls the derived casadi Function of ``derivations/control.py``; this module only maps
+measurements to its inputs and its outputs back (the shell: state, sanitizing, conventions).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import model
+from ..geometry import EndEffector
+from ..sim.plant import Vehicle
+from .base import ControlOutput, Controller, Measurements
+from .gains import Gains
+
+__all__ = ["NormalForceController", "ImpedanceController", "CONTROLLERS", "make_controller",
+           "planar_angle", "planar_quaternion"]
+
+
+def planar_angle(quat) -> float:
+    """Planar body angle (about -y) of a quaternion that rotates about y only."""
+    w, _, y, _ = np.asarray(quat, dtype=float)
+    return float(-2.0 * np.arctan2(y, w))
+
+
+def planar_quaternion(theta: float) -> np.ndarray:
+    return np.array([np.cos(theta / 2), 0.0, -np.sin(theta / 2), 0.0])
+
+
+class _Derived(Controller):
+    def __init__(self, geometry: EndEffector, vehicle: Vehicle = Vehicle(), gains: Gains = Gains(),
+                 rate_hz: float = 100.0):
+        if not rate_hz > 0:
+            raise ValueError(f"controller.rate_hz: must be > 0, got {rate_hz!r}")
+        self.geometry, self.vehicle, self.gains, self.rate_hz = geometry, vehicle, gains, rate_hz
+        self.planar = geometry.is_planar
+        self.fn = model.function(self._function_name())
+        self.reset()
+
+    def _common(self, m: Measurements) -> dict:
+        g, v = self.gains, self.vehicle
+        return dict(est_fz=m.est_wrench[2], ref_fz=m.ref_force, integral=self.integral,
+                    delta_F=g.delta_F, dt=1.0 / self.rate_hz, m=v.mass, g=v.gravity)
+
+    def _planar_args(self, m: Measurements) -> dict:
+        g = self.gains
+        args = self._common(m)
+        args.update(
+            pose=[m.position[0], m.position[2], planar_angle(m.quaternion)],
+            velocity=[m.velocity[0], m.velocity[2], -m.omega[1]],
+            ref_pose=[m.ref_position[0], m.ref_position[2], planar_angle(m.ref_quaternion)],
+            ref_v=[m.ref_velocity[0], m.ref_velocity[2]], ref_a=[m.ref_acceleration[0], m.ref_acceleration[2]],
+            gains=[g.k_p[0], g.k_p[2], g.k_d[0], g.k_d[2], g.k_R[1], g.k_w[1], g.k_f, g.k_I],
+            tau_max=g.torque_limit()[1], J=np.asarray(self.vehicle.inertia, float)[1, 1])
+        return args
+
+    def _spatial_args(self, m: Measurements) -> dict:
+        g = self.gains
+        args = self._common(m)
+        args.update(p=m.position, quat=m.quaternion, v=m.velocity, omega=m.omega, ref_p=m.ref_position,
+                    ref_v=m.ref_velocity, ref_a=m.ref_acceleration, ref_quat=m.ref_quaternion,
+                    k_p=g.k_p, k_d=g.k_d, k_R=g.k_R, k_w=g.k_w, k_force=[g.k_f, g.k_I],
+                    tau_max=g.torque_limit(), J=self.vehicle.inertia_entries)
+        return args
+
+    def _finish(self, out: dict, fault: bool) -> ControlOutput:
+        self.integral = float(out["integral_next"])
+        w = np.asarray(out["wrench"], dtype=float).ravel()
+        if self.planar:
+            w = np.array([w[0], 0.0, w[1], 0.0, -w[2], 0.0])
+            beta = int(round(float(out["beta"])))
+            mode = {-2: 0, 0: 2}.get(beta, 1)
+            info = {"beta": beta}
+        else:
+            mode = int(round(float(out["mode"])))
+            info = {}
+        if "e_n" in out:
+            info["e_n"] = np.asarray(out["e_n"], dtype=float).ravel()
+        mask = int(round(float(out["mask"]))) if "mask" in out else self._planar_mask(info)
+        return ControlOutput(wrench=w, mode=mode, contact_mask=mask, fault=fault, info=info)
+
+    def _planar_mask(self, info) -> int:
+        return {-2: 0, -1: 1, 1: 2, 0: 3}.get(info.get("beta", -2), 0)
+
+
+class NormalForceController(_Derived):
+    """The paper's normal-force control: pressure-based torque, hybrid motion/force law, modes."""
+
+    name = "normal-force"
+
+    def _function_name(self) -> str:
+        if self.planar:
+            return "normal_force_controller_planar"
+        return f"normal_force_controller_{self.geometry.n_wheels}"
+
+    def _law(self, m: Measurements, fault: bool) -> ControlOutput:
+        g = self.gains
+        if self.planar:
+            args = self._planar_args(m)
+            args.update(fn=m.pressure, k_n=g.per_plane(1)[0])
+        else:
+            args = self._spatial_args(m)
+            args.update(fn=m.pressure, k_n=g.per_plane(self.geometry.n_wheels),
+                        points=self.geometry.contact_points.ravel())
+        return self._finish(self.fn(**args), fault)
+
+
+class ImpedanceController(_Derived):
+    """Baseline: pose impedance with an axial force PI loop, contact judged from the estimate."""
+
+    name = "impedance"
+
+    def _function_name(self) -> str:
+        return "impedance_controller_planar" if self.planar else "impedance_controller_spatial"
+
+    def _law(self, m: Measurements, fault: bool) -> ControlOutput:
+        args = self._planar_args(m) if self.planar else self._spatial_args(m)
+        out = self.fn(**args)
+        result = self._finish(out, fault)
+        if self.planar:
+            result.contact_mask = 0
+        return result
+
+
+CONTROLLERS = {"normal-force": NormalForceController, "impedance": ImpedanceController}
+
+
+def make_controller(name: str, geometry: EndEffector, vehicle: Vehicle = Vehicle(), gains: Gains = Gains(),
+                    rate_hz: float = 100.0) -> Controller:
+    try:
+        cls = CONTROLLERS[name]
+    except KeyError:
+        raise ValueError(f"controller.name: unknown controller {name!r}; known: {sorted(CONTROLLERS)}") from None
+    return cls(geometry, vehicle, gains, rate_hz)

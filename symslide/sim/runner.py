@@ -1,0 +1,309 @@
+"""The closed loop: plant at the plant rate, controller at its own rate with zero-order hold, logged.
+
+The caller wires the blocks; this module only does what every simulation shares:
+
+    reference ─► controller ─(ZOH)─► low-level system ─► plant ─► sensors ─► controller
+
+The controller sees the true pose and twist (the paper's motion capture + IMU estimator is
+taken as exact), the momentum observer's external wrench and the pressure readings.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..control import Controller, Measurements, make_controller
+from ..control.laws import planar_angle, planar_quaternion
+from ..io.log import Log
+from .lowlevel import ActuatorModel, LowLevelSystem, WrenchUncertainty, all_axes, from_planar, planar_axes, to_planar
+from .plant import PlanarPlant, SimulationError, SpatialPlant, quaternion_from_rotation, rotation
+from .scenario import Scenario, ScenarioError
+from .sensors import FTSensor, MomentumObserver, PressureSensors
+
+__all__ = ["ClosedLoop", "SimulationResult", "simulate", "build_loop", "tipover_summary"]
+
+
+@dataclass
+class SimulationResult:
+    log: Log
+    summary: dict
+    error: str | None = None
+
+
+@dataclass
+class ClosedLoop:
+    """The wired blocks of one scenario."""
+
+    scenario: Scenario
+    plant: object
+    controller: Controller
+    lowlevel: LowLevelSystem
+    pressure: PressureSensors
+    ft: FTSensor
+    observer: MomentumObserver
+    planar: bool = field(init=False)
+
+    def __post_init__(self):
+        self.planar = self.scenario.model == "planar"
+
+    # --- conventions: the log and the controller speak the spatial convention ---------------
+    def spatial_state(self, x) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(p_W, quat, v_W, omega_B) of a plant state."""
+        if self.planar:
+            th = x[2]
+            q = planar_quaternion(th)
+            R = rotation(q)
+            v_b = np.array([x[3], 0.0, x[4]])
+            return np.array([x[0], 0.0, x[1]]), q, R @ v_b, np.array([0.0, -x[5], 0.0])
+        R = rotation(x[3:7])
+        return x[:3].copy(), x[3:7].copy(), R @ x[7:10], x[10:13].copy()
+
+    def initial_state(self) -> np.ndarray:
+        ref = self.scenario.reference(0.0)
+        if self.planar:
+            th = planar_angle(quaternion_from_rotation(ref.attitude))
+            return np.array([ref.position[0], ref.position[2], th, 0.0, 0.0, 0.0])
+        return np.concatenate([ref.position, quaternion_from_rotation(ref.attitude), np.zeros(6)])
+
+
+def _uncertainty(sc: Scenario) -> WrenchUncertainty:
+    u = sc.uncertainty
+    mask = planar_axes() if (u.get("axes") == "planar" or (sc.model == "planar" and "axes" not in u)) else all_axes()
+    kind = u.get("source", "none")
+    try:
+        if kind == "none":
+            return WrenchUncertainty.zero()
+        if kind == "constant":
+            return WrenchUncertainty.constant(np.asarray(u.get("bias", np.zeros(6)), float), mask=mask)
+        if kind == "bounded":
+            return WrenchUncertainty.bounded(np.asarray(u["lower"], float), np.asarray(u["upper"], float),
+                                             seed=sc.seed, kind=u.get("kind", "uniform-constant"), mask=mask)
+        path = Path(u["file"])
+        if not path.is_absolute():
+            path = Path(sc.source).parent / path
+        t, values = _read_series(path)
+        return WrenchUncertainty.series(t, values, mask=mask)
+    except KeyError as exc:
+        raise ScenarioError(f"{sc.source}: uncertainty.{exc.args[0]}: required for source = {kind!r}") from None
+
+
+def _read_series(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A CSV with a header: t and six wrench columns (F_unc, tau_unc in B)."""
+    if not path.exists():
+        raise ScenarioError(f"uncertainty.file: {path} does not exist")
+    with path.open() as fh:
+        rows = list(csv.reader(fh))
+    header, body = rows[0], rows[1:]
+    if len(header) != 7 or header[0] != "t":
+        raise ScenarioError(f"{path}: expected the header t and six wrench columns, got {header}")
+    try:
+        data = np.array([[float(c) for c in r] for r in body if r])
+    except ValueError as exc:
+        raise ScenarioError(f"{path}: {exc}") from None
+    return data[:, 0], data[:, 1:]
+
+
+def build_loop(sc: Scenario, controller: Controller | str | None = None, plant: str = "symslide") -> ClosedLoop:
+    """Wire the blocks of a scenario; ``controller`` defaults to the scenario's."""
+    if plant == "symslide":
+        cls = PlanarPlant if sc.model == "planar" else SpatialPlant
+        p = cls(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
+    elif plant == "mujoco":
+        if sc.model == "planar":
+            raise ScenarioError(f"{sc.source}: the MuJoCo peer is spatial; the planar model has no peer")
+        from .mujoco_peer import MujocoPlant
+
+        p = MujocoPlant(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
+    else:
+        raise ScenarioError(f"plant: expected 'symslide' or 'mujoco', got {plant!r}")
+    if controller is None or isinstance(controller, str):
+        controller = make_controller(controller or sc.controller, sc.geometry, sc.vehicle, sc.gains,
+                                     sc.controller_rate_hz)
+    a = sc.actuator
+    inf = np.inf
+    f_lim, t_lim = a.get("force_limit", inf), a.get("torque_limit", inf)
+    upper = np.array([f_lim] * 3 + [t_lim] * 3, dtype=float)
+    actuator = ActuatorModel(n_axes=6, dt=sc.dt, time_constant=a.get("time_constant", 0.0),
+                             delay_steps=a.get("delay_steps", 0), lower=-upper, upper=upper)
+    s = sc.sensors
+    pressure = PressureSensors.for_geometry(
+        sc.geometry, dt=sc.dt, noise_fraction=s.get("pressure_noise", 0.10), gain=s.get("pressure_gain", 1.0),
+        bias=s.get("pressure_bias", 0.0), time_constant=s.get("pressure_time_constant", 0.0),
+        delay_steps=s.get("pressure_delay_steps", 0), seed=sc.seed)
+    ft = FTSensor.for_geometry(sc.geometry, n_axes=6, noise_std=s.get("ft_noise", 0.0), seed=sc.seed)
+    observer = MomentumObserver(vehicle=sc.vehicle, n_axes=3 if sc.model == "planar" else 6, dt=sc.dt,
+                                gain=s.get("observer_gain", 30.0), seed=sc.seed)
+    return ClosedLoop(sc, p, controller, LowLevelSystem(actuator, _uncertainty(sc)), pressure, ft, observer)
+
+
+def simulate(sc: Scenario, controller: Controller | str | None = None, plant: str = "symslide",
+             progress: bool = False, duration: float | None = None) -> SimulationResult:
+    """Run a scenario in closed loop and return its log (the log format) and a summary.
+
+    A solver failure ends the run: the log keeps every sample up to it and the summary carries
+    the error (step, state, problem data) instead of hiding it.
+    """
+    loop = build_loop(sc, controller, plant)
+    duration = sc.duration if duration is None else duration
+    dt = sc.dt
+    n_steps = int(round(duration / dt))
+    every = int(round(1.0 / (loop.controller.rate_hz * dt)))
+    loop.controller.reset()
+    loop.lowlevel.reset()
+    loop.pressure.reset()
+    x = loop.initial_state()
+    loop.observer.reset(x)
+    n = sc.geometry.n_wheels
+    rows: dict[str, list] = {}
+    cmd6 = np.zeros(6)
+    est6 = np.zeros(6)
+    reading = np.zeros(n)
+    info = None
+    error = None
+    bar = _progress(n_steps, sc.name) if progress else None
+    t0 = time.perf_counter()
+    residual_max, penetration_max = 0.0, 0.0
+    for k in range(n_steps):
+        t = k * dt
+        if k % every == 0:
+            p, q, v, w = loop.spatial_state(x)
+            ref = sc.reference(t)
+            meas = Measurements(t=t, position=p, quaternion=q, velocity=v, omega=w, est_wrench=est6,
+                                pressure=reading, ref_position=ref.position, ref_velocity=ref.velocity,
+                                ref_acceleration=ref.acceleration, ref_quaternion=quaternion_from_rotation(ref.attitude),
+                                ref_force=ref.push_force)
+            out = loop.controller(meas)
+            cmd6 = np.asarray(out.wrench, dtype=float)
+            _record(rows, loop, t, x, cmd6, est6, reading, ref, out, info, n)
+            if bar is not None:
+                bar.update(every)
+        applied6 = loop.lowlevel.step(cmd6, t)
+        cmd_plant = to_planar(cmd6) if loop.planar else cmd6
+        try:
+            x_next, info = loop.plant.step(x, to_planar(applied6) if loop.planar else applied6, k)
+        except SimulationError as exc:
+            error = str(exc)
+            break
+        est = loop.observer.step(x, cmd_plant)
+        est6 = from_planar(est) if loop.planar else np.asarray(est, dtype=float)
+        reading = loop.pressure.measure(info)
+        residual_max = max(residual_max, info.residual)
+        penetration_max = max(penetration_max, float(-info.gaps.min()))
+        x = x_next
+        if not np.all(np.isfinite(x)):
+            error = f"step {k} (t = {t:.6g} s): the state became non-finite: {x!r}"
+            break
+    if bar is not None:
+        bar.close()
+    log = _make_log(rows, sc, loop)
+    summary = tipover_summary(log, sc.gains.delta_F)
+    summary.update(scenario=sc.name, controller=loop.controller.name, plant=plant, duration=duration,
+                   steps=k + 1, wall_seconds=time.perf_counter() - t0, complementarity_residual_max=residual_max,
+                   penetration_max=penetration_max, error=error, unstable=summary["unstable"] or error is not None)
+    return SimulationResult(log, summary, error)
+
+
+def _progress(total: int, name: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=name, unit="step", unit_scale=True, leave=False)
+
+
+def _record(rows, loop: ClosedLoop, t, x, cmd6, est6, reading, ref, out, info, n) -> None:
+    p, q, v, w = loop.spatial_state(x)
+    ft = loop.ft.measure(info) if info is not None else np.zeros(6)
+    true_fn = info.normal_forces if info is not None else np.zeros(n)
+    gaps = info.gaps if info is not None else np.full(n, np.nan)
+    values = {"t": t, "pos": p, "quat": q, "vel": v, "omega": w, "cmd_f": cmd6[:3], "cmd_t": cmd6[3:],
+              "est_f": est6[:3], "est_t": est6[3:], "ft_f": ft[:3], "ft_t": ft[3:]}
+    for key, val in values.items():
+        if key == "t":
+            rows.setdefault("t", []).append(t)
+            continue
+        names = ("w", "x", "y", "z") if key == "quat" else ("x", "y", "z")
+        for name, component in zip(names, val):
+            rows.setdefault(f"{key}_{name}", []).append(float(component))
+    for i in range(n):
+        rows.setdefault(f"fn_{i + 1}", []).append(float(reading[i]))
+        rows.setdefault(f"true_fn_{i + 1}", []).append(float(true_fn[i]))
+        rows.setdefault(f"true_gap_{i + 1}", []).append(float(gaps[i]) if np.isfinite(gaps[i]) else 1.0)
+    for name, val in zip(("x", "y", "z"), ref.position):
+        rows.setdefault(f"ref_{name}", []).append(float(val))
+    for name, val in zip(("vx", "vy", "vz"), ref.velocity):
+        rows.setdefault(f"ref_{name}", []).append(float(val))
+    for name, val in zip(("ax", "ay", "az"), ref.acceleration):
+        rows.setdefault(f"ref_{name}", []).append(float(val))
+    rows.setdefault("ref_fz", []).append(float(ref.push_force))
+    rows.setdefault("contact_mask", []).append(int(out.contact_mask))
+
+
+def _make_log(rows, sc: Scenario, loop: ClosedLoop) -> Log:
+    rename = {"est_f_x": "est_fx", "est_f_y": "est_fy", "est_f_z": "est_fz", "est_t_x": "est_tx",
+              "est_t_y": "est_ty", "est_t_z": "est_tz", "ft_f_x": "ft_fx", "ft_f_y": "ft_fy", "ft_f_z": "ft_fz",
+              "ft_t_x": "ft_tx", "ft_t_y": "ft_ty", "ft_t_z": "ft_tz", "cmd_f_x": "cmd_fx", "cmd_f_y": "cmd_fy",
+              "cmd_f_z": "cmd_fz", "cmd_t_x": "cmd_tx", "cmd_t_y": "cmd_ty", "cmd_t_z": "cmd_tz"}
+    data = {rename.get(k, k): np.asarray(v) for k, v in rows.items()}
+    g = sc.gains
+    meta = {
+        "format": "symslide-log/1", "source": "simulation",
+        "description": f"symslide scenario {sc.name}: {sc.description}".strip(),
+        "sample_rate_hz": loop.controller.rate_hz, "geometry": sc.geometry.to_meta(), "mass": sc.vehicle.mass,
+        "inertia": [list(r) for r in np.asarray(sc.vehicle.inertia, float)], "gravity": sc.vehicle.gravity,
+        "controller": {"name": loop.controller.name, "rate_hz": loop.controller.rate_hz, "params": g.to_dict()},
+        "surface": {"point": list(sc.surface.point), "normal": list(sc.surface.normal)},
+    }
+    return Log(meta=meta, data=data)
+
+
+def tipover_summary(log: Log, delta_F: float = 1.0, settle: float = 0.1) -> dict:
+    """Tip-over outcome from a simulated log's true normal forces.
+
+    Full contact counts as reached once every wheel carries at least delta_F for ``settle``
+    seconds in a row (so the bounces of the first touch do not count); from then on a
+    tip-over is any sample where some wheel is below delta_F while another is not, and a
+    detachment any sample with no wheel in contact.
+    """
+    fn = log.normal_forces(true=True)
+    t = log.t
+    in_contact = fn >= delta_F
+    full = in_contact.all(axis=1)
+    some = in_contact.any(axis=1)
+    need = max(1, int(round(settle * log.meta["sample_rate_hz"])))
+    held = np.convolve(full.astype(int), np.ones(need, int), mode="full")[:len(full)] >= need
+    settled = np.flatnonzero(held)
+    if len(settled) == 0:
+        return {"full_contact_reached": False, "first_full_contact_t": None, "tipover": False,
+                "detached": False, "tipover_intervals": [], "max_abs_en": None, "unstable": True,
+                "note": "full contact was never reached"}
+    k0 = int(settled[0]) - need + 1
+    after = slice(k0, None)
+    lost = (~full)[after] & some[after]
+    detached = (~some)[after]
+    intervals = _intervals(t[after], lost | detached)
+    n = fn.shape[1]
+    if n == 2:
+        e_n = fn[:, 0] - fn[:, 1]
+        max_en = float(np.max(np.abs(e_n[after])))
+    else:
+        e = np.roll(fn, -1, axis=1) - fn
+        max_en = float(np.max(np.abs(e[after])))
+    # Instability: the vehicle leaves the surface for good, or tilts away from it.
+    R = log.rotation()
+    normal = np.asarray(log.meta["surface"]["normal"], float)
+    normal /= np.linalg.norm(normal)
+    tilt = np.degrees(np.arccos(np.clip(-(R[:, :, 2] @ normal), -1, 1)))
+    unstable = bool(detached[-max(1, int(0.5 * log.meta["sample_rate_hz"])):].all() or tilt[after].max() > 45.0)
+    return {"full_contact_reached": True, "first_full_contact_t": float(t[k0]), "tipover": bool(lost.any()),
+            "detached": bool(detached.any()), "tipover_intervals": intervals, "max_abs_en": max_en,
+            "max_tilt_deg": float(tilt[after].max()), "unstable": unstable}
+
+
+def _intervals(t, flag) -> list[list[float]]:
+    edges = np.diff(np.concatenate([[0], flag.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    return [[float(t[a]), float(t[b])] for a, b in zip(starts, stops)]

@@ -1,0 +1,234 @@
+"""Scenarios as data (TOML): geometry, vehicle, surface, contact, low level, sensors, references.
+
+A scenario file has the sections below; every key is optional except where noted, unknown keys
+are errors that name the key, and the paper's scenarios ship as presets
+(``symslide/sim/scenarios/*.toml``, ``load_scenario("paper-d")``).
+
+[scenario]   name, model ("spatial" | "planar"), duration, dt, seed, description
+[geometry]   preset ("planar" | "3-wheel" | "4-wheel") and/or EndEffector fields
+[vehicle]    mass, inertia, com_offset, gravity
+[surface]    point, normal; or height and tilt_deg = [about x, about y] of a ceiling
+[contact]    ContactParams fields
+[actuator]   time_constant, delay_steps, torque_limit, force_limit
+[uncertainty] source ("none" | "constant" | "series" | "bounded"), axes ("planar" | "all"),
+             bias, file (CSV with t and six wrench columns), lower, upper, kind
+[sensors]    pressure_noise, pressure_gain, pressure_bias, pressure_time_constant,
+             pressure_delay_steps, observer_gain, ft_noise
+[reference]  PushSlideReference fields
+[controller] name, rate_hz and Gains fields
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from dataclasses import dataclass, field, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..control.gains import Gains
+from ..geometry import EndEffector, GeometryError, preset
+from .contact import ContactParams, Surface
+from .plant import Vehicle
+from .reference import PushSlideReference
+
+__all__ = ["ScenarioError", "Scenario", "load_scenario", "scenario_from_dict", "PRESET_NAMES"]
+
+SECTIONS = {
+    "scenario": {"name", "model", "duration", "dt", "seed", "description"},
+    "geometry": {"preset", "wheel_distance", "tip_height", "wheel_angles_deg", "ft_offset", "wheel_radius",
+                 "rolling_angles_deg", "n_wheels"},
+    "vehicle": {f.name for f in fields(Vehicle)},
+    "surface": {"point", "normal", "height", "tilt_deg"},
+    "contact": {f.name for f in fields(ContactParams)},
+    "actuator": {"time_constant", "delay_steps", "torque_limit", "force_limit"},
+    "uncertainty": {"source", "axes", "bias", "file", "lower", "upper", "kind"},
+    "sensors": {"pressure_noise", "pressure_gain", "pressure_bias", "pressure_time_constant",
+                "pressure_delay_steps", "observer_gain", "ft_noise"},
+    "reference": {f.name for f in fields(PushSlideReference) if not f.name.startswith("_")} - {"tip_height", "surface_point", "surface_normal", "wheel_radius"},
+    "controller": {"name", "rate_hz"} | {f.name for f in fields(Gains)},
+}
+
+_PRESET_DIR = "scenarios"
+
+
+class ScenarioError(ValueError):
+    """A scenario is invalid; the message names the file and the key."""
+
+
+@dataclass
+class Scenario:
+    """A validated scenario, ready to simulate."""
+
+    name: str
+    model: str
+    duration: float
+    dt: float
+    seed: int
+    geometry: EndEffector
+    vehicle: Vehicle
+    surface: Surface
+    contact: ContactParams
+    reference: PushSlideReference
+    gains: Gains
+    controller: str
+    controller_rate_hz: float
+    actuator: dict = field(default_factory=dict)
+    uncertainty: dict = field(default_factory=dict)
+    sensors: dict = field(default_factory=dict)
+    description: str = ""
+    source: str = "<dict>"
+    raw: dict = field(default_factory=dict)
+
+    def replace(self, **sections: Mapping[str, Any]) -> "Scenario":
+        """A copy with some keys of some sections changed, re-validated (e.g. for studies)."""
+        raw = copy.deepcopy(self.raw)
+        for section, values in sections.items():
+            raw.setdefault(section, {}).update(values)
+        return scenario_from_dict(raw, source=f"{self.source} (modified)")
+
+
+def _check_keys(raw: Mapping[str, Any], where: str) -> None:
+    unknown = sorted(set(raw) - set(SECTIONS))
+    if unknown:
+        raise ScenarioError(f"{where}: unknown section(s) {unknown}; known: {sorted(SECTIONS)}")
+    for section, keys in SECTIONS.items():
+        value = raw.get(section, {})
+        if not isinstance(value, Mapping):
+            raise ScenarioError(f"{where}: [{section}] must be a table, got {type(value).__name__}")
+        bad = sorted(set(value) - keys)
+        if bad:
+            raise ScenarioError(f"{where}: {section}.{bad[0]}: unknown key; known in [{section}]: {sorted(keys)}")
+
+
+def _tuple(v):
+    if isinstance(v, list):
+        return tuple(_tuple(x) for x in v)
+    return v
+
+
+def _build(where: str, section: str, fn, **kwargs):
+    try:
+        return fn(**kwargs)
+    except (ValueError, TypeError, GeometryError) as exc:
+        msg = str(exc)
+        if not msg.startswith(section):
+            msg = f"{section}: {msg}"
+        raise ScenarioError(f"{where}: {msg}") from None
+
+
+def _geometry(raw: Mapping[str, Any], where: str, model: str) -> EndEffector:
+    g = dict(raw)
+    name = g.pop("preset", "planar" if model == "planar" else "3-wheel")
+    try:
+        base = preset(name)
+    except GeometryError as exc:
+        raise ScenarioError(f"{where}: geometry.{exc}") from None
+    meta = {**base.to_meta(), **{k: _tuple(v) for k, v in g.items()}}
+    if "wheel_angles_deg" in g and "n_wheels" not in g:
+        meta["n_wheels"] = len(g["wheel_angles_deg"])
+    try:
+        ee = EndEffector.from_meta(meta, where="geometry")
+    except GeometryError as exc:
+        raise ScenarioError(f"{where}: {exc}") from None
+    if model == "planar" and ee.n_wheels != 2:
+        raise ScenarioError(f"{where}: geometry.wheel_angles_deg: the planar model needs 2 wheels, got {ee.n_wheels}")
+    if model == "spatial" and ee.n_wheels < 3:
+        raise ScenarioError(f"{where}: geometry.wheel_angles_deg: the spatial model needs >= 3 wheels, got {ee.n_wheels}")
+    return ee
+
+
+def _surface(raw: Mapping[str, Any], where: str, model: str) -> Surface:
+    if ("point" in raw or "normal" in raw) and ("height" in raw or "tilt_deg" in raw):
+        raise ScenarioError(f"{where}: surface: give point/normal or height/tilt_deg, not both")
+    if "height" in raw or "tilt_deg" in raw or not raw:
+        height = float(raw.get("height", 2.0))
+        rx, ry = np.deg2rad(raw.get("tilt_deg", [0.0, 0.0]))
+        # A ceiling (normal -z) tilted about x_W then y_W.
+        n = np.array([0.0, 0.0, -1.0])
+        Rx = np.array([[1, 0, 0], [0, np.cos(rx), -np.sin(rx)], [0, np.sin(rx), np.cos(rx)]])
+        Ry = np.array([[np.cos(ry), 0, np.sin(ry)], [0, 1, 0], [-np.sin(ry), 0, np.cos(ry)]])
+        normal = Ry @ Rx @ n
+        if model == "planar" and abs(rx) > 0:
+            raise ScenarioError(f"{where}: surface.tilt_deg: the planar model tilts about y only, got {list(np.rad2deg([rx, ry]))}")
+        return _build(where, "surface", Surface, point=(0.0, 0.0, height), normal=tuple(normal))
+    return _build(where, "surface", Surface, point=_tuple(raw.get("point", (0.0, 0.0, 2.0))),
+                  normal=_tuple(raw.get("normal", (0.0, 0.0, -1.0))))
+
+
+def scenario_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Scenario:
+    """Validate a scenario given as nested dicts (the parsed TOML)."""
+    _check_keys(raw, source)
+    sc = dict(raw.get("scenario", {}))
+    model = sc.get("model", "spatial")
+    if model not in ("spatial", "planar"):
+        raise ScenarioError(f"{source}: scenario.model: expected 'spatial' or 'planar', got {model!r}")
+    duration, dt = float(sc.get("duration", 10.0)), float(sc.get("dt", 1e-3))
+    if not duration > 0:
+        raise ScenarioError(f"{source}: scenario.duration: must be > 0, got {duration}")
+    if not 0 < dt <= 1e-3:
+        raise ScenarioError(f"{source}: scenario.dt: the plant runs at >= 1 kHz: need 0 < dt <= 0.001, got {dt}")
+    geometry = _geometry(raw.get("geometry", {}), source, model)
+    vehicle = _build(source, "vehicle", Vehicle, **{k: _tuple(v) for k, v in raw.get("vehicle", {}).items()})
+    surface = _surface(raw.get("surface", {}), source, model)
+    contact = _build(source, "contact", ContactParams, **{k: _tuple(v) for k, v in raw.get("contact", {}).items()})
+    try:
+        contact.per_wheel("stiffness", geometry.n_wheels)
+        contact.per_wheel("damping", geometry.n_wheels)
+        contact.per_wheel("mu_roll", geometry.n_wheels)
+        contact.per_wheel("mu_lateral", geometry.n_wheels)
+    except ValueError as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
+    ref_kw = {k: _tuple(v) for k, v in raw.get("reference", {}).items()}
+    reference = _build(source, "reference", PushSlideReference, tip_height=geometry.tip_height,
+                       surface_point=tuple(surface.point), surface_normal=tuple(surface.normal),
+                       wheel_radius=geometry.wheel_radius, **ref_kw)
+    ctrl = dict(raw.get("controller", {}))
+    name = ctrl.pop("name", "normal-force")
+    rate = float(ctrl.pop("rate_hz", 100.0))
+    if not rate > 0 or abs(1.0 / (rate * dt) - round(1.0 / (rate * dt))) > 1e-9:
+        raise ScenarioError(f"{source}: controller.rate_hz: must divide the plant rate {1 / dt:g} Hz, got {rate}")
+    gains = _build(source, "controller", Gains.from_dict, data=ctrl)
+    if name not in ("normal-force", "impedance"):
+        raise ScenarioError(f"{source}: controller.name: unknown controller {name!r}; known: ['impedance', 'normal-force']")
+    unc = dict(raw.get("uncertainty", {}))
+    if unc.get("source", "none") not in ("none", "constant", "series", "bounded"):
+        raise ScenarioError(f"{source}: uncertainty.source: expected none, constant, series or bounded, got {unc['source']!r}")
+    if unc.get("axes", "all") not in ("all", "planar"):
+        raise ScenarioError(f"{source}: uncertainty.axes: expected 'all' or 'planar', got {unc['axes']!r}")
+    seed = sc.get("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ScenarioError(f"{source}: scenario.seed: a whole number >= 0, got {seed!r}")
+    return Scenario(
+        name=str(sc.get("name", Path(source).stem)), model=model, duration=duration, dt=dt, seed=seed,
+        geometry=geometry, vehicle=vehicle, surface=surface, contact=contact, reference=reference,
+        gains=gains, controller=name, controller_rate_hz=rate, actuator=dict(raw.get("actuator", {})),
+        uncertainty=unc, sensors=dict(raw.get("sensors", {})), description=str(sc.get("description", "")),
+        source=source, raw=copy.deepcopy(dict(raw)),
+    )
+
+
+def _preset_files() -> dict[str, Path]:
+    folder = resources.files("symslide.sim") / _PRESET_DIR
+    return {Path(str(p)).stem: Path(str(p)) for p in folder.iterdir() if str(p).endswith(".toml")}
+
+
+PRESET_NAMES = sorted(_preset_files())
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A scenario from a TOML file, or a preset by name (``symslide simulate --help`` lists them)."""
+    path = Path(name_or_path)
+    presets = _preset_files()
+    if not path.exists() and str(name_or_path) in presets:
+        path = presets[str(name_or_path)]
+    if not path.exists():
+        raise ScenarioError(f"{name_or_path}: no such scenario file or preset; presets: {sorted(presets)}")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    return scenario_from_dict(raw, source=str(path))
