@@ -139,6 +139,32 @@ def _alpha_figure(t, alpha, below, path) -> None:
     plt.close(fig)
 
 
+# --- simulate ----------------------------------------------------------------------------
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from .io import write_log
+    from .sim.runner import simulate
+    from .sim.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    result = simulate(scenario, controller=args.controller, plant=args.plant, progress=not args.quiet,
+                      duration=args.duration)
+    if args.out:
+        write_log(result.log, Path(args.out))
+    _write_json(args.json, result.summary)
+    s = result.summary
+    outcome = "tip-over" if s["tipover"] else "no tip-over"
+    if s["unstable"]:
+        outcome += ", unstable"
+    print(f"{scenario.name} with {s['controller']} ({s['plant']}): {outcome}; max |e_n| "
+          f"{s['max_abs_en'] if s['max_abs_en'] is None else round(s['max_abs_en'], 3)} N; "
+          f"complementarity residual {s['complementarity_residual_max']:.2g}"
+          + (f"; log {args.out}" if args.out else ""))
+    if result.error:
+        print(f"symslide simulate: error: {result.error}", file=sys.stderr)
+        return 1
+    return 0
+
+
 # --- studies -----------------------------------------------------------------------------
 def cmd_study(args: argparse.Namespace) -> int:
     from .studies import STUDIES
@@ -196,6 +222,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--h-scale", type=float, default=1.0, help="scale the tip height h (design what-if)")
     p.add_argument("--delta-f", type=float, default=1.0, help="contact margin delta_F for the normal-force criterion, N")
     p.set_defaults(func=cmd_stability)
+
+    p = sub.add_parser("simulate", help="simulate a scenario in closed loop and write its log",
+                       description="Simulate a scenario (a TOML file or a preset) with the complementarity-"
+                                   "contact plant, the low-level system, the sensors and a controller.")
+    p.add_argument("scenario", help="scenario TOML file or preset name (see symslide.sim.scenario.PRESET_NAMES)")
+    p.add_argument("--controller", choices=["normal-force", "impedance"], help="override the scenario's controller")
+    p.add_argument("--plant", choices=["symslide", "mujoco"], default="symslide", help="the plant to run")
+    p.add_argument("--duration", type=float, help="override the scenario's duration, s")
+    p.add_argument("--out", metavar="LOG", help="write the log here (.csv or .parquet, plus .meta.json)")
+    p.add_argument("--json", metavar="PATH", help="write the summary (tip-over intervals, max |e_n|, residual)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("study", help="run one study of the paper", description="Run one study; see `reproduce` for all.")
     p.add_argument("name", help="study name (force-angle, design-guidelines, ...)")
