@@ -65,7 +65,7 @@ def _samples(name: str, value) -> np.ndarray:
     return arr
 
 
-def force_angle(points, f_r, m_r) -> ForceAngle:
+def force_angle(points, f_r, m_r, *, backend: str = "auto") -> ForceAngle:
     """The paper's force-angle stability measure, vectorized over samples.
 
     Parameters
@@ -76,6 +76,12 @@ def force_angle(points, f_r, m_r) -> ForceAngle:
         Resultant force f_a - g^B at the CoM, in B.
     m_r : (T, 3) or (3,) array_like
         Resultant moment tau_a about the CoM, in B.
+    backend : {"auto", "compiled", "numpy"}
+        ``"numpy"`` evaluates the generated numpy module; ``"compiled"`` the C kernel of
+        ``symslide.model.compiled`` (built once per machine; needs a C compiler the first time);
+        ``"auto"`` uses the compiled kernel from ``compiled.AUTO_MIN_SAMPLES`` (2000) samples
+        on when it can be built, else numpy. Both evaluate the same derived expressions and
+        agree to ~1e-15; ``critical_edge`` can differ only where two axes tie to rounding.
 
     Returns
     -------
@@ -84,10 +90,34 @@ def force_angle(points, f_r, m_r) -> ForceAngle:
         Edge i joins point i to point i+1 (the last back to the first); with N = 2 the two
         axes pass through wheel 1 and wheel 2, normal to the plane of motion.
     """
+    if backend not in ("auto", "compiled", "numpy"):
+        raise ValueError(f"backend: expected 'auto', 'compiled' or 'numpy', got {backend!r}")
     start, end = support_edges(points)
     f_r, m_r = _samples("f_r", f_r), _samples("m_r", m_r)
     if len(f_r) != len(m_r) and 1 not in (len(f_r), len(m_r)):
         raise ValueError(f"f_r has {len(f_r)} samples but m_r has {len(m_r)}")
+    from .model import compiled
+
+    kernel = None
+    if backend == "compiled":
+        kernel = compiled.compiled_force_angle()
+    elif backend == "auto" and max(len(f_r), len(m_r)) >= compiled.AUTO_MIN_SAMPLES:
+        try:
+            kernel = compiled.compiled_force_angle()
+        except compiled.CompilerNotFoundError:
+            pass
+        except RuntimeError as exc:
+            import warnings
+
+            warnings.warn(f"force_angle: compiled kernel unavailable, using numpy: {exc}",
+                          RuntimeWarning, stacklevel=2)
+    if kernel is not None:
+        out = kernel(start, end, f_r, m_r)
+        return ForceAngle(
+            alpha=out["alpha"], theta=out["theta"], critical_edge=out["critical_edge"],
+            sigma=out["sigma"], d_norm=out["d_norm"], f_star_norm=out["f_star_norm"],
+            measure=out["measure"], edge_start=start, edge_end=end,
+        )
     fa = model.numpy_module("force_angle")
     theta, sigma, d_norm, f_star_norm, measure, *_ = fa.edge_measure(
         start[:, None, :], end[:, None, :], f_r[None, :, :], m_r[None, :, :]

@@ -22,6 +22,7 @@ __all__ = [
     "AUTO_MIN_SAMPLES",
     "CFLAGS",
     "CompilerNotFoundError",
+    "FORCE_ANGLE_OUTPUTS",
     "BatchedFunction",
     "ForceAngleKernel",
     "cache_dir",
@@ -104,8 +105,13 @@ def _build(stem: str, source: str) -> Path:
             f"{stem!r} cannot be built; install gcc or clang, or use the numpy backend "
             "(force_angle(..., backend='numpy'))"
         )
-    directory.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=directory, prefix=f".{stem}-") as tmp:
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        tmpdir = tempfile.TemporaryDirectory(dir=directory, prefix=f".{stem}-")
+    except OSError as exc:
+        raise RuntimeError(f"cannot write the kernel cache {directory} ({exc}); "
+                           "set $SYMSLIDE_CACHE to a writable directory") from exc
+    with tmpdir as tmp:
         c_file, so_file = Path(tmp) / f"{stem}.c", Path(tmp) / f"{stem}.so"
         c_file.write_text(source)
         cmd = [exe, *cc[1:], *CFLAGS, "-o", str(so_file), str(c_file), "-lm"]
@@ -200,10 +206,11 @@ static inline double symslide_atan2(double y, double x) {{
   double r = u + (u * z) * p;                                    /* atan(u), |u| <= tan(pi/8) */
   double at1 = {h(math.pi / 4)} + ({h(_PI_LO / 4)} + r);
   double at = big != 0.0 ? at1 : r;                              /* atan(mn / mx) */
-  double v1 = {h(math.pi / 2)} + ({h(_PI_LO / 2)} - at);
-  double v = ay > ax ? v1 : at;                                  /* atan(|y| / |x|) */
-  double v2 = {h(math.pi)} + ({h(_PI_LO)} - v);
-  v = copysign(1.0, x) < 0.0 ? v2 : v;
+  /* atan(|y| / |x|) = pi/2 - at when |y| > |x|; then pi - that when x < 0; in one rounding: */
+  double swap = ay > ax ? 1.0 : 0.0, xneg = copysign(1.0, x) < 0.0 ? 1.0 : 0.0;
+  double bhi = swap != 0.0 ? {h(math.pi / 2)} : (xneg != 0.0 ? {h(math.pi)} : 0.0);
+  double blo = swap != 0.0 ? {h(_PI_LO / 2)} : (xneg != 0.0 ? {h(_PI_LO)} : 0.0);
+  double v = bhi + (blo + (swap != xneg ? -at : at));
   v = copysign(v, y);
   return (x != x) | (y != y) ? x + y : v;
 }}
@@ -398,10 +405,11 @@ class ForceAngleKernel:
     def atan2(self, y, x) -> np.ndarray:
         """The kernel's portable ``atan2`` elementwise (for testing it against the libm one)."""
         y, x = np.broadcast_arrays(np.asarray(y, dtype=np.float64), np.asarray(x, dtype=np.float64))
-        y, x = np.ascontiguousarray(y), np.ascontiguousarray(x)
+        shape = y.shape
+        y, x = np.ascontiguousarray(y.ravel()), np.ascontiguousarray(x.ravel())
         out = np.empty_like(y)
         self._atan2(y.size, _pointer(y), _pointer(x), _pointer(out))
-        return out
+        return out.reshape(shape)
 
 
 def compiled_force_angle(isa: str = "auto") -> ForceAngleKernel:
