@@ -155,3 +155,9 @@ def test_paper_angle_equals_the_atan2_form(values):
     theta, theta_paper = out[0], out[5]
     assume(0.05 < abs(theta) < np.pi - 0.05)
     np.testing.assert_allclose(theta, theta_paper, rtol=1e-9)
+
+
+@pytest.mark.parametrize("magnitude", [1e-170, 1e-155, 1e-300, 0.0])
+def test_tiny_resultants_give_a_finite_zero_measure(magnitude):
+    fa = force_angle(three_wheel().contact_points, [0, 0, magnitude], [0, 0, 0])
+    assert np.all(np.isfinite(fa.theta)) and abs(fa.alpha[0]) < 1e-100

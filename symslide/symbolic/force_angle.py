@@ -18,9 +18,9 @@ from .program import Program
 
 __all__ = ["edge_measure_program"]
 
-# Below this resultant magnitude the direction of f* is undefined; dividing by the floor
-# instead of zero makes theta, ||d|| ||f*|| and the measure all exactly 0 there.
-TINY = sp.Float(1e-300)
+# Below this resultant magnitude the direction of f* is undefined (and its squared norm would
+# underflow); dividing by the floor instead makes theta, ||d|| ||f*|| and the measure 0 there.
+TINY = sp.Float(1e-150)
 
 
 def edge_measure_program() -> Program:

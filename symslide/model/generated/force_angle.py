@@ -52,9 +52,9 @@ def edge_measure(q0, q1, f_r, m_r):
     fstar_y = f_y + fm_y
     fstar_z = f_z + fm_z
     fstarnorm = numpy.sqrt(fstar_x**2 + fstar_y**2 + fstar_z**2)
-    fhat_x = fstar_x/numpy.maximum(1.0e-300, fstarnorm)
-    fhat_y = fstar_y/numpy.maximum(1.0e-300, fstarnorm)
-    fhat_z = fstar_z/numpy.maximum(1.0e-300, fstarnorm)
+    fhat_x = fstar_x/numpy.maximum(1.0e-150, fstarnorm)
+    fhat_y = fstar_y/numpy.maximum(1.0e-150, fstarnorm)
+    fhat_z = fstar_z/numpy.maximum(1.0e-150, fstarnorm)
     side = ahat_x*(fhat_y*lhat_z - fhat_z*lhat_y) + ahat_y*(-fhat_x*lhat_z + fhat_z*lhat_x) + ahat_z*(fhat_x*lhat_y - fhat_y*lhat_x)
     sigma = numpy.select([numpy.greater(side, 0),True], [1,-1], default=numpy.nan)
     cosang = fhat_x*lhat_x + fhat_y*lhat_y + fhat_z*lhat_z
