@@ -221,7 +221,7 @@ class ContactProblem:
             z[k + k * K + i] = max(0.0, -float(np.min(w[rows])))
         w = LM @ z + q
         res = LCPResult(z, w, normal.iterations, complementarity_residual(z, w), "reduced to loaded wheels")
-        scale = max(1.0, float(np.max(np.abs(q))))
+        scale = max(1.0, float(np.max(np.abs(q))), float(np.max(np.abs(LM))) * float(np.max(z, initial=0.0)))
         if res.residual > 1e-9 * scale or np.any(w < -1e-9 * scale):
             raise LCPError(f"{original}\nreduced problem: residual {res.residual:.3g}, min w {w.min():.3g}",
                            LM, q) from original

@@ -162,7 +162,9 @@ def solve_lcp(M, q, tolerance: float = 1e-9) -> LCPResult:
         except LCPError as exc:
             attempts.append(f"tie_tol {tie:g}: {str(exc).splitlines()[0]}")
             continue
-        if res.residual <= tolerance * scale and np.all(res.w >= -tolerance * scale):
+        # Round-off in w = M z + q grows with |M| |z|: judge the residual against that scale.
+        scale_z = max(scale, float(np.max(np.abs(M), initial=0.0)) * float(np.max(res.z, initial=0.0)))
+        if res.residual <= tolerance * scale_z and np.all(res.w >= -tolerance * scale_z):
             res.method = f"lemke (tie_tol {tie:g})"
             return res
         attempts.append(f"tie_tol {tie:g}: residual {res.residual:.3g}, min w {res.w.min():.3g}")

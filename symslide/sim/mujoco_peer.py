@@ -42,42 +42,58 @@ For an active, unclamped contact row MuJoCo solves ``(A + R) f = a_ref - a_u``, 
 
 With a constant impedance ``solimp = (d, d, ...)`` this gives, per row,
 ``f = -[s r + c v + d a_c] / ((1 - d) Ahat)``: a spring ``s / ((1-d) Ahat)``, a damper
-``c / ((1-d) Ahat)`` and an added mass ``d / ((1-d) Ahat)`` on the contact. Note that MuJoCo's
-direct "stiffness" is mass-normalised and that a large impedance (e.g. 0.99) multiplies the
-static stiffness by 1/(1-d) = 100 unless ``s`` is divided accordingly, *and* adds an inertia of
-99 constraint-space masses, which slows the contact modes tenfold. Instead we use the added mass:
-with the Euler step ``a_c = (v+ - v) / h`` the row becomes
+``c / ((1-d) Ahat)`` and an added mass ``d / ((1-d) Ahat)`` on the contact (r, v: distance and
+normal velocity at the start of the step). MuJoCo's direct "stiffness" is thus mass-normalised,
+and a large impedance such as 0.99 would multiply the static stiffness by 1/(1-d) = 100 and add 99
+constraint-space masses to the contact (its modes ten times slower) unless compensated. With the
+Euler step ``a_c = (v+ - v) / h`` the row reads ``f (1-d) Ahat = -s r - (c - d/h) v - (d/h) v+``,
+so the "compliant" mapping (per wheel, k and c_n from ContactParams)
 
-    f (1-d) Ahat = -s r - (c - d/h) v - (d/h) v+,
+    s = k (1 - d) Ahat,   c = (k h + c_n) (1 - d) Ahat,   d / (1 - d) = lambda h Ahat (k h + c_n)
 
-and SpatialPlant's compliant law ``f = -k gap - (k h + c_n) v+`` (the implicit spring-damper
-``f = -k gap' - c_n gap_rate'`` of ``symslide.sim.contact``) is reproduced exactly by
+gives exactly ``f = -k r - (k h + c_n) [(1 - lambda) v + lambda v+]``. With ``implicitness``
+lambda = 1 that is SpatialPlant's compliant law ``f = -k gap' - c_n gap_rate'`` (``gap' = gap + h
+v+``, see ``symslide.sim.contact``); step by step the two plants then agree to ~1e-11 N while the
+wheels stick. But MuJoCo's soft elliptic cone couples a *sliding* contact's normal force to its
+friction "demand" (the friction rows' reference ``-v_t / h``): the normal force gains about
+``mu lambda (k h + c_n) |v_slip|`` that the spring no longer carries (measured 0.57 N at 0.23 m/s
+slip for k = 1e4 N/m; in the paper's 3-wheel scenario, sliding at up to 1.3 m/s, it unloads the
+wheel springs entirely and the vehicle tips over in MuJoCo but not in SpatialPlant). The default
+lambda = DEFAULT_IMPLICITNESS = 0.03 shrinks that bias 30-fold (0.02 N) at the price of an
+explicit damper (97 % on the start-of-step velocity), an O(h (k h + c_n) a) discretisation
+difference from SpatialPlant (2.7 % of the peak in a push transient). The impedance is at least
+2 mjMINIMP. :meth:`MujocoPlant.contact_parameters` reports the coefficients and
+``tests/test_mujoco_peer.py`` checks them against ``efc_force``, ``efc_R``, ``efc_KBIP`` and
+``efc_diagA``, and against SpatialPlant.
 
-    d / (1 - d) = h Ahat (k h + c_n),   s = k (1 - d) Ahat,   c = d / h.
-
-That is the "compliant" mapping (per wheel; d = 0.0146 for k = 1e4 N/m, c_n = 50 N s/m,
-m = 4.04 kg, h = 1 ms). :meth:`MujocoPlant.contact_parameters` reports it and
-``tests/test_mujoco_peer.py`` checks it against ``efc_R``/``efc_KBIP``/``efc_diagA`` and against
-SpatialPlant's transient.
-
-"rigid" mode uses stiff rows that mirror the LCP's position stabilisation: impedance
-``d = 0.99`` and the direct reference ``a_ref = -v/h - gamma r / h^2`` (``s = gamma d / h^2``,
-``c = d / h``), which removes a gap violation in one step when the constraint is hard; the 1 %
-softness leaves a static penetration of about ``0.01 a_u h^2 / gamma`` (~1e-7 m here).
+"rigid" mode: MuJoCo contacts are always soft, so rigid mode uses MuJoCo's stiffest admissible
+setting, stated here: ``solref = (2 dt, 1)`` (time constant two steps, the refsafe minimum;
+critical damping), constant impedance ``solimp = (0.99, 0.99, 0.001, 0.5, 2)``, friction rows
+with the same solref and impratio 1. The static penetration is ``(1 - d) a_u (2 dt)^2``, below
+1e-7 m for the loads here. (A "deadbeat" direct reference ``a_ref = -v/h - r/h^2`` mirroring the
+LCP's stabilisation was tried and rejected: MuJoCo detects a contact only once the wheel has
+penetrated, so the projection turns the arrival velocity into an equal exit velocity and the
+vehicle chatters; the LCP instead stops separated wheels at gap = 0.)
 
 Friction: condim 3, elliptic cone, isotropic ``mu`` = max(mu_roll, mu_lateral) per wheel by
 default (``friction="mean"`` for the mean). MuJoCo builds the tangent axes of a sphere-plane
-contact from the normal alone (they do not follow the wheels), so the anisotropic friction of
-ContactParams is not reproduced. Friction rows have zero residual, ``r = 0``, and a damping-only
-reference: with ``solreffriction = (-1, -d/h)`` (``B = 1/h``) and the global ``impratio`` (which
-divides R of friction rows) chosen so that the friction rows are as hard as a d = 0.99 row,
-sticking contacts keep a slip velocity of ~2.5e-6 m/s per N of tangential load, i.e. they
-stick, like the LCP's Coulomb friction; sliding contacts transmit ``mu f_n``.
+contact from the normal alone (they do not follow the wheels, whatever the plane's orientation),
+so ContactParams' anisotropy is not reproduced. Friction rows have zero residual and a
+damping-only reference. In compliant mode ``solreffriction = (-1, -d/h)`` (``B = 1/h``; the -1
+is ignored) and ``impratio`` (MuJoCo divides ``efc_diagA``, hence R, of friction rows by it) is
+set so that friction rows are as hard as a d = 0.99 row: ``f_t = -(dt Ahat (1-d_r)/d_r)^-1 v_t+``
+= -4e5 N s/m x slip velocity inside the cone, i.e. sticking contacts creep at ~2.5e-6 m/s per N
+of tangential load, and sliding contacts transmit ``mu f_n``. Inside the cone the soft rows pick
+a unique (regularised) distribution of the statically indeterminate sticking friction; the LCP
+may pick another one, with internal forces in the tip plane, which change neither the motion
+nor the normal forces (they carry no moment about axes in that plane).
 
-Other differences from SpatialPlant, by construction: MuJoCo has no ``activation_margin`` (a wheel
+Other differences from SpatialPlant, by construction: MuJoCo has no ``activation_margin``: a wheel
 approaching the surface is not stopped at gap = 0 by an inelastic impact before the spring
-engages; contacts exist only when the gap is negative), and the friction cone is elliptic, not
-SpatialPlant's inscribed polygon.
+engages (forces arise only at negative distance; a large pair ``gap`` keeps separated wheels in
+``mjData.contact`` as inactive contacts, for the gaps); the friction cone is elliptic, not the
+inscribed polygon; ``lcp_iterations`` and ``residual`` are the Newton solver's iterations and
+final gradient norm (0 when the warm start is already optimal).
 """
 
 from __future__ import annotations
@@ -93,13 +109,15 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
                       "(or pip install mujoco)") from exc
 
 from ..geometry import EndEffector
-from .contact import MODES, ContactParams, Surface
+from .contact import ContactParams, Surface
 from .plant import SimulationError, SpatialPlant, StepInfo, Vehicle
 
-__all__ = ["MujocoPlant", "MujocoStepInfo", "build_mjcf", "RIGID_IMPEDANCE"]
+__all__ = ["MujocoPlant", "MujocoStepInfo", "build_mjcf", "RIGID_IMPEDANCE", "DEFAULT_IMPLICITNESS"]
 
 RIGID_IMPEDANCE = 0.99
+DEFAULT_IMPLICITNESS = 0.03  # fraction of the contact damping on the end-of-step velocity
 _MINIMP, _MAXIMP = 1e-4, 0.9999  # MuJoCo's mjMINIMP, mjMAXIMP
+_MIN_COMPLIANT_IMPEDANCE = 2 * _MINIMP
 _SLIDING_RATIO = 1 - 1e-3  # |f_t| >= this * mu f_n counts as sliding
 _DETECTION_BUFFER = 1e6  # m: pair gap, so that separated wheels stay in mjData.contact (inactive)
 
@@ -128,22 +146,22 @@ def build_mjcf(geometry: EndEffector, vehicle: Vehicle, surface: Surface, dt: fl
     mu = np.ones(n) if friction is None else np.asarray(friction, dtype=float)
     centres = geometry.wheel_centres
     wheels = "\n".join(
-        f'      <geom name="wheel{i}" type="sphere" size="{geometry.wheel_radius!r}" '
+        f'      <geom name="wheel{i}" type="sphere" size="{_fmt(geometry.wheel_radius)}" '
         f'pos="{_fmt(centres[i])}" contype="0" conaffinity="0" mass="0"/>' for i in range(n))
     pairs = "\n".join(
         f'    <pair name="contact{i}" geom1="wheel{i}" geom2="surface" condim="3" '
-        f'friction="{_fmt([mu[i], mu[i]])} 0 0 0" gap="{_DETECTION_BUFFER!r}"/>' for i in range(n))
+        f'friction="{_fmt([mu[i], mu[i]])} 0 0 0" gap="{_fmt(_DETECTION_BUFFER)}"/>' for i in range(n))
     J = vehicle.inertia_entries
     return f"""<mujoco model="symslide_peer">
   <compiler angle="radian" alignfree="false"/>
-  <option timestep="{dt!r}" gravity="0 0 {-vehicle.gravity!r}" integrator="Euler"
-          cone="elliptic" solver="Newton" impratio="{impratio!r}" iterations="100" tolerance="1e-12"/>
+  <option timestep="{_fmt(dt)}" gravity="0 0 {_fmt(-vehicle.gravity)}" integrator="Euler"
+          cone="elliptic" solver="Newton" impratio="{_fmt(impratio)}" iterations="100" tolerance="1e-12"/>
   <worldbody>
     <geom name="surface" type="plane" size="0 0 1" pos="{_fmt(surface.point)}"
           zaxis="{_fmt(surface.unit_normal)}" contype="0" conaffinity="0"/>
     <body name="vehicle">
       <freejoint name="free" align="false"/>
-      <inertial pos="{_fmt(vehicle.com_offset)}" mass="{vehicle.mass!r}" fullinertia="{_fmt(J)}"/>
+      <inertial pos="{_fmt(vehicle.com_offset)}" mass="{_fmt(vehicle.mass)}" fullinertia="{_fmt(J)}"/>
 {wheels}
     </body>
   </worldbody>
@@ -166,16 +184,29 @@ class MujocoPlant:
         As for SpatialPlant.
     friction : {"max", "mean"}
         How the isotropic MuJoCo coefficient is formed from mu_roll and mu_lateral per wheel.
+    implicitness : float in (0, 1]
+        Compliant mode: the share of the contact damping k dt + c applied to the end-of-step
+        normal velocity (1: SpatialPlant's implicit law exactly, but a sliding wheel's normal
+        force is then biased by ~ mu (k dt + c) |v_slip|; see the module docstring).
+
+    ``contact.friction_directions``, ``activation_margin`` and (rigid mode) ``stabilization``
+    have no MuJoCo counterpart and are ignored. ``step`` sets MuJoCo's state from ``x`` each
+    time, so it is a function of (x, wrench) up to the solver's warm start; ``model``, ``data``
+    and ``xml`` are MuJoCo's objects and the MJCF text, for inspection.
     """
 
     n_dof = 6
 
     def __init__(self, geometry: EndEffector, vehicle: Vehicle = Vehicle(), surface: Surface = Surface(),
-                 contact: ContactParams = ContactParams(), dt: float = 1e-3, *, friction: str = "max"):
+                 contact: ContactParams = ContactParams(), dt: float = 1e-3, *, friction: str = "max",
+                 implicitness: float = DEFAULT_IMPLICITNESS):
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt: must be > 0, got {dt!r}")
         if friction not in ("max", "mean"):
             raise ValueError(f"friction: expected 'max' or 'mean', got {friction!r}")
+        if not 0 < implicitness <= 1:
+            raise ValueError(f"implicitness: in (0, 1], got {implicitness!r}")
+        self.implicitness = float(implicitness)
         self.geometry, self.vehicle, self.surface, self.contact, self.dt = geometry, vehicle, surface, contact, dt
         n = geometry.n_wheels
         # The reference plant: the same resting states and validation as SpatialPlant.
@@ -205,10 +236,10 @@ class MujocoPlant:
         if self.contact.mode == "compliant":
             k = self.contact.per_wheel("stiffness", n)
             c = self.contact.per_wheel("damping", n)
-            beta = h * self.diag_approx * (k * h + c)
-            imp = beta / (1 + beta)
-            solref = np.column_stack([-k * (1 - imp) * self.diag_approx, -imp / h])
-            solreffriction = np.column_stack([-np.ones(n), -imp / h])
+            beta = self.implicitness * h * self.diag_approx * (k * h + c)
+            imp = np.maximum(beta / (1 + beta), _MIN_COMPLIANT_IMPEDANCE)
+            solref = np.column_stack([-k, -(k * h + c)]) * ((1 - imp) * self.diag_approx)[:, None]
+            solreffriction = np.column_stack([-np.ones(n), -imp / h])  # B = 1/h
         else:
             # MuJoCo's stiffest contact that refsafe admits: time constant 2 dt, critical damping
             # (positive solref format), impedance RIGID_IMPEDANCE; friction rows the same.
@@ -234,7 +265,8 @@ class MujocoPlant:
         In compliant mode, ``stiffness`` and ``damping_end``/``damping_start`` are the
         coefficients of the normal force per wheel, ``f = -stiffness r - damping_start v -
         damping_end v+`` (r, v the gap and its rate at the start of the step, v+ at its end),
-        from ``R f = a_ref - a_c``: they equal ContactParams' k, k dt + c and 0.
+        from ``R f = a_ref - a_c``: k, lambda (k dt + c) and (1 - lambda) (k dt + c) for
+        ContactParams' k and c and the ``implicitness`` lambda.
         """
         n, A, h = self.geometry.n_wheels, self.diag_approx, self.dt
         imp = self._imp
@@ -253,6 +285,7 @@ class MujocoPlant:
             out["stiffness"] = -solref[:, 0] / ((1 - imp) * A)
             out["damping_end"] = imp / (h * (1 - imp) * A)
             out["damping_start"] = (-solref[:, 1] - imp / h) / ((1 - imp) * A)
+            out["implicitness"] = out["damping_end"] / (out["damping_end"] + out["damping_start"])
         return out
 
     # --- state conversion -------------------------------------------------------------

@@ -74,6 +74,14 @@ class ClosedLoop:
 def _uncertainty(sc: Scenario) -> WrenchUncertainty:
     u = sc.uncertainty
     mask = planar_axes() if (u.get("axes") == "planar" or (sc.model == "planar" and "axes" not in u)) else all_axes()
+    base = _uncertainty_source(sc, u, mask)
+    scale = float(u.get("scale", 1.0))
+    if scale == 1.0:
+        return base
+    return WrenchUncertainty(lambda t: scale * base.raw(t), mask=base.mask, kind=f"{base.kind} x {scale:g}")
+
+
+def _uncertainty_source(sc: Scenario, u: dict, mask) -> WrenchUncertainty:
     kind = u.get("source", "none")
     try:
         if kind == "none":
@@ -83,6 +91,8 @@ def _uncertainty(sc: Scenario) -> WrenchUncertainty:
         if kind == "bounded":
             return WrenchUncertainty.bounded(np.asarray(u["lower"], float), np.asarray(u["upper"], float),
                                              seed=sc.seed, kind=u.get("kind", "uniform-constant"), mask=mask)
+        if kind == "identified":
+            return _identified(sc, u, mask)
         path = Path(u["file"])
         if not path.is_absolute():
             path = Path(sc.source).parent / path
@@ -90,6 +100,24 @@ def _uncertainty(sc: Scenario) -> WrenchUncertainty:
         return WrenchUncertainty.series(t, values, mask=mask)
     except KeyError as exc:
         raise ScenarioError(f"{sc.source}: uncertainty.{exc.args[0]}: required for source = {kind!r}") from None
+
+
+def _identified(sc: Scenario, u: dict, mask) -> WrenchUncertainty:
+    """The paper's identified F_unc, tau_unc (FT sensor vs estimator) from a log, replayed from
+    the scenario's push start (series), or as a set or noise model drawn with the seed."""
+    from ..io import read_log
+    from ..uncertainty import identify
+
+    name = u.get("log", "embedded")
+    if name == "embedded":
+        path = Path(__file__).resolve().parents[1] / "data" / "push-and-slide-1.csv"
+    else:
+        path = Path(name) if Path(name).is_absolute() else Path(sc.source).parent / name
+    # Touchdown impacts show up as F_unc only because the estimator lags the FT sensor; drop them.
+    ident = identify(read_log(path), settle=float(u.get("settle", 0.1)))
+    return ident.to_wrench_uncertainty(u.get("kind", "series"), mask=mask, seed=sc.seed,
+                                       quantile=u.get("quantile"), t0=sc.reference.push_start,
+                                       duration=sc.duration)
 
 
 def _read_series(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -10,8 +10,11 @@ are errors that name the key, and the paper's scenarios ship as presets
 [surface]    point, normal; or height and tilt_deg = [about x, about y] of a ceiling
 [contact]    ContactParams fields
 [actuator]   time_constant, delay_steps, torque_limit, force_limit
-[uncertainty] source ("none" | "constant" | "series" | "bounded"), axes ("planar" | "all"),
-             bias, file (CSV with t and six wrench columns), lower, upper, kind
+[uncertainty] source ("none" | "constant" | "series" | "bounded" | "identified"), axes
+             ("planar" | "all"), scale (multiplies the uncertainty), bias, file (CSV with t and
+             six wrench columns), lower, upper, kind; identified: log ("embedded" or a path; FT
+             and estimator channels), kind ("series" | "constant" | "bounded" | "ar1"), quantile, settle (s
+             dropped after each touchdown, default 0.1: the impact is the estimator's lag)
 [sensors]    pressure_noise, pressure_gain, pressure_bias, pressure_time_constant,
              pressure_delay_steps, observer_gain, ft_noise
 [reference]  PushSlideReference fields
@@ -45,7 +48,7 @@ SECTIONS = {
     "surface": {"point", "normal", "height", "tilt_deg"},
     "contact": {f.name for f in fields(ContactParams)},
     "actuator": {"time_constant", "delay_steps", "torque_limit", "force_limit"},
-    "uncertainty": {"source", "axes", "bias", "file", "lower", "upper", "kind"},
+    "uncertainty": {"source", "axes", "bias", "file", "lower", "upper", "kind", "log", "quantile", "scale", "settle"},
     "sensors": {"pressure_noise", "pressure_gain", "pressure_bias", "pressure_time_constant",
                 "pressure_delay_steps", "observer_gain", "ft_noise"},
     "reference": {f.name for f in fields(PushSlideReference) if not f.name.startswith("_")} - {"tip_height", "surface_point", "surface_normal", "wheel_radius"},
@@ -195,8 +198,14 @@ def scenario_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Scenar
     if name not in ("normal-force", "impedance"):
         raise ScenarioError(f"{source}: controller.name: unknown controller {name!r}; known: ['impedance', 'normal-force']")
     unc = dict(raw.get("uncertainty", {}))
-    if unc.get("source", "none") not in ("none", "constant", "series", "bounded"):
-        raise ScenarioError(f"{source}: uncertainty.source: expected none, constant, series or bounded, got {unc['source']!r}")
+    if unc.get("source", "none") not in ("none", "constant", "series", "bounded", "identified"):
+        raise ScenarioError(f"{source}: uncertainty.source: expected none, constant, series, bounded or identified, "
+                            f"got {unc['source']!r}")
+    if unc.get("source") == "identified" and unc.get("kind", "series") not in ("series", "constant", "bounded", "ar1"):
+        raise ScenarioError(f"{source}: uncertainty.kind: expected series, constant, bounded or ar1, got {unc['kind']!r}")
+    scale = unc.get("scale", 1.0)
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (np.isfinite(scale) and scale >= 0):
+        raise ScenarioError(f"{source}: uncertainty.scale: a number >= 0, got {scale!r}")
     if unc.get("axes", "all") not in ("all", "planar"):
         raise ScenarioError(f"{source}: uncertainty.axes: expected 'all' or 'planar', got {unc['axes']!r}")
     seed = sc.get("seed", 0)

@@ -15,7 +15,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 import symslide
-from symslide.studies import design_guidelines, force_angle
+from symslide.studies import design_guidelines, force_angle, uncertainty
 
 __all__ = ["Study", "StudyError", "STUDIES", "jsonable", "run_all", "write_json", "script_main"]
 
@@ -60,7 +60,7 @@ class StudyError(RuntimeError):
 
 STUDIES: dict[str, Study] = {
     module.NAME: Study(module.NAME, module.TITLE, module.run)
-    for module in (force_angle, design_guidelines)
+    for module in (force_angle, design_guidelines, uncertainty)
 }
 
 
