@@ -53,7 +53,7 @@ def test_bad_toml_file_names_the_file(tmp_path):
 
 
 def test_closed_loop_writes_a_valid_log_with_ground_truth(tmp_path):
-    sc = load_scenario("paper-a")
+    sc = load_scenario("paper-a").replace(uncertainty={"source": "none"})
     result = simulate(sc, duration=3.0)
     assert result.error is None
     log = result.log
@@ -108,3 +108,16 @@ def test_solver_failure_is_reported_with_step_and_data(monkeypatch):
     assert result.error is not None and "injected failure" in result.error
     assert "step" in result.error and "M =" in result.error and "q =" in result.error
     assert result.summary["unstable"] and result.log.n_samples > 0
+
+
+def test_injected_uncertainty_shows_up_in_the_true_push():
+    """f_Z^sim = f_Z - F_unc,z: the force loop regulates the estimate, so the true push is short
+    by the injected axial error (the paper's Sec. Simulator Setup)."""
+    from symslide.sim.runner import build_loop
+
+    sc = load_scenario("paper-a").replace(uncertainty={"source": "constant", "bias": [0, 0, 2.0, 0, 0, 0]})
+    result = simulate(sc, duration=3.0)
+    late = result.log.t > 2.5
+    push = result.log.normal_forces(true=True)[late].sum(axis=1).mean()
+    np.testing.assert_allclose(push, 15.0 - 2.0, rtol=0.05)
+    assert build_loop(sc).lowlevel.uncertainty(1.0)[2] == 2.0

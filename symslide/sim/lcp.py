@@ -133,8 +133,15 @@ def _lexmin(rows: np.ndarray, col: np.ndarray, b: np.ndarray, Binv: np.ndarray) 
 
 
 def _result(M, q, b, basis, n, iterations) -> LCPResult:
+    # Pivoting accumulates round-off in the tableau; solve the final basis' linear system afresh
+    # (w - M z = q over the basic columns) so the reported solution is as exact as the basis.
+    columns = np.hstack([np.eye(n), -M])[:, basis]
+    try:
+        x_b = np.linalg.solve(columns, q)
+    except np.linalg.LinAlgError:
+        x_b = b
     x = np.zeros(2 * n + 1)
-    x[basis] = b
+    x[basis] = x_b
     z = np.maximum(x[n:2 * n], 0.0)
     w = M @ z + q
     return LCPResult(z, w, iterations, complementarity_residual(z, w), "lemke")
