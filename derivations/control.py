@@ -75,8 +75,8 @@ def spatial_program(n_wheels: int | None) -> Program:
     name = f"normal_force_controller_{n_wheels}" if normal_force else "impedance_controller_spatial"
     P = Program(name, inputs, doc=(
         f"Normal-force controller for {n_wheels} wheels" if normal_force else
-        "Impedance baseline (pose impedance with an axial force PI loop; contact judged from the "
-        "estimated pushing force, since it has no pressure sensors)") +
+        "Impedance baseline (pose impedance with an axial force PI loop while a push is commanded; "
+        "it has no pressure sensors, so no contact sensing)") +
         ": wrench (f, tau) in B about O_B for the low-level system, integral state update, mode "
         "(0 free flight, 1 tip-over, 2 full contact).")
     p, quat, v_w, omega = (dict(SPATIAL_STATE)[k] for k in ("p", "quat", "v", "omega"))
@@ -98,7 +98,8 @@ def spatial_program(n_wheels: int | None) -> Program:
         e_n = P.let("en", edge_errors(fn), "Normal-force errors per plane and the normal-force torque.")
         tau_n = P.let("taun", normal_force_torque(e_n, k_n, torque_directions(points)))
     else:
-        full = P.let("full", indicator(push >= delta_F), "Contact judged from the estimated pushing force.")
+        # No contact sensing: the axial force loop follows the push schedule (ref_fz > 0).
+        full = P.let("full", indicator(f_d > 0), "Axial force control while a push is commanded.")
         none = P.let("free", 1 - full)
         bits = P.let("mask", 0 * full)
     tip = P.let("tip", (1 - full) * (1 - none))
@@ -166,7 +167,7 @@ def planar_program(normal_force: bool) -> Program:
         beta = -2 * none - c1 * (1 - c2) + c2 * (1 - c1)
         e_n = P.let("en", fn[0] - fn[1], "Force difference error (eq. force_error).")
     else:
-        full = P.let("full", indicator(-est_fz >= delta_F), "Contact judged from the estimated pushing force.")
+        full = P.let("full", indicator(f_d > 0), "Axial force control while a push is commanded.")
         none = P.let("free", 1 - full)
         beta = -2 * none
     tip = P.let("tip", (1 - full) * (1 - none))

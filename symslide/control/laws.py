@@ -107,7 +107,7 @@ class NormalForceController(_Derived):
 
 
 class ImpedanceController(_Derived):
-    """Baseline: pose impedance with an axial force PI loop, contact judged from the estimate."""
+    """Baseline: pose impedance with an axial force PI loop while a push is commanded (no pressure sensors)."""
 
     name = "impedance"
 

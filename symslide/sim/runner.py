@@ -115,9 +115,10 @@ def _identified(sc: Scenario, u: dict, mask) -> WrenchUncertainty:
         path = Path(name) if Path(name).is_absolute() else Path(sc.source).parent / name
     # Touchdown impacts show up as F_unc only because the estimator lags the FT sensor; drop them.
     ident = identify(read_log(path), settle=float(u.get("settle", 0.1)))
+    # Identified in contact: replayed from the push start, and zero outside the recorded span.
     return ident.to_wrench_uncertainty(u.get("kind", "series"), mask=mask, seed=sc.seed,
                                        quantile=u.get("quantile"), t0=sc.reference.push_start,
-                                       duration=sc.duration)
+                                       duration=sc.duration, outside="zero")
 
 
 def _read_series(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -73,8 +73,21 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
         wide = sc.replace(geometry={"wheel_distance": 2 * sc.geometry.wheel_distance})
         runs += [Run(f"{case}/impedance", sc, "impedance"), Run(f"{case}/impedance_2rd", wide, "impedance"),
                  Run(f"{case}/normal_force", sc, "normal-force")]
+    # Where the outcome disagrees with the paper, the uncertainty level is the first suspect:
+    # the paper's identified axial error was about the push itself; sweep its scale in case (d).
+    scales = (1.0, 4.0) if quick else (1.0, 2.0, 4.0, 8.0)
+    base_d = _scenario("paper-d", quick, uncertainty)
+    for k in scales[1:]:
+        scaled = base_d.replace(uncertainty={"scale": k})
+        wide = scaled.replace(geometry={"wheel_distance": 2 * scaled.geometry.wheel_distance})
+        runs += [Run(f"x{k:g}/impedance", scaled, "impedance"), Run(f"x{k:g}/impedance_2rd", wide, "impedance"),
+                 Run(f"x{k:g}/normal_force", scaled, "normal-force")]
     res = run_batch(runs)
     cases = {c: {a: _outcome(res[f"{c}/{a}"]) for a in APPROACHES} for c in CASES}
+    sweep = {"1": cases["d"]}
+    sweep.update({f"{k:g}": {a: _outcome(res[f"x{k:g}/{a}"]) for a in APPROACHES} for k in scales[1:]})
+    first_tip = {a: next((float(k) for k, row in sweep.items() if row[a]["tipover"] or row[a]["unstable"]), None)
+                 for a in APPROACHES}
     agreement = {c: {a: cases[c][a]["tipover"] == PAPER_OUTCOMES[a][c] for a in APPROACHES} for c in CASES}
     e_rows = [(f"case ({c})", [(LABELS[a], res[f"{c}/{a}"].t, res[f"{c}/{a}"].e_n[:, 0], COLORS[a]) for a in APPROACHES])
               for c in CASES]
@@ -84,12 +97,16 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
                _figure(b_rows, out_dir / "robustness-beta.png", r"$\beta$", "Contact condition (true normal forces)", step=True)]
     matches = sum(v for row in agreement.values() for v in row.values())
     return {"cases": cases, "paper_tipover": PAPER_OUTCOMES, "agrees_with_paper": agreement,
+            "uncertainty_scale_sweep_case_d": sweep, "first_failing_uncertainty_scale_case_d": first_tip,
             "agreement_count": f"{matches} of {len(CASES) * len(APPROACHES)}",
             "uncertainty": uncertainty or load_scenario("paper-a").uncertainty or {"source": "none"},
             "figures": figures, "command": _command("robustness", out_dir, quick),
             "notes": ["tip-over: some wheel below delta_F = 1 N while another is in contact, after full "
                       "contact was first held for 0.1 s (true normal forces)",
-                      "unstable: solver failure, non-finite state, tilt beyond 45 deg or detached at the end"]}
+                      "unstable: solver failure, non-finite state, tilt beyond 45 deg or detached at the end",
+                      "uncertainty_scale_sweep_case_d: case (d) with the identified uncertainty multiplied "
+                      "by the scale; first_failing_uncertainty_scale_case_d: the smallest scale with a "
+                      "tip-over or instability (null: none in the sweep)"]}
 
 
 def recovery(out_dir: Path, *, log_path: Path | None = None, quick: bool = False,

@@ -140,7 +140,7 @@ def impedance_controller_planar(pose, velocity, est_fz, ref_pose, ref_v, ref_a, 
     adB_1 = -ax_d*numpy.sin(theta) + az_d*numpy.cos(theta)
     eth = theta - theta_d
     ef = -f_d - w_ez
-    full = numpy.select([numpy.less_equal(delta_F, -w_ez),True], [1,0], default=numpy.nan)
+    full = numpy.select([numpy.greater(f_d, 0),True], [1,0], default=numpy.nan)
     free = 1 - full
     tip = (1 - free)*(1 - full)
     nuB_0 = v_x*numpy.cos(theta) + v_z*numpy.sin(theta)
@@ -887,7 +887,7 @@ def normal_force_controller_6(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
 
 
 def impedance_controller_spatial(p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g):
-    """Impedance baseline (pose impedance with an axial force PI loop; contact judged from the estimated pushing force, since it has no pressure sensors): wrench (f, tau) in B about O_B for the low-level system, integral state update, mode (0 free flight, 1 tip-over, 2 full contact)."""
+    """Impedance baseline (pose impedance with an axial force PI loop while a push is commanded; it has no pressure sensors, so no contact sensing): wrench (f, tau) in B about O_B for the low-level system, integral state update, mode (0 free flight, 1 tip-over, 2 full contact)."""
     p = numpy.asarray(p, dtype=float)
     quat = numpy.asarray(quat, dtype=float)
     v = numpy.asarray(v, dtype=float)
@@ -999,7 +999,7 @@ def impedance_controller_spatial(p, quat, v, omega, est_fz, ref_p, ref_v, ref_a,
     eR_z = (1/2)*R_00*Rd_01 - 1/2*R_01*Rd_00 + (1/2)*R_10*Rd_11 - 1/2*R_11*Rd_10 + (1/2)*R_20*Rd_21 - 1/2*R_21*Rd_20
     fest = -w_ez
     ef = -f_d + fest
-    full = numpy.select([numpy.less_equal(delta_F, fest),True], [1,0], default=numpy.nan)
+    full = numpy.select([numpy.greater(f_d, 0),True], [1,0], default=numpy.nan)
     free = 1 - full
     mask = 0
     tip = (1 - free)*(1 - full)
