@@ -121,3 +121,20 @@ def test_injected_uncertainty_shows_up_in_the_true_push():
     push = result.log.normal_forces(true=True)[late].sum(axis=1).mean()
     np.testing.assert_allclose(push, 15.0 - 2.0, rtol=0.05)
     assert build_loop(sc).lowlevel.uncertainty(1.0)[2] == 2.0
+
+
+def test_identified_uncertainty_replays_from_the_push_and_scales():
+    from symslide.sim.runner import build_loop
+
+    sc = load_scenario("paper-d")
+    base = build_loop(sc).lowlevel.uncertainty
+    tripled = build_loop(sc.replace(uncertainty={"scale": 3.0})).lowlevel.uncertainty
+    for t in (0.5, 2.5, 4.0, 9.0):
+        np.testing.assert_allclose(tripled(t), 3.0 * base(t))
+    # Zero before the push starts, the identified (planar-masked) values after it.
+    np.testing.assert_array_equal(base(1.0), 0.0)
+    assert np.any(base(3.0) != 0) and base(3.0)[1] == 0 and base(3.0)[3] == 0
+    with pytest.raises(ScenarioError, match="uncertainty.kind"):
+        scenario_from_dict({"uncertainty": {"source": "identified", "kind": "gaussian"}})
+    with pytest.raises(ScenarioError, match="uncertainty.scale"):
+        scenario_from_dict({"uncertainty": {"scale": -1}})

@@ -134,6 +134,17 @@ def from_planar(w3) -> np.ndarray:
 # Uncertainty sources: each maps a time (or array of times) to (6,) or (T, 6) raw values.
 
 
+class _Scaled:
+    def __init__(self, source, factor: float):
+        self.source, self.factor = source, factor
+
+    def reset(self):
+        self.source.reset()
+
+    def __call__(self, t):
+        return self.factor * np.asarray(self.source(t), dtype=float)
+
+
 class _Constant:
     def __init__(self, bias):
         self.bias = _per_axis("WrenchUncertainty.constant: bias", bias, 6)
@@ -286,6 +297,13 @@ class WrenchUncertainty:
 
     def reset(self) -> None:
         self._source.reset()
+
+    def scaled(self, factor: float) -> "WrenchUncertainty":
+        """The same uncertainty multiplied by ``factor`` (a sensitivity study's knob)."""
+        factor = float(factor)
+        if not (np.isfinite(factor) and factor >= 0):
+            raise ValueError(f"WrenchUncertainty.scaled: factor must be finite and >= 0, got {factor!r}")
+        return WrenchUncertainty(_Scaled(self._source, factor), mask=self.mask, kind=f"{self.kind} x {factor:g}")
 
     def raw(self, t) -> np.ndarray:
         """Unmasked values at time(s) ``t``: (6,) or (T, 6)."""

@@ -76,9 +76,7 @@ def _uncertainty(sc: Scenario) -> WrenchUncertainty:
     mask = planar_axes() if (u.get("axes") == "planar" or (sc.model == "planar" and "axes" not in u)) else all_axes()
     base = _uncertainty_source(sc, u, mask)
     scale = float(u.get("scale", 1.0))
-    if scale == 1.0:
-        return base
-    return WrenchUncertainty(lambda t: scale * base.raw(t), mask=base.mask, kind=f"{base.kind} x {scale:g}")
+    return base if scale == 1.0 else base.scaled(scale)
 
 
 def _uncertainty_source(sc: Scenario, u: dict, mask) -> WrenchUncertainty:
