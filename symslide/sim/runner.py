@@ -142,10 +142,11 @@ def build_loop(sc: Scenario, controller: Controller | str | None = None, plant: 
         p = cls(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
     elif plant == "mujoco":
         if sc.model == "planar":
-            raise ScenarioError(f"{sc.source}: the MuJoCo peer is spatial; the planar model has no peer")
-        from .mujoco_peer import MujocoPlant
+            from .mujoco_planar import MujocoPlanarPlant as cls
+        else:
+            from .mujoco_peer import MujocoPlant as cls
 
-        p = MujocoPlant(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
+        p = cls(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
     else:
         raise ScenarioError(f"plant: expected 'symslide' or 'mujoco', got {plant!r}")
     if controller is None or isinstance(controller, str):
