@@ -232,11 +232,20 @@ def _linked(index: Path) -> list[str]:
     return re.findall(r'(?:src|href)="([^"]+)"', index.read_text(encoding="utf-8"))
 
 
-def test_run_all_writes_page_and_summary(tmp_path):
+FAST = ("force-angle", "design-guidelines", "uncertainty")
+
+
+@pytest.mark.parametrize("which", [pytest.param(FAST, id="log-studies"),
+                                   pytest.param(None, id="every-study", marks=pytest.mark.slow)])
+def test_run_all_writes_page_and_summary(tmp_path, monkeypatch, which):
+    from symslide import studies
+
+    if which is not None:  # the simulation studies take minutes: the slow suite runs them all
+        monkeypatch.setattr(studies, "STUDIES", {k: v for k, v in STUDIES.items() if k in which})
     summary = run_all(tmp_path, quick=True, progress=False)
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     assert on_disk == summary and summary["symslide_version"] == symslide.__version__
-    assert summary["errors"] == [] and set(summary["studies"]) == set(STUDIES)
+    assert summary["errors"] == [] and set(summary["studies"]) == set(studies.STUDIES)
     page = (tmp_path / "index.html").read_text(encoding="utf-8")
     imgs = re.findall(r'<img src="([^"]+)"', page)
     assert len(imgs) == sum(len(e["result"]["figures"]) for e in summary["studies"].values())
@@ -279,3 +288,16 @@ def test_script_runs_and_rejects_bad_log(tmp_path):
     bad = subprocess.run([sys.executable, str(script), "--out", str(tmp_path), "--log",
                           str(tmp_path / "missing.csv")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "missing.csv" in bad.stderr
+
+
+@pytest.mark.slow
+def test_robustness_study_has_the_issue_shape(tmp_path):
+    res = STUDIES["robustness"].run(tmp_path, quick=True)
+    assert set(res["cases"]) == {"a", "b", "c", "d"}
+    for row in res["cases"].values():
+        assert set(row) == {"impedance", "impedance_2rd", "normal_force"}
+        for outcome in row.values():
+            assert isinstance(outcome["tipover"], bool) and isinstance(outcome["unstable"], bool)
+            assert outcome["max_abs_en"] is None or outcome["max_abs_en"] >= 0
+    for name in res["figures"]:
+        assert (tmp_path / name).stat().st_size > 0

@@ -135,7 +135,7 @@ def from_planar(w3) -> np.ndarray:
 
 
 class _Scaled:
-    def __init__(self, source, factor: float):
+    def __init__(self, source, factor: np.ndarray):
         self.source, self.factor = source, factor
 
     def reset(self):
@@ -298,12 +298,12 @@ class WrenchUncertainty:
     def reset(self) -> None:
         self._source.reset()
 
-    def scaled(self, factor: float) -> "WrenchUncertainty":
-        """The same uncertainty multiplied by ``factor`` (a sensitivity study's knob)."""
-        factor = float(factor)
-        if not (np.isfinite(factor) and factor >= 0):
-            raise ValueError(f"WrenchUncertainty.scaled: factor must be finite and >= 0, got {factor!r}")
-        return WrenchUncertainty(_Scaled(self._source, factor), mask=self.mask, kind=f"{self.kind} x {factor:g}")
+    def scaled(self, factor) -> "WrenchUncertainty":
+        """The same uncertainty multiplied by ``factor``, one number or one per axis (a
+        sensitivity study's knob)."""
+        f = _per_axis("WrenchUncertainty.scaled: factor", factor, 6, minimum=0.0)
+        label = f"{f[0]:g}" if np.all(f == f[0]) else "(" + ", ".join(f"{v:g}" for v in f) + ")"
+        return WrenchUncertainty(_Scaled(self._source, f), mask=self.mask, kind=f"{self.kind} x {label}")
 
     def raw(self, t) -> np.ndarray:
         """Unmasked values at time(s) ``t``: (6,) or (T, 6)."""

@@ -75,8 +75,8 @@ def _uncertainty(sc: Scenario) -> WrenchUncertainty:
     u = sc.uncertainty
     mask = planar_axes() if (u.get("axes") == "planar" or (sc.model == "planar" and "axes" not in u)) else all_axes()
     base = _uncertainty_source(sc, u, mask)
-    scale = float(u.get("scale", 1.0))
-    return base if scale == 1.0 else base.scaled(scale)
+    scale = np.asarray(u.get("scale", 1.0), dtype=float)
+    return base if np.all(scale == 1.0) else base.scaled(scale)
 
 
 def _uncertainty_source(sc: Scenario, u: dict, mask) -> WrenchUncertainty:

@@ -11,7 +11,7 @@ are errors that name the key, and the paper's scenarios ship as presets
 [contact]    ContactParams fields
 [actuator]   time_constant, delay_steps, torque_limit, force_limit
 [uncertainty] source ("none" | "constant" | "series" | "bounded" | "identified"), axes
-             ("planar" | "all"), scale (multiplies the uncertainty), bias, file (CSV with t and
+             ("planar" | "all"), scale (multiplies the uncertainty: one factor or six), bias, file (CSV with t and
              six wrench columns), lower, upper, kind; identified: log ("embedded" or a path; FT
              and estimator channels), kind ("series" | "constant" | "bounded" | "ar1"), quantile, settle (s
              dropped after each touchdown, default 0.1: the impact is the estimator's lag)
@@ -204,8 +204,10 @@ def scenario_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Scenar
     if unc.get("source") == "identified" and unc.get("kind", "series") not in ("series", "constant", "bounded", "ar1"):
         raise ScenarioError(f"{source}: uncertainty.kind: expected series, constant, bounded or ar1, got {unc['kind']!r}")
     scale = unc.get("scale", 1.0)
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (np.isfinite(scale) and scale >= 0):
-        raise ScenarioError(f"{source}: uncertainty.scale: a number >= 0, got {scale!r}")
+    values = scale if isinstance(scale, (list, tuple)) else [scale]
+    if (len(values) not in (1, 6) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values)
+            or not all(np.isfinite(v) and v >= 0 for v in values)):
+        raise ScenarioError(f"{source}: uncertainty.scale: a number >= 0 or six (one per axis), got {scale!r}")
     if unc.get("axes", "all") not in ("all", "planar"):
         raise ScenarioError(f"{source}: uncertainty.axes: expected 'all' or 'planar', got {unc['axes']!r}")
     seed = sc.get("seed", 0)

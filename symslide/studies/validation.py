@@ -24,6 +24,14 @@ COLORS = {"impedance": "tab:red", "impedance_2rd": "tab:orange", "normal_force":
 LABELS = {"impedance": "impedance, $r_d$", "impedance_2rd": "impedance, $2r_d$", "normal_force": "normal-force, $r_d$"}
 
 
+def _peer_available() -> bool:
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def _scenario(name: str, quick: bool, uncertainty: dict | None):
     sc = load_scenario(name)
     if uncertainty is not None:
@@ -73,17 +81,26 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
         wide = sc.replace(geometry={"wheel_distance": 2 * sc.geometry.wheel_distance})
         runs += [Run(f"{case}/impedance", sc, "impedance"), Run(f"{case}/impedance_2rd", wide, "impedance"),
                  Run(f"{case}/normal_force", sc, "normal-force")]
-    # Where the outcome disagrees with the paper, the uncertainty level is the first suspect:
-    # the paper's identified axial error was about the push itself; sweep its scale in case (d).
+    # Where the outcome disagrees with the paper, the uncertainty level is the first suspect.
+    # Sweep the lateral and rotational axes (the paper's tip-over drivers: CoM offset, torque
+    # errors) in case (d); the axial error stays as identified, since once it exceeds the push
+    # every approach loses contact alike.
     scales = (1.0, 4.0) if quick else (1.0, 2.0, 4.0, 8.0)
     base_d = _scenario("paper-d", quick, uncertainty)
     for k in scales[1:]:
-        scaled = base_d.replace(uncertainty={"scale": k})
+        scaled = base_d.replace(uncertainty={"scale": [k, k, 1.0, k, k, k]})
         wide = scaled.replace(geometry={"wheel_distance": 2 * scaled.geometry.wheel_distance})
         runs += [Run(f"x{k:g}/impedance", scaled, "impedance"), Run(f"x{k:g}/impedance_2rd", wide, "impedance"),
                  Run(f"x{k:g}/normal_force", scaled, "normal-force")]
+    # The same cases in the MuJoCo peer plant (full runs only: it doubles the work).
+    peer = not quick and _peer_available()
+    if peer:
+        runs += [Run(f"mujoco/{r.label}", r.scenario, r.controller, plant="mujoco")
+                 for r in runs if r.label[0] in CASES]
     res = run_batch(runs)
     cases = {c: {a: _outcome(res[f"{c}/{a}"]) for a in APPROACHES} for c in CASES}
+    peer_cases = ({c: {a: _outcome(res[f"mujoco/{c}/{a}"]) for a in APPROACHES} for c in CASES}
+                  if peer else "skipped (quick run or mujoco not installed)")
     sweep = {"1": cases["d"]}
     sweep.update({f"{k:g}": {a: _outcome(res[f"x{k:g}/{a}"]) for a in APPROACHES} for k in scales[1:]})
     first_tip = {a: next((float(k) for k, row in sweep.items() if row[a]["tipover"] or row[a]["unstable"]), None)
@@ -96,7 +113,12 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
     figures = [_figure(e_rows, out_dir / "robustness-en.png", "$e_n$ [N]", "Force difference error $e_n = f_{n1} - f_{n2}$"),
                _figure(b_rows, out_dir / "robustness-beta.png", r"$\beta$", "Contact condition (true normal forces)", step=True)]
     matches = sum(v for row in agreement.values() for v in row.values())
-    return {"cases": cases, "paper_tipover": PAPER_OUTCOMES, "agrees_with_paper": agreement,
+    if peer:
+        same = {c: {a: cases[c][a]["tipover"] == peer_cases[c][a]["tipover"] for a in APPROACHES} for c in CASES}
+    else:
+        same = None
+    return {"cases": cases, "mujoco_cases": peer_cases, "plants_agree_on_tipover": same,
+            "paper_tipover": PAPER_OUTCOMES, "agrees_with_paper": agreement,
             "uncertainty_scale_sweep_case_d": sweep, "first_failing_uncertainty_scale_case_d": first_tip,
             "agreement_count": f"{matches} of {len(CASES) * len(APPROACHES)}",
             "uncertainty": uncertainty or load_scenario("paper-a").uncertainty or {"source": "none"},
@@ -104,8 +126,8 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
             "notes": ["tip-over: some wheel below delta_F = 1 N while another is in contact, after full "
                       "contact was first held for 0.1 s (true normal forces)",
                       "unstable: solver failure, non-finite state, tilt beyond 45 deg or detached at the end",
-                      "uncertainty_scale_sweep_case_d: case (d) with the identified uncertainty multiplied "
-                      "by the scale; first_failing_uncertainty_scale_case_d: the smallest scale with a "
+                      "uncertainty_scale_sweep_case_d: case (d) with the identified lateral and torque "
+                      "uncertainty multiplied by the scale (axial error as identified); first_failing_uncertainty_scale_case_d: the smallest scale with a "
                       "tip-over or instability (null: none in the sweep)"]}
 
 
@@ -114,6 +136,9 @@ def recovery(out_dir: Path, *, log_path: Path | None = None, quick: bool = False
     """Tip-over recovery under case (d) from initial contact angles of 0, 10 and 20 deg."""
     angles = (0, 10, 20)
     runs = [Run(f"{b}", _scenario(f"paper-recovery-{b}", quick, uncertainty), "normal-force") for b in angles]
+    peer = not quick and _peer_available()
+    if peer:
+        runs += [Run(f"mujoco/{r.label}", r.scenario, r.controller, plant="mujoco") for r in list(runs)]
     res = run_batch(runs)
     out = {}
     for b in angles:
@@ -122,9 +147,18 @@ def recovery(out_dir: Path, *, log_path: Path | None = None, quick: bool = False
         o["recovered"] = bool(r.summary["full_contact_reached"])
         o["peak_abs_en"] = float(np.max(np.abs(r.e_n))) if len(r.e_n) else None
         out[f"{b}deg"] = o
-    rows = [(f"$\\delta\\beta$ = {b} deg", [("normal-force", res[str(b)].t, res[str(b)].e_n[:, 0], "tab:blue")]) for b in angles]
+    rows = [(f"$\\delta\\beta$ = {b} deg",
+             [("symslide", res[str(b)].t, res[str(b)].e_n[:, 0], "tab:blue")]
+             + ([("MuJoCo", res[f"mujoco/{b}"].t, res[f"mujoco/{b}"].e_n[:, 0], "tab:gray")] if peer else []))
+            for b in angles]
+    if peer:
+        out["mujoco"] = {f"{b}deg": {**_outcome(res[f"mujoco/{b}"]),
+                                     "recovered": bool(res[f"mujoco/{b}"].summary["full_contact_reached"])}
+                         for b in angles}
     figures = [_figure(rows, out_dir / "recovery-en.png", "$e_n$ [N]", "Tip-over recovery, case (d)")]
-    return {"angles": out, "all_recovered": all(v["recovered"] for v in out.values()),
+    return {"angles": {k: v for k, v in out.items() if k != "mujoco"},
+            "mujoco": out.get("mujoco", "skipped (quick run or mujoco not installed)"),
+            "all_recovered": all(v["recovered"] for k, v in out.items() if k != "mujoco"),
             "figures": figures, "command": _command("recovery", out_dir, quick)}
 
 
@@ -133,14 +167,8 @@ def three_wheel(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fa
     """The three-wheel system approaching at 15 deg about x_B and -5 deg about y_B."""
     sc = _scenario("paper-3wheel", quick, uncertainty)
     runs = [Run("symslide", sc, "normal-force")]
-    try:
-        import mujoco  # noqa: F401
-
-        from ..sim import mujoco_peer  # noqa: F401
-
+    if _peer_available():
         runs.append(Run("mujoco", sc, "normal-force", plant="mujoco"))
-    except ImportError:
-        pass
     res = run_batch(runs)
     out = {}
     rows = []

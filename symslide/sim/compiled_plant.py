@@ -1,0 +1,704 @@
+"""The plant's hot path generated and compiled: the same step as :mod:`symslide.sim.plant`, in C.
+
+``CompiledSpatialPlant`` and ``CompiledPlanarPlant`` are the Python plants (same constructor,
+parameters, validation, ``resting_state``, ``rotation``) whose ``step`` runs in C:
+
+* the model terms (M, bias = C nu + g, gaps, frames, J_n, J_t) are casadi's generated C of the
+  plant's own packed Function ``plant._packed.fn``, and the position rate the generated C of the
+  derived kinematics: no equation is copied by hand. The tables that pick the blocks out of the
+  packed vector are made by running the plant's own ``_terms`` on a vector of indices;
+* the hand-written C in ``symslide/sim/csrc`` mirrors ``_Plant.step``,
+  ``ContactProblem.solve``/``_lcp``/``_reduced`` (the velocity-level LCP, rigid and compliant)
+  and ``lcp.lemke``/``solve_lcp`` (lexicographic pivoting, the tie-tolerance retries, the
+  verification), and the plants' ``_integrate``;
+* a warm start tries the previous step's complementary basis first: the linear system of that
+  basis is solved and every complementarity condition verified to round-off
+  (``WARM_TOLERANCE`` relative to the problem's scale); only if that fails does Lemke run.
+
+``step_many(x, wrench, n)`` holds the wrench for n steps inside C. :class:`BatchedPlant`
+advances B independent vehicles (one geometry, vehicle and surface: they are compiled in; each
+with its own contact parameters, friction, time step and wrench) in one C call, on up to
+``threads`` POSIX threads.
+
+A solver failure raises the plant's :class:`~symslide.sim.plant.SimulationError` with the step,
+the state, the wrench and the failing problem's data (its ``__cause__`` is the
+:class:`~symslide.sim.lcp.LCPError` carrying ``M`` and ``q``), as the Python plant does.
+
+The library is built once per machine per model (geometry, vehicle, surface and plant kind) with
+:mod:`symslide.model.compiled`'s cache and compiler; building needs a C compiler
+(:class:`~symslide.model.compiled.CompilerNotFoundError` otherwise).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import functools
+import inspect
+import os
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+
+import casadi as ca
+import numpy as np
+
+from ..model import compiled as _compiled
+from . import lcp as _lcp
+from .contact import ContactParams, ContactProblem
+from .lcp import LCPError
+from .plant import PlanarPlant, SimulationError, SpatialPlant, StepInfo, _Packed
+
+__all__ = ["CompiledSpatialPlant", "CompiledPlanarPlant", "BatchedPlant", "BatchStepInfo",
+           "compiled_plant", "MAX_WHEELS", "MAX_DIRECTIONS", "WARM_TOLERANCE"]
+
+CSRC = Path(__file__).resolve().parent / "csrc"
+MAX_WHEELS = 6  #: the C buffers' bound on wheels
+MAX_DIRECTIONS = 8  #: the C buffers' bound on friction directions per wheel
+#: A warm-start basis is accepted when its z and w are >= -tol and max |min(z, w)| <= tol, with
+#: tol = WARM_TOLERANCE * max(1, max |q|): round-off, far tighter than solve_lcp's 1e-9.
+WARM_TOLERANCE = 1e-12
+_WARM_PIVOT_TOL = 1e-13  # relative pivot below which a warm-start basis counts as singular
+_LEMKE_ITER_FACTOR = 50  # lcp.lemke: max_iterations = 50 (n + 1)
+
+# Parameter vector of one instance (names -> offsets are generated into the C source).
+_P_SCALARS = ("DT", "RIGID", "K", "STAB", "MARGIN", "MAXIT", "WARM")
+_STATS = ("steps", "lcp_steps", "warm_tried", "warm_accepted", "lemke", "reduced", "pivots")
+_LOCK = threading.RLock()
+_MODELS: dict[str, "_Model"] = {}
+
+# Outcome codes of one Lemke attempt, as in csrc/lcp.h, and lcp.py's messages for them.
+_ATTEMPT_MESSAGES = {1: "lemke: ray termination (no solution reachable from this start)",
+                     2: "lemke: iteration limit reached", 3: "lemke: non-finite problem data"}
+
+
+def _base(plant) -> type:
+    for cls in (SpatialPlant, PlanarPlant):
+        if isinstance(plant, cls):
+            return cls
+    raise TypeError(f"expected a SpatialPlant or PlanarPlant, got {type(plant).__name__}")
+
+
+class _FixedPacked:
+    """Stands in for a plant's ``_Packed``: returns the blocks of a given flat vector."""
+
+    __call__ = _Packed.__call__
+
+    def __init__(self, packed: _Packed, flat: np.ndarray):
+        self.layout = packed.layout
+        self.fn = lambda *_: flat
+
+
+def _terms_of_flat(plant, flat: np.ndarray):
+    """The plant's own ``_terms`` applied to a given packed vector (no casadi evaluation)."""
+    proxy = SimpleNamespace(_packed=_FixedPacked(plant._packed, flat), geometry=plant.geometry)
+    return _base(plant)._terms(proxy, None)
+
+
+def _directions(contact: ContactParams, n_wheels: int, n_t: int, n_dof: int) -> np.ndarray:
+    """ContactProblem's friction polygon (N, K, T), mu absorbed, exactly as it computes it."""
+    return ContactProblem(None, None, np.zeros(n_wheels), None, np.zeros((n_wheels, n_t, n_dof)),
+                          1.0, contact).directions
+
+
+def _c_double(x: float) -> str:
+    return f"{float(x).hex()} /* {float(x)!r} */"
+
+
+# --- the generated library -------------------------------------------------------------------
+class _Model:
+    """The compiled step of one model (plant kind, geometry, vehicle, surface)."""
+
+    def __init__(self, plant):
+        base = _base(plant)
+        self.spatial = base is SpatialPlant
+        n = plant.geometry.n_wheels
+        if n > MAX_WHEELS:
+            raise ValueError(f"geometry: the compiled plant supports up to {MAX_WHEELS} wheels, got {n}")
+        self.n_wheels, self.n_dof = n, plant.n_dof
+        self.n_x = 13 if self.spatial else 6
+        fn = plant._packed.fn
+        self.n_terms = int(fn.nnz_out(0))
+        # Index tables: the plant's _terms on the vector (1, 2, ...); 0 marks a structural zero.
+        M, bias, gaps, J_n, J_t, (points, normals, tangents) = _terms_of_flat(
+            plant, np.arange(1, self.n_terms + 1, dtype=float))
+        self.n_t = J_t.shape[1]
+        self.gather = {k: np.asarray(v, dtype=np.intp) for k, v in
+                       dict(gaps=gaps, points=points, normals=normals, tangents=tangents).items()}
+        idx = {k: np.asarray(v, dtype=np.int64) - 1 for k, v in
+               dict(M=M, bias=bias, gap=gaps, Jn=J_n, Jt=J_t).items()}
+        if any(np.any(v < 0) for v in idx.values()):
+            raise RuntimeError("compiled plant: a model term is a structural zero of the packed vector")
+        # Frames for StepInfo (-1: a structural zero, e.g. the planar plant's y components).
+        idx.update(points=self.gather["points"] - 1, normals=self.gather["normals"] - 1,
+                   tangents=self.gather["tangents"] - 1)
+        # Layouts shared with C.
+        self.P = {k: i for i, k in enumerate(_P_SCALARS)}
+        off = len(_P_SCALARS)
+        self.P["STIFF"], self.P["DAMP"], self.P["DIRS"] = off, off + n, off + 2 * n
+        self.n_p = off + 2 * n + n * MAX_DIRECTIONS * self.n_t
+        # Output of a step: normal forces, friction forces, modes, gaps, residual, iterations,
+        # warm start used, contact points and contact forces (the StepInfo).
+        T = self.n_t
+        self.O = {"LAM": 0, "FRIC": n, "MODE": n + n * T, "GAP": 2 * n + n * T, "RES": 3 * n + n * T,
+                  "ITER": 3 * n + n * T + 1, "WARM": 3 * n + n * T + 2, "POINTS": 3 * n + n * T + 3,
+                  "FORCES": 6 * n + n * T + 3}
+        self.n_out = 9 * n + n * T + 3
+        # Instance memory: warm-start basis flags, then the M of the cached inverse and M^-1.
+        self.n_mem = n * (MAX_DIRECTIONS + 2) + 2 * self.n_dof ** 2 + 1
+        nmax = n * (MAX_DIRECTIONS + 2)
+        self.nmax = nmax
+        self.n_ties = len(_lcp.TIE_TOLERANCES)
+        self.E = {"STAGE": 0, "NFULL": 1, "NSUB": 2, "RRES": 3, "RMINW": 4, "ATT_FULL": 5,
+                  "ATT_SUB": 5 + 5 * self.n_ties}
+        self.E["MFULL"] = self.E["ATT_SUB"] + 5 * self.n_ties
+        self.E["QFULL"] = self.E["MFULL"] + nmax * nmax
+        self.E["MSUB"] = self.E["QFULL"] + nmax
+        self.E["QSUB"] = self.E["MSUB"] + nmax * nmax
+        self.n_err = self.E["QSUB"] + nmax
+        self.source = self._source(plant, fn, idx)
+        stem = f"plant_{'spatial' if self.spatial else 'planar'}{n}"
+        self.lib, self.path = _compiled._load(stem, self.source)
+        self._bind()
+
+    # --- C source --------------------------------------------------------------------------
+    def _source(self, plant, fn: ca.Function, idx: dict) -> str:
+        kin = _compiled._restricted(plant._kin, [plant._kin.name_out(0)], "symslide_plant_rate")
+        cg = ca.CodeGenerator("symslide_plant", {"with_header": False, "casadi_int": "long long int",
+                                                 "casadi_real": "double", "with_mem": False})
+        cg.add(fn)
+        cg.add(kin)
+        sizes = {k: max(1, int(getattr(fn, k)()), int(getattr(kin, k)())) for k in ("sz_arg", "sz_res", "sz_iw", "sz_w")}
+        pivot_tol = inspect.signature(_lcp.lemke).parameters["pivot_tol"].default
+        tolerance = inspect.signature(_lcp.solve_lcp).parameters["tolerance"].default
+
+        def table(name, arr):
+            arr = np.asarray(arr, dtype=np.int64)
+            dims = "".join(f"[{d}]" for d in arr.shape)
+            body = ", ".join(str(int(v)) for v in arr.ravel())
+            return f"static const int {name}{dims} = {{{body}}};\n"  # C accepts the flat brace list
+
+        defs = [
+            f"#define SS_SPATIAL {1 if self.spatial else 0}",
+            f"#define SS_NX {self.n_x}", f"#define SS_NDOF {self.n_dof}", f"#define SS_NW {self.n_wheels}",
+            f"#define SS_NT {self.n_t}", f"#define SS_KMAX {MAX_DIRECTIONS}", f"#define SS_NTERMS {self.n_terms}",
+            f"#define SS_KDEFAULT {_directions(ContactParams(), self.n_wheels, self.n_t, self.n_dof).shape[1]}",
+            f"#define SS_NRATE {int(kin.nnz_out(0))}",
+            f"#define SS_KIN_POSE_OFFSET {3 if self.spatial else 2}",
+            f"#define SS_TERMS {fn.name()}", f"#define SS_KIN {kin.name()}",
+            *(f"#define SS_{k.upper()} {v}" for k, v in sizes.items()),
+            *(f"#define SS_P_{k} {v}" for k, v in self.P.items()), f"#define SS_NP {self.n_p}",
+            *(f"#define SS_O_{k} {v}" for k, v in self.O.items()), f"#define SS_NOUT {self.n_out}",
+            f"#define SS_NTIES {self.n_ties}", f"#define SS_PIVOT_TOL {_c_double(pivot_tol)}",
+            f"#define SS_LCP_TOLERANCE {_c_double(tolerance)}",
+            f"#define SS_LEMKE_ITER_FACTOR {_LEMKE_ITER_FACTOR}",
+            f"#define SS_WARM_TOLERANCE {_c_double(WARM_TOLERANCE)}",
+            f"#define SS_WARM_PIVOT_TOL {_c_double(_WARM_PIVOT_TOL)}",
+        ]
+        ties = ", ".join(_c_double(t) for t in _lcp.TIE_TOLERANCES)
+        config = ("\n".join(defs) + "\n" + f"static const double ss_tie_tolerances[{self.n_ties}] = {{{ties}}};\n"
+                  + table("ss_idx_M", idx["M"]) + table("ss_idx_bias", idx["bias"]) + table("ss_idx_gap", idx["gap"])
+                  + table("ss_idx_Jn", idx["Jn"]) + table("ss_idx_Jt", idx["Jt"])
+                  + table("ss_idx_points", idx["points"]) + table("ss_idx_normals", idx["normals"])
+                  + table("ss_idx_tangents", idx["tangents"]))
+        step = (CSRC / "plant_step.c").read_text().replace('#include "lcp.h"', (CSRC / "lcp.h").read_text())
+        header = (f"/* symslide compiled plant ({'spatial' if self.spatial else 'planar'}, {self.n_wheels} "
+                  "wheels), generated by symslide.sim.compiled_plant from the plant's packed casadi "
+                  "Function and symslide/sim/csrc; do not edit. */\n"
+                  "#include <math.h>\n#include <stdint.h>\n"
+                  '#define SYMSLIDE_EXPORT __attribute__((visibility("default")))\n'
+                  "#define CASADI_SYMBOL_EXPORT /* the casadi functions stay internal */\n")
+        return (header + "/* ---- casadi CodeGenerator output ---- */\n" + cg.dump()
+                + "/* ---- generated configuration ---- */\n" + config + step)
+
+    def _bind(self) -> None:
+        vp, i64 = ctypes.c_void_p, ctypes.c_int64
+        self.c_run = self.lib.ss_run
+        self.c_run.argtypes = [i64] + [vp] * 10
+        self.c_run.restype = i64
+        self.c_run_packed = self.lib.ss_run_packed
+        self.c_run_packed.argtypes = [i64, vp]
+        self.c_run_packed.restype = i64
+        self.c_batch = self.lib.ss_batch
+        self.c_batch.argtypes = [i64, i64] + [vp] * 7 + [i64, vp]
+        self.c_batch.restype = i64
+        layout = np.zeros(16, np.int64)
+        self.lib.ss_layout.argtypes, self.lib.ss_layout.restype = [vp], i64
+        self.lib.ss_layout(layout.ctypes.data)
+        expect = [self.n_x, self.n_dof, self.n_wheels, self.n_t, self.n_terms, self.n_p, self.n_out,
+                  self.n_err, len(_STATS), self.n_mem]
+        if list(layout[:10]) != expect:
+            raise RuntimeError(f"compiled plant {self.path}: layout {list(layout[:10])} != {expect}")
+
+    # --- parameters ----------------------------------------------------------------------------
+    def params(self, contact: ContactParams, dt: float, warm_start: bool = True,
+               max_iterations: int = 0) -> np.ndarray:
+        """The instance parameter vector of ``contact`` and ``dt`` (validated by their owners)."""
+        n = self.n_wheels
+        dirs = _directions(contact, n, self.n_t, self.n_dof)
+        K = dirs.shape[1]
+        if K > MAX_DIRECTIONS:
+            raise ValueError(f"contact.friction_directions: the compiled plant supports up to "
+                             f"{MAX_DIRECTIONS}, got {K}")
+        p = np.zeros(self.n_p)
+        P = self.P
+        p[P["DT"]], p[P["RIGID"]], p[P["K"]] = dt, contact.mode == "rigid", K
+        p[P["STAB"]], p[P["MARGIN"]] = contact.stabilization, contact.activation_margin
+        p[P["MAXIT"]], p[P["WARM"]] = max_iterations, bool(warm_start)
+        p[P["STIFF"]:P["STIFF"] + n] = contact.per_wheel("stiffness", n)
+        p[P["DAMP"]:P["DAMP"] + n] = contact.per_wheel("damping", n)
+        padded = np.zeros((n, self.n_t, MAX_DIRECTIONS))  # (wheel, tangent, direction) for C
+        padded[:, :, :K] = dirs.transpose(0, 2, 1)
+        p[P["DIRS"]:] = padded.ravel()
+        return p
+
+    # --- results -----------------------------------------------------------------------------
+    def info(self, out: np.ndarray) -> StepInfo:
+        """The StepInfo of a step's output vector (copied; fields are views made on access)."""
+        return _CompiledStepInfo(out.copy(), self)
+
+    def _attempts(self, att: np.ndarray) -> str:
+        out = []
+        for tie, (code, residual, min_w, _, _) in zip(_lcp.TIE_TOLERANCES, att.reshape(-1, 5)):
+            code = int(code)
+            if code == 4:
+                out.append(f"tie_tol {tie:g}: residual {residual:.3g}, min w {min_w:.3g}")
+            elif code in _ATTEMPT_MESSAGES:
+                out.append(f"tie_tol {tie:g}: {_ATTEMPT_MESSAGES[code]}")
+        return "; ".join(out)
+
+    def lcp_error(self, err: np.ndarray) -> LCPError:
+        """The LCPError the Python ContactProblem raises for the failure recorded in ``err``."""
+        E = self.E
+        stage, n_full, n_sub = int(err[E["STAGE"]]), int(err[E["NFULL"]]), int(err[E["NSUB"]])
+        M = err[E["MFULL"]:E["MFULL"] + n_full * n_full].reshape(n_full, n_full)
+        q = err[E["QFULL"]:E["QFULL"] + n_full]
+        original = LCPError("solve_lcp: no attempt verified", M, q,
+                            attempts=self._attempts(err[E["ATT_FULL"]:E["ATT_SUB"]]))
+        if stage == 3:
+            exc = LCPError(f"{original}\nreduced problem: residual {err[E['RRES']]:.3g}, "
+                           f"min w {err[E['RMINW']]:.3g}", M, q)
+            exc.__cause__ = original
+            return exc
+        Ms = err[E["MSUB"]:E["MSUB"] + n_sub * n_sub].reshape(n_sub, n_sub)
+        qs = err[E["QSUB"]:E["QSUB"] + n_sub]
+        exc = LCPError("solve_lcp: no attempt verified", Ms, qs,
+                       attempts=self._attempts(err[E["ATT_SUB"]:E["MFULL"]]))
+        exc.__context__ = original
+        return exc
+
+    def failure(self, code: int, err: np.ndarray | None, x, wrench, k: int, dt: float,
+                where: str = "") -> SimulationError:
+        x, wrench = np.array(x, dtype=float), np.array(wrench, dtype=float)
+        if code == 3:
+            return SimulationError(f"{where}step {k}: non-finite actuation wrench {wrench!r}")
+        if code == 2:
+            return SimulationError(f"{where}step {k} (t = {k * dt:.6g} s): singular mass matrix at state "
+                                   f"{x!r} with wrench {wrench!r}")
+        exc = self.lcp_error(err)
+        error = SimulationError(f"{where}step {k} (t = {k * dt:.6g} s): contact LCP failed at state "
+                                f"{x!r} with wrench {wrench!r}: {exc}")
+        error.__cause__ = exc
+        return error
+
+    def diagnose(self, x, wrench, params, memory, k, dt, where="") -> SimulationError:
+        """Re-run the failing step alone (deterministic) to collect its problem data."""
+        x = np.ascontiguousarray(x, dtype=float)
+        w = np.ascontiguousarray(wrench, dtype=float)
+        par = np.ascontiguousarray(params, dtype=float)
+        mem = np.array(memory, dtype=float)
+        xo, out = np.empty(self.n_x), np.zeros(self.n_out)
+        err, stats, code = np.zeros(self.n_err), np.zeros(len(_STATS), np.int64), np.zeros(1, np.int64)
+        failed = self.c_run(1, x.ctypes.data, w.ctypes.data, par.ctypes.data, mem.ctypes.data, xo.ctypes.data,
+                            out.ctypes.data, None, err.ctypes.data, stats.ctypes.data,
+                            code.ctypes.data)
+        if not failed:  # pragma: no cover - the step is deterministic
+            return SimulationError(f"{where}step {k} (t = {k * dt:.6g} s): the compiled step failed in a "
+                                   f"batch but not alone at state {x!r} with wrench {w!r}")
+        return self.failure(int(code[0]), err, x, w, k, dt, where)
+
+
+class _CompiledStepInfo(StepInfo):
+    """A StepInfo whose fields are views into the step's output vector, made on first access
+    (most callers read a few fields, and building all of them costs more than the C step)."""
+
+    def __init__(self, out: np.ndarray, model: _Model):  # noqa: D107 - no dataclass __init__
+        self._o, self._m = out, model
+
+    def _block(self, key, size, shape=None):
+        a = self._m.O[key]
+        block = self._o[a:a + size]
+        return block if shape is None else block.reshape(shape)
+
+    @functools.cached_property
+    def normal_forces(self):
+        return self._block("LAM", self._m.n_wheels)
+
+    @functools.cached_property
+    def friction_forces(self):
+        n, T = self._m.n_wheels, self._m.n_t
+        return self._block("FRIC", n * T, (n, T))
+
+    @functools.cached_property
+    def gaps(self):
+        return self._block("GAP", self._m.n_wheels)
+
+    @functools.cached_property
+    def mode(self):
+        return self._block("MODE", self._m.n_wheels).astype(np.int64)
+
+    @functools.cached_property
+    def residual(self):
+        return float(self._o[self._m.O["RES"]])
+
+    @functools.cached_property
+    def lcp_iterations(self):
+        return int(self._o[self._m.O["ITER"]])
+
+    @functools.cached_property
+    def contact_points(self):
+        return self._block("POINTS", 3 * self._m.n_wheels, (self._m.n_wheels, 3))
+
+    @functools.cached_property
+    def contact_forces(self):
+        return self._block("FORCES", 3 * self._m.n_wheels, (self._m.n_wheels, 3))
+
+    @property
+    def warm_started(self) -> bool:
+        """Whether the previous basis solved this step (no Lemke pivots)."""
+        return bool(self._o[self._m.O["WARM"]])
+
+
+def _model(plant) -> _Model:
+    """The compiled model of ``plant``, built (or loaded from the cache) once per process."""
+    key = repr((_base(plant).__name__, plant.geometry, plant.vehicle, plant.surface))
+    with _LOCK:
+        model = _MODELS.get(key)
+        if model is None:
+            model = _MODELS[key] = _Model(plant)
+        return model
+
+
+def _stats_dict(stats: np.ndarray) -> dict:
+    return {k: int(v) for k, v in zip(_STATS, stats)}
+
+
+# --- single plants -----------------------------------------------------------------------------
+class _Compiled:
+    """The compiled step, mixed into SpatialPlant / PlanarPlant.
+
+    Attributes
+    ----------
+    warm_start : bool
+        Try the previous step's complementary basis before Lemke (default True).
+    stats : dict
+        Counters since construction or :meth:`reset_stats`: ``steps``, ``lcp_steps`` (steps with
+        an active wheel), ``warm_tried``, ``warm_accepted``, ``lemke`` (full problems solved by
+        Lemke), ``reduced`` (fallbacks), ``pivots``.
+    """
+
+    def _setup_compiled(self, warm_start: bool) -> None:
+        self._model = _model(self)
+        m = self._model
+        self._warm = bool(warm_start)
+        self._par = m.params(self.contact, self.dt, self._warm)
+        self._mem = np.zeros(m.n_mem)
+        self._out = np.zeros(m.n_out)
+        self._err = np.zeros(m.n_err)
+        self._stats = np.zeros(len(_STATS), np.int64)
+        self._code = np.zeros(1, np.int64)
+        self._xin, self._win, self._xout = np.zeros(m.n_x), np.zeros(m.n_dof), np.zeros(m.n_x)
+        ptr = lambda a: a.ctypes.data  # noqa: E731
+        # ss_run(n, x, wrench, par, mem, x_next, out, terms, err, stats, code): fixed buffers.
+        self._argv = (ctypes.c_void_p * 10)(ptr(self._xin), ptr(self._win), ptr(self._par), ptr(self._mem),
+                                            ptr(self._xout), ptr(self._out), None, ptr(self._err),
+                                            ptr(self._stats), ptr(self._code))
+        self._argp = ctypes.addressof(self._argv)
+        self._xshape, self._wshape = (m.n_x,), (m.n_dof,)
+
+    @property
+    def warm_start(self) -> bool:
+        return self._warm
+
+    @warm_start.setter
+    def warm_start(self, value: bool) -> None:
+        self._warm = bool(value)
+        self._par[self._model.P["WARM"]] = self._warm
+
+    @property
+    def lemke_max_iterations(self) -> int:
+        """Lemke's pivot budget per attempt; 0 (default) is lcp.lemke's own, 50 (n + 1).
+
+        A test hook: a small budget makes every attempt fail, to exercise the error path."""
+        return int(self._par[self._model.P["MAXIT"]])
+
+    @lemke_max_iterations.setter
+    def lemke_max_iterations(self, value: int) -> None:
+        self._par[self._model.P["MAXIT"]] = max(0, int(value))
+
+    @property
+    def stats(self) -> dict:
+        return _stats_dict(self._stats)
+
+    def reset_stats(self) -> None:
+        self._stats[:] = 0
+
+    def reset_warm_start(self) -> None:
+        """Forget the remembered basis (the next step starts from 'all wheels separated') and
+        the cached mass-matrix inverse."""
+        self._mem[:] = 0.0
+
+    @property
+    def library(self) -> Path:
+        """The shared library in use (its generated C source sits next to it, ``.c``)."""
+        return self._model.path
+
+    def _run(self, x, wrench, n_steps: int, k: int):
+        x = np.asarray(x, dtype=float)
+        wrench = np.asarray(wrench, dtype=float)
+        if x.shape != self._xshape:
+            raise ValueError(f"x: expected shape {self._xshape}, got {x.shape}")
+        if wrench.shape != self._wshape:
+            raise ValueError(f"wrench: expected shape {self._wshape}, got {wrench.shape}")
+        self._xin[:] = x
+        self._win[:] = wrench
+        m = self._model
+        failed = m.c_run_packed(n_steps, self._argp)
+        if failed:  # the wrench check (code 3) comes first, as in the Python plant
+            raise m.failure(int(self._code[0]), self._err, self._xout, wrench, k + failed - 1, self.dt)
+        return self._xout.copy(), m.info(self._out)
+
+    def step(self, x: np.ndarray, wrench: np.ndarray, k: int = 0) -> tuple[np.ndarray, StepInfo]:
+        """Advance the state ``x`` by one time step under the actuation ``wrench`` (in B), in C.
+
+        ``k`` is the step index, quoted in error messages.
+        """
+        return self._run(x, wrench, 1, k)
+
+    def step_many(self, x: np.ndarray, wrench: np.ndarray, n_steps: int, k: int = 0) -> tuple[np.ndarray, StepInfo]:
+        """Advance ``n_steps`` steps with the wrench held (a zero-order hold), inside C.
+
+        Returns the final state and the StepInfo of the last step. ``k`` is the index of the
+        first step; a failure names the failing step (k + j) and the state at its start.
+        """
+        n_steps = int(n_steps)
+        if n_steps < 1:
+            raise ValueError(f"n_steps: must be >= 1, got {n_steps}")
+        return self._run(x, wrench, n_steps, k)
+
+    def python_step(self, x, wrench, k: int = 0):
+        """The Python plant's step (the reference the compiled one is tested against)."""
+        return _base(self).step(self, x, wrench, k)
+
+
+class CompiledSpatialPlant(_Compiled, SpatialPlant):
+    """:class:`~symslide.sim.plant.SpatialPlant` with its step compiled to C.
+
+    Same constructor (plus ``warm_start``), state, ``step`` and StepInfo; ``step_many`` holds the
+    wrench for several steps inside C.
+    """
+
+    def __init__(self, *args, warm_start: bool = True, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._setup_compiled(warm_start)
+
+
+class CompiledPlanarPlant(_Compiled, PlanarPlant):
+    """:class:`~symslide.sim.plant.PlanarPlant` with its step compiled to C."""
+
+    def __init__(self, *args, warm_start: bool = True, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._setup_compiled(warm_start)
+
+
+def compiled_plant(plant, warm_start: bool = True):
+    """The compiled counterpart of a Python plant (same geometry, vehicle, surface, contact, dt)."""
+    cls = CompiledSpatialPlant if _base(plant) is SpatialPlant else CompiledPlanarPlant
+    return cls(plant.geometry, plant.vehicle, plant.surface, plant.contact, plant.dt, warm_start=warm_start)
+
+
+# --- batches -------------------------------------------------------------------------------------
+@dataclass
+class BatchStepInfo:
+    """Diagnostics of the last step of every instance of a batch."""
+
+    normal_forces: np.ndarray  # (B, N) N
+    friction_forces: np.ndarray  # (B, N, T) N, along the wheel tangents
+    gaps: np.ndarray  # (B, N) m, at the start of the step
+    mode: np.ndarray  # (B, N) index into MODES
+    residual: np.ndarray  # (B,)
+    lcp_iterations: np.ndarray  # (B,) Lemke pivots (0: solved by the warm start, or no contact)
+    warm_started: np.ndarray  # (B,) bool
+    contact_points: np.ndarray  # (B, N, 3) in B
+    contact_forces: np.ndarray  # (B, N, 3) force of the surface on each wheel, in B
+
+
+def _available_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+class BatchedPlant:
+    """B independent vehicles stepped together in C, optionally on several threads.
+
+    Parameters
+    ----------
+    plants : sequence of SpatialPlant or PlanarPlant (Python or compiled)
+        One per instance. They must share the plant kind, geometry, vehicle and surface (those
+        are compiled into the model terms); each keeps its own ``contact`` parameters (mode,
+        stiffness, damping, friction, directions, stabilization, margin) and ``dt``.
+    threads : int, optional
+        Threads to split the batch over (contiguous chunks); default min(2, CPUs available).
+    warm_start : bool
+        Try each instance's previous basis first.
+
+    See :meth:`from_arrays` for a batch of one plant with per-instance parameter arrays.
+    """
+
+    def __init__(self, plants, threads: int | None = None, warm_start: bool = True):
+        plants = list(plants)
+        if not plants:
+            raise ValueError("plants: need at least one plant")
+        p0 = plants[0]
+        kind = _base(p0)
+        for i, p in enumerate(plants[1:], start=1):
+            if _base(p) is not kind:
+                raise ValueError(f"plants[{i}]: a {_base(p).__name__} in a batch of {kind.__name__}")
+            for key in ("geometry", "vehicle", "surface"):
+                if getattr(p, key) != getattr(p0, key):
+                    raise ValueError(f"plants[{i}].{key}: differs from plants[0].{key}; a batch shares "
+                                     "geometry, vehicle and surface (they are compiled in)")
+        self._model = _model(p0)
+        self._template = p0
+        self.n = len(plants)
+        self.dt = np.array([p.dt for p in plants], dtype=float)
+        self.contact = [p.contact for p in plants]
+        self.threads = min(2, _available_cpus()) if threads is None else max(1, int(threads))
+        self._params = np.stack([self._model.params(p.contact, p.dt, warm_start) for p in plants])
+        self._mem = np.zeros((self.n, self._model.n_mem))
+        self._stats = np.zeros(len(_STATS), np.int64)
+
+    @classmethod
+    def from_arrays(cls, plant, size: int | None = None, *, threads: int | None = None,
+                    warm_start: bool = True, dt=None, **contact) -> "BatchedPlant":
+        """A batch of ``plant`` with per-instance ContactParams fields and time steps.
+
+        Each keyword (``stiffness``, ``damping``, ``mu_roll``, ``mu_lateral``, ``mode``,
+        ``stabilization``, ``activation_margin``, ...) is an array of B values, or (B, N) for
+        the per-wheel fields; ``dt`` likewise (B,). ``size`` gives B when no array does.
+        """
+        arrays = {k: (np.asarray(v) if k != "mode" else np.asarray(v, dtype=object)) for k, v in contact.items()}
+        unknown = set(arrays) - {f.name for f in dataclasses.fields(ContactParams)}
+        if unknown:
+            raise ValueError(f"from_arrays: unknown contact field(s) {sorted(unknown)}")
+        lengths = {k: len(v) for k, v in arrays.items()}
+        if dt is not None:
+            lengths["dt"] = len(np.atleast_1d(dt))
+        B = size if size is not None else (next(iter(lengths.values())) if lengths else 1)
+        bad = {k: n for k, n in lengths.items() if n != B}
+        if bad:
+            raise ValueError(f"from_arrays: expected {B} values per field, got {bad}")
+        dts = np.broadcast_to(np.asarray(plant.dt if dt is None else dt, dtype=float), (B,))
+        self = cls.__new__(cls)
+        self._model = _model(plant)
+        self._template = plant
+        self.n, self.dt = B, np.array(dts)
+        self.threads = min(2, _available_cpus()) if threads is None else max(1, int(threads))
+        self.contact, rows = [], []
+        for b in range(B):
+            fields = {}
+            for k, v in arrays.items():
+                val = v[b]
+                if np.ndim(val):
+                    fields[k] = tuple(float(e) for e in val)
+                elif k == "mode":
+                    fields[k] = str(val)
+                elif k == "friction_directions":
+                    fields[k] = int(val)
+                else:
+                    fields[k] = float(val)
+            c = dataclasses.replace(plant.contact, **fields)
+            c.per_wheel("stiffness", plant.geometry.n_wheels)  # validate per-wheel lengths
+            if not (np.isfinite(dts[b]) and dts[b] > 0):
+                raise ValueError(f"dt[{b}]: must be > 0, got {dts[b]!r}")
+            self.contact.append(c)
+            rows.append(self._model.params(c, float(dts[b]), warm_start))
+        self._params = np.stack(rows)
+        self._mem = np.zeros((B, self._model.n_mem))
+        self._stats = np.zeros(len(_STATS), np.int64)
+        return self
+
+    @property
+    def n_x(self) -> int:
+        return self._model.n_x
+
+    @property
+    def stats(self) -> dict:
+        return _stats_dict(self._stats)
+
+    def reset_stats(self) -> None:
+        self._stats[:] = 0
+
+    def reset_warm_start(self) -> None:
+        self._mem[:] = 0.0
+
+    @property
+    def warm_start(self) -> np.ndarray:
+        return self._params[:, self._model.P["WARM"]] != 0
+
+    @warm_start.setter
+    def warm_start(self, value) -> None:
+        self._params[:, self._model.P["WARM"]] = np.broadcast_to(np.asarray(value, dtype=bool), (self.n,))
+
+    def resting_state(self, *args, **kwargs) -> np.ndarray:
+        """(B, n_x): the template plant's resting state for every instance."""
+        return np.tile(self._template.resting_state(*args, **kwargs), (self.n, 1))
+
+    def step(self, X, W, k: int = 0) -> tuple[np.ndarray, BatchStepInfo]:
+        """Advance every instance one step: X (B, n_x), W (B, n_dof) or (n_dof,) for all."""
+        return self.run(X, W, 1, k)
+
+    def run(self, X, W, n_steps: int, k: int = 0) -> tuple[np.ndarray, BatchStepInfo]:
+        """Advance every instance ``n_steps`` steps with its wrench held; one C call."""
+        m = self._model
+        X = np.ascontiguousarray(X, dtype=float)
+        W = np.asarray(W, dtype=float)
+        if X.shape != (self.n, m.n_x):
+            raise ValueError(f"X: expected shape ({self.n}, {m.n_x}), got {X.shape}")
+        if W.shape == (m.n_dof,):
+            W = np.broadcast_to(W, (self.n, m.n_dof))
+        if W.shape != (self.n, m.n_dof):
+            raise ValueError(f"W: expected shape ({self.n}, {m.n_dof}) or ({m.n_dof},), got {W.shape}")
+        W = np.ascontiguousarray(W)
+        bad = ~np.all(np.isfinite(W), axis=1)
+        if bad.any():
+            b = int(np.flatnonzero(bad)[0])
+            raise SimulationError(f"instance {b}: step {k}: non-finite actuation wrench {W[b]!r}")
+        n_steps = int(n_steps)
+        if n_steps < 1:
+            raise ValueError(f"n_steps: must be >= 1, got {n_steps}")
+        X_next = np.empty_like(X)
+        out = np.zeros((self.n, m.n_out))
+        status = np.zeros((self.n, 2), np.int64)
+        threads = self.threads if self.n * n_steps >= 64 else 1
+        m.c_batch(self.n, n_steps, X.ctypes.data, W.ctypes.data, self._params.ctypes.data,
+                  self._mem.ctypes.data, X_next.ctypes.data, out.ctypes.data, status.ctypes.data,
+                  threads, self._stats.ctypes.data)
+        failed = np.flatnonzero(status[:, 0])
+        if len(failed):
+            b = int(failed[0])
+            j = int(status[b, 0]) - 1
+            # A failing step returns before it updates the instance's memory: re-running
+            # it alone from the same basis reproduces the failure and collects its data.
+            raise m.diagnose(X_next[b], W[b], self._params[b], self._mem[b], k + j, float(self.dt[b]),
+                             where=f"instance {b}: ")
+        n, T, O = m.n_wheels, m.n_t, m.O
+        info = BatchStepInfo(out[:, O["LAM"]:O["LAM"] + n], out[:, O["FRIC"]:O["FRIC"] + n * T].reshape(self.n, n, T),
+                             out[:, O["GAP"]:O["GAP"] + n], out[:, O["MODE"]:O["MODE"] + n].astype(np.int64),
+                             out[:, O["RES"]], out[:, O["ITER"]].astype(np.int64), out[:, O["WARM"]] != 0,
+                             out[:, O["POINTS"]:O["POINTS"] + 3 * n].reshape(self.n, n, 3),
+                             out[:, O["FORCES"]:O["FORCES"] + 3 * n].reshape(self.n, n, 3))
+        return X_next, info

@@ -1,0 +1,186 @@
+/* symslide compiled plant: Lemke's method with lexicographic pivoting and the verified retries.
+ *
+ * A line-by-line port of symslide/sim/lcp.py (lemke, _lexmin, _result, solve_lcp): the same
+ * tableau, the same pivot arithmetic in the same order (no FMA: the build uses
+ * -ffp-contract=off), the same ratio test with its tie tolerance, the same lexicographic rule
+ * (first row of the lexicographic minimum, as numpy's stable lexsort) and the same retries over
+ * SS_TIE_TOLERANCES with the same verification. Only w = M z + q is summed in a different order
+ * than numpy's BLAS (round-off).
+ *
+ * Fixed-size stack buffers: n <= SS_NMAX. No allocation.
+ * Expects from the generated configuration: SS_NMAX, SS_NTIES, ss_tie_tolerances[],
+ * SS_PIVOT_TOL, SS_LCP_TOLERANCE, SS_LEMKE_ITER_FACTOR.
+ */
+
+/* Outcome codes of one Lemke attempt (mirrored in compiled_plant.py). */
+#define SS_OK 0
+#define SS_RAY 1          /* "lemke: ray termination (no solution reachable from this start)" */
+#define SS_ITER_LIMIT 2   /* "lemke: iteration limit reached" */
+#define SS_NONFINITE 3    /* "lemke: non-finite problem data" */
+#define SS_UNVERIFIED 4   /* "residual ..., min w ..." */
+
+/* One attempt as recorded for the error report: code, residual, min w, iteration, entering. */
+#define SS_ATT_FIELDS 5
+
+static double ss_complementarity_residual(int n, const double *z, const double *w) {
+  double r = 0.0;
+  for (int i = 0; i < n; ++i) {
+    double m = z[i] < w[i] ? z[i] : w[i];
+    double a = fabs(m);
+    if (a > r || a != a) r = a;
+  }
+  return r;
+}
+
+/* Row among rows[0..m) whose [b, B^-1] / col is lexicographically smallest (the first such). */
+static int ss_lexmin(int n, int nc, const int *rows, int m, const double *col, const double *b,
+                     const double *A) {
+  int best = rows[0];
+  for (int t = 1; t < m; ++t) {
+    int r = rows[t];
+    double cr = col[r], cb = col[best];
+    int smaller = 0;
+    double kr = b[r] / cr, kb = b[best] / cb;
+    if (kr < kb) smaller = 1;
+    else if (kr == kb) {
+      for (int j = 0; j < n; ++j) {
+        kr = A[r * nc + j] / cr;
+        kb = A[best * nc + j] / cb;
+        if (kr < kb) { smaller = 1; break; }
+        if (kr > kb) break;
+      }
+    }
+    if (smaller) best = r;
+  }
+  return best;
+}
+
+/* Lemke's method on (M, q), M row-major n x n. On success z, w, *iters and zbasic (1 where z_i
+ * is basic in the final complementary basis) are set and SS_OK returned; otherwise the failure
+ * code, with the iteration and entering variable in att. */
+static int ss_lemke(int n, const double *M, const double *q, double tie_tol, long max_iterations,
+                    double *z, double *w, long *iters, int *zbasic, double *att, long *pivots) {
+  double A[SS_NMAX * (2 * SS_NMAX + 1)];
+  double b[SS_NMAX], colv[SS_NMAX], factor[SS_NMAX];
+  int basis[SS_NMAX], rows[SS_NMAX];
+  const int nc = 2 * n + 1;
+  int i, j;
+  for (i = 0; i < n; ++i) {
+    if (!isfinite(q[i])) { att[0] = SS_NONFINITE; return SS_NONFINITE; }
+    for (j = 0; j < n; ++j)
+      if (!isfinite(M[i * n + j])) { att[0] = SS_NONFINITE; return SS_NONFINITE; }
+  }
+  int all_nonneg = 1;
+  for (i = 0; i < n; ++i) if (!(q[i] >= 0)) { all_nonneg = 0; break; }
+  if (n == 0 || all_nonneg) {
+    for (i = 0; i < n; ++i) { z[i] = 0.0; w[i] = q[i]; zbasic[i] = 0; }
+    *iters = 0;
+    return SS_OK;
+  }
+  if (max_iterations <= 0) max_iterations = SS_LEMKE_ITER_FACTOR * (n + 1);
+  /* Tableau [I, -M, -1], x_B = b - A[:, j] x_j; basis w. */
+  double scale = 1.0, amax = 0.0;
+  for (i = 0; i < n; ++i) {
+    double *row = A + i * nc;
+    for (j = 0; j < n; ++j) row[j] = i == j ? 1.0 : 0.0;
+    for (j = 0; j < n; ++j) row[n + j] = -M[i * n + j];
+    row[2 * n] = -1.0;
+    for (j = 0; j < nc; ++j) { double a = fabs(row[j]); if (a > amax) amax = a; }
+    b[i] = q[i];
+    basis[i] = i;
+  }
+  if (amax > scale) scale = amax;
+
+#define SS_PIVOT(ROW, COL)                                                        \
+  do {                                                                            \
+    double *pr = A + (ROW) * nc;                                                  \
+    double p = pr[COL];                                                           \
+    for (int jj = 0; jj < nc; ++jj) pr[jj] /= p;                                  \
+    b[ROW] /= p;                                                                  \
+    for (int ii = 0; ii < n; ++ii) factor[ii] = ii == (ROW) ? 0.0 : A[ii * nc + (COL)]; \
+    for (int ii = 0; ii < n; ++ii) {                                              \
+      double f = factor[ii];                                                      \
+      if (f == 0.0) continue; /* x - 0 * y == x: numpy's rows with zero factor */ \
+      double *ri = A + ii * nc;                                                   \
+      for (int jj = 0; jj < nc; ++jj) ri[jj] -= f * pr[jj];                       \
+      b[ii] -= f * b[ROW];                                                        \
+    }                                                                             \
+    basis[ROW] = (COL);                                                           \
+    ++*pivots;                                                                    \
+  } while (0)
+
+  /* First pivot: z0 enters at the row of the most negative q (lexicographic ties). */
+  double qmin = q[0];
+  for (i = 1; i < n; ++i) if (q[i] < qmin) qmin = q[i];
+  double thr = qmin + tie_tol * (fabs(qmin) > 1.0 ? fabs(qmin) : 1.0);
+  int m = 0;
+  for (i = 0; i < n; ++i) if (q[i] <= thr) rows[m++] = i;
+  for (i = 0; i < n; ++i) colv[i] = 1.0;
+  int row = m == 1 ? rows[0] : ss_lexmin(n, nc, rows, m, colv, b, A);
+  SS_PIVOT(row, 2 * n);
+  int entering = n + row;
+  for (long it = 1; it <= max_iterations; ++it) {
+    for (i = 0; i < n; ++i) colv[i] = A[i * nc + entering];
+    const double lim = SS_PIVOT_TOL * scale;
+    m = 0;
+    for (i = 0; i < n; ++i) if (colv[i] > lim) rows[m++] = i;
+    if (m == 0) {
+      att[0] = SS_RAY; att[3] = (double)it; att[4] = (double)entering;
+      return SS_RAY;
+    }
+    double rmin = b[rows[0]] / colv[rows[0]];
+    for (int t = 1; t < m; ++t) { double r = b[rows[t]] / colv[rows[t]]; if (r < rmin) rmin = r; }
+    thr = rmin + tie_tol * (fabs(rmin) > 1.0 ? fabs(rmin) : 1.0);
+    int nb = 0;
+    for (int t = 0; t < m; ++t) if (b[rows[t]] / colv[rows[t]] <= thr) rows[nb++] = rows[t];
+    row = -1;
+    for (int t = 0; t < nb; ++t) if (basis[rows[t]] == 2 * n) { row = rows[t]; break; }
+    if (row < 0) row = nb == 1 ? rows[0] : ss_lexmin(n, nc, rows, nb, colv, b, A);
+    int leaving = basis[row];
+    SS_PIVOT(row, entering);
+    if (leaving == 2 * n) {
+      double xv[2 * SS_NMAX + 1];
+      for (j = 0; j < nc; ++j) xv[j] = 0.0;
+      for (i = 0; i < n; ++i) xv[basis[i]] = b[i];
+      for (i = 0; i < n; ++i) { double v = xv[n + i]; z[i] = v > 0.0 ? v : (v != v ? v : 0.0); }
+      for (i = 0; i < n; ++i) {
+        double s = 0.0;
+        for (j = 0; j < n; ++j) s += M[i * n + j] * z[j];
+        w[i] = s + q[i];
+      }
+      for (i = 0; i < n; ++i) zbasic[i] = 0;
+      for (i = 0; i < n; ++i) if (basis[i] >= n && basis[i] < 2 * n) zbasic[basis[i] - n] = 1;
+      *iters = it;
+      return SS_OK;
+    }
+    entering = leaving < n ? leaving + n : leaving - n;
+  }
+#undef SS_PIVOT
+  att[0] = SS_ITER_LIMIT;
+  return SS_ITER_LIMIT;
+}
+
+/* solve_lcp: Lemke over the tie tolerances until a solution verifies. att: SS_NTIES rows of
+ * SS_ATT_FIELDS. Returns 0 on success (with the attempt index in *which), 1 on failure. */
+static int ss_solve_lcp(int n, const double *M, const double *q, long max_iterations, double *z,
+                        double *w, double *residual, long *iters, int *zbasic, double *att,
+                        int *which, long *pivots) {
+  double scale = 1.0;
+  for (int i = 0; i < n; ++i) { double a = fabs(q[i]); if (a > scale) scale = a; }
+  for (int t = 0; t < SS_NTIES * SS_ATT_FIELDS; ++t) att[t] = 0.0;
+  for (int t = 0; t < SS_NTIES; ++t) {
+    double *a = att + t * SS_ATT_FIELDS;
+    int code = ss_lemke(n, M, q, ss_tie_tolerances[t], max_iterations, z, w, iters, zbasic, a, pivots);
+    if (code != SS_OK) continue;
+    double res = ss_complementarity_residual(n, z, w);
+    int ok = res <= SS_LCP_TOLERANCE * scale;
+    double minw = INFINITY;
+    for (int i = 0; i < n; ++i) {
+      if (!(w[i] >= -SS_LCP_TOLERANCE * scale)) ok = 0;
+      if (w[i] < minw) minw = w[i];
+    }
+    if (ok) { *residual = res; *which = t; return 0; }
+    a[0] = SS_UNVERIFIED; a[1] = res; a[2] = minw;
+  }
+  return 1;
+}
