@@ -235,13 +235,11 @@ def _linked(index: Path) -> list[str]:
 FAST = ("force-angle", "design-guidelines", "uncertainty")
 
 
-@pytest.mark.parametrize("which", [pytest.param(FAST, id="log-studies"),
-                                   pytest.param(None, id="every-study", marks=pytest.mark.slow)])
-def test_run_all_writes_page_and_summary(tmp_path, monkeypatch, which):
+def test_run_all_writes_page_and_summary(tmp_path, monkeypatch):
     from symslide import studies
 
-    if which is not None:  # the simulation studies take minutes: the slow suite runs them all
-        monkeypatch.setattr(studies, "STUDIES", {k: v for k, v in STUDIES.items() if k in which})
+    # The simulation studies take minutes; CI runs every study through `symslide reproduce --quick`.
+    monkeypatch.setattr(studies, "STUDIES", {k: v for k, v in STUDIES.items() if k in FAST})
     summary = run_all(tmp_path, quick=True, progress=False)
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     assert on_disk == summary and summary["symslide_version"] == symslide.__version__
