@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 from symslide import model
 from symslide.geometry import EndEffector, three_wheel
@@ -97,10 +97,9 @@ def test_resting_contact_does_not_drift(seconds):
     assert np.linalg.norm(x[7:]) < 1e-9
 
 
-# Derandomized until the gyroscopic term is integrated energy-consistently (implicit midpoint):
-# the explicit term adds O(dt^2 |omega|^4) energy in fast free spins (seen for some seeds).
-@settings(max_examples=15, deadline=None, derandomize=True)
+@settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), compliant=st.booleans())
+@example(seed=201587, compliant=True)  # a fast free spin: explicit Coriolis terms gained energy here
 def test_energy_never_grows_in_unforced_contact(seed, compliant):
     rng = np.random.default_rng(seed)
     contact = ContactParams(mode="compliant" if compliant else "rigid", stiffness=2e4, damping=20.0,
@@ -112,7 +111,7 @@ def test_energy_never_grows_in_unforced_contact(seed, compliant):
     for k in range(300):
         x, info = plant.step(x, np.zeros(6), k)
         now = _energy(plant, x)
-        # Gyroscopic terms are explicit over a step: allow their O(dt^2) round-off only.
+        # Round-off only: the gyroscopic term is applied at its implicit midpoint (energy-neutral).
         assert now <= energy + 1e-9 * max(1.0, abs(energy)), (k, now - energy)
         energy = now
 

@@ -121,6 +121,23 @@ class _Packed:
         return {key: flat[a:a + r * c].reshape((r, c), order="F") for key, a, (r, c) in self.layout}
 
 
+def _midpoint_bias(coriolis, M, G, nu, dt: float, iterations: int = 6):
+    """Effective bias b such that nu + dt M^-1 (w - b) applies C(nu) nu at the implicit midpoint.
+
+    The Coriolis term does no work (nu^T C(nu) nu = 0), so evaluating it at the midpoint
+    (nu + nu_c) / 2 of its own update nu_c = nu - dt M^-1 C nu leaves the kinetic energy exactly
+    unchanged; explicit evaluation would add O(dt^2) energy every step in fast spins. The
+    midpoint equation is solved by fixed-point iteration unrolled into the expression graph
+    (contraction ~ dt |omega|); gravity stays explicit.
+    """
+    import casadi as ca
+
+    nu_c = nu - dt * ca.solve(M, coriolis(nu))
+    for _ in range(iterations):
+        nu_c = nu - dt * ca.solve(M, coriolis((nu + nu_c) / 2))
+    return G + ca.mtimes(M, nu - nu_c) / dt
+
+
 class _Plant:
     n_dof: int
 
@@ -171,11 +188,13 @@ class SpatialPlant(_Plant):
         rb, wheel = model.function("rigid_body_spatial"), model.function("wheel_contact_spatial")
         v, g, n = self.vehicle, self.geometry, self.geometry.n_wheels
         x = ca.SX.sym("x", 13)
-        M, Cv, G = rb(x[7:], x[3:7], v.mass, v.inertia_entries, np.asarray(v.com_offset), v.gravity)
+        params = (v.mass, v.inertia_entries, np.asarray(v.com_offset), v.gravity)
+        M, _, G = rb(x[7:], x[3:7], *params)
+        bias = _midpoint_bias(lambda nu: rb(nu, x[3:7], *params)[1], M, G, x[7:], self.dt)
         s, nrm = np.asarray(self.surface.point), self.surface.unit_normal
         per_wheel = [wheel(x[:3], x[3:7], g.wheel_centres[i], g.wheel_radius, g.rolling_directions[i], s, nrm)
                      for i in range(n)]
-        blocks = [("M", M), ("bias", Cv + G)]
+        blocks = [("M", M), ("bias", bias)]
         for k, key in enumerate(["gap", "normal", "point", "t1", "t2", "J_n", "J_t"]):
             blocks += [(f"{key}{i}", per_wheel[i][k]) for i in range(n)]
         self._packed = _Packed("plant_terms_spatial", [x], blocks)
@@ -269,9 +288,11 @@ class PlanarPlant(_Plant):
         J, c = np.asarray(v.inertia, dtype=float), np.asarray(v.com_offset, dtype=float)
         centres = self.geometry.wheel_centres[:, [0, 2]]
         x = ca.SX.sym("x", 6)
-        M, Cv, G = rb(x[3:], x[2], v.mass, J[1, 1], c[[0, 2]], v.gravity)
+        params = (v.mass, J[1, 1], c[[0, 2]], v.gravity)
+        M, _, G = rb(x[3:], x[2], *params)
+        bias = _midpoint_bias(lambda nu: rb(nu, x[2], *params)[1], M, G, x[3:], self.dt)
         per_wheel = [wheel(x[:3], centres[i], self.geometry.wheel_radius, s[[0, 2]], n[[0, 2]]) for i in range(2)]
-        blocks = [("M", M), ("bias", Cv + G)]
+        blocks = [("M", M), ("bias", bias)]
         for k, key in enumerate(["gap", "normal", "point", "tangent", "J_n", "J_t"]):
             blocks += [(f"{key}{i}", per_wheel[i][k]) for i in range(2)]
         self._packed = _Packed("plant_terms_planar", [x], blocks)
