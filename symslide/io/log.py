@@ -526,16 +526,12 @@ class Log:
         The quaternions are normalised first: the format allows |q| within 1e-3 of 1, and the
         matrices should be orthonormal regardless.
         """
+        from .. import model
+
         q = self.quaternion()
-        w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
-        return np.stack(
-            [
-                np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-                np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-                np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
-            ],
-            axis=-2,
-        )
+        q = q / np.linalg.norm(q, axis=1, keepdims=True)
+        # The derived kinematics (one source for the quaternion-to-rotation map), vectorized.
+        return model.numpy_module("spatial").kinematics_spatial(q, np.zeros((len(q), 6)))[2]
 
     def velocity(self) -> np.ndarray:
         """(T, 3) linear velocity of the nominal CoM in W."""
