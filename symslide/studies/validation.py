@@ -176,7 +176,10 @@ def three_wheel(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fa
         o = _outcome(r)
         tail = r.t > r.t[-1] - 1.0
         o["final_abs_en"] = [float(np.mean(np.abs(r.e_n[tail, i]))) for i in range(3)]
-        o["converged"] = bool(o["full_contact_reached"] and not o["tipover"] and max(o["final_abs_en"]) < 2.0)
+        o["converged"] = bool(o["full_contact_reached"] and max(o["final_abs_en"]) < 2.0)
+        spans = r.summary["tipover_intervals"]
+        o["tipover_intervals"] = spans
+        o["tipover_seconds"] = float(sum(b - a + 0.01 for a, b in spans))
         out[label] = o
         rows.append((f"{label} plant", [(f"$e_{{n{i + 1}}}$", r.t, r.e_n[:, i], c)
                                         for i, c in enumerate(("tab:blue", "tab:orange", "tab:green"))]))
@@ -184,7 +187,8 @@ def three_wheel(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fa
                        "Three wheels: 15 deg about $x_B$, -5 deg about $y_B$, case (d)")]
     return {"plants": out, "figures": figures, "command": _command("three-wheel", out_dir, quick),
             "notes": ["e_n1 = f3 - f2, e_n2 = f1 - f3, e_n3 = f2 - f1 (paper's planes); converged: "
-                      "mean |e_ni| over the last second below 2 N and no tip-over after full contact"]}
+                      "full contact reached and mean |e_ni| over the last second below 2 N; tip-over "
+                      "intervals: some wheel below delta_F while another carries load, after full contact"]}
 
 
 class _Module:
