@@ -124,6 +124,250 @@ def force_angle_samples_per_s(args) -> list[Result]:
     return results
 
 
+# --- sim_steps_per_s_3wheel, sim_batched_steps_per_s ------------------------------------------
+def _sim_scenario():
+    """The ceiling-push-3wheel scenario's plant (3 wheels, compliant 1e3 N/m, 40 N s/m, mu 0.05,
+    dt 1e-3), resting on the ceiling, and its pushing wrench: gravity compensated plus 10 N
+    along z_B."""
+    from symslide.sim.scenario import load_scenario
+
+    sc = load_scenario("ceiling-push-3wheel")
+    if sc.contact.mode != "compliant" or sc.dt != 1e-3 or sc.geometry.n_wheels != 3:
+        raise RuntimeError(f"ceiling-push-3wheel changed: {sc.contact}, dt {sc.dt}")
+    return sc
+
+
+def _push_wrench(plant, x) -> np.ndarray:
+    v = plant.vehicle
+    f = plant.rotation(x).T @ np.array([0.0, 0.0, v.mass * v.gravity]) + [0.0, 0.0, 10.0]
+    return np.concatenate([f, np.zeros(3)])
+
+
+def _mujoco_raw_rate(sc, x0, wrench, n_steps, repeats, reference_z):
+    """MuJoCo's own step on the same model and time step: raw ``mujoco.mj_step`` in a loop with
+    ``xfrc_applied`` set every step. The model is symslide.sim.mujoco_peer.MujocoPlant's (contact
+    matched to the compliant law) when it is there, else a minimal one built here."""
+    import mujoco
+
+    try:
+        from symslide.sim.mujoco_peer import MujocoPlant
+    except ImportError:
+        MujocoPlant = None
+    if MujocoPlant is not None:
+        peer = MujocoPlant(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
+        m, d = peer.model, peer.data
+        body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "vehicle")
+
+        def load():  # qpos, qvel and xfrc_applied from (x0, wrench): MujocoPlant.step (one step)
+            peer.step(x0, wrench, 0)
+        model_note = "MujocoPlant's matched model (symslide.sim.mujoco_peer)"
+    else:
+        m, d, body, load = _minimal_mujoco(sc, x0, wrench)
+        model_note = "a minimal equivalent model (free body, three spheres, plane; default contact)"
+    load()
+    xfrc = d.xfrc_applied[body].copy()
+
+    def loop():
+        for _ in range(n_steps):
+            d.xfrc_applied[body] = xfrc
+            mujoco.mj_step(m, d)
+
+    loop()  # the same trajectory: it must settle where the compiled plant does
+    if MujocoPlant is not None and abs(d.qpos[2] - reference_z) > 1e-6:
+        raise RuntimeError(f"MuJoCo settles at z = {d.qpos[2]!r}, the compiled plant at {reference_z!r}")
+    best = float("inf")
+    for _ in range(repeats):
+        load()
+        start = time.perf_counter()
+        loop()
+        best = min(best, time.perf_counter() - start)
+    return n_steps / best, (f"MuJoCo {mujoco.__version__}, raw mujoco.mj_step loop (xfrc_applied set "
+                            f"each step), {model_note}")
+
+
+def _minimal_mujoco(sc, x0, wrench):
+    """Fallback peer: a free body with three sphere geoms on a plane, the wrench as xfrc_applied."""
+    import mujoco
+
+    from symslide.sim.plant import rotation
+
+    g, v = sc.geometry, sc.vehicle
+    J = v.inertia_entries
+    spheres = "\n".join(f'<geom type="sphere" size="{g.wheel_radius}" pos="{" ".join(map(str, c))}" mass="0"/>'
+                        for c in g.wheel_centres)
+    xml = f"""<mujoco><option timestep="{sc.dt}" gravity="0 0 {-v.gravity}" integrator="Euler" cone="elliptic"/>
+<worldbody><geom type="plane" size="0 0 1" pos="{' '.join(map(str, sc.surface.point))}"
+ zaxis="{' '.join(map(str, sc.surface.unit_normal))}" friction="{sc.contact.mu_roll} 0 0"/>
+<body><freejoint/><inertial pos="0 0 0" mass="{v.mass}" fullinertia="{' '.join(map(str, J))}"/>
+{spheres}</body></worldbody></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    R = rotation(x0[3:7])
+
+    def load():
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = x0[:7]
+        d.qvel[:3], d.qvel[3:] = R @ x0[7:10], x0[10:13]
+        d.xfrc_applied[1, :3], d.xfrc_applied[1, 3:] = R @ wrench[:3], R @ wrench[3:]
+    return m, d, 1, load
+
+
+@benchmark("sim_3wheel")
+def sim_steps_per_s_3wheel(args) -> list[Result]:
+    """The compiled 3-wheel plant on the ceiling-push scenario against MuJoCo on the same model."""
+    from symslide.sim.compiled_plant import CompiledSpatialPlant
+    from symslide.sim.plant import SpatialPlant
+
+    sc = _sim_scenario()
+    py = SpatialPlant(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
+    fast = CompiledSpatialPlant(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)  # built before timing
+    x0 = py.resting_state()
+    wrench = _push_wrench(py, x0)
+    n_steps = 4_000 if args.quick else 20_000
+
+    # Check against the Python plant first (states to 1e-9 relative over the landing transient).
+    xp, xc = x0.copy(), x0.copy()
+    for k in range(300):
+        xp, _ = py.step(xp, wrench, k)
+        xc, _ = fast.step(xc, wrench, k)
+    np.testing.assert_allclose(xc, xp, rtol=1e-9, atol=1e-11)
+
+    def per_step():  # one Python call per step, full StepInfo each time: MuJoCo's loop shape
+        x = x0
+        for k in range(n_steps):
+            x, _ = fast.step(x, wrench, k)
+        return x
+
+    def c_loop():  # the wrench held for every step inside C
+        return fast.step_many(x0, wrench, n_steps)[0]
+
+    final = c_loop()
+    fast.reset_stats()
+    rate = best_rate(per_step, n_steps, args.repeats)
+    stats = fast.stats
+    rate_c = best_rate(c_loop, n_steps, args.repeats)
+    n_py = 100 if args.quick else 400
+
+    def python_plant():
+        x = x0
+        for k in range(n_py):
+            x, _ = py.step(x, wrench, k)
+
+    rate_py = best_rate(python_plant, n_py, max(1, min(3, args.repeats)))
+    try:
+        peer_rate, peer = _mujoco_raw_rate(sc, x0, wrench, n_steps, args.repeats, float(final[2]))
+    except ImportError:
+        peer_rate, peer = None, "MuJoCo (not installed: no peer)"
+    _notes["sim_3wheel_warm_start_accepted"] = stats["warm_accepted"] / max(1, stats["warm_tried"])
+    _notes["sim_3wheel_library"] = str(fast.library)
+    ratio = (lambda r: r / peer_rate if peer_rate else None)  # noqa: E731
+    target = ">= 1x MuJoCo's rate, same 3-wheel scenario and time step"
+    return [
+        Result("sim_steps_per_s_3wheel", rate, "steps/s", peer, peer_rate, ratio(rate), target),
+        Result("sim_steps_per_s_3wheel_step_many", rate_c, "steps/s", peer, peer_rate, ratio(rate_c), None),
+        Result("sim_steps_per_s_3wheel_python", rate_py, "steps/s", peer, peer_rate, ratio(rate_py), None),
+    ]
+
+
+def _allow_cores(n: int) -> set[int]:
+    """Let this process run on up to n CPUs again (main() pins it to one); returns the old set."""
+    old = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
+    except OSError:
+        pass
+    now = sorted(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, set(now[:n]))
+    return old
+
+
+@benchmark("sim_batched")
+def sim_batched_steps_per_s(args) -> list[Result]:
+    """A Monte Carlo batch of the 3-wheel plant (contact stiffness, damping, friction and push per
+    vehicle) stepped by BatchedPlant on 2 threads, against the single-run compiled stepper."""
+    from symslide.sim.compiled_plant import BatchedPlant, CompiledSpatialPlant
+
+    sc = _sim_scenario()
+    base = CompiledSpatialPlant(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
+    B, n_steps = (64, 500) if args.quick else (256, 2000)
+    rng = np.random.default_rng(0)
+    # DESIGN.md's ranges: stiffness 1e3-1e5 N/m per wheel, damping ratio 0.1-1, mu 0.04-0.1.
+    stiffness = 10 ** rng.uniform(3, 5, (B, 3))
+    zeta = rng.uniform(0.1, 1.0, (B, 1))
+    damping = 2 * zeta * np.sqrt(stiffness * sc.vehicle.mass / 3)
+    mu_roll, mu_lateral = rng.uniform(0.04, 0.1, B), rng.uniform(0.04, 0.1, B)
+    x0 = base.resting_state()
+    W = np.tile(_push_wrench(base, x0), (B, 1))
+    W[:, 2] += rng.uniform(-3.0, 3.0, B)  # 7-13 N push
+    W[:, :2] += rng.uniform(-0.2, 0.2, (B, 2))  # below the friction limit: pushing, not sliding
+    X0 = np.tile(x0, (B, 1))
+
+    old = _allow_cores(2)
+    try:
+        cores = len(os.sched_getaffinity(0))
+        batch = BatchedPlant.from_arrays(base, stiffness=stiffness, damping=damping, mu_roll=mu_roll,
+                                         mu_lateral=mu_lateral, threads=2)
+        # Check: instance 0 of the batch is a single plant with its parameters, bit for bit.
+        single = CompiledSpatialPlant(sc.geometry, sc.vehicle, sc.surface, batch.contact[0], sc.dt)
+        Y, _ = batch.run(X0, W, 200)
+        y, _ = single.step_many(x0, W[0], 200)
+        np.testing.assert_array_equal(Y[0], y)
+
+        def stepped():  # one C call per step for all B vehicles
+            X = X0
+            for k in range(n_steps):
+                X, _ = batch.step(X, W, k)
+            return X
+
+        def held():  # one C call for all steps
+            return batch.run(X0, W, n_steps)[0]
+
+        batch.reset_warm_start()
+        batch.reset_stats()
+        rate = best_rate(stepped, B * n_steps, max(1, args.repeats - 2))
+        stats = batch.stats
+        rate_run = best_rate(held, B * n_steps, max(1, args.repeats - 2))
+        one = BatchedPlant.from_arrays(base, stiffness=stiffness, damping=damping, mu_roll=mu_roll,
+                                       mu_lateral=mu_lateral, threads=1)
+        rate_1 = best_rate(lambda: one.run(X0, W, n_steps), B * n_steps, max(1, args.repeats - 2))
+        # For context: the same batch with the scenario's nominal contact for every vehicle.
+        nominal = BatchedPlant.from_arrays(base, size=B, threads=2)
+
+        def nominal_stepped():
+            X = X0
+            for k in range(n_steps):
+                X, _ = nominal.step(X, W, k)
+
+        rate_nominal = best_rate(nominal_stepped, B * n_steps, max(1, args.repeats - 2))
+    finally:
+        os.sched_setaffinity(0, old)
+    # The peer: the single-run compiled stepper on the same Monte Carlo vehicles (a sample of
+    # 32 of them, each its own CompiledSpatialPlant), in its fastest form: the wrench held
+    # inside C (step_many), one vehicle after the other, one core.
+    sample = np.linspace(0, B - 1, min(B, 32)).astype(int)
+    singles = [CompiledSpatialPlant(sc.geometry, sc.vehicle, sc.surface, batch.contact[b], sc.dt) for b in sample]
+
+    def one_by_one():
+        for plant, b in zip(singles, sample):
+            plant.reset_warm_start()
+            plant.step_many(x0, W[b], n_steps)
+
+    peer_rate = best_rate(one_by_one, len(sample) * n_steps, max(1, args.repeats - 2))
+    peer = ("the single-run compiled stepper on the same Monte Carlo vehicles (CompiledSpatialPlant."
+            "step_many on 32 of them in turn, one core)")
+    _notes["sim_batched_cores"] = cores
+    _notes["sim_batched_threads"] = 2
+    _notes["sim_batched_warm_start_accepted"] = stats["warm_accepted"] / max(1, stats["warm_tried"])
+    target = ">= 1e6 plant steps/s across a Monte Carlo batch, 2 cores"
+    return [
+        Result("sim_batched_steps_per_s", rate, "steps/s", peer, peer_rate, rate / peer_rate, target),
+        Result("sim_batched_steps_per_s_run", rate_run, "steps/s", peer, peer_rate, rate_run / peer_rate, None),
+        Result("sim_batched_steps_per_s_one_thread", rate_1, "steps/s", peer, peer_rate, rate_1 / peer_rate, None),
+        Result("sim_batched_steps_per_s_nominal_contact", rate_nominal, "steps/s", peer, peer_rate,
+               rate_nominal / peer_rate, None),
+    ]
+
+
 # --- machine and commit ---------------------------------------------------------------------
 _notes: dict[str, object] = {}
 

@@ -16,15 +16,16 @@ parameters, validation, ``resting_state``, ``rotation``) whose ``step`` runs in 
   (``WARM_TOLERANCE`` relative to the problem's scale); only if that fails does Lemke run.
 
 ``step_many(x, wrench, n)`` holds the wrench for n steps inside C. :class:`BatchedPlant`
-advances B independent vehicles (one geometry, vehicle and surface: they are compiled in; each
-with its own contact parameters, friction, time step and wrench) in one C call, on up to
-``threads`` POSIX threads.
+advances B independent vehicles (one geometry, vehicle, surface and time step: the plant bakes
+them into its model terms; each vehicle with its own contact parameters, friction and wrench)
+in one C call, on up to ``threads`` POSIX threads (a persistent pool).
 
 A solver failure raises the plant's :class:`~symslide.sim.plant.SimulationError` with the step,
 the state, the wrench and the failing problem's data (its ``__cause__`` is the
 :class:`~symslide.sim.lcp.LCPError` carrying ``M`` and ``q``), as the Python plant does.
 
-The library is built once per machine per model (geometry, vehicle, surface and plant kind) with
+The library is built once per machine per model (the plant's packed Function: plant kind,
+geometry, vehicle, surface and dt) with
 :mod:`symslide.model.compiled`'s cache and compiler; building needs a C compiler
 (:class:`~symslide.model.compiled.CompilerNotFoundError` otherwise).
 """
@@ -56,15 +57,22 @@ __all__ = ["CompiledSpatialPlant", "CompiledPlanarPlant", "BatchedPlant", "Batch
 CSRC = Path(__file__).resolve().parent / "csrc"
 MAX_WHEELS = 6  #: the C buffers' bound on wheels
 MAX_DIRECTIONS = 8  #: the C buffers' bound on friction directions per wheel
-#: A warm-start basis is accepted when its z and w are >= -tol and max |min(z, w)| <= tol, with
-#: tol = WARM_TOLERANCE * max(1, max |q|): round-off, far tighter than solve_lcp's 1e-9.
+#: A warm-start basis is accepted when it verifies to round-off, each quantity in its own units:
+#: its basic z >= -tol max |z|, nonbasic w >= -tol s_w and basic |w| <= tol s_w, with
+#: tol = WARM_TOLERANCE and s_w the largest |q| or |LM z| over the rows (solve_lcp accepts
+#: 1e-9 max(1, |q|)).
 WARM_TOLERANCE = 1e-12
 _WARM_PIVOT_TOL = 1e-13  # relative pivot below which a warm-start basis counts as singular
+#: Principal pivots tried on a warm-start basis that fails (the most violated pair flipped),
+#: compliant contact only: rigid contact with friction can have several LCP solutions (the
+#: matrix is not monotone) and a repaired basis may land on another one than Lemke's, so rigid
+#: contact tries the previous basis alone.
+WARM_REPAIRS = 4
 _LEMKE_ITER_FACTOR = 50  # lcp.lemke: max_iterations = 50 (n + 1)
 
 # Parameter vector of one instance (names -> offsets are generated into the C source).
 _P_SCALARS = ("DT", "RIGID", "K", "STAB", "MARGIN", "MAXIT", "WARM")
-_STATS = ("steps", "lcp_steps", "warm_tried", "warm_accepted", "lemke", "reduced", "pivots")
+_STATS = ("steps", "lcp_steps", "warm_tried", "warm_accepted", "lemke", "reduced", "pivots", "warm_repaired")
 _LOCK = threading.RLock()
 _MODELS: dict[str, "_Model"] = {}
 
@@ -169,7 +177,8 @@ class _Model:
                                                  "casadi_real": "double", "with_mem": False})
         cg.add(fn)
         cg.add(kin)
-        sizes = {k: max(1, int(getattr(fn, k)()), int(getattr(kin, k)())) for k in ("sz_arg", "sz_res", "sz_iw", "sz_w")}
+        sizes = {k: max(1, int(getattr(fn, k)()), int(getattr(kin, k)()))
+                 for k in ("sz_arg", "sz_res", "sz_iw", "sz_w")}
         pivot_tol = inspect.signature(_lcp.lemke).parameters["pivot_tol"].default
         tolerance = inspect.signature(_lcp.solve_lcp).parameters["tolerance"].default
 
@@ -195,6 +204,7 @@ class _Model:
             f"#define SS_LEMKE_ITER_FACTOR {_LEMKE_ITER_FACTOR}",
             f"#define SS_WARM_TOLERANCE {_c_double(WARM_TOLERANCE)}",
             f"#define SS_WARM_PIVOT_TOL {_c_double(_WARM_PIVOT_TOL)}",
+            f"#define SS_WARM_REPAIRS {WARM_REPAIRS}",
         ]
         ties = ", ".join(_c_double(t) for t in _lcp.TIE_TOLERANCES)
         config = ("\n".join(defs) + "\n" + f"static const double ss_tie_tolerances[{self.n_ties}] = {{{ties}}};\n"
@@ -214,14 +224,19 @@ class _Model:
 
     def _bind(self) -> None:
         vp, i64 = ctypes.c_void_p, ctypes.c_int64
-        self.c_run = self.lib.ss_run
-        self.c_run.argtypes = [i64] + [vp] * 10
-        self.c_run.restype = i64
-        self.c_run_packed = self.lib.ss_run_packed
-        self.c_run_packed.argtypes = [i64, vp]
-        self.c_run_packed.restype = i64
+        self.lib.ss_cpu_has_avx2.restype = i64
+        self.has_avx2 = hasattr(self.lib, "ss_run_avx2") and bool(self.lib.ss_cpu_has_avx2())
+        self.isas = ("default", "avx2") if self.has_avx2 else ("default",)
+        self.c_run, self.c_run_packed = {}, {}
+        for isa in self.isas:
+            suffix = "" if isa == "default" else "_" + isa
+            fn = getattr(self.lib, "ss_run" + suffix)
+            fn.argtypes, fn.restype = [i64] + [vp] * 10, i64
+            packed = getattr(self.lib, "ss_run_packed" + suffix)
+            packed.argtypes, packed.restype = [i64, vp], i64
+            self.c_run[isa], self.c_run_packed[isa] = fn, packed
         self.c_batch = self.lib.ss_batch
-        self.c_batch.argtypes = [i64, i64] + [vp] * 7 + [i64, vp]
+        self.c_batch.argtypes = [i64, i64] + [vp] * 7 + [i64, vp, i64]
         self.c_batch.restype = i64
         layout = np.zeros(16, np.int64)
         self.lib.ss_layout.argtypes, self.lib.ss_layout.restype = [vp], i64
@@ -230,6 +245,16 @@ class _Model:
                   self.n_err, len(_STATS), self.n_mem]
         if list(layout[:10]) != expect:
             raise RuntimeError(f"compiled plant {self.path}: layout {list(layout[:10])} != {expect}")
+
+    def isa(self, isa: str) -> str:
+        """Resolve an instruction-set request: 'auto' (AVX2 where the CPU has it), 'default', 'avx2'."""
+        if isa == "auto":
+            return self.isas[-1]
+        if isa not in ("default", "avx2"):
+            raise ValueError(f"isa: expected 'auto', 'default' or 'avx2', got {isa!r}")
+        if isa not in self.isas:
+            raise RuntimeError("isa='avx2': this CPU or platform has no AVX2; use isa='default'")
+        return isa
 
     # --- parameters ----------------------------------------------------------------------------
     def params(self, contact: ContactParams, dt: float, warm_start: bool = True,
@@ -310,9 +335,9 @@ class _Model:
         mem = np.array(memory, dtype=float)
         xo, out = np.empty(self.n_x), np.zeros(self.n_out)
         err, stats, code = np.zeros(self.n_err), np.zeros(len(_STATS), np.int64), np.zeros(1, np.int64)
-        failed = self.c_run(1, x.ctypes.data, w.ctypes.data, par.ctypes.data, mem.ctypes.data, xo.ctypes.data,
-                            out.ctypes.data, None, err.ctypes.data, stats.ctypes.data,
-                            code.ctypes.data)
+        failed = self.c_run["default"](1, x.ctypes.data, w.ctypes.data, par.ctypes.data, mem.ctypes.data,
+                                       xo.ctypes.data, out.ctypes.data, None, err.ctypes.data,
+                                       stats.ctypes.data, code.ctypes.data)
         if not failed:  # pragma: no cover - the step is deterministic
             return SimulationError(f"{where}step {k} (t = {k * dt:.6g} s): the compiled step failed in a "
                                    f"batch but not alone at state {x!r} with wrench {w!r}")
@@ -370,9 +395,15 @@ class _CompiledStepInfo(StepInfo):
         return bool(self._o[self._m.O["WARM"]])
 
 
+def _model_key(plant) -> str:
+    """What the compiled model depends on: the plant's packed Function itself (everything the
+    plant bakes into it: geometry, vehicle, surface, and dt through the midpoint bias)."""
+    return _base(plant).__name__ + ":" + plant._packed.fn.serialize()
+
+
 def _model(plant) -> _Model:
     """The compiled model of ``plant``, built (or loaded from the cache) once per process."""
-    key = repr((_base(plant).__name__, plant.geometry, plant.vehicle, plant.surface))
+    key = _model_key(plant)
     with _LOCK:
         model = _MODELS.get(key)
         if model is None:
@@ -398,11 +429,13 @@ class _Compiled:
         Lemke), ``reduced`` (fallbacks), ``pivots``.
     """
 
-    def _setup_compiled(self, warm_start: bool) -> None:
+    def _setup_compiled(self, warm_start: bool, isa: str = "auto") -> None:
         self._model = _model(self)
         m = self._model
+        self.isa = isa
         self._warm = bool(warm_start)
         self._par = m.params(self.contact, self.dt, self._warm)
+        self._par_contact = self.contact  # the contact the parameters were made from
         self._mem = np.zeros(m.n_mem)
         self._out = np.zeros(m.n_out)
         self._err = np.zeros(m.n_err)
@@ -416,6 +449,16 @@ class _Compiled:
                                             ptr(self._stats), ptr(self._code))
         self._argp = ctypes.addressof(self._argv)
         self._xshape, self._wshape = (m.n_x,), (m.n_dof,)
+
+    @property
+    def isa(self) -> str:
+        """The instruction-set variant of the C step: 'default' or 'avx2' (bit-identical results)."""
+        return self._isa
+
+    @isa.setter
+    def isa(self, value: str) -> None:
+        self._isa = self._model.isa(value)
+        self._c_run = self._model.c_run_packed[self._isa]
 
     @property
     def warm_start(self) -> bool:
@@ -461,10 +504,14 @@ class _Compiled:
             raise ValueError(f"x: expected shape {self._xshape}, got {x.shape}")
         if wrench.shape != self._wshape:
             raise ValueError(f"wrench: expected shape {self._wshape}, got {wrench.shape}")
+        m = self._model
+        if self.contact is not self._par_contact:  # reassigned: as the Python plant, use the new one
+            par = m.params(self.contact, self.dt, self._warm, int(self._par[m.P["MAXIT"]]))
+            self._par[:] = par  # (in place: the C call holds its address)
+            self._par_contact = self.contact
         self._xin[:] = x
         self._win[:] = wrench
-        m = self._model
-        failed = m.c_run_packed(n_steps, self._argp)
+        failed = self._c_run(n_steps, self._argp)
         if failed:  # the wrench check (code 3) comes first, as in the Python plant
             raise m.failure(int(self._code[0]), self._err, self._xout, wrench, k + failed - 1, self.dt)
         return self._xout.copy(), m.info(self._out)
@@ -499,17 +546,17 @@ class CompiledSpatialPlant(_Compiled, SpatialPlant):
     wrench for several steps inside C.
     """
 
-    def __init__(self, *args, warm_start: bool = True, **kwargs):
+    def __init__(self, *args, warm_start: bool = True, isa: str = "auto", **kwargs):
         super().__init__(*args, **kwargs)
-        self._setup_compiled(warm_start)
+        self._setup_compiled(warm_start, isa)
 
 
 class CompiledPlanarPlant(_Compiled, PlanarPlant):
     """:class:`~symslide.sim.plant.PlanarPlant` with its step compiled to C."""
 
-    def __init__(self, *args, warm_start: bool = True, **kwargs):
+    def __init__(self, *args, warm_start: bool = True, isa: str = "auto", **kwargs):
         super().__init__(*args, **kwargs)
-        self._setup_compiled(warm_start)
+        self._setup_compiled(warm_start, isa)
 
 
 def compiled_plant(plant, warm_start: bool = True):
@@ -547,67 +594,59 @@ class BatchedPlant:
     Parameters
     ----------
     plants : sequence of SpatialPlant or PlanarPlant (Python or compiled)
-        One per instance. They must share the plant kind, geometry, vehicle and surface (those
-        are compiled into the model terms); each keeps its own ``contact`` parameters (mode,
-        stiffness, damping, friction, directions, stabilization, margin) and ``dt``.
+        One per instance. They must share the plant kind, geometry, vehicle, surface and ``dt``
+        (the plant bakes them into its model terms); each keeps its own ``contact``
+        parameters (mode, stiffness, damping, friction, directions, stabilization, margin).
     threads : int, optional
         Threads to split the batch over (contiguous chunks); default min(2, CPUs available).
     warm_start : bool
         Try each instance's previous basis first.
+    isa : {"auto", "default", "avx2"}
+        Instruction-set variant of the C step (bit-identical results); 'auto' picks AVX2 where
+        the CPU has it.
 
     See :meth:`from_arrays` for a batch of one plant with per-instance parameter arrays.
     """
 
-    def __init__(self, plants, threads: int | None = None, warm_start: bool = True):
+    def __init__(self, plants, threads: int | None = None, warm_start: bool = True, isa: str = "auto"):
         plants = list(plants)
         if not plants:
             raise ValueError("plants: need at least one plant")
         p0 = plants[0]
         kind = _base(p0)
+        key0 = _model_key(p0)
         for i, p in enumerate(plants[1:], start=1):
             if _base(p) is not kind:
                 raise ValueError(f"plants[{i}]: a {_base(p).__name__} in a batch of {kind.__name__}")
-            for key in ("geometry", "vehicle", "surface"):
+            for key in ("geometry", "vehicle", "surface", "dt"):
                 if getattr(p, key) != getattr(p0, key):
                     raise ValueError(f"plants[{i}].{key}: differs from plants[0].{key}; a batch shares "
-                                     "geometry, vehicle and surface (they are compiled in)")
-        self._model = _model(p0)
-        self._template = p0
-        self.n = len(plants)
-        self.dt = np.array([p.dt for p in plants], dtype=float)
-        self.contact = [p.contact for p in plants]
-        self.threads = min(2, _available_cpus()) if threads is None else max(1, int(threads))
-        self._params = np.stack([self._model.params(p.contact, p.dt, warm_start) for p in plants])
-        self._mem = np.zeros((self.n, self._model.n_mem))
-        self._stats = np.zeros(len(_STATS), np.int64)
+                                     "geometry, vehicle, surface and dt (the model terms bake them in)")
+            if _model_key(p) != key0:  # anything else the plant bakes into its model terms
+                raise ValueError(f"plants[{i}]: its model terms differ from plants[0]'s")
+        made = self._make(p0, [p.contact for p in plants], threads, warm_start, isa)
+        self.__dict__.update(made.__dict__)
 
     @classmethod
     def from_arrays(cls, plant, size: int | None = None, *, threads: int | None = None,
-                    warm_start: bool = True, dt=None, **contact) -> "BatchedPlant":
-        """A batch of ``plant`` with per-instance ContactParams fields and time steps.
+                    warm_start: bool = True, isa: str = "auto", **contact) -> "BatchedPlant":
+        """A batch of ``plant`` with per-instance ContactParams fields.
 
         Each keyword (``stiffness``, ``damping``, ``mu_roll``, ``mu_lateral``, ``mode``,
-        ``stabilization``, ``activation_margin``, ...) is an array of B values, or (B, N) for
-        the per-wheel fields; ``dt`` likewise (B,). ``size`` gives B when no array does.
+        ``stabilization``, ``activation_margin``, ``friction_directions``) is an array of B
+        values, or (B, N) for the per-wheel fields. ``size`` gives B when no array does. The
+        time step is the plant's: its model terms depend on it (the midpoint Coriolis bias).
         """
         arrays = {k: (np.asarray(v) if k != "mode" else np.asarray(v, dtype=object)) for k, v in contact.items()}
         unknown = set(arrays) - {f.name for f in dataclasses.fields(ContactParams)}
         if unknown:
             raise ValueError(f"from_arrays: unknown contact field(s) {sorted(unknown)}")
         lengths = {k: len(v) for k, v in arrays.items()}
-        if dt is not None:
-            lengths["dt"] = len(np.atleast_1d(dt))
         B = size if size is not None else (next(iter(lengths.values())) if lengths else 1)
         bad = {k: n for k, n in lengths.items() if n != B}
         if bad:
             raise ValueError(f"from_arrays: expected {B} values per field, got {bad}")
-        dts = np.broadcast_to(np.asarray(plant.dt if dt is None else dt, dtype=float), (B,))
-        self = cls.__new__(cls)
-        self._model = _model(plant)
-        self._template = plant
-        self.n, self.dt = B, np.array(dts)
-        self.threads = min(2, _available_cpus()) if threads is None else max(1, int(threads))
-        self.contact, rows = [], []
+        contacts = []
         for b in range(B):
             fields = {}
             for k, v in arrays.items():
@@ -622,12 +661,20 @@ class BatchedPlant:
                     fields[k] = float(val)
             c = dataclasses.replace(plant.contact, **fields)
             c.per_wheel("stiffness", plant.geometry.n_wheels)  # validate per-wheel lengths
-            if not (np.isfinite(dts[b]) and dts[b] > 0):
-                raise ValueError(f"dt[{b}]: must be > 0, got {dts[b]!r}")
-            self.contact.append(c)
-            rows.append(self._model.params(c, float(dts[b]), warm_start))
-        self._params = np.stack(rows)
-        self._mem = np.zeros((B, self._model.n_mem))
+            contacts.append(c)
+        return cls._make(plant, contacts, threads, warm_start, isa)
+
+    @classmethod
+    def _make(cls, plant, contacts, threads, warm_start, isa) -> "BatchedPlant":
+        self = cls.__new__(cls)
+        self._model = _model(plant)
+        self._template = plant
+        self.isa = self._model.isa(isa)
+        self.n, self.dt = len(contacts), plant.dt
+        self.threads = min(2, _available_cpus()) if threads is None else max(1, int(threads))
+        self.contact = list(contacts)
+        self._params = np.stack([self._model.params(c, plant.dt, warm_start) for c in contacts])
+        self._mem = np.zeros((self.n, self._model.n_mem))
         self._stats = np.zeros(len(_STATS), np.int64)
         return self
 
@@ -672,28 +719,24 @@ class BatchedPlant:
             W = np.broadcast_to(W, (self.n, m.n_dof))
         if W.shape != (self.n, m.n_dof):
             raise ValueError(f"W: expected shape ({self.n}, {m.n_dof}) or ({m.n_dof},), got {W.shape}")
-        W = np.ascontiguousarray(W)
-        bad = ~np.all(np.isfinite(W), axis=1)
-        if bad.any():
-            b = int(np.flatnonzero(bad)[0])
-            raise SimulationError(f"instance {b}: step {k}: non-finite actuation wrench {W[b]!r}")
+        W = np.ascontiguousarray(W)  # (a non-finite wrench is reported by C: status kind 3)
         n_steps = int(n_steps)
         if n_steps < 1:
             raise ValueError(f"n_steps: must be >= 1, got {n_steps}")
         X_next = np.empty_like(X)
-        out = np.zeros((self.n, m.n_out))
-        status = np.zeros((self.n, 2), np.int64)
+        out = np.empty((self.n, m.n_out))
+        status = np.empty((self.n, 2), np.int64)
         threads = self.threads if self.n * n_steps >= 64 else 1
         m.c_batch(self.n, n_steps, X.ctypes.data, W.ctypes.data, self._params.ctypes.data,
                   self._mem.ctypes.data, X_next.ctypes.data, out.ctypes.data, status.ctypes.data,
-                  threads, self._stats.ctypes.data)
+                  threads, self._stats.ctypes.data, self.isa == "avx2")
         failed = np.flatnonzero(status[:, 0])
         if len(failed):
             b = int(failed[0])
             j = int(status[b, 0]) - 1
             # A failing step returns before it updates the instance's memory: re-running
             # it alone from the same basis reproduces the failure and collects its data.
-            raise m.diagnose(X_next[b], W[b], self._params[b], self._mem[b], k + j, float(self.dt[b]),
+            raise m.diagnose(X_next[b], W[b], self._params[b], self._mem[b], k + j, float(self.dt),
                              where=f"instance {b}: ")
         n, T, O = m.n_wheels, m.n_t, m.O
         info = BatchStepInfo(out[:, O["LAM"]:O["LAM"] + n], out[:, O["FRIC"]:O["FRIC"] + n * T].reshape(self.n, n, T),

@@ -55,13 +55,75 @@ static int ss_lexmin(int n, int nc, const int *rows, int m, const double *col, c
   return best;
 }
 
+/* LU with partial pivoting of a (n x n, row-major, in place). Returns 0 when singular. */
+static int ss_lu(int n, double *a, int *piv) {
+  for (int c = 0; c < n; ++c) {
+    int p = c;
+    double best = fabs(a[c * n + c]);
+    for (int r = c + 1; r < n; ++r) { double v = fabs(a[r * n + c]); if (v > best) { best = v; p = r; } }
+    piv[c] = p;
+    if (!(best > 0.0)) return 0;
+    if (p != c) for (int j = 0; j < n; ++j) { double t = a[c * n + j]; a[c * n + j] = a[p * n + j]; a[p * n + j] = t; }
+    const double d = a[c * n + c];
+    for (int r = c + 1; r < n; ++r) {
+      const double f = a[r * n + c] / d;
+      a[r * n + c] = f;
+      if (f == 0.0) continue;
+      for (int j = c + 1; j < n; ++j) a[r * n + j] -= f * a[c * n + j];
+    }
+  }
+  return 1;
+}
+
+static void ss_lu_solve(int n, const double *lu, const int *piv, double *bx) {
+  for (int c = 0; c < n; ++c) { int p = piv[c]; if (p != c) { double t = bx[c]; bx[c] = bx[p]; bx[p] = t; } }
+  for (int r = 1; r < n; ++r) { double s = bx[r]; for (int j = 0; j < r; ++j) s -= lu[r * n + j] * bx[j]; bx[r] = s; }
+  for (int r = n - 1; r >= 0; --r) {
+    double s = bx[r];
+    for (int j = r + 1; j < n; ++j) s -= lu[r * n + j] * bx[j];
+    bx[r] = s / lu[r * n + r];
+  }
+}
+
+/* One pivot of the tableau (numpy's ``pivot`` in lcp.lemke): the pivot row divided by the
+ * pivot, then every other row minus its factor times the pivot row. Element by element the
+ * same operations as numpy's; the pivot row is copied out first so that the row updates
+ * vectorize (no aliasing). Rows with a zero factor are skipped: x - 0 * y == x. Compiled for
+ * the baseline instruction set and for AVX2 (the same IEEE operations: bit-identical). */
+#define SS_PIVOT_BODY                                                                         \
+  {                                                                                           \
+    double prow[2 * SS_NMAX + 1], factor[SS_NMAX];                                            \
+    double *pr = A + row * nc;                                                                \
+    const double p = pr[col];                                                                 \
+    for (int j = 0; j < nc; ++j) { pr[j] /= p; prow[j] = pr[j]; }                             \
+    b[row] /= p;                                                                              \
+    const double brow = b[row];                                                               \
+    for (int i = 0; i < n; ++i) factor[i] = i == row ? 0.0 : A[i * nc + col];                 \
+    for (int i = 0; i < n; ++i) {                                                             \
+      const double f = factor[i];                                                             \
+      if (f == 0.0) continue;                                                                 \
+      double *restrict ri = A + i * nc;                                                       \
+      for (int j = 0; j < nc; ++j) ri[j] -= f * prow[j];                                      \
+      b[i] -= f * brow;                                                                       \
+    }                                                                                         \
+  }
+#define SS_PIVOT_ARGS double *restrict A, double *restrict b, int n, int nc, int row, int col
+static __attribute__((noinline)) void ss_pivot_default(SS_PIVOT_ARGS) SS_PIVOT_BODY
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+static __attribute__((noinline, target("avx2"))) void ss_pivot_avx2(SS_PIVOT_ARGS) SS_PIVOT_BODY
+#define SS_PIVOT_ISA(avx2, ...) ((avx2) ? ss_pivot_avx2(__VA_ARGS__) : ss_pivot_default(__VA_ARGS__))
+#else
+#define SS_PIVOT_ISA(avx2, ...) ss_pivot_default(__VA_ARGS__)
+#endif
+
 /* Lemke's method on (M, q), M row-major n x n. On success z, w, *iters and zbasic (1 where z_i
  * is basic in the final complementary basis) are set and SS_OK returned; otherwise the failure
  * code, with the iteration and entering variable in att. */
 static int ss_lemke(int n, const double *M, const double *q, double tie_tol, long max_iterations,
-                    double *z, double *w, long *iters, int *zbasic, double *att, long *pivots) {
+                    double *z, double *w, long *iters, int *zbasic, double *att, long *pivots,
+                    int avx2) {
   double A[SS_NMAX * (2 * SS_NMAX + 1)];
-  double b[SS_NMAX], colv[SS_NMAX], factor[SS_NMAX];
+  double b[SS_NMAX], colv[SS_NMAX];
   int basis[SS_NMAX], rows[SS_NMAX];
   const int nc = 2 * n + 1;
   int i, j;
@@ -91,23 +153,8 @@ static int ss_lemke(int n, const double *M, const double *q, double tie_tol, lon
   }
   if (amax > scale) scale = amax;
 
-#define SS_PIVOT(ROW, COL)                                                        \
-  do {                                                                            \
-    double *pr = A + (ROW) * nc;                                                  \
-    double p = pr[COL];                                                           \
-    for (int jj = 0; jj < nc; ++jj) pr[jj] /= p;                                  \
-    b[ROW] /= p;                                                                  \
-    for (int ii = 0; ii < n; ++ii) factor[ii] = ii == (ROW) ? 0.0 : A[ii * nc + (COL)]; \
-    for (int ii = 0; ii < n; ++ii) {                                              \
-      double f = factor[ii];                                                      \
-      if (f == 0.0) continue; /* x - 0 * y == x: numpy's rows with zero factor */ \
-      double *ri = A + ii * nc;                                                   \
-      for (int jj = 0; jj < nc; ++jj) ri[jj] -= f * pr[jj];                       \
-      b[ii] -= f * b[ROW];                                                        \
-    }                                                                             \
-    basis[ROW] = (COL);                                                           \
-    ++*pivots;                                                                    \
-  } while (0)
+#define SS_PIVOT(ROW, COL) \
+  do { SS_PIVOT_ISA(avx2, A, b, n, nc, ROW, COL); basis[ROW] = (COL); ++*pivots; } while (0)
 
   /* First pivot: z0 enters at the row of the most negative q (lexicographic ties). */
   double qmin = q[0];
@@ -139,9 +186,20 @@ static int ss_lemke(int n, const double *M, const double *q, double tie_tol, lon
     int leaving = basis[row];
     SS_PIVOT(row, entering);
     if (leaving == 2 * n) {
-      double xv[2 * SS_NMAX + 1];
+      /* lcp._result: solve the final basis' linear system afresh (w - M z = q over the basic
+       * columns), so the solution carries no tableau round-off; the tableau's if singular. */
+      double xv[2 * SS_NMAX + 1], Cb[SS_NMAX * SS_NMAX], xb[SS_NMAX];
+      int piv[SS_NMAX];
+      for (i = 0; i < n; ++i)
+        for (j = 0; j < n; ++j) {
+          const int v = basis[j];
+          Cb[i * n + j] = v < n ? (i == v ? 1.0 : 0.0) : -M[i * n + (v - n)];
+        }
+      for (i = 0; i < n; ++i) xb[i] = q[i];
+      if (ss_lu(n, Cb, piv)) ss_lu_solve(n, Cb, piv, xb);
+      else for (i = 0; i < n; ++i) xb[i] = b[i];
       for (j = 0; j < nc; ++j) xv[j] = 0.0;
-      for (i = 0; i < n; ++i) xv[basis[i]] = b[i];
+      for (i = 0; i < n; ++i) xv[basis[i]] = xb[i];
       for (i = 0; i < n; ++i) { double v = xv[n + i]; z[i] = v > 0.0 ? v : (v != v ? v : 0.0); }
       for (i = 0; i < n; ++i) {
         double s = 0.0;
@@ -162,21 +220,27 @@ static int ss_lemke(int n, const double *M, const double *q, double tie_tol, lon
 
 /* solve_lcp: Lemke over the tie tolerances until a solution verifies. att: SS_NTIES rows of
  * SS_ATT_FIELDS. Returns 0 on success (with the attempt index in *which), 1 on failure. */
-static int ss_solve_lcp(int n, const double *M, const double *q, long max_iterations, double *z,
-                        double *w, double *residual, long *iters, int *zbasic, double *att,
-                        int *which, long *pivots) {
+static __attribute__((noinline)) int ss_solve_lcp(int n, const double *M, const double *q,
+                                                  long max_iterations, double *z, double *w,
+                                                  double *residual, long *iters, int *zbasic,
+                                                  double *att, int *which, long *pivots, int avx2) {
   double scale = 1.0;
   for (int i = 0; i < n; ++i) { double a = fabs(q[i]); if (a > scale) scale = a; }
   for (int t = 0; t < SS_NTIES * SS_ATT_FIELDS; ++t) att[t] = 0.0;
   for (int t = 0; t < SS_NTIES; ++t) {
     double *a = att + t * SS_ATT_FIELDS;
-    int code = ss_lemke(n, M, q, ss_tie_tolerances[t], max_iterations, z, w, iters, zbasic, a, pivots);
+    int code = ss_lemke(n, M, q, ss_tie_tolerances[t], max_iterations, z, w, iters, zbasic, a, pivots, avx2);
     if (code != SS_OK) continue;
     double res = ss_complementarity_residual(n, z, w);
-    int ok = res <= SS_LCP_TOLERANCE * scale;
+    /* Round-off in w = M z + q grows with |M| |z|: the residual is judged against that scale. */
+    double mmax = 0.0, zmax = 0.0;
+    for (int i = 0; i < n * n; ++i) { const double a = fabs(M[i]); if (a > mmax) mmax = a; }
+    for (int i = 0; i < n; ++i) if (z[i] > zmax) zmax = z[i];
+    const double scale_z = scale > mmax * zmax ? scale : mmax * zmax;
+    int ok = res <= SS_LCP_TOLERANCE * scale_z;
     double minw = INFINITY;
     for (int i = 0; i < n; ++i) {
-      if (!(w[i] >= -SS_LCP_TOLERANCE * scale)) ok = 0;
+      if (!(w[i] >= -SS_LCP_TOLERANCE * scale_z)) ok = 0;
       if (w[i] < minw) minw = w[i];
     }
     if (ok) { *residual = res; *which = t; return 0; }

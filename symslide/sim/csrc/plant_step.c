@@ -64,36 +64,6 @@ static void ss_rate(const double *x, const double *nu, double *rate) {
 }
 
 /* ---- small dense linear algebra ------------------------------------------------------------- */
-/* LU with partial pivoting of a (n x n, row-major, in place). Returns 0 when singular. */
-static int ss_lu(int n, double *a, int *piv) {
-  for (int c = 0; c < n; ++c) {
-    int p = c;
-    double best = fabs(a[c * n + c]);
-    for (int r = c + 1; r < n; ++r) { double v = fabs(a[r * n + c]); if (v > best) { best = v; p = r; } }
-    piv[c] = p;
-    if (!(best > 0.0)) return 0;
-    if (p != c) for (int j = 0; j < n; ++j) { double t = a[c * n + j]; a[c * n + j] = a[p * n + j]; a[p * n + j] = t; }
-    const double d = a[c * n + c];
-    for (int r = c + 1; r < n; ++r) {
-      const double f = a[r * n + c] / d;
-      a[r * n + c] = f;
-      if (f == 0.0) continue;
-      for (int j = c + 1; j < n; ++j) a[r * n + j] -= f * a[c * n + j];
-    }
-  }
-  return 1;
-}
-
-static void ss_lu_solve(int n, const double *lu, const int *piv, double *bx) {
-  for (int c = 0; c < n; ++c) { int p = piv[c]; if (p != c) { double t = bx[c]; bx[c] = bx[p]; bx[p] = t; } }
-  for (int r = 1; r < n; ++r) { double s = bx[r]; for (int j = 0; j < r; ++j) s -= lu[r * n + j] * bx[j]; bx[r] = s; }
-  for (int r = n - 1; r >= 0; --r) {
-    double s = bx[r];
-    for (int j = r + 1; j < n; ++j) s -= lu[r * n + j] * bx[j];
-    bx[r] = s / lu[r * n + r];
-  }
-}
-
 /* inv = M^-1 (row-major), by LU with partial pivoting and all columns at once. 0: singular
  * (an exact zero pivot; NaN data runs on and gives NaN, as numpy's inv does). */
 static int ss_inverse_dof(const double *M, double *inv) {
@@ -207,7 +177,7 @@ static void ss_build(const ss_ctx *c, const int *wheels, int k, ss_lcp *L, int K
 }
 
 /* LM = [[A Minv A^T + diag(compliance), E], [I, -E^T, 0]] (ContactProblem._lcp). */
-static void ss_build_lm(const ss_ctx *c, ss_lcp *L) {
+static __attribute__((noinline)) void ss_build_lm(const ss_ctx *c, ss_lcp *L) {
   const int k = L->k, K = L->K, nr = L->nr, n = L->n;
   double G[SS_NROWS * SS_NDOF];  /* A Minv */
   for (int r = 0; r < nr; ++r)
@@ -252,17 +222,19 @@ SS_INLINE void ss_delta_nu(const ss_ctx *c, const ss_lcp *L, const double *z, do
   }
 }
 
-/* The warm start: solve the complementary basis ``zb`` (1 where z is basic) and verify every
- * complementarity condition to round-off. w = LM z + q from the structure of LM:
- * w_top = A dnu + [compliance z_n; E s] + q_top, w_s = z_n - E^T beta. */
-SS_INLINE int ss_try_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, double *z,
-                             double *w, double *dnu, double *residual, const int K) {
+/* One complementary basis ``zb`` (1 where z is basic): solve its linear system and verify every
+ * complementarity condition to round-off, in each quantity's own units: basic z >= -tol max|z|,
+ * nonbasic w >= -tol s_w and basic |w| <= tol s_w, with s_w = max |q| or |LM z| over the rows
+ * (tol = SS_WARM_TOLERANCE). w = LM z + q from the structure of LM:
+ * w_top = A dnu + [compliance z_n; E s] + q_top, w_s = z_n - E^T beta.
+ * Returns 1 when it verifies; else 0 with *flip the most violated index (relative to its
+ * tolerance), or -1 when the basis is singular or the trouble is not a sign. */
+SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, double *z,
+                               double *w, double *dnu, double *residual, int *flip, const int K) {
   const int k = L->k, nr = k + k * K, n = nr + k;
   int Z[SS_NMAX], m = 0;
   for (int i = 0; i < n; ++i) if (zb[i]) Z[m++] = i;
-  double scale = 1.0;
-  for (int i = 0; i < nr; ++i) { double a = fabs(L->q[i]); if (a > scale) scale = a; }
-  const double eps = SS_WARM_TOLERANCE * scale;
+  *flip = -1;
   for (int i = 0; i < n; ++i) z[i] = 0.0;
   if (m) {
     double Mz[SS_NMAX * SS_NMAX], y[SS_NMAX], G[SS_NMAX * SS_NDOF];
@@ -304,43 +276,75 @@ SS_INLINE int ss_try_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, do
     if (!ss_lu(m, Mz, piv)) return 0;
     for (int a = 0; a < m; ++a) if (!(fabs(Mz[a * m + a]) > SS_WARM_PIVOT_TOL * mmax)) return 0;
     ss_lu_solve(m, Mz, piv, y);
+    double zmax = 0.0;
+    for (int a = 0; a < m; ++a) { const double v = fabs(y[a]); if (v > zmax || v != v) zmax = v; }
+    if (!(zmax < INFINITY)) return 0;
+    const double eps_z = SS_WARM_TOLERANCE * zmax;
+    double worst = 1.0;  /* violation / tolerance */
     for (int a = 0; a < m; ++a) {
-      if (!(y[a] >= -eps)) return 0;
+      if (y[a] < -eps_z && -y[a] / eps_z > worst) { worst = -y[a] / eps_z; *flip = Z[a]; }
       z[Z[a]] = y[a] > 0.0 ? y[a] : 0.0;
     }
+    if (*flip >= 0) return 0;
   }
   ss_delta_nu(c, L, z, dnu);
-  double res = 0.0;
   for (int r = 0; r < nr; ++r) w[r] = 0.0;
   for (int d = 0; d < SS_NDOF; ++d) {  /* w_top = A dnu, rows side by side */
     const double v = dnu[d], *col = L->At + d * SS_NROWS;
     for (int r = 0; r < nr; ++r) w[r] += col[r] * v;
   }
-#define SS_CHECK(I)                                                              \
-  do {                                                                           \
-    const double wi = w[I], zi = z[I];                                           \
-    if (!(wi >= -eps)) return 0;                                                 \
-    const double mi = fabs(zi < wi ? zi : wi);                                   \
-    if (!(mi <= eps)) return 0;                                                  \
-    if (mi > res) res = mi;                                                      \
-  } while (0)
+  double sw = 0.0;  /* the scale of w: its summands */
+#define SS_SCALE(V) do { const double v_ = fabs(V); if (v_ > sw || v_ != v_) sw = v_; } while (0)
   for (int i = 0; i < k; ++i) {
-    w[i] = (w[i] + L->comp[i] * z[i]) + L->q[i];
-    SS_CHECK(i);
+    const double lz = w[i] + L->comp[i] * z[i];
+    SS_SCALE(lz); SS_SCALE(L->q[i]);
+    w[i] = lz + L->q[i];
     const double s = z[nr + i];
     double a = z[i];
     for (int kk = 0; kk < K; ++kk) {
       const int r = k + i * K + kk;
-      w[r] = (w[r] + s) + L->q[r];
-      SS_CHECK(r);
+      const double lr = w[r] + s;
+      SS_SCALE(lr); SS_SCALE(L->q[r]);
+      w[r] = lr + L->q[r];
       a -= z[r];
     }
+    SS_SCALE(a);
     w[nr + i] = a + L->q[nr + i];
-    SS_CHECK(nr + i);
   }
-#undef SS_CHECK
+#undef SS_SCALE
+  if (!(sw < INFINITY)) return 0;
+  const double eps_w = SS_WARM_TOLERANCE * sw;
+  double worst = 1.0, res = 0.0;
+  int bad = 0;
+  for (int i = 0; i < n; ++i) {
+    const double wi = w[i];
+    if (zb[i]) {
+      if (!(fabs(wi) <= eps_w)) bad = 1;  /* w of a basic z must be zero: round-off trouble */
+    } else if (wi < -eps_w && -wi / eps_w > worst) {
+      worst = -wi / eps_w; *flip = i;
+    }
+    const double mi = fabs(z[i] < wi ? z[i] : wi);
+    if (mi > res) res = mi;
+  }
+  if (*flip >= 0 || bad) { if (bad) *flip = -1; return 0; }
   *residual = res;
   return 1;
+}
+
+/* The warm start: the previous step's basis, then up to max_repairs principal pivots on the
+ * most violated complementary pair (a wheel that loads or lifts, a slip direction that turns).
+ * Whatever is accepted has verified to round-off, so it solves this step's LCP; otherwise
+ * Lemke runs. zb is updated to the accepted basis. */
+SS_INLINE int ss_try_basis_k(const ss_ctx *c, const ss_lcp *L, int *zb, double *z, double *w,
+                             double *dnu, double *residual, int *repairs, int max_repairs,
+                             const int K) {
+  for (int pass = 0; pass <= max_repairs; ++pass) {
+    int flip;
+    if (ss_solve_basis_k(c, L, zb, z, w, dnu, residual, &flip, K)) { *repairs = pass; return 1; }
+    if (flip < 0) return 0;
+    zb[flip] = !zb[flip];
+  }
+  return 0;
 }
 
 /* ---- error report ---------------------------------------------------------------------------- */
@@ -368,8 +372,9 @@ static void ss_err_problem(double *err, int full, int n, const double *M, const 
 
 /* ContactProblem._reduced. Returns 0, or the failing stage (1: the normal sub-problem, 2: the
  * loaded wheels' problem, 3: the answer does not verify on the full problem). */
-static int ss_reduced(const ss_ctx *c, const ss_lcp *L, double *z, double *w, double *residual,
-                      long *iters, int *zbasic, double *err, long maxit, long *pivots) {
+static __attribute__((noinline)) int ss_reduced(const ss_ctx *c, const ss_lcp *L, double *z, double *w,
+                                                double *residual, long *iters, int *zbasic, double *err,
+                                                long maxit, long *pivots, int avx2) {
   const int k = L->k, K = L->K, n = L->n, nr = L->nr;
   double Mn[SS_NW * SS_NW], qn[SS_NW], zn[SS_NW], wn[SS_NW], att[SS_NTIES * SS_ATT_FIELDS], res;
   int zbn[SS_NW], which;
@@ -378,7 +383,7 @@ static int ss_reduced(const ss_ctx *c, const ss_lcp *L, double *z, double *w, do
     for (int j = 0; j < k; ++j) Mn[i * k + j] = L->LM[i * n + j];
     qn[i] = L->q[i];
   }
-  if (ss_solve_lcp(k, Mn, qn, maxit, zn, wn, &res, &it_n, zbn, att, &which, pivots)) {
+  if (ss_solve_lcp(k, Mn, qn, maxit, zn, wn, &res, &it_n, zbn, att, &which, pivots, avx2)) {
     if (err) {
       err[SS_E_STAGE] = 1;
       memcpy(err + SS_E_ATT_SUB, att, sizeof att);
@@ -396,7 +401,7 @@ static int ss_reduced(const ss_ctx *c, const ss_lcp *L, double *z, double *w, do
     for (int j = 0; j < m; ++j) wheels[j] = L->act[loaded[j]];
     ss_build(c, wheels, m, &S, K);
     ss_build_lm(c, &S);
-    if (ss_solve_lcp(S.n, S.LM, S.q, maxit, zs, ws, &res, &it_s, zbs, att, &which, pivots)) {
+    if (ss_solve_lcp(S.n, S.LM, S.q, maxit, zs, ws, &res, &it_s, zbs, att, &which, pivots, avx2)) {
       if (err) {
         err[SS_E_STAGE] = 2;
         memcpy(err + SS_E_ATT_SUB, att, sizeof att);
@@ -429,8 +434,12 @@ static int ss_reduced(const ss_ctx *c, const ss_lcp *L, double *z, double *w, do
     for (int j = 0; j < n; ++j) s += L->LM[r * n + j] * z[j];
     w[r] = s + L->q[r];
   }
-  double scale = 1.0, minw = INFINITY;
+  /* scale = max(1, max |q|, max |LM| max z), as ContactProblem._reduced */
+  double scale = 1.0, minw = INFINITY, lmax = 0.0, zmax = 0.0;
   for (int i = 0; i < n; ++i) { double a = fabs(L->q[i]); if (a > scale) scale = a; }
+  for (int i = 0; i < n * n; ++i) { double a = fabs(L->LM[i]); if (a > lmax) lmax = a; }
+  for (int i = 0; i < n; ++i) if (z[i] > zmax) zmax = z[i];
+  if (lmax * zmax > scale) scale = lmax * zmax;
   res = ss_complementarity_residual(n, z, w);
   int bad = res > 1e-9 * scale;
   for (int i = 0; i < n; ++i) { if (w[i] < -1e-9 * scale) bad = 1; if (w[i] < minw) minw = w[i]; }
@@ -452,14 +461,15 @@ static int ss_reduced(const ss_ctx *c, const ss_lcp *L, double *z, double *w, do
 #define SS_S_LEMKE 4      /* full problems solved by solve_lcp */
 #define SS_S_REDUCED 5    /* reduced fallbacks */
 #define SS_S_PIVOTS 6     /* Lemke pivots, all problems */
-#define SS_NSTATS 7
+#define SS_S_REPAIRED 7   /* warm starts accepted after principal pivots on the previous basis */
+#define SS_NSTATS 8
 
 /* ---- one step --------------------------------------------------------------------------------- */
 /* Returns 0 on success, 1 on a contact-solver failure (err filled when given), 2 when M is
  * singular. mem: the instance memory (basis flags, cached inverse), updated on success only. */
 SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par, double *mem,
                         double *x_next, double *out, double *terms_out, double *err, int64_t *stats,
-                        const int K) {
+                        const int K, const int avx2) {
   double terms_local[SS_NTERMS];
   double *terms = terms_out ? terms_out : terms_local;
   ss_terms(x, terms);
@@ -516,7 +526,15 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
         zb[nr + i] = f[K + 1] != 0.0;
       }
       ++stats[SS_S_WARM_TRIED];
-      warm_ok = ss_try_basis_k(&c, &L, zb, z, w, dnu, &residual, K);
+      int repairs = 0;
+      int zb0[SS_NMAX];
+      memcpy(zb0, zb, sizeof(int) * n);
+      /* Rigid contact with friction can have several LCP solutions (the matrix is not
+       * monotone) and a repaired basis may be another one than Lemke's: rigid contact tries
+       * the previous basis only. */
+      warm_ok = ss_try_basis_k(&c, &L, zb, z, w, dnu, &residual, &repairs, c.rigid ? 0 : SS_WARM_REPAIRS, K);
+      if (warm_ok && repairs) ++stats[SS_S_REPAIRED];
+      if (!warm_ok) memcpy(zb, zb0, sizeof(int) * n);
     }
     if (warm_ok) {
       ++stats[SS_S_WARM_OK];
@@ -525,7 +543,7 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
       int which;
       ss_build_lm(&c, &L);
       ++stats[SS_S_LEMKE];
-      if (ss_solve_lcp(n, L.LM, L.q, maxit, z, w, &residual, &iterations, zb, att, &which, &stats[SS_S_PIVOTS])) {
+      if (ss_solve_lcp(n, L.LM, L.q, maxit, z, w, &residual, &iterations, zb, att, &which, &stats[SS_S_PIVOTS], avx2)) {
         /* Lemke can ray-terminate when a wheel in the margin separates while sliding: solve
          * again with only the wheels a frictionless step loads, verified on the full problem. */
         ++stats[SS_S_REDUCED];
@@ -534,7 +552,7 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
           memcpy(err + SS_E_ATT_FULL, att, sizeof att);
           ss_err_problem(err, 1, n, L.LM, L.q);
         }
-        if (ss_reduced(&c, &L, z, w, &residual, &iterations, zb, err, maxit, &stats[SS_S_PIVOTS])) return 1;
+        if (ss_reduced(&c, &L, z, w, &residual, &iterations, zb, err, maxit, &stats[SS_S_PIVOTS], avx2)) return 1;
       }
       ss_delta_nu(&c, &L, z, dnu);
     }
@@ -616,20 +634,46 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
   return 0;
 }
 
-/* The step, specialized for the default number of friction directions. */
-static int ss_step1(const double *x, const double *wrench, const double *par, double *mem,
-                    double *x_next, double *out, double *terms_out, double *err, int64_t *stats) {
+/* The step, specialized for the default number of friction directions, once per instruction
+ * set: ``flatten`` compiles the whole warm path inline for that target (Lemke, the rare path,
+ * is called: one copy, with its pivot kernel in both variants). Without FMA (-ffp-contract=off)
+ * and without reassociation both perform the same IEEE operations in the same order: the
+ * results are bit-identical; AVX2 only widens the vectorized loops. */
+#define SS_STEP_ARGS const double *x, const double *wrench, const double *par, double *mem, \
+  double *x_next, double *out, double *terms_out, double *err, int64_t *stats
+#define SS_STEP_PASS x, wrench, par, mem, x_next, out, terms_out, err, stats
+static __attribute__((flatten, noinline)) int ss_step1_default(SS_STEP_ARGS) {
   const int K = (int)par[SS_P_K];
-  if (K == SS_KDEFAULT) return ss_step_k(x, wrench, par, mem, x_next, out, terms_out, err, stats, SS_KDEFAULT);
-  return ss_step_k(x, wrench, par, mem, x_next, out, terms_out, err, stats, K);
+  if (K == SS_KDEFAULT) return ss_step_k(SS_STEP_PASS, SS_KDEFAULT, 0);
+  return ss_step_k(SS_STEP_PASS, K, 0);
+}
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define SS_X86_64 1
+static __attribute__((flatten, noinline, target("avx2"))) int ss_step1_avx2(SS_STEP_ARGS) {
+  const int K = (int)par[SS_P_K];
+  if (K == SS_KDEFAULT) return ss_step_k(SS_STEP_PASS, SS_KDEFAULT, 1);
+  return ss_step_k(SS_STEP_PASS, K, 1);
+}
+SYMSLIDE_EXPORT int64_t ss_cpu_has_avx2(void) { __builtin_cpu_init(); return __builtin_cpu_supports("avx2") ? 1 : 0; }
+#else
+SYMSLIDE_EXPORT int64_t ss_cpu_has_avx2(void) { return 0; }
+#endif
+
+static inline int ss_step1(SS_STEP_ARGS, int avx2) {
+#ifdef SS_X86_64
+  if (avx2) return ss_step1_avx2(SS_STEP_PASS);
+#else
+  (void)avx2;
+#endif
+  return ss_step1_default(SS_STEP_PASS);
 }
 
 /* ---- exported entry points ------------------------------------------------------------------- */
 /* n_steps steps from x under a held wrench. Returns 0, or j + 1 when step j failed (x_next then
  * holds the state at the start of that step, err the problem data, *code the failure kind). */
-SYMSLIDE_EXPORT int64_t ss_run(int64_t n_steps, const double *x, const double *wrench,
-                               const double *par, double *mem, double *x_next, double *out,
-                               double *terms_out, double *err, int64_t *stats, int64_t *code) {
+static int64_t ss_run_impl(int64_t n_steps, const double *x, const double *wrench, const double *par,
+                           double *mem, double *x_next, double *out, double *terms_out, double *err,
+                           int64_t *stats, int64_t *code, int avx2) {
   double xa[SS_NX], xb[SS_NX];
   memcpy(xa, x, sizeof xa);
   *code = 0;
@@ -637,7 +681,7 @@ SYMSLIDE_EXPORT int64_t ss_run(int64_t n_steps, const double *x, const double *w
     if (!isfinite(wrench[i])) { memcpy(x_next, xa, sizeof xa); *code = 3; return 1; }
   for (int64_t j = 0; j < n_steps; ++j) {
     const int last = j == n_steps - 1;
-    int rc = ss_step1(xa, wrench, par, mem, xb, last ? out : 0, last ? terms_out : 0, err, stats);
+    int rc = ss_step1(xa, wrench, par, mem, xb, last ? out : 0, last ? terms_out : 0, err, stats, avx2);
     if (rc) {
       memcpy(x_next, xa, sizeof xa);
       *code = rc;
@@ -649,72 +693,201 @@ SYMSLIDE_EXPORT int64_t ss_run(int64_t n_steps, const double *x, const double *w
   return 0;
 }
 
-/* ss_run with its pointer arguments packed (x, wrench, par, mem, x_next, out, terms, err, stats,
- * code): one ctypes argument instead of ten for the per-step call from Python. */
-SYMSLIDE_EXPORT int64_t ss_run_packed(int64_t n_steps, void *const *a) {
-  return ss_run(n_steps, (const double *)a[0], (const double *)a[1], (const double *)a[2], (double *)a[3],
-                (double *)a[4], (double *)a[5], (double *)a[6], (double *)a[7], (int64_t *)a[8], (int64_t *)a[9]);
-}
+#define SS_RUN_ARGS int64_t n_steps, const double *x, const double *wrench, const double *par, \
+  double *mem, double *x_next, double *out, double *terms_out, double *err, int64_t *stats, int64_t *code
+#define SS_RUN_PASS n_steps, x, wrench, par, mem, x_next, out, terms_out, err, stats, code
+/* ss_run_packed: the pointer arguments packed (x, wrench, par, mem, x_next, out, terms, err,
+ * stats, code), one ctypes argument instead of ten for the per-step call from Python. */
+#define SS_UNPACK(a) (const double *)a[0], (const double *)a[1], (const double *)a[2], (double *)a[3], \
+  (double *)a[4], (double *)a[5], (double *)a[6], (double *)a[7], (int64_t *)a[8], (int64_t *)a[9]
+
+SYMSLIDE_EXPORT int64_t ss_run(SS_RUN_ARGS) { return ss_run_impl(SS_RUN_PASS, 0); }
+SYMSLIDE_EXPORT int64_t ss_run_packed(int64_t n_steps, void *const *a) { return ss_run_impl(n_steps, SS_UNPACK(a), 0); }
+#ifdef SS_X86_64
+SYMSLIDE_EXPORT int64_t ss_run_avx2(SS_RUN_ARGS) { return ss_run_impl(SS_RUN_PASS, 1); }
+SYMSLIDE_EXPORT int64_t ss_run_packed_avx2(int64_t n_steps, void *const *a) { return ss_run_impl(n_steps, SS_UNPACK(a), 1); }
+#endif
+
+/* ---- batches: a persistent worker pool ----------------------------------------------------- */
+/* A batch call gives each thread a contiguous home chunk of vehicles, handed out in blocks of
+ * SS_BLOCK through atomic counters; a thread done with its chunk takes blocks left in the
+ * others (vehicles that need Lemke cost more). Each vehicle is stepped by exactly one thread
+ * and depends on nothing else, so the results do not depend on the threads or their order.
+ * Worker threads are created once (per process) and sleep on a condition variable between
+ * calls; calls are serialized by a mutex. After a fork the pool is rebuilt in the child. */
+#include <unistd.h>
+#define SS_BLOCK 4
+#define SS_MAXT 16
 
 typedef struct {
-  int64_t b0, b1, n_steps;
+  int64_t B, n_steps;
   const double *X, *W, *P;
   double *mem, *Xout, *out;
   int64_t *status;
-  int64_t stats[SS_NSTATS];
-} ss_job;
+  int avx2, nthreads;
+  int64_t next[SS_MAXT], end[SS_MAXT]; /* each thread's home chunk: next vehicle (atomic), end */
+} ss_batch_job;
 
-static void *ss_worker(void *arg) {
-  ss_job *J = (ss_job *)arg;
-  int64_t stats[SS_NSTATS] = {0};  /* thread-local: no false sharing between the jobs */
-  for (int64_t b = J->b0; b < J->b1; ++b) {
-    double xa[SS_NX], xb[SS_NX];
-    const double *wr = J->W + b * SS_NDOF, *par = J->P + b * SS_NP;
-    double *mb = J->mem + b * SS_NMEM, *ob = J->out + b * SS_NOUT;
-    memcpy(xa, J->X + b * SS_NX, sizeof xa);
-    J->status[2 * b] = 0;
-    J->status[2 * b + 1] = 0;
-    for (int64_t j = 0; j < J->n_steps; ++j) {
-      int rc = ss_step1(xa, wr, par, mb, xb, j == J->n_steps - 1 ? ob : 0, 0, 0, stats);
-      if (rc) { J->status[2 * b] = j + 1; J->status[2 * b + 1] = rc; break; }
-      memcpy(xa, xb, sizeof xa);
+/* Thread tid works through its home chunk (so a vehicle's data stays in one core's cache from
+ * call to call), then takes blocks left in the other chunks (load balance). */
+static void ss_work(ss_batch_job *J, int tid, int64_t *stats) {
+  for (int c = 0; c < J->nthreads; ++c) {
+   const int chunk = (tid + c) % J->nthreads;
+   for (;;) {
+    const int64_t b0 = __atomic_fetch_add(&J->next[chunk], SS_BLOCK, __ATOMIC_RELAXED);
+    if (b0 >= J->end[chunk]) break;
+    const int64_t b1 = b0 + SS_BLOCK < J->end[chunk] ? b0 + SS_BLOCK : J->end[chunk];
+    for (int64_t b = b0; b < b1; ++b) {
+      double xa[SS_NX], xb[SS_NX];
+      const double *wr = J->W + b * SS_NDOF, *par = J->P + b * SS_NP;
+      double *mb = J->mem + b * SS_NMEM, *ob = J->out + b * SS_NOUT;
+      memcpy(xa, J->X + b * SS_NX, sizeof xa);
+      J->status[2 * b] = 0;
+      J->status[2 * b + 1] = 0;
+      int finite = 1;
+      for (int i = 0; i < SS_NDOF; ++i) finite &= isfinite(wr[i]) != 0;
+      if (!finite) {
+        J->status[2 * b] = 1; J->status[2 * b + 1] = 3;
+      } else {
+        for (int64_t j = 0; j < J->n_steps; ++j) {
+          int rc = ss_step1(xa, wr, par, mb, xb, j == J->n_steps - 1 ? ob : 0, 0, 0, stats, J->avx2);
+          if (rc) { J->status[2 * b] = j + 1; J->status[2 * b + 1] = rc; break; }
+          memcpy(xa, xb, sizeof xa);
+        }
+      }
+      memcpy(J->Xout + b * SS_NX, xa, sizeof xa);
     }
-    memcpy(J->Xout + b * SS_NX, xa, sizeof xa);
+   }
   }
-  memcpy(J->stats, stats, sizeof stats);
+}
+
+static struct {
+  pthread_mutex_t call;             /* one batch call at a time */
+  pthread_mutex_t lock;
+  pthread_cond_t wake, done;
+  int started;                      /* worker threads running */
+  pid_t pid;                        /* the process that started them */
+  int64_t generation;               /* incremented per call */
+  int active;                       /* workers taking part in this call */
+  int pending;                      /* of those, still working */
+  ss_batch_job *job;
+  int64_t start_generation[SS_MAXT]; /* the generation when each worker was created */
+  int64_t stats[SS_MAXT][SS_NSTATS];
+} ss_pool = {PTHREAD_MUTEX_INITIALIZER, PTHREAD_MUTEX_INITIALIZER, PTHREAD_COND_INITIALIZER,
+             PTHREAD_COND_INITIALIZER, 0, 0, 0, 0, 0, 0, {0}, {{0}}};
+
+/* Spin briefly (SS_SPIN_NS) before sleeping: consecutive batch calls (one per plant step) then
+ * hand over in microseconds instead of a scheduler wake-up. */
+#include <time.h>
+#define SS_SPIN_NS 100000
+static int64_t ss_now_ns(void) {
+  struct timespec t;
+  clock_gettime(CLOCK_MONOTONIC, &t);
+  return (int64_t)t.tv_sec * 1000000000 + t.tv_nsec;
+}
+static inline void ss_cpu_relax(void) {
+#if defined(__x86_64__) || defined(__i386__)
+  __builtin_ia32_pause();
+#endif
+}
+
+static void *ss_pool_thread(void *arg) {
+  const int id = (int)(intptr_t)arg;
+  pthread_mutex_lock(&ss_pool.lock);
+  /* Not the generation now: the call that created this worker may already have announced
+   * itself (the worker waits for the lock while the caller publishes the job). */
+  int64_t seen = ss_pool.start_generation[id];
+  for (;;) {
+    if (__atomic_load_n(&ss_pool.generation, __ATOMIC_ACQUIRE) == seen) {
+      pthread_mutex_unlock(&ss_pool.lock);
+      const int64_t until = ss_now_ns() + SS_SPIN_NS;
+      while (__atomic_load_n(&ss_pool.generation, __ATOMIC_ACQUIRE) == seen && ss_now_ns() < until)
+        for (int i = 0; i < 64; ++i) ss_cpu_relax();
+      pthread_mutex_lock(&ss_pool.lock);
+    }
+    while (ss_pool.generation == seen) pthread_cond_wait(&ss_pool.wake, &ss_pool.lock);
+    seen = ss_pool.generation;
+    if (id > ss_pool.active) continue;
+    ss_batch_job *J = ss_pool.job;
+    pthread_mutex_unlock(&ss_pool.lock);
+    int64_t st[SS_NSTATS] = {0};
+    ss_work(J, id, st);
+    pthread_mutex_lock(&ss_pool.lock);
+    memcpy(ss_pool.stats[id], st, sizeof st);
+    if (__atomic_sub_fetch(&ss_pool.pending, 1, __ATOMIC_ACQ_REL) == 0) pthread_cond_signal(&ss_pool.done);
+  }
   return 0;
 }
 
-/* B independent vehicles, n_steps each under their held wrench, split over ``threads``
- * threads (contiguous chunks). status (B x 2): failing step + 1 and failure kind, or 0.
- * Returns the number of threads used. */
+/* Workers 1 .. want - 1 (the caller is worker 0); returns how many threads can take part. */
+static int ss_pool_grow(int want) {
+  while (ss_pool.started + 1 < want) {
+    pthread_t t;
+    pthread_attr_t attr;
+    pthread_attr_init(&attr);
+    pthread_attr_setdetachstate(&attr, PTHREAD_CREATE_DETACHED);
+    pthread_attr_setstacksize(&attr, 4u << 20);
+    ss_pool.start_generation[ss_pool.started + 1] = ss_pool.generation;  /* (lock held) */
+    const int ok = pthread_create(&t, &attr, ss_pool_thread, (void *)(intptr_t)(ss_pool.started + 1)) == 0;
+    pthread_attr_destroy(&attr);
+    if (!ok) break;
+    ++ss_pool.started;
+  }
+  return ss_pool.started + 1 < want ? ss_pool.started + 1 : want;
+}
+
+/* B independent vehicles, n_steps each under their held wrench, on ``threads`` threads (the
+ * caller and threads - 1 pool workers), with the AVX2 variant when ``avx2``. status (B x 2):
+ * the failing step + 1 and the failure kind (1: contact LCP, 2: singular M, 3: non-finite
+ * wrench), or 0. Returns the number of threads used. */
 SYMSLIDE_EXPORT int64_t ss_batch(int64_t B, int64_t n_steps, const double *X, const double *W,
                                  const double *P, double *mem, double *Xout, double *out,
-                                 int64_t *status, int64_t threads, int64_t *stats) {
-  enum { MAXT = 64 };
-  ss_job jobs[MAXT];
-  pthread_t tid[MAXT];
-  int started[MAXT];
+                                 int64_t *status, int64_t threads, int64_t *stats, int64_t avx2) {
+  ss_batch_job J;
+  J.B = B; J.n_steps = n_steps; J.X = X; J.W = W; J.P = P; J.mem = mem; J.Xout = Xout; J.out = out;
+  J.status = status; J.avx2 = (int)avx2;
   if (threads < 1) threads = 1;
-  if (threads > MAXT) threads = MAXT;
-  if (threads > B) threads = B > 0 ? B : 1;
-  for (int t = 0; t < threads; ++t) {
-    ss_job *J = &jobs[t];
-    J->b0 = B * t / threads; J->b1 = B * (t + 1) / threads; J->n_steps = n_steps;
-    J->X = X; J->W = W; J->P = P; J->mem = mem; J->Xout = Xout; J->out = out; J->status = status;
-    memset(J->stats, 0, sizeof J->stats);
-    started[t] = 0;
+  if (threads > SS_MAXT) threads = SS_MAXT;
+  if (threads > (B + SS_BLOCK - 1) / SS_BLOCK) threads = B > 0 ? (B + SS_BLOCK - 1) / SS_BLOCK : 1;
+  int64_t st[SS_NSTATS] = {0};
+  J.nthreads = 1; J.next[0] = 0; J.end[0] = B;
+  if (threads == 1) {
+    ss_work(&J, 0, st);
+    for (int s = 0; s < SS_NSTATS; ++s) stats[s] += st[s];
+    return 1;
   }
-  int64_t used = 1;
-  for (int t = 1; t < threads; ++t)
-    if (pthread_create(&tid[t], 0, ss_worker, &jobs[t]) == 0) { started[t] = 1; ++used; }
-  ss_worker(&jobs[0]);
-  for (int t = 1; t < threads; ++t) {
-    if (started[t]) pthread_join(tid[t], 0);
-    else ss_worker(&jobs[t]);  /* could not start a thread: do its share here */
+  pthread_mutex_lock(&ss_pool.call);
+  const pid_t pid = getpid();
+  if (ss_pool.pid != pid) {        /* first use, or a forked child: no workers exist here */
+    pthread_mutex_init(&ss_pool.lock, 0);
+    pthread_cond_init(&ss_pool.wake, 0);
+    pthread_cond_init(&ss_pool.done, 0);
+    ss_pool.started = 0;
+    ss_pool.generation = 0;
+    ss_pool.pid = pid;
   }
-  for (int t = 0; t < threads; ++t)
-    for (int s = 0; s < SS_NSTATS; ++s) stats[s] += jobs[t].stats[s];
+  pthread_mutex_lock(&ss_pool.lock);
+  const int used = ss_pool_grow((int)threads);
+  J.nthreads = used;
+  for (int t = 0; t < used; ++t) { J.next[t] = B * t / used; J.end[t] = B * (t + 1) / used; }
+  ss_pool.job = &J;
+  ss_pool.active = used - 1;
+  __atomic_store_n(&ss_pool.pending, used - 1, __ATOMIC_RELEASE);
+  __atomic_add_fetch(&ss_pool.generation, 1, __ATOMIC_ACQ_REL);
+  pthread_cond_broadcast(&ss_pool.wake);
+  pthread_mutex_unlock(&ss_pool.lock);
+  ss_work(&J, 0, st);              /* the caller works too */
+  const int64_t until = ss_now_ns() + SS_SPIN_NS;
+  while (__atomic_load_n(&ss_pool.pending, __ATOMIC_ACQUIRE) > 0 && ss_now_ns() < until)
+    for (int i = 0; i < 64; ++i) ss_cpu_relax();
+  pthread_mutex_lock(&ss_pool.lock);
+  while (ss_pool.pending > 0) pthread_cond_wait(&ss_pool.done, &ss_pool.lock);
+  for (int s = 0; s < SS_NSTATS; ++s) {
+    stats[s] += st[s];
+    for (int t = 1; t < used; ++t) stats[s] += ss_pool.stats[t][s];
+  }
+  pthread_mutex_unlock(&ss_pool.lock);
+  pthread_mutex_unlock(&ss_pool.call);
   return used;
 }
 
