@@ -228,7 +228,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "contact plant, the low-level system, the sensors and a controller.")
     p.add_argument("scenario", help="scenario TOML file or preset name (see symslide.sim.scenario.PRESET_NAMES)")
     p.add_argument("--controller", choices=["normal-force", "impedance"], help="override the scenario's controller")
-    p.add_argument("--plant", choices=["symslide", "mujoco"], default="symslide", help="the plant to run")
+    p.add_argument("--plant", choices=["symslide", "compiled", "mujoco"], default="symslide",
+                   help="the plant: symslide (Python), compiled (the same, generated C), or the MuJoCo peer")
     p.add_argument("--duration", type=float, help="override the scenario's duration, s")
     p.add_argument("--out", metavar="LOG", help="write the log here (.csv or .parquet, plus .meta.json)")
     p.add_argument("--json", metavar="PATH", help="write the summary (tip-over intervals, max |e_n|, residual)")

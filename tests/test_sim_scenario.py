@@ -138,3 +138,12 @@ def test_identified_uncertainty_replays_from_the_push_and_scales():
         scenario_from_dict({"uncertainty": {"source": "identified", "kind": "gaussian"}})
     with pytest.raises(ScenarioError, match="uncertainty.scale"):
         scenario_from_dict({"uncertainty": {"scale": -1}})
+
+
+@pytest.mark.parametrize("name", ["paper-a", "ceiling-push-3wheel"])
+def test_compiled_plant_reproduces_the_closed_loop(name):
+    sc = load_scenario(name)
+    python = simulate(sc, duration=2.5).log
+    compiled = simulate(sc, plant="compiled", duration=2.5).log
+    for col in ("pos_x", "pos_z", "quat_y", "true_fn_1", "true_fn_2", "cmd_fz", "cmd_ty"):
+        np.testing.assert_allclose(compiled[col], python[col], rtol=1e-6, atol=1e-6, err_msg=col)

@@ -140,6 +140,12 @@ def build_loop(sc: Scenario, controller: Controller | str | None = None, plant: 
     if plant == "symslide":
         cls = PlanarPlant if sc.model == "planar" else SpatialPlant
         p = cls(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
+    elif plant == "compiled":
+        # The same plant, its step generated and compiled (same results to round-off).
+        from .compiled_plant import CompiledPlanarPlant, CompiledSpatialPlant
+
+        cls = CompiledPlanarPlant if sc.model == "planar" else CompiledSpatialPlant
+        p = cls(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
     elif plant == "mujoco":
         if sc.model == "planar":
             from .mujoco_planar import MujocoPlanarPlant as cls
@@ -148,7 +154,7 @@ def build_loop(sc: Scenario, controller: Controller | str | None = None, plant: 
 
         p = cls(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
     else:
-        raise ScenarioError(f"plant: expected 'symslide' or 'mujoco', got {plant!r}")
+        raise ScenarioError(f"plant: expected 'symslide', 'compiled' or 'mujoco', got {plant!r}")
     if controller is None or isinstance(controller, str):
         controller = make_controller(controller or sc.controller, sc.geometry, sc.vehicle, sc.gains,
                                      sc.controller_rate_hz)
