@@ -90,7 +90,7 @@ def cmd_stability(args: argparse.Namespace) -> int:
         "alpha_median": float(np.median(fa.alpha)),
         "fraction_below_zero": float(below.mean()),
         "seconds_below_zero": float(dt[below].sum()),
-        "predicted_tipover_intervals": _intervals(log.t, below),
+        "predicted_tipover_intervals": stability.flag_intervals(log.t, below),
     }
     if log.has(*[f"fn_{i + 1}" for i in range(log.n_wheels)]):
         fn = log.normal_forces()
@@ -112,12 +112,6 @@ def cmd_stability(args: argparse.Namespace) -> int:
         f"{len(payload['predicted_tipover_intervals'])} interval(s)"
     )
     return 0
-
-
-def _intervals(t: np.ndarray, flag: np.ndarray) -> list[list[float]]:
-    edges = np.diff(np.concatenate([[0], flag.astype(np.int8), [0]]))
-    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
-    return [[float(t[a]), float(t[b])] for a, b in zip(starts, stops)]
 
 
 def _alpha_figure(t, alpha, below, path) -> None:

@@ -18,6 +18,7 @@ __all__ = [
     "mask_bits",
     "planar_contact_condition",
     "normal_force_margin",
+    "flag_intervals",
     "PLANAR_CONDITIONS",
 ]
 
@@ -198,3 +199,11 @@ def planar_contact_condition(fn, delta_F: float = 1.0) -> np.ndarray:
 def normal_force_margin(fn, delta_F: float = 1.0) -> np.ndarray:
     """min_i f_ni - delta_F per sample: negative where some wheel is judged out of contact."""
     return np.min(np.asarray(fn, dtype=float), axis=-1) - delta_F
+
+
+def flag_intervals(t, flag) -> list[list[float]]:
+    """[first, last] sample times of each run of True in ``flag`` (e.g. alpha < 0, a wheel out)."""
+    t = np.asarray(t, dtype=float)
+    edges = np.diff(np.concatenate([[0], np.asarray(flag, dtype=np.int8), [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    return [[float(t[a]), float(t[b])] for a, b in zip(starts, stops)]

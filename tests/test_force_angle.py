@@ -161,3 +161,12 @@ def test_paper_angle_equals_the_atan2_form(values):
 def test_tiny_resultants_give_a_finite_zero_measure(magnitude):
     fa = force_angle(three_wheel().contact_points, [0, 0, magnitude], [0, 0, 0])
     assert np.all(np.isfinite(fa.theta)) and abs(fa.alpha[0]) < 1e-100
+
+
+def test_flag_intervals_are_runs_of_true():
+    from symslide.stability import flag_intervals
+
+    t = np.arange(8) * 0.1
+    flag = np.array([0, 1, 1, 0, 0, 1, 0, 1], bool)
+    assert flag_intervals(t, flag) == [[t[1], t[2]], [t[5], t[5]], [t[7], t[7]]]
+    assert flag_intervals(t, np.zeros(8, bool)) == []

@@ -20,6 +20,7 @@ import numpy as np
 from ..control import Controller, Measurements, make_controller
 from ..control.laws import planar_angle, planar_quaternion
 from ..io.log import Log
+from ..stability import flag_intervals
 from .lowlevel import ActuatorModel, LowLevelSystem, WrenchUncertainty, all_axes, from_planar, planar_axes, to_planar
 from .plant import PlanarPlant, SimulationError, SpatialPlant, quaternion_from_rotation, rotation
 from .scenario import Scenario, ScenarioError
@@ -318,7 +319,7 @@ def tipover_summary(log: Log, delta_F: float = 1.0, settle: float = 0.1) -> dict
     after = slice(k0, None)
     lost = (~full)[after] & some[after]
     detached = (~some)[after]
-    intervals = _intervals(t[after], lost | detached)
+    intervals = flag_intervals(t[after], lost | detached)
     n = fn.shape[1]
     if n == 2:
         e_n = fn[:, 0] - fn[:, 1]
@@ -335,9 +336,3 @@ def tipover_summary(log: Log, delta_F: float = 1.0, settle: float = 0.1) -> dict
     return {"full_contact_reached": True, "first_full_contact_t": float(t[k0]), "tipover": bool(lost.any()),
             "detached": bool(detached.any()), "tipover_intervals": intervals, "max_abs_en": max_en,
             "max_tilt_deg": float(tilt[after].max()), "unstable": unstable}
-
-
-def _intervals(t, flag) -> list[list[float]]:
-    edges = np.diff(np.concatenate([[0], flag.astype(np.int8), [0]]))
-    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
-    return [[float(t[a]), float(t[b])] for a, b in zip(starts, stops)]
