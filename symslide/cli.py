@@ -187,6 +187,38 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- import (ROS bags) ---------------------------------------------------------------------
+def cmd_import(args: argparse.Namespace) -> int:
+    try:
+        from .io.rosbag import import_bag
+    except ImportError as exc:  # pragma: no cover - the extra is missing
+        raise CliError(f"import: needs the rosbags package; install symslide[ros] ({exc})") from None
+    log = import_bag(Path(args.bag), Path(args.map), out=Path(args.out))
+    ros = log.meta["ros"]
+    payload = {"bag": str(args.bag), "mapping": str(args.map), "log": str(args.out), "n_samples": log.n_samples,
+               "sample_rate_hz": log.meta["sample_rate_hz"], "duration_s": float(log.t[-1]),
+               "columns": log.columns, "t0_ns": ros["t0_ns"], "topics": ros["topics"], "twist": ros["twist"]}
+    _write_json(args.json, payload)
+    print(f"{args.bag}: {log.n_samples} samples at {log.meta['sample_rate_hz']:g} Hz "
+          f"({payload['duration_s']:.2f} s) from {len(ros['topics'])} topics -> {args.out}")
+    return 0
+
+
+# --- campaign ------------------------------------------------------------------------------
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from .campaign import run_campaign
+
+    out_dir = Path(args.out) if args.out else Path(args.spec).with_suffix("")
+    result = run_campaign(Path(args.spec), out_dir, scheduler=args.scheduler, workers=args.workers,
+                          progress=not args.quiet, fresh=args.fresh)
+    _write_json(args.json, result.summary)
+    s = result.summary
+    print(f"campaign {s['name']}: {s['n_runs']} runs ({s['computed']} computed, {s['reused']} reused, "
+          f"{s['failed']} failed); tip-over rate {s['overall']['tipover_rate']:.3f}; "
+          f"table {result.table_path}, summary {result.summary_path}")
+    return 0
+
+
 # --- parser ------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -246,6 +278,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", help="log to analyse instead of the embedded virtual experiment")
     p.add_argument("--json", metavar="PATH", help="also write the summary here")
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("import", help="convert a ROS 1 or ROS 2 bag to a log (CSV or Parquet)",
+                       description="Convert a ROS bag (ROS 1 .bag file or ROS 2 bag directory) to the symslide "
+                                   "log format: topics, units and frames as the mapping TOML says "
+                                   "(see symslide.io.rosbag), resampled onto one time base.")
+    p.add_argument("bag", help="ROS 1 .bag file or ROS 2 bag directory")
+    p.add_argument("--map", required=True, metavar="MAPPING.toml", help="topic -> channel mapping")
+    p.add_argument("--out", required=True, metavar="LOG", help="output log (.csv or .parquet, plus .meta.json)")
+    p.add_argument("--json", metavar="PATH", help="write what was converted (topics, samples, span) here")
+    p.set_defaults(func=cmd_import)
+
+    p = sub.add_parser("campaign", help="run a grid or random design of simulations and aggregate tip-over rates",
+                       description="Run a campaign (TOML spec: scenarios x parameters x seeds, see "
+                                   "symslide.campaign) on a local process pool or a Dask cluster; resumable: "
+                                   "finished runs in OUT/runs are kept. Writes OUT/results.parquet and "
+                                   "OUT/summary.json.")
+    p.add_argument("spec", help="campaign spec (TOML)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: the spec's path without .toml)")
+    p.add_argument("--json", metavar="PATH", help="also write the summary here")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (tcp://host:8786); default: local pool")
+    p.add_argument("--workers", type=int, help="local pool size (default: all cores); 1 runs in this process")
+    p.add_argument("--fresh", action="store_true", help="discard finished runs in OUT and start over")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_campaign)
     return parser
 
 

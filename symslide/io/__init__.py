@@ -1,4 +1,4 @@
-"""Input and output: the symslide log format."""
+"""Input and output: the symslide log format, and ROS bags converted to it."""
 
 from symslide.io.log import (
     FORMAT,
@@ -12,8 +12,10 @@ from symslide.io.log import (
     read_log,
     write_log,
 )
+from symslide.io.rosbag import BagError, default_mapping, export_bag, import_bag, load_mapping
 
 __all__ = [
+    "BagError",
     "FORMAT",
     "OPTIONAL_COLUMN_PATTERNS",
     "QUATERNION_TOLERANCE",
@@ -21,6 +23,10 @@ __all__ = [
     "WHEEL_COLUMN_PREFIXES",
     "Log",
     "LogError",
+    "default_mapping",
+    "export_bag",
+    "import_bag",
+    "load_mapping",
     "optional_columns",
     "read_log",
     "write_log",
