@@ -6,6 +6,8 @@ measurements to its inputs and its outputs back (the shell: state, sanitizing, c
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .. import model
@@ -21,7 +23,8 @@ __all__ = ["NormalForceController", "ImpedanceController", "CONTROLLERS", "make_
 def planar_angle(quat) -> float:
     """Planar body angle (about -y) of a quaternion that rotates about y only."""
     w, _, y, _ = np.asarray(quat, dtype=float)
-    return float(-2.0 * np.arctan2(y, w))
+    # libm's atan2 (math), as the generated C calls it: numpy's may use other (SIMD) variants.
+    return float(-2.0 * math.atan2(float(y), float(w)))
 
 
 def planar_quaternion(theta: float) -> np.ndarray:
@@ -128,8 +131,13 @@ CONTROLLERS = {"normal-force": NormalForceController, "impedance": ImpedanceCont
 
 def make_controller(name: str, geometry: EndEffector, vehicle: Vehicle = Vehicle(), gains: Gains = Gains(),
                     rate_hz: float = 100.0) -> Controller:
+    if name == "generated-c":  # the generated C controller (symslide.codegen), built on first use
+        from ..codegen.bindings import GeneratedController
+
+        return GeneratedController(geometry, vehicle, gains, rate_hz)
     try:
         cls = CONTROLLERS[name]
     except KeyError:
-        raise ValueError(f"controller.name: unknown controller {name!r}; known: {sorted(CONTROLLERS)}") from None
+        known = sorted([*CONTROLLERS, "generated-c"])
+        raise ValueError(f"controller.name: unknown controller {name!r}; known: {known}") from None
     return cls(geometry, vehicle, gains, rate_hz)
