@@ -61,6 +61,11 @@ class Derivation:
         self.programs: list[Program] = []
         self.functions: list[ca.Function] = []
         self.sections: list[str] = []
+        self.dependencies: list[Path] = []
+
+    def depends_on(self, *paths: str | Path) -> None:
+        """Record other derivations' artifacts this one composes, so that they count as its sources."""
+        self.dependencies += [Path(p) for p in paths]
 
     def add(self, program: Program, numpy: bool = True) -> ca.Function:
         """Register a program; returns its casadi Function (for composing further functions)."""
@@ -104,7 +109,7 @@ class Derivation:
         return files
 
     def sources(self) -> list[Path]:
-        return [self.script.resolve(), *symbolic_sources()]
+        return [self.script.resolve(), *symbolic_sources(), *(p.resolve() for p in self.dependencies)]
 
     def write(self) -> list[Path]:
         """Write the artifacts and update this derivation's entry in the manifest."""
