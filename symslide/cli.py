@@ -14,7 +14,7 @@ import numpy as np
 
 __all__ = ["main", "CliError"]
 
-DERIVATIONS = ("force_angle", "planar", "spatial", "control")
+DERIVATIONS = ("force_angle", "planar", "spatial", "control", "closed_loop")
 
 
 class CliError(Exception):
