@@ -159,6 +159,53 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- codegen -----------------------------------------------------------------------------
+def cmd_codegen(args: argparse.Namespace) -> int:
+    from .codegen import generator
+    from .codegen.generator import CodegenError
+
+    if not (args.out or args.verify or args.check):
+        raise CliError("codegen: give --out DIR (generate), --verify (prove it) and/or --check DIR (staleness)")
+    payload: dict[str, Any] = {}
+    try:
+        if args.check:
+            problems = generator.stale(args.check)
+            payload["check"] = {"folder": args.check, "stale": problems}
+            for line in problems:
+                print(f"stale: {line}", file=sys.stderr)
+            if problems:
+                _write_json(args.json, payload)
+                print(f"codegen: {args.check} is stale; regenerate with `symslide codegen --out {args.check}`",
+                      file=sys.stderr)
+                return 1
+            print(f"codegen: {args.check} is up to date")
+        if args.out:
+            written = generator.write(args.out, args.wheels)
+            payload["generated"] = {"out": args.out, "files": [str(p) for p in written]}
+            print(f"codegen: {len(written)} files in {args.out}; build with `make -C {args.out}`")
+    except CodegenError as exc:
+        raise CliError(f"codegen: {exc}") from None
+    if args.verify:
+        from .codegen.verify import verify
+
+        duration = None if args.full else args.duration
+        result = verify(scenarios=args.scenarios, plants=args.plants, duration=duration, cases_per_set=args.cases,
+                        seed=args.seed, directory=args.out, jobs=args.jobs,
+                        progress=None if args.quiet else (lambda msg: print(msg, flush=True)))
+        if "generated" in payload:
+            result["details"]["generated"] = payload["generated"]
+        payload = result
+        d = result["differential"]
+        print(f"codegen --verify: {'passed' if result['passed'] else 'FAILED'}; differential {d['cases']} cases, "
+              f"max abs error {d['max_abs_error']:.3g}, {d['mode_mismatches']} mode/flag mismatches; "
+              f"{sum(r['same_outcome'] and r['max_abs_state_diff'] <= 1e-9 for r in result['closed_loop'])}/"
+              f"{len(result['closed_loop'])} closed loops match")
+        _write_json(args.json, payload)
+        return 0 if result["passed"] else 1
+    _write_json(args.json, payload)
+    return 0
+
+
 # --- studies -----------------------------------------------------------------------------
 def cmd_study(args: argparse.Namespace) -> int:
     from .studies import STUDIES
@@ -253,7 +300,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Simulate a scenario (a TOML file or a preset) with the complementarity-"
                                    "contact plant, the low-level system, the sensors and a controller.")
     p.add_argument("scenario", help="scenario TOML file or preset name (see symslide.sim.scenario.PRESET_NAMES)")
-    p.add_argument("--controller", choices=["normal-force", "impedance"], help="override the scenario's controller")
+    p.add_argument("--controller", choices=["normal-force", "impedance", "generated-c"],
+                   help="override the scenario's controller (generated-c: the generated C normal-force controller)")
     p.add_argument("--plant", choices=["symslide", "compiled", "mujoco"], default="symslide",
                    help="the plant: symslide (Python), compiled (the same, generated C), or the MuJoCo peer")
     p.add_argument("--duration", type=float, help="override the scenario's duration, s")
@@ -261,6 +309,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="PATH", help="write the summary (tip-over intervals, max |e_n|, residual)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_simulate)
+
+    from .codegen.verify import CLOSED_LOOP_DURATION, CLOSED_LOOP_SCENARIOS
+
+    p = sub.add_parser("codegen", help="generate the C controller, check it is current, prove it against Python",
+                       description="Generate the C99 normal-force controller from the derived model (DIR/"
+                                   "symslide_controller.h/.c, generated laws, Makefile, README, C tests); --verify "
+                                   "runs the differential test and the closed loops against the Python controller.")
+    p.add_argument("--out", metavar="DIR", help="write the generated controller here (then `make -C DIR`)")
+    p.add_argument("--wheels", type=int, nargs="+", default=[2, 3, 4, 5, 6], metavar="N",
+                   help="wheel counts to serve (2 = planar; default 2 3 4 5 6)")
+    p.add_argument("--check", metavar="DIR", help="fail (exit 1) when DIR is stale against the derived model")
+    p.add_argument("--verify", action="store_true", help="differential test and closed loops (DIR's C if --out)")
+    p.add_argument("--json", metavar="PATH", help="write the verification (or generation) report here")
+    p.add_argument("--scenarios", nargs="+", default=list(CLOSED_LOOP_SCENARIOS), metavar="NAME",
+                   help="closed-loop scenarios (default: the paper's)")
+    p.add_argument("--plants", nargs="+", default=["symslide", "mujoco"], choices=["symslide", "compiled", "mujoco"],
+                   help="closed-loop plants (default: symslide mujoco)")
+    p.add_argument("--duration", type=float, default=CLOSED_LOOP_DURATION,
+                   help=f"simulated seconds per closed-loop run (default {CLOSED_LOOP_DURATION:g})")
+    p.add_argument("--full", action="store_true", help="run every scenario to its own end")
+    p.add_argument("--cases", type=int, default=8000, help="differential cases per wheel count and parameter set")
+    p.add_argument("--seed", type=int, default=0, help="seed of the differential cases")
+    p.add_argument("--jobs", type=int, default=2, help="parallel processes for the closed loops")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=cmd_codegen)
 
     p = sub.add_parser("study", help="run one study of the paper", description="Run one study; see `reproduce` for all.")
     p.add_argument("name", help="study name (force-angle, design-guidelines, ...)")

@@ -1,16 +1,19 @@
 """The generated C controller: generation from the derived casadi Functions, build, ctypes bindings, verification."""
 
-from .generator import CodegenError, render, stale, write
-from .layout import MAX_WHEELS, SUPPORTED_WHEELS
+from __future__ import annotations
+
+import importlib
 
 __all__ = ["CodegenError", "render", "write", "stale", "MAX_WHEELS", "SUPPORTED_WHEELS", "GeneratedController",
-           "load_library"]
+           "load_library", "verify"]
+
+# Loaded on first use: the CLI parser reads verify's defaults without importing casadi.
+_WHERE = {"CodegenError": "generator", "render": "generator", "write": "generator", "stale": "generator",
+          "MAX_WHEELS": "layout", "SUPPORTED_WHEELS": "layout", "GeneratedController": "bindings",
+          "load_library": "bindings", "verify": "verify"}
 
 
 def __getattr__(name):
-    # The bindings import the control and sim packages; load them on first use only.
-    if name in ("GeneratedController", "load_library"):
-        from . import bindings
-
-        return getattr(bindings, name)
-    raise AttributeError(name)
+    if name in _WHERE:
+        return getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,38 @@
+"""Generator entry point: write the C controller into codegen/generated (or DIR) and check it builds.
+
+Usage: ``python codegen/generate.py [DIR] [--wheels N ...] [--no-build]``; the same as
+``symslide codegen --out DIR`` followed by ``make -C DIR check``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))  # run from a checkout without installing
+
+from symslide.codegen import generator  # noqa: E402
+
+__all__ = ["main"]
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("out", nargs="?", default=str(HERE / "generated"), help="output folder (default codegen/generated)")
+    parser.add_argument("--wheels", type=int, nargs="+", default=list(generator.SUPPORTED_WHEELS))
+    parser.add_argument("--no-build", action="store_true", help="only write the sources")
+    args = parser.parse_args(argv)
+    for path in generator.write(args.out, args.wheels):
+        print(path)
+    if args.no_build:
+        return 0
+    proc = subprocess.run(["make", "-C", args.out, "all", "check"])
+    subprocess.run(["make", "-C", args.out, "clean"], capture_output=True)
+    return proc.returncode
+
+
+if __name__ == "__main__":
+    sys.exit(main())
