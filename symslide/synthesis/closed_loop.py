@@ -165,6 +165,7 @@ class SampledLoop:
         self.n = n = p.geometry.n_wheels
         if n < 3:
             raise ValueError(f"geometry.n_wheels: the sampled spatial loop needs >= 3 wheels, got {n}")
+        p.substeps  # validates the rates
         self.mode = (1 << n) - 1 if mode is None else int(mode)
         self.rhs = model.function(f"closed_loop_{n}_mode{self.mode}")
         self.controller = model.function(f"normal_force_controller_{n}")
@@ -190,98 +191,125 @@ class SampledLoop:
                     T_a=t["actuator_lag"], T_f=t["pressure_filter"], gamma=t["pressure_gain"] * ones,
                     bias=t["pressure_bias"] * ones, K_o=t["observer_gain"])
 
-    # --- the map -----------------------------------------------------------------------------
+    # --- the symbolic pieces -----------------------------------------------------------------
+    def _symbols(self):
+        n = self.n
+        sym = dict(z=ca.MX.sym("z", self.nz), d=ca.MX.sym("d", 6), k_n=ca.MX.sym("k_n"), v=ca.MX.sym("v", n),
+                   theta=ca.MX.sym("theta", len(THETA)), ref=ca.MX.sym("ref", 7))
+        return sym
+
+    def _rates(self, x, w_a, p_f, w_hat, u, d, th):
+        return self.rhs(x=x, w_a=w_a, p_f=p_f, w_hat=w_hat, u=u, d=d, **self._rhs_params(th))
+
+    def _control(self, x, reading, w_hat, integral, k_n, noise, ref, th):
+        p, gains, b = self.params, self.params.gains, self.params.believed
+        R = model.function("kinematics_spatial")(x[3:7], ca.DM.zeros(6))[2]
+        return self.controller(
+            fn=reading + noise, p=x[:3], quat=x[3:7], v=ca.mtimes(R, x[7:10]), omega=x[10:13], est_fz=w_hat,
+            ref_p=ref[:3], ref_v=ca.DM.zeros(3), ref_a=ca.DM.zeros(3), ref_quat=ref[3:7],
+            ref_fz=th[THETA.index("push_force")], integral=integral, k_p=gains.k_p, k_d=gains.k_d, k_R=gains.k_R,
+            k_w=gains.k_w, k_force=[gains.k_f, gains.k_I], tau_max=gains.torque_limit(), delta_F=gains.delta_F,
+            dt=1.0 / p.rate_hz, m=b.mass, J=b.inertia_entries, g=b.gravity, k_n=ca.repmat(k_n, self.n, 1),
+            points=p.geometry.contact_points.ravel())
+
+    def _reading(self, parts, pressure):
+        p = self.params
+        if p.pressure_delay_steps > 0:
+            return parts["p_held"]
+        return parts["p_f"] if p.pressure_filter > 0 else pressure
+
     def _build(self):
-        p, n = self.params, self.n
-        z, d, k_n = ca.MX.sym("z", self.nz), ca.MX.sym("d", 6), ca.MX.sym("k_n")
-        noise, th = ca.MX.sym("v", n), ca.MX.sym("theta", len(THETA))
-        ref = ca.MX.sym("ref", 7)  # ref_p, ref_quat (static push: zero reference velocity)
-        push = th[THETA.index("push_force")]
+        """Equilibrium conditions (Newton, in the chart) and the terms of the exact sampled linearization."""
+        n, p = self.n, self.params
+        S = self._symbols()
+        z, d, k_n, noise, th, ref = (S[k] for k in ("z", "d", "k_n", "v", "theta", "ref"))
         parts = self._split(z)
-        rp = self._rhs_params(th)
-        gains, b = p.gains, p.believed
-        filtered, delayed = p.pressure_filter > 0, p.pressure_delay_steps > 0
-        kin = model.function("kinematics_spatial")
-
-        def rates(x, w_a, p_f, w_hat, u, d=d):
-            return self.rhs(x=x, w_a=w_a, p_f=p_f, w_hat=w_hat, u=u, d=d, **rp)
-
-        def control(x, reading, w_hat, integral):
-            R = kin(x[3:7], ca.DM.zeros(6))[2]
-            return self.controller(
-                fn=reading + noise, p=x[:3], quat=x[3:7], v=ca.mtimes(R, x[7:10]), omega=x[10:13], est_fz=w_hat,
-                ref_p=ref[:3], ref_v=ca.DM.zeros(3), ref_a=ca.DM.zeros(3), ref_quat=ref[3:7], ref_fz=push,
-                integral=integral, k_p=gains.k_p, k_d=gains.k_d, k_R=gains.k_R, k_w=gains.k_w,
-                k_force=[gains.k_f, gains.k_I], tau_max=gains.torque_limit(), delta_F=gains.delta_F,
-                dt=1.0 / p.rate_hz, m=b.mass, J=b.inertia_entries, g=b.gravity, k_n=ca.repmat(k_n, n, 1),
-                points=p.geometry.contact_points.ravel())
-
         x, w_a, p_f, w_hat = parts["x"], parts["w_a"], parts["p_f"], parts["w_hat"]
-        now = rates(x, w_a, p_f, w_hat, parts["u_prev"], ca.DM.zeros(6))  # readings do not depend on d
-        reading = parts["p_held"] if delayed else (p_f if filtered else now["pressure"])
-        ctrl = control(x, reading, w_hat, parts["integral"])
-        u_new = ctrl["wrench"]
-        h, sizes = p.plant_dt, [0, 13, 19, 19 + n, 20 + n]
+        filtered, delayed = p.pressure_filter > 0, p.pressure_delay_steps > 0
+        now = self._rates(x, w_a, p_f, w_hat, parts["u_prev"], ca.DM.zeros(6), th)  # readings do not depend on d
+        ctrl = self._control(x, self._reading(parts, now["pressure"]), w_hat, parts["integral"], k_n, noise, ref, th)
+        u = ctrl["wrench"]
+        # Equilibrium of the static push: every rate zero at the held command u = controller(z).
+        cont = self._rates(x, w_a, p_f, w_hat, u, d, th)
+        eqs = [cont["x_dot"], cont["w_a_dot"], cont["w_hat_dot"], ctrl["integral_next"] - parts["integral"],
+               u - parts["u_prev"], (cont["pressure"] - p_f) if filtered else p_f,
+               ((p_f if filtered else cont["pressure"]) - parts["p_held"]) if delayed else parts["p_held"]]
+        eqs, fn_eq, u_eq = (ca.substitute(e, noise, ca.DM.zeros(n)) for e in (ca.vertcat(*eqs), cont["f_n"], u))
+        self.equations = ca.Function("equilibrium_conditions", [z, d, k_n, ref, th], [eqs, fn_eq, u_eq],
+                                     ["z", "d", "k_n", "ref", "theta"], ["residual", "f_n", "u"])
+        q0, xi = ca.MX.sym("q0", 4), ca.MX.sym("xi", self.nz - 1)
+        zc = self._chart_state(q0, xi)
+        res = self.equations(z=zc, d=d, k_n=k_n, ref=ref, theta=th)["residual"]
+        self.newton = ca.Function("newton", [xi, q0, d, k_n, ref, th], [res, ca.jacobian(res, xi), zc]).expand()
+        # Continuous-time plant + low level + sensors, linearized in the chart: s = (xi_x 12, w_a, p_f, w_hat).
+        cparts = self._split(zc)
+        u_in = ca.MX.sym("u", 6)
+        r = self._rates(cparts["x"], cparts["w_a"], cparts["p_f"], cparts["w_hat"], u_in, d, th)
+        ns = 19 + n  # s = xi[:ns]; the integral is xi[ns]
+        d_s = lambda e: ca.jacobian(e, xi)[:, :ns]  # noqa: E731
+        d_I = lambda e: ca.jacobian(e, xi)[:, ns]  # noqa: E731
+        x_sym = ca.MX.sym("x", 13)
+        to_chart = ca.Function("to_chart", [x_sym, q0], [ca.jacobian(self._to_chart(q0, x_sym), x_sym)])
+        chart_rate = ca.mtimes(to_chart(cparts["x"], q0), r["x_dot"])
+        s_dot = ca.vertcat(chart_rate, r["w_a_dot"], r["p_f_dot"] if filtered else ca.MX.zeros(n), r["w_hat_dot"])
+        plant = [d_s(s_dot), ca.jacobian(s_dot, u_in), ca.jacobian(s_dot, d), d_s(r["pressure"]), d_s(r["f_n"])]
+        self.plant_terms = ca.Function("plant_terms", [xi, q0, u_in, d, th], plant,
+                                       ["xi", "q0", "u", "d", "theta"], ["A_c", "B_u", "B_d", "C_p", "C_f"]).expand()
+        # The controller at a sample, linearized: u = U_s s + U_I I + U_m m + ..., U_m affine in k_n.
+        meas = ca.MX.sym("m", n)
+        cmd = self._control(cparts["x"], meas, cparts["w_hat"], cparts["integral"], k_n, ca.DM.zeros(n), ref, th)
+        U_m = ca.jacobian(cmd["wrench"], meas)
+        terms = [d_s(cmd["wrench"]), d_I(cmd["wrench"]), U_m, ca.jacobian(U_m, k_n), d_s(cmd["integral_next"]),
+                 d_I(cmd["integral_next"]), ca.jacobian(cmd["integral_next"], meas),
+                 ca.jacobian(cmd["e_n"], meas), cmd["wrench"], cmd["e_n"], cmd["mode"]]
+        self.controller_terms = ca.Function(
+            "controller_terms", [xi, q0, meas, k_n, ref, th], terms,
+            ["xi", "q0", "m", "k_n", "ref", "theta"],
+            ["U_s", "U_I", "U_m", "dU_m_dk", "E_s", "E_I", "E_m", "C_e", "u", "e_n", "mode"]).expand()
+
+    def _chart_state(self, q0, xi):
+        return ca.vertcat(xi[:3], _chart(q0, xi[3:6]), xi[6:])
+
+    def _to_chart(self, q0, x):
+        return ca.vertcat(x[:3], _chart_inverse(q0, x[3:7]), x[7:])
+
+    @functools.cached_property
+    def rk4_step(self) -> ca.Function:
+        """The nonlinear map of one period (RK4 at the plant step, command held, delays inside): a cross-check
+        of the exact linearization at moderate stiffness (RK4 needs h |lambda| < 2.8 on the contact modes)."""
+        p, n = self.params, self.n
+        S = self._symbols()
+        z, d, k_n, noise, th, ref = (S[k] for k in ("z", "d", "k_n", "v", "theta", "ref"))
+        parts = self._split(z)
+        filtered, delayed = p.pressure_filter > 0, p.pressure_delay_steps > 0
+        now = self._rates(parts["x"], parts["w_a"], parts["p_f"], parts["w_hat"], parts["u_prev"],
+                          ca.DM.zeros(6), th)
+        ctrl = self._control(parts["x"], self._reading(parts, now["pressure"]), parts["w_hat"], parts["integral"],
+                             k_n, noise, ref, th)
+        u_new, h, cuts = ctrl["wrench"], p.plant_dt, [0, 13, 19, 19 + n, 20 + n]
 
         def f(y, u):
-            r = rates(*ca.vertsplit(y, sizes), u)
+            r = self._rates(*ca.vertsplit(y, cuts), u, d, th)
             return ca.vertcat(r["x_dot"], r["w_a_dot"], r["p_f_dot"] if filtered else ca.MX.zeros(n),
                               r["w_hat_dot"]), r["pressure"]
 
-        u_hold = ca.MX.sym("u_hold", 6)
-        y = ca.vertcat(x, w_a, p_f, w_hat)
-        p_held = ca.MX.zeros(n)
-        steps = p.substeps
+        y = ca.vertcat(parts["x"], parts["w_a"], parts["p_f"], parts["w_hat"])
+        p_held, steps = ca.MX.zeros(n), p.substeps
         for j in range(steps):
-            u = parts["u_prev"] if j < p.actuator_delay_steps else u_hold
-            if delayed and j == steps - p.pressure_delay_steps:
-                p_held = f(y, u)[1]
+            u = parts["u_prev"] if j < p.actuator_delay_steps else u_new
+            if delayed and j == steps - p.pressure_delay_steps:  # the delay line holds the (filtered) reading
+                p_held = y[19:19 + n] if filtered else f(y, u)[1]
             k1 = f(y, u)[0]
             k2 = f(y + h / 2 * k1, u)[0]
             k3 = f(y + h / 2 * k2, u)[0]
             k4 = f(y + h * k3, u)[0]
             y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
             y = ca.vertcat(y[:3], y[3:7] / ca.norm_2(y[3:7]), y[7:])
-        if not filtered:  # unused states decay at once instead of showing as eigenvalues at 1
+        if not filtered:
             y = ca.vertcat(y[:19], ca.MX.zeros(n), y[19 + n:])
-        # One period with the command u held: everything but the controller.
-        self.propagate = ca.Function("propagate", [z, u_hold, d, th], [y, p_held],
-                                     ["z", "u", "d", "theta"], ["y_next", "p_held"])
-        self.command = ca.Function("command", [z, k_n, noise, ref, th],
-                                   [u_new, ctrl["integral_next"], ctrl["e_n"], ctrl["mode"], now["f_n"]],
-                                   ["z", "k_n", "v", "ref", "theta"], ["u", "integral_next", "e_n", "mode", "f_n"])
-        head, held = self.propagate(z, u_new, d, th)
-        z_next = ca.vertcat(head, ctrl["integral_next"], u_new, held)
-        self.step = ca.Function("sampled_loop", [z, d, k_n, noise, ref, th],
-                                [z_next, u_new, now["f_n"], ctrl["e_n"], ctrl["mode"]],
-                                ["z", "d", "k_n", "v", "ref", "theta"], ["z_next", "u", "f_n", "e_n", "mode"])
-        # Equilibrium of the static push: every rate zero at the held command u = controller(z).
-        cont = rates(x, w_a, p_f, w_hat, u_new)
-        eqs = [cont["x_dot"], cont["w_a_dot"], cont["w_hat_dot"], ctrl["integral_next"] - parts["integral"],
-               u_new - parts["u_prev"], (cont["pressure"] - p_f) if filtered else p_f,
-               (cont["pressure"] - parts["p_held"]) if delayed else parts["p_held"]]
-        eqs, fn_eq, u_eq = (ca.substitute(e, noise, ca.DM.zeros(n)) for e in (ca.vertcat(*eqs), cont["f_n"], u_new))
-        self.equations = ca.Function("equilibrium_conditions", [z, d, k_n, ref, th], [eqs, fn_eq, u_eq],
-                                     ["z", "d", "k_n", "ref", "theta"], ["residual", "f_n", "u"])
-        # The same in the chart: Newton terms and the linearization.
-        q0, xi = ca.MX.sym("q0", 4), ca.MX.sym("xi", self.nz - 1)
-        zc = ca.vertcat(xi[:3], _chart(q0, xi[3:6]), xi[6:])
-        res = self.equations(z=zc, d=d, k_n=k_n, ref=ref, theta=th)["residual"]
-        self.newton = ca.Function("newton", [xi, q0, d, k_n, ref, th], [res, ca.jacobian(res, xi), zc]).expand()
-        # Linearization, chain rule at the operating point (xi*, u*): A(k) = G_xi + G_u U_xi(k), with
-        # U_xi affine in k_n (the torque is k_n e_n + ...), so A(k) = A(k0) + (k - k0) G_u dU_xi/dk.
-        u_in = ca.MX.sym("u", 6)
-        head, held = self.propagate(zc, u_in, d, th)
-        cmd = self.command(z=zc, k_n=k_n, v=noise, ref=ref, theta=th)
-        G = ca.vertcat(head[:3], _chart_inverse(q0, head[3:7]), head[7:], cmd["integral_next"], u_in, held)
-        U_xi = ca.jacobian(cmd["u"], xi)
-        fn = self.equations(z=zc, d=d, k_n=k_n, ref=ref, theta=th)["f_n"]
-        self.jacobians = ca.Function(
-            "linearization", [xi, q0, d, k_n, noise, ref, th, u_in],
-            [ca.jacobian(G, xi), ca.jacobian(G, u_in), ca.jacobian(G, d), U_xi, ca.jacobian(U_xi, k_n),
-             ca.jacobian(cmd["u"], noise), ca.jacobian(fn, xi), ca.jacobian(cmd["e_n"], xi), cmd["u"], fn],
-            ["xi", "q0", "d", "k_n", "v", "ref", "theta", "u"],
-            ["G_xi", "G_u", "G_d", "U_xi", "dU_dk", "U_v", "C_f", "C_e", "u_star", "f_n"]).expand()
+        z_next = ca.vertcat(y, ctrl["integral_next"], u_new, p_held)
+        return ca.Function("sampled_loop", [z, d, k_n, noise, ref, th], [z_next, u_new, now["f_n"], ctrl["e_n"]],
+                           ["z", "d", "k_n", "v", "ref", "theta"], ["z_next", "u", "f_n", "e_n"])
 
     def state_names(self) -> list[str]:
         names = ["p_x", "p_y", "p_z", "dth_x", "dth_y", "dth_z", "v_x", "v_y", "v_z", "w_x", "w_y", "w_z"]
@@ -329,7 +357,12 @@ class SampledLoop:
             r = np.asarray(r).T
             return r, np.asarray(J).reshape(r.shape[1], m, S, order="F").transpose(2, 0, 1)
 
-        # Start from the command the controller gives at the resting guess, held and estimated.
+        # Start from the readings of an even share of the push and the command the controller gives there.
+        gain, bias = (thetas[:, THETA.index(k)] for k in ("pressure_gain", "pressure_bias"))
+        share = (gain * push / self.n + bias)[:, None]
+        nsz = 19 + self.n
+        xi[:, nsz - 1 - self.n:nsz - 1] = share
+        xi[:, nsz + 7:] = share
         for _ in range(2):
             _, _, zg = F(xi.T, q0, d.T, k, ref, thetas.T)
             u = np.asarray(self.equations.map(S)(zg, d.T, k, ref, thetas.T)[2]).T
@@ -338,7 +371,8 @@ class SampledLoop:
         r, J = evaluate(xi)
         limit = tol * np.maximum(1.0, push)
         for it in range(max_iter):
-            worst = np.max(np.abs(r), axis=1)
+            # Each residual in the units of its unknowns (rows of stiff contact are ~k larger).
+            worst = np.max(np.abs(r) / np.maximum(1.0, np.linalg.norm(J, axis=2)), axis=1)
             active = worst >= limit
             if not active.any():
                 break
@@ -364,29 +398,119 @@ class SampledLoop:
         fn = np.stack([np.asarray(self.equations(
             z=np.asarray(self.newton(xi[i], q0, d[i], k[i], ref, thetas[i])[2]).ravel(), d=d[i], k_n=k[i], ref=ref,
             theta=thetas[i])["f_n"]).ravel() for i in range(S)])
+        lost = np.flatnonzero(fn.min(axis=1) < self.params.gains.delta_F)
+        if lost.size:
+            i = int(lost[0])
+            raise LinearizationError(
+                f"equilibrium: model {i} settles without full contact (normal forces {fn[i].round(4).tolist()} N, "
+                f"delta_F = {self.params.gains.delta_F} N); theta = {dict(zip(THETA, thetas[i].round(6).tolist()))}, "
+                f"d = {d[i].tolist()}, k_n = {k[i]}")
         return xi, fn
 
     # --- linearization -----------------------------------------------------------------------
     def linearize(self, thetas=None, d=None, k_n: float = 0.5) -> list[Linearization]:
-        """The sampled loop linearized about each model's full-contact equilibrium (with static d)."""
+        """The sampled loop linearized about each model's full-contact equilibrium (with static d).
+
+        Exact zero-order-hold discretization of the continuous-time Jacobians (matrix exponentials
+        over the delay and the rest of the period), so stiff contact needs no small step.
+        """
         thetas = np.atleast_2d(self.params.theta() if thetas is None else np.asarray(thetas, float))
-        S, m = len(thetas), self.nz - 1
+        S = len(thetas)
         d = np.zeros((S, 6)) if d is None else np.broadcast_to(np.asarray(d, float), (S, 6))
-        xi, _ = self.equilibria(thetas, d, k_n)
+        xi, fn = self.equilibria(thetas, d, k_n)
         _, q0 = self._rest
-        ref, zero = self.reference(), np.zeros(self.n)
-        cmd = self.command.map(S)
+        ref, n = self.reference(), self.n
         zs = np.asarray(self.newton.map(S)(xi.T, q0, d.T, k_n, ref, thetas.T)[2])
-        u_star = np.asarray(cmd(zs, k_n, zero, ref, thetas.T)[0])
-        out = self.jacobians.map(S)(xi.T, q0, d.T, k_n, zero, ref, thetas.T, u_star)
-        G_xi, G_u, G_d, U_xi, dU, U_v, C_f, C_e, u, fn = (np.asarray(a) for a in out)
-        n, lin = self.n, []
-        for i in range(S):
-            col = lambda M, w: M[:, i * w:(i + 1) * w]  # noqa: E731
-            Gu = col(G_u, 6)
-            lin.append(Linearization(
-                A=col(G_xi, m) + Gu @ col(U_xi, m), A_k=Gu @ col(dU, 1).reshape(6, m, order="F"),
-                B_d=col(G_d, 6), B_v=Gu @ col(U_v, n), C_f=col(C_f, m), C_tau=col(U_xi, m)[3:6],
-                C_e=col(C_e, m), f_n=fn[:, i], tau=u[3:6, i], k_n=float(k_n), xi=xi[i],
-                state_names=self.state_names()))
-        return lin
+        parts = self._split(np.arange(self.nz))
+        u_star = zs[parts["u_prev"]]
+        meas = self._measured(zs, parts, fn, thetas)
+        P = [np.asarray(a) for a in self.plant_terms.map(S)(xi.T, q0, u_star, d.T, thetas.T)]
+        C = [np.asarray(a) for a in self.controller_terms.map(S)(xi.T, q0, meas, k_n, ref, thetas.T)]
+        return [self._discretize(i, P, C, xi[i], fn[i], k_n) for i in range(S)]
+
+    def _measured(self, zs, parts, fn, thetas):
+        """The pressure readings the controller sees at each equilibrium, (N, S)."""
+        p = self.params
+        if p.pressure_delay_steps > 0:
+            return zs[parts["p_held"]]
+        if p.pressure_filter > 0:
+            return zs[parts["p_f"]]
+        gain, bias = (thetas[:, THETA.index(k)] for k in ("pressure_gain", "pressure_bias"))
+        return (gain[:, None] * fn + bias[:, None]).T
+
+    def _discretize(self, i, P, C, xi, fn, k_n) -> Linearization:
+        from scipy.linalg import expm
+
+        p, n = self.params, self.n
+        ns = 19 + n
+        col = lambda M, w: M[:, i * w:(i + 1) * w]  # noqa: E731
+        A_c, B_u, B_d, C_p, C_f = (col(M, w) for M, w in zip(P, (ns, 6, 6, ns, ns)))
+        U_s, U_I, U_m, dU, E_s, E_I, E_m, C_e = (col(M, w) for M, w in zip(C[:8], (ns, 1, n, 1, ns, 1, n, n)))
+        dU = dU.reshape(6, n, order="F")
+        T, h = 1.0 / p.rate_hz, p.plant_dt
+        ta = min(p.actuator_delay_steps * h, T)
+        tp = T - p.pressure_delay_steps * h
+
+        def flow(tau):  # (Phi, Gamma_u, Gamma_d) of a segment of length tau, exact ZOH
+            M = np.zeros((ns + 12, ns + 12))
+            M[:ns, :ns], M[:ns, ns:ns + 6], M[:ns, ns + 6:] = A_c, B_u, B_d
+            E = expm(M * tau)
+            return E[:ns, :ns], E[:ns, ns:ns + 6], E[:ns, ns + 6:]
+
+        # Augmented state xi_k = (s, I, u_prev, p_held); the command u_k = U_s s + U_I I + U_m m_k.
+        m = ns + 1 + 6 + n
+        sl = dict(s=slice(0, ns), I=slice(ns, ns + 1), u=slice(ns + 1, ns + 7), h=slice(ns + 7, m))
+        reading = C_p.copy()  # the (filtered) reading as a function of s, before any delay
+        if p.pressure_filter > 0:
+            reading[:] = 0.0
+            reading[:, ns - 1 - n:ns - 1] = np.eye(n)
+        Mx = np.zeros((n, m))  # what the controller reads at sample k, as a function of xi_k
+        if p.pressure_delay_steps > 0:
+            Mx[:, sl["h"]] = np.eye(n)
+        else:
+            Mx[:, sl["s"]] = reading
+        Ux = np.zeros((6, m))
+        Ux[:, sl["s"]], Ux[:, sl["I"]] = U_s, U_I
+        Ux_k = dU @ Mx  # d(Ux)/dk_n: the torque k_n e_n is the only place k_n enters
+        Ux += U_m @ Mx
+        Phi1, Gu1, Gd1 = flow(ta)
+        Phi2, Gu2, Gd2 = flow(T - ta)
+
+        def propagate(Ux):
+            A = np.zeros((m, m))
+            s_mid = np.zeros((ns, m))  # s at the end of the delay segment, over xi_k
+            s_mid[:, sl["s"]], s_mid[:, sl["u"]] = Phi1, Gu1
+            A[sl["s"]] = Phi2 @ s_mid + Gu2 @ Ux
+            A[sl["I"], sl["s"]], A[sl["I"], sl["I"]] = E_s, E_I
+            A[sl["I"]] += E_m @ Mx
+            A[sl["u"]] = Ux
+            if p.pressure_filter <= 0:  # unused filter states: zero instead of eigenvalues at 1
+                A[ns - 1 - n:ns - 1] = 0.0
+            if p.pressure_delay_steps > 0:  # the reading sampled at tp, inside one of the two segments
+                if tp <= ta:
+                    Pt, Gt, _ = flow(tp)
+                    s_t = np.zeros((ns, m))
+                    s_t[:, sl["s"]], s_t[:, sl["u"]] = Pt, Gt
+                else:
+                    Pt, Gt, _ = flow(tp - ta)
+                    s_t = Pt @ s_mid + Gt @ Ux
+                A[sl["h"]] = reading @ s_t
+            return A
+
+        A = propagate(Ux)
+        A_k = propagate(Ux + Ux_k) - A  # exactly affine in k_n at this operating point
+        B_dist = np.zeros((m, 6))
+        B_dist[sl["s"]] = Phi2 @ Gd1 + Gd2
+        B_v = np.zeros((m, n))
+        B_v[sl["s"]] = Gu2 @ U_m
+        B_v[sl["u"]] = U_m
+        B_v[sl["I"]] = E_m
+        Cf = np.zeros((n, m))
+        Cf[:, sl["s"]] = C_f
+        Ce = C_e @ Mx
+        Ctau = Ux[3:6]
+        u_star = col(C[8], 1).ravel()
+        names = self.state_names()
+        names = names[:ns] + ["integral"] + [f"u_prev{j}" for j in range(6)] + [f"p_held{j + 1}" for j in range(n)]
+        return Linearization(A=A, A_k=A_k, B_d=B_dist, B_v=B_v, C_f=Cf, C_tau=Ctau, C_e=Ce, f_n=fn,
+                             tau=u_star[3:6], k_n=float(k_n), xi=xi, state_names=names)
