@@ -1,0 +1,195 @@
+"""Fitting effect parameters: Gauss-Newton on the window predictor, scored on held-out windows.
+
+The window predictor steps a complementarity-contact plant, which is not differentiable (contact
+modes switch), so the Jacobian of the residuals is taken by *central finite differences* over the
+short-window predictor, all perturbed parameter vectors in one batch. Each Gauss-Newton step is
+a box-constrained, Levenberg-damped linear least-squares problem solved with casadi's QP solver
+(qrqp), in scaled parameters (each parameter divided by a typical magnitude, or its logarithm for
+stiffness and damping). Confidence intervals come from the cluster-robust (sandwich) covariance
+with prediction windows as clusters: residuals inside one window are strongly correlated, and the
+sandwich also absorbs a misfit that is not white noise. Identifiability: the SVD of the scaled
+Jacobian (dead directions), the change of cost per unit step of each parameter, and parameter
+correlations above 0.95.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .base import DiscrepancyError
+from .effects import Effect
+from .replay import WindowPredictor
+
+__all__ = ["Objective", "FitResult", "gauss_newton"]
+
+
+class Objective:
+    """Weighted residual vector of a predictor: r = (prediction - measurement) / floor, per channel."""
+
+    def __init__(self, predictor: WindowPredictor, floors: dict[str, float]):
+        self.predictor = predictor
+        self.floors = floors
+        self.channels = [c for c in predictor.channels if c in floors]
+
+    def residuals(self, K) -> tuple[np.ndarray, dict]:
+        """(V, W, m) weighted residuals per window, and the raw per-channel residuals."""
+        pred = self.predictor.predict(K)
+        r = np.concatenate([pred.residuals[c] / self.floors[c] for c in self.channels], axis=2)
+        return r, pred.residuals
+
+    def cost(self, K) -> np.ndarray:
+        r, _ = self.residuals(K)
+        return np.sum(r ** 2, axis=(1, 2))
+
+
+@dataclass
+class FitResult:
+    """One fit: parameter values (reported units), CI, and diagnostics."""
+
+    knobs: dict  # knob -> value
+    values: dict  # "effect.param" -> value
+    ci: dict  # "effect.param" -> [lo, hi]
+    cost: float
+    cost_start: float
+    iterations: int
+    n_windows: int
+    n_residuals: int
+    singular_values: list
+    dead: list  # parameters whose unit step changes the cost by less than 1 (one noise variance)
+    correlated: list  # [(a, b, rho)] with |rho| > 0.95
+    history: list = field(default_factory=list)
+    message: str = ""
+
+
+def _to_u(p, value):
+    return np.log(value) / p.scale if p.log else value / p.scale
+
+
+def _from_u(p, u):
+    return np.exp(u * p.scale) if p.log else u * p.scale
+
+
+def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[Effect, object]],
+                 max_iterations: int = 8, fd_step: float = 0.05, tol: float = 1e-3) -> FitResult:
+    """Fit the parameters ``params`` ((effect, Parameter) pairs) starting from knob vector ``K0``.
+
+    Parameters
+    ----------
+    objective : Objective
+    K0 : (n_knobs,) array
+        Start, and the values of every knob not fitted.
+    params : list of (Effect, Parameter)
+    max_iterations, fd_step, tol
+        Iteration limit, central-difference step in scaled units, and the relative cost decrease
+        below which the fit stops.
+
+    Raises
+    ------
+    DiscrepancyError
+        If the QP of a Gauss-Newton step fails (the message carries H, g and the bounds).
+    """
+    import casadi as ca
+
+    kn = objective.predictor.knobs
+    idx = [kn.index(p.knob) for _, p in params]
+    P = len(params)
+    lo = np.array([_to_u(p, max(p.lower, 1e-300) if p.log else p.lower) for _, p in params])
+    hi = np.array([_to_u(p, p.upper) for _, p in params])
+    u = np.clip(np.array([_to_u(p, K0[i]) for (_, p), i in zip(params, idx)]), lo, hi)
+
+    def knobs_of(U):
+        U = np.atleast_2d(U)
+        K = np.tile(K0, (len(U), 1))
+        for j, ((_, p), i) in enumerate(zip(params, idx)):
+            K[:, i] = _from_u(p, U[:, j])
+        return K
+
+    r0, _ = objective.residuals(knobs_of(u))
+    r0 = r0[0]
+    cost = cost_start = float(np.sum(r0 ** 2))
+    W = r0.shape[0]
+    history = [cost]
+    lam = 1e-3
+    qp = None
+    it = 0
+    J = np.zeros((W, r0.shape[1], P))
+    r = r0
+    message = "converged"
+    for it in range(1, max_iterations + 1):
+        U = np.vstack([u] + [u + s * fd_step * e for e in np.eye(P) for s in (1, -1)])
+        U = np.clip(U, lo - 10 * fd_step, hi + 10 * fd_step)
+        R, _ = objective.residuals(knobs_of(U))
+        r = R[0]
+        for j in range(P):
+            J[..., j] = (R[1 + 2 * j] - R[2 + 2 * j]) / (U[1 + 2 * j, j] - U[2 + 2 * j, j])
+        cost = float(np.sum(r ** 2))
+        Jf, rf = J.reshape(-1, P), r.reshape(-1)
+        H = Jf.T @ Jf
+        g = Jf.T @ rf
+        if qp is None:
+            x = ca.SX.sym("du", P)
+            Hs, gs = ca.SX.sym("H", P, P), ca.SX.sym("g", P)
+            qp = ca.qpsol("gn_step", "qrqp", {"x": x, "f": 0.5 * x.T @ (Hs @ x) + gs.T @ x, "p": ca.vertcat(ca.vec(Hs), gs)},
+                          {"print_iter": False, "print_header": False, "error_on_fail": False})
+        damp = lam * max(float(np.max(np.diag(H))), 1e-12)
+        Hd = H + damp * np.eye(P)
+        sol = qp(x0=np.zeros(P), p=np.concatenate([Hd.ravel(order="F"), g]), lbx=lo - u, ubx=hi - u)
+        if not qp.stats()["success"]:
+            raise DiscrepancyError(f"Gauss-Newton step: the QP failed ({qp.stats()['return_status']}) for "
+                                   f"parameters {[f'{e.name}.{p.name}' for e, p in params]} at u = {u.tolist()}: "
+                                   f"H = {Hd.tolist()}, g = {g.tolist()}, bounds {(lo - u).tolist()} .. {(hi - u).tolist()}")
+        du = np.asarray(sol["x"]).ravel()
+        # Line search on the step, in one batch: full, half, quarter.
+        trial = np.vstack([u + a * du for a in (1.0, 0.5, 0.25)])
+        costs = objective.cost(knobs_of(trial))
+        best = int(np.argmin(costs))
+        if costs[best] < cost:
+            decrease = (cost - costs[best]) / max(cost, 1e-300)
+            u = trial[best]
+            history.append(float(costs[best]))
+            lam = max(lam / 3, 1e-6)
+            if decrease < tol:
+                break
+        else:
+            lam *= 10
+            history.append(cost)
+            if lam > 1e4:
+                message = "no decrease along the damped Gauss-Newton step"
+                break
+    else:
+        message = f"stopped after {max_iterations} iterations"
+    # Final Jacobian at the solution for the covariance and the diagnostics.
+    U = np.vstack([u] + [u + s * fd_step * e for e in np.eye(P) for s in (1, -1)])
+    R, _ = objective.residuals(knobs_of(U))
+    r = R[0]
+    for j in range(P):
+        J[..., j] = (R[1 + 2 * j] - R[2 + 2 * j]) / (U[1 + 2 * j, j] - U[2 + 2 * j, j])
+    cost = float(np.sum(r ** 2))
+    Jf = J.reshape(-1, P)
+    H = Jf.T @ Jf
+    sv = np.linalg.svd(Jf, compute_uv=False)
+    Hinv = np.linalg.pinv(H)
+    scores = np.einsum("wmp,wm->wp", J, r)  # per-window gradient contributions
+    meat = scores.T @ scores
+    cov = Hinv @ meat @ Hinv * (W / max(W - P, 1))
+    from scipy.stats import t as student
+
+    q = float(student.ppf(0.975, max(W - P, 1)))
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    values, ci, knobs_out = {}, {}, {}
+    K = knobs_of(u)[0]
+    for j, ((e, p), i) in enumerate(zip(params, idx)):
+        key = f"{e.name}.{p.name}"
+        values[key] = float(K[i])
+        knobs_out[p.knob] = float(K[i])
+        ci[key] = [float(_from_u(p, u[j] - q * sd[j])), float(_from_u(p, u[j] + q * sd[j]))]
+    dead = [f"{e.name}.{p.name}" for j, (e, p) in enumerate(params) if float(H[j, j]) < 1.0]
+    d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    corr = cov / np.outer(d, d)
+    names = [f"{e.name}.{p.name}" for e, p in params]
+    correlated = [(names[a], names[b], float(corr[a, b])) for a in range(P) for b in range(a + 1, P)
+                  if abs(corr[a, b]) > 0.95]
+    return FitResult(knobs_out, values, ci, cost, cost_start, it, W, int(r.size), sv.tolist(), dead,
+                     correlated, history, message)

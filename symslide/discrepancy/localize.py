@@ -1,0 +1,88 @@
+"""Where the model and the measurement disagree: residuals per channel and region vs the noise floor.
+
+A residual channel's *gap* is the RMS of its multi-step-ahead prediction error; divided by the
+channel's noise floor (estimated from the data, :func:`~symslide.discrepancy.base.noise_floor`)
+it is a z-like ratio: about 1 where the model explains the channel down to its noise, larger
+where it does not. :func:`localize` breaks the ratio down by region: time segments, contact
+modes (free flight, partial contact, full contact), static vs sliding, acceleration level.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..io.log import Log
+
+__all__ = ["regions", "localize", "gap_per_channel"]
+
+
+def regions(log: Log, n_segments: int = 6, delta_F: float = 1.0) -> dict[str, np.ndarray]:
+    """Boolean masks over the log's samples: time segments, contact modes, sliding, acceleration."""
+    T = log.n_samples
+    t = log.t
+    out: dict[str, np.ndarray] = {}
+    edges = np.linspace(t[0], t[-1], n_segments + 1)
+    for i in range(n_segments):
+        out[f"t {edges[i]:.1f}-{edges[i + 1]:.1f} s"] = (t >= edges[i]) & (t <= edges[i + 1])
+    names = [f"fn_{i + 1}" for i in range(log.n_wheels)]
+    if log.has(*names):
+        fn = log.normal_forces()
+        loaded = fn > delta_F
+        out["free flight"] = ~loaded.any(axis=1)
+        out["partial contact"] = loaded.any(axis=1) & ~loaded.all(axis=1)
+        full = loaded.all(axis=1)
+        out["full contact"] = full
+    else:
+        full = np.ones(T, bool)
+    v = log.velocity()
+    R = log.rotation()
+    v_b = np.einsum("tji,tj->ti", R, v)
+    speed = np.hypot(v_b[:, 0], v_b[:, 1])
+    out["contact, static"] = full & (speed < 0.02)
+    out["contact, sliding"] = full & (speed >= 0.02)
+    acc = np.gradient(v, t, axis=0)
+    a = np.linalg.norm(acc, axis=1)
+    out["|a| < 0.3 m/s^2"] = a < 0.3
+    out["|a| 0.3-1 m/s^2"] = (a >= 0.3) & (a < 1.0)
+    out["|a| >= 1 m/s^2"] = a >= 1.0
+    return out
+
+
+def gap_per_channel(residuals: dict[str, np.ndarray]) -> dict[str, float]:
+    """RMS of each channel's residuals (any shape), in the channel's units."""
+    return {c: float(np.sqrt(np.mean(np.asarray(r) ** 2))) for c, r in residuals.items()}
+
+
+def localize(log: Log, residuals: dict[str, np.ndarray], samples: np.ndarray, floors: dict[str, float],
+             threshold: float = 3.0, min_samples: int = 20) -> dict:
+    """Per channel and region: gap / noise floor over the scored samples in the region.
+
+    Parameters
+    ----------
+    residuals : {channel: (W, h)} residuals of one parameter vector
+    samples : (W, h) log rows of those residuals
+    floors : {channel: noise floor}
+    threshold : float
+        Ratio above which the disagreement counts as significant.
+
+    Returns
+    -------
+    dict
+        ``table`` {region: {channel: ratio}} (regions with fewer than ``min_samples`` scored
+        samples left out), ``significant`` [{channel, region, ratio}] sorted by ratio,
+        ``overall`` {channel: ratio}.
+    """
+    masks = regions(log)
+    rows = samples.ravel()
+    table: dict[str, dict[str, float]] = {}
+    for name, mask in masks.items():
+        sel = mask[rows]
+        if sel.sum() < min_samples:
+            continue
+        table[name] = {c: float(np.sqrt(np.mean(np.asarray(r).ravel()[sel] ** 2)) / floors[c])
+                       for c, r in residuals.items()}
+    overall = {c: float(np.sqrt(np.mean(np.asarray(r) ** 2)) / floors[c]) for c, r in residuals.items()}
+    significant = sorted(({"channel": c, "region": reg, "ratio": v}
+                          for reg, row in table.items() for c, v in row.items() if v > threshold),
+                         key=lambda d: -d["ratio"])
+    return {"table": table, "significant": significant, "overall": overall, "threshold": threshold}
