@@ -247,6 +247,29 @@ def test_batched_plant_equals_independent_single_steps():
     np.testing.assert_array_equal(Y, X)
 
 
+def test_batched_plant_returns_fresh_arrays_and_leaves_inputs_alone():
+    """run() copies through fixed C buffers: what it returned earlier must not change with later
+    calls, its inputs must not be written, and a shared wrench broadcasts."""
+    batch = BatchedPlant([_ceiling_push()] * 3, threads=1)
+    X0 = batch.resting_state()
+    X0_copy = X0.copy()
+    w = np.array([0, 0, WEIGHT + 10.0, 0, 0, 0])
+    X1, i1 = batch.step(X0, w, 0)
+    f1, X1_copy = i1.normal_forces.copy(), X1.copy()
+    assert i1.normal_forces.shape == (3, 3) and i1.friction_forces.shape == (3, 3, 2)
+    assert i1.contact_forces.shape == (3, 3, 3) and i1.mode.dtype == np.int64
+    X2, i2 = batch.step(X1, np.tile(w, (3, 1)) * 1.5, 1)
+    np.testing.assert_array_equal(X0, X0_copy)
+    np.testing.assert_array_equal(X1, X1_copy)
+    np.testing.assert_array_equal(i1.normal_forces, f1)
+    assert not np.array_equal(i2.normal_forces, f1)
+    assert X2 is not X1 and not np.shares_memory(X2, X1)
+    with pytest.raises(ValueError, match="W: expected shape"):
+        batch.step(X2, np.zeros(5))
+    with pytest.raises(ValueError, match="X: expected shape"):
+        batch.step(X2[:2], w)
+
+
 def _batch_in_child(queue):
     batch = BatchedPlant([_ceiling_push()] * 8, threads=2)
     X, _ = batch.run(batch.resting_state(), [0, 0, WEIGHT + 10.0, 0, 0, 0], 300)

@@ -581,6 +581,56 @@ class BatchStepInfo:
     contact_forces: np.ndarray  # (B, N, 3) force of the surface on each wheel, in B
 
 
+class _BatchInfo(BatchStepInfo):
+    """A BatchStepInfo whose fields are views into the step's output array, made on first
+    access (building all of them costs more per call than most callers read)."""
+
+    def __init__(self, out: np.ndarray, model: "_Model", B: int):  # noqa: D107 - no dataclass __init__
+        self._o, self._m, self._B = out, model, B
+
+    def _block(self, key, size, shape=None):
+        a = self._m.O[key]
+        block = self._o[:, a:a + size]
+        return block if shape is None else block.reshape(shape)
+
+    @functools.cached_property
+    def normal_forces(self):
+        return self._block("LAM", self._m.n_wheels)
+
+    @functools.cached_property
+    def friction_forces(self):
+        n, T = self._m.n_wheels, self._m.n_t
+        return self._block("FRIC", n * T, (self._B, n, T))
+
+    @functools.cached_property
+    def gaps(self):
+        return self._block("GAP", self._m.n_wheels)
+
+    @functools.cached_property
+    def mode(self):
+        return self._block("MODE", self._m.n_wheels).astype(np.int64)
+
+    @functools.cached_property
+    def residual(self):
+        return self._o[:, self._m.O["RES"]]
+
+    @functools.cached_property
+    def lcp_iterations(self):
+        return self._o[:, self._m.O["ITER"]].astype(np.int64)
+
+    @functools.cached_property
+    def warm_started(self):
+        return self._o[:, self._m.O["WARM"]] != 0
+
+    @functools.cached_property
+    def contact_points(self):
+        return self._block("POINTS", 3 * self._m.n_wheels, (self._B, self._m.n_wheels, 3))
+
+    @functools.cached_property
+    def contact_forces(self):
+        return self._block("FORCES", 3 * self._m.n_wheels, (self._B, self._m.n_wheels, 3))
+
+
 def _available_cpus() -> int:
     try:
         return len(os.sched_getaffinity(0))
@@ -711,37 +761,45 @@ class BatchedPlant:
     def run(self, X, W, n_steps: int, k: int = 0) -> tuple[np.ndarray, BatchStepInfo]:
         """Advance every instance ``n_steps`` steps with its wrench held; one C call."""
         m = self._model
-        X = np.ascontiguousarray(X, dtype=float)
+        buf = self._buffers()
+        X = np.asarray(X, dtype=float)
         W = np.asarray(W, dtype=float)
         if X.shape != (self.n, m.n_x):
             raise ValueError(f"X: expected shape ({self.n}, {m.n_x}), got {X.shape}")
-        if W.shape == (m.n_dof,):
-            W = np.broadcast_to(W, (self.n, m.n_dof))
-        if W.shape != (self.n, m.n_dof):
+        if W.shape != (m.n_dof,) and W.shape != (self.n, m.n_dof):
             raise ValueError(f"W: expected shape ({self.n}, {m.n_dof}) or ({m.n_dof},), got {W.shape}")
-        W = np.ascontiguousarray(W)  # (a non-finite wrench is reported by C: status kind 3)
         n_steps = int(n_steps)
         if n_steps < 1:
             raise ValueError(f"n_steps: must be >= 1, got {n_steps}")
-        X_next = np.empty_like(X)
-        out = np.empty((self.n, m.n_out))
-        status = np.empty((self.n, 2), np.int64)
+        # Inputs copied into fixed buffers whose addresses are known (cheaper than asking numpy
+        # for the addresses of new arrays); a non-finite wrench is reported by C (kind 3).
+        np.copyto(buf.xin, X)
+        np.copyto(buf.win, W)
         threads = self.threads if self.n * n_steps >= 64 else 1
-        m.c_batch(self.n, n_steps, X.ctypes.data, W.ctypes.data, self._params.ctypes.data,
-                  self._mem.ctypes.data, X_next.ctypes.data, out.ctypes.data, status.ctypes.data,
-                  threads, self._stats.ctypes.data, self.isa == "avx2")
-        failed = np.flatnonzero(status[:, 0])
-        if len(failed):
-            b = int(failed[0])
-            j = int(status[b, 0]) - 1
+        failed = m.c_batch(self.n, n_steps, *buf.ptrs, threads, buf.stats_ptr, self.isa == "avx2")
+        X_next = buf.xout.copy()
+        if failed:
+            b = int(np.flatnonzero(buf.status[:, 0])[0])
+            j = int(buf.status[b, 0]) - 1
             # A failing step returns before it updates the instance's memory: re-running
             # it alone from the same basis reproduces the failure and collects its data.
-            raise m.diagnose(X_next[b], W[b], self._params[b], self._mem[b], k + j, float(self.dt),
-                             where=f"instance {b}: ")
-        n, T, O = m.n_wheels, m.n_t, m.O
-        info = BatchStepInfo(out[:, O["LAM"]:O["LAM"] + n], out[:, O["FRIC"]:O["FRIC"] + n * T].reshape(self.n, n, T),
-                             out[:, O["GAP"]:O["GAP"] + n], out[:, O["MODE"]:O["MODE"] + n].astype(np.int64),
-                             out[:, O["RES"]], out[:, O["ITER"]].astype(np.int64), out[:, O["WARM"]] != 0,
-                             out[:, O["POINTS"]:O["POINTS"] + 3 * n].reshape(self.n, n, 3),
-                             out[:, O["FORCES"]:O["FORCES"] + 3 * n].reshape(self.n, n, 3))
-        return X_next, info
+            raise m.diagnose(X_next[b], buf.win[b].copy(), self._params[b], self._mem[b], k + j,
+                             float(self.dt), where=f"instance {b}: ")
+        return X_next, _BatchInfo(buf.out.copy(), m, self.n)
+
+    def _buffers(self) -> SimpleNamespace:
+        """Fixed input and output buffers of the C call and their addresses (made again if the
+        parameter, memory or statistics arrays were replaced)."""
+        buf = self.__dict__.get("_buf")
+        if buf is None or buf.arrays != (self._params, self._mem, self._stats):
+            m, B = self._model, self.n
+            ptr = lambda a: a.ctypes.data  # noqa: E731
+            buf = SimpleNamespace(xin=np.zeros((B, m.n_x)), win=np.zeros((B, m.n_dof)), xout=np.zeros((B, m.n_x)),
+                                  out=np.zeros((B, m.n_out)), status=np.zeros((B, 2), np.int64),
+                                  arrays=(self._params, self._mem, self._stats))
+            buf.arrays = tuple(buf.arrays)
+            buf.ptrs = (ptr(buf.xin), ptr(buf.win), ptr(self._params), ptr(self._mem), ptr(buf.xout),
+                        ptr(buf.out), ptr(buf.status))
+            buf.stats_ptr = ptr(self._stats)
+            self._buf = buf
+        return buf

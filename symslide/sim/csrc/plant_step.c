@@ -208,7 +208,7 @@ static __attribute__((noinline)) void ss_build_lm(const ss_ctx *c, ss_lcp *L) {
 SS_INLINE void ss_delta_nu(const ss_ctx *c, const ss_lcp *L, const double *z, double *dnu) {
   double s[SS_NDOF];
   int nz[SS_NROWS], m = 0;
-  for (int r = 0; r < L->nr; ++r) if (z[r] != 0.0) nz[m++] = r;  /* zero impulses add exact zeros */
+  for (int r = 0; r < L->nr; ++r) { nz[m] = r; m += z[r] != 0.0; }  /* zero impulses add exact zeros */
   for (int d = 0; d < SS_NDOF; ++d) {  /* in row order */
     const double *col = L->At + d * SS_NROWS;
     double a = 0.0;
@@ -233,46 +233,64 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
                                double *w, double *dnu, double *residual, int *flip, const int K) {
   const int k = L->k, nr = k + k * K, n = nr + k;
   int Z[SS_NMAX], m = 0;
-  for (int i = 0; i < n; ++i) if (zb[i]) Z[m++] = i;
+  for (int i = 0; i < n; ++i) { Z[m] = i; m += zb[i] != 0; }  /* (branch-free: bases vary) */
   *flip = -1;
   for (int i = 0; i < n; ++i) z[i] = 0.0;
   if (m) {
     double Mz[SS_NMAX * SS_NMAX], y[SS_NMAX], G[SS_NMAX * SS_NDOF];
     int piv[SS_NMAX];
-    /* The LCP-local wheel of a row: normal i, friction k + i K + kk, slack nr + i. */
-#define SS_WOF(r) ((r) < k ? (r) : ((r) < nr ? ((r) - k) / K : (r) - nr))
+    /* Z is ascending: the mt basic rows acting on nu+ (normal, friction) come first, then
+     * the basic slacks. wof[a]: the LCP-local wheel of Z[a] (normal i, friction k + i K + kk,
+     * slack nr + i). */
+    int wof[SS_NMAX], mt = 0;
     for (int a = 0; a < m; ++a) {
       const int r = Z[a];
-      if (r >= nr) continue;
+      wof[a] = r < k ? r : (r < nr ? (r - k) / K : r - nr);
+      if (r < nr) mt = a + 1;
+    }
+    for (int a = 0; a < mt; ++a) {
+      const int r = Z[a];
       for (int e = 0; e < SS_NDOF; ++e) {
         double s = 0.0;
         for (int d = 0; d < SS_NDOF; ++d) s += L->At[d * SS_NROWS + r] * c->Minv[d * SS_NDOF + e];
         G[a * SS_NDOF + e] = s;
       }
     }
+    /* [A Minv A^T + diag(compliance)]_ZZ: symmetric, its upper triangle mirrored */
     double mmax = 0.0;
-    for (int a = 0; a < m; ++a) {
-      const int r = Z[a];
-      for (int b = 0; b < m; ++b) {
+    for (int a = 0; a < mt; ++a) {
+      const double *ga = G + a * SS_NDOF;
+      for (int b = a; b < mt; ++b) {
         const int cc = Z[b];
-        double v;
-        if (r < nr && cc < nr) {
-          v = 0.0;
-          for (int e = 0; e < SS_NDOF; ++e) v += G[a * SS_NDOF + e] * L->At[e * SS_NROWS + cc];
-          if (r == cc && r < k) v += L->comp[r];
-        } else if (r < nr) { /* E */
-          v = (r >= k && SS_WOF(r) == cc - nr) ? 1.0 : 0.0;
-        } else if (cc < nr) { /* [I, -E^T] */
-          v = cc < k ? (cc == r - nr ? 1.0 : 0.0) : (SS_WOF(cc) == r - nr ? -1.0 : 0.0);
-        } else {
-          v = 0.0;
-        }
+        double v = 0.0;
+        for (int e = 0; e < SS_NDOF; ++e) v += ga[e] * L->At[e * SS_NROWS + cc];
+        if (b == a && cc < k) v += L->comp[cc];
         Mz[a * m + b] = v;
-        if (fabs(v) > mmax) mmax = fabs(v);
+        Mz[b * m + a] = v;
+        const double av = fabs(v);
+        if (av > mmax) mmax = av;
       }
-      y[a] = -L->q[r];
     }
-#undef SS_WOF
+    /* E (friction rows, slack columns), [I, -E^T] (slack rows), zero (slack x slack) */
+    int any_e = 0;
+    for (int a = 0; a < mt; ++a) {
+      const int fr = Z[a] >= k;
+      for (int b = mt; b < m; ++b) {
+        const int one = fr && wof[a] == wof[b];
+        Mz[a * m + b] = one ? 1.0 : 0.0;
+        any_e |= one;
+      }
+    }
+    for (int a = mt; a < m; ++a) {
+      for (int b = 0; b < mt; ++b) {
+        const double v = wof[b] == wof[a] ? (Z[b] < k ? 1.0 : -1.0) : 0.0;
+        Mz[a * m + b] = v;
+        any_e |= v != 0.0;
+      }
+      for (int b = mt; b < m; ++b) Mz[a * m + b] = 0.0;
+    }
+    if (any_e && mmax < 1.0) mmax = 1.0;
+    for (int a = 0; a < m; ++a) y[a] = -L->q[Z[a]];
     if (!ss_lu(m, Mz, piv)) return 0;
     for (int a = 0; a < m; ++a) if (!(fabs(Mz[a * m + a]) > SS_WARM_PIVOT_TOL * mmax)) return 0;
     ss_lu_solve(m, Mz, piv, y);
@@ -839,7 +857,13 @@ static int ss_pool_grow(int want) {
 /* B independent vehicles, n_steps each under their held wrench, on ``threads`` threads (the
  * caller and threads - 1 pool workers), with the AVX2 variant when ``avx2``. status (B x 2):
  * the failing step + 1 and the failure kind (1: contact LCP, 2: singular M, 3: non-finite
- * wrench), or 0. Returns the number of threads used. */
+ * wrench), or 0. Returns the number of failed instances (0: all stepped). */
+static int64_t ss_count_failed(int64_t B, const int64_t *status) {
+  int64_t failed = 0;
+  for (int64_t b = 0; b < B; ++b) failed += status[2 * b] != 0;
+  return failed;
+}
+
 SYMSLIDE_EXPORT int64_t ss_batch(int64_t B, int64_t n_steps, const double *X, const double *W,
                                  const double *P, double *mem, double *Xout, double *out,
                                  int64_t *status, int64_t threads, int64_t *stats, int64_t avx2) {
@@ -854,7 +878,7 @@ SYMSLIDE_EXPORT int64_t ss_batch(int64_t B, int64_t n_steps, const double *X, co
   if (threads == 1) {
     ss_work(&J, 0, st);
     for (int s = 0; s < SS_NSTATS; ++s) stats[s] += st[s];
-    return 1;
+    return ss_count_failed(B, status);
   }
   pthread_mutex_lock(&ss_pool.call);
   const pid_t pid = getpid();
@@ -888,7 +912,7 @@ SYMSLIDE_EXPORT int64_t ss_batch(int64_t B, int64_t n_steps, const double *X, co
   }
   pthread_mutex_unlock(&ss_pool.lock);
   pthread_mutex_unlock(&ss_pool.call);
-  return used;
+  return ss_count_failed(B, status);
 }
 
 SYMSLIDE_EXPORT int64_t ss_layout(int64_t *dst) {
