@@ -646,9 +646,17 @@ def _execute(todo: list[CampaignRun], scheduler: Any, workers: int | None,
     if not todo:
         return "none (all runs reused)"
     if scheduler is not None:
-        from dask.distributed import Client, as_completed
-
-        client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
+        try:
+            from dask.distributed import Client, as_completed
+        except ImportError:
+            raise CampaignError(f"scheduler {scheduler!r}: Dask needs dask[distributed]; install symslide[campaign]") from None
+        if isinstance(scheduler, Client):
+            client = scheduler
+        else:
+            try:
+                client = Client(scheduler, timeout=30)
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise CampaignError(f"scheduler {scheduler!r}: cannot connect: {exc}") from None
         try:
             futures = client.map(run_one, todo, pure=False)
             try:

@@ -347,6 +347,9 @@ def test_gap_in_a_topic_is_named(tmp_path):
     ({"wheels": {"topics": ["/a", "/b"]}}, r"wheels.topics: 2 topics for geometry.n_wheels = 3"),
     ({"time": {"rate_hz": 0}}, r"time.rate_hz: must be > 0"),
     ({"cmd": None}, r"cmd: missing"),
+    ({"meta": {"geometry": "3-wheel"}}, r"meta.geometry: must be a table"),
+    ({"meta": {"geometry": {"preset": "5-wheel"}}}, r"meta.geometry.preset: "),
+    ({"pose": {"topic": "/p", "twist": "message"}, "twist": {"topic": "/t"}}, r"pose.twist: a \[twist\] section"),
 ])
 def test_mapping_errors_name_the_key(change, message):
     raw = {"pose": {"topic": "/p"}, "cmd": {"topic": "/c"}}

@@ -339,9 +339,9 @@ def _meta(raw: TMapping, where: str) -> dict:
 
     sec = dict(raw.get("meta", {}))
     meta = {**_DEFAULT_META, **{k: v for k, v in sec.items() if k != "geometry"}}
-    g = dict(sec.get("geometry", {}))
     if not isinstance(sec.get("geometry", {}), TMapping):
-        raise _err(where, "meta.geometry", "must be a table")
+        raise _err(where, "meta.geometry", f"must be a table, got {sec['geometry']!r}")
+    g = dict(sec.get("geometry", {}))
     name = g.pop("preset", "3-wheel")
     try:
         base = preset(name).to_meta()
@@ -542,8 +542,11 @@ def read_topics(bag: str | Path, wanted: TMapping[str, tuple],
         A missing topic, a wrong message type, fewer than two messages, stamps that are not
         strictly increasing: the message names the bag, the topic and the message index.
     """
-    from rosbags.highlevel import AnyReader, AnyReaderError
-    from rosbags.typesys import Stores, get_typestore
+    try:
+        from rosbags.highlevel import AnyReader, AnyReaderError
+        from rosbags.typesys import Stores, get_typestore
+    except ImportError:
+        raise BagError(f"{bag}: reading ROS bags needs the rosbags package; install symslide[ros]") from None
 
     path = Path(bag)
     paths = _bag_paths(path)
