@@ -214,3 +214,26 @@ def test_cli_campaign_error_exit(tmp_path, capsys):
     assert main(["campaign", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "parameters.k_q: unknown parameter" in capsys.readouterr().err
     assert Path(tmp_path / "o").exists() is False
+
+
+@pytest.mark.slow
+def test_200_runs_dask_resumed_equals_local_pool(tmp_path):
+    """The issue's check: >= 200 runs on a 2-worker LocalCluster, interrupted halfway and
+    resumed, give the same aggregate as the local pool for the same seeds."""
+    distributed = pytest.importorskip("dask.distributed")
+    raw = spec(seeds=[0, 1, 2, 3], duration=1.3)
+    raw["overrides"] = {"reference": {"approach_time": 0.5, "push_start": 0.5, "slide_start": 0.8, "period": 0.6,
+                                      "cycles": 1}}
+    raw["parameters"] = {"k_n": [0.02, 0.05, 0.1, 0.3, 0.5], "stiffness": [1e3, 3e3, 1e4, 3e4, 1e5]}
+    raw["campaign"]["scenarios"] = ["paper-a", "paper-b"]
+    runs = load_spec(raw).runs
+    assert len(runs) == 200
+    local = run_campaign(raw, tmp_path / "local", workers=2, progress=False)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  silence_logs=40) as cluster:
+        half = run_campaign(runs[::2], tmp_path / "dask", scheduler=cluster.scheduler_address, progress=False)
+        assert half.summary["computed"] == 100
+        full = run_campaign(raw, tmp_path / "dask", scheduler=cluster.scheduler_address, progress=False)
+    assert (full.summary["computed"], full.summary["reused"], full.summary["failed"]) == (100, 100, 0)
+    for key in AGGREGATES:
+        assert full.summary[key] == local.summary[key]

@@ -67,7 +67,7 @@ def _times(rate):
 class BagWriter:
     """Write messages with rosbags' own writer and typestore (ROS 1 or ROS 2)."""
 
-    def __init__(self, path, version):
+    def __init__(self, path, version, storage="sqlite3"):
         self.version = version
         self.ts = get_typestore(Stores.ROS1_NOETIC if version == 1 else Stores.ROS2_HUMBLE)
         if version == 1:
@@ -75,9 +75,10 @@ class BagWriter:
 
             self.writer = Writer(path)
         else:
-            from rosbags.rosbag2 import Writer
+            from rosbags.rosbag2 import StoragePlugin, Writer
 
-            self.writer = Writer(path, version=Writer.VERSION_LATEST)
+            plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+            self.writer = Writer(path, version=Writer.VERSION_LATEST, storage_plugin=plugin)
         self.conns = {}
 
     def __enter__(self):
@@ -113,12 +114,14 @@ class BagWriter:
         Pt, Pose = self.T("geometry_msgs/msg/Point"), self.T("geometry_msgs/msg/Pose")
         return Pose(position=Pt(x=float(p[0]), y=float(p[1]), z=float(p[2])), orientation=self.quat(r))
 
-    def odometry(self, topic, t):
+    def odometry(self, topic, t, world=None):
+        """The motion as Odometry; ``world``: rotation from W to the bag's world frame (e.g. NED)."""
         T = self.T
         body_v = R_WS(t).inv().apply(v_S([t]))[0]
+        Rw = Rotation.identity() if world is None else Rotation.from_matrix(world)
         msg = T("nav_msgs/msg/Odometry")(
             header=self.header(ns(t), "world"), child_frame_id="base_link",
-            pose=T("geometry_msgs/msg/PoseWithCovariance")(pose=self.pose(p_S([t])[0], R_WS(t)[0]),
+            pose=T("geometry_msgs/msg/PoseWithCovariance")(pose=self.pose(Rw.apply(p_S([t])[0]), Rw * R_WS(t)[0]),
                                                            covariance=np.zeros(36)),
             twist=T("geometry_msgs/msg/TwistWithCovariance")(
                 twist=T("geometry_msgs/msg/Twist")(linear=self.v3(body_v), angular=self.v3(OMEGA_S)),
@@ -146,9 +149,9 @@ class BagWriter:
         self.write(topic, self.T("std_msgs/msg/Float64")(data=float(value)), ns(t))
 
 
-def ros2_bag(path):
+def ros2_bag(path, storage="sqlite3"):
     """Odometry 200 Hz, command 100 Hz (mN, N mm), FT 500 Hz, pressure in Pa at 100 Hz."""
-    with BagWriter(path, 2) as w:
+    with BagWriter(path, 2, storage) as w:
         for t in _times(200):
             w.odometry("/omav/odometry", t)
         for t in _times(100):
@@ -182,8 +185,9 @@ def expected(t):
     return out
 
 
-def test_ros2_odometry_wrench_pressure_round_trip(tmp_path):
-    bag = ros2_bag(tmp_path / "flight")
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_ros2_odometry_wrench_pressure_round_trip(tmp_path, storage):
+    bag = ros2_bag(tmp_path / "flight", storage)
     log = import_bag(bag, ROS2_MAPPING, out=tmp_path / "flight.parquet")
     assert log.meta["sample_rate_hz"] == 50.0
     assert log.meta["ros"]["t0_ns"] == T0
@@ -205,6 +209,43 @@ def test_ros2_odometry_wrench_pressure_round_trip(tmp_path):
     for c in log.columns:
         np.testing.assert_array_equal(back.data[c], log.data[c])
     assert back.meta["ros"]["topics"]["/omav/odometry"] == {"type": "nav_msgs/msg/Odometry", "messages": 401}
+
+
+def test_ned_world_frame(tmp_path):
+    """The same flight logged in a NED world frame (PX4) imports to the same log."""
+    ned = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # ENU <-> NED
+    with BagWriter(tmp_path / "ned.bag", 1) as w:
+        for t in _times(100):
+            w.odometry("/odom", t, world=ned)
+            w.wrench("/cmd", t)
+    mapping = {"frames": {"body_axes": BODY_AXES, "com": COM_S.tolist(), "world": "ned"},
+               "pose": {"topic": "/odom"}, "cmd": {"topic": "/cmd"}}
+    log = import_bag(tmp_path / "ned.bag", mapping)
+    ex = expected(log.t)
+    np.testing.assert_allclose(log.position(), ex["pos"], atol=1e-12)
+    np.testing.assert_allclose(log.rotation(), ex["R_WB"], atol=1e-9)
+    np.testing.assert_allclose(log.velocity(), ex["vel"], atol=1e-9)
+    np.testing.assert_allclose(log.omega(), ex["omega"], atol=1e-12)
+
+
+def test_references(tmp_path):
+    """A position setpoint (PoseStamped, mm) and a push-force setpoint (Float64) -> ref_* columns."""
+    with BagWriter(tmp_path / "ref.bag", 1) as w:
+        for t in _times(100):
+            w.odometry("/odom", t)
+            w.wrench("/cmd", t)
+            w.write("/setpoint", w.T("geometry_msgs/msg/PoseStamped")(
+                header=w.header(ns(t)), pose=w.pose(1e3 * p_S([t])[0], R_WS(t)[0])), ns(t))
+            w.float64("/push", 10.0 + t, t)
+    mapping = {"pose": {"topic": "/odom"}, "cmd": {"topic": "/cmd"},
+               "ref": {"topic": "/setpoint", "length_unit": "mm"}, "ref_force": {"topic": "/push"}}
+    log = import_bag(tmp_path / "ref.bag", mapping)
+    ref = np.column_stack([log.data[f"ref_{a}"] for a in "xyz"])
+    np.testing.assert_allclose(ref, p_S(log.t), atol=1e-12)
+    ref_v = np.column_stack([log.data[f"ref_v{a}"] for a in "xyz"])
+    np.testing.assert_allclose(ref_v[1:-1], v_S(log.t)[1:-1], atol=1e-4)
+    np.testing.assert_allclose(log.data["ref_az"][2:-2], 0.1, atol=1e-6)
+    np.testing.assert_allclose(log.data["ref_fz"], 10.0 + log.t, atol=1e-12)
 
 
 def test_resampling_between_messages_interpolates(tmp_path):

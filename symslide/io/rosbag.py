@@ -62,6 +62,15 @@ mapping file and ``section.key``. Lengths in ``[frames]`` and ``point`` keys are
     [est]                     # optional, as [cmd]: the low-level external-wrench estimate
     [ft]                      # optional, as [cmd]: the force-torque sensor
 
+    [ref]                     # optional: position reference (a pose-type topic) -> ref_x..z;
+    topic = "/omav/reference" # ref_v*, ref_a* by differences of the resampled position
+    length_unit = "m"
+
+    [ref_force]               # optional: pushing-force reference along z_B -> ref_fz
+    topic = "/omav/push_force"  # Float64/Float32 ("data") or WrenchStamped ("wrench.force.z")
+    unit = "N"
+    interpolation = "previous"
+
     [wheels]                  # optional: per-wheel pressure sensors, wheel 1..N in order
     topics = ["/wheel1/force", "/wheel2/force", "/wheel3/force"]
     field = "data"            # message field; default by type: std_msgs Float64/Float32 "data",
@@ -168,6 +177,8 @@ _SECTIONS: dict[str, set[str]] = {
     "est": {"topic", "type", "frame", "axes", "point", "force_unit", "torque_unit", "interpolation"},
     "ft": {"topic", "type", "frame", "axes", "point", "force_unit", "torque_unit", "interpolation"},
     "wheels": {"topics", "type", "field", "scale", "unit", "interpolation"},
+    "ref": {"topic", "type", "length_unit"},
+    "ref_force": {"topic", "type", "field", "scale", "unit", "interpolation"},
 }
 
 
@@ -215,6 +226,14 @@ class Mapping:
     wheel_field: str | None = None
     wheel_scale: float = 1.0
     wheel_interpolation: str = "linear"
+    ref_topic: str | None = None
+    ref_type: str | None = None
+    ref_length_scale: float = 1.0
+    ref_force_topic: str | None = None
+    ref_force_type: str | None = None
+    ref_force_field: str | None = None
+    ref_force_scale: float = 1.0
+    ref_force_interpolation: str = "previous"
     stamps: str = "header"
     typestore: str | None = None
     rate_hz: float = 100.0
@@ -229,7 +248,8 @@ class Mapping:
     def topics(self) -> list[str]:
         """Every topic the mapping reads."""
         out = [self.pose_topic] + ([self.twist_topic] if self.twist_topic else [])
-        return out + [w.topic for w in self.wrenches] + list(self.wheel_topics)
+        out += [w.topic for w in self.wrenches] + list(self.wheel_topics)
+        return out + [t for t in (self.ref_topic, self.ref_force_topic) if t]
 
 
 def _err(where: str, key: str, msg: str) -> BagError:
@@ -421,6 +441,21 @@ def load_mapping(mapping: str | Path | TMapping[str, Any], source: str | None = 
         m.wheel_scale = _number(w, "scale", where, "wheels", default=1.0) * _unit(
             w, "unit", where, "wheels", _WHEEL_UNITS, "N")
         m.wheel_interpolation = _choice(w, "interpolation", where, "wheels", ("previous", "linear"), "linear")
+    if "ref" in raw:
+        m.ref_topic = _topic(raw["ref"], where, "ref")
+        m.ref_type = _type(raw["ref"], where, "ref", POSE_TYPES)
+        m.ref_length_scale = _unit(raw["ref"], "length_unit", where, "ref", _LENGTH, "m")
+    if "ref_force" in raw:
+        rf = raw["ref_force"]
+        m.ref_force_topic = _topic(rf, where, "ref_force")
+        m.ref_force_type = _type(rf, where, "ref_force", WHEEL_TYPES)
+        f = rf.get("field")
+        if f is not None and (not isinstance(f, str) or not f):
+            raise _err(where, "ref_force.field", f"expected a field path such as 'data', got {f!r}")
+        m.ref_force_field = f
+        m.ref_force_scale = _number(rf, "scale", where, "ref_force", default=1.0) * _unit(
+            rf, "unit", where, "ref_force", _FORCE, "N")
+        m.ref_force_interpolation = _choice(rf, "interpolation", where, "ref_force", ("previous", "linear"), "previous")
     m.stamps = _choice(bag, "stamps", where, "bag", ("header", "receive"), "header")
     if "typestore" in bag:
         from rosbags.typesys import Stores
@@ -677,6 +712,10 @@ def import_bag(bag: str | Path, mapping: str | Path | Mapping | TMapping[str, An
         want(m.twist_topic, "twist", TWIST_TYPES, m.twist_type, "twist.topic")
     for w in m.wrenches:
         want(w.topic, "wrench", WRENCH_TYPES, w.type, f"{w.prefix}.topic")
+    if m.ref_topic:
+        want(m.ref_topic, "pose", POSE_TYPES, m.ref_type, "ref.topic")
+    if m.ref_force_topic:
+        want(m.ref_force_topic, "wheel", WHEEL_TYPES, m.ref_force_type, "ref_force.topic", m.ref_force_field)
     for i, t in enumerate(m.wheel_topics):
         want(t, "wheel", WHEEL_TYPES, m.wheel_type, f"wheels.topics[{i}]", m.wheel_field)
     data = read_topics(path, wanted, m.stamps, m.typestore)
@@ -772,6 +811,20 @@ def import_bag(bag: str | Path, mapping: str | Path | Mapping | TMapping[str, An
         d = data[topic]
         cols[f"fn_{i}"] = _resample(d.stamps, d.values["value"] * m.wheel_scale, t_ns, m.wheel_interpolation)[:, 0]
 
+    if m.ref_topic:
+        # Position reference in W; velocity and acceleration by differences of the resampled
+        # position (a setpoint's own twist is often absent or in another frame).
+        d = data[m.ref_topic]
+        ref = _resample(d.stamps, d.values["pos"] * m.ref_length_scale, t_ns, "linear") @ m.R_W_src.T
+        ts = (t_ns - t_ns[0]) / 1e9
+        ref_v = np.gradient(ref, ts, axis=0)
+        ref_a = np.gradient(ref_v, ts, axis=0)
+        for j, a in enumerate("xyz"):
+            cols[f"ref_{a}"], cols[f"ref_v{a}"], cols[f"ref_a{a}"] = ref[:, j], ref_v[:, j], ref_a[:, j]
+    if m.ref_force_topic:
+        d = data[m.ref_force_topic]
+        cols["ref_fz"] = _resample(d.stamps, d.values["value"] * m.ref_force_scale, t_ns,
+                                   m.ref_force_interpolation)[:, 0]
     meta = dict(m.meta)
     meta["format"] = "symslide-log/1"
     meta["sample_rate_hz"] = m.rate_hz
