@@ -255,7 +255,7 @@ def cmd_import(args: argparse.Namespace) -> int:
 def cmd_campaign(args: argparse.Namespace) -> int:
     from .campaign import run_campaign
 
-    out_dir = Path(args.out) if args.out else Path(args.spec).with_suffix("")
+    out_dir = Path(args.out) if args.out else Path(f"{Path(args.spec).stem}-campaign")
     result = run_campaign(Path(args.spec), out_dir, scheduler=args.scheduler, workers=args.workers,
                           progress=not args.quiet, fresh=args.fresh)
     _write_json(args.json, result.summary)
@@ -368,7 +368,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "finished runs in OUT/runs are kept. Writes OUT/results.parquet and "
                                    "OUT/summary.json.")
     p.add_argument("spec", help="campaign spec (TOML)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default: the spec's path without .toml)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: ./NAME-campaign for SPEC NAME.toml)")
     p.add_argument("--json", metavar="PATH", help="also write the summary here")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (tcp://host:8786); default: local pool")
     p.add_argument("--workers", type=int, help="local pool size (default: all cores); 1 runs in this process")
