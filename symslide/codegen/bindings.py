@@ -58,6 +58,8 @@ def _glue() -> str:
     return f"""/* symslide ctypes glue (symslide.codegen.bindings): flat double arrays <-> the structs. */
 #include "symslide_controller.h"
 
+#include <math.h>
+
 static int symslide_bind_int(double x) {{ return (x >= -1e6 && x <= 1e6) ? (int)x : -1; }}
 static void symslide_bind_params(const double* f, symslide_params_t* p) {{
   int i;
@@ -117,14 +119,14 @@ int symslide_bind_step_many(symslide_controller_t* c, long n, const double* meas
   }}
   return SYMSLIDE_OK;
 }}
-/* repeats x n steps over prepared measurement structs (the timing benchmark). */
+/* repeats x n steps over measurement structs (the timing benchmark). The struct holds only
+ * doubles in the flat order, so a flat row is one struct; NaN when that does not hold. */
 double symslide_bind_run(symslide_controller_t* c, long n, long repeats, const double* meas) {{
-  symslide_measurements_t m[64];
+  const symslide_measurements_t* m = (const symslide_measurements_t*)(const void*)meas;
   symslide_output_t o;
   double acc = 0.0;
   long k, r;
-  if (n > 64) n = 64;
-  for (k = 0; k < n; ++k) symslide_bind_meas(meas + k * {nm}, &m[k]);
+  if (sizeof(symslide_measurements_t) != {nm} * sizeof(double)) return NAN;
   for (r = 0; r < repeats; ++r)
     for (k = 0; k < n; ++k) {{ symslide_controller_step(c, &m[k], &o); acc += o.wrench[0]; }}
   return acc;

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import re
@@ -35,6 +36,7 @@ def function_for(n_wheels: int) -> str:
     return "normal_force_controller_planar" if n_wheels == 2 else f"normal_force_controller_{n_wheels}"
 
 
+@functools.lru_cache(maxsize=None)
 def generated_function(n_wheels: int) -> ca.Function:
     """The derived Function for ``n_wheels``, renamed with :data:`GEN_PREFIX` (same algorithm).
 
@@ -171,8 +173,10 @@ def _law(n: int, fn: ca.Function) -> str:
         lines.append(_PLANAR_LOCALS.rstrip("\n"))
     else:
         lines.append("  k_force[0] = p->k_f; k_force[1] = p->k_I;")
-    lines.append(f"  for (i = 0; i < {max(1, fn.sz_arg())}; ++i) arg[i] = 0;")
-    lines.append(f"  for (i = 0; i < {max(1, fn.sz_res())}; ++i) res[i] = 0;")
+    if fn.sz_arg() > fn.n_in():
+        lines.append(f"  for (i = {fn.n_in()}; i < {fn.sz_arg()}; ++i) arg[i] = 0;")
+    if fn.sz_res() > fn.n_out():
+        lines.append(f"  for (i = {fn.n_out()}; i < {fn.sz_res()}; ++i) res[i] = 0;")
     for i in range(fn.n_in()):
         lines.append(f"  arg[{i}] = {_arg_expr(fn.name_in(i), planar)};  /* {fn.name_in(i)} [{fn.nnz_in(i)}] */")
     for i in range(fn.n_out()):
@@ -256,8 +260,17 @@ def _sanitize() -> str:
         ptr = f"m.{f.name}" if f.size > 1 else f"&m.{f.name}"
         count = "n" if f.name == "pressure" else str(f.size)
         quat = 1 if "quaternion" in f.name else 0
-        lines.append(f"  symslide_sanitize({ptr}, {count}, p->{f.limit}, {quat}, &fault);")
+        lines.append(f"    symslide_sanitize({ptr}, {count}, p->{f.limit}, {quat}, &fault);")
     return "\n".join(lines)
+
+
+def _in_range() -> str:
+    terms = []
+    for f in MEASUREMENTS:
+        ptr = f"meas->{f.name}" if f.size > 1 else f"&meas->{f.name}"
+        count = "n" if f.name == "pressure" else str(f.size)
+        terms.append(f"symslide_in_range({ptr}, {count}, p->{f.limit})")
+    return " &\n        ".join(terms)
 
 
 def _readme_tables() -> dict[str, str]:
@@ -306,7 +319,7 @@ def render(wheels=SUPPORTED_WHEELS) -> dict[str, str]:
     checks, strings = _checks()
     protos = "".join(f"int {fn.name()}(const double** arg, double** res, int* iw, double* w, int mem);\n"
                      for fn in fns)
-    dispatch = "".join(f"    case {n}: rc = symslide_law_{'planar' if n == 2 else n}(p, &m, ctrl->integral, &r); "
+    dispatch = "".join(f"    case {n}: rc = symslide_law_{'planar' if n == 2 else n}(p, use, ctrl->integral, &r); "
                        "break;\n" for n in wheels)
     header = _fill("symslide_controller.h.in", {
         "STAMP": stamp, "SOURCE_HASH": digest, "MAX_WHEELS": str(MAX_WHEELS),
@@ -319,7 +332,7 @@ def render(wheels=SUPPORTED_WHEELS) -> dict[str, str]:
         "STAMP": stamp, "GEN_PROTOTYPES": protos,
         "SUPPORTED_CASES": "".join(f"    case {n}:\n" for n in wheels), "DEFAULTS": _defaults(wheels),
         "CHECKS": checks, "ERROR_STRINGS": strings, "LAWS": "\n".join(_law(n, fn) for n, fn in zip(wheels, fns)),
-        "SANITIZE": _sanitize(), "DISPATCH": dispatch,
+        "SANITIZE": _sanitize(), "IN_RANGE": _in_range(), "DISPATCH": dispatch,
     })
     gen = (f"/* symslide_controller_gen.c: casadi's CodeGenerator output for the derived controller laws.\n"
            f" * {stamp}\n */\n" + _casadi_source(fns))
