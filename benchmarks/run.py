@@ -368,6 +368,49 @@ def sim_batched_steps_per_s(args) -> list[Result]:
     ]
 
 
+# --- controller_instructions_per_step, controller_speedup_vs_python ---------------------------
+@benchmark("controller")
+def controller_cost(args) -> list[Result]:
+    """The generated C controller (symslide codegen): callgrind instructions per step, and time per
+    step against the Python reference block, on measurements recorded in the paper-3wheel closed
+    loop (approach, touchdown, push: every mode). Checked against the Python block first."""
+    from symslide.codegen import cost, layout
+    from symslide.codegen.bindings import load_library
+    from symslide.codegen.reference import python_controller_step
+    from symslide.codegen.verify import compare_outputs
+    from symslide.control import NormalForceController
+
+    meas = cost.recorded_measurements("paper-3wheel", duration=2.0 if args.quick else 4.0, count=256)
+    lib = load_library()
+    params = layout.default_params(3)
+    state = lib.new_state()
+    lib.init(state, params)
+    integral = np.zeros(len(meas))
+    py = python_controller_step(NormalForceController(layout._default_geometry(3)), params, meas, integral)
+    check = compare_outputs(lib.step_many(state, meas, integral), py)
+    if check["max_abs_error"] > 1e-12 or check["mode_mismatches"]:
+        raise RuntimeError(f"generated controller differs from the Python block: {check}")
+    counted = cost.instructions_per_step(meas, 3, repeats=5 if args.quick else 20)
+    extra = [cost.instructions_per_step(meas, n, repeats=5)
+             for n in (2, 6)] if not args.quick else []
+    timing = cost.seconds_per_step(meas, 3, repeats=args.repeats, library=lib)
+    _notes["controller_compiler_flags"] = counted["compiler_flags"]
+    _notes["controller_instructions_calls"] = counted["calls"]
+    ns_c, ns_py = timing["c_seconds_per_step"] * 1e9, timing["python_seconds_per_step"] * 1e9
+    peer = "the Python reference controller (symslide.control.NormalForceController, casadi Function call)"
+    results = [
+        Result("controller_instructions_per_step", counted["instructions_per_step"], "instructions/step", "-",
+               None, None, "<= 2000 instructions per control step (callgrind)"),
+        Result("controller_speedup_vs_python", timing["speedup"], "x", peer, ns_py, timing["speedup"], ">= 100x"),
+        Result("controller_ns_per_step_c", ns_c, "ns/step", peer, ns_py, ns_py / ns_c, None),
+    ]
+    for n, r in zip((2, 6), extra):
+        # same recorded 3-wheel rows: the planar law reads wheels 1-2, the 6-wheel law sees three unloaded wheels
+        results.append(Result(f"controller_instructions_per_step_{'planar' if n == 2 else f'{n}wheel'}",
+                              r["instructions_per_step"], "instructions/step", "-", None, None, None))
+    return results
+
+
 # --- machine and commit ---------------------------------------------------------------------
 _notes: dict[str, object] = {}
 

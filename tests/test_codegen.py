@@ -30,13 +30,15 @@ def lib():
     return load_library()
 
 
+def _build(out, wheels):
+    generator.write(out, wheels)
+    return out, subprocess.run(["make", "-C", str(out)], capture_output=True, text=True)
+
+
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    """A fresh generation, built with the Makefile (strict flags)."""
-    out = tmp_path_factory.mktemp("controller")
-    generator.write(out)
-    proc = subprocess.run(["make", "-C", str(out)], capture_output=True, text=True)
-    return out, proc
+    """A fresh generation (planar and 3 wheels: the paper's systems), built with the Makefile."""
+    return _build(tmp_path_factory.mktemp("controller"), (2, 3))
 
 
 def _nominal(n, load=5.0):
@@ -121,13 +123,24 @@ def test_no_heap_and_no_mutable_globals(built):
         assert not {"malloc", "calloc", "realloc", "free"} & set(undefined), undefined
 
 
-@needs_cc
-def test_c_harness_passes_plain_and_with_sanitizers(built):
-    out, _ = built
+def _check_harness(out, wheels):
     proc = subprocess.run(["make", "-C", str(out), "check"], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "-fsanitize=address,undefined" in proc.stdout
-    assert proc.stdout.count("0 failures") == 2, proc.stdout[-2000:]
+    assert proc.stdout.count(f"0 failures, {wheels} wheel counts") == 2, proc.stdout[-2000:]
+
+
+@needs_cc
+def test_c_harness_passes_plain_and_with_sanitizers(built):
+    _check_harness(built[0], 2)
+
+
+@needs_cc
+@pytest.mark.slow
+def test_every_wheel_count_builds_clean_and_passes_the_harness(tmp_path):
+    out, proc = _build(tmp_path, layout.SUPPORTED_WHEELS)
+    assert proc.returncode == 0 and "warning" not in proc.stderr.lower(), proc.stderr
+    _check_harness(out, len(layout.SUPPORTED_WHEELS))
 
 
 # --- C against the Python reference ---------------------------------------------------------------
@@ -240,9 +253,9 @@ def test_closed_loop_with_the_c_controller_reproduces_python():
     from symslide.sim.runner import simulate
     from symslide.sim.scenario import load_scenario
 
-    sc = load_scenario("paper-a")
-    py = simulate(sc, "normal-force", duration=2.6)
-    c = simulate(sc, "generated-c", duration=2.6)
+    sc = load_scenario("paper-a")  # approach and touchdown; the compiled complementarity plant, for speed
+    py = simulate(sc, "normal-force", plant="compiled", duration=2.5)
+    c = simulate(sc, "generated-c", plant="compiled", duration=2.5)
     assert c.summary["controller"] == "generated-c"
     for key in ("pos_x", "pos_z", "quat_y", "vel_x", "omega_y", "cmd_fz", "cmd_ty", "fn_1"):
         np.testing.assert_array_equal(c.log.data[key], py.log.data[key], err_msg=key)
