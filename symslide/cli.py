@@ -266,6 +266,31 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- discrepancy -------------------------------------------------------------------------
+def cmd_discrepancy(args: argparse.Namespace) -> int:
+    from .discrepancy import Discrepancy, load_config
+    from .discrepancy.report import write_report
+    from .io import read_log
+
+    log = read_log(args.log)
+    config = load_config(args.model) if args.model else None
+    kw = {"max_windows": 40, "max_effects": 2} if args.quick else {}
+    d = Discrepancy(config, candidates=args.candidates, **kw).fit(log)
+    result = d.to_dict()
+    config_out = args.config_out or (Path(args.report) / "augmented.toml" if args.report else None)
+    if config_out:
+        d.config_.write(Path(config_out))
+        result["augmented_config"] = str(config_out)
+    if args.report:
+        result["report"] = write_report(d, Path(args.report), quick=args.quick)
+    _write_json(args.json, result)
+    named = ", ".join(e["name"] for e in result["effects"]) or "none"
+    unexplained = ", ".join(u["channel"] for u in result["unexplained"]) or "none"
+    print(f"discrepancy: effects {named}; unexplained {unexplained}"
+          + (f"; report {Path(args.report) / 'index.html'}" if args.report else ""))
+    return 0
+
+
 # --- parser ------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -351,6 +376,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", help="log to analyse instead of the embedded virtual experiment")
     p.add_argument("--json", metavar="PATH", help="also write the summary here")
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("discrepancy", help="find, name and fix the gap between the model and a log",
+                       description="Multi-step-ahead replay of a log through the model, localization of the "
+                                   "gap, fit and greedy selection of candidate effects (held-out scored), "
+                                   "the augmented model configuration and an HTML report.")
+    p.add_argument("log", help="log file (NAME.csv or NAME.parquet with NAME.meta.json)")
+    p.add_argument("--model", metavar="CONFIG", help="model configuration: a scenario TOML (optionally with a "
+                                                     "[discrepancy] table) or preset; default: the log's metadata")
+    p.add_argument("--json", metavar="OUT", help="write effects, gap_before, gap_after, unexplained here")
+    p.add_argument("--report", metavar="DIR", help="write the HTML report and figures here")
+    p.add_argument("--config-out", metavar="TOML", help="write the augmented configuration here "
+                                                        "(default DIR/augmented.toml)")
+    p.add_argument("--candidates", nargs="+", metavar="EFFECT", help="consider only these effects")
+    p.add_argument("--quick", action="store_true", help="fewer windows, at most two effects")
+    p.set_defaults(func=cmd_discrepancy)
 
     p = sub.add_parser("import", help="convert a ROS 1 or ROS 2 bag to a log (CSV or Parquet)",
                        description="Convert a ROS bag (ROS 1 .bag file or ROS 2 bag directory) to the symslide "

@@ -43,6 +43,12 @@ class Objective:
         r, _ = self.residuals(K)
         return np.sum(r ** 2, axis=(1, 2))
 
+    def channel_ms(self, K) -> list[dict]:
+        """Per knob vector: {channel: mean of (residual / floor)^2}, and the total cost."""
+        _, raw = self.residuals(K)
+        V = len(np.atleast_2d(K))
+        return [{c: float(np.mean((raw[c][v] / self.floors[c]) ** 2)) for c in self.channels} for v in range(V)]
+
 
 @dataclass
 class FitResult:

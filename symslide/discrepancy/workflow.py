@@ -66,12 +66,18 @@ class Discrepancy:
         Fraction of the windows (the earliest) used for fitting.
     min_improvement : float
         Relative held-out cost decrease an effect must bring.
+    min_channel_drop : float
+        ... and the decrease of mean (residual / noise floor)^2 it must bring in at least one
+        channel: a channel already explained down to its noise cannot be improved significantly.
     z_unexplained : float
         Held-out gap / noise floor above which a channel stays "unexplained".
     max_effects : int
         Effects added at most.
     max_iterations : int
-        Gauss-Newton iterations per fit.
+        Gauss-Newton iterations per full fit.
+    screen_iterations, n_full : int
+        Every candidate is first fitted with ``screen_iterations``; the ``n_full`` best (training
+        cost) are fitted fully and may be selected.
     threads : int, optional
         Threads of the batched plant.
 
@@ -94,8 +100,9 @@ class Discrepancy:
     """
 
     def __init__(self, config: ModelConfig | None = None, candidates=None, horizon: int = 25, skip: int = 3,
-                 max_windows: int = 60, split: float = 0.6, min_improvement: float = 0.1,
-                 z_unexplained: float = 3.0, max_effects: int = 3, max_iterations: int = 6,
+                 max_windows: int = 60, split: float = 0.6, min_improvement: float = 0.03,
+                 min_channel_drop: float = 0.5, z_unexplained: float = 5.0, max_effects: int = 3,
+                 max_iterations: int = 6, screen_iterations: int = 2, n_full: int = 3,
                  threads: int | None = None):
         if not 0.2 <= split <= 0.9:
             raise DiscrepancyError(f"split: the fitting fraction must be in [0.2, 0.9], got {split}")
@@ -105,6 +112,7 @@ class Discrepancy:
         self.horizon, self.skip, self.max_windows, self.split = int(horizon), int(skip), int(max_windows), split
         self.min_improvement, self.z_unexplained = min_improvement, z_unexplained
         self.max_effects, self.max_iterations, self.threads = max_effects, max_iterations, threads
+        self.min_channel_drop, self.screen_iterations, self.n_full = min_channel_drop, screen_iterations, n_full
         self.warm = 20
 
     # --- steps ----------------------------------------------------------------------------------
@@ -191,26 +199,39 @@ class Discrepancy:
         cur_test, cur_train = base_test, float(state["o_train"].cost(K[None])[0])
         selected, tried = [], []
         for rnd in range(self.max_effects):
-            best = None
+            ms_cur = state["o_test"].channel_ms(K[None])[0]
+            # Screen every candidate with a short fit, then fit the most promising fully.
+            screen = []
             for e in pool:
                 if e in selected:
                     continue
-                params = [(e, p) for p in e.parameters]
-                fr = gauss_newton(state["o_train"], K, params, self.max_iterations)
+                fr = gauss_newton(state["o_train"], K, [(e, p) for p in e.parameters], self.screen_iterations)
+                screen.append((fr.cost, e, fr))
+            screen.sort(key=lambda item: item[0])
+            best = None
+            for rank, (_, e, fr) in enumerate(screen):
+                full = rank < self.n_full
+                if full:
+                    fr = gauss_newton(state["o_train"], K, [(e, p) for p in e.parameters], self.max_iterations)
                 Kc = K.copy()
                 for k, v in fr.knobs.items():
                     Kc[state["train"].knobs.index(k)] = v
+                ms = state["o_test"].channel_ms(Kc[None])[0]
                 tc = float(state["o_test"].cost(Kc[None])[0])
                 bic = fr.cost + len(e.parameters) * np.log(m_eff) - cur_train
                 v, ci = reported(fr, [e])
                 excl = [f"{e.name}.{p.name}" for p in e.parameters
                         if not (ci[e.name][p.name][0] <= _nominal(orig, p) <= ci[e.name][p.name][1])]
                 rel = (cur_test - tc) / max(cur_test, 1e-300)
+                drop = {c: ms_cur[c] - ms[c] for c in ms}
+                best_drop = max(drop.values())
                 entry = {"round": rnd + 1, "name": e.name, "held_out_cost": tc, "relative_improvement": rel,
+                         "channel_drop": max(drop, key=drop.get), "max_channel_drop": best_drop,
                          "delta_bic": float(bic), "ci_excludes_nominal": excl, "values": v[e.name],
-                         "dead": fr.dead, "selected": False}
+                         "dead": fr.dead, "fully_fitted": full, "selected": False}
                 tried.append(entry)
-                ok = rel >= self.min_improvement and bic < 0 and excl
+                ok = (full and rel >= self.min_improvement and best_drop >= self.min_channel_drop and bic < 0
+                      and excl)
                 if ok and (best is None or tc < best[1]):
                     best = (e, tc, fr, entry, v)
             if best is None:
@@ -219,6 +240,13 @@ class Discrepancy:
             entry["selected"] = True
             selected.append(e)
             values.update(v)
+            K = rebase()
+            # Refit the nuisance and every selected effect jointly, on the model with them baked in:
+            # the nuisance fitted without the effect is biased by it.
+            joint = nuis_params + [(s_, p) for s_ in selected for p in s_.parameters]
+            frj = gauss_newton(state["o_train"], K, joint, self.max_iterations)
+            vj, _ = reported(frj, nuisance + selected)
+            values.update(vj)
             K = rebase()
             cur_test = float(state["o_test"].cost(K[None])[0])
             cur_train = float(state["o_train"].cost(K[None])[0])
