@@ -1,8 +1,4 @@
-"""Generator entry point: write the C controller into codegen/generated (or DIR) and check it builds.
-
-Usage: ``python codegen/generate.py [DIR] [--wheels N ...] [--no-build]``; the same as
-``symslide codegen --out DIR`` followed by ``make -C DIR check``.
-"""
+"""Generator entry point: `python codegen/generate.py [DIR]` writes the C controller (default codegen/generated), then runs `make all check`."""
 
 from __future__ import annotations
 
@@ -20,7 +16,7 @@ __all__ = ["main"]
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("out", nargs="?", default=str(HERE / "generated"), help="output folder (default codegen/generated)")
     parser.add_argument("--wheels", type=int, nargs="+", default=list(generator.SUPPORTED_WHEELS))
     parser.add_argument("--no-build", action="store_true", help="only write the sources")
