@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 import time
 
 import numpy as np
 
-from . import layout
+from . import generator, layout
 from .layout import MEASUREMENTS, OUTPUTS, SUPPORTED_WHEELS
 
 __all__ = ["CLOSED_LOOP_SCENARIOS", "CLOSED_LOOP_DURATION", "STATE_TOLERANCE", "DIFF_TOLERANCE", "adversarial_cases",
@@ -241,10 +243,23 @@ def verify(scenarios=CLOSED_LOOP_SCENARIOS, plants=("symslide", "mujoco"), durat
     jobs : int
         Closed-loop runs in parallel processes (each pair of runs stays in one process).
     """
-    from .bindings import load_library
-
     say = progress or (lambda msg: None)
     t0 = time.perf_counter()
+    scratch = None
+    if directory is None:  # one generation for every run (the workers load this very C)
+        scratch = tempfile.mkdtemp(prefix="symslide-verify-")
+        generator.write(scratch)
+        directory = scratch
+    try:
+        return _verify(scenarios, plants, duration, cases_per_set, seed, directory, say, jobs, t0)
+    finally:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _verify(scenarios, plants, duration, cases_per_set, seed, directory, say, jobs, t0) -> dict:
+    from .bindings import load_library
+
     lib = load_library(directory)
     diff = differential(cases_per_set=cases_per_set, seed=seed, library=lib)
     say(f"differential: {diff['cases']} cases, max abs error {diff['max_abs_error']:.3g}, "
