@@ -93,9 +93,12 @@ def _c_double(x: float) -> str:
     return s if any(c in s for c in ".en") else s + ".0"
 
 
+_PER_WHEEL = {"k_n": "SYMSLIDE_MAX_WHEELS", "pressure": "SYMSLIDE_MAX_WHEELS", "e_n": "SYMSLIDE_MAX_WHEELS",
+              "points": "3 * SYMSLIDE_MAX_WHEELS"}
+
+
 def _member(f: layout.Field) -> str:
-    size = {MAX_WHEELS: "[SYMSLIDE_MAX_WHEELS]", 3 * MAX_WHEELS: "[3 * SYMSLIDE_MAX_WHEELS]"}.get(
-        f.size, f"[{f.size}]") if f.size > 1 else ""
+    size = f"[{_PER_WHEEL.get(f.name, f.size)}]" if f.size > 1 else ""
     return f"  {f.ctype} {f.name}{size};  /* {f.unit}: {f.doc} */\n"
 
 
@@ -277,7 +280,7 @@ def _readme_tables() -> dict[str, str]:
     def table(fields):
         rows = ["| field | size | unit | meaning |", "| --- | --- | --- | --- |"]
         for f in fields:
-            size = {MAX_WHEELS: "MAX_WHEELS", 3 * MAX_WHEELS: "3 × MAX_WHEELS"}.get(f.size, str(f.size))
+            size = _PER_WHEEL.get(f.name, str(f.size)).replace("SYMSLIDE_", "").replace("*", "×")
             extra = f" (limit: `{f.limit}`)" if f.limit else ""
             rows.append(f"| `{f.name}` | {size} | {f.unit} | {f.doc}{extra} |")
         return "\n".join(rows)
