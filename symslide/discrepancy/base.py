@@ -198,8 +198,13 @@ def _surface_from_log(log: Log) -> tuple[list, list]:
         pts.append(p[contact] + np.einsum("tij,j->ti", R[contact], local))
     pts = np.concatenate(pts)
     c = pts.mean(axis=0)
-    _, _, vt = np.linalg.svd(pts - c)
-    n = vt[-1]
+    if g.n_wheels == 2:
+        # Planar: the contact points span a line in the (x, z) plane; the normal is in that plane.
+        _, _, vt = np.linalg.svd((pts - c)[:, [0, 2]])
+        n = np.array([vt[-1][0], 0.0, vt[-1][1]])
+    else:
+        _, _, vt = np.linalg.svd(pts - c)
+        n = vt[-1]
     # Outward normal points toward the vehicle (from the surface to the CoM).
     if n @ (p[contact].mean(axis=0) - c) < 0:
         n = -n
