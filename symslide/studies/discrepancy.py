@@ -1,0 +1,67 @@
+"""Study 'discrepancy': the model-gap workflow on the embedded virtual experiment.
+
+The log was made with an independent engine (MuJoCo) and a low level with effects the nominal
+model lacks; the study runs :class:`symslide.discrepancy.Discrepancy` on it with the model that the
+log's metadata implies (contact and surface estimated as nuisance) and reports what it names,
+how much of the held-out gap that closes per channel, and what stays unexplained.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from symslide.studies.force_angle import DEFAULT_LOG, load_log, study_command
+
+__all__ = ["NAME", "TITLE", "run"]
+
+NAME = "discrepancy"
+TITLE = "Model gap: where simulation and measurement disagree, and the missing effects"
+
+#: Quick mode: the push-and-slide part up to 20 s, few windows, one effect, short fits (< 1 min).
+QUICK = {"t1": 20.0, "kw": dict(max_windows=10, max_effects=1, screen_iterations=1, n_full=1, max_iterations=3)}
+FULL = {"t1": None, "kw": dict(max_windows=60, max_effects=3)}
+
+
+def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> dict:
+    """Run the workflow on the log (the embedded virtual experiment by default).
+
+    Returns
+    -------
+    dict
+        ``effects``, ``gap_before``, ``gap_after``, ``unexplained``, ``nuisance``, the shrink per
+        channel, ``figures``, ``command`` and ``notes``.
+    """
+    from symslide.discrepancy import Discrepancy
+    from symslide.discrepancy.report import write_report
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log = load_log(log_path)
+    setup = QUICK if quick else FULL
+    if setup["t1"] is not None and log.t[-1] > setup["t1"]:
+        log = log.slice(log.t[0], setup["t1"])
+    d = Discrepancy(**setup["kw"]).fit(log)
+    res = d.to_dict()
+    report = write_report(d, out_dir, quick=quick,
+                          extra_note="Quick mode: the log up to 20 s, 10 windows, one effect." if quick else "")
+    d.config_.write(out_dir / "discrepancy-augmented.toml")
+    shrink = {c: 1 - res["gap_after"][c] / res["gap_before"][c] for c in res["gap_before"] if res["gap_before"][c] > 0}
+    notes = [
+        "Gap: RMS of the multi-step-ahead prediction error (0.25 s windows from measured states, logged "
+        "command) on the held-out windows (the last 40 % in time); ratios are gap / noise floor estimated "
+        "from the data.",
+        "Nuisance first: " + res["nuisance_note"],
+        "Confidence intervals are cluster-robust over windows and do not include model-form bias.",
+        "It cannot tell apart effects that act alike on the logged channels: a CoM offset in the tip plane "
+        "and a torque bias or a surface tilt under quasi-static pushing; a force-production scale and a "
+        "mass error along z_B; a pressure gain and bias at a nearly constant load.",
+    ]
+    return {
+        "log": str(log_path) if log_path is not None else f"embedded:{DEFAULT_LOG}",
+        "quick": quick,
+        "effects": res["effects"], "gap_before": res["gap_before"], "gap_after": res["gap_after"],
+        "gap_shrink": shrink, "unexplained": res["unexplained"], "nuisance": res["nuisance"],
+        "held_out_cost": res["held_out_cost"], "seconds": res["seconds"],
+        "figures": report["figures"], "notes": notes,
+        "command": study_command(NAME, out_dir, log_path, quick),
+    }
