@@ -121,6 +121,30 @@ def _chart_inverse(q0, q):
     return 2 * dq[1:] / dq[0]
 
 
+_PADE13 = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353796428800.0, 129060195264000.0,
+           10559470521600.0, 670442572800.0, 33522128640.0, 1323241920.0, 40840800.0, 960960.0, 16380.0, 182.0, 1.0)
+
+
+def expm_batch(M: np.ndarray) -> np.ndarray:
+    """Matrix exponentials of a stack (S, n, n): Pade 13 with scaling and squaring (Higham 2005), per matrix."""
+    M = np.asarray(M, float)
+    b = _PADE13
+    norm = np.abs(M).sum(axis=1).max(axis=1)
+    s = np.maximum(0, np.ceil(np.log2(np.maximum(norm, 1e-300) / 5.371920351148152))).astype(int)
+    A = M / (2.0 ** s)[:, None, None]
+    eye = np.broadcast_to(np.eye(M.shape[1]), M.shape)
+    A2 = A @ A
+    A4 = A2 @ A2
+    A6 = A4 @ A2
+    U = A @ (A6 @ (b[13] * A6 + b[11] * A4 + b[9] * A2) + b[7] * A6 + b[5] * A4 + b[3] * A2 + b[1] * eye)
+    V = A6 @ (b[12] * A6 + b[10] * A4 + b[8] * A2) + b[6] * A6 + b[4] * A4 + b[2] * A2 + b[0] * eye
+    R = np.linalg.solve(V - U, V + U)
+    for j in range(int(s.max()) if s.size else 0):
+        more = s > j
+        R[more] = R[more] @ R[more]
+    return R
+
+
 @dataclass
 class Linearization:
     """x+ = A x + B_d d + B_v v about the equilibrium, in the chart coordinates.
@@ -139,6 +163,7 @@ class Linearization:
     f_n: np.ndarray  # equilibrium normal forces
     tau: np.ndarray  # equilibrium commanded torque
     k_n: float
+    b_k: np.ndarray  # d(next state)/dk_n at the operating point: the torque's k_n-part k_n (dU/dk) m*
     xi: np.ndarray  # the equilibrium in chart coordinates
     state_names: list[str]
 
@@ -333,10 +358,12 @@ class SampledLoop:
         x, q0 = self._rest
         return np.concatenate([x[:3], q0])
 
-    def equilibria(self, thetas, d=None, k_n=0.5, tol: float = 1e-9, max_iter: int = 40):
+    def equilibria(self, thetas, d=None, k_n=0.5, tol: float = 1e-9, max_iter: int = 40, strict: bool = True):
         """Full-contact equilibria of the static push for a batch of models (rows of ``thetas``).
 
         Newton in the chart, all models at once. Returns (xi*, f_n*) with shapes (S, nz - 1), (S, N).
+        A model without a full-contact equilibrium raises LinearizationError, or with
+        ``strict=False`` gets NaN normal forces.
         """
         thetas = np.atleast_2d(np.asarray(thetas, float))
         S = len(thetas)
@@ -390,25 +417,28 @@ class SampledLoop:
             xi = xi + alpha[:, None] * step
             r, J = r_try, J_try
         else:
-            i = int(np.argmax(worst))
-            raise LinearizationError(
-                f"equilibrium: Newton did not converge in {max_iter} iterations for model {i} "
-                f"(|residual| = {worst[i]:.3e}); theta = {dict(zip(THETA, thetas[i].round(6).tolist()))}, "
-                f"d = {d[i].tolist()}, k_n = {k[i]}")
-        fn = np.stack([np.asarray(self.equations(
-            z=np.asarray(self.newton(xi[i], q0, d[i], k[i], ref, thetas[i])[2]).ravel(), d=d[i], k_n=k[i], ref=ref,
-            theta=thetas[i])["f_n"]).ravel() for i in range(S)])
-        lost = np.flatnonzero(fn.min(axis=1) < self.params.gains.delta_F)
-        if lost.size:
+            if strict:
+                i = int(np.argmax(worst))
+                raise LinearizationError(
+                    f"equilibrium: Newton did not converge in {max_iter} iterations for model {i} "
+                    f"(|residual| = {worst[i]:.3e}); theta = {dict(zip(THETA, thetas[i].round(6).tolist()))}, "
+                    f"d = {d[i].tolist()}, k_n = {k[i]}")
+        worst = np.max(np.abs(r) / np.maximum(1.0, np.linalg.norm(J, axis=2)), axis=1)
+        converged = worst < limit
+        zs = F(xi.T, q0, d.T, k, ref, thetas.T)[2]
+        fn = np.asarray(self.equations.map(S)(zs, d.T, k, ref, thetas.T)[1]).T
+        lost = np.flatnonzero((fn.min(axis=1) < self.params.gains.delta_F) | ~converged)
+        if lost.size and strict:
             i = int(lost[0])
             raise LinearizationError(
                 f"equilibrium: model {i} settles without full contact (normal forces {fn[i].round(4).tolist()} N, "
                 f"delta_F = {self.params.gains.delta_F} N); theta = {dict(zip(THETA, thetas[i].round(6).tolist()))}, "
                 f"d = {d[i].tolist()}, k_n = {k[i]}")
+        fn[lost] = np.nan
         return xi, fn
 
     # --- linearization -----------------------------------------------------------------------
-    def linearize(self, thetas=None, d=None, k_n: float = 0.5) -> list[Linearization]:
+    def linearize(self, thetas=None, d=None, k_n: float = 0.5, strict: bool = True) -> list[Linearization | None]:
         """The sampled loop linearized about each model's full-contact equilibrium (with static d).
 
         Exact zero-order-hold discretization of the continuous-time Jacobians (matrix exponentials
@@ -417,7 +447,7 @@ class SampledLoop:
         thetas = np.atleast_2d(self.params.theta() if thetas is None else np.asarray(thetas, float))
         S = len(thetas)
         d = np.zeros((S, 6)) if d is None else np.broadcast_to(np.asarray(d, float), (S, 6))
-        xi, fn = self.equilibria(thetas, d, k_n)
+        xi, fn = self.equilibria(thetas, d, k_n, strict=strict)
         _, q0 = self._rest
         ref, n = self.reference(), self.n
         zs = np.asarray(self.newton.map(S)(xi.T, q0, d.T, k_n, ref, thetas.T)[2])
@@ -426,7 +456,9 @@ class SampledLoop:
         meas = self._measured(zs, parts, fn, thetas)
         P = [np.asarray(a) for a in self.plant_terms.map(S)(xi.T, q0, u_star, d.T, thetas.T)]
         C = [np.asarray(a) for a in self.controller_terms.map(S)(xi.T, q0, meas, k_n, ref, thetas.T)]
-        return [self._discretize(i, P, C, xi[i], fn[i], k_n) for i in range(S)]
+        self._flows = self._segment_flows(P, S)
+        return [None if np.isnan(fn[i]).any() else self._discretize(i, P, C, xi[i], fn[i], k_n, meas[:, i])
+                for i in range(S)]
 
     def _measured(self, zs, parts, fn, thetas):
         """The pressure readings the controller sees at each equilibrium, (N, S)."""
@@ -438,9 +470,32 @@ class SampledLoop:
         gain, bias = (thetas[:, THETA.index(k)] for k in ("pressure_gain", "pressure_bias"))
         return (gain[:, None] * fn + bias[:, None]).T
 
-    def _discretize(self, i, P, C, xi, fn, k_n) -> Linearization:
-        from scipy.linalg import expm
+    def _segments(self) -> dict:
+        """Lengths of the pieces of one period: the actuator delay, the rest, and up to the pressure sample."""
+        p = self.params
+        T, h = 1.0 / p.rate_hz, p.plant_dt
+        ta = min(p.actuator_delay_steps * h, T)
+        tp = T - p.pressure_delay_steps * h
+        seg = {"delay": ta, "rest": T - ta}
+        if p.pressure_delay_steps > 0:
+            seg["sample"] = tp if tp <= ta else tp - ta
+        return seg
 
+    def _segment_flows(self, P, S) -> dict:
+        """(Phi, Gamma_u, Gamma_d) of every segment for every model, by batched exact ZOH."""
+        ns = 19 + self.n
+        blocks = np.zeros((S, ns + 12, ns + 12))
+        for i in range(S):
+            col = lambda M, w: M[:, i * w:(i + 1) * w]  # noqa: E731
+            blocks[i, :ns, :ns], blocks[i, :ns, ns:ns + 6], blocks[i, :ns, ns + 6:] = (
+                col(P[0], ns), col(P[1], 6), col(P[2], 6))
+        out = {}
+        for name, tau in self._segments().items():
+            E = expm_batch(blocks * tau)
+            out[name] = (E[:, :ns, :ns], E[:, :ns, ns:ns + 6], E[:, :ns, ns + 6:])
+        return out
+
+    def _discretize(self, i, P, C, xi, fn, k_n, meas) -> Linearization:
         p, n = self.params, self.n
         ns = 19 + n
         col = lambda M, w: M[:, i * w:(i + 1) * w]  # noqa: E731
@@ -451,11 +506,7 @@ class SampledLoop:
         ta = min(p.actuator_delay_steps * h, T)
         tp = T - p.pressure_delay_steps * h
 
-        def flow(tau):  # (Phi, Gamma_u, Gamma_d) of a segment of length tau, exact ZOH
-            M = np.zeros((ns + 12, ns + 12))
-            M[:ns, :ns], M[:ns, ns:ns + 6], M[:ns, ns + 6:] = A_c, B_u, B_d
-            E = expm(M * tau)
-            return E[:ns, :ns], E[:ns, ns:ns + 6], E[:ns, ns + 6:]
+        flows = {name: tuple(F[i] for F in f) for name, f in self._flows.items()}
 
         # Augmented state xi_k = (s, I, u_prev, p_held); the command u_k = U_s s + U_I I + U_m m_k.
         m = ns + 1 + 6 + n
@@ -473,8 +524,8 @@ class SampledLoop:
         Ux[:, sl["s"]], Ux[:, sl["I"]] = U_s, U_I
         Ux_k = dU @ Mx  # d(Ux)/dk_n: the torque k_n e_n is the only place k_n enters
         Ux += U_m @ Mx
-        Phi1, Gu1, Gd1 = flow(ta)
-        Phi2, Gu2, Gd2 = flow(T - ta)
+        Phi1, Gu1, Gd1 = flows["delay"]
+        Phi2, Gu2, Gd2 = flows["rest"]
 
         def propagate(Ux):
             A = np.zeros((m, m))
@@ -487,18 +538,22 @@ class SampledLoop:
             if p.pressure_filter <= 0:  # unused filter states: zero instead of eigenvalues at 1
                 A[ns - 1 - n:ns - 1] = 0.0
             if p.pressure_delay_steps > 0:  # the reading sampled at tp, inside one of the two segments
+                Pt, Gt, _ = flows["sample"]
                 if tp <= ta:
-                    Pt, Gt, _ = flow(tp)
                     s_t = np.zeros((ns, m))
                     s_t[:, sl["s"]], s_t[:, sl["u"]] = Pt, Gt
                 else:
-                    Pt, Gt, _ = flow(tp - ta)
                     s_t = Pt @ s_mid + Gt @ Ux
                 A[sl["h"]] = reading @ s_t
             return A
 
         A = propagate(Ux)
         A_k = propagate(Ux + Ux_k) - A  # exactly affine in k_n at this operating point
+        du = dU @ meas  # how the command moves with k_n at the operating point
+        b_k = np.zeros(m)
+        b_k[sl["s"]], b_k[sl["u"]] = Gu2 @ du, du
+        if p.pressure_delay_steps > 0 and tp > ta:
+            b_k[sl["h"]] = reading @ flows["sample"][1] @ du
         B_dist = np.zeros((m, 6))
         B_dist[sl["s"]] = Phi2 @ Gd1 + Gd2
         B_v = np.zeros((m, n))
@@ -512,5 +567,5 @@ class SampledLoop:
         u_star = col(C[8], 1).ravel()
         names = self.state_names()
         names = names[:ns] + ["integral"] + [f"u_prev{j}" for j in range(6)] + [f"p_held{j + 1}" for j in range(n)]
-        return Linearization(A=A, A_k=A_k, B_d=B_dist, B_v=B_v, C_f=Cf, C_tau=Ctau, C_e=Ce, f_n=fn,
+        return Linearization(A=A, A_k=A_k, b_k=b_k, B_d=B_dist, B_v=B_v, C_f=Cf, C_tau=Ctau, C_e=Ce, f_n=fn,
                              tau=u_star[3:6], k_n=float(k_n), xi=xi, state_names=names)

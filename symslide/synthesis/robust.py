@@ -1,0 +1,415 @@
+"""Worst-case robust tuning of k_n, the torque limit and the pressure filter over sampled models.
+
+For each sampled model s (``UncertaintySets.sample``) the sampled closed loop is linearized
+about its full-contact equilibrium under the static part of the disturbance (``SampledLoop``);
+A_s(k) = A_s + (k - k0) A_k,s is exact at that operating point. The worst-case contact margin of
+model s at gain k is
+
+    m_s(k) = min_i [ f*_i(k) - sum_j ||h_ij(k)||_1 w_j - 3 sqrt(sum_l ||g_il(k)||_2^2 sigma_l^2) ] - delta_F
+
+with h the impulse response from the disturbance wrench (bounded variation w about its bias)
+to the true normal forces (||.||_1 is the exact peak-to-peak gain), g the one from the
+pressure-reading noise (sigma = 10 % of the reading), and f*(k) the equilibrium forces. The
+program (an epigraph: the max over models is a constraint, not a non-smooth objective)
+
+    maximize  t - lambda tau_max
+    s.t.      t <= m_s(k)                      for every sampled model s
+              tau_max >= peak torque demand_s  (saturation inactive in full contact)
+              k <= K_stab / gain_margin        (every sampled model stable with that gain margin)
+              tau_recover <= tau_max <= tau_physical
+
+is solved with ipopt on a working set of models (cutting planes: the models that bind), checked
+against every model after each solve, re-linearized at the solution, and repeated for each
+pressure-filter candidate; the best candidate wins. The scenario-approach bound of Campi and
+Garatti (2008) for d decision variables gives the violation level epsilon at confidence
+1 - beta for the convex case; the problem is convex in (t, tau_max) but not in k, so the bound is
+indicative and the Monte Carlo certificate is the independent check.
+
+References
+----------
+M. C. Campi, S. Garatti, "The exact feasibility of randomized solutions of uncertain convex
+programs", SIAM J. Optim. 19(3), 2008.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field, replace
+
+import casadi as ca
+import numpy as np
+
+from ..sim.scenario import Scenario, load_scenario
+from .closed_loop import THETA, Linearization, LoopParameters, SampledLoop
+from .sets import Samples, UncertaintySets
+
+__all__ = ["RobustTuner", "SynthesisError", "scenario_bound", "LinearModels"]
+
+
+class SynthesisError(RuntimeError):
+    """The optimization failed; the message carries the problem data."""
+
+
+def scenario_bound(n_scenarios: int, epsilon: float, n_decision: int) -> float:
+    """Campi-Garatti beta: P(violation probability > epsilon) <= beta for S scenarios, d variables."""
+    from scipy.stats import binom
+
+    return float(binom.cdf(n_decision - 1, n_scenarios, epsilon))
+
+
+@dataclass
+class LinearModels:
+    """The sampled models' linearizations as stacked arrays, reduced to the states that matter."""
+
+    A: np.ndarray  # (S, m, m) at k0
+    A_k: np.ndarray
+    B_d: np.ndarray  # (S, m, 6)
+    B_v: np.ndarray  # (S, m, N)
+    b_k: np.ndarray  # (S, m): d(next state)/dk at the operating point
+    C_f: np.ndarray  # (S, N, m)
+    C_tau: np.ndarray  # (S, 3, m)
+    f0: np.ndarray  # (S, N)
+    tau0: np.ndarray  # (S, 3)
+    w: np.ndarray  # (S, 6) disturbance half-widths (worst case, l1)
+    slide: np.ndarray  # (S, 6) sliding couple, reversing (worst case over a reversal: step response)
+    sigma: np.ndarray  # (S, N) pressure-noise standard deviations
+    k0: float
+    index: np.ndarray  # (S,) index into the samples
+    failed: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # samples without full-contact equilibrium
+    ar_phi: np.ndarray | None = None  # (6,) coloured disturbance noise d+ = phi d + e
+    ar_chol: np.ndarray | None = None  # (6, 6) Cholesky factor of cov(e)
+
+    def at(self, k):
+        return self.A + (k - self.k0) * self.A_k
+
+    def augmented(self, k):
+        """(A_aug, X0, C_f, C_tau) with the AR(1) disturbance states appended (zero when there are none)."""
+        A = self.at(k)
+        S, m, _ = A.shape
+        n_v = self.B_v.shape[2]
+        A_aug = np.zeros((S, m + 6, m + 6))
+        A_aug[:, :m, :m], A_aug[:, :m, m:] = A, self.B_d
+        X0 = np.zeros((S, m + 6, 6 + n_v + 6))
+        X0[:, :m, :6], X0[:, :m, 6:6 + n_v] = self.B_d, self.B_v
+        if self.ar_phi is not None:
+            A_aug[:, m:, m:] = np.diag(self.ar_phi)
+            X0[:, m:, 6 + n_v:] = self.ar_chol
+        pad = lambda C: np.concatenate([C, np.zeros(C.shape[:2] + (6,))], axis=2)  # noqa: E731
+        return A_aug, X0, pad(self.C_f), pad(self.C_tau)
+
+
+def _keep(lin: Linearization) -> np.ndarray:
+    """States that are neither structurally dead (zero rows) nor unobserved inputs (zero columns)."""
+    A = np.abs(lin.A) + np.abs(lin.A_k)
+    return np.flatnonzero((A.sum(axis=1) > 0) & (A.sum(axis=0) > 0))
+
+
+def stack(lins: list[Linearization], index, k0, w, slide, sigma, failed=(), ar_phi=None, ar_cov=None) -> LinearModels:
+    keep = np.unique(np.concatenate([_keep(lin) for lin in lins]))
+    sub = lambda M: M[np.ix_(keep, keep)]  # noqa: E731
+    b_k = [lin.b_k for lin in lins]
+    return LinearModels(
+        A=np.stack([sub(lin.A) for lin in lins]), A_k=np.stack([sub(lin.A_k) for lin in lins]),
+        B_d=np.stack([lin.B_d[keep] for lin in lins]), B_v=np.stack([lin.B_v[keep] for lin in lins]),
+        b_k=np.stack([b[keep] for b in b_k]), C_f=np.stack([lin.C_f[:, keep] for lin in lins]),
+        C_tau=np.stack([lin.C_tau[:, keep] for lin in lins]), f0=np.stack([lin.f_n for lin in lins]),
+        tau0=np.stack([lin.tau for lin in lins]), w=np.asarray(w, float), slide=np.asarray(slide, float),
+        sigma=np.asarray(sigma, float),
+        k0=float(k0), index=np.asarray(index), failed=np.asarray(failed, int), ar_phi=ar_phi,
+        ar_chol=None if ar_cov is None else np.linalg.cholesky(ar_cov + 1e-15 * np.eye(6)))
+
+
+def concat(models: list[LinearModels]) -> LinearModels:
+    """Models of several structures (pressure delays) on one state size (zero-padded, block-diagonal safe)."""
+    m = max(M.A.shape[1] for M in models)
+
+    def pad(M, axes):
+        width = [(0, 0)] * M.ndim
+        for ax in axes:
+            width[ax] = (0, m - M.shape[ax])
+        return np.pad(M, width)
+
+    cat = lambda key, axes: np.concatenate([pad(getattr(M, key), axes) for M in models])  # noqa: E731
+    return LinearModels(
+        A=cat("A", (1, 2)), A_k=cat("A_k", (1, 2)), B_d=cat("B_d", (1,)), B_v=cat("B_v", (1,)), b_k=cat("b_k", (1,)),
+        C_f=cat("C_f", (2,)), C_tau=cat("C_tau", (2,)), f0=np.concatenate([M.f0 for M in models]),
+        tau0=np.concatenate([M.tau0 for M in models]), w=np.concatenate([M.w for M in models]),
+        slide=np.concatenate([M.slide for M in models]),
+        sigma=np.concatenate([M.sigma for M in models]), k0=models[0].k0,
+        index=np.concatenate([M.index for M in models]), failed=np.concatenate([M.failed for M in models]),
+        ar_phi=models[0].ar_phi, ar_chol=models[0].ar_chol)
+
+
+# --- evaluation (numpy, every model at once) ---------------------------------------------------
+def margins(L: LinearModels, k: float, horizon: int, delta_F: float) -> dict:
+    """Worst-case normal-force margin and peak torque demand of every model at gain k.
+
+    Lower bound of each wheel's force: equilibrium, minus the l1 gain times the bounded part of
+    the disturbance, minus 3 sigma of the response to the pressure noise and the coloured
+    disturbance noise.
+    """
+    A = L.at(k)
+    S, m, _ = A.shape
+    x_static = np.linalg.solve(np.eye(m) - A, (k - L.k0) * L.b_k[..., None])[..., 0]
+    f_star = L.f0 + np.einsum("sim,sm->si", L.C_f, x_static)
+    tau_star = L.tau0 + np.einsum("sim,sm->si", L.C_tau, x_static)
+    A_aug, X, C_f, C_tau = L.augmented(k)
+    n_v = L.B_v.shape[2]
+    weight = np.concatenate([np.zeros((S, 6)), L.sigma ** 2, np.ones((S, 6))], axis=1)[:, None, :]
+    nf = C_f.shape[1]
+    l1_f, l1_t = np.zeros((S, nf, 6)), np.zeros((S, 3, 6))
+    step_f, step_t = np.zeros((S, nf, 6)), np.zeros((S, 3, 6))
+    steps_f, steps_t = np.zeros((horizon, S, nf, 6)), np.zeros((horizon, S, 3, 6))
+    var_f, var_t = np.zeros((S, nf)), np.zeros((S, 3))
+    for j in range(horizon):
+        Yf, Yt = C_f @ X, C_tau @ X
+        l1_f += np.abs(Yf[..., :6])
+        l1_t += np.abs(Yt[..., :6])
+        step_f += Yf[..., :6]
+        step_t += Yt[..., :6]
+        steps_f[j], steps_t[j] = step_f, step_t
+        var_f += (Yf ** 2 * weight).sum(axis=2)
+        var_t += (Yt ** 2 * weight).sum(axis=2)
+        X = A_aug @ X
+    # A reversal of the sliding couple from -M u to +M u (u the unit direction in the x_B-y_B plane,
+    # normal to the slide): the response 2 M s(t) - M s(inf), s the step response; worst u: the 2-norm.
+    rev_f = np.linalg.norm((2 * steps_f - step_f)[..., 3:5], axis=-1).max(axis=0)
+    rev_t = np.linalg.norm((2 * steps_t - step_t)[..., 3:5], axis=-1).max(axis=0)
+    M = L.slide[:, 3:5].max(axis=1)[:, None]
+    f_low = f_star - np.einsum("sij,sj->si", l1_f, L.w) - rev_f * M - 3 * np.sqrt(var_f)
+    tau_peak = np.abs(tau_star) + np.einsum("sij,sj->si", l1_t, L.w) + rev_t * M + 3 * np.sqrt(var_t)
+    tail = np.abs(C_f @ X).max(axis=(1, 2))  # size of the impulse responses past the horizon
+    return {"margin": f_low.min(axis=1) - delta_F, "f_low": f_low, "f_star": f_star, "tau_peak": tau_peak,
+            "tail": tail}
+
+
+def stable_gain(L: LinearModels, k_hi: float = 2.0, iterations: int = 30) -> float:
+    """Largest K with every model stable (spectral radius < 1) at every k in (0, K], by scan and bisection."""
+    def all_stable(k):
+        return bool(np.all(np.max(np.abs(np.linalg.eigvals(L.at(k))), axis=1) < 1.0))
+
+    grid = np.geomspace(1e-3, k_hi, 24)
+    ok = [all_stable(k) for k in grid]
+    if not ok[0]:
+        return 0.0
+    if all(ok):
+        return float(k_hi)
+    j = ok.index(False)
+    lo, hi = grid[j - 1], grid[j]
+    for _ in range(iterations):
+        mid = np.sqrt(lo * hi)
+        lo, hi = (mid, hi) if all_stable(mid) else (lo, mid)
+        if hi / lo < 1 + 1e-4:
+            break
+    return float(lo)
+
+
+# --- the program (casadi + ipopt, on a working set) -----------------------------------------
+def subset(L: LinearModels, rows) -> LinearModels:
+    rows = np.asarray(rows, int)
+    pick = lambda M: M[rows]  # noqa: E731
+    return replace(L, A=pick(L.A), A_k=pick(L.A_k), B_d=pick(L.B_d), B_v=pick(L.B_v), b_k=pick(L.b_k),
+                   C_f=pick(L.C_f), C_tau=pick(L.C_tau), f0=pick(L.f0), tau0=pick(L.tau0), w=pick(L.w),
+                   slide=pick(L.slide),
+                   sigma=pick(L.sigma), index=pick(L.index))
+
+
+def solve_working_set(L: LinearModels, working: list[int], k_bounds, tau_bounds, horizon: int, delta_F: float,
+                      tau_weight: float = 1e-3, k_start: float | None = None, grid: int = 41) -> dict:
+    """max t - w tau_max s.t. t <= margins, tau_max >= torque demand, over the models in ``working``.
+
+    Each model's wheel-force lower bounds and torque demands enter as cubic B-splines in k_n
+    through exact evaluations on a grid of the admissible interval (casadi interpolants, so ipopt
+    sees smooth constraints with exact derivatives of the interpolant).
+    """
+    W = subset(L, working)
+    span = k_bounds[1] - k_bounds[0]
+    ks = np.linspace(k_bounds[0] - 0.01 * span, k_bounds[1] + 0.01 * span, grid)  # B-splines are 0 outside
+    evals = [margins(W, k, horizon, delta_F) for k in ks]
+    f_low = np.stack([e["f_low"] for e in evals])  # (grid, |W|, N)
+    tau_peak = np.stack([e["tau_peak"] for e in evals])  # (grid, |W|, 3)
+    k, tau, t = ca.MX.sym("k"), ca.MX.sym("tau_max"), ca.MX.sym("t")
+    g = []
+    for j in range(len(working)):
+        for i in range(f_low.shape[2]):
+            fn = ca.interpolant(f"f{j}_{i}", "bspline", [ks], f_low[:, j, i])
+            g.append(t - (fn(k) - delta_F))
+        for a in range(3):
+            fn = ca.interpolant(f"tau{j}_{a}", "bspline", [ks], tau_peak[:, j, a])
+            g.append(fn(k) - tau)
+    nlp = {"x": ca.vertcat(k, tau, t), "f": -(t - tau_weight * tau), "g": ca.vertcat(*g)}
+    verbose = bool(os.environ.get("SYMSLIDE_IPOPT_VERBOSE"))
+    solver = ca.nlpsol("synthesis", "ipopt", nlp, {"ipopt.print_level": 5 if verbose else 0, "print_time": False,
+                                                  "ipopt.sb": "yes", "ipopt.tol": 1e-9, "ipopt.max_iter": 300})
+    k0 = float(np.clip(k_start if k_start is not None else np.mean(k_bounds), *k_bounds))
+    x0 = [k0, tau_bounds[1], float(f_low.min()) - delta_F]
+    sol = solver(x0=x0, lbx=[k_bounds[0], tau_bounds[0], -np.inf], ubx=[k_bounds[1], tau_bounds[1], np.inf],
+                 lbg=-np.inf, ubg=0.0)
+    stats = solver.stats()
+    if not stats["success"]:
+        raise SynthesisError(
+            f"ipopt: {stats['return_status']} on the working set {working} (k in {k_bounds}, tau_max in "
+            f"{tau_bounds}, start {x0}); models' equilibrium forces {L.f0[working].round(3).tolist()}, "
+            f"disturbance half-widths {L.w[working].round(3).tolist()}; lowest force bound on the grid "
+            f"{f_low.min():.4f} N, highest torque demand {tau_peak.max():.4f} N m")
+    x = np.asarray(sol["x"]).ravel()
+    return {"k_n": float(x[0]), "tau_max": float(x[1]), "t": float(x[2]), "status": stats["return_status"],
+            "iterations": int(stats["iter_count"])}
+
+
+@dataclass
+class RobustTuner:
+    """Worst-case robust synthesis of (k_n, tau_max, pressure filter), estimator-style.
+
+    Parameters
+    ----------
+    sets : UncertaintySets
+    scenario : str or Scenario
+        Structure of the loop (geometry, vehicle, gains other than k_n and tau_max, rates).
+    n_scenarios : int
+        Sampled models (>= 1000 for the benchmark).
+    epsilon : float
+        Violation level reported with the scenario bound.
+    filters : tuple of float
+        Pressure-filter time constants to choose from, s (0: none).
+    gain_margin : float
+        Every sampled model must stay stable for k_n up to gain_margin times the chosen gain.
+    tau_physical : float
+        The platform's torque limit, N m (upper bound of tau_max).
+    horizon : int
+        Samples of the impulse responses (the tail past it is reported).
+    seed : int
+
+    Attributes (after ``fit``)
+    --------------------------
+    k_n_, tau_max_, pressure_filter_, worst_case_margin_, stability_margin_, results_, seconds_
+    """
+
+    sets: UncertaintySets = field(default_factory=UncertaintySets.identified)
+    scenario: str | Scenario = "paper-3wheel"
+    n_scenarios: int = 1000
+    epsilon: float = 0.02
+    filters: tuple = (0.0, 0.02)
+    gain_margin: float = 1.5
+    tau_physical: float = 5.0
+    horizon: int = 300
+    seed: int = 0
+    sequential_passes: int = 2
+    max_cuts: int = 12
+    progress: bool = False
+
+    def _log(self, msg):
+        if self.progress:
+            print(msg, flush=True)
+
+    def base(self) -> LoopParameters:
+        sc = load_scenario(self.scenario) if isinstance(self.scenario, str) else self.scenario
+        return LoopParameters.from_scenario(sc)
+
+    def linear_models(self, samples: Samples, pressure_filter: float, k0: float, loops: dict | None = None) -> LinearModels:
+        """Linearize every sampled model (grouped by pressure delay) at gain k0."""
+        base = self.base()
+        dist = self.sets.disturbance(samples, base.geometry)
+        bias, w = dist.bias, dist.half_width
+        loops = {} if loops is None else loops
+        parts = []
+        for delay in np.unique(samples.pressure_delay_steps):
+            idx = np.flatnonzero(samples.pressure_delay_steps == delay)
+            key = (pressure_filter, int(delay))
+            if key not in loops:
+                loops[key] = SampledLoop(replace(base, pressure_filter=pressure_filter, pressure_delay_steps=int(delay)))
+            th = samples.theta[idx].copy()
+            th[:, THETA.index("pressure_filter")] = pressure_filter if pressure_filter > 0 else 1.0
+            lins = loops[key].linearize(th, d=bias[idx], k_n=k0, strict=False)
+            ok = [j for j, lin in enumerate(lins) if lin is not None]
+            failed = [int(idx[j]) for j, lin in enumerate(lins) if lin is None]
+            sigma = self.sets.pressure_noise * np.stack([lins[j].f_n for j in ok])
+            parts.append(stack([lins[j] for j in ok], idx[ok], k0, w[idx[ok]], dist.slide[idx[ok]], sigma, failed,
+                               dist.ar_phi,
+                               dist.ar_innovation_cov))
+        return concat(parts)
+
+    def fit(self) -> "RobustTuner":
+        t0 = time.perf_counter()
+        base = self.base()
+        delta_F = base.gains.delta_F
+        samples = self.sets.sample(self.n_scenarios, base, seed=self.seed)
+        tau_recover = self._recovery_torque(samples, base)
+        self.samples_, self.results_, loops = samples, {}, {}
+        for tf in self.filters:
+            self._log(f"pressure filter {tf:g} s: linearizing {len(samples)} models")
+            k0 = 0.02
+            L = self.linear_models(samples, tf, k0, loops)
+            if L.failed.size:
+                self._log(f"  {L.failed.size} models lose full contact under the static disturbance alone")
+            for _ in range(self.sequential_passes):
+                K = stable_gain(L)
+                k_max = K / self.gain_margin
+                res = self._cutting_planes(L, k_max, (tau_recover, self.tau_physical), delta_F, k0)
+                k0 = res["k_n"]
+                L = self.linear_models(samples, tf, k0, loops)
+            K = stable_gain(L)
+            final = margins(L, k0, self.horizon, delta_F)
+            worst = int(np.argmin(final["margin"]))
+            lost = L.failed.size > 0  # a model without full-contact equilibrium has no margin at all
+            res.update(pressure_filter=tf, stable_gain=K, stability_margin=K / k0,
+                       worst_case_margin=float(final["margin"].min()) if not lost else -delta_F,
+                       models_without_full_contact=int(L.failed.size),
+                       worst_model=int(L.index[worst]) if not lost else int(L.failed[0]),
+                       tau_demand=float(final["tau_peak"].max()),
+                       spectral_radius_max=float(np.max(np.abs(np.linalg.eigvals(L.at(k0))))),
+                       horizon_tail=float(final["tail"].max()), linear_models=L, final=final)
+            self.results_[tf] = res
+            self._log(f"  k_n {k0:.4f}, tau_max {res['tau_max']:.3f}, worst margin {res['worst_case_margin']:.3f} N, "
+                      f"stable up to {K:.4f}")
+        best = max(self.results_.values(), key=lambda r: (round(r["worst_case_margin"], 9), -r["pressure_filter"]))
+        self.best_ = best
+        self.k_n_, self.tau_max_, self.pressure_filter_ = best["k_n"], best["tau_max"], best["pressure_filter"]
+        self.worst_case_margin_, self.stability_margin_ = best["worst_case_margin"], best["stability_margin"]
+        self.beta_ = scenario_bound(self.n_scenarios, self.epsilon, 3)
+        self.seconds_ = time.perf_counter() - t0
+        return self
+
+    def _recovery_torque(self, samples: Samples, base: LoopParameters) -> float:
+        """tau_max must beat the worst static tip-over moment, so that recovery can restore contact."""
+        dist = self.sets.disturbance(samples, base.geometry)
+        moment = np.abs(dist.bias[:, 3:5]) + dist.half_width[:, 3:5]
+        return float(min(1.5 * moment.max(), self.tau_physical))
+
+    def _cutting_planes(self, L: LinearModels, k_max: float, tau_bounds, delta_F: float, k_start: float) -> dict:
+        k_lo = min(1e-3, k_max / 2)
+        k_try = float(np.clip(k_start, k_lo, k_max))
+        first = margins(L, k_try, self.horizon, delta_F)
+        working = list(np.argsort(first["margin"])[:3]) + list(np.argsort(-first["tau_peak"].max(axis=1))[:2])
+        working = sorted(set(int(i) for i in working))
+        for cut in range(self.max_cuts):
+            res = solve_working_set(L, working, (k_lo, k_max), tau_bounds, self.horizon, delta_F, k_start=k_try)
+            check = margins(L, res["k_n"], self.horizon, delta_F)
+            viol_m = np.flatnonzero(check["margin"] < res["t"] - 1e-6)
+            viol_t = np.flatnonzero(check["tau_peak"].max(axis=1) > res["tau_max"] + 1e-6)
+            new = sorted((set(viol_m[np.argsort(check["margin"][viol_m])[:3]].tolist())
+                          | set(viol_t[:2].tolist())) - set(working))
+            self._log(f"  cut {cut}: k_n {res['k_n']:.4f} t {res['t']:.4f} on {len(working)} models; "
+                      f"{len(viol_m) + len(viol_t)} violated")
+            if not new:
+                res.update(working_set=working, cuts=cut + 1)
+                return res
+            working += new
+            k_try = res["k_n"]
+        raise SynthesisError(f"cutting planes did not close in {self.max_cuts} rounds (working set {working})")
+
+    # --- results ------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        b = self.best_
+        return {
+            "k_n": self.k_n_, "tau_max": self.tau_max_, "pressure_filter": self.pressure_filter_,
+            "worst_case_margin": self.worst_case_margin_, "stability_margin": self.stability_margin_,
+            "stable_gain": b["stable_gain"], "gain_margin_required": self.gain_margin,
+            "spectral_radius_max": b["spectral_radius_max"], "scenarios": self.n_scenarios,
+            "epsilon": self.epsilon, "beta": self.beta_, "decision_variables": 3, "seconds": self.seconds_,
+            "horizon": self.horizon, "horizon_tail": b["horizon_tail"], "worst_model": b["worst_model"],
+            "tau_demand": b["tau_demand"], "working_set": [int(i) for i in b["working_set"]],
+            "candidates": {f"{tf:g}": {k: v for k, v in r.items() if k not in ("linear_models", "final", "working_set")}
+                           for tf, r in self.results_.items()},
+        }
