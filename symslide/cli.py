@@ -234,6 +234,35 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- tune --------------------------------------------------------------------------------------
+def cmd_tune(args: argparse.Namespace) -> int:
+    from .sim.scenario import ScenarioError
+    from .synthesis import SynthesisError, tune
+
+    n, runs = args.scenarios, args.monte_carlo
+    if args.quick:
+        n, runs = min(n, 200), min(runs, 10)
+    if n < 10:
+        raise CliError(f"tune: --scenarios must be >= 10, got {n}")
+    if runs < 0:
+        raise CliError(f"tune: --monte-carlo must be >= 0, got {runs}")
+    try:
+        out = tune(args.scenario, n_scenarios=n, mc_runs=runs, report_dir=args.report, quick=args.quick,
+                   workers=args.workers, scheduler=args.scheduler, progress=not args.quiet, seed=args.seed)
+    except (ScenarioError, FileNotFoundError, KeyError) as exc:
+        raise CliError(f"tune: {exc}") from None
+    except SynthesisError as exc:
+        raise CliError(f"tune: the synthesis failed: {exc}") from None
+    _write_json(args.json, out)
+    mc = out.get("monte_carlo")
+    print(f"tune: k_n = {out['k_n']:.4f}, tau_max = {out['tau_max']:.3f} N m, filter {out['pressure_filter']:g} s, "
+          f"worst-case margin {out['worst_case_margin']:.3f} N, stability margin x{out['stability_margin']:.2f}, "
+          f"{out['scenarios']} models in {out['seconds']:.1f} s"
+          + (f"; Monte Carlo violations {mc['violation_rate']:.3f} (k_n = 0.5: {mc['baseline_violation_rate']:.3f})"
+             if mc else ""))
+    return 0
+
+
 # --- import (ROS bags) ---------------------------------------------------------------------
 def cmd_import(args: argparse.Namespace) -> int:
     try:
@@ -415,6 +444,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fresh", action="store_true", help="discard finished runs in OUT and start over")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_campaign)
+
+    p = sub.add_parser("tune", help="robust synthesis of k_n, tau_max and the pressure filter, with a certificate",
+                       description="Worst-case synthesis over sampled models of the identified uncertainty sets "
+                                   "(sampled closed loop linearized from the model; ipopt epigraph), a Monte "
+                                   "Carlo certificate in the complementarity-contact simulator against the "
+                                   "paper's k_n = 0.5, python-control analysis, and the HTML report.")
+    p.add_argument("--scenario", default="paper-3wheel", help="scenario giving the loop's structure (preset or TOML)")
+    p.add_argument("--scenarios", type=int, default=1000, metavar="N", help="sampled models (default 1000)")
+    p.add_argument("--monte-carlo", type=int, default=60, metavar="N",
+                   help="certificate runs per arm (0: none; default 60)")
+    p.add_argument("--report", metavar="DIR", help="write DIR/index.html and its figures")
+    p.add_argument("--json", metavar="OUT", help="write the numbers here")
+    p.add_argument("--quick", action="store_true", help="200 models, 10 certificate runs, one pass")
+    p.add_argument("--workers", type=int, help="local pool size for the certificate")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the certificate")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=cmd_tune)
     return parser
 
 

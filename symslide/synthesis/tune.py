@@ -1,0 +1,291 @@
+"""``symslide tune``: robust synthesis, Monte Carlo certificate, python-control analysis and the gain-synthesis report."""
+
+from __future__ import annotations
+
+import html
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .certify import MonteCarlo, sample_scenario
+from .closed_loop import THETA, LoopParameters, SampledLoop
+from .robust import RobustTuner
+from .sets import UncertaintySets
+
+__all__ = ["tune", "stability_map", "loop_analysis", "write_report"]
+
+BASELINE = {"k_n": 0.5, "tau_max": 5.0, "pressure_filter": 0.0}
+
+
+def stability_map(tuner: RobustTuner, pressure_filter: float, stiffness=None, gains=None,
+                  damping_ratios=(0.1, 1.0)) -> dict:
+    """Spectral radius of the nominal sampled loop over (contact stiffness, k_n), per damping ratio."""
+    stiffness = np.geomspace(1e3, 1e5, 21) if stiffness is None else np.asarray(stiffness, float)
+    gains = np.linspace(0.0, 0.6, 61) if gains is None else np.asarray(gains, float)
+    base = tuner.base()
+    from dataclasses import replace
+
+    loop = SampledLoop(replace(base, pressure_filter=pressure_filter))
+    out = {"stiffness": stiffness.tolist(), "k_n": gains.tolist(), "rho": {}}
+    for zeta in damping_ratios:
+        th = np.tile(base.theta(), (len(stiffness), 1))
+        th[:, THETA.index("stiffness")] = stiffness
+        th[:, THETA.index("damping")] = 2 * zeta * np.sqrt(stiffness * base.vehicle.mass / base.geometry.n_wheels)
+        th[:, THETA.index("pressure_filter")] = pressure_filter if pressure_filter > 0 else 1.0
+        lins = loop.linearize(th, k_n=0.02)
+        rho = np.array([[lin.spectral_radius(k) for k in gains] for lin in lins])
+        out["rho"][f"{zeta:g}"] = rho.tolist()
+    return out
+
+
+def loop_analysis(tuner: RobustTuner, k_n: float, pressure_filter: float) -> dict:
+    """python-control view of the nominal linearized loop at k_n: poles, and the loop broken at the
+    normal-force torque (x_B channel), with gain and phase margins."""
+    import control
+    from dataclasses import replace
+
+    base = replace(tuner.base(), pressure_filter=pressure_filter)
+    lin = SampledLoop(base).linearize(k_n=k_n)[0]
+    dt = 1.0 / base.rate_hz
+    A0 = lin.at(0.0)
+    # A(k) = A0 + k A_k, A_k = B_l C_l (rank 2: the torques about x_B and y_B).
+    U, s, Vt = np.linalg.svd(lin.A_k)
+    r = int(np.sum(s > 1e-9 * s[0]))
+    B_l, C_l = U[:, :r] * s[:r], Vt[:r]
+    closed = control.ss(lin.at(k_n), np.zeros((A0.shape[0], 1)), np.zeros((1, A0.shape[0])), 0, dt)
+    poles = np.asarray(closed.poles())
+    channel = control.ss(A0, B_l[:, :1], -k_n * C_l[:1], 0, dt)  # negative-feedback convention: A0 - B(-kC)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # python-control's note when it falls back to the FRD method
+        gm, pm, _, wcg, wcp, _ = control.stability_margins(channel)
+    return {"poles_abs_max": float(np.max(np.abs(poles))), "poles": [[float(p.real), float(p.imag)] for p in poles],
+            "gain_margin": float(gm) if np.isfinite(gm) else None, "phase_margin_deg": float(pm) if np.isfinite(pm) else None,
+            "gain_crossover_rad_s": float(wcg) if np.isfinite(wcg) else None,
+            "phase_crossover_rad_s": float(wcp) if np.isfinite(wcp) else None, "loop_rank": r,
+            "note": "nominal model (the scenario's contact), loop broken at the normal-force torque, one channel"}
+
+
+def _worst_trace(tuner: RobustTuner, k_n: float, tau_max: float, pressure_filter: float, duration: float) -> dict:
+    """Simulate the synthesis's worst model with the tuned gains: e_n and tilt over time."""
+    from ..sim.runner import simulate
+
+    i = tuner.best_["worst_model"]
+    sc = MonteCarlo(tuner.sets, tuner.scenario).base()
+    sc = sample_scenario(sc, tuner.samples_, i, k_n, tau_max, pressure_filter, tuner.sets.pressure_noise,
+                         seed=0, duration=duration)
+    res = simulate(sc, plant="compiled")
+    log = res.log
+    fn = log.normal_forces(true=True)
+    R = log.rotation()
+    n = np.asarray(log.meta["surface"]["normal"], float)
+    tilt = np.degrees(np.arccos(np.clip(-(R[:, :, 2] @ (n / np.linalg.norm(n))), -1, 1)))
+    e_n = np.roll(fn, -1, axis=1) - fn  # edge i -> i+1: f_{i+1} - f_i
+    return {"sample": int(i), "t": log.t, "e_n": e_n, "tilt_deg": tilt, "summary": res.summary,
+            "error": res.error, "theta": dict(zip(THETA, tuner.samples_.theta[i].tolist()))}
+
+
+def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, report_dir=None, quick: bool = False,
+         workers=None, scheduler=None, progress: bool = True, seed: int = 0, filters=(0.0, 0.02)) -> dict:
+    """Synthesize, certify, analyse and (optionally) write the report; returns the JSON payload."""
+    t0 = time.perf_counter()
+    sets = UncertaintySets.identified()
+    tuner = RobustTuner(sets=sets, scenario=scenario, n_scenarios=n_scenarios, seed=seed, progress=progress,
+                        filters=filters, sequential_passes=1 if quick else 2)
+    tuner.fit()
+    synth = tuner.to_dict()
+    out = {k: synth[k] for k in ("k_n", "tau_max", "worst_case_margin", "stability_margin", "scenarios", "epsilon",
+                                 "beta", "seconds")}
+    out["pressure_filter"] = synth["pressure_filter"]
+    out["synthesis"] = synth
+    out["uncertainty_sets"] = sets.to_dict()
+    tuned = {"k_n": tuner.k_n_, "tau_max": tuner.tau_max_, "pressure_filter": tuner.pressure_filter_}
+    out["loop_analysis"] = {"tuned": loop_analysis(tuner, tuner.k_n_, tuner.pressure_filter_),
+                            "paper": loop_analysis(tuner, BASELINE["k_n"], 0.0)}
+    mc = None
+    if mc_runs > 0:
+        work = Path(report_dir or ".symslide-tune") / "monte-carlo"
+        mc = MonteCarlo(sets, scenario, runs=mc_runs, workers=workers, scheduler=scheduler, progress=progress)
+        cert = mc.certify(tuned, BASELINE, work)
+        a, b = cert["arms"]["tuned"], cert["arms"]["baseline"]
+        better = [name for name, v in b["by_stiffness"].items()
+                  if v["violation_rate"] is not None and a["by_stiffness"][name]["violation_rate"] is not None
+                  and v["violation_rate"] < a["by_stiffness"][name]["violation_rate"]]
+        out["monte_carlo"] = {"runs": cert["runs"], "violation_rate": a["violation_rate"], "ci": a["ci"],
+                              "baseline_k_n": BASELINE["k_n"], "baseline_violation_rate": b["violation_rate"],
+                              "baseline_ci": b["ci"], "seconds": cert["seconds"], "by_stiffness": {
+                                  "tuned": a["by_stiffness"], "baseline": b["by_stiffness"]},
+                              "baseline_better_in": better, "tuned_counts": {k: a[k] for k in ("tipovers", "unstable", "errors")},
+                              "baseline_counts": {k: b[k] for k in ("tipovers", "unstable", "errors")}}
+    out["total_seconds"] = time.perf_counter() - t0
+    if report_dir is not None:
+        write_report(Path(report_dir), out, tuner, quick=quick)
+    return out
+
+
+# --- the report --------------------------------------------------------------------------------
+def _fig_stability(path: Path, smap: dict, k_tuned: float, rigid_bound: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    zetas = list(smap["rho"])
+    fig, axes = plt.subplots(1, len(zetas), figsize=(4.2 * len(zetas), 3.4), sharey=True)
+    k = np.asarray(smap["stiffness"])
+    g = np.asarray(smap["k_n"])
+    for ax, z in zip(np.atleast_1d(axes), zetas):
+        rho = np.asarray(smap["rho"][z]).T
+        im = ax.pcolormesh(k, g, np.minimum(rho, 1.5), shading="auto", cmap="viridis", vmin=0.9, vmax=1.5)
+        ax.contour(k, g, rho, levels=[1.0], colors="w", linewidths=1.5)
+        ax.axhline(0.5, color="tab:red", ls="--", lw=1.2, label="paper k_n = 0.5")
+        ax.axhline(k_tuned, color="tab:orange", lw=1.5, label=f"tuned k_n = {k_tuned:.3f}")
+        ax.axhline(rigid_bound, color="w", ls=":", lw=1.0, label="rigid limit r_d/sqrt(3)")
+        ax.set_xscale("log")
+        ax.set_xlabel("contact stiffness per wheel (N/m)")
+        ax.set_title(f"damping ratio {z}", fontsize=9)
+    np.atleast_1d(axes)[0].set_ylabel("k_n")
+    np.atleast_1d(axes)[0].legend(fontsize=7, loc="upper right")
+    fig.colorbar(im, ax=axes, label="spectral radius (white: 1)")
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def _fig_worst(path: Path, trace: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 4), sharex=True)
+    for j in range(trace["e_n"].shape[1]):
+        a1.plot(trace["t"], trace["e_n"][:, j], lw=0.8, label=f"edge {j + 1}-{(j + 1) % trace['e_n'].shape[1] + 1}")
+    a1.set_ylabel("e_n (N)")
+    a1.legend(fontsize=7, ncol=3)
+    a2.plot(trace["t"], trace["tilt_deg"], color="k", lw=0.8)
+    a2.set_ylabel("beta (deg)")
+    a2.set_xlabel("t (s)")
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def _fig_margins(path: Path, tuner: RobustTuner) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    best = tuner.best_
+    margin = best["final"]["margin"]
+    L = best["linear_models"]
+    stiffness = tuner.samples_.theta[L.index, THETA.index("stiffness")]
+    fig, ax = plt.subplots(figsize=(6, 3))
+    ax.scatter(stiffness, margin, s=6, c=tuner.samples_.theta[L.index, THETA.index("mu_lateral")], cmap="plasma")
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_xscale("log")
+    ax.set_xlabel("contact stiffness per wheel (N/m)")
+    ax.set_ylabel("worst-case margin (N)")
+    ax.set_title("per sampled model at the tuned gains (colour: friction)", fontsize=9)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def _table(rows, header) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _fmt(v):
+    if v is None:
+        return "n/a"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    return str(v)
+
+
+def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = False) -> Path:
+    """DIR/index.html with the sets, gains, margins, stability region, worst case, Monte Carlo, loop analysis."""
+    from ..report.html import _CSS
+
+    out.mkdir(parents=True, exist_ok=True)
+    smap = stability_map(tuner, tuner.pressure_filter_, stiffness=np.geomspace(1e3, 1e5, 9 if quick else 21),
+                         gains=np.linspace(0, 0.6, 31 if quick else 61))
+    pts = tuner.base().geometry.contact_points
+    rigid = float(np.linalg.norm(pts[0, :2]) / np.sqrt(3))
+    _fig_stability(out / "stability-region.png", smap, tuner.k_n_, rigid)
+    _fig_margins(out / "margins.png", tuner)
+    trace = _worst_trace(tuner, tuner.k_n_, tuner.tau_max_, tuner.pressure_filter_, duration=9.0)
+    _fig_worst(out / "worst-case.png", trace)
+    payload["worst_case_run"] = {"sample": trace["sample"], "summary": trace["summary"], "error": trace["error"],
+                                 "theta": trace["theta"]}
+    (out / "stability-map.json").write_text(json.dumps(smap))
+    sets = payload["uncertainty_sets"]
+    rows_sets = [(k, _fmt(v["value"]), v["source"]) for k, v in sets.items() if k not in ("wrench_ar_cov",)]
+    s = payload["synthesis"]
+    cand = [(f"{float(tf):g} s", _fmt(c["k_n"]), _fmt(c["tau_max"]), _fmt(c["worst_case_margin"]),
+             _fmt(c["stable_gain"]), c.get("models_without_full_contact", 0)) for tf, c in s["candidates"].items()]
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>symslide gain synthesis</title>"
+             f"<style>{_CSS}</style></head><body>",
+             "<h1>Gain synthesis: k_n, torque limit, pressure filter</h1>",
+             f"<p class='meta'>{s['scenarios']} sampled models, synthesis {s['seconds']:.1f} s; "
+             "regenerate with <code>symslide tune --report DIR --json OUT</code></p>",
+             "<h2>Chosen gains and margins</h2>",
+             _table([("k_n", _fmt(payload["k_n"]), "shared by the three planes"),
+                     ("tau_max", _fmt(payload["tau_max"]), "N m; platform limit 5 N m"),
+                     ("pressure filter", _fmt(payload["pressure_filter"]), "s (0: none)"),
+                     ("worst-case margin", _fmt(payload["worst_case_margin"]),
+                      "N: min over models of (lowest wheel-force bound - delta_F)"),
+                     ("stability margin", _fmt(payload["stability_margin"]),
+                      "gain factor to the first sampled model's instability"),
+                     ("scenario bound", f"epsilon {payload['epsilon']}, beta {payload['beta']:.3g}",
+                      "Campi-Garatti, 3 decision variables (indicative: non-convex in k_n)")],
+                    ["quantity", "value", "meaning"]),
+             "<h3>Pressure-filter candidates</h3>",
+             _table(cand, ["filter", "k_n", "tau_max", "worst-case margin (N)", "stable up to k_n",
+                           "models without full contact"])]
+    if payload["worst_case_margin"] < 0:
+        parts.append("<p class='failed'>The worst-case margin is negative: no gain in the admissible range keeps "
+                     "every sampled model's worst-case wheel force above delta_F. The figure below shows which "
+                     "models decide it (stiff contact limits k_n; high friction makes the sliding couple large).</p>")
+    parts += ["<figure><img src='margins.png'><figcaption>Worst-case margin of each sampled model at the "
+              "tuned gains.</figcaption></figure>",
+              "<h2>Stability region</h2><figure><img src='stability-region.png'><figcaption>Spectral radius "
+              "of the nominal sampled loop (100 Hz, delays and lag of the scenario) over contact stiffness and "
+              "k_n; the white contour is the stability boundary.</figcaption></figure>"]
+    parts.append("<h2>Worst case found</h2>")
+    parts.append(_table([(k, _fmt(v)) for k, v in trace["theta"].items()], ["parameter", "value"]))
+    summ = trace["summary"]
+    parts.append(f"<p>Simulated with the tuned gains (complementarity-contact plant): tip-over "
+                 f"{summ.get('tipover')}, unstable {summ.get('unstable')}, max |e_n| {_fmt(summ.get('max_abs_en'))} N.</p>")
+    parts.append("<figure><img src='worst-case.png'><figcaption>e_n and beta of the worst sampled model."
+                 "</figcaption></figure>")
+    if "monte_carlo" in payload:
+        m = payload["monte_carlo"]
+        parts.append("<h2>Monte Carlo certificate</h2>")
+        parts.append(f"<p>{m['runs']} fresh samples per arm, {m['seconds']:.0f} s.</p>")
+        rows = [("tuned", _fmt(m["violation_rate"]), _fmt(m["ci"])),
+                ("paper k_n = 0.5, tau_max = 5", _fmt(m["baseline_violation_rate"]), _fmt(m["baseline_ci"]))]
+        parts.append(_table(rows, ["gains", "violation rate", "95 % interval (Clopper-Pearson)"]))
+        bins = m["by_stiffness"]
+        parts.append(_table([(b, bins["tuned"][b]["runs"], _fmt(bins["tuned"][b]["violation_rate"]),
+                              _fmt(bins["baseline"][b]["violation_rate"])) for b in bins["tuned"]],
+                            ["contact", "runs", "tuned", "k_n = 0.5"]))
+        if m["baseline_better_in"]:
+            parts.append(f"<p class='failed'>k_n = 0.5 has the lower violation rate in: "
+                         f"{', '.join(m['baseline_better_in'])}.</p>")
+    la = payload["loop_analysis"]
+    parts.append("<h2>Linearized loop (python-control)</h2>")
+    parts.append(_table([(name, _fmt(v["poles_abs_max"]), _fmt(v["gain_margin"]), _fmt(v["phase_margin_deg"]))
+                         for name, v in la.items()], ["gains", "max |pole|", "gain margin", "phase margin (deg)"]))
+    parts.append("<h2>Uncertainty sets</h2>")
+    parts.append(_table(rows_sets, ["set", "value", "source"]))
+    parts.append("</body></html>")
+    path = out / "index.html"
+    path.write_text("\n".join(parts))
+    return path
