@@ -50,7 +50,9 @@ per-run function :func:`run_one` returns one row (a dict):
 - ``wall_seconds``, ``steps``, ``error``; and the run's parameters by name.
 
 ``out_dir/runs/<run_id>.json`` stores each finished row as soon as it arrives (atomically), so
-a campaign killed at any point and started again redoes only the missing runs.
+a campaign killed at any point and started again redoes only the missing runs. Each row carries
+the :func:`code_fingerprint` of the simulator and model it came from; rows from other code are
+redone (``stale`` in the summary) unless ``reuse_stale=True``.
 ``out_dir/results.parquet`` (one row per run, in design order) and ``out_dir/summary.json``
 (overall, per scenario, per parameter level (grid) or quartile bin (random): run counts,
 tip-over rate with a 95 % Wilson interval, unstable and detached rates, margin statistics)
@@ -72,6 +74,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -98,6 +101,7 @@ __all__ = [
     "run_one",
     "aggregate",
     "run_campaign",
+    "code_fingerprint",
 ]
 
 #: Shortcut -> (section, key or keys) of the scenario it sets.
@@ -151,6 +155,29 @@ def _plain(value: Any) -> Any:
     if isinstance(value, Path):
         return str(value)
     raise TypeError(f"not JSON serializable: {type(value).__name__}")
+
+
+_CODE_PARTS = ("sim", "model", "control", "data", "stability.py", "geometry.py", "campaign.py")
+_CODE_SUFFIXES = {".py", ".c", ".h", ".casadi", ".json", ".toml", ".csv"}
+
+
+@functools.lru_cache(maxsize=1)
+def code_fingerprint() -> str:
+    """Hash of the sources that decide a run's numbers (simulator, model data, controllers, ...).
+
+    Stored with every row; a stored row from other code is *stale* and is redone on resume
+    (unless ``reuse_stale``), so a campaign never mixes numbers from two versions of the model.
+    """
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha1()
+    for part in _CODE_PARTS:
+        base = root / part
+        files = [base] if base.is_file() else sorted(
+            f for f in base.rglob("*") if f.is_file() and f.suffix in _CODE_SUFFIXES and "__pycache__" not in f.parts)
+        for f in files:
+            h.update(str(f.relative_to(root)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
 
 
 @dataclass(frozen=True)
@@ -244,6 +271,7 @@ def run_one(run: CampaignRun) -> dict[str, Any]:
                            "controller": run.controller, "plant": run.plant, "duration": run.duration}
     row.update({m: None for m in METRICS})
     row["params"] = dict(run.params)
+    row["code"] = code_fingerprint()
     t0 = time.perf_counter()
     try:
         from .sim.runner import simulate
@@ -617,10 +645,13 @@ def _atomic_json(path: Path, payload: Any) -> None:
     os.replace(tmp, path)
 
 
-def _load_rows(runs_dir: Path, wanted: Mapping[str, CampaignRun]) -> dict[str, dict]:
+def _load_rows(runs_dir: Path, wanted: Mapping[str, CampaignRun], reuse_stale: bool = False
+               ) -> tuple[dict[str, dict], int]:
+    """Stored rows of the wanted runs, and how many were dropped as stale (other code)."""
     done: dict[str, dict] = {}
+    stale = 0
     if not runs_dir.is_dir():
-        return done
+        return done, stale
     for p in runs_dir.glob("*.json"):
         if p.stem not in wanted:
             continue  # a run of another version of the spec: kept, not used
@@ -629,8 +660,11 @@ def _load_rows(runs_dir: Path, wanted: Mapping[str, CampaignRun]) -> dict[str, d
         except (OSError, ValueError):
             continue  # unreadable (e.g. a disk filled up): redo the run
         if row.get("run_id") == p.stem and row.get("status") in ("ok", "error"):
+            if row.get("code") != code_fingerprint() and not reuse_stale:
+                stale += 1
+                continue
             done[p.stem] = row
-    return done
+    return done, stale
 
 
 def _finite_or_none(row: dict) -> dict:
@@ -719,7 +753,7 @@ def _write_table(path: Path, rows: list[dict], parameters: Sequence[str]) -> Non
 
 def run_campaign(spec_or_runs: str | Path | Mapping[str, Any] | Sequence[CampaignRun], out_dir: str | Path,
                  scheduler: Any = None, workers: int | None = None, progress: bool = True,
-                 fresh: bool = False, name: str | None = None) -> CampaignResult:
+                 fresh: bool = False, name: str | None = None, reuse_stale: bool = False) -> CampaignResult:
     """Run a campaign, resuming from the rows already in ``out_dir/runs``.
 
     Parameters
@@ -738,6 +772,9 @@ def run_campaign(spec_or_runs: str | Path | Mapping[str, Any] | Sequence[Campaig
         Discard the stored rows of this campaign's runs first.
     name : str, optional
         Campaign name for a run list (a spec has its own).
+    reuse_stale : bool
+        Reuse stored rows computed by other code (another :func:`code_fingerprint`); by default
+        they are redone, and counted as ``stale`` in the summary.
 
     Returns
     -------
@@ -776,7 +813,7 @@ def run_campaign(spec_or_runs: str | Path | Mapping[str, Any] | Sequence[Campaig
         "name": spec.name, "source": spec.source, "design": spec.design, "parameters": spec.parameters,
         "runs": [{"run_id": r.run_id, "index": r.index, "scenario": r.scenario, "seed": r.seed, "params": r.params}
                  for r in runs]})
-    done = _load_rows(runs_dir, by_id)
+    done, stale = _load_rows(runs_dir, by_id, reuse_stale)
     todo = [r for r in runs if r.run_id not in done]
     reused = len(done)
     rows: dict[str, dict] = {rid: {**row, "index": by_id[rid].index} for rid, row in done.items()}
@@ -811,7 +848,8 @@ def run_campaign(spec_or_runs: str | Path | Mapping[str, Any] | Sequence[Campaig
     summary = {
         "name": spec.name, "spec": spec.source, "description": spec.description, "design": spec.design,
         "parameters": spec.parameters, "n_runs": len(runs), "computed": counts["computed"], "reused": reused,
-        "failed": counts["failed"], "scheduler": where, "wall_seconds": time.perf_counter() - t0,
+        "failed": counts["failed"], "stale": stale, "code": code_fingerprint(), "scheduler": where,
+        "wall_seconds": time.perf_counter() - t0,
         **aggregate(ordered, spec.parameters, spec.design),
     }
     failures = [{"run_id": r["run_id"], "scenario": r["scenario"], "params": r["params"], "seed": r["seed"],

@@ -286,11 +286,11 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 
     out_dir = Path(args.out) if args.out else Path(f"{Path(args.spec).stem}-campaign")
     result = run_campaign(Path(args.spec), out_dir, scheduler=args.scheduler, workers=args.workers,
-                          progress=not args.quiet, fresh=args.fresh)
+                          progress=not args.quiet, fresh=args.fresh, reuse_stale=args.reuse_stale)
     _write_json(args.json, result.summary)
     s = result.summary
     print(f"campaign {s['name']}: {s['n_runs']} runs ({s['computed']} computed, {s['reused']} reused, "
-          f"{s['failed']} failed); tip-over rate {s['overall']['tipover_rate']:.3f}; "
+          f"{s['stale']} stale redone, {s['failed']} failed); tip-over rate {s['overall']['tipover_rate']:.3f}; "
           f"table {result.table_path}, summary {result.summary_path}")
     return 0
 
@@ -442,6 +442,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (tcp://host:8786); default: local pool")
     p.add_argument("--workers", type=int, help="local pool size (default: all cores); 1 runs in this process")
     p.add_argument("--fresh", action="store_true", help="discard finished runs in OUT and start over")
+    p.add_argument("--reuse-stale", action="store_true",
+                   help="keep finished runs computed by another version of the simulator/model (default: redo them)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_campaign)
 

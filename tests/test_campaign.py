@@ -143,6 +143,23 @@ def test_resume_reuses_finished_runs(serial, tmp_path):
     assert fresh.summary["computed"] == 4
 
 
+def test_rows_from_other_code_are_redone(serial, tmp_path):
+    import shutil
+
+    shutil.copytree(serial.out_dir / "runs", tmp_path / "runs")
+    first = sorted((tmp_path / "runs").glob("*.json"))[0]
+    row = json.loads(first.read_text())
+    row["code"] = "0" * 16  # as if computed before the simulator changed
+    first.write_text(json.dumps(row))
+    again = run_campaign(spec(), tmp_path, workers=1, progress=False)
+    assert (again.summary["reused"], again.summary["stale"], again.summary["computed"]) == (3, 1, 1)
+    assert json.loads(first.read_text())["code"] == again.summary["code"]
+    row["code"] = "0" * 16
+    first.write_text(json.dumps(row))
+    kept = run_campaign(spec(), tmp_path, workers=1, progress=False, reuse_stale=True)
+    assert (kept.summary["reused"], kept.summary["computed"]) == (4, 0)
+
+
 @pytest.fixture
 def spec_file(tmp_path):
     path = tmp_path / "camp.toml"
