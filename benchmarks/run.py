@@ -411,6 +411,22 @@ def controller_cost(args) -> list[Result]:
     return results
 
 
+# --- synthesis_seconds_3wheel -------------------------------------------------------------------
+@benchmark("synthesis")
+def synthesis_seconds(args) -> list[Result]:
+    """`symslide tune`'s synthesis (no Monte Carlo): 1000 sampled models of the identified sets, 3 wheels,
+    both pressure-filter candidates, sequential re-linearization; wall time of RobustTuner.fit."""
+    from symslide.synthesis import RobustTuner, UncertaintySets
+
+    sets = UncertaintySets.identified()
+    n = 200 if args.quick else 1000
+    tuner = RobustTuner(sets=sets, n_scenarios=n).fit()
+    _notes["synthesis"] = {"scenarios": n, "k_n": tuner.k_n_, "tau_max": tuner.tau_max_,
+                           "worst_case_margin": tuner.worst_case_margin_, "filters": list(tuner.filters)}
+    return [Result("synthesis_seconds_3wheel", tuner.seconds_, "s", "-", None, None,
+                   "< 60 s over >= 1000 uncertainty scenarios")]
+
+
 # --- machine and commit ---------------------------------------------------------------------
 _notes: dict[str, object] = {}
 

@@ -15,7 +15,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 import symslide
-from symslide.studies import design_guidelines, discrepancy, force_angle, uncertainty
+from symslide.studies import design_guidelines, discrepancy, force_angle, synthesis, uncertainty
 from symslide.studies.validation import RECOVERY, ROBUSTNESS, THREE_WHEEL
 
 __all__ = ["Study", "StudyError", "STUDIES", "jsonable", "run_all", "write_json", "script_main"]
@@ -61,7 +61,8 @@ class StudyError(RuntimeError):
 
 STUDIES: dict[str, Study] = {
     module.NAME: Study(module.NAME, module.TITLE, module.run)
-    for module in (force_angle, design_guidelines, uncertainty, ROBUSTNESS, RECOVERY, THREE_WHEEL, discrepancy)
+    for module in (force_angle, design_guidelines, uncertainty, ROBUSTNESS, RECOVERY, THREE_WHEEL, discrepancy,
+                   synthesis)
 }
 
 

@@ -157,8 +157,10 @@ class Linearization:
     A_k: np.ndarray
     B_d: np.ndarray  # disturbance wrench (6), held over the period
     B_v: np.ndarray  # pressure-reading noise (N) at the sample
+    B_v_k: np.ndarray  # dB_v/dk_n (the noise reaches the command through k_n e_n)
     C_f: np.ndarray  # true normal forces (N) as a function of the state
     C_tau: np.ndarray  # commanded torque (3) as a function of the state
+    C_tau_k: np.ndarray  # dC_tau/dk_n
     C_e: np.ndarray  # normal-force errors e_n (one per plane) as measured, as a function of the state
     f_n: np.ndarray  # equilibrium normal forces
     tau: np.ndarray  # equilibrium commanded torque
@@ -405,8 +407,8 @@ class SampledLoop:
                 break
             norm = np.linalg.norm(r, axis=1)
             step = np.zeros_like(xi)
-            for i in np.flatnonzero(active):
-                step[i] = np.linalg.lstsq(J[i], -r[i], rcond=None)[0]
+            act = np.flatnonzero(active)
+            step[act] = -(np.linalg.pinv(J[act], rcond=1e-13) @ r[act][..., None])[..., 0]  # least squares, batched
             alpha = active.astype(float)
             for _ in range(12):  # backtracking: the mode logic is only smooth near full contact
                 r_try, J_try = evaluate(xi + alpha[:, None] * step)
@@ -556,10 +558,13 @@ class SampledLoop:
             b_k[sl["h"]] = reading @ flows["sample"][1] @ du
         B_dist = np.zeros((m, 6))
         B_dist[sl["s"]] = Phi2 @ Gd1 + Gd2
-        B_v = np.zeros((m, n))
-        B_v[sl["s"]] = Gu2 @ U_m
-        B_v[sl["u"]] = U_m
-        B_v[sl["I"]] = E_m
+        def noise_input(U_m):
+            B = np.zeros((m, n))
+            B[sl["s"]], B[sl["u"]], B[sl["I"]] = Gu2 @ U_m, U_m, E_m
+            return B
+
+        B_v = noise_input(U_m)
+        B_v_k = noise_input(U_m + dU) - B_v
         Cf = np.zeros((n, m))
         Cf[:, sl["s"]] = C_f
         Ce = C_e @ Mx
@@ -567,5 +572,6 @@ class SampledLoop:
         u_star = col(C[8], 1).ravel()
         names = self.state_names()
         names = names[:ns] + ["integral"] + [f"u_prev{j}" for j in range(6)] + [f"p_held{j + 1}" for j in range(n)]
-        return Linearization(A=A, A_k=A_k, b_k=b_k, B_d=B_dist, B_v=B_v, C_f=Cf, C_tau=Ctau, C_e=Ce, f_n=fn,
+        return Linearization(A=A, A_k=A_k, b_k=b_k, B_d=B_dist, B_v=B_v, B_v_k=B_v_k, C_f=Cf, C_tau=Ctau,
+                             C_tau_k=Ux_k[3:6], C_e=Ce, f_n=fn,
                              tau=u_star[3:6], k_n=float(k_n), xi=xi, state_names=names)

@@ -65,10 +65,12 @@ class LinearModels:
     A: np.ndarray  # (S, m, m) at k0
     A_k: np.ndarray
     B_d: np.ndarray  # (S, m, 6)
-    B_v: np.ndarray  # (S, m, N)
+    B_v: np.ndarray  # (S, m, N) at k0
+    B_v_k: np.ndarray  # (S, m, N): B_v(k) = B_v + (k - k0) B_v_k
     b_k: np.ndarray  # (S, m): d(next state)/dk at the operating point
     C_f: np.ndarray  # (S, N, m)
-    C_tau: np.ndarray  # (S, 3, m)
+    C_tau: np.ndarray  # (S, 3, m) at k0
+    C_tau_k: np.ndarray  # (S, 3, m)
     f0: np.ndarray  # (S, N)
     tau0: np.ndarray  # (S, 3)
     w: np.ndarray  # (S, 6) disturbance half-widths (worst case, l1)
@@ -84,19 +86,21 @@ class LinearModels:
         return self.A + (k - self.k0) * self.A_k
 
     def augmented(self, k):
-        """(A_aug, X0, C_f, C_tau) with the AR(1) disturbance states appended (zero when there are none)."""
+        """(A_aug, X0, C_f, C_tau) at gain k, with the AR(1) disturbance states appended (zero when none)."""
         A = self.at(k)
+        B_v = self.B_v + (k - self.k0) * self.B_v_k
+        C_tau = self.C_tau + (k - self.k0) * self.C_tau_k
         S, m, _ = A.shape
         n_v = self.B_v.shape[2]
         A_aug = np.zeros((S, m + 6, m + 6))
         A_aug[:, :m, :m], A_aug[:, :m, m:] = A, self.B_d
         X0 = np.zeros((S, m + 6, 6 + n_v + 6))
-        X0[:, :m, :6], X0[:, :m, 6:6 + n_v] = self.B_d, self.B_v
+        X0[:, :m, :6], X0[:, :m, 6:6 + n_v] = self.B_d, B_v
         if self.ar_phi is not None:
             A_aug[:, m:, m:] = np.diag(self.ar_phi)
             X0[:, m:, 6 + n_v:] = self.ar_chol
         pad = lambda C: np.concatenate([C, np.zeros(C.shape[:2] + (6,))], axis=2)  # noqa: E731
-        return A_aug, X0, pad(self.C_f), pad(self.C_tau)
+        return A_aug, X0, pad(self.C_f), pad(C_tau)
 
 
 def _keep(lin: Linearization) -> np.ndarray:
@@ -112,6 +116,7 @@ def stack(lins: list[Linearization], index, k0, w, slide, sigma, failed=(), ar_p
     return LinearModels(
         A=np.stack([sub(lin.A) for lin in lins]), A_k=np.stack([sub(lin.A_k) for lin in lins]),
         B_d=np.stack([lin.B_d[keep] for lin in lins]), B_v=np.stack([lin.B_v[keep] for lin in lins]),
+        B_v_k=np.stack([lin.B_v_k[keep] for lin in lins]), C_tau_k=np.stack([lin.C_tau_k[:, keep] for lin in lins]),
         b_k=np.stack([b[keep] for b in b_k]), C_f=np.stack([lin.C_f[:, keep] for lin in lins]),
         C_tau=np.stack([lin.C_tau[:, keep] for lin in lins]), f0=np.stack([lin.f_n for lin in lins]),
         tau0=np.stack([lin.tau for lin in lins]), w=np.asarray(w, float), slide=np.asarray(slide, float),
@@ -133,6 +138,7 @@ def concat(models: list[LinearModels]) -> LinearModels:
     cat = lambda key, axes: np.concatenate([pad(getattr(M, key), axes) for M in models])  # noqa: E731
     return LinearModels(
         A=cat("A", (1, 2)), A_k=cat("A_k", (1, 2)), B_d=cat("B_d", (1,)), B_v=cat("B_v", (1,)), b_k=cat("b_k", (1,)),
+        B_v_k=cat("B_v_k", (1,)), C_tau_k=cat("C_tau_k", (2,)),
         C_f=cat("C_f", (2,)), C_tau=cat("C_tau", (2,)), f0=np.concatenate([M.f0 for M in models]),
         tau0=np.concatenate([M.tau0 for M in models]), w=np.concatenate([M.w for M in models]),
         slide=np.concatenate([M.slide for M in models]),
@@ -153,7 +159,7 @@ def margins(L: LinearModels, k: float, horizon: int, delta_F: float) -> dict:
     S, m, _ = A.shape
     x_static = np.linalg.solve(np.eye(m) - A, (k - L.k0) * L.b_k[..., None])[..., 0]
     f_star = L.f0 + np.einsum("sim,sm->si", L.C_f, x_static)
-    tau_star = L.tau0 + np.einsum("sim,sm->si", L.C_tau, x_static)
+    tau_star = L.tau0 + np.einsum("sim,sm->si", L.C_tau + (k - L.k0) * L.C_tau_k, x_static)
     A_aug, X, C_f, C_tau = L.augmented(k)
     n_v = L.B_v.shape[2]
     weight = np.concatenate([np.zeros((S, 6)), L.sigma ** 2, np.ones((S, 6))], axis=1)[:, None, :]
@@ -185,21 +191,30 @@ def margins(L: LinearModels, k: float, horizon: int, delta_F: float) -> dict:
 
 
 def stable_gain(L: LinearModels, k_hi: float = 2.0, iterations: int = 30) -> float:
-    """Largest K with every model stable (spectral radius < 1) at every k in (0, K], by scan and bisection."""
-    def all_stable(k):
-        return bool(np.all(np.max(np.abs(np.linalg.eigvals(L.at(k))), axis=1) < 1.0))
+    """Largest K with every model stable (spectral radius < 1) for k in (0, K]: a scan of all models, then
+    bisection on the models that go unstable first."""
+    def rho(M, k):
+        return np.max(np.abs(np.linalg.eigvals(M.at(k))), axis=1)
 
-    grid = np.geomspace(1e-3, k_hi, 24)
-    ok = [all_stable(k) for k in grid]
-    if not ok[0]:
-        return 0.0
-    if all(ok):
+    grid = np.geomspace(1e-3, k_hi, 10)
+    first = np.full(len(L.A), len(grid))  # index of the first unstable grid point, per model
+    for j, k in enumerate(grid):
+        live = first == len(grid)
+        if not live.any():
+            break
+        bad = rho(subset(L, np.flatnonzero(live)), k) >= 1.0
+        first[np.flatnonzero(live)[bad]] = j
+    j = int(first.min())
+    if j == len(grid):
         return float(k_hi)
-    j = ok.index(False)
+    if j == 0:
+        return 0.0
+    # The answer lies in (grid[j-1], grid[j]); only models unstable by grid[j] can decide it.
+    M = subset(L, np.flatnonzero(first == j))
     lo, hi = grid[j - 1], grid[j]
     for _ in range(iterations):
         mid = np.sqrt(lo * hi)
-        lo, hi = (mid, hi) if all_stable(mid) else (lo, mid)
+        lo, hi = (mid, hi) if np.all(rho(M, mid) < 1.0) else (lo, mid)
         if hi / lo < 1 + 1e-4:
             break
     return float(lo)
@@ -210,6 +225,7 @@ def subset(L: LinearModels, rows) -> LinearModels:
     rows = np.asarray(rows, int)
     pick = lambda M: M[rows]  # noqa: E731
     return replace(L, A=pick(L.A), A_k=pick(L.A_k), B_d=pick(L.B_d), B_v=pick(L.B_v), b_k=pick(L.b_k),
+                   B_v_k=pick(L.B_v_k), C_tau_k=pick(L.C_tau_k),
                    C_f=pick(L.C_f), C_tau=pick(L.C_tau), f0=pick(L.f0), tau0=pick(L.tau0), w=pick(L.w),
                    slide=pick(L.slide),
                    sigma=pick(L.sigma), index=pick(L.index))
@@ -295,7 +311,7 @@ class RobustTuner:
     tau_physical: float = 5.0
     horizon: int = 300
     seed: int = 0
-    sequential_passes: int = 2
+    sequential_passes: int = 4  # at most; stops once the answer moves < 1 %
     max_cuts: int = 12
     progress: bool = False
 
@@ -344,10 +360,13 @@ class RobustTuner:
             if L.failed.size:
                 self._log(f"  {L.failed.size} models lose full contact under the static disturbance alone")
             for _ in range(self.sequential_passes):
+                # Optimize on the loop linearized at k0; re-linearize at the answer until it stays put.
                 K = stable_gain(L)
-                k_max = K / self.gain_margin
-                res = self._cutting_planes(L, k_max, (tau_recover, self.tau_physical), delta_F, k0)
+                res = self._cutting_planes(L, K / self.gain_margin, (tau_recover, self.tau_physical), delta_F, k0)
+                moved = abs(res["k_n"] - k0) > 0.01 * k0
                 k0 = res["k_n"]
+                if not moved:
+                    break
                 L = self.linear_models(samples, tf, k0, loops)
             K = stable_gain(L)
             final = margins(L, k0, self.horizon, delta_F)
@@ -392,8 +411,9 @@ class RobustTuner:
                           | set(viol_t[:2].tolist())) - set(working))
             self._log(f"  cut {cut}: k_n {res['k_n']:.4f} t {res['t']:.4f} on {len(working)} models; "
                       f"{len(viol_m) + len(viol_t)} violated")
-            if not new:
-                res.update(working_set=working, cuts=cut + 1)
+            if not new:  # what is left is the B-spline's interpolation error on the working set
+                res.update(working_set=working, cuts=cut + 1,
+                           interpolation_gap=float(max(0.0, res["t"] - check["margin"].min())))
                 return res
             working += new
             k_try = res["k_n"]

@@ -41,32 +41,31 @@ def stability_map(tuner: RobustTuner, pressure_filter: float, stiffness=None, ga
 
 
 def loop_analysis(tuner: RobustTuner, k_n: float, pressure_filter: float) -> dict:
-    """python-control view of the nominal linearized loop at k_n: poles, and the loop broken at the
-    normal-force torque (x_B channel), with gain and phase margins."""
+    """python-control view of the nominal linearized loop at k_n: closed-loop poles with their damping, and
+    the gain margin of the normal-force loop (the factor on k_n to the first instability, both ways)."""
     import control
     from dataclasses import replace
 
     base = replace(tuner.base(), pressure_filter=pressure_filter)
     lin = SampledLoop(base).linearize(k_n=k_n)[0]
     dt = 1.0 / base.rate_hz
-    A0 = lin.at(0.0)
-    # A(k) = A0 + k A_k, A_k = B_l C_l (rank 2: the torques about x_B and y_B).
-    U, s, Vt = np.linalg.svd(lin.A_k)
-    r = int(np.sum(s > 1e-9 * s[0]))
-    B_l, C_l = U[:, :r] * s[:r], Vt[:r]
-    closed = control.ss(lin.at(k_n), np.zeros((A0.shape[0], 1)), np.zeros((1, A0.shape[0])), 0, dt)
+    m = lin.A.shape[0]
+    closed = control.ss(lin.at(k_n), np.zeros((m, 1)), np.zeros((1, m)), 0, dt)
     poles = np.asarray(closed.poles())
-    channel = control.ss(A0, B_l[:, :1], -k_n * C_l[:1], 0, dt)  # negative-feedback convention: A0 - B(-kC)
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # python-control's note when it falls back to the FRD method
-        gm, pm, _, wcg, wcp, _ = control.stability_margins(channel)
+    with np.errstate(all="ignore"):  # damp() takes logs of the zero poles of the unused states
+        wn, zeta, _ = control.damp(closed, doprint=False)
+    fast = np.abs(poles) > 1e-9
+    worst = int(np.argmin(np.where(fast, zeta, np.inf)))
+    factors = np.linspace(0.0, 10.0, 1001)
+    stable = np.array([np.max(np.abs(np.linalg.eigvals(lin.at(g * k_n)))) < 1.0 for g in factors])
+    above = factors[(factors > 1) & ~stable]
+    below = factors[(factors < 1) & ~stable]
     return {"poles_abs_max": float(np.max(np.abs(poles))), "poles": [[float(p.real), float(p.imag)] for p in poles],
-            "gain_margin": float(gm) if np.isfinite(gm) else None, "phase_margin_deg": float(pm) if np.isfinite(pm) else None,
-            "gain_crossover_rad_s": float(wcg) if np.isfinite(wcg) else None,
-            "phase_crossover_rad_s": float(wcp) if np.isfinite(wcp) else None, "loop_rank": r,
-            "note": "nominal model (the scenario's contact), loop broken at the normal-force torque, one channel"}
+            "least_damped": {"zeta": float(zeta[worst]), "wn_rad_s": float(wn[worst])},
+            "gain_margin": float(above[0]) if above.size else None,
+            "lower_gain_margin": float(below[-1]) if below.size else None,
+            "note": "nominal model (the scenario's contact and lag); gain margin: factor on k_n to instability "
+                    "(None: none up to 10x)"}
 
 
 def _worst_trace(tuner: RobustTuner, k_n: float, tau_max: float, pressure_filter: float, duration: float) -> dict:
@@ -94,7 +93,7 @@ def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, re
     t0 = time.perf_counter()
     sets = UncertaintySets.identified()
     tuner = RobustTuner(sets=sets, scenario=scenario, n_scenarios=n_scenarios, seed=seed, progress=progress,
-                        filters=filters, sequential_passes=1 if quick else 2)
+                        filters=filters, sequential_passes=2 if quick else 4)
     tuner.fit()
     synth = tuner.to_dict()
     out = {k: synth[k] for k in ("k_n", "tau_max", "worst_case_margin", "stability_margin", "scenarios", "epsilon",
@@ -281,8 +280,10 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
                          f"{', '.join(m['baseline_better_in'])}.</p>")
     la = payload["loop_analysis"]
     parts.append("<h2>Linearized loop (python-control)</h2>")
-    parts.append(_table([(name, _fmt(v["poles_abs_max"]), _fmt(v["gain_margin"]), _fmt(v["phase_margin_deg"]))
-                         for name, v in la.items()], ["gains", "max |pole|", "gain margin", "phase margin (deg)"]))
+    parts.append(_table([(name, _fmt(v["poles_abs_max"]), _fmt(v["least_damped"]["zeta"]),
+                          _fmt(v["least_damped"]["wn_rad_s"]), _fmt(v["gain_margin"])) for name, v in la.items()],
+                        ["gains", "max |pole|", "least damping ratio", "its frequency (rad/s)",
+                         "gain margin (factor on k_n)"]))
     parts.append("<h2>Uncertainty sets</h2>")
     parts.append(_table(rows_sets, ["set", "value", "source"]))
     parts.append("</body></html>")

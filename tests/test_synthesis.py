@@ -1,0 +1,110 @@
+"""Robust synthesis: sets, the scenario bound, the certificate's interval, and toy sets with known answers."""
+
+import json
+
+import numpy as np
+import pytest
+
+from symslide.geometry import preset
+from symslide.synthesis import RobustTuner, UncertaintySets, clopper_pearson, scenario_bound
+from symslide.synthesis.robust import margins
+
+
+def point_sets(**kw):
+    """A set reduced to one model (every range a point), no wrench uncertainty."""
+    base = dict(stiffness=(1e4, 1e4), damping_ratio=(0.5, 0.5), mu=(0.05, 0.05), mass_scale=(1.0, 1.0),
+                inertia_scale=(1.0, 1.0), com_offset_xy=0.0, com_offset_z=0.0, actuator_lag=(0.02, 0.02),
+                pressure_delay_steps=(0, 0), pressure_gain=(1.0, 1.0), pressure_bias=(0.0, 0.0),
+                push_force=(12.0, 12.0), a_max=(0.5, 0.5))
+    base.update(kw)
+    return UncertaintySets(**base)
+
+
+def test_scenario_bound_matches_the_binomial_tail():
+    from math import comb
+
+    S, eps, d = 200, 0.05, 3
+    exact = sum(comb(S, i) * eps ** i * (1 - eps) ** (S - i) for i in range(d))
+    assert scenario_bound(S, eps, d) == pytest.approx(exact, rel=1e-9)
+    assert scenario_bound(1000, 0.02, 3) < scenario_bound(500, 0.02, 3) < 1e-2
+
+
+def test_clopper_pearson_known_values():
+    lo, hi = clopper_pearson(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(1 - 0.025 ** (1 / 10), rel=1e-9)
+    lo, hi = clopper_pearson(5, 10)
+    assert lo < 0.5 < hi and lo == pytest.approx(1 - hi, rel=1e-9)
+
+
+def test_sets_reject_bad_ranges():
+    with pytest.raises(ValueError, match="sets.stiffness"):
+        UncertaintySets(stiffness=(1e5, 1e3))
+    with pytest.raises(ValueError, match="sets.wrench_bias"):
+        UncertaintySets(wrench_bias=(0.0, 1.0))
+    with pytest.raises(ValueError, match="sets.wrench_model"):
+        UncertaintySets(wrench_model="gaussian")
+
+
+def test_identified_sets_record_their_sources():
+    sets = UncertaintySets.identified()
+    d = sets.to_dict()
+    assert "identified" in d["wrench_bias"]["source"]
+    assert d["wrench_bias"]["value"][2] > 1.0  # the virtual experiment's axial error, about 2.3 N
+    assert all(v["source"] for v in d.values())
+
+
+def test_one_point_set_recovers_the_grid_optimum():
+    """Ten copies of one model: the program's answer is the brute-force optimum over admissible k_n."""
+    tuner = RobustTuner(sets=point_sets(), n_scenarios=10, filters=(0.0,), sequential_passes=1).fit()
+    best = tuner.best_
+    L = best["linear_models"]
+    k_max = best["stable_gain"] / tuner.gain_margin
+    assert tuner.k_n_ <= k_max * (1 + 1e-6)
+    grid = np.linspace(1e-3, k_max, 60)
+    brute = max(margins(L, k, tuner.horizon, 1.0)["margin"].min() for k in grid)
+    assert tuner.worst_case_margin_ == pytest.approx(brute, abs=0.02)
+    assert np.ptp(best["final"]["margin"]) < 1e-9  # identical models
+
+
+def test_rigid_limit_toy_set_recovers_the_static_gain_bound():
+    """Stiff, critically damped contact and a fast actuator: the admissible gain is r_d / sqrt(3)."""
+    sets = point_sets(stiffness=(1e7, 1e7), damping_ratio=(1.0, 1.0), actuator_lag=(1e-4, 1e-4))
+    tuner = RobustTuner(sets=sets, n_scenarios=10, filters=(0.0,), sequential_passes=1).fit()
+    r_d = np.linalg.norm(preset("3-wheel").contact_points[0, :2])
+    assert tuner.best_["stable_gain"] == pytest.approx(r_d / np.sqrt(3), rel=0.05)
+    assert tuner.stability_margin_ >= tuner.gain_margin * (1 - 1e-3)
+
+
+def test_stiffer_contact_lowers_the_tuned_gain():
+    soft = RobustTuner(sets=point_sets(stiffness=(2e3, 2e3)), n_scenarios=10, filters=(0.0,),
+                       sequential_passes=1).fit()
+    stiff = RobustTuner(sets=point_sets(stiffness=(1e5, 1e5), damping_ratio=(0.1, 0.1)), n_scenarios=10,
+                        filters=(0.0,), sequential_passes=1).fit()
+    assert stiff.best_["stable_gain"] < soft.best_["stable_gain"]
+    assert stiff.k_n_ < soft.k_n_
+
+
+@pytest.mark.slow
+def test_tune_cli_writes_the_issue_shape(tmp_path):
+    from symslide.cli import main
+
+    out = tmp_path / "tune.json"
+    assert main(["tune", "--quick", "--scenarios", "60", "--monte-carlo", "2", "--json", str(out),
+                 "--report", str(tmp_path / "report"), "--quiet"]) == 0
+    d = json.loads(out.read_text())
+    for key, kind in [("k_n", float), ("tau_max", float), ("worst_case_margin", float), ("stability_margin", float),
+                      ("scenarios", int), ("epsilon", float), ("beta", float), ("seconds", float)]:
+        assert isinstance(d[key], kind), key
+    mc = d["monte_carlo"]
+    assert mc["runs"] == 2 and mc["baseline_k_n"] == 0.5 and len(mc["ci"]) == 2
+    assert 0.0 <= mc["violation_rate"] <= 1.0 and 0.0 <= mc["baseline_violation_rate"] <= 1.0
+    page = (tmp_path / "report" / "index.html").read_text()
+    for fig in ("stability-region.png", "margins.png", "worst-case.png"):
+        assert fig in page and (tmp_path / "report" / fig).is_file()
+
+
+def test_tune_cli_rejects_bad_counts(capsys):
+    from symslide.cli import main
+
+    assert main(["tune", "--scenarios", "3", "--monte-carlo", "0"]) != 0
+    assert "--scenarios" in capsys.readouterr().err
