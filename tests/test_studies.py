@@ -299,3 +299,78 @@ def test_robustness_study_has_the_issue_shape(tmp_path):
             assert outcome["max_abs_en"] is None or outcome["max_abs_en"] >= 0
     for name in res["figures"]:
         assert (tmp_path / name).stat().st_size > 0
+
+
+# --- robustness: the parameter analysis -------------------------------------------------
+
+
+def _fake_outcome(tipover=False, unstable=False, en=1.0):
+    return {"tipover": tipover, "unstable": unstable, "max_abs_en": en, "full_contact_reached": True,
+            "first_full_contact_t": 2.1, "error": None}
+
+
+def test_parameter_analysis_runs_are_distinct_and_keep_the_damping_ratio():
+    from symslide.studies import validation as v
+
+    quick, zeta = v.analysis_runs(quick=True)
+    assert len(quick) <= 12  # the --quick budget
+    full, _ = v.analysis_runs(quick=False)
+    assert len({r.run_id for r in full}) == len(full)  # no run simulates the same thing twice
+    assert zeta == pytest.approx(40.0 / (2 * np.sqrt(1e3 * 4.04 / 2)))
+    for r in full:
+        c = r.scenario_raw["contact"]
+        if r.params["parameter"] == "contact_stiffness":
+            if r.params["value"] == "rigid":
+                assert c["mode"] == "rigid"
+            else:
+                n = len(r.build().geometry.contact_points)
+                assert c["damping"] / (2 * np.sqrt(c["stiffness"] * 4.04 / n)) == pytest.approx(zeta)
+    assert {r.params["approach"] for r in full} == {"impedance", "impedance_2rd", "normal_force"}
+
+
+def test_parameter_analysis_summary_shape_and_counts(tmp_path):
+    """The JSON of the analysis on made-up rows: levels, agreement counts, flips, figure."""
+    from symslide.studies import jsonable
+    from symslide.studies import validation as v
+
+    runs, zeta = v.analysis_runs(quick=True)
+    rows = [{"params": r.params, "status": "ok", "max_abs_en": 2.0, "full_contact_reached": True,
+             "first_full_contact_t": 2.0, "error": None,
+             "tipover": r.params["value"] == "rigid" and r.params["approach"] != "normal_force",
+             "unstable": r.params["value"] == "rigid" and r.params["approach"] == "normal_force"} for r in runs]
+    cases = {c: {a: _fake_outcome() for a in v.APPROACHES} for c in v.CASES}
+    pa = v.summarize_analysis(rows, cases, zeta, v.loop_margins([1e3, 1e4, 1e5], zeta))
+    json.dumps(jsonable(pa), allow_nan=False)
+    assert pa["baseline"]["agreement"]["matches"] == 6  # all hold: the paper's 6 non-tip-overs
+    stiff = pa["parameters"]["contact_stiffness"]
+    assert stiff["values"][0] == "1000" and stiff["values"][-1] == "rigid" and stiff["baseline_value"] == "1000"
+    rigid = stiff["levels"]["rigid"]
+    assert rigid["compared"] == 3 and rigid["matches"] == 2  # d: impedance both tip (paper), normal-force fails
+    assert rigid["mismatched"] == ["d/normal_force"]
+    assert {(f["approach"], f["to"]) for f in stiff["flips"] if f["value"] == "rigid"} == {
+        ("impedance", "tipover"), ("impedance_2rd", "tipover"), ("normal_force", "unstable")}
+    for level in stiff["levels"].values():
+        for table in level["cases"].values():
+            assert set(table) == set(v.APPROACHES)
+    assert pa["loop"]["planar_rigid_limit"]["r_d"]["rigid_loop_gain"] == pytest.approx(0.5 / 0.084, rel=1e-6)
+    assert pa["loop"]["three_wheel_spectral_radius"]["100000"] > 1.0 > pa["loop"]["three_wheel_spectral_radius"]["1000"]
+    assert 1e3 < pa["loop"]["three_wheel_critical_stiffness"] < 1e5
+    assert any("why stiffness" in line for line in pa["finding"])
+    assert _png_ok(tmp_path / v.analysis_figure(pa, tmp_path / "p.png"))
+
+
+@pytest.mark.slow
+def test_parameter_analysis_runs_through_the_campaign(tmp_path):
+    from symslide.studies import validation as v
+
+    cases = {c: {a: _fake_outcome() for a in v.APPROACHES} for c in v.CASES}
+    pa = v.parameter_analysis(tmp_path, cases, quick=True, grid=(("mu", (0.1,), ("d",)),), workers=1,
+                              progress=False)
+    level = pa["parameters"]["mu"]["levels"]["0.1"]
+    assert set(level["cases"]) == {"d"} and level["compared"] == 3
+    for o in level["cases"]["d"].values():
+        assert isinstance(o["tipover"], bool) and isinstance(o["unstable"], bool)
+    assert pa["runs"]["n"] == 3 and pa["runs"]["failed"] == 0
+    again = v.parameter_analysis(tmp_path, cases, quick=True, grid=(("mu", (0.1,), ("d",)),), workers=1,
+                                 progress=False)
+    assert again["runs"]["reused"] == 3  # resumable: nothing is simulated twice

@@ -10,7 +10,9 @@ from ..sim.scenario import load_scenario
 from .simruns import Run, RunResult, quick_version, run_batch
 
 __all__ = ["ROBUSTNESS", "RECOVERY", "THREE_WHEEL", "robustness", "recovery", "three_wheel",
-           "PAPER_OUTCOMES", "APPROACHES"]
+           "PAPER_OUTCOMES", "APPROACHES", "parameter_analysis", "summarize_analysis", "analysis_runs",
+           "analysis_figure", "loop_margins", "damping_ratio", "friction_thresholds", "ANALYSIS_FULL",
+           "ANALYSIS_QUICK", "BASELINE"]
 
 CASES = ("a", "b", "c", "d")
 APPROACHES = ("impedance", "impedance_2rd", "normal_force")
@@ -72,37 +74,426 @@ def _figure(rows, path: Path, ylabel: str, title: str, step: bool = False) -> st
     return path.name
 
 
+# --- robustness: which parameter decides the outcome table ---------------------------------
+
+#: The parameters the analysis varies, one at a time from the presets' values (the baseline).
+#: Contact stiffness keeps the presets' damping ratio (see :func:`damping_ratio`); "rigid" is the
+#: rigid contact mode. Uncertainty scale multiplies the identified lateral and torque axes (the
+#: axial error stays as identified: once it exceeds the push every approach loses contact alike).
+BASELINE = {"contact_stiffness": 1e3, "mu": 0.05, "uncertainty_scale": 1.0}
+#: (parameter, values, cases) of the full analysis; the baseline values are not rerun.
+ANALYSIS_FULL = (
+    ("contact_stiffness", (3e3, 1e4, 1e5, "rigid"), CASES),
+    ("mu", (0.02, 0.1, 0.2), CASES),
+    ("uncertainty_scale", (2.0, 4.0), CASES),
+    ("uncertainty_scale", (8.0,), ("d",)),
+)
+#: The --quick analysis: twelve short runs, case (d) (where the paper expects the most
+#: failures) and case (a) (where it expects impedance at 2 r_d to hold).
+ANALYSIS_QUICK = (
+    ("contact_stiffness", (1e4, "rigid"), ("d",)),
+    ("uncertainty_scale", (4.0,), ("d",)),
+    ("contact_stiffness", (1e4,), ("a",)),
+)
+
+
+def damping_ratio(sc) -> float:
+    """The contact's damping ratio, each wheel carrying its share of the mass: c / (2 sqrt(k m / n))."""
+    n = sc.geometry.n_wheels
+    k = float(sc.contact.per_wheel("stiffness", n).mean())
+    c = float(sc.contact.per_wheel("damping", n).mean())
+    return c / (2.0 * np.sqrt(k * sc.vehicle.mass / n))
+
+
+def _value_key(value) -> str:
+    return value if isinstance(value, str) else f"{value:g}"
+
+
+def _variant(sc, parameter: str, value, zeta: float):
+    """``sc`` with one parameter set to ``value``."""
+    if parameter == "contact_stiffness":
+        if value == "rigid":
+            return sc.replace(contact={"mode": "rigid"})
+        n = sc.geometry.n_wheels
+        return sc.replace(contact={"stiffness": float(value),
+                                   "damping": float(2.0 * zeta * np.sqrt(float(value) * sc.vehicle.mass / n))})
+    if parameter == "mu":
+        return sc.replace(contact={"mu_roll": float(value), "mu_lateral": float(value)})
+    if parameter == "uncertainty_scale":
+        k = float(value)
+        return sc.replace(uncertainty={"scale": [k, k, 1.0, k, k, k]})
+    raise ValueError(f"parameter: expected one of {sorted(BASELINE)}, got {parameter!r}")
+
+
+def _approach_runs(sc, params: dict):
+    """The three approaches on one scenario, as campaign runs."""
+    from ..campaign import CampaignRun
+
+    wide = sc.replace(geometry={"wheel_distance": 2 * sc.geometry.wheel_distance})
+    return [CampaignRun.from_scenario(s, params={**params, "approach": a}, controller=ctrl, plant="compiled")
+            for a, s, ctrl in (("impedance", sc, "impedance"), ("impedance_2rd", wide, "impedance"),
+                               ("normal_force", sc, "normal-force"))]
+
+
+def analysis_runs(quick: bool = False, uncertainty: dict | None = None, grid=None, baseline: bool | None = None):
+    """The campaign runs of the parameter analysis (labels in ``params``), and the damping ratio.
+
+    ``grid``: (parameter, values, cases) triples, default :data:`ANALYSIS_QUICK` or
+    :data:`ANALYSIS_FULL`; ``baseline``: also run the presets through the compiled plant (default:
+    full runs only; quick runs take the baseline from the study's own cases).
+    """
+    grid = (ANALYSIS_QUICK if quick else ANALYSIS_FULL) if grid is None else grid
+    baseline = (not quick) if baseline is None else baseline
+    zeta = damping_ratio(load_scenario("paper-a"))
+    runs = []
+    if baseline:
+        for case in CASES:
+            runs += _approach_runs(_scenario(f"paper-{case}", quick, uncertainty),
+                                   {"parameter": "baseline", "value": "preset", "case": case})
+    for parameter, values, cases in grid:
+        for value in values:
+            for case in cases:
+                sc = _variant(_scenario(f"paper-{case}", quick, uncertainty), parameter, value, zeta)
+                runs += _approach_runs(sc, {"parameter": parameter, "value": _value_key(value), "case": case})
+    return runs, zeta
+
+
+def _row_outcome(row: dict) -> dict:
+    return {"tipover": bool(row["tipover"]), "unstable": bool(row["unstable"]), "max_abs_en": row["max_abs_en"],
+            "full_contact_reached": row["full_contact_reached"], "first_full_contact_t": row["first_full_contact_t"],
+            "tipover_seconds": row.get("tipover_seconds"), "min_fn_margin": row.get("min_fn_margin"),
+            "error": row["error"]}
+
+
+def _score(table: dict) -> dict:
+    """Paper agreement of one outcome table (case -> approach -> outcome).
+
+    ``matches``: failed (tip-over or unstable) exactly where the paper reports a tip-over;
+    ``tipover_matches``: the tip-over flag alone, as the study's ``agrees_with_paper``.
+    """
+    pairs = [(c, a) for c in table for a in table[c]]
+    fail = {f"{c}/{a}": bool(table[c][a]["tipover"] or table[c][a]["unstable"]) for c, a in pairs}
+    n = len(pairs)
+    m = sum(fail[f"{c}/{a}"] == PAPER_OUTCOMES[a][c] for c, a in pairs)
+    mt = sum(bool(table[c][a]["tipover"]) == PAPER_OUTCOMES[a][c] for c, a in pairs)
+    return {"matches": m, "tipover_matches": mt, "compared": n,
+            "agreement": f"{m} of {n}" + ("" if n == 12 else f" (cases {''.join(sorted(table))} only)"),
+            "mismatched": sorted(k for k, v in fail.items() if v != PAPER_OUTCOMES[k.split('/')[1]][k.split('/')[0]])}
+
+
+def loop_margins(stiffness_values, zeta: float, k_n: float = 0.5) -> dict:
+    """Why contact stiffness decides the normal-force outcome, from the linearized sampled loop.
+
+    SampledLoop is the spatial (>= 3 wheels) loop, so the spectral radius is that of the paper's
+    three-wheel loop at the same per-wheel stiffness and damping ratio (the planar loop has the
+    same structure: a torque k_n e_n that redistributes the normal forces through the contact).
+    The rigid limit of the planar loop follows from statics: a torque step dtau changes
+    e_n = f1 - f2 by dtau * de_n/dtau at once, so the per-sample loop gain is k_n |de_n/dtau|.
+    """
+    from ..stability import static_normal_forces
+    from ..synthesis.closed_loop import LoopParameters, SampledLoop
+
+    out: dict = {"k_n": k_n, "damping_ratio": zeta}
+    sc3 = load_scenario("paper-3wheel")
+    loop = SampledLoop(LoopParameters.from_scenario(sc3))
+    m, n = sc3.vehicle.mass, sc3.geometry.n_wheels
+    ks = [float(k) for k in stiffness_values if k != "rigid"]
+    thetas = np.stack([LoopParameters.from_scenario(sc3, stiffness=k, damping=2 * zeta * np.sqrt(k * m / n)).theta()
+                       for k in ks])
+    lins = loop.linearize(thetas, k_n=k_n, strict=False)
+    out["three_wheel_spectral_radius"] = {f"{k:g}": (None if lin is None else lin.spectral_radius(k_n))
+                                          for k, lin in zip(ks, lins)}
+
+    def rho(k: float) -> float:
+        th = LoopParameters.from_scenario(sc3, stiffness=k, damping=2 * zeta * np.sqrt(k * m / n)).theta()
+        lin = loop.linearize(th[None], k_n=k_n, strict=False)[0]
+        return np.inf if lin is None else lin.spectral_radius(k_n)
+
+    lo, hi = np.log10(1e3), np.log10(1e6)  # bisection in log k for the radius crossing 1
+    if rho(10 ** lo) < 1.0 <= rho(10 ** hi):
+        for _ in range(20):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if rho(10 ** mid) < 1.0 else (lo, mid)
+        out["three_wheel_critical_stiffness"] = 10 ** hi
+    else:
+        out["three_wheel_critical_stiffness"] = None
+    planar = load_scenario("paper-a")
+    gains = {}
+    for label, factor in (("r_d", 1.0), ("2r_d", 2.0)):
+        geo = planar.geometry.scaled(wheel_distance=factor)
+        f0 = static_normal_forces(geo, np.array([[0.0, 0.0, 7.5]]), np.zeros((1, 3)))
+        f1 = static_normal_forces(geo, np.array([[0.0, 0.0, 7.5]]), np.array([[0.0, 1e-3, 0.0]]))
+        de_dtau = abs(((f1[0, 0] - f1[0, 1]) - (f0[0, 0] - f0[0, 1])) / 1e-3)
+        gains[label] = {"de_n_dtau_per_m": de_dtau, "rigid_loop_gain": k_n * de_dtau,
+                        "k_n_bound_rigid": 1.0 / de_dtau}
+    out["planar_rigid_limit"] = gains
+    out["notes"] = ("three_wheel_spectral_radius: max |eig| of the exact ZOH linearization of the sampled "
+                    "paper-3wheel loop (SampledLoop.linearize) at k_n, per-wheel stiffness k and damping "
+                    "2 zeta sqrt(k m / n); > 1 is an unstable full-contact equilibrium; "
+                    "three_wheel_critical_stiffness: where it crosses 1 (bisection in log k). planar_rigid_limit: "
+                    "statics of the planar end-effector (stability.static_normal_forces); rigid_loop_gain > 1 "
+                    "means the torque k_n e_n over-corrects e_n within one sample when the contact is rigid")
+    return out
+
+
+OUTCOME_COLORS = {"holds": "#b7e1b0", "tipover": "#f4a582", "unstable": "#8c6bb1", "missing": "#e0e0e0"}
+
+
+def _cell(outcome: dict | None) -> str:
+    if outcome is None:
+        return "missing"
+    return "unstable" if outcome["unstable"] else "tipover" if outcome["tipover"] else "holds"
+
+
+def summarize_analysis(rows, baseline_cases: dict, zeta: float, margins: dict | None = None,
+                       baseline_source: str = "the study's cases") -> dict:
+    """The parameter analysis from campaign rows (``params``: parameter, value, case, approach).
+
+    ``baseline_cases`` (case -> approach -> outcome) is every parameter's preset level; rows with
+    parameter "baseline" (the presets through the campaign's plant) are compared with it.
+    """
+    zeta = float(zeta)
+    tables: dict[str, dict[str, dict]] = {}
+    compiled_baseline: dict = {}
+    failed = []
+    for row in rows:
+        p = row["params"]
+        if row["status"] == "failed":  # an exception, not an outcome: left out (a grey cell), listed
+            failed.append({**p, "error": str(row["error"]).splitlines()[0] if row["error"] else None})
+            continue
+        target = compiled_baseline if p["parameter"] == "baseline" else \
+            tables.setdefault(p["parameter"], {}).setdefault(p["value"], {})
+        target.setdefault(p["case"], {})[p["approach"]] = _row_outcome(row)
+    parameters = {}
+    for parameter, levels in tables.items():
+        base_key = _value_key(BASELINE[parameter])
+        cases_run = sorted({c for lv in levels.values() for c in lv})
+        ordered = {base_key: {c: baseline_cases[c] for c in CASES}}
+        ordered.update(levels)
+        keys = sorted(ordered, key=lambda k: (k == "rigid", float(k) if k != "rigid" else 0.0))
+        out_levels, flips = {}, []
+        for key in keys:
+            table = {c: ordered[key][c] for c in CASES if c in ordered[key]}
+            out_levels[key] = {"cases": table, **_score(table), "baseline": key == base_key}
+            if key == base_key:
+                continue
+            for c in table:
+                for a in table[c]:
+                    before, after = _cell(baseline_cases[c][a]), _cell(table[c][a])
+                    if before != after:
+                        flips.append({"value": key, "case": c, "approach": a, "from": before, "to": after,
+                                      "paper": "tipover" if PAPER_OUTCOMES[a][c] else "holds",
+                                      "towards_paper": (after != "holds") == PAPER_OUTCOMES[a][c]})
+        entry = {"values": keys, "baseline_value": base_key, "cases_run": cases_run, "levels": out_levels,
+                 "flips": flips}
+        if parameter == "contact_stiffness":
+            entry["damping_ratio"] = zeta
+            entry["damping"] = {k: (None if k == "rigid" else _damping(float(k), zeta)) for k in keys}
+        parameters[parameter] = entry
+    same = None
+    if compiled_baseline:
+        same = {c: {a: _cell(compiled_baseline[c][a]) == _cell(baseline_cases[c][a]) for a in compiled_baseline[c]}
+                for c in compiled_baseline}
+    out = {"baseline": {**BASELINE, "damping": 40.0, "damping_ratio": zeta, "source": baseline_source,
+                        "agreement": _score(baseline_cases)},
+           "parameters": parameters,
+           "compiled_baseline_agrees_with_cases": same,
+           "compiled_baseline": compiled_baseline or None,
+           "failed_runs": failed,
+           "loop": margins}
+    out["friction_threshold"] = friction_thresholds()
+    out["finding"] = _finding(out)
+    return out
+
+
+def _damping(k: float, zeta: float) -> float:
+    sc = load_scenario("paper-a")
+    return float(2.0 * zeta * np.sqrt(k * sc.vehicle.mass / sc.geometry.n_wheels))
+
+
+def friction_thresholds() -> dict:
+    """Static friction coefficient at which the sliding couple mu F h unloads a wheel, per case.
+
+    Both wheels pressed, f1 + f2 = F and (f1 - f2) r = mu F h; a wheel drops below delta_F when
+    mu = (r / h) (1 - 2 delta_F / F). No controller torque, no dynamics: an order of magnitude.
+    """
+    out = {}
+    for case in CASES:
+        sc = load_scenario(f"paper-{case}")
+        r, h, F, d = (sc.geometry.wheel_distance, sc.geometry.tip_height, sc.reference.push_force,
+                      sc.gains.delta_F)
+        out[case] = {"push_force": F, "r_d": r, "h": h,
+                     "mu_r_d": r / h * (1 - 2 * d / F), "mu_2r_d": 2 * r / h * (1 - 2 * d / F)}
+    return out
+
+
+def _flip_text(flips) -> str:
+    return "; ".join(f"{f['case']}/{f['approach']} {f['from']} -> {f['to']} at {f['value']}"
+                     f"{' (towards the paper)' if f['towards_paper'] else ' (away from the paper)'}" for f in flips)
+
+
+def _finding(pa: dict) -> list[str]:
+    """The textual finding, written from the numbers (nothing here is fixed in advance)."""
+    lines = []
+    b = pa["baseline"]["agreement"]
+    lines.append(f"baseline (k = 1e3 N/m, c = 40 N s/m, zeta = {pa['baseline']['damping_ratio']:.3f}, mu = 0.05, "
+                 f"identified uncertainty x1): {b['matches']} of {b['compared']} outcomes as in the paper; "
+                 f"mismatched: {', '.join(b['mismatched']) or 'none'}")
+    best = []
+    for name, entry in pa["parameters"].items():
+        lv = entry["levels"]
+        counts = ", ".join(f"{k}: {v['agreement']}" for k, v in lv.items())
+        lines.append(f"{name}: agreement per value {counts}. Flips from the baseline: "
+                     f"{_flip_text(entry['flips']) or 'none'}")
+        full = [(v["matches"], k) for k, v in lv.items() if v["compared"] == 12 and not v["baseline"]]
+        if full:
+            m, k = max(full)
+            best.append((m, name, k))
+    loop = pa.get("loop")
+    stiff = pa["parameters"].get("contact_stiffness")
+    if loop and stiff:
+        rho = ", ".join(f"k = {k}: {v:.3f}" for k, v in loop["three_wheel_spectral_radius"].items() if v is not None)
+        if loop.get("three_wheel_critical_stiffness"):
+            rho += f" (radius 1 at k = {loop['three_wheel_critical_stiffness']:.3g} N/m)"
+        rl = loop["planar_rigid_limit"]["r_d"]
+        nf_fail = [f for f in stiff["flips"] if f["approach"] == "normal_force" and f["to"] != "holds"]
+        lines.append(
+            f"why stiffness: the normal-force loop tau = k_n e_n with k_n = {loop['k_n']} redistributes the "
+            f"wheel forces through the contact; spectral radius of the linearized sampled loop (3-wheel "
+            f"SampledLoop, same zeta) {rho}; in the rigid limit a torque step moves e_n by "
+            f"{rl['de_n_dtau_per_m']:.2f} N per N m at once (planar statics), a per-sample loop gain of "
+            f"{rl['rigid_loop_gain']:.2f} (stable only for k_n < {rl['k_n_bound_rigid']:.3f} N m/N). "
+            + ("The simulated normal-force runs fail at: " + ", ".join(f"{f['case']}@{f['value']}" for f in nf_fail)
+               + ", consistent with the loop losing stability as the contact stiffens: the paper's gain "
+               "is admissible only for soft contact." if nf_fail else
+               "The simulated normal-force runs hold at every swept stiffness."))
+    mu = pa["parameters"].get("mu")
+    if mu:
+        th = pa["friction_threshold"]
+        lines.append(
+            "why friction: sliding friction at the tip gives the couple mu F h about the CoM, balanced "
+            "statically by the split e_n = mu F h / r_d; a wheel unloads at mu* = (r_d / h)(1 - 2 delta_F / F): "
+            + ", ".join(f"{c}: {v['mu_r_d']:.2f} (2r_d: {v['mu_2r_d']:.2f})" for c, v in th.items())
+            + " (statics, before dynamics and the controllers' own torque); flips: "
+            + (_flip_text(mu["flips"]) or "none"))
+    if best:
+        m, name, k = max(best)
+        lines.append(f"best single-parameter change: {name} = {k} with {m} of 12 (baseline "
+                     f"{b['matches']} of 12); no single parameter value in this sweep reproduces all 12"
+                     if m < 12 else f"{name} = {k} reproduces all 12 outcomes")
+    return lines
+
+
+PARAMETER_LABELS = {"contact_stiffness": "contact stiffness k [N/m] (zeta kept)", "mu": "friction mu",
+                    "uncertainty_scale": "uncertainty scale (lateral, torque)"}
+
+
+def analysis_figure(pa: dict, path: Path) -> str:
+    """Outcome matrix per parameter value: rows case/approach, columns values; colour = outcome,
+    text = max |e_n| and whether the outcome is the paper's; the agreement count under each column."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    params = list(pa["parameters"].items())
+    widths = [max(2, len(e["values"])) for _, e in params]
+    cases_run = sorted({c for _, e in params for c in e["cases_run"]})
+    rows = [(c, a) for c in cases_run for a in APPROACHES]  # the same rows in every panel
+    n_rows = len(rows)
+    fig, axes = plt.subplots(1, len(params), figsize=(1.3 * sum(widths) + 2.2, 0.42 * n_rows + 2.2),
+                             gridspec_kw={"width_ratios": widths}, squeeze=False)
+    colors = {k: matplotlib.colors.to_rgb(v) for k, v in OUTCOME_COLORS.items()}
+    for i, (ax, (name, entry)) in enumerate(zip(axes[0], params)):
+        img = np.ones((len(rows), len(entry["values"]), 3))
+        for j, key in enumerate(entry["values"]):
+            table = entry["levels"][key]["cases"]
+            for r, (c, a) in enumerate(rows):
+                o = table.get(c, {}).get(a)
+                cell = _cell(o)
+                img[r, j] = colors[cell]
+                if o is None:
+                    continue
+                ok = (cell != "holds") == PAPER_OUTCOMES[a][c]
+                en = o["max_abs_en"]
+                ax.text(j, r, f"{'-' if en is None else f'{en:.1f}'}\n{'✓' if ok else '✗'}", ha="center",
+                        va="center", fontsize=7, color="black" if cell != "unstable" else "white")
+        ax.imshow(img, aspect="auto", interpolation="nearest")
+        ax.set_xticks(range(len(entry["values"])))
+        ax.set_xticklabels([f"{k}{' *' if k == entry['baseline_value'] else ''}\n"
+                            f"{entry['levels'][k]['matches']}/{entry['levels'][k]['compared']}"
+                            for k in entry["values"]], fontsize=8)
+        ax.set_yticks(range(len(rows)))
+        ax.set_yticklabels([f"({c}) {LABELS[a]}" for c, a in rows] if i == 0 else [], fontsize=8)
+        ax.set_title(PARAMETER_LABELS.get(name, name), fontsize=9)
+        for r in range(len(APPROACHES), len(rows), len(APPROACHES)):
+            ax.axhline(r - 0.5, color="k", lw=0.8)
+    fig.legend(handles=[Patch(color=OUTCOME_COLORS[k], label=k) for k in ("holds", "tipover", "unstable")],
+               loc="lower center", ncol=3, fontsize=8, frameon=False)
+    fig.suptitle("Robustness outcome per parameter value, the others at the presets (* = preset)\n"
+                 "cell: max |e_n| [N] and ✓/✗ = the paper's outcome or not; under each value: matches / compared",
+                 fontsize=9)
+    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path.name
+
+
+def parameter_analysis(out_dir: Path, cases: dict, *, quick: bool = False, uncertainty: dict | None = None,
+                       grid=None, baseline: bool | None = None, workers: int | None = None,
+                       progress: bool = True, reuse_stale: bool = False) -> dict:
+    """Vary contact stiffness, friction and uncertainty level one at a time; which decides the table.
+
+    Runs through the campaign machinery (compiled plant, resumable in
+    ``out_dir/parameter-analysis``); ``cases`` is the study's own outcome table (the baseline).
+    """
+    import os
+    import time
+
+    from ..campaign import run_campaign
+
+    grid = (ANALYSIS_QUICK if quick else ANALYSIS_FULL) if grid is None else grid
+    runs, zeta = analysis_runs(quick, uncertainty, grid, baseline)
+    t0 = time.perf_counter()
+    res = run_campaign(runs, Path(out_dir) / "parameter-analysis", workers=workers or min(2, os.cpu_count() or 1),
+                       progress=progress, name="robustness-parameter-analysis", reuse_stale=reuse_stale)
+    # The loop's spectral radius is cheap (milliseconds): always the three decades.
+    stiff = sorted({1e3, 1e4, 1e5} | {float(v) for p, vals, _ in grid if p == "contact_stiffness"
+                                       for v in vals if v != "rigid"})
+    pa = summarize_analysis(res.rows, cases, zeta, loop_margins(stiff, zeta),
+                            baseline_source="the study's cases (plant 'symslide')")
+    pa["runs"] = {"n": len(runs), "computed": res.summary["computed"], "reused": res.summary["reused"],
+                  "failed": res.summary["failed"], "stale": res.summary.get("stale"), "plant": "compiled", "campaign_dir": str(res.out_dir),
+                  "wall_seconds": time.perf_counter() - t0, "quick": quick}
+    return pa
+
+
 def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = False,
-               uncertainty: dict | None = None) -> dict:
-    """Cases (a)-(d) with impedance at r_d, impedance at 2 r_d and normal-force control at r_d."""
+               uncertainty: dict | None = None, analysis_grid=None, workers: int | None = None) -> dict:
+    """Cases (a)-(d) with impedance at r_d, impedance at 2 r_d and normal-force control at r_d,
+    and the parameter analysis (``analysis_grid``: see :func:`parameter_analysis`)."""
     runs = []
     for case in CASES:
         sc = _scenario(f"paper-{case}", quick, uncertainty)
         wide = sc.replace(geometry={"wheel_distance": 2 * sc.geometry.wheel_distance})
         runs += [Run(f"{case}/impedance", sc, "impedance"), Run(f"{case}/impedance_2rd", wide, "impedance"),
                  Run(f"{case}/normal_force", sc, "normal-force")]
-    # Where the outcome disagrees with the paper, the uncertainty level is the first suspect.
-    # Sweep the lateral and rotational axes (the paper's tip-over drivers: CoM offset, torque
-    # errors) in case (d); the axial error stays as identified, since once it exceeds the push
-    # every approach loses contact alike.
-    scales = (1.0, 4.0) if quick else (1.0, 2.0, 4.0, 8.0)
-    base_d = _scenario("paper-d", quick, uncertainty)
-    for k in scales[1:]:
-        scaled = base_d.replace(uncertainty={"scale": [k, k, 1.0, k, k, k]})
-        wide = scaled.replace(geometry={"wheel_distance": 2 * scaled.geometry.wheel_distance})
-        runs += [Run(f"x{k:g}/impedance", scaled, "impedance"), Run(f"x{k:g}/impedance_2rd", wide, "impedance"),
-                 Run(f"x{k:g}/normal_force", scaled, "normal-force")]
     # The same cases in the MuJoCo peer plant (full runs only: it doubles the work).
     peer = not quick and _peer_available()
     if peer:
         runs += [Run(f"mujoco/{r.label}", r.scenario, r.controller, plant="mujoco")
                  for r in runs if r.label[0] in CASES]
-    res = run_batch(runs)
+    res = run_batch(runs, workers=workers)
     cases = {c: {a: _outcome(res[f"{c}/{a}"]) for a in APPROACHES} for c in CASES}
     peer_cases = ({c: {a: _outcome(res[f"mujoco/{c}/{a}"]) for a in APPROACHES} for c in CASES}
                   if peer else "skipped (quick run or mujoco not installed)")
-    sweep = {"1": cases["d"]}
-    sweep.update({f"{k:g}": {a: _outcome(res[f"x{k:g}/{a}"]) for a in APPROACHES} for k in scales[1:]})
+    # Which parameter decides the table: contact stiffness, friction and the uncertainty level,
+    # one at a time (the uncertainty-scale sweep of case (d) is part of it).
+    pa = parameter_analysis(out_dir, cases, quick=quick, uncertainty=uncertainty, grid=analysis_grid,
+                            workers=workers)
+    scales = pa["parameters"].get("uncertainty_scale", {"levels": {"1": {"cases": cases}}})["levels"]
+    sweep = {k: lv["cases"]["d"] for k, lv in scales.items() if "d" in lv["cases"]}
     first_tip = {a: next((float(k) for k, row in sweep.items() if row[a]["tipover"] or row[a]["unstable"]), None)
                  for a in APPROACHES}
     agreement = {c: {a: cases[c][a]["tipover"] == PAPER_OUTCOMES[a][c] for a in APPROACHES} for c in CASES}
@@ -111,7 +502,8 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
     b_rows = [(f"case ({c})", [(LABELS[a], res[f"{c}/{a}"].t, res[f"{c}/{a}"].beta, COLORS[a]) for a in APPROACHES])
               for c in CASES]
     figures = [_figure(e_rows, out_dir / "robustness-en.png", "$e_n$ [N]", "Force difference error $e_n = f_{n1} - f_{n2}$"),
-               _figure(b_rows, out_dir / "robustness-beta.png", r"$\beta$", "Contact condition (true normal forces)", step=True)]
+               _figure(b_rows, out_dir / "robustness-beta.png", r"$\beta$", "Contact condition (true normal forces)", step=True),
+               analysis_figure(pa, out_dir / "robustness-parameters.png")]
     matches = sum(v for row in agreement.values() for v in row.values())
     if peer:
         same = {c: {a: cases[c][a]["tipover"] == peer_cases[c][a]["tipover"] for a in APPROACHES} for c in CASES}
@@ -120,6 +512,7 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
     return {"cases": cases, "mujoco_cases": peer_cases, "plants_agree_on_tipover": same,
             "paper_tipover": PAPER_OUTCOMES, "agrees_with_paper": agreement,
             "uncertainty_scale_sweep_case_d": sweep, "first_failing_uncertainty_scale_case_d": first_tip,
+            "parameter_analysis": pa,
             "agreement_count": f"{matches} of {len(CASES) * len(APPROACHES)}",
             "uncertainty": uncertainty or load_scenario("paper-a").uncertainty or {"source": "none"},
             "figures": figures, "command": _command("robustness", out_dir, quick),
@@ -127,8 +520,14 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
                       "contact was first held for 0.1 s (true normal forces)",
                       "unstable: solver failure, non-finite state, tilt beyond 45 deg or detached at the end",
                       "uncertainty_scale_sweep_case_d: case (d) with the identified lateral and torque "
-                      "uncertainty multiplied by the scale (axial error as identified); first_failing_uncertainty_scale_case_d: the smallest scale with a "
-                      "tip-over or instability (null: none in the sweep)"]}
+                      "uncertainty multiplied by the scale (axial error as identified; scales > 1 from the "
+                      "parameter analysis, compiled plant); first_failing_uncertainty_scale_case_d: the smallest scale with a "
+                      "tip-over or instability (null: none in the sweep)",
+                      "parameter_analysis: contact stiffness (damping at the presets' damping ratio; 'rigid' the "
+                      "rigid contact mode), friction mu (rolling and lateral) and the uncertainty scale, each "
+                      "varied alone from the presets, all three approaches, through the campaign machinery "
+                      "(compiled plant); matches: failed (tip-over or unstable) exactly where the paper reports "
+                      "a tip-over; figure robustness-parameters.png"]}
 
 
 def recovery(out_dir: Path, *, log_path: Path | None = None, quick: bool = False,
