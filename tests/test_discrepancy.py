@@ -3,9 +3,12 @@
 The logs come from symslide's closed-loop simulator with a plant that differs in form from the
 fitting model: the data plant steps at 0.5 ms (the model at 1 ms), its contact stiffness,
 damping and friction are not in the log's metadata (the workflow estimates them as nuisance),
-and pressure noise is 10 % of the reading. Default tests use short planar logs and a reduced
-candidate set (still with the effects that compete for the same channels); the full library and
-the spatial virtual experiment run under ``-m slow``.
+and pressure noise is 10 % of the reading. The default (fast) tests simulate one short planar log
+(a hidden pressure gain) and fit it once with a small candidate set that still holds the effects
+competing for the pressure channels; they also check the library, the error messages for bad
+logs and bad CLI input. Everything else (no effect, outside the library, the reduced and the full
+library, two effects, force scale vs mass error, the CLI end to end, the virtual experiment) runs
+under ``-m slow``.
 
 Tolerances: the 95 % intervals are statistical (noise and misfit, cluster-robust over windows);
 they do not cover the bias left by the model-form mismatch, which on these logs is below 1 % of
@@ -84,40 +87,50 @@ def _contains(effect, param, true, rel_tol):
     return lo - slack <= true <= hi + slack
 
 
-def test_no_hidden_effect_names_none(logs):
-    d = Discrepancy(candidates=FAST).fit(logs("none"))
-    assert _names(d) == []
-    assert d.unexplained_ == []
-    # The nuisance contact parameters are estimated first, and said so.
-    nuis = {e["name"]: e["parameters"] for e in d.nuisance_}
-    assert nuis["contact_stiffness"]["stiffness"] == pytest.approx(5e3, rel=0.1)
-    assert nuis["friction"]["mu"] == pytest.approx(0.06, rel=0.1)
-    assert "contact.stiffness" in d.to_dict()["nuisance_note"]
+PGAIN = {"sensors": {"pressure_gain": [1.15, 1.0]}}
 
 
-def test_pressure_gain_is_named_and_recovered(logs, tmp_path):
-    d = Discrepancy(candidates=FAST, max_effects=1).fit(logs("pgain", sensors={"pressure_gain": [1.15, 1.0]}))
+@pytest.fixture(scope="module")
+def pgain_fit(logs):
+    """The one fit of the fast tests: hidden pressure gain, a small candidate set, one effect."""
+    return Discrepancy(candidates=["pressure_gain", "pressure_bias", "force_bias"], max_effects=1,
+                       n_full=2).fit(logs("pgain", **PGAIN))
+
+
+def test_pressure_gain_is_named_fast(pgain_fit, tmp_path):
+    d = pgain_fit
     assert _names(d) == ["pressure_gain"]
     e = d.effects_[0]
     assert _contains(e, "wheel_1", 1.15, 0.02)
     assert _contains(e, "wheel_2", 1.0, 0.02)
-    assert e["units"]["wheel_1"] == "1"
+    assert e["units"] == {"wheel_1": "1", "wheel_2": "1"}
     assert d.gap_after_["fn_1"] < 0.8 * d.gap_before_["fn_1"]
+    assert d.unexplained_ == []
+    # The nuisance contact parameters are estimated first, and said so.
+    nuis = {n["name"]: n["parameters"] for n in d.nuisance_}
+    assert nuis["contact_stiffness"]["stiffness"] == pytest.approx(5e3, rel=0.1)
+    assert nuis["friction"]["mu"] == pytest.approx(0.06, rel=0.1)
+    result = json.loads(json.dumps(d.to_dict()))  # what the CLI writes
+    assert "contact.stiffness" in result["nuisance_note"]
+    assert set(result["effects"][0]) >= {"name", "parameters", "units", "ci", "pinned", "confounded_with"}
+    assert set(result["gap_before"]) == set(result["gap_after"])
     # The augmented configuration carries the effect and is a valid scenario.
-    path = d.config_.write(tmp_path / "augmented.toml")
     from symslide.discrepancy import load_config
 
-    sc = load_config(path).scenario()
+    sc = load_config(d.config_.write(tmp_path / "augmented.toml")).scenario()
     assert sc.sensors["pressure_gain"][0] == pytest.approx(e["parameters"]["wheel_1"])
 
 
-def test_outside_the_library_is_unexplained(logs, tmp_path_factory):
-    log = logs("sine", uncertainty={"source": "series", "file": _sine_file(tmp_path_factory)})
-    d = Discrepancy(candidates=FAST).fit(log)
-    assert _names(d) == []
-    channels = {u["channel"] for u in d.unexplained_}
-    assert "vel_x" in channels
-    assert all(u["regions"] for u in d.unexplained_)
+def test_cli_rejects_bad_input(logs, tmp_path):
+    from symslide.cli import main
+
+    out = tmp_path / "out.json"
+    assert main(["discrepancy", str(tmp_path / "missing.csv"), "--json", str(out)]) == 2
+    log_path = tmp_path / "pgain.csv"
+    write_log(logs("pgain", **PGAIN), log_path)
+    assert main(["discrepancy", str(log_path), "--model", str(tmp_path / "nope.toml")]) == 2
+    assert main(["discrepancy", str(log_path), "--candidates", "no_such_effect"]) == 2
+    assert not out.exists()
 
 
 def test_library_names_and_units():
@@ -134,7 +147,7 @@ def test_library_names_and_units():
 
 
 def test_bad_logs_are_rejected(tmp_path, logs):
-    good = logs("none")
+    good = logs("pgain", **PGAIN)
     # Missing required column.
     data = {k: v for k, v in good.data.items() if k != "cmd_fx"}
     with pytest.raises(LogError, match="cmd_fx"):
@@ -159,11 +172,12 @@ def test_bad_logs_are_rejected(tmp_path, logs):
         Discrepancy().fit(short)
 
 
+@pytest.mark.slow
 def test_cli_writes_json_and_report(logs, tmp_path):
     from symslide.cli import main
 
     log_path = tmp_path / "pgain.csv"
-    write_log(logs("pgain", sensors={"pressure_gain": [1.15, 1.0]}), log_path)
+    write_log(logs("pgain", **PGAIN), log_path)
     out, rep = tmp_path / "out.json", tmp_path / "report"
     assert main(["discrepancy", str(log_path), "--json", str(out), "--report", str(rep),
                  "--candidates", "pressure_gain", "pressure_bias", "force_bias"]) == 0
@@ -176,12 +190,10 @@ def test_cli_writes_json_and_report(logs, tmp_path):
     assert (rep / "index.html").exists() and (rep / "augmented.toml").exists()
     for fig in result["report"]["figures"]:
         assert (rep / fig).exists()
-    assert main(["discrepancy", str(tmp_path / "missing.csv"), "--json", str(out)]) == 2
-    assert main(["discrepancy", str(log_path), "--model", str(tmp_path / "nope.toml")]) == 2
 
 
 def test_config_from_log_without_surface_estimates_it(logs):
-    log = logs("none")
+    log = logs("pgain", **PGAIN)
     meta = {k: v for k, v in log.meta.items() if k != "surface"}
     cfg = config_from_log(Log(meta=meta, data=log.data))
     assert "surface" in cfg.estimated
@@ -190,22 +202,69 @@ def test_config_from_log_without_surface_estimates_it(logs):
     assert cfg.raw["surface"]["point"][2] == pytest.approx(2.0, abs=0.005)
 
 
-# --- slow: the full library, more effects, two at once, the virtual experiment ------------------
+# --- slow: no effect, outside the library, full library, two effects, the virtual experiment ----
+@pytest.mark.slow
+def test_no_hidden_effect_names_none(logs):
+    d = Discrepancy(candidates=FAST).fit(logs("none"))
+    assert _names(d) == []
+    assert d.unexplained_ == []
+    # The nuisance contact parameters are estimated first, and said so.
+    nuis = {e["name"]: e["parameters"] for e in d.nuisance_}
+    assert nuis["contact_stiffness"]["stiffness"] == pytest.approx(5e3, rel=0.1)
+    assert nuis["friction"]["mu"] == pytest.approx(0.06, rel=0.1)
+    assert "contact.stiffness" in d.to_dict()["nuisance_note"]
+
+
+@pytest.mark.slow
+def test_pressure_gain_is_named_and_recovered(logs, tmp_path):
+    d = Discrepancy(candidates=FAST, max_effects=1).fit(logs("pgain", **PGAIN))
+    assert _names(d) == ["pressure_gain"]
+    e = d.effects_[0]
+    assert _contains(e, "wheel_1", 1.15, 0.02)
+    assert _contains(e, "wheel_2", 1.0, 0.02)
+    assert e["units"]["wheel_1"] == "1"
+    assert d.gap_after_["fn_1"] < 0.8 * d.gap_before_["fn_1"]
+    # The augmented configuration carries the effect and is a valid scenario.
+    path = d.config_.write(tmp_path / "augmented.toml")
+    from symslide.discrepancy import load_config
+
+    sc = load_config(path).scenario()
+    assert sc.sensors["pressure_gain"][0] == pytest.approx(e["parameters"]["wheel_1"])
+
+
+@pytest.mark.slow
+def test_outside_the_library_is_unexplained(logs, tmp_path_factory):
+    log = logs("sine", uncertainty={"source": "series", "file": _sine_file(tmp_path_factory)})
+    d = Discrepancy(candidates=FAST).fit(log)
+    assert _names(d) == []
+    channels = {u["channel"] for u in d.unexplained_}
+    assert "vel_x" in channels
+    assert all(u["regions"] for u in d.unexplained_)
+
+
 SLOW_CASES = [
     ("com", {"vehicle": {"com_offset": [0.01, 0.0, 0.0]}}, "com_offset", {"x": 0.01}, 0.01),
     ("pdelay", {"sensors": {"pressure_delay_steps": 20}}, "pressure_delay", {"delay": 0.01}, 0.05),
-    pytest.param("fscale", {"_scale": [1.0, 1.0, 1.1]}, "force_scale", {"z": 1.1}, 0.02,
+    # A 10 % force scale along z_B and a mass error both change the net axial force; fitting each
+    # candidate jointly with the nuisance lets the x channels (inertia) tell them apart.
+    ("fscale", {"_scale": [1.0, 1.0, 1.1]}, "force_scale", {"z": 1.1, "x": 1.0}, 0.02),
+    pytest.param("mass", {"_mass": 1.1}, "mass_error", {"delta": 0.404}, 0.05,
                  marks=pytest.mark.xfail(strict=False, reason=(
-                     "known limit: a 10 % force scale along z_B and a mass error both change the net "
-                     "axial force; greedy selection names mass_error first, then force_scale"))),
+                     "known limit: a hidden 10 % mass error is named force_bias (z: -Delta m g) then "
+                     "force_scale (x: m / (m + Delta m)), which together act like it on this log; the "
+                     "predictor's mass error is exact in free flight only (contact impulses use the "
+                     "baked inertia), so it scores worse held-out than that pair"))),
 ]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, sections, effect, truth, tol", SLOW_CASES, ids=["com", "pdelay", "fscale"])
+@pytest.mark.parametrize("name, sections, effect, truth, tol", SLOW_CASES,
+                         ids=["com", "pdelay", "fscale", "mass"])
 def test_hidden_effect_full_library(logs, tmp_path_factory, name, sections, effect, truth, tol):
     if "_scale" in sections:
         log = _scaled_log(tmp_path_factory, sections["_scale"])
+    elif "_mass" in sections:
+        log = _heavier_log(tmp_path_factory, sections["_mass"])
     else:
         log = logs(name, **sections)
     d = Discrepancy().fit(log)
@@ -237,6 +296,22 @@ def _scaled_log(tmp_path_factory, scale) -> Log:
     assert error is None
     path = tmp_path_factory.mktemp("logs") / "fscale.csv"
     write_log(sim, path)
+    return read_log(path)
+
+
+def _heavier_log(tmp_path_factory, factor) -> Log:
+    """A log of a vehicle ``factor`` x heavier than its metadata says."""
+    from symslide.sim.runner import simulate
+    from symslide.sim.scenario import scenario_from_dict
+
+    raw = copy.deepcopy(BASE)
+    nominal = scenario_from_dict(copy.deepcopy(BASE)).vehicle.mass
+    raw["vehicle"] = {"mass": nominal * factor}
+    result = simulate(scenario_from_dict(raw), plant="compiled")
+    assert result.error is None
+    result.log.meta["mass"] = nominal
+    path = tmp_path_factory.mktemp("logs") / "mass.csv"
+    write_log(result.log, path)
     return read_log(path)
 
 

@@ -127,7 +127,16 @@ def write_report(d, out_dir: Path, quick: bool = False, extra_note: str = "") ->
             figure_candidates(d, out / "discrepancy-candidates.png", quick)]
     res = d.to_dict()
     eff_rows = [[e["name"], p, _fmt(v), e["units"][p], f"[{_fmt(e['ci'][p][0])}, {_fmt(e['ci'][p][1])}]",
-                 _fmt(e["nominal"][p])] for e in res["effects"] for p, v in e["parameters"].items()]
+                 _fmt(e["nominal"][p]), "pinned to nominal (CI contains it)" if p in e.get("pinned", []) else ""]
+                for e in res["effects"] for p, v in e["parameters"].items()]
+    conf = res.get("confounded", [])
+    conf_html = (_table([[c["selected"], ", ".join(c["alternatives"]),
+                          "; ".join(f"{k}: {_fmt(v)}" for k, v in c["held_out_cost"].items()), c["why"]]
+                         for c in conf], ["named", "cannot be told from", "held-out cost", "why"])
+                 if conf else "<p>No named effect has an alternative of the library that explains the held-out "
+                 "data as well (within the significance margin).</p>")
+    drop_html = (_table([[x["name"], x["round"], x["why"]] for x in res.get("dropped", [])],
+                        ["effect", "round", "why dropped"]) if res.get("dropped") else "")
     nuis_rows = [[e["name"], p, _fmt(v), e["units"][p], f"[{_fmt(e['ci'][p][0])}, {_fmt(e['ci'][p][1])}]"]
                  for e in res["nuisance"] for p, v in e["parameters"].items()]
     gap_rows = [[c, d.units_[c], _fmt(res["gap_before"][c]), _fmt(res["gap_after"][c]),
@@ -142,8 +151,9 @@ def write_report(d, out_dir: Path, quick: bool = False, extra_note: str = "") ->
         f"<h1>Model gap: {html.escape(str(d.log_.path or 'log'))}</h1>",
         f"<p>{html.escape(res['method'])}. {html.escape(extra_note)}</p>",
         "<h2>Named effects</h2>",
-        _table(eff_rows, ["effect", "parameter", "value", "unit", "95 % CI", "nominal"]) if eff_rows else
+        _table(eff_rows, ["effect", "parameter", "value", "unit", "95 % CI", "nominal", "note"]) if eff_rows else
         "<p>No effect: nothing in the library lowers the held-out gap significantly.</p>",
+        "<h2>Confounded (what the data cannot tell apart)</h2>", conf_html, drop_html,
         "<h2>Unexplained</h2>",
         _table([[u["channel"], _fmt(u["ratio"]), _fmt(u["gap"]), u["unit"], "; ".join(u["regions"])] for u in un],
                ["channel", "gap / floor", "gap", "unit", "where"]) if un else "<p>Nothing: every channel's held-out "

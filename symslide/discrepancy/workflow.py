@@ -5,18 +5,28 @@
 2. Nuisance: configuration values the log's metadata does not give (contact stiffness, damping,
    friction of an unknown board) are fitted first and reported as nuisance, not as discoveries.
 3. Gap before: per-channel held-out gap of the nominal model (plus nuisance), localized.
-4. Greedy selection: every available effect of the library is fitted on the fitting windows and
-   scored on the held-out ones; the best is added when it lowers the held-out cost by at least
-   ``min_improvement`` (relative), lowers the information criterion (BIC with windows x channels
-   as the effective sample size, because residuals inside a window are correlated) and has a
-   parameter whose confidence interval excludes its nominal value. Repeat until nothing passes.
-5. Final joint fit of nuisance and selected effects (CIs, identifiability), gap after, and
-   "unexplained" for channels whose held-out gap is still above ``z_unexplained`` times their
-   noise floor (with the regions where it lives), instead of forcing a fit.
+4. Greedy selection: every available effect of the library is screened (short fit, alone); the
+   ``n_full`` best are fitted fully *jointly with the nuisance* (a nuisance fitted without the
+   effect is biased by it: a contact stiffness and friction fitted to a log with a hidden force
+   scale along z_B make a mass error look as good as the force scale) and scored on the held-out
+   windows. Parameters whose confidence interval contains their nominal value are pinned to it
+   and the rest refitted (a force scale along x that the data do not support stays 1, instead
+   of carrying a chance fit over to held-out data). The best is added when it lowers the
+   held-out cost by at least ``min_improvement`` (relative), lowers the information criterion
+   (BIC with windows x channels as the effective sample size, because residuals inside a window
+   are correlated) and keeps a parameter whose CI excludes its nominal value. Candidates that
+   pass too and whose held-out cost is within ``min_improvement`` of the winner's are reported
+   as *confounded* with it (``confounded``): the data cannot tell them apart. After each round
+   the nuisance and the selected effects are refitted jointly, with the same pinning; an effect
+   left with every parameter pinned is dropped (``dropped``). Repeat until nothing passes.
+5. The last joint fit is the final one (CIs, identifiability), gap after, and "unexplained" for
+   channels whose held-out gap is still above ``z_unexplained`` times their noise floor (with
+   the regions where it lives), instead of forcing a fit.
 """
 
 from __future__ import annotations
 
+import copy
 import time
 
 import numpy as np
@@ -39,6 +49,17 @@ _BAKED = {
     "inertia_xx": lambda off: (lambda k: (1 + off) * (1 + k) - 1),
     "inertia_yy": lambda off: (lambda k: (1 + off) * (1 + k) - 1),
     "inertia_zz": lambda off: (lambda k: (1 + off) * (1 + k) - 1),
+}
+
+
+#: Inverse of :data:`_BAKED`: baked offset -> (reported value -> knob).
+_BAKED_INV = {
+    "mass_delta": lambda off: (lambda r: r - off),
+    "tilt_x": lambda off: (lambda r: r - off),
+    "tilt_y": lambda off: (lambda r: r - off),
+    "inertia_xx": lambda off: (lambda r: (1 + r) / (1 + off) - 1),
+    "inertia_yy": lambda off: (lambda r: (1 + r) / (1 + off) - 1),
+    "inertia_zz": lambda off: (lambda r: (1 + r) / (1 + off) - 1),
 }
 
 
@@ -84,7 +105,12 @@ class Discrepancy:
     Attributes (after ``fit``)
     --------------------------
     effects_ : list of dict
-        {name, parameters, units, ci, held_out_improvement, identifiability}.
+        {name, parameters, units, ci, nominal, pinned, confounded_with, identifiability, fit}.
+    confounded_ : list of dict
+        {round, selected, alternatives, held_out_cost, why}: named effects the held-out data
+        cannot tell from other effects of the library.
+    dropped_ : list of dict
+        {name, round, why}: effects selected once and dropped (every parameter pinned).
     nuisance_ : list of dict
         The nuisance estimates, same shape.
     gap_before_, gap_after_ : dict
@@ -168,23 +194,72 @@ class Discrepancy:
             tr = WindowPredictor(log, c, train_s, self.horizon, self.skip, self.warm, self.threads)
             te = WindowPredictor(log, c, test_s, self.horizon, self.skip, self.warm, self.threads)
             state.update(cfg=c, train=tr, test=te, o_train=Objective(tr, floors), o_test=Objective(te, floors),
-                         K=tr.knobs.nominal.copy(), evaluations=state.get("evaluations", 0))
+                         K=tr.knobs.nominal.copy(), baked=copy.deepcopy(values))
             return state["K"]
 
-        def reported(fr, effects):
+        def offset(e, p):
+            """The reported value baked into the current predictors for a baked knob (else None)."""
+            return state["baked"].get(e.name, {}).get(p.name) if p.knob in _BAKED else None
+
+        def reported(fr, effects, K=None):
             """FitResult knob values and CIs -> reported values (relative to the original model)."""
             base = state["train"].knobs
+            K = state["K"] if K is None else K
             out_v, out_ci = {}, {}
             for e in effects:
                 out_v[e.name], out_ci[e.name] = {}, {}
                 for p in e.parameters:
                     key = f"{e.name}.{p.name}"
-                    k = fr.values.get(key, float(state["K"][base.index(p.knob)]))
+                    k = fr.values.get(key, float(K[base.index(p.knob)]))
                     lo, hi = fr.ci.get(key, [np.nan, np.nan])
-                    off = values.get(e.name, {}).get(p.name) if p.knob in _BAKED else None
+                    off = offset(e, p)
                     conv = (lambda x: x) if off is None else _BAKED[p.knob](off)
                     out_v[e.name][p.name], out_ci[e.name][p.name] = conv(k), [conv(lo), conv(hi)]
             return out_v, out_ci
+
+        def knob_for(e, p, r):
+            """The current predictors' knob value of parameter ``p`` that reports the value ``r``."""
+            off = offset(e, p)
+            return r if off is None else _BAKED_INV[p.knob](off)(r)
+
+        def fit_pinned(K, effects, iterations):
+            """Fit the nuisance and ``effects`` jointly; pin to its nominal value every effect
+            parameter whose CI contains it, refit the rest (warm start), until none does.
+
+            Returns (fit, values, ci, pinned, K_fit); ``fit`` is None when nothing was left to fit.
+            ``pinned`` maps "effect.param" to the CI it had when it was pinned.
+            """
+            kn = state["train"].knobs
+            K0 = np.array(K, dtype=float)
+            pinned: dict[str, list] = {}
+            fr = None
+            for _ in range(1 + sum(len(e.parameters) for e in effects)):
+                free = nuis_params + [(e, p) for e in effects for p in e.parameters
+                                      if f"{e.name}.{p.name}" not in pinned]
+                if not free:
+                    fr = None
+                    break
+                fr = gauss_newton(state["o_train"], K0, free, iterations)
+                for k, val in fr.knobs.items():
+                    K0[kn.index(k)] = val
+                v, ci = reported(fr, effects, K0)
+                new = [(e, p) for e in effects for p in e.parameters if f"{e.name}.{p.name}" not in pinned
+                       and ci[e.name][p.name][0] <= _nominal(orig, p) <= ci[e.name][p.name][1]]
+                if not new:
+                    break
+                for e, p in new:
+                    pinned[f"{e.name}.{p.name}"] = ci[e.name][p.name]
+                    K0[kn.index(p.knob)] = knob_for(e, p, _nominal(orig, p))
+            if fr is None:
+                return None, {}, {}, pinned, K0
+            v, ci = reported(fr, nuisance + list(effects), K0)
+            for key, c in pinned.items():
+                en, pn = key.split(".")
+                ci[en][pn] = c
+            return fr, v, ci, pinned, K0
+
+        def all_pinned(e, pinned):
+            return all(f"{e.name}.{p.name}" in pinned for p in e.parameters)
 
         K = rebase()
         self.nuisance_ = []
@@ -197,82 +272,121 @@ class Discrepancy:
             K = rebase()
         base_test = float(state["o_test"].cost(K[None])[0])
         cur_test, cur_train = base_test, float(state["o_train"].cost(K[None])[0])
-        selected, tried = [], []
+        selected, tried, dropped, confounded = [], [], [], []
+        frj = vj = cij = None
+        pinj: dict = {}
         for rnd in range(self.max_effects):
             ms_cur = state["o_test"].channel_ms(K[None])[0]
             # Screen every candidate with a short fit, then fit the most promising fully.
             screen = []
             for e in pool:
-                if e in selected:
+                if e in selected or e.name in {d_["name"] for d_ in dropped}:
                     continue
                 fr = gauss_newton(state["o_train"], K, [(e, p) for p in e.parameters], self.screen_iterations)
                 screen.append((fr.cost, e, fr))
             screen.sort(key=lambda item: item[0])
-            best = None
+            best, passing = None, []
             for rank, (_, e, fr) in enumerate(screen):
                 full = rank < self.n_full
+                pinned = {}
                 if full:
-                    fr = gauss_newton(state["o_train"], K, [(e, p) for p in e.parameters], self.max_iterations)
-                Kc = K.copy()
-                for k, v in fr.knobs.items():
-                    Kc[state["train"].knobs.index(k)] = v
+                    # Full fit jointly with the nuisance (the nuisance fitted without the effect is
+                    # biased by it), with the parameters whose CI contains the nominal pinned.
+                    fr, v, ci, pinned, Kc = fit_pinned(K, [e], self.max_iterations)
+                    if fr is None:
+                        v = {e.name: {p.name: _nominal(orig, p) for p in e.parameters}}
+                        fr_cost, n_free, dead = cur_train, 0, []
+                    else:
+                        fr_cost, n_free, dead = fr.cost, len(e.parameters) - len(pinned), fr.dead
+                else:
+                    Kc = K.copy()
+                    for k, val in fr.knobs.items():
+                        Kc[state["train"].knobs.index(k)] = val
+                    v, ci = reported(fr, [e])
+                    fr_cost, n_free, dead = fr.cost, len(e.parameters), fr.dead
                 ms = state["o_test"].channel_ms(Kc[None])[0]
                 tc = float(state["o_test"].cost(Kc[None])[0])
-                bic = fr.cost + len(e.parameters) * np.log(m_eff) - cur_train
-                v, ci = reported(fr, [e])
-                excl = [f"{e.name}.{p.name}" for p in e.parameters
-                        if not (ci[e.name][p.name][0] <= _nominal(orig, p) <= ci[e.name][p.name][1])]
+                bic = fr_cost + n_free * np.log(m_eff) - cur_train
+                excl = [f"{e.name}.{p.name}" for p in e.parameters if f"{e.name}.{p.name}" not in pinned
+                        and not (ci[e.name][p.name][0] <= _nominal(orig, p) <= ci[e.name][p.name][1])]
                 rel = (cur_test - tc) / max(cur_test, 1e-300)
                 drop = {c: ms_cur[c] - ms[c] for c in ms}
                 best_drop = max(drop.values())
                 entry = {"round": rnd + 1, "name": e.name, "held_out_cost": tc, "relative_improvement": rel,
                          "channel_drop": max(drop, key=drop.get), "max_channel_drop": best_drop,
-                         "delta_bic": float(bic), "ci_excludes_nominal": excl, "values": v[e.name],
-                         "dead": fr.dead, "fully_fitted": full, "selected": False}
+                         "delta_bic": float(bic), "ci_excludes_nominal": excl, "pinned": sorted(pinned),
+                         "values": v[e.name], "dead": dead, "fully_fitted": full, "selected": False}
                 tried.append(entry)
                 ok = (full and rel >= self.min_improvement and best_drop >= self.min_channel_drop and bic < 0
                       and excl)
+                if ok:
+                    passing.append(entry)
                 if ok and (best is None or tc < best[1]):
-                    best = (e, tc, fr, entry, v)
+                    best = (e, tc, fr, entry, v, ci, pinned)
             if best is None:
                 break
-            e, tc, fr, entry, v = best
+            e, tc, fr, entry, v, ci, pinned = best
             entry["selected"] = True
+            # Alternatives the held-out data cannot tell from the winner: they pass on their own,
+            # and choosing the winner after them would not lower the held-out cost significantly.
+            alts = [a["name"] for a in passing if a is not entry
+                    and a["held_out_cost"] - tc < self.min_improvement * a["held_out_cost"]]
+            entry["confounded_with"] = alts
+            if alts:
+                confounded.append({"round": rnd + 1, "selected": e.name, "alternatives": alts,
+                                   "held_out_cost": {e.name: tc, **{a["name"]: a["held_out_cost"] for a in passing
+                                                                    if a["name"] in alts}},
+                                   "why": "held-out costs within the significance margin "
+                                          f"({self.min_improvement:g} relative): the logged channels do not "
+                                          "tell these effects apart"})
             selected.append(e)
             values.update(v)
             K = rebase()
-            # Refit the nuisance and every selected effect jointly, on the model with them baked in:
-            # the nuisance fitted without the effect is biased by it.
-            joint = nuis_params + [(s_, p) for s_ in selected for p in s_.parameters]
-            frj = gauss_newton(state["o_train"], K, joint, self.max_iterations)
-            vj, _ = reported(frj, nuisance + selected)
-            values.update(vj)
+            if len(selected) == 1 and not any(p.knob in _BAKED for p in e.parameters):
+                # The candidate's full fit is already the joint fit of the nuisance and this effect
+                # on this very model (nothing baked changes): reuse it.
+                joint = (fr, v, ci, pinned)
+            else:
+                # Refit the nuisance and every selected effect jointly, on the model with them baked
+                # in, pinning what the data do not support.
+                frj, vj, cij, pinj, _ = fit_pinned(K, selected, self.max_iterations)
+                joint = (frj, vj, cij, pinj)
+            frj, vj, cij, pinj = joint
+            # An effect with every parameter pinned to nominal in the joint fit is dropped.
+            for s_ in [s_ for s_ in selected if all_pinned(s_, pinj)]:
+                selected.remove(s_)
+                values.pop(s_.name, None)
+                dropped.append({"name": s_.name, "round": rnd + 1,
+                                "why": "every parameter's CI contains its nominal value in the joint refit"})
+            if frj is not None:
+                values.update({k: vj[k] for k in vj if k in {x.name for x in nuisance + selected}})
             K = rebase()
             cur_test = float(state["o_test"].cost(K[None])[0])
             cur_train = float(state["o_train"].cost(K[None])[0])
         self.candidates_ = tried
-        # Final joint fit of nuisance and selected effects, on the model with them baked in.
-        final_params = nuis_params + [(e, p) for e in selected for p in e.parameters]
+        self.dropped_ = dropped
+        # The last round's joint fit (nuisance and selected effects, pinned) is the final one: the
+        # model has not changed since.
         self.effects_ = []
-        if selected:
-            fr = gauss_newton(state["o_train"], K, final_params, self.max_iterations)
-            v, ci = reported(fr, nuisance + selected)
-            K_new = K.copy()
-            for k, val in fr.knobs.items():
-                K_new[state["train"].knobs.index(k)] = val
-            if float(state["o_test"].cost(K_new[None])[0]) <= cur_test:
-                K = K_new
+        if selected and frj is not None:
+            self.effects_ = self._report(selected, vj, cij, frj, orig, pinj)
+            self.nuisance_ = self._report(nuisance, vj, cij, frj, orig)
+        if not self.effects_ and nuis_params:
+            if selected or dropped:
+                # Effects were tried and dropped: the nuisance of the model without them.
+                nuis_fit = gauss_newton(state["o_train"], K, nuis_params, self.max_iterations)
+                v, _ = reported(nuis_fit, nuisance)
+                values.update(v)
+                K = rebase()
                 cur_test = float(state["o_test"].cost(K[None])[0])
-            else:
-                v = {e.name: values[e.name] for e in nuisance + selected}
-            self.effects_ = self._report(selected, v, ci, fr, orig)
-            self.nuisance_ = self._report(nuisance, v, ci, fr, orig)
-            values.update(v)
-        elif nuis_fit is not None:
-            v, ci = {}, {}
             self.nuisance_ = self._report(nuisance, values, {e.name: {p.name: nuis_fit.ci[f"{e.name}.{p.name}"]
                                                                        for p in e.parameters} for e in nuisance},
                                           nuis_fit, orig)
+        names_sel = {e["name"] for e in self.effects_}
+        self.confounded_ = [c for c in confounded if c["selected"] in names_sel]
+        for e in self.effects_:
+            e["confounded_with"] = sorted({a for c in self.confounded_ if c["selected"] == e["name"]
+                                           for a in c["alternatives"]})
         train, test = state["train"], state["test"]
         kn = train.knobs
         self.knobs_ = dict(zip(kn.names, K.tolist()))
@@ -307,13 +421,15 @@ class Discrepancy:
         self.log_ = log
         return self
 
-    def _report(self, effects, values, ci, fr, orig) -> list[dict]:
+    def _report(self, effects, values, ci, fr, orig, pinned=None) -> list[dict]:
         out = []
+        pinned = pinned or {}
         for e in effects:
             keys = [f"{e.name}.{p.name}" for p in e.parameters]
             out.append({"name": e.name, "parameters": dict(values[e.name]), "units": e.units,
                         "ci": {p.name: list(ci.get(e.name, {}).get(p.name, [None, None])) for p in e.parameters},
                         "nominal": {p.name: _nominal(orig, p) for p in e.parameters},
+                        "pinned": [p.name for p in e.parameters if f"{e.name}.{p.name}" in pinned],
                         "identifiability": {"dead": [k for k in fr.dead if k in keys],
                                             "correlated": [c for c in fr.correlated if c[0] in keys or c[1] in keys],
                                             "singular_values": fr.singular_values},
@@ -331,6 +447,7 @@ class Discrepancy:
                 + ", ".join(self.config_in_.estimated)) if self.config_in_.estimated else "",
             "held_out_cost": self.held_out_cost_, "candidates": self.candidates_,
             "unavailable": self.unavailable_, "windows": self.windows_,
+            "confounded": self.confounded_, "dropped": self.dropped_,
             "significant_before": self.localization_before_["significant"][:20],
             "significant_after": self.localization_after_["significant"][:20],
             "gap_ratio_before": self.localization_before_["overall"],

@@ -17,8 +17,10 @@ __all__ = ["NAME", "TITLE", "run"]
 NAME = "discrepancy"
 TITLE = "Model gap: where simulation and measurement disagree, and the missing effects"
 
-#: Quick mode: the push-and-slide part up to 20 s, few windows, one effect, short fits (< 1 min).
-QUICK = {"t1": 20.0, "kw": dict(max_windows=10, max_effects=1, screen_iterations=1, n_full=1, max_iterations=3)}
+#: Quick mode: the push-and-slide part up to 20 s, 20 windows (12 fit: with fewer, the cluster-robust
+#: CIs of nuisance + effect have almost no degrees of freedom and nothing can be named), one effect,
+#: short fits (< 1 min).
+QUICK = {"t1": 20.0, "kw": dict(max_windows=20, max_effects=1, screen_iterations=1, n_full=1, max_iterations=3)}
 FULL = {"t1": None, "kw": dict(max_windows=60, max_effects=3)}
 
 
@@ -43,7 +45,7 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> 
     d = Discrepancy(**setup["kw"]).fit(log)
     res = d.to_dict()
     report = write_report(d, out_dir, quick=quick,
-                          extra_note="Quick mode: the log up to 20 s, 10 windows, one effect." if quick else "")
+                          extra_note="Quick mode: the log up to 20 s, 20 windows, one effect." if quick else "")
     d.config_.write(out_dir / "discrepancy-augmented.toml")
     shrink = {c: 1 - res["gap_after"][c] / res["gap_before"][c] for c in res["gap_before"] if res["gap_before"][c] > 0}
     notes = [
@@ -51,10 +53,17 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> 
         "command) on the held-out windows (the last 40 % in time); ratios are gap / noise floor estimated "
         "from the data.",
         "Nuisance first: " + res["nuisance_note"],
-        "Confidence intervals are cluster-robust over windows and do not include model-form bias.",
+        "Confidence intervals are cluster-robust over windows and do not include model-form bias. An "
+        "effect parameter whose CI contains its nominal value is pinned to it (not carried over as a chance "
+        "fit); an effect left with every parameter pinned is not named.",
+        "Candidates are fitted jointly with the nuisance contact parameters; a candidate that passes and "
+        "scores within the significance margin of the named one held out is listed as confounded with it "
+        "(effects[].confounded_with).",
         "It cannot tell apart effects that act alike on the logged channels: a CoM offset in the tip plane "
-        "and a torque bias or a surface tilt under quasi-static pushing; a force-production scale and a "
-        "mass error along z_B; a pressure gain and bias at a nearly constant load.",
+        "and a torque bias or a surface tilt under quasi-static pushing; a hidden mass error and the pair "
+        "force bias along z_B + force scale along x_B (named instead of it on generated data: the predictor's "
+        "mass error is exact in free flight only); a force-production scale and a mass error along z_B are "
+        "told apart only through the x_B (inertia) channels; a pressure gain and bias at a nearly constant load.",
     ]
     return {
         "log": str(log_path) if log_path is not None else f"embedded:{DEFAULT_LOG}",
