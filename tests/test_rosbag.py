@@ -406,3 +406,28 @@ def test_missing_bag_and_mapping_files(tmp_path):
         import_bag(tmp_path / "nothere.bag", ROS1_MAPPING)
     with pytest.raises(BagError, match=r"nomap.toml: no such mapping file"):
         load_mapping(tmp_path / "nomap.toml")
+
+
+@pytest.mark.slow
+def test_simulated_log_through_a_bag_is_accepted_by_discrepancy(tmp_path):
+    """A simulated flight, written as a ROS 2 bag and imported back, goes through the model-gap workflow."""
+    from symslide.cli import main
+    from symslide.sim.runner import simulate
+    from symslide.sim.scenario import scenario_from_dict
+
+    raw = {"scenario": {"name": "bagged", "model": "planar", "duration": 5.0, "dt": 5e-4, "seed": 3},
+           "geometry": {"preset": "planar"},
+           "contact": {"mode": "compliant", "stiffness": 5e3, "damping": 60.0, "mu_roll": 0.06, "mu_lateral": 0.06},
+           "reference": {"standoff": 0.05, "press_depth": 0.15, "approach_time": 0.8, "push_start": 0.8,
+                         "push_force": 15.0, "slide_start": 1.5, "slide_axes": ["x"], "a_max": 1.0, "period": 1.75,
+                         "cycles": 2},
+           "controller": {"name": "normal-force", "rate_hz": 100.0}}
+    log = simulate(scenario_from_dict(raw), plant="compiled").log
+    export_bag(log, tmp_path / "flight", version=2)
+    back = import_bag(tmp_path / "flight", default_mapping(log), out=tmp_path / "flight.parquet")
+    assert back.n_samples == log.n_samples
+    out = tmp_path / "gap.json"
+    assert main(["discrepancy", str(tmp_path / "flight.parquet"), "--quick", "--candidates", "pressure_gain",
+                 "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert {"effects", "gap_before", "gap_after", "unexplained"} <= set(result)
