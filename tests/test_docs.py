@@ -47,7 +47,7 @@ def test_tutorial_commands_exist_and_examples_parse():
             parser.parse_args(argv[1:])
         except SystemExit as exc:  # argparse exits on an unknown command or option
             raise AssertionError(f"tutorial: `{' '.join(argv)}` does not parse") from exc
-    assert {"simulate", "stability", "study", "import", "campaign", "codegen"} <= seen
+    assert {"simulate", "stability", "study", "import", "campaign", "tune", "codegen", "discrepancy"} <= seen
     for path in re.findall(r"docs/(?:examples|campaigns)/[\w.-]+\.toml", TUTORIAL.read_text()):
         assert (REPO / path).is_file(), path
     load_scenario(REPO / "docs/examples/my-tip.toml")
@@ -68,5 +68,5 @@ def test_tutorial_runs_as_written(tmp_path):
     assert done.returncode == 0, f"stdout:\n{done.stdout[-3000:]}\nstderr:\n{done.stderr[-3000:]}"
     out = tmp_path / "out"
     for name in ("my-tip.parquet", "stability.json", "alpha.png", "flight.csv", "campaign/results.parquet",
-                 "campaign/summary.json", "codegen.json"):
+                 "campaign/summary.json", "tune.json", "tune/index.html", "codegen.json"):
         assert (out / name).exists(), name
