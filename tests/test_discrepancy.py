@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -319,7 +320,9 @@ def _heavier_log(tmp_path_factory, factor) -> Log:
 def test_virtual_experiment_runs_and_reports_honestly(tmp_path):
     from symslide.discrepancy.report import write_report
 
-    log = read_log(__import__("symslide").data.__path__[0] + "/push-and-slide-1.csv")
+    # The packaged log by path: ``symslide.data`` is not an attribute of ``symslide`` unless some
+    # other module imported it first (run alone, ``-k virtual``, the old lookup raised AttributeError).
+    log = read_log(Path(__file__).resolve().parents[1] / "symslide" / "data" / "push-and-slide-1.csv")
     d = Discrepancy(max_windows=40, max_effects=2).fit(log)
     assert "surface" in d.config_in_.estimated
     write_report(d, tmp_path, quick=True)

@@ -9,10 +9,12 @@
    ``n_full`` best are fitted fully *jointly with the nuisance* (a nuisance fitted without the
    effect is biased by it: a contact stiffness and friction fitted to a log with a hidden force
    scale along z_B make a mass error look as good as the force scale) and scored on the held-out
-   windows. Parameters whose confidence interval contains their nominal value are pinned to it
-   and the rest refitted (a force scale along x that the data do not support stays 1, instead
-   of carrying a chance fit over to held-out data). The best is added when it lowers the
-   held-out cost by at least ``min_improvement`` (relative), lowers the information criterion
+   windows against the *null candidate* (the nuisance alone refitted the same way, so that what
+   the nuisance refit gains is not credited to the effect). Parameters whose confidence interval
+   contains their nominal value are pinned to it and the rest refitted (a force scale along x
+   that the data do not support stays 1, instead of carrying a chance fit over to held-out data).
+   The best is added when it lowers the held-out cost by at least ``min_improvement``
+   (relative), lowers the information criterion
    (BIC with windows x channels as the effective sample size, because residuals inside a window
    are correlated) and keeps a parameter whose CI excludes its nominal value. Candidates that
    pass too and whose held-out cost is within ``min_improvement`` of the winner's are reported
@@ -277,6 +279,21 @@ class Discrepancy:
         pinj: dict = {}
         for rnd in range(self.max_effects):
             ms_cur = state["o_test"].channel_ms(K[None])[0]
+            # The null candidate: the nuisance alone refitted from the current model, with the
+            # same iterations as a candidate's full fit. A fully fitted candidate is compared with
+            # it (nested models with the same nuisance freedom), not with the current model:
+            # otherwise what the nuisance refit alone gains (the previous joint refit, pinned
+            # parameters moved to nominal, stops short of the nuisance optimum) is credited to
+            # whichever effect is fitted with it (a 1e-4 rad surface tilt, or a mass error,
+            # "explaining" 40 % of the held-out cost left after a CoM offset and a pressure gain).
+            null_train, null_test, ms_null = cur_train, cur_test, ms_cur
+            if nuis_params:
+                fr0, _, _, _, K_null = fit_pinned(K, [], self.max_iterations)
+                if fr0 is not None:
+                    null_train = min(cur_train, float(fr0.cost))
+                    null_test = min(cur_test, float(state["o_test"].cost(K_null[None])[0]))
+                    ms_null = state["o_test"].channel_ms(K_null[None])[0]
+                    ms_null = {c: min(ms_null[c], ms_cur[c]) for c in ms_null}
             # Screen every candidate with a short fit, then fit the most promising fully.
             screen = []
             for e in pool:
@@ -306,15 +323,22 @@ class Discrepancy:
                     fr_cost, n_free, dead = fr.cost, len(e.parameters), fr.dead
                 ms = state["o_test"].channel_ms(Kc[None])[0]
                 tc = float(state["o_test"].cost(Kc[None])[0])
-                bic = fr_cost + n_free * np.log(m_eff) - cur_train
+                # Reference: the null candidate for a full fit (nuisance refitted too), else the
+                # current model (a screening fit leaves the nuisance as it is).
+                if full:
+                    ref_train, ref_test, ms_ref = null_train, null_test, ms_null
+                else:
+                    ref_train, ref_test, ms_ref = cur_train, cur_test, ms_cur
+                bic = fr_cost + n_free * np.log(m_eff) - ref_train
                 excl = [f"{e.name}.{p.name}" for p in e.parameters if f"{e.name}.{p.name}" not in pinned
                         and not (ci[e.name][p.name][0] <= _nominal(orig, p) <= ci[e.name][p.name][1])]
-                rel = (cur_test - tc) / max(cur_test, 1e-300)
-                drop = {c: ms_cur[c] - ms[c] for c in ms}
+                rel = (ref_test - tc) / max(ref_test, 1e-300)
+                drop = {c: ms_ref[c] - ms[c] for c in ms}
                 best_drop = max(drop.values())
                 entry = {"round": rnd + 1, "name": e.name, "held_out_cost": tc, "relative_improvement": rel,
                          "channel_drop": max(drop, key=drop.get), "max_channel_drop": best_drop,
-                         "delta_bic": float(bic), "ci_excludes_nominal": excl, "pinned": sorted(pinned),
+                         "delta_bic": float(bic), "reference_held_out_cost": ref_test,
+                         "ci_excludes_nominal": excl, "pinned": sorted(pinned),
                          "values": v[e.name], "dead": dead, "fully_fitted": full, "selected": False}
                 tried.append(entry)
                 ok = (full and rel >= self.min_improvement and best_drop >= self.min_channel_drop and bic < 0
