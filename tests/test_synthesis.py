@@ -84,6 +84,28 @@ def test_stiffer_contact_lowers_the_tuned_gain():
     assert stiff.k_n_ < soft.k_n_
 
 
+def test_margin_budget_adds_up_and_the_friction_couple_is_bounded():
+    """margin = f* - box - slide reversal - noise - delta_F for the worst wheel; the couple of
+    sliding never exceeds the friction bound mu F h, and the lateral wrench noise is not counted
+    again as noise (it can tip the vehicle only through that friction)."""
+    sets = UncertaintySets.identified(mu=(0.04, 0.1), a_max=(0.05, 2.5))
+    tuner = RobustTuner(sets=sets, n_scenarios=12, filters=(0.0,), sequential_passes=1).fit()
+    b = tuner.to_dict()["margin_budget"]
+    for part in ("at_k_n", "k_low", "k_high"):
+        e = b[part]
+        assert e["margin"] == pytest.approx(e["f_star"] - e["box"] - e["slide_reversal"] - e["noise"] - e["delta_F"],
+                                            abs=1e-9)
+        assert 0.0 <= e["noise_pressure"] <= e["noise"] + 1e-12
+    assert b["at_k_n"]["margin"] == pytest.approx(tuner.worst_case_margin_, abs=1e-9)
+    assert 0.0 <= b["models_holding"] <= 1.0
+    s = tuner.samples_
+    dist = sets.disturbance(s, preset("3-wheel"))
+    bound = 0.3 * s.column("mu_lateral") * s.column("push_force")
+    assert np.all(dist.slide[:, 3] <= bound + 1e-12)
+    assert np.any(dist.slide[:, 3] < bound)  # a slow slide reacts less than the friction limit
+    assert dist.ar_phi[:2].tolist() == [0.0, 0.0] and np.all(dist.ar_innovation_cov[:2] == 0)
+
+
 @pytest.mark.slow
 def test_tune_cli_writes_the_issue_shape(tmp_path):
     from symslide.cli import main

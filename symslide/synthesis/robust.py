@@ -163,11 +163,12 @@ def margins(L: LinearModels, k: float, horizon: int, delta_F: float) -> dict:
     A_aug, X, C_f, C_tau = L.augmented(k)
     n_v = L.B_v.shape[2]
     weight = np.concatenate([np.zeros((S, 6)), L.sigma ** 2, np.ones((S, 6))], axis=1)[:, None, :]
+    pressure_only = np.concatenate([np.zeros((S, 6)), L.sigma ** 2, np.zeros((S, 6))], axis=1)[:, None, :]
     nf = C_f.shape[1]
     l1_f, l1_t = np.zeros((S, nf, 6)), np.zeros((S, 3, 6))
     step_f, step_t = np.zeros((S, nf, 6)), np.zeros((S, 3, 6))
     steps_f, steps_t = np.zeros((horizon, S, nf, 6)), np.zeros((horizon, S, 3, 6))
-    var_f, var_t = np.zeros((S, nf)), np.zeros((S, 3))
+    var_f, var_t, var_p = np.zeros((S, nf)), np.zeros((S, 3)), np.zeros((S, nf))
     for j in range(horizon):
         Yf, Yt = C_f @ X, C_tau @ X
         l1_f += np.abs(Yf[..., :6])
@@ -176,6 +177,7 @@ def margins(L: LinearModels, k: float, horizon: int, delta_F: float) -> dict:
         step_t += Yt[..., :6]
         steps_f[j], steps_t[j] = step_f, step_t
         var_f += (Yf ** 2 * weight).sum(axis=2)
+        var_p += (Yf ** 2 * pressure_only).sum(axis=2)
         var_t += (Yt ** 2 * weight).sum(axis=2)
         X = A_aug @ X
     # A reversal of the sliding couple from -M u to +M u (u the unit direction in the x_B-y_B plane,
@@ -183,11 +185,16 @@ def margins(L: LinearModels, k: float, horizon: int, delta_F: float) -> dict:
     rev_f = np.linalg.norm((2 * steps_f - step_f)[..., 3:5], axis=-1).max(axis=0)
     rev_t = np.linalg.norm((2 * steps_t - step_t)[..., 3:5], axis=-1).max(axis=0)
     M = L.slide[:, 3:5].max(axis=1)[:, None]
-    f_low = f_star - np.einsum("sij,sj->si", l1_f, L.w) - rev_f * M - 3 * np.sqrt(var_f)
+    box, slide, noise = np.einsum("sij,sj->si", l1_f, L.w), rev_f * M, 3 * np.sqrt(var_f)
+    f_low = f_star - box - slide - noise
     tau_peak = np.abs(tau_star) + np.einsum("sij,sj->si", l1_t, L.w) + rev_t * M + 3 * np.sqrt(var_t)
     tail = np.abs(C_f @ X).max(axis=(1, 2))  # size of the impulse responses past the horizon
+    # Where each wheel's bound goes (N): f_low = f_star - box - slide - noise; the noise term is
+    # 3 sigma of pressure and wrench noise together (pressure alone: noise_pressure).
+    budget = {"f_star": f_star, "box": box, "slide_reversal": slide, "noise": noise,
+              "noise_pressure": 3 * np.sqrt(var_p)}
     return {"margin": f_low.min(axis=1) - delta_F, "f_low": f_low, "f_star": f_star, "tau_peak": tau_peak,
-            "tail": tail}
+            "tail": tail, "budget": budget}
 
 
 def stable_gain(L: LinearModels, k_hi: float = 2.0, iterations: int = 30) -> float:
@@ -372,6 +379,7 @@ class RobustTuner:
             final = margins(L, k0, self.horizon, delta_F)
             worst = int(np.argmin(final["margin"]))
             lost = L.failed.size > 0  # a model without full-contact equilibrium has no margin at all
+            res.update(budget=self._budget(L, final, k0, K, delta_F, worst))
             res.update(pressure_filter=tf, stable_gain=K, stability_margin=K / k0,
                        worst_case_margin=float(final["margin"].min()) if not lost else -delta_F,
                        models_without_full_contact=int(L.failed.size),
@@ -389,6 +397,27 @@ class RobustTuner:
         self.beta_ = scenario_bound(self.n_scenarios, self.epsilon, 3)
         self.seconds_ = time.perf_counter() - t0
         return self
+
+    def _budget(self, L: LinearModels, final: dict, k: float, K: float, delta_F: float, worst: int) -> dict:
+        """Where the worst model's margin goes, at the chosen gain and at the ends of the admissible range.
+
+        For the lowest wheel of the worst model: its equilibrium force (nominal share of the push
+        and what the static bias moves), minus the worst-case box, the friction reversal and
+        3 sigma of the noise, minus delta_F. The same budget at the smallest and the largest
+        admissible gain shows how much any gain in the range could change it. Also the share of
+        sampled models whose worst case holds (margin >= 0) at the chosen gain.
+        """
+        def at(fin, s):
+            i = int(np.argmin(fin["f_low"][s]))
+            return {"wheel": i + 1, **{key: float(v[s, i]) for key, v in fin["budget"].items()},
+                    "delta_F": float(delta_F), "margin": float(fin["f_low"][s, i] - delta_F)}
+
+        W = subset(L, [worst])
+        ends = {}
+        for name, kk in (("k_low", min(1e-3, k)), ("k_high", K / self.gain_margin)):
+            ends[name] = {"k_n": float(kk), **at(margins(W, kk, self.horizon, delta_F), 0)}
+        return {"model": int(L.index[worst]), "at_k_n": {"k_n": float(k), **at(final, worst)}, **ends,
+                "models_holding": float(np.mean(final["margin"] >= 0.0))}
 
     def _recovery_torque(self, samples: Samples, base: LoopParameters) -> float:
         """tau_max must beat the worst static tip-over moment, so that recovery can restore contact."""
@@ -430,6 +459,7 @@ class RobustTuner:
             "epsilon": self.epsilon, "beta": self.beta_, "decision_variables": 3, "seconds": self.seconds_,
             "horizon": self.horizon, "horizon_tail": b["horizon_tail"], "worst_model": b["worst_model"],
             "tau_demand": b["tau_demand"], "working_set": [int(i) for i in b["working_set"]],
-            "candidates": {f"{tf:g}": {k: v for k, v in r.items() if k not in ("linear_models", "final", "working_set")}
+            "margin_budget": b["budget"], "models_holding": b["budget"]["models_holding"],
+            "candidates": {f"{tf:g}": {k: v for k, v in r.items() if k not in ("linear_models", "final", "working_set", "budget")}
                            for tf, r in self.results_.items()},
         }

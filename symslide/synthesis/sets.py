@@ -195,20 +195,26 @@ class UncertaintySets:
         """The disturbance wrench d at the CoM, in B, for each sampled model.
 
         The identified low-level uncertainty (bias; plus its coloured noise, or its worst-case box),
-        and the couple of sliding: the lateral force that accelerates the vehicle, and the lateral
-        bias, are reacted at the tip, at most by friction mu F, so the tip-over moment they add is
-        bounded by h min(m a + |F_unc|, mu F), about x_B and y_B, its sign set by the direction of
-        the acceleration (reversing a few times per slide period, slowly against the contact).
+        and the couple of sliding. A lateral force at the CoM (the thrust that accelerates the
+        vehicle, the lateral bias and noise of the low level) tips the end-effector only through
+        the friction that reacts it at the tip: about the CoM, the normal forces balance
+        h e_z x F_fric plus the torques, and |F_fric| <= mu F whatever the lateral load (what
+        friction does not react accelerates the vehicle). So the lateral axes enter as one
+        friction couple of amplitude h min(m a + |F_unc,lat| (bias + 3 sigma or box), mu F),
+        about x_B and y_B, its sign set by the direction of sliding (a reversal is the worst case,
+        taken in ``margins`` as a step), and not again as noise or box. Counting them twice (as a
+        couple and as noise through the regularized friction of the linear model) would exceed
+        the friction bound.
         """
         S = len(samples)
         bias = np.tile(np.asarray(self.wrench_bias, float), (S, 1))
         half = np.zeros((S, 6))
+        lateral_var = np.zeros(S)  # the lateral load's uncertain part, before the friction cap
         if self.wrench_model == "bounded":
             half += np.asarray(self.wrench_half_width, float)
-        lateral = samples.column("mass") * samples.a_max + np.abs(bias[:, :2]).max(axis=1)
-        reacted = np.minimum(lateral, samples.column("mu_lateral") * samples.column("push_force"))
-        slide = np.zeros((S, 6))
-        slide[:, 3:5] = geometry.tip_height * reacted[:, None]
+            lateral_var += half[:, :2].max(axis=1)
+            half[:, :2] = 0.0
+        phi = cov = None
         if self.wrench_model == "ar1" and self.wrench_ar_phi is not None:
             phi = np.asarray(self.wrench_ar_phi, float)
             cov = np.asarray(self.wrench_ar_cov, float).reshape(6, 6)
@@ -219,5 +225,13 @@ class UncertaintySets:
                 keep = phi > 0
                 cov = cov * np.outer(keep, keep)
                 phi = np.where(keep, phi, 0.0)
-            return Disturbance(bias, half, slide, phi, cov)
-        return Disturbance(bias, half, slide)
+            stationary = np.diag(cov)[:2] / np.maximum(1.0 - phi[:2] ** 2, 1e-12)
+            lateral_var += 3.0 * np.sqrt(stationary.max())
+            lateral = np.array([False, False, True, True, True, True])
+            cov = cov * np.outer(lateral, lateral)
+            phi = np.where(lateral, phi, 0.0)
+        load = samples.column("mass") * samples.a_max + np.abs(bias[:, :2]).max(axis=1) + lateral_var
+        reacted = np.minimum(load, samples.column("mu_lateral") * samples.column("push_force"))
+        slide = np.zeros((S, 6))
+        slide[:, 3:5] = geometry.tip_height * reacted[:, None]
+        return Disturbance(bias, half, slide, phi, cov)

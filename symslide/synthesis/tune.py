@@ -99,6 +99,7 @@ def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, re
     out = {k: synth[k] for k in ("k_n", "tau_max", "worst_case_margin", "stability_margin", "scenarios", "epsilon",
                                  "beta", "seconds")}
     out["pressure_filter"] = synth["pressure_filter"]
+    out["models_holding"] = synth["models_holding"]  # share of sampled models whose worst case holds
     out["synthesis"] = synth
     out["uncertainty_sets"] = sets.to_dict()
     tuned = {"k_n": tuner.k_n_, "tau_max": tuner.tau_max_, "pressure_filter": tuner.pressure_filter_}
@@ -252,6 +253,22 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
         parts.append("<p class='failed'>The worst-case margin is negative: no gain in the admissible range keeps "
                      "every sampled model's worst-case wheel force above delta_F. The figure below shows which "
                      "models decide it (stiff contact limits k_n; high friction makes the sliding couple large).</p>")
+    b = s.get("margin_budget")
+    if b:
+        cols = ("f_star", "slide_reversal", "noise", "noise_pressure", "box", "delta_F", "margin")
+        parts.append(f"<h3>Where the margin goes</h3><p>The lowest wheel's worst-case force of the worst sampled "
+                     f"model (model {b['model']}), in N: its equilibrium force under the static bias, minus the "
+                     "friction reversal (the couple h F_fric flipping sign when the slide reverses; lateral loads "
+                     "tip the vehicle only through friction, so it is bounded by mu F h), minus 3 sigma of the "
+                     "noise (pressure readings and the identified wrench noise together; pressure alone in its own "
+                     "column), minus the worst-case box, minus delta_F; at the chosen gain and at the two ends "
+                     "of the admissible range, which bounds what any gain could change. "
+                     f"{100 * b['models_holding']:.1f} % of the sampled models hold their worst case at the "
+                     "chosen gain.</p>")
+        parts.append(_table([(name, _fmt(b[name]["k_n"]), b[name]["wheel"], *(_fmt(b[name][c]) for c in cols))
+                             for name in ("at_k_n", "k_low", "k_high")],
+                            ["gain", "k_n", "wheel", "equilibrium", "friction reversal", "noise (3 sigma)",
+                             "of it pressure", "box", "delta_F", "margin"]))
     parts += ["<figure><img src='margins.png'><figcaption>Worst-case margin of each sampled model at the "
               "tuned gains.</figcaption></figure>",
               "<h2>Stability region</h2><figure><img src='stability-region.png'><figcaption>Spectral radius "
