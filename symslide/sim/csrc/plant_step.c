@@ -107,6 +107,67 @@ static int ss_inverse_dof(const double *M, double *inv) {
   return 1;
 }
 
+/* The warm basis' LU, for m <= SS_MP: rows padded to SS_MP columns (zero beyond m) so that
+ * every row update is a fixed-width vector loop. Element by element the same pivots and the
+ * same operations as ss_lu (and ss_lu_solve): row r's entries j > c get a[r][j] -= f a[c][j]
+ * in the same order; the columns j <= c are updated too, but there row c holds exact zeros (its
+ * eliminated entries are set to zero, its multipliers kept in lt), so they do not change. L is
+ * kept transposed in lt (lt[c * SS_MP + r], zero where r <= c) so that the forward substitution
+ * is a vector loop as well, subtracting for each element the same products in the same order. */
+#define SS_MP 16
+/* four doubles (GCC/clang vector extension: element-wise IEEE operations, two SSE2 halves on
+ * the baseline instruction set); the padded arrays are 64-byte aligned */
+typedef double ss_v4 __attribute__((vector_size(32)));
+#define SS_V4(p) ((ss_v4 *)__builtin_assume_aligned((p), 32))
+SS_INLINE int ss_lu_pad(int m, double *restrict a, double *restrict lt, int *restrict piv) {
+  for (int i = 0; i < m * SS_MP; ++i) lt[i] = 0.0;
+  for (int c = 0; c < m; ++c) {
+    int p = c;
+    double best = fabs(a[c * SS_MP + c]);
+    for (int r = c + 1; r < m; ++r) { double v = fabs(a[r * SS_MP + c]); if (v > best) { best = v; p = r; } }
+    piv[c] = p;
+    if (!(best > 0.0)) return 0;
+    if (p != c) {
+      ss_v4 *vc = SS_V4(a + c * SS_MP), *vp = SS_V4(a + p * SS_MP);
+      for (int j = 0; j < SS_MP / 4; ++j) { const ss_v4 t = vc[j]; vc[j] = vp[j]; vp[j] = t; }
+      for (int j = 0; j < c; ++j) { double t = lt[j * SS_MP + c]; lt[j * SS_MP + c] = lt[j * SS_MP + p]; lt[j * SS_MP + p] = t; }
+    }
+    const ss_v4 *vc = SS_V4(a + c * SS_MP);
+    const ss_v4 c0 = vc[0], c1 = vc[1], c2 = vc[2], c3 = vc[3];
+    const double d = a[c * SS_MP + c];
+    for (int r = c + 1; r < m; ++r) {
+      double *ar = a + r * SS_MP;
+      const double f = ar[c] / d;
+      lt[c * SS_MP + r] = f;
+      if (f != 0.0) {
+        ss_v4 *vr = SS_V4(ar);
+        vr[0] -= f * c0; vr[1] -= f * c1; vr[2] -= f * c2; vr[3] -= f * c3;
+      }
+      ar[c] = 0.0;
+    }
+  }
+  return 1;
+}
+
+SS_INLINE void ss_lu_pad_solve(int m, const double *restrict u, const double *restrict lt,
+                               const int *restrict piv, double *restrict bx) {
+  /* bx has SS_MP entries, zero beyond m */
+  for (int c = 0; c < m; ++c) { int p = piv[c]; if (p != c) { double t = bx[c]; bx[c] = bx[p]; bx[p] = t; } }
+  ss_v4 *vb = SS_V4(bx);
+  ss_v4 b0 = vb[0], b1 = vb[1], b2 = vb[2], b3 = vb[3];
+  for (int j = 0; j + 1 < m; ++j) {
+    const double v = j < 4 ? b0[j] : j < 8 ? b1[j - 4] : j < 12 ? b2[j - 8] : b3[j - 12];
+    const ss_v4 *l = SS_V4(lt + j * SS_MP);  /* l[r] == 0 for r <= j */
+    b0 -= v * l[0]; b1 -= v * l[1]; b2 -= v * l[2]; b3 -= v * l[3];
+  }
+  vb[0] = b0; vb[1] = b1; vb[2] = b2; vb[3] = b3;
+  for (int r = m - 1; r >= 0; --r) {
+    double s = bx[r];
+    for (int j = r + 1; j < m; ++j) s -= u[r * SS_MP + j] * bx[j];
+    bx[r] = s / u[r * SS_MP + r];
+  }
+}
+
 /* ---- one step's contact problem ------------------------------------------------------------ */
 typedef struct {
   const double *terms, *par;
@@ -237,8 +298,12 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
   *flip = -1;
   for (int i = 0; i < n; ++i) z[i] = 0.0;
   if (m) {
-    double Mz[SS_NMAX * SS_NMAX], y[SS_NMAX], G[SS_NMAX * SS_NDOF];
+    double Mz[SS_NMAX * SS_NMAX > SS_MP * SS_MP ? SS_NMAX * SS_NMAX : SS_MP * SS_MP] __attribute__((aligned(64)));
+    double y[SS_NMAX > SS_MP ? SS_NMAX : SS_MP] __attribute__((aligned(64)));
+    double lt[SS_MP * SS_MP] __attribute__((aligned(64)));
+    double G[SS_NMAX * SS_NDOF];
     int piv[SS_NMAX];
+    const int pad = m <= SS_MP, ld = pad ? SS_MP : m;  /* row stride of Mz */
     /* Z is ascending: the mt basic rows acting on nu+ (normal, friction) come first, then
      * the basic slacks. wof[a]: the LCP-local wheel of Z[a] (normal i, friction k + i K + kk,
      * slack nr + i). */
@@ -265,8 +330,8 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
         double v = 0.0;
         for (int e = 0; e < SS_NDOF; ++e) v += ga[e] * L->At[e * SS_NROWS + cc];
         if (b == a && cc < k) v += L->comp[cc];
-        Mz[a * m + b] = v;
-        Mz[b * m + a] = v;
+        Mz[a * ld + b] = v;
+        Mz[b * ld + a] = v;
         const double av = fabs(v);
         if (av > mmax) mmax = av;
       }
@@ -277,23 +342,28 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
       const int fr = Z[a] >= k;
       for (int b = mt; b < m; ++b) {
         const int one = fr && wof[a] == wof[b];
-        Mz[a * m + b] = one ? 1.0 : 0.0;
+        Mz[a * ld + b] = one ? 1.0 : 0.0;
         any_e |= one;
       }
     }
     for (int a = mt; a < m; ++a) {
       for (int b = 0; b < mt; ++b) {
         const double v = wof[b] == wof[a] ? (Z[b] < k ? 1.0 : -1.0) : 0.0;
-        Mz[a * m + b] = v;
+        Mz[a * ld + b] = v;
         any_e |= v != 0.0;
       }
-      for (int b = mt; b < m; ++b) Mz[a * m + b] = 0.0;
+      for (int b = mt; b < m; ++b) Mz[a * ld + b] = 0.0;
     }
     if (any_e && mmax < 1.0) mmax = 1.0;
     for (int a = 0; a < m; ++a) y[a] = -L->q[Z[a]];
-    if (!ss_lu(m, Mz, piv)) return 0;
-    for (int a = 0; a < m; ++a) if (!(fabs(Mz[a * m + a]) > SS_WARM_PIVOT_TOL * mmax)) return 0;
-    ss_lu_solve(m, Mz, piv, y);
+    if (pad) {
+      for (int a = 0; a < m; ++a) for (int b = m; b < SS_MP; ++b) Mz[a * SS_MP + b] = 0.0;
+      for (int a = m; a < SS_MP; ++a) y[a] = 0.0;
+      if (!ss_lu_pad(m, Mz, lt, piv)) return 0;
+    } else if (!ss_lu(m, Mz, piv)) return 0;
+    for (int a = 0; a < m; ++a) if (!(fabs(Mz[a * ld + a]) > SS_WARM_PIVOT_TOL * mmax)) return 0;
+    if (pad) ss_lu_pad_solve(m, Mz, lt, piv, y);
+    else ss_lu_solve(m, Mz, piv, y);
     double zmax = 0.0;
     for (int a = 0; a < m; ++a) { const double v = fabs(y[a]); if (v > zmax || v != v) zmax = v; }
     if (!(zmax < INFINITY)) return 0;
