@@ -32,29 +32,6 @@ static double ss_complementarity_residual(int n, const double *z, const double *
   return r;
 }
 
-/* Row among rows[0..m) whose [b, B^-1] / col is lexicographically smallest (the first such). */
-static int ss_lexmin(int n, int nc, const int *rows, int m, const double *col, const double *b,
-                     const double *A) {
-  int best = rows[0];
-  for (int t = 1; t < m; ++t) {
-    int r = rows[t];
-    double cr = col[r], cb = col[best];
-    int smaller = 0;
-    double kr = b[r] / cr, kb = b[best] / cb;
-    if (kr < kb) smaller = 1;
-    else if (kr == kb) {
-      for (int j = 0; j < n; ++j) {
-        kr = A[r * nc + j] / cr;
-        kb = A[best * nc + j] / cb;
-        if (kr < kb) { smaller = 1; break; }
-        if (kr > kb) break;
-      }
-    }
-    if (smaller) best = r;
-  }
-  return best;
-}
-
 /* LU with partial pivoting of a (n x n, row-major, in place). Returns 0 when singular. */
 static int ss_lu(int n, double *a, int *piv) {
   for (int c = 0; c < n; ++c) {
@@ -85,29 +62,98 @@ static void ss_lu_solve(int n, const double *lu, const int *piv, double *bx) {
   }
 }
 
-/* One pivot of the tableau (numpy's ``pivot`` in lcp.lemke): the pivot row divided by the
- * pivot, then every other row minus its factor times the pivot row. Element by element the
- * same operations as numpy's; the pivot row is copied out first so that the row updates
- * vectorize (no aliasing). Rows with a zero factor are skipped: x - 0 * y == x. Compiled for
- * the baseline instruction set and for AVX2 (the same IEEE operations: bit-identical). */
+/* The warm basis' LU, for m <= SS_MP: rows padded to SS_MP columns (zero beyond m) so that
+ * every row update is a fixed-width vector loop. Element by element the same pivots and the
+ * same operations as ss_lu (and ss_lu_solve): row r's entries j > c get a[r][j] -= f a[c][j]
+ * in the same order; the columns j <= c are updated too, but there row c holds exact zeros (its
+ * eliminated entries are set to zero, its multipliers kept in lt), so they do not change. L is
+ * kept transposed in lt (lt[c * SS_MP + r], zero where r <= c) so that the forward substitution
+ * is a vector loop as well, subtracting for each element the same products in the same order. */
+#define SS_MP 16
+/* four doubles (GCC/clang vector extension: element-wise IEEE operations, two SSE2 halves on
+ * the baseline instruction set); the padded arrays are 64-byte aligned */
+typedef double ss_v4 __attribute__((vector_size(32)));
+#define SS_V4(p) ((ss_v4 *)__builtin_assume_aligned((p), 32))
+SS_INLINE int ss_lu_pad(int m, double *restrict a, double *restrict lt, int *restrict piv) {
+  for (int i = 0; i < m * SS_MP; ++i) lt[i] = 0.0;
+  for (int c = 0; c < m; ++c) {
+    int p = c;
+    double best = fabs(a[c * SS_MP + c]);
+    for (int r = c + 1; r < m; ++r) { double v = fabs(a[r * SS_MP + c]); if (v > best) { best = v; p = r; } }
+    piv[c] = p;
+    if (!(best > 0.0)) return 0;
+    if (p != c) {
+      ss_v4 *vc = SS_V4(a + c * SS_MP), *vp = SS_V4(a + p * SS_MP);
+      for (int j = 0; j < SS_MP / 4; ++j) { const ss_v4 t = vc[j]; vc[j] = vp[j]; vp[j] = t; }
+      for (int j = 0; j < c; ++j) { double t = lt[j * SS_MP + c]; lt[j * SS_MP + c] = lt[j * SS_MP + p]; lt[j * SS_MP + p] = t; }
+    }
+    const ss_v4 *vc = SS_V4(a + c * SS_MP);
+    const ss_v4 c0 = vc[0], c1 = vc[1], c2 = vc[2], c3 = vc[3];
+    const double d = a[c * SS_MP + c];
+    for (int r = c + 1; r < m; ++r) {
+      double *ar = a + r * SS_MP;
+      const double f = ar[c] / d;
+      lt[c * SS_MP + r] = f;
+      if (f != 0.0) {
+        ss_v4 *vr = SS_V4(ar);
+        vr[0] -= f * c0; vr[1] -= f * c1; vr[2] -= f * c2; vr[3] -= f * c3;
+      }
+      ar[c] = 0.0;
+    }
+  }
+  return 1;
+}
+
+SS_INLINE void ss_lu_pad_solve(int m, const double *restrict u, const double *restrict lt,
+                               const int *restrict piv, double *restrict bx) {
+  /* bx has SS_MP entries, zero beyond m */
+  for (int c = 0; c < m; ++c) { int p = piv[c]; if (p != c) { double t = bx[c]; bx[c] = bx[p]; bx[p] = t; } }
+  ss_v4 *vb = SS_V4(bx);
+  ss_v4 b0 = vb[0], b1 = vb[1], b2 = vb[2], b3 = vb[3];
+  for (int j = 0; j + 1 < m; ++j) {
+    const double v = j < 4 ? b0[j] : j < 8 ? b1[j - 4] : j < 12 ? b2[j - 8] : b3[j - 12];
+    const ss_v4 *l = SS_V4(lt + j * SS_MP);  /* l[r] == 0 for r <= j */
+    b0 -= v * l[0]; b1 -= v * l[1]; b2 -= v * l[2]; b3 -= v * l[3];
+  }
+  vb[0] = b0; vb[1] = b1; vb[2] = b2; vb[3] = b3;
+  for (int r = m - 1; r >= 0; --r) {
+    double s = bx[r];
+    for (int j = r + 1; j < m; ++j) s -= u[r * SS_MP + j] * bx[j];
+    bx[r] = s / u[r * SS_MP + r];
+  }
+}
+
+/* Lemke's tableau is kept condensed: only the n + 1 nonbasic columns (variables 0..n-1 are w,
+ * n..2n-1 z, 2n the artificial z0), each row padded to SS_NCP. The full tableau of lcp.lemke
+ * holds a basic variable's column as an exact unit vector, and pivoting keeps it exact (the
+ * pivot row divided by the pivot gives 0 / p = 0 and 1 there, the other rows subtract f 0 = 0
+ * or f 1 = f from f): the condensed tableau leaves them out and is otherwise the same numbers.
+ * A pivot puts the leaving variable's unit column in place of the entering one's and then
+ * performs numpy's ``pivot`` on the condensed rows, element by element the same operations
+ * (the pivot row divided by the pivot, every other row minus its factor times the pivot row;
+ * rows with a zero factor are skipped: x - 0 * y == x): bit for bit the full tableau's values.
+ * The pivot row is copied out first so that the row updates vectorize (no aliasing). Compiled
+ * for the baseline instruction set and for AVX2 (the same IEEE operations: bit-identical). */
+#define SS_NCP (((SS_NMAX + 1) + 3) / 4 * 4)
 #define SS_PIVOT_BODY                                                                         \
   {                                                                                           \
-    double prow[2 * SS_NMAX + 1], factor[SS_NMAX];                                            \
-    double *pr = A + row * nc;                                                                \
-    const double p = pr[col];                                                                 \
-    for (int j = 0; j < nc; ++j) { pr[j] /= p; prow[j] = pr[j]; }                             \
+    double prow[SS_NCP], factor[SS_NMAX];                                                     \
+    double *pr = A + row * SS_NCP;                                                            \
+    const double p = pr[pc];                                                                  \
+    for (int i = 0; i < n; ++i) { factor[i] = i == row ? 0.0 : A[i * SS_NCP + pc]; A[i * SS_NCP + pc] = 0.0; } \
+    pr[pc] = 1.0;                                                                             \
+    for (int j = 0; j < ncp; ++j) { pr[j] /= p; prow[j] = pr[j]; }                            \
     b[row] /= p;                                                                              \
     const double brow = b[row];                                                               \
-    for (int i = 0; i < n; ++i) factor[i] = i == row ? 0.0 : A[i * nc + col];                 \
     for (int i = 0; i < n; ++i) {                                                             \
       const double f = factor[i];                                                             \
       if (f == 0.0) continue;                                                                 \
-      double *restrict ri = A + i * nc;                                                       \
-      for (int j = 0; j < nc; ++j) ri[j] -= f * prow[j];                                      \
+      double *restrict ri = A + i * SS_NCP;                                                   \
+      for (int j = 0; j < ncp; ++j) ri[j] -= f * prow[j];                                     \
       b[i] -= f * brow;                                                                       \
     }                                                                                         \
   }
-#define SS_PIVOT_ARGS double *restrict A, double *restrict b, int n, int nc, int row, int col
+#define SS_PIVOT_ARGS double *restrict A, double *restrict b, int n, int ncp, int row, int pc
 static __attribute__((noinline)) void ss_pivot_default(SS_PIVOT_ARGS) SS_PIVOT_BODY
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
 static __attribute__((noinline, target("avx2"))) void ss_pivot_avx2(SS_PIVOT_ARGS) SS_PIVOT_BODY
@@ -116,16 +162,45 @@ static __attribute__((noinline, target("avx2"))) void ss_pivot_avx2(SS_PIVOT_ARG
 #define SS_PIVOT_ISA(avx2, ...) ss_pivot_default(__VA_ARGS__)
 #endif
 
+/* Element (r, v) of the full tableau: variable v's column, condensed or a unit vector. */
+static inline double ss_tab(const double *A, const int *varpos, const int *basis, int r, int v) {
+  return varpos[v] >= 0 ? A[r * SS_NCP + varpos[v]] : (basis[r] == v ? 1.0 : 0.0);
+}
+
+/* Row among rows[0..m) whose [b, B^-1] / col is lexicographically smallest (the first such);
+ * B^-1 is the full tableau's first n columns (the w variables'). */
+static int ss_lexmin(int n, const int *rows, int m, const double *col, const double *b,
+                     const double *A, const int *varpos, const int *basis) {
+  int best = rows[0];
+  for (int t = 1; t < m; ++t) {
+    int r = rows[t];
+    double cr = col[r], cb = col[best];
+    int smaller = 0;
+    double kr = b[r] / cr, kb = b[best] / cb;
+    if (kr < kb) smaller = 1;
+    else if (kr == kb) {
+      for (int j = 0; j < n; ++j) {
+        kr = ss_tab(A, varpos, basis, r, j) / cr;
+        kb = ss_tab(A, varpos, basis, best, j) / cb;
+        if (kr < kb) { smaller = 1; break; }
+        if (kr > kb) break;
+      }
+    }
+    if (smaller) best = r;
+  }
+  return best;
+}
+
 /* Lemke's method on (M, q), M row-major n x n. On success z, w, *iters and zbasic (1 where z_i
  * is basic in the final complementary basis) are set and SS_OK returned; otherwise the failure
  * code, with the iteration and entering variable in att. */
 static int ss_lemke(int n, const double *M, const double *q, double tie_tol, long max_iterations,
                     double *z, double *w, long *iters, int *zbasic, double *att, long *pivots,
                     int avx2) {
-  double A[SS_NMAX * (2 * SS_NMAX + 1)];
+  double A[SS_NMAX * SS_NCP] __attribute__((aligned(64)));
   double b[SS_NMAX], colv[SS_NMAX];
-  int basis[SS_NMAX], rows[SS_NMAX];
-  const int nc = 2 * n + 1;
+  int basis[SS_NMAX], rows[SS_NMAX], varpos[2 * SS_NMAX + 1];
+  const int ncp = (n + 1 + 3) / 4 * 4;  /* condensed columns, padded (zero beyond n + 1) */
   int i, j;
   for (i = 0; i < n; ++i) {
     if (!isfinite(q[i])) { att[0] = SS_NONFINITE; return SS_NONFINITE; }
@@ -140,21 +215,28 @@ static int ss_lemke(int n, const double *M, const double *q, double tie_tol, lon
     return SS_OK;
   }
   if (max_iterations <= 0) max_iterations = SS_LEMKE_ITER_FACTOR * (n + 1);
-  /* Tableau [I, -M, -1], x_B = b - A[:, j] x_j; basis w. */
-  double scale = 1.0, amax = 0.0;
+  /* Tableau [I, -M, -1], x_B = b - A[:, j] x_j; basis w. Condensed: the columns of z (-M) and
+   * z0 (-1). The scale is the full tableau's largest entry (the identity's 1 at least). */
+  double scale = 1.0, amax = 1.0;
   for (i = 0; i < n; ++i) {
-    double *row = A + i * nc;
-    for (j = 0; j < n; ++j) row[j] = i == j ? 1.0 : 0.0;
-    for (j = 0; j < n; ++j) row[n + j] = -M[i * n + j];
-    row[2 * n] = -1.0;
-    for (j = 0; j < nc; ++j) { double a = fabs(row[j]); if (a > amax) amax = a; }
+    double *row = A + i * SS_NCP;
+    for (j = 0; j < n; ++j) { row[j] = -M[i * n + j]; double a = fabs(row[j]); if (a > amax) amax = a; }
+    row[n] = -1.0;
+    for (j = n + 1; j < ncp; ++j) row[j] = 0.0;
     b[i] = q[i];
     basis[i] = i;
+    varpos[i] = -1;
+    varpos[n + i] = i;
   }
+  varpos[2 * n] = n;
   if (amax > scale) scale = amax;
 
-#define SS_PIVOT(ROW, COL) \
-  do { SS_PIVOT_ISA(avx2, A, b, n, nc, ROW, COL); basis[ROW] = (COL); ++*pivots; } while (0)
+#define SS_PIVOT(ROW, VAR)                                                       \
+  do {                                                                           \
+    const int pc_ = varpos[VAR], leave_ = basis[ROW];                            \
+    SS_PIVOT_ISA(avx2, A, b, n, ncp, ROW, pc_);                                  \
+    varpos[leave_] = pc_; varpos[VAR] = -1; basis[ROW] = (VAR); ++*pivots;       \
+  } while (0)
 
   /* First pivot: z0 enters at the row of the most negative q (lexicographic ties). */
   double qmin = q[0];
@@ -163,11 +245,12 @@ static int ss_lemke(int n, const double *M, const double *q, double tie_tol, lon
   int m = 0;
   for (i = 0; i < n; ++i) if (q[i] <= thr) rows[m++] = i;
   for (i = 0; i < n; ++i) colv[i] = 1.0;
-  int row = m == 1 ? rows[0] : ss_lexmin(n, nc, rows, m, colv, b, A);
+  int row = m == 1 ? rows[0] : ss_lexmin(n, rows, m, colv, b, A, varpos, basis);
   SS_PIVOT(row, 2 * n);
   int entering = n + row;
   for (long it = 1; it <= max_iterations; ++it) {
-    for (i = 0; i < n; ++i) colv[i] = A[i * nc + entering];
+    const int ec = varpos[entering];
+    for (i = 0; i < n; ++i) colv[i] = A[i * SS_NCP + ec];
     const double lim = SS_PIVOT_TOL * scale;
     m = 0;
     for (i = 0; i < n; ++i) if (colv[i] > lim) rows[m++] = i;
@@ -182,7 +265,7 @@ static int ss_lemke(int n, const double *M, const double *q, double tie_tol, lon
     for (int t = 0; t < m; ++t) if (b[rows[t]] / colv[rows[t]] <= thr) rows[nb++] = rows[t];
     row = -1;
     for (int t = 0; t < nb; ++t) if (basis[rows[t]] == 2 * n) { row = rows[t]; break; }
-    if (row < 0) row = nb == 1 ? rows[0] : ss_lexmin(n, nc, rows, nb, colv, b, A);
+    if (row < 0) row = nb == 1 ? rows[0] : ss_lexmin(n, rows, nb, colv, b, A, varpos, basis);
     int leaving = basis[row];
     SS_PIVOT(row, entering);
     if (leaving == 2 * n) {
@@ -198,7 +281,7 @@ static int ss_lemke(int n, const double *M, const double *q, double tie_tol, lon
       for (i = 0; i < n; ++i) xb[i] = q[i];
       if (ss_lu(n, Cb, piv)) ss_lu_solve(n, Cb, piv, xb);
       else for (i = 0; i < n; ++i) xb[i] = b[i];
-      for (j = 0; j < nc; ++j) xv[j] = 0.0;
+      for (j = 0; j < 2 * n + 1; ++j) xv[j] = 0.0;
       for (i = 0; i < n; ++i) xv[basis[i]] = xb[i];
       for (i = 0; i < n; ++i) { double v = xv[n + i]; z[i] = v > 0.0 ? v : (v != v ? v : 0.0); }
       for (i = 0; i < n; ++i) {

@@ -107,67 +107,6 @@ static int ss_inverse_dof(const double *M, double *inv) {
   return 1;
 }
 
-/* The warm basis' LU, for m <= SS_MP: rows padded to SS_MP columns (zero beyond m) so that
- * every row update is a fixed-width vector loop. Element by element the same pivots and the
- * same operations as ss_lu (and ss_lu_solve): row r's entries j > c get a[r][j] -= f a[c][j]
- * in the same order; the columns j <= c are updated too, but there row c holds exact zeros (its
- * eliminated entries are set to zero, its multipliers kept in lt), so they do not change. L is
- * kept transposed in lt (lt[c * SS_MP + r], zero where r <= c) so that the forward substitution
- * is a vector loop as well, subtracting for each element the same products in the same order. */
-#define SS_MP 16
-/* four doubles (GCC/clang vector extension: element-wise IEEE operations, two SSE2 halves on
- * the baseline instruction set); the padded arrays are 64-byte aligned */
-typedef double ss_v4 __attribute__((vector_size(32)));
-#define SS_V4(p) ((ss_v4 *)__builtin_assume_aligned((p), 32))
-SS_INLINE int ss_lu_pad(int m, double *restrict a, double *restrict lt, int *restrict piv) {
-  for (int i = 0; i < m * SS_MP; ++i) lt[i] = 0.0;
-  for (int c = 0; c < m; ++c) {
-    int p = c;
-    double best = fabs(a[c * SS_MP + c]);
-    for (int r = c + 1; r < m; ++r) { double v = fabs(a[r * SS_MP + c]); if (v > best) { best = v; p = r; } }
-    piv[c] = p;
-    if (!(best > 0.0)) return 0;
-    if (p != c) {
-      ss_v4 *vc = SS_V4(a + c * SS_MP), *vp = SS_V4(a + p * SS_MP);
-      for (int j = 0; j < SS_MP / 4; ++j) { const ss_v4 t = vc[j]; vc[j] = vp[j]; vp[j] = t; }
-      for (int j = 0; j < c; ++j) { double t = lt[j * SS_MP + c]; lt[j * SS_MP + c] = lt[j * SS_MP + p]; lt[j * SS_MP + p] = t; }
-    }
-    const ss_v4 *vc = SS_V4(a + c * SS_MP);
-    const ss_v4 c0 = vc[0], c1 = vc[1], c2 = vc[2], c3 = vc[3];
-    const double d = a[c * SS_MP + c];
-    for (int r = c + 1; r < m; ++r) {
-      double *ar = a + r * SS_MP;
-      const double f = ar[c] / d;
-      lt[c * SS_MP + r] = f;
-      if (f != 0.0) {
-        ss_v4 *vr = SS_V4(ar);
-        vr[0] -= f * c0; vr[1] -= f * c1; vr[2] -= f * c2; vr[3] -= f * c3;
-      }
-      ar[c] = 0.0;
-    }
-  }
-  return 1;
-}
-
-SS_INLINE void ss_lu_pad_solve(int m, const double *restrict u, const double *restrict lt,
-                               const int *restrict piv, double *restrict bx) {
-  /* bx has SS_MP entries, zero beyond m */
-  for (int c = 0; c < m; ++c) { int p = piv[c]; if (p != c) { double t = bx[c]; bx[c] = bx[p]; bx[p] = t; } }
-  ss_v4 *vb = SS_V4(bx);
-  ss_v4 b0 = vb[0], b1 = vb[1], b2 = vb[2], b3 = vb[3];
-  for (int j = 0; j + 1 < m; ++j) {
-    const double v = j < 4 ? b0[j] : j < 8 ? b1[j - 4] : j < 12 ? b2[j - 8] : b3[j - 12];
-    const ss_v4 *l = SS_V4(lt + j * SS_MP);  /* l[r] == 0 for r <= j */
-    b0 -= v * l[0]; b1 -= v * l[1]; b2 -= v * l[2]; b3 -= v * l[3];
-  }
-  vb[0] = b0; vb[1] = b1; vb[2] = b2; vb[3] = b3;
-  for (int r = m - 1; r >= 0; --r) {
-    double s = bx[r];
-    for (int j = r + 1; j < m; ++j) s -= u[r * SS_MP + j] * bx[j];
-    bx[r] = s / u[r * SS_MP + r];
-  }
-}
-
 /* ---- one step's contact problem ------------------------------------------------------------ */
 typedef struct {
   const double *terms, *par;
