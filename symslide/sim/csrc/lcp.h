@@ -270,19 +270,46 @@ static int ss_lemke(int n, const double *M, const double *q, double tie_tol, lon
     SS_PIVOT(row, entering);
     if (leaving == 2 * n) {
       /* lcp._result: solve the final basis' linear system afresh (w - M z = q over the basic
-       * columns), so the solution carries no tableau round-off; the tableau's if singular. */
-      double xv[2 * SS_NMAX + 1], Cb[SS_NMAX * SS_NMAX], xb[SS_NMAX];
-      int piv[SS_NMAX];
-      for (i = 0; i < n; ++i)
-        for (j = 0; j < n; ++j) {
-          const int v = basis[j];
-          Cb[i * n + j] = v < n ? (i == v ? 1.0 : 0.0) : -M[i * n + (v - n)];
-        }
-      for (i = 0; i < n; ++i) xb[i] = q[i];
-      if (ss_lu(n, Cb, piv)) ss_lu_solve(n, Cb, piv, xb);
-      else for (i = 0; i < n; ++i) xb[i] = b[i];
+       * columns), so the solution carries no tableau round-off; the tableau's if singular.
+       * The basis is complementary (w_i or z_i basic for each i), so the system splits: the
+       * rows of the basic z give M_ZZ z_Z = -q_Z (the rest only sets the basic w, which is
+       * not needed: w = M z + q below). That p x p system is solved (p is about a third of
+       * n); the full n x n one only if the basis were not complementary. */
+      double xv[2 * SS_NMAX + 1], xb[SS_NMAX];
+      int piv[SS_NMAX], Zl[SS_NMAX], p = 0, complementary = 1;
+      for (i = 0; i < n; ++i) {
+        const int zi = varpos[n + i] < 0, wi = varpos[i] < 0;
+        complementary &= zi != wi;
+        Zl[p] = i; p += zi;
+      }
       for (j = 0; j < 2 * n + 1; ++j) xv[j] = 0.0;
-      for (i = 0; i < n; ++i) xv[basis[i]] = xb[i];
+      if (complementary && p <= SS_MP) {
+        double Mzz[SS_MP * SS_MP] __attribute__((aligned(64))), lt[SS_MP * SS_MP] __attribute__((aligned(64)));
+        double y[SS_MP] __attribute__((aligned(64)));
+        for (int a = 0; a < p; ++a) {
+          for (int c = 0; c < p; ++c) Mzz[a * SS_MP + c] = M[Zl[a] * n + Zl[c]];
+          for (int c = p; c < SS_MP; ++c) Mzz[a * SS_MP + c] = 0.0;
+          y[a] = -q[Zl[a]];
+        }
+        for (int a = p; a < SS_MP; ++a) y[a] = 0.0;
+        if (p == 0 || ss_lu_pad(p, Mzz, lt, piv)) {
+          ss_lu_pad_solve(p, Mzz, lt, piv, y);
+          for (int a = 0; a < p; ++a) xv[n + Zl[a]] = y[a];
+        } else {
+          for (i = 0; i < n; ++i) xv[basis[i]] = b[i];
+        }
+      } else {
+        double Cb[SS_NMAX * SS_NMAX];
+        for (i = 0; i < n; ++i)
+          for (j = 0; j < n; ++j) {
+            const int v = basis[j];
+            Cb[i * n + j] = v < n ? (i == v ? 1.0 : 0.0) : -M[i * n + (v - n)];
+          }
+        for (i = 0; i < n; ++i) xb[i] = q[i];
+        if (ss_lu(n, Cb, piv)) ss_lu_solve(n, Cb, piv, xb);
+        else for (i = 0; i < n; ++i) xb[i] = b[i];
+        for (i = 0; i < n; ++i) xv[basis[i]] = xb[i];
+      }
       for (i = 0; i < n; ++i) { double v = xv[n + i]; z[i] = v > 0.0 ? v : (v != v ? v : 0.0); }
       for (i = 0; i < n; ++i) {
         double s = 0.0;

@@ -177,23 +177,32 @@ static void ss_build(const ss_ctx *c, const int *wheels, int k, ss_lcp *L, int K
 }
 
 /* LM = [[A Minv A^T + diag(compliance), E], [I, -E^T, 0]] (ContactProblem._lcp). */
-static __attribute__((noinline)) void ss_build_lm(const ss_ctx *c, ss_lcp *L) {
+SS_INLINE void ss_build_lm(const ss_ctx *c, ss_lcp *L) {
   const int k = L->k, K = L->K, nr = L->nr, n = L->n;
-  double G[SS_NROWS * SS_NDOF];  /* A Minv */
-  for (int r = 0; r < nr; ++r)
-    for (int e = 0; e < SS_NDOF; ++e) {
-      double s = 0.0;
-      for (int d = 0; d < SS_NDOF; ++d) s += L->At[d * SS_NROWS + r] * c->Minv[d * SS_NDOF + e];
-      G[r * SS_NDOF + e] = s;
+  /* Each element summed in the same order as the textbook loops (over d, then over e), the
+   * loops arranged so that the innermost runs along rows: it vectorizes. */
+  double Gt[SS_NDOF * SS_NROWS];  /* (A Minv)^T: Gt[e * SS_NROWS + r] */
+  for (int e = 0; e < SS_NDOF; ++e) {
+    double *g = Gt + e * SS_NROWS;
+    const double m0 = c->Minv[e], *a0 = L->At;
+    for (int r = 0; r < nr; ++r) g[r] = a0[r] * m0;
+    for (int d = 1; d < SS_NDOF; ++d) {
+      const double md = c->Minv[d * SS_NDOF + e], *ad = L->At + d * SS_NROWS;
+      for (int r = 0; r < nr; ++r) g[r] += ad[r] * md;
     }
+  }
   double *LM = L->LM;
-  for (int i = 0; i < n * n; ++i) LM[i] = 0.0;
-  for (int r = 0; r < nr; ++r)
-    for (int cc = 0; cc < nr; ++cc) {
-      double s = 0.0;
-      for (int e = 0; e < SS_NDOF; ++e) s += G[r * SS_NDOF + e] * L->At[e * SS_NROWS + cc];
-      LM[r * n + cc] = s;
+  for (int r = 0; r < nr; ++r) {
+    double *restrict row = LM + r * n;
+    const double g0 = Gt[r];
+    for (int cc = 0; cc < nr; ++cc) row[cc] = g0 * L->At[cc];
+    for (int e = 1; e < SS_NDOF; ++e) {
+      const double ge = Gt[e * SS_NROWS + r], *ae = L->At + e * SS_NROWS;
+      for (int cc = 0; cc < nr; ++cc) row[cc] += ge * ae[cc];
     }
+    for (int cc = nr; cc < n; ++cc) row[cc] = 0.0;
+  }
+  for (int i = nr * n; i < n * n; ++i) LM[i] = 0.0;
   for (int i = 0; i < k; ++i) LM[i * n + i] += L->comp[i];
   for (int i = 0; i < k; ++i)
     for (int kk = 0; kk < K; ++kk) {
