@@ -62,20 +62,20 @@ static void ss_lu_solve(int n, const double *lu, const int *piv, double *bx) {
   }
 }
 
-/* The warm basis' LU, for m <= SS_MP: rows padded to SS_MP columns (zero beyond m) so that
- * every row update is a fixed-width vector loop. Element by element the same pivots and the
- * same operations as ss_lu (and ss_lu_solve): row r's entries j > c get a[r][j] -= f a[c][j]
- * in the same order; the columns j <= c are updated too, but there row c holds exact zeros (its
- * eliminated entries are set to zero, its multipliers kept in lt), so they do not change. L is
- * kept transposed in lt (lt[c * SS_MP + r], zero where r <= c) so that the forward substitution
- * is a vector loop as well, subtracting for each element the same products in the same order. */
+/* The LU of small bases (m <= SS_MP), rows padded to SS_MP columns (zero beyond m) so that the
+ * row updates are vector operations. Element by element the same pivots and the same
+ * operations as ss_lu (and ss_lu_solve), L packed below the diagonal the same way: row r's
+ * entries j > c get a[r][j] -= f a[c][j]; the columns j <= c subtract f times zero (the
+ * pivot row is copied with those lanes cleared), which changes nothing. */
 #define SS_MP 16
 /* four doubles (GCC/clang vector extension: element-wise IEEE operations, two SSE2 halves on
  * the baseline instruction set); the padded arrays are 64-byte aligned */
 typedef double ss_v4 __attribute__((vector_size(32)));
+typedef long long ss_m4 __attribute__((vector_size(32)));
 #define SS_V4(p) ((ss_v4 *)__builtin_assume_aligned((p), 32))
-SS_INLINE int ss_lu_pad(int m, double *restrict a, double *restrict lt, int *restrict piv) {
-  for (int i = 0; i < m * SS_MP; ++i) lt[i] = 0.0;
+static const ss_m4 ss_keep_after[4] = {{0, -1, -1, -1}, {0, 0, -1, -1}, {0, 0, 0, -1}, {0, 0, 0, 0}};
+SS_INLINE int ss_lu_pad(int m, double *restrict a, int *restrict piv) {
+  const int nq = (m + 3) / 4;
   for (int c = 0; c < m; ++c) {
     int p = c;
     double best = fabs(a[c * SS_MP + c]);
@@ -84,42 +84,35 @@ SS_INLINE int ss_lu_pad(int m, double *restrict a, double *restrict lt, int *res
     if (!(best > 0.0)) return 0;
     if (p != c) {
       ss_v4 *vc = SS_V4(a + c * SS_MP), *vp = SS_V4(a + p * SS_MP);
-      for (int j = 0; j < SS_MP / 4; ++j) { const ss_v4 t = vc[j]; vc[j] = vp[j]; vp[j] = t; }
-      for (int j = 0; j < c; ++j) { double t = lt[j * SS_MP + c]; lt[j * SS_MP + c] = lt[j * SS_MP + p]; lt[j * SS_MP + p] = t; }
+      for (int q = 0; q < nq; ++q) { const ss_v4 t = vc[q]; vc[q] = vp[q]; vp[q] = t; }
     }
     const ss_v4 *vc = SS_V4(a + c * SS_MP);
-    const ss_v4 c0 = vc[0], c1 = vc[1], c2 = vc[2], c3 = vc[3];
+    const int q0 = c / 4;
+    ss_v4 prow[SS_MP / 4];
+    for (int q = 0; q < SS_MP / 4; ++q)
+      prow[q] = (ss_v4)((ss_m4)vc[q] & (q < q0 ? ss_keep_after[3] : q == q0 ? ss_keep_after[c % 4] : ~ss_keep_after[3]));
     const double d = a[c * SS_MP + c];
     for (int r = c + 1; r < m; ++r) {
       double *ar = a + r * SS_MP;
       const double f = ar[c] / d;
-      lt[c * SS_MP + r] = f;
       if (f != 0.0) {
         ss_v4 *vr = SS_V4(ar);
-        vr[0] -= f * c0; vr[1] -= f * c1; vr[2] -= f * c2; vr[3] -= f * c3;
+        vr[0] -= f * prow[0]; vr[1] -= f * prow[1]; vr[2] -= f * prow[2]; vr[3] -= f * prow[3];
       }
-      ar[c] = 0.0;
+      ar[c] = f;
     }
   }
   return 1;
 }
 
-SS_INLINE void ss_lu_pad_solve(int m, const double *restrict u, const double *restrict lt,
-                               const int *restrict piv, double *restrict bx) {
-  /* bx has SS_MP entries, zero beyond m */
+SS_INLINE void ss_lu_pad_solve(int m, const double *restrict lu, const int *restrict piv,
+                               double *restrict bx) {
   for (int c = 0; c < m; ++c) { int p = piv[c]; if (p != c) { double t = bx[c]; bx[c] = bx[p]; bx[p] = t; } }
-  ss_v4 *vb = SS_V4(bx);
-  ss_v4 b0 = vb[0], b1 = vb[1], b2 = vb[2], b3 = vb[3];
-  for (int j = 0; j + 1 < m; ++j) {
-    const double v = j < 4 ? b0[j] : j < 8 ? b1[j - 4] : j < 12 ? b2[j - 8] : b3[j - 12];
-    const ss_v4 *l = SS_V4(lt + j * SS_MP);  /* l[r] == 0 for r <= j */
-    b0 -= v * l[0]; b1 -= v * l[1]; b2 -= v * l[2]; b3 -= v * l[3];
-  }
-  vb[0] = b0; vb[1] = b1; vb[2] = b2; vb[3] = b3;
+  for (int r = 1; r < m; ++r) { double s = bx[r]; for (int j = 0; j < r; ++j) s -= lu[r * SS_MP + j] * bx[j]; bx[r] = s; }
   for (int r = m - 1; r >= 0; --r) {
     double s = bx[r];
-    for (int j = r + 1; j < m; ++j) s -= u[r * SS_MP + j] * bx[j];
-    bx[r] = s / u[r * SS_MP + r];
+    for (int j = r + 1; j < m; ++j) s -= lu[r * SS_MP + j] * bx[j];
+    bx[r] = s / lu[r * SS_MP + r];
   }
 }
 
@@ -284,16 +277,15 @@ static int ss_lemke(int n, const double *M, const double *q, double tie_tol, lon
       }
       for (j = 0; j < 2 * n + 1; ++j) xv[j] = 0.0;
       if (complementary && p <= SS_MP) {
-        double Mzz[SS_MP * SS_MP] __attribute__((aligned(64))), lt[SS_MP * SS_MP] __attribute__((aligned(64)));
-        double y[SS_MP] __attribute__((aligned(64)));
+        double Mzz[SS_MP * SS_MP] __attribute__((aligned(64))), y[SS_MP];
         for (int a = 0; a < p; ++a) {
           for (int c = 0; c < p; ++c) Mzz[a * SS_MP + c] = M[Zl[a] * n + Zl[c]];
           for (int c = p; c < SS_MP; ++c) Mzz[a * SS_MP + c] = 0.0;
           y[a] = -q[Zl[a]];
         }
         for (int a = p; a < SS_MP; ++a) y[a] = 0.0;
-        if (p == 0 || ss_lu_pad(p, Mzz, lt, piv)) {
-          ss_lu_pad_solve(p, Mzz, lt, piv, y);
+        if (p == 0 || ss_lu_pad(p, Mzz, piv)) {
+          ss_lu_pad_solve(p, Mzz, piv, y);
           for (int a = 0; a < p; ++a) xv[n + Zl[a]] = y[a];
         } else {
           for (i = 0; i < n; ++i) xv[basis[i]] = b[i];

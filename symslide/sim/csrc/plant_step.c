@@ -248,7 +248,6 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
   if (m) {
     double Mz[SS_NMAX * SS_NMAX > SS_MP * SS_MP ? SS_NMAX * SS_NMAX : SS_MP * SS_MP] __attribute__((aligned(64)));
     double y[SS_NMAX > SS_MP ? SS_NMAX : SS_MP] __attribute__((aligned(64)));
-    double lt[SS_MP * SS_MP] __attribute__((aligned(64)));
     double G[SS_NMAX * SS_NDOF];
     int piv[SS_NMAX];
     const int pad = m <= SS_MP, ld = pad ? SS_MP : m;  /* row stride of Mz */
@@ -307,10 +306,10 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
     if (pad) {
       for (int a = 0; a < m; ++a) for (int b = m; b < SS_MP; ++b) Mz[a * SS_MP + b] = 0.0;
       for (int a = m; a < SS_MP; ++a) y[a] = 0.0;
-      if (!ss_lu_pad(m, Mz, lt, piv)) return 0;
+      if (!ss_lu_pad(m, Mz, piv)) return 0;
     } else if (!ss_lu(m, Mz, piv)) return 0;
     for (int a = 0; a < m; ++a) if (!(fabs(Mz[a * ld + a]) > SS_WARM_PIVOT_TOL * mmax)) return 0;
-    if (pad) ss_lu_pad_solve(m, Mz, lt, piv, y);
+    if (pad) ss_lu_pad_solve(m, Mz, piv, y);
     else ss_lu_solve(m, Mz, piv, y);
     double zmax = 0.0;
     for (int a = 0; a < m; ++a) { const double v = fabs(y[a]); if (v > zmax || v != v) zmax = v; }
