@@ -245,41 +245,54 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
   for (int i = 0; i < n; ++i) { Z[m] = i; m += zb[i] != 0; }  /* (branch-free: bases vary) */
   *flip = -1;
   for (int i = 0; i < n; ++i) z[i] = 0.0;
+  /* The basic rows of A = [J_n; D] (rows acting on nu+), each as a padded row vector. */
+  enum { V = (SS_NDOF + 3) / 4 };
+  ss_v4 AZ[SS_NMAX][V];
+  int mt = 0;
   if (m) {
     double Mz[SS_NMAX * SS_NMAX > SS_MP * SS_MP ? SS_NMAX * SS_NMAX : SS_MP * SS_MP] __attribute__((aligned(64)));
     double y[SS_NMAX > SS_MP ? SS_NMAX : SS_MP] __attribute__((aligned(64)));
     double G[SS_NMAX * SS_NDOF];
+    ss_v4 Gv[SS_NMAX][V], Mi[SS_NDOF][V];
     int piv[SS_NMAX];
     const int pad = m <= SS_MP, ld = pad ? SS_MP : m;  /* row stride of Mz */
     /* Z is ascending: the mt basic rows acting on nu+ (normal, friction) come first, then
      * the basic slacks. wof[a]: the LCP-local wheel of Z[a] (normal i, friction k + i K + kk,
      * slack nr + i). */
-    int wof[SS_NMAX], mt = 0;
+    int wof[SS_NMAX];
     for (int a = 0; a < m; ++a) {
       const int r = Z[a];
       wof[a] = r < k ? r : (r < nr ? (r - k) / K : r - nr);
       if (r < nr) mt = a + 1;
     }
+    /* G = A_Z Minv, row by row as vectors (each element summed over d in order) */
+    for (int d = 0; d < SS_NDOF; ++d)
+      for (int e = 0; e < 4 * V; ++e) Mi[d][e / 4][e % 4] = e < SS_NDOF ? c->Minv[d * SS_NDOF + e] : 0.0;
     for (int a = 0; a < mt; ++a) {
-      const int r = Z[a];
-      for (int e = 0; e < SS_NDOF; ++e) {
-        double s = 0.0;
-        for (int d = 0; d < SS_NDOF; ++d) s += L->At[d * SS_NROWS + r] * c->Minv[d * SS_NDOF + e];
-        G[a * SS_NDOF + e] = s;
+      const double *col = L->At + Z[a];
+      for (int e = 0; e < 4 * V; ++e) AZ[a][e / 4][e % 4] = e < SS_NDOF ? col[e * SS_NROWS] : 0.0;
+      ss_v4 g[V];
+      for (int v = 0; v < V; ++v) g[v] = AZ[a][0][0] * Mi[0][v];
+      for (int d = 1; d < SS_NDOF; ++d) {
+        const double ad = AZ[a][d / 4][d % 4];
+        for (int v = 0; v < V; ++v) g[v] += ad * Mi[d][v];
       }
+      for (int v = 0; v < V; ++v) Gv[a][v] = g[v];
     }
-    /* [A Minv A^T + diag(compliance)]_ZZ: symmetric, its upper triangle mirrored */
+    (void)G;
+    /* [A Minv A^T + diag(compliance)]_ZZ: symmetric, its upper triangle mirrored; each entry
+     * the dot product of two padded rows */
     double mmax = 0.0;
     for (int a = 0; a < mt; ++a) {
-      const double *ga = G + a * SS_NDOF;
       for (int b = a; b < mt; ++b) {
+        ss_v4 p = Gv[a][0] * AZ[b][0];
+        for (int v = 1; v < V; ++v) p += Gv[a][v] * AZ[b][v];
+        double val = (p[0] + p[1]) + (p[2] + p[3]);
         const int cc = Z[b];
-        double v = 0.0;
-        for (int e = 0; e < SS_NDOF; ++e) v += ga[e] * L->At[e * SS_NROWS + cc];
-        if (b == a && cc < k) v += L->comp[cc];
-        Mz[a * ld + b] = v;
-        Mz[b * ld + a] = v;
-        const double av = fabs(v);
+        if (b == a && cc < k) val += L->comp[cc];
+        Mz[a * ld + b] = val;
+        Mz[b * ld + a] = val;
+        const double av = fabs(val);
         if (av > mmax) mmax = av;
       }
     }
@@ -322,7 +335,19 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
     }
     if (*flip >= 0) return 0;
   }
-  ss_delta_nu(c, L, z, dnu);
+  {  /* dnu = Minv (A^T z): A^T z summed over the basic rows in row order (the others are 0) */
+    ss_v4 sv[V];
+    for (int v = 0; v < V; ++v) sv[v] = (ss_v4){0.0, 0.0, 0.0, 0.0};
+    for (int a = 0; a < mt; ++a) {
+      const double za = z[Z[a]];
+      for (int v = 0; v < V; ++v) sv[v] += AZ[a][v] * za;
+    }
+    for (int d = 0; d < SS_NDOF; ++d) {
+      double acc = 0.0;
+      for (int e = 0; e < SS_NDOF; ++e) acc += c->Minv[d * SS_NDOF + e] * sv[e / 4][e % 4];
+      dnu[d] = acc;
+    }
+  }
   for (int r = 0; r < nr; ++r) w[r] = 0.0;
   for (int d = 0; d < SS_NDOF; ++d) {  /* w_top = A dnu, rows side by side */
     const double v = dnu[d], *col = L->At + d * SS_NROWS;
