@@ -290,6 +290,7 @@ def sim_batched_steps_per_s(args) -> list[Result]:
     sc = _sim_scenario()
     base = CompiledSpatialPlant(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
     B, n_steps = (64, 500) if args.quick else (256, 2000)
+    period = 10  # plant steps per controller period
     rng = np.random.default_rng(0)
     # DESIGN.md's ranges: stiffness 1e3-1e5 N/m per wheel, damping ratio 0.1-1, mu 0.04-0.1.
     stiffness = 10 ** rng.uniform(3, 5, (B, 3))
@@ -322,10 +323,21 @@ def sim_batched_steps_per_s(args) -> list[Result]:
         def held():  # one C call for all steps
             return batch.run(X0, W, n_steps)[0]
 
+        def per_period():  # one C call per controller period: 10 plant steps (1 kHz plant, 100 Hz controller)
+            X = X0
+            for k in range(0, n_steps, period):
+                X, _ = batch.run(X, W, period, k)
+            return X
+
         batch.reset_warm_start()
         batch.reset_stats()
         rate = best_rate(stepped, B * n_steps, max(1, args.repeats - 2))
         stats = batch.stats
+        batch.reset_warm_start()
+        X_stepped = stepped()
+        batch.reset_warm_start()
+        np.testing.assert_array_equal(per_period(), X_stepped)  # the same steps, bit for bit
+        rate_period = best_rate(per_period, B * n_steps, max(1, args.repeats - 2))
         rate_run = best_rate(held, B * n_steps, max(1, args.repeats - 2))
         one = BatchedPlant.from_arrays(base, stiffness=stiffness, damping=damping, mu_roll=mu_roll,
                                        mu_lateral=mu_lateral, threads=1)
@@ -358,9 +370,13 @@ def sim_batched_steps_per_s(args) -> list[Result]:
     _notes["sim_batched_cores"] = cores
     _notes["sim_batched_threads"] = 2
     _notes["sim_batched_warm_start_accepted"] = stats["warm_accepted"] / max(1, stats["warm_tried"])
+    _notes["sim_batched_lemke_fraction"] = stats["lemke"] / max(1, stats["lcp_steps"])
+    _notes["sim_batched_steps_per_period"] = period
     target = ">= 1e6 plant steps/s across a Monte Carlo batch, 2 cores"
     return [
         Result("sim_batched_steps_per_s", rate, "steps/s", peer, peer_rate, rate / peer_rate, target),
+        Result("sim_batched_steps_per_s_per_period", rate_period, "steps/s", peer, peer_rate, rate_period / peer_rate,
+               None),
         Result("sim_batched_steps_per_s_run", rate_run, "steps/s", peer, peer_rate, rate_run / peer_rate, None),
         Result("sim_batched_steps_per_s_one_thread", rate_1, "steps/s", peer, peer_rate, rate_1 / peer_rate, None),
         Result("sim_batched_steps_per_s_nominal_contact", rate_nominal, "steps/s", peer, peer_rate,
