@@ -14,6 +14,45 @@ Tolerances: the 95 % intervals are statistical (noise and misfit, cluster-robust
 they do not cover the bias left by the model-form mismatch, which on these logs is below 1 % of
 the CoM offset and 2 % of a gain. Tests accept the true value inside the CI widened by that stated
 tolerance.
+
+Hidden effects, magnitudes and tolerances (true value inside the CI widened by the tolerance;
+planar, full library unless said otherwise; contact stiffness, damping and friction are nuisance
+except where the metadata states a believed value, then their difference is the effect):
+
+====================  ===========================================  =========================
+effect                hidden in the data plant                     tolerance
+====================  ===========================================  =========================
+pressure_gain         wheel 1 reads 1.15 x (fast: 3 candidates)     2 % (0.023)
+com_offset            x = 10 mm                                    1 % (0.1 mm)
+pressure_delay        10 ms                                        5 % (0.5 ms)
+force_scale           z: 1.10 (closed-loop replay)                 2 %
+mass_error            +10 % (0.404 kg; metadata: nominal mass)      5 % (20 g)
+force_bias            x: +1.0 N (constant wrench uncertainty)      0.05 N
+actuator_lag          20 ms (the paper's 3-wheel value)             1 ms (5 %: the lag at
+                                                                   0.5 vs 1 ms steps)
+actuator_delay        5 ms (10 data-plant steps)                    0.5 ms
+contact_stiffness     1e4 N/m, metadata believes 5e3              500 N/m (5 %)
+friction              mu 0.10, metadata believes 0.06             0.005
+surface_tilt          2 deg about y_W, metadata believes level      2 mrad
+pressure_bias         wheel 1: +1.0 N                              0.1 N
+inertia_error         J_yy x 1.3, metadata: nominal inertia         0.03 (named; com_offset
+                                                                   is reported confounded)
+com_offset (3-wheel)  (10, -8, 0) mm, with a pressure gain 1.15    1 mm (z: 2 mm), gain 0.03
+friction_anisotropy   3-wheel, mu_lateral / mu_roll = 2, metadata   0.1
+                      states isotropic 0.06
+====================  ===========================================  =========================
+
+What the tests assert as the honest outcome instead of a name:
+
+* contact_damping (120 N s/m, metadata believes 60): the damping acts only in touch-down
+  transients, which on this log all fall in the fit part (the first 60 % in time). The fit finds
+  it (within 10 %), the held-out windows (quasi-static sliding) cannot confirm it: nothing is
+  named and it is listed in ``unconfirmed_`` with the reason.
+* wheel_distance_error is not fitted: the compiled plant bakes the geometry in and every
+  distance needs a plant build (~10 s); it is listed as unavailable, with why.
+
+The 3-wheel tests use reduced candidate sets (the effects that compete for the same channels) and
+at most two rounds, for time; so does the fast pressure-gain test.
 """
 
 from __future__ import annotations
@@ -43,15 +82,23 @@ FAST = ["com_offset", "force_bias", "force_scale", "pressure_gain", "pressure_bi
         "actuator_lag"]
 
 
-def _simulate(tmp_path_factory, name, **sections) -> Log:
+def _simulate(tmp_path_factory, name, meta=None, base=None, **sections) -> Log:
+    """Simulate ``base`` (default BASE) with ``sections`` changed; ``meta`` overrides metadata
+    keys of the log (what the experimenter believes: a nominal mass, a level surface, a board's
+    stiffness), so that the data plant hides the difference."""
     from symslide.sim.runner import simulate
     from symslide.sim.scenario import scenario_from_dict
 
-    raw = copy.deepcopy(BASE)
+    raw = copy.deepcopy(BASE if base is None else base)
     for key, values in sections.items():
         raw.setdefault(key, {}).update(values)
     result = simulate(scenario_from_dict(raw), plant="compiled")
     assert result.error is None
+    for key, value in (meta or {}).items():
+        if key == "geometry":
+            result.log.meta["geometry"].update(value)
+        else:
+            result.log.meta[key] = copy.deepcopy(value)
     path = tmp_path_factory.mktemp("logs") / f"{name}.csv"
     write_log(result.log, path)
     return read_log(path)
@@ -61,9 +108,9 @@ def _simulate(tmp_path_factory, name, **sections) -> Log:
 def logs(tmp_path_factory):
     cache: dict[str, Log] = {}
 
-    def get(name, **sections):
+    def get(name, meta=None, base=None, **sections):
         if name not in cache:
-            cache[name] = _simulate(tmp_path_factory, name, **sections)
+            cache[name] = _simulate(tmp_path_factory, name, meta=meta, base=base, **sections)
         return cache[name]
 
     return get
@@ -113,6 +160,16 @@ def test_pressure_gain_is_named_fast(pgain_fit, tmp_path):
     assert nuis["friction"]["mu"] == pytest.approx(0.06, rel=0.1)
     result = json.loads(json.dumps(d.to_dict()))  # what the CLI writes
     assert "contact.stiffness" in result["nuisance_note"]
+    assert "wheel_distance_error" in {u["name"] for u in result["unavailable"]}
+    # Before = the null model (nuisance fitted alone); after = the augmented configuration as
+    # written (re-predicted from it, the same held-out gap).
+    assert d.held_out_cost_["nominal"] == pytest.approx(d.held_out_cost_["nominal_first_nuisance"])
+    from symslide.discrepancy import WindowPredictor
+
+    wp = WindowPredictor(d.log_, d.config_, d.windows_["held_out"], d.horizon, d.skip, d.warm)
+    res = wp.predict(wp.knobs.nominal[None]).residuals
+    for c, gap in d.gap_after_.items():
+        assert float(np.sqrt(np.mean(res[c][0] ** 2))) == pytest.approx(gap, rel=1e-6, abs=1e-12)
     assert set(result["effects"][0]) >= {"name", "parameters", "units", "ci", "pinned", "confounded_with"}
     assert set(result["gap_before"]) == set(result["gap_after"])
     # The augmented configuration carries the effect and is a valid scenario.
@@ -249,12 +306,10 @@ SLOW_CASES = [
     # A 10 % force scale along z_B and a mass error both change the net axial force; fitting each
     # candidate jointly with the nuisance lets the x channels (inertia) tell them apart.
     ("fscale", {"_scale": [1.0, 1.0, 1.1]}, "force_scale", {"z": 1.1, "x": 1.0}, 0.02),
-    pytest.param("mass", {"_mass": 1.1}, "mass_error", {"delta": 0.404}, 0.05,
-                 marks=pytest.mark.xfail(strict=False, reason=(
-                     "known limit: a hidden 10 % mass error is named force_bias (z: -Delta m g) then "
-                     "force_scale (x: m / (m + Delta m)), which together act like it on this log; the "
-                     "predictor's mass error is exact in free flight only (contact impulses use the "
-                     "baked inertia), so it scores worse held-out than that pair"))),
+    # A hidden 10 % mass error: named since the predictor applies the mass consistently in contact
+    # (contact stiffness and damping / s, contact forces x s, s = m / m_0); before, the pair
+    # force_bias (z) + force_scale (x) scored better and mass_error was an xfail.
+    ("mass", {"_mass": 1.1}, "mass_error", {"delta": 0.404}, 0.05),
 ]
 
 
@@ -329,3 +384,127 @@ def test_virtual_experiment_runs_and_reports_honestly(tmp_path):
     assert (tmp_path / "index.html").exists()
     # Whatever it names, the held-out gap must not grow.
     assert d.held_out_cost_["augmented"] <= d.held_out_cost_["nominal"] * 1.0001
+
+
+# --- slow: every other effect of the library hidden at a realistic magnitude ----------------------
+#: The believed (metadata) surface of the tilt test: level, as the experimenter thinks.
+LEVEL = {"point": [0.0, 0.0, 2.0], "normal": [0.0, 0.0, -1.0]}
+
+
+def _nominal_inertia():
+    from symslide.sim.scenario import scenario_from_dict
+
+    return np.asarray(scenario_from_dict(copy.deepcopy(BASE)).vehicle.inertia, float)
+
+
+#: (id, data-plant sections, metadata overrides, effect, truth, absolute tolerance per parameter).
+HIDDEN = [
+    ("force_bias", {"uncertainty": {"source": "constant", "bias": [-1.0, 0, 0, 0, 0, 0]}}, None,
+     "force_bias", {"x": 1.0, "z": 0.0}, {"x": 0.05, "z": 0.05}),
+    ("actuator_lag", {"actuator": {"time_constant": 0.02}}, None, "actuator_lag", {"tau": 0.02}, {"tau": 1e-3}),
+    ("actuator_delay", {"actuator": {"delay_steps": 10}}, None, "actuator_delay", {"delay": 0.005},
+     {"delay": 5e-4}),
+    ("contact_stiffness", {"contact": {"stiffness": 1e4}}, {"contact": {"stiffness": 5e3}}, "contact_stiffness",
+     {"stiffness": 1e4}, {"stiffness": 500.0}),
+    ("friction", {"contact": {"mu_roll": 0.1, "mu_lateral": 0.1}}, {"contact": {"mu_roll": 0.06}}, "friction",
+     {"mu": 0.1}, {"mu": 0.005}),
+    ("surface_tilt", {"surface": {"tilt_deg": [0.0, 2.0]}}, {"surface": LEVEL}, "surface_tilt",
+     {"about_y": float(np.deg2rad(2.0))}, {"about_y": 2e-3}),
+    ("pressure_bias", {"sensors": {"pressure_bias": [1.0, 0.0]}}, None, "pressure_bias",
+     {"wheel_1": 1.0, "wheel_2": 0.0}, {"wheel_1": 0.1, "wheel_2": 0.1}),
+    ("inertia_error", {"vehicle": {"inertia": "x1.3 yy"}}, {"inertia": "nominal"}, "inertia_error",
+     {"yy": 0.3}, {"yy": 0.03}),
+]
+
+
+def _within(effect, param, true, tol):
+    """The true value inside the 95 % CI widened by the stated (model-form) tolerance."""
+    lo, hi = effect["ci"][param]
+    return lo - tol <= true <= hi + tol
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, sections, meta, effect, truth, tol", HIDDEN, ids=[h[0] for h in HIDDEN])
+def test_every_library_effect_is_named(logs, name, sections, meta, effect, truth, tol):
+    """Full library (every available planar candidate), one effect hidden in a form-mismatched log."""
+    sections = copy.deepcopy(sections)
+    meta = copy.deepcopy(meta)
+    if name == "inertia_error":
+        J = _nominal_inertia()
+        sections["vehicle"]["inertia"] = (np.diag([1.0, 1.3, 1.0]) @ J).tolist()
+        meta["inertia"] = J.tolist()
+    d = Discrepancy().fit(logs(f"hidden-{name}", meta=meta, **sections))
+    assert _names(d) == [effect], d.candidates_
+    e = d.effects_[0]
+    for p, v in truth.items():
+        assert _within(e, p, v, tol[p]), (p, e["parameters"], e["ci"])
+    assert d.unexplained_ == []
+    assert d.held_out_cost_["augmented"] < d.held_out_cost_["nominal"]
+    if meta and "contact" in meta:
+        # A contact value the metadata states is not nuisance: its difference is the discovery.
+        assert f"contact.{'stiffness' if effect == 'contact_stiffness' else 'mu_roll'}" not in d.config_in_.estimated
+        assert effect not in {n["name"] for n in d.nuisance_}
+    if effect == "inertia_error":
+        # Honest: a CoM offset explains the held-out windows almost as well (quasi-static pushing
+        # hardly accelerates the pitch); the information criterion picks the inertia.
+        assert e["confounded_with"] == ["com_offset"]
+
+
+@pytest.mark.slow
+def test_contact_damping_is_reported_unconfirmed(logs):
+    """A doubled contact damping acts only in touch-down transients, all of them in the fit part
+    of this log (the first 60 % in time): the fit finds it, the held-out windows (quasi-static
+    sliding) cannot confirm it, and the workflow says so instead of naming it."""
+    d = Discrepancy().fit(logs("hidden-damping", meta={"contact": {"damping": 60.0}}, contact={"damping": 120.0}))
+    assert _names(d) == []
+    assert d.unexplained_ == []
+    unconf = {u["name"]: u for u in d.unconfirmed_}
+    assert "contact_damping" in unconf
+    assert unconf["contact_damping"]["values"]["damping"] == pytest.approx(120.0, rel=0.1)
+    assert "held-out" in unconf["contact_damping"]["why"]
+    assert "contact.damping" not in d.config_in_.estimated
+
+
+BASE3 = {
+    "scenario": {"name": "hidden-3wheel", "model": "spatial", "duration": 5.0, "dt": 5e-4, "seed": 3},
+    "geometry": {"preset": "3-wheel"},
+    "contact": {"mode": "compliant", "stiffness": 5e3, "damping": 60.0, "mu_roll": 0.06, "mu_lateral": 0.06},
+    "sensors": {"pressure_noise": 0.1},
+    "reference": {"standoff": 0.05, "press_depth": 0.15, "approach_time": 0.8, "push_start": 0.8,
+                  "push_force": 15.0, "slide_start": 1.5, "slide_axes": ["x", "y"], "a_max": 1.0, "period": 1.75,
+                  "cycles": 2},
+    "controller": {"name": "normal-force", "rate_hz": 100.0},
+}
+
+
+@pytest.mark.slow
+def test_three_wheel_com_offset_and_pressure_gain(logs):
+    """Spatial (3-wheel) log with a CoM offset in the tip plane and a pressure gain on wheel 1.
+    Reduced candidate set and two rounds (time: the spatial predictor costs about three planar
+    ones): the effects that compete for the same channels (a force bias for the CoM's moment and
+    force, a pressure bias for the gain)."""
+    log = logs("hidden-3wheel", base=BASE3, vehicle={"com_offset": [0.01, -0.008, 0.0]},
+               sensors={"pressure_gain": [1.15, 1.0, 1.0]})
+    d = Discrepancy(candidates=["com_offset", "force_bias", "pressure_gain", "pressure_bias"],
+                    max_effects=2).fit(log)
+    assert sorted(_names(d)) == ["com_offset", "pressure_gain"], d.candidates_
+    eff = {e["name"]: e for e in d.effects_}
+    assert _within(eff["com_offset"], "x", 0.01, 1e-3)
+    assert _within(eff["com_offset"], "y", -0.008, 1e-3)
+    assert _within(eff["com_offset"], "z", 0.0, 2e-3)
+    assert _within(eff["pressure_gain"], "wheel_1", 1.15, 0.03)
+    assert d.unexplained_ == []
+
+
+@pytest.mark.slow
+def test_three_wheel_friction_anisotropy(logs):
+    """Spatial log whose lateral friction is twice the rolling one, while the metadata states an
+    isotropic 0.06: the anisotropy is named (not the friction level). Reduced candidate set
+    (time): friction level, force bias and CoM offset, which also act on the sliding."""
+    log = logs("hidden-3wheel-aniso", base=BASE3, meta={"contact": {"mu_roll": 0.06, "mu_lateral": 0.06}},
+               contact={"mu_lateral": 0.12})
+    d = Discrepancy(candidates=["friction_anisotropy", "friction", "force_bias", "com_offset"], n_full=2,
+                    max_effects=2).fit(log)
+    assert _names(d) == ["friction_anisotropy"], d.candidates_
+    assert _within(d.effects_[0], "ratio", 2.0, 0.1)
+    assert d.unexplained_ == []

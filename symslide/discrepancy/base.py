@@ -69,12 +69,22 @@ def noise_floor(values: np.ndarray, channel: str) -> float:
     standard deviation s gives a second difference of standard deviation sqrt(6) s; the robust
     scale (1.4826 MAD) of the second difference over sqrt(6) estimates s. The result is never
     below the channel's resolution (:data:`RESOLUTION`).
+
+    Pressure readings (``fn_*``) are clipped at zero: a lifted wheel reads exactly 0, noise-free,
+    so only second differences of three consecutive loaded samples (reading above the
+    resolution) count; otherwise a log whose wheels lift often (rocking, a lagging low level)
+    would have its pressure noise under-estimated by the share of zero samples.
     """
     v = np.asarray(values, dtype=float)
     floor = RESOLUTION[_group(channel)]
     if v.size < 5:
         return floor
     d2 = np.diff(v, 2)
+    if _group(channel) == "fn":
+        loaded = v > floor
+        d2 = d2[loaded[:-2] & loaded[1:-1] & loaded[2:]]
+        if d2.size < 5:
+            return floor
     s = 1.4826 * np.median(np.abs(d2 - np.median(d2))) / np.sqrt(6.0)
     return float(max(s, floor))
 
@@ -218,12 +228,21 @@ def config_from_log(log: Log, planar: bool | None = None) -> ModelConfig:
     fitted to the wheel contact points where the metadata has none); the low level is ideal (no
     lag, delay, scale or bias) and the sensors exact apart from their noise. Contact is compliant
     with stiffness, damping and friction unknown: their starting values are the design defaults
-    and they are listed in ``estimated`` (nuisance parameters, fitted before any effect).
+    and they are listed in ``estimated`` (nuisance parameters, fitted before any effect). An
+    optional metadata block ``contact`` ({stiffness, damping, mu_roll, mu_lateral}, SI; an
+    extension of the log format) states believed values: those are not estimated, and a hidden
+    difference in them is an effect (``contact_stiffness``, ``contact_damping``, ``friction``,
+    ``friction_anisotropy``).
     """
     meta = log.meta
     g = log.geometry
     planar = g.n_wheels == 2 if planar is None else planar
-    estimated = ["contact.stiffness", "contact.damping", "contact.mu_roll"]
+    # Contact values the metadata states (the optional ``contact`` block: a believed board
+    # stiffness, a datasheet friction) are taken as known; a hidden difference in them is then an
+    # effect to name. The ones it lacks are nuisance.
+    known = {k: float(v) for k, v in dict(meta.get("contact") or {}).items()
+             if k in ("stiffness", "damping", "mu_roll", "mu_lateral")}
+    estimated = [f"contact.{k}" for k in ("stiffness", "damping", "mu_roll") if k not in known]
     if "surface" in meta:
         point, normal = list(meta["surface"]["point"]), list(meta["surface"]["normal"])
     else:
@@ -241,6 +260,10 @@ def config_from_log(log: Log, planar: bool | None = None) -> ModelConfig:
         "controller": {"name": ctrl.get("name", "normal-force") if ctrl.get("name") in ("normal-force", "impedance")
                        else "normal-force", "rate_hz": float(meta["sample_rate_hz"])},
     }
+    c = raw["contact"]
+    if "mu_roll" in known and "mu_lateral" not in known:
+        c["mu_lateral"] = known["mu_roll"]  # isotropic unless the metadata says otherwise
+    c.update(known)
     if planar:
         raw["geometry"].pop("wheel_angles_deg", None)
         raw["geometry"]["preset"] = "planar"

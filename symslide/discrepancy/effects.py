@@ -28,8 +28,11 @@ class Parameter:
 
     ``knob``: the predictor knob it sets; ``scale``: the fit's unit step (a typical magnitude;
     for ``log`` parameters the fit works on ln(value) and ``scale`` is in that space);
-    ``lower``/``upper``: admissible values; ``offset``: the reported value is knob - offset
-    (e.g. a mass error is reported as the difference to the nominal mass).
+    ``lower``/``upper``: admissible values; ``grid``: coarse values spanning the physically
+    plausible range, tried before the local fit where the cost is not convex in the parameter
+    (contact stiffness: the transient after each window start depends on the measured
+    penetration times the stiffness, and a fit started a factor 2 off can settle in a local
+    minimum).
     """
 
     name: str
@@ -39,6 +42,7 @@ class Parameter:
     lower: float
     upper: float
     log: bool = False
+    grid: tuple = ()  #: coarse start values (physical range) tried before Gauss-Newton; see gauss_newton
 
 
 @dataclass(frozen=True)
@@ -83,11 +87,13 @@ def library(planar: bool, n_wheels: int, max_pressure_delay: float = 0.02) -> di
                "first-order time constant of the produced wrench"),
         Effect("actuator_delay", (P("delay", "delay", "s", 0.005, 0.0, 0.1),),
                "transport delay of the commanded wrench"),
-        Effect("contact_stiffness", (P("stiffness", "stiffness", "N/m", 0.3, 1e2, 1e6, log=True),),
+        Effect("contact_stiffness", (P("stiffness", "stiffness", "N/m", 0.3, 1e2, 1e6, log=True,
+                                                  grid=(1e3, 2e3, 5e3, 1e4, 2e4, 5e4, 1e5)),),
                "normal stiffness per wheel (compliant contact)", nuisance_key="contact.stiffness"),
-        Effect("contact_damping", (P("damping", "damping", "N s/m", 0.3, 1.0, 1e3, log=True),),
+        Effect("contact_damping", (P("damping", "damping", "N s/m", 0.3, 1.0, 1e3, log=True,
+                                                grid=(10.0, 30.0, 100.0, 300.0)),),
                "normal damping per wheel (compliant contact)", nuisance_key="contact.damping"),
-        Effect("friction", (P("mu", "mu", "1", 0.02, 0.0, 1.0),),
+        Effect("friction", (P("mu", "mu", "1", 0.02, 0.0, 1.0, grid=(0.02, 0.05, 0.1, 0.2, 0.4)),),
                "effective Coulomb coefficient along the rolling direction", nuisance_key="contact.mu_roll"),
         Effect("friction_anisotropy", (P("ratio", "mu_ratio", "1", 0.3, 0.0, 20.0),),
                "lateral / rolling friction coefficient",
@@ -109,8 +115,10 @@ def library(planar: bool, n_wheels: int, max_pressure_delay: float = 0.02) -> di
                "relative error of the principal inertias"),
         Effect("wheel_distance_error", (P("delta", "", "m", 0.005, -0.05, 0.05),),
                "true wheel distance - nominal", available=False,
-               why_not="the compiled plant bakes the geometry in; fitting it needs a plant rebuild per "
-                       "parameter value, not implemented"),
+               why_not="the compiled plant bakes the geometry in and each wheel distance needs its own "
+                       "plant build (a C compile, ~10 s), so neither the finite-difference Jacobian nor a "
+                       "profile over it fits the workflow; not fitted (a wheel-distance error shows as a "
+                       "pressure-difference vs torque misfit, i.e. pressure gains or unexplained fn)"),
     ]
     return {e.name: e for e in effects}
 

@@ -22,7 +22,7 @@ from .base import DiscrepancyError
 from .effects import Effect
 from .replay import WindowPredictor
 
-__all__ = ["Objective", "FitResult", "gauss_newton"]
+__all__ = ["Objective", "FitResult", "gauss_newton", "grid_start"]
 
 
 class Objective:
@@ -77,8 +77,25 @@ def _from_u(p, u):
     return np.exp(u * p.scale) if p.log else u * p.scale
 
 
+def grid_start(objective: Objective, K0: np.ndarray, params: list[tuple[Effect, object]]) -> np.ndarray:
+    """K0 with each parameter that has a ``grid`` moved, one parameter after the other, to the
+    best of its grid values and its current value (each parameter's values in one batch)."""
+    kn = objective.predictor.knobs
+    K = np.array(K0, dtype=float)
+    for _, p in params:
+        if not p.grid:
+            continue
+        i = kn.index(p.knob)
+        vals = [K[i]] + [g for g in p.grid if p.lower <= g <= p.upper and not np.isclose(g, K[i])]
+        trial = np.tile(K, (len(vals), 1))
+        trial[:, i] = vals
+        K[i] = vals[int(np.argmin(objective.cost(trial)))]
+    return K
+
+
 def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[Effect, object]],
-                 max_iterations: int = 8, fd_step: float = 0.05, tol: float = 1e-3) -> FitResult:
+                 max_iterations: int = 8, fd_step: float = 0.05, tol: float = 1e-3,
+                 grid: bool = False) -> FitResult:
     """Fit the parameters ``params`` ((effect, Parameter) pairs) starting from knob vector ``K0``.
 
     Parameters
@@ -90,6 +107,9 @@ def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[Effect
     max_iterations, fd_step, tol
         Iteration limit, central-difference step in scaled units, and the relative cost decrease
         below which the fit stops.
+    grid : bool
+        Start from :func:`grid_start` (parameters with a coarse grid: contact stiffness,
+        damping, friction), for fits that start far from the data (the first nuisance fit).
 
     Raises
     ------
@@ -99,6 +119,8 @@ def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[Effect
     import casadi as ca
 
     kn = objective.predictor.knobs
+    if grid:
+        K0 = grid_start(objective, K0, params)
     idx = [kn.index(p.knob) for _, p in params]
     P = len(params)
     lo = np.array([_to_u(p, max(p.lower, 1e-300) if p.log else p.lower) for _, p in params])
@@ -139,8 +161,11 @@ def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[Effect
             Hs, gs = ca.SX.sym("H", P, P), ca.SX.sym("g", P)
             qp = ca.qpsol("gn_step", "qrqp", {"x": x, "f": 0.5 * x.T @ (Hs @ x) + gs.T @ x, "p": ca.vertcat(ca.vec(Hs), gs)},
                           {"print_iter": False, "print_header": False, "error_on_fail": False})
-        damp = lam * max(float(np.max(np.diag(H))), 1e-12)
-        Hd = H + damp * np.eye(P)
+        # Marquardt's damping, scaled per parameter by its own curvature: an isotropic damping
+        # scaled by the largest curvature (a contact stiffness's) would freeze the weakly
+        # curved directions (a pressure bias fitted jointly with the contact nuisance).
+        dH = np.diag(H)
+        Hd = H + lam * np.diag(np.maximum(dH, 1e-9 * max(float(np.max(dH)), 1e-12)))
         sol = qp(x0=np.zeros(P), p=np.concatenate([Hd.ravel(order="F"), g]), lbx=lo - u, ubx=hi - u)
         if not qp.stats()["success"]:
             raise DiscrepancyError(f"Gauss-Newton step: the QP failed ({qp.stats()['return_status']}) for "

@@ -21,7 +21,10 @@ derived model, nothing re-derived here):
   so a vehicle different from the baked one is applied as the wrench that gives the same free
   acceleration, w_eq = b_0 + M_0 M^-1 (w - b), with M and b = C nu + G of the derived model
   (``rigid_body_*``) for both vehicles. This is exact in free flight; in contact the impulses are
-  computed with the baked inertia (a model-form approximation, second order in the offset).
+  computed with the baked inertia (a model-form approximation, second order in the offset)
+  except for the mass: the contact stiffness and damping are divided by s = m / m_0 and the
+  contact forces multiplied by it, which makes a vehicle scaled by s (mass and inertia) exact in
+  contact as well; only the inertia difference to that scaled vehicle stays approximate there.
 * surface tilt: the world is rotated so that the tilted surface becomes the baked one, and the
   gravity difference is applied the same way through G of the derived model.
 
@@ -339,10 +342,19 @@ class WindowPredictor:
         rep = lambda a: np.repeat(np.asarray(a, float), W, axis=0)  # noqa: E731 - per instance
         mu = np.maximum(K[:, kn.index("mu")], 0.0)
         mu_l = mu * np.maximum(K[:, kn.index("mu_ratio")], 0.0)
+        # Mass error: the true vehicle is taken as the baked one scaled by s = m / m_0 (every
+        # inertia with it) plus the rest of the difference (the baked inertia minus s times it,
+        # CoM) applied as an equivalent wrench below. A scaled vehicle is exact in contact too:
+        # the step's equations are homogeneous in (M, wrench, contact stiffness and damping,
+        # contact force), so the baked plant with the wrench, stiffness and damping divided by s
+        # moves like the scaled one, and its contact forces times s are the true ones.
+        s_m = (self.sc.vehicle.mass + K[:, kn.index("mass_delta")]) / self.sc.vehicle.mass  # (V,)
+        s_m = np.maximum(s_m, 1e-3)
         batch = BatchedPlant.from_arrays(self.template, size=B, threads=self.threads,
-                                         stiffness=rep(np.maximum(K[:, kn.index("stiffness")], 1.0)),
-                                         damping=rep(np.maximum(K[:, kn.index("damping")], 0.0)),
+                                         stiffness=rep(np.maximum(K[:, kn.index("stiffness")], 1.0) / s_m),
+                                         damping=rep(np.maximum(K[:, kn.index("damping")], 0.0) / s_m),
                                          mu_roll=rep(mu), mu_lateral=rep(mu_l))
+        s_b = rep(s_m)  # (B,)
         X = np.tile(self.X0, (V, 1))
         # Surface tilt: work in the world rotated by R_t^T about the surface point (the true
         # surface becomes the baked one); gravity is corrected through the derived G below.
@@ -373,7 +385,8 @@ class WindowPredictor:
             if fn_map is not None:
                 Xt = self._rotate_states(X, RtB, s_pt) if tilted else X  # the true world's state
                 if vehicle_on:
-                    # The vehicle difference at the true state, applied as a wrench.
+                    # The vehicle difference at the true state, applied as a wrench: b_0 +
+                    # M_0 M^-1 (w - b) is also the wrench of the scaled vehicle divided by s.
                     Wt = np.asarray(fn_map(Xt.T, Wt.T, *args)).T
                 if tilted:
                     Wt = Wt + np.asarray(g_fn(X.T)).T - np.asarray(g_fn(Xt.T)).T
@@ -383,11 +396,11 @@ class WindowPredictor:
                 raise DiscrepancyError(f"window predictor: the plant failed at window-step {s} "
                                        f"(batch of {V} parameter vectors x {W} windows starting at samples "
                                        f"{self.starts.tolist()}): {exc}") from exc
-            fn_hist[:, s] = info.normal_forces
+            fn_hist[:, s] = info.normal_forces * s_b[:, None]
             if (s + 1) % ns == 0:
                 j = (s + 1) // ns - 1
                 Xs[:, j] = X
-                f = info.contact_forces
+                f = info.contact_forces * s_b[:, None, None]
                 r = info.contact_points - ft_point
                 ft[:, j, :3] = f.sum(axis=1)
                 ft[:, j, 3:] = np.cross(r, f).sum(axis=1)

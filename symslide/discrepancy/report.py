@@ -29,7 +29,7 @@ def figure_gaps(d, path: Path, quick: bool = False) -> str:
         fig = _figure(7.0, 2.6)
         ax = fig.subplots()
         x = np.arange(len(ch))
-        ax.bar(x - 0.2, [b[c] for c in ch], 0.4, label="nominal (+ nuisance)", color="tab:red")
+        ax.bar(x - 0.2, [b[c] for c in ch], 0.4, label="null model (nominal + nuisance)", color="tab:red")
         ax.bar(x + 0.2, [a[c] for c in ch], 0.4, label="augmented", color="tab:green")
         ax.axhline(d.z_unexplained, color="k", ls="--", lw=0.8, label="unexplained threshold")
         ax.axhline(1.0, color="0.5", ls=":", lw=0.8, label="noise floor")
@@ -137,6 +137,10 @@ def write_report(d, out_dir: Path, quick: bool = False, extra_note: str = "") ->
                  "data as well (within the significance margin).</p>")
     drop_html = (_table([[x["name"], x["round"], x["why"]] for x in res.get("dropped", [])],
                         ["effect", "round", "why dropped"]) if res.get("dropped") else "")
+    unconf = res.get("unconfirmed", [])
+    drop_html += (_table([[x["name"], "; ".join(f"{k} = {_fmt(v)}" for k, v in x["values"].items()),
+                           _fmt(x["delta_bic"]), x["why"]] for x in unconf],
+                         ["effect", "fitted values", "delta BIC (fit part)", "why not named"]) if unconf else "")
     nuis_rows = [[e["name"], p, _fmt(v), e["units"][p], f"[{_fmt(e['ci'][p][0])}, {_fmt(e['ci'][p][1])}]"]
                  for e in res["nuisance"] for p, v in e["parameters"].items()]
     gap_rows = [[c, d.units_[c], _fmt(res["gap_before"][c]), _fmt(res["gap_after"][c]),

@@ -13,15 +13,18 @@
    the nuisance refit gains is not credited to the effect). Parameters whose confidence interval
    contains their nominal value are pinned to it and the rest refitted (a force scale along x
    that the data do not support stays 1, instead of carrying a chance fit over to held-out data).
-   The best is added when it lowers the held-out cost by at least ``min_improvement``
+   A candidate passes when it lowers the held-out cost by at least ``min_improvement``
    (relative), lowers the information criterion
    (BIC with windows x channels as the effective sample size, because residuals inside a window
-   are correlated) and keeps a parameter whose CI excludes its nominal value. Candidates that
-   pass too and whose held-out cost is within ``min_improvement`` of the winner's are reported
-   as *confounded* with it (``confounded``): the data cannot tell them apart. After each round
+   are correlated) and keeps a parameter whose CI excludes its nominal value. Of the passing
+   candidates whose held-out cost is within ``min_improvement`` of the best one's (the held-out
+   data cannot tell them apart), the one with the lowest information criterion is added, and
+   the others are reported as *confounded* with it (``confounded``). After each round
    the nuisance and the selected effects are refitted jointly, with the same pinning; an effect
    left with every parameter pinned is dropped (``dropped``). Repeat until nothing passes.
-5. The last joint fit is the final one (CIs, identifiability), gap after, and "unexplained" for
+5. The final model restarts from the null model's nuisance (fitted alone) plus the named effects
+   and refits them jointly (CIs, identifiability); gap before is the null model's, gap after the
+   final model's, and "unexplained" for
    channels whose held-out gap is still above ``z_unexplained`` times their noise floor (with
    the regions where it lives), instead of forcing a fit.
 """
@@ -113,6 +116,9 @@ class Discrepancy:
         cannot tell from other effects of the library.
     dropped_ : list of dict
         {name, round, why}: effects selected once and dropped (every parameter pinned).
+    unconfirmed_ : list of dict
+        {name, round, values, delta_bic, relative_improvement, why}: fully fitted candidates that
+        the fit windows support but the held-out windows do not confirm (not named).
     nuisance_ : list of dict
         The nuisance estimates, same shape.
     gap_before_, gap_after_ : dict
@@ -224,7 +230,7 @@ class Discrepancy:
             off = offset(e, p)
             return r if off is None else _BAKED_INV[p.knob](off)(r)
 
-        def fit_pinned(K, effects, iterations):
+        def fit_pinned(K, effects, iterations, grid=False):
             """Fit the nuisance and ``effects`` jointly; pin to its nominal value every effect
             parameter whose CI contains it, refit the rest (warm start), until none does.
 
@@ -241,7 +247,7 @@ class Discrepancy:
                 if not free:
                     fr = None
                     break
-                fr = gauss_newton(state["o_train"], K0, free, iterations)
+                fr = gauss_newton(state["o_train"], K0, free, iterations, grid=grid and not pinned)
                 for k, val in fr.knobs.items():
                     K0[kn.index(k)] = val
                 v, ci = reported(fr, effects, K0)
@@ -268,10 +274,13 @@ class Discrepancy:
         nuis_params = [(e, p) for e in nuisance for p in e.parameters]
         nuis_fit = None
         if nuis_params:
-            nuis_fit = gauss_newton(state["o_train"], K, nuis_params, self.max_iterations)
+            # Started from the best of a coarse grid: the design defaults can be a factor 2 or
+            # more off a real board, and the cost is not convex in the contact stiffness.
+            nuis_fit = gauss_newton(state["o_train"], K, nuis_params, self.max_iterations, grid=True)
             v, _ = reported(nuis_fit, nuisance)
             values.update(v)
             K = rebase()
+        null_values = copy.deepcopy(values)  # the null model: the nuisance fitted alone
         base_test = float(state["o_test"].cost(K[None])[0])
         cur_test, cur_train = base_test, float(state["o_train"].cost(K[None])[0])
         selected, tried, dropped, confounded = [], [], [], []
@@ -287,7 +296,8 @@ class Discrepancy:
             # whichever effect is fitted with it (a 1e-4 rad surface tilt, or a mass error,
             # "explaining" 40 % of the held-out cost left after a CoM offset and a pressure gain).
             null_train, null_test, ms_null = cur_train, cur_test, ms_cur
-            if nuis_params:
+            # (Round 1 after a converged nuisance fit: the current model is the null model.)
+            if nuis_params and not (rnd == 0 and nuis_fit.message == "converged"):
                 fr0, _, _, _, K_null = fit_pinned(K, [], self.max_iterations)
                 if fr0 is not None:
                     null_train = min(cur_train, float(fr0.cost))
@@ -299,10 +309,11 @@ class Discrepancy:
             for e in pool:
                 if e in selected or e.name in {d_["name"] for d_ in dropped}:
                     continue
-                fr = gauss_newton(state["o_train"], K, [(e, p) for p in e.parameters], self.screen_iterations)
+                fr = gauss_newton(state["o_train"], K, [(e, p) for p in e.parameters], self.screen_iterations,
+                                  grid=rnd == 0)
                 screen.append((fr.cost, e, fr))
             screen.sort(key=lambda item: item[0])
-            best, passing = None, []
+            passing, fits = [], {}
             for rank, (_, e, fr) in enumerate(screen):
                 full = rank < self.n_full
                 pinned = {}
@@ -345,16 +356,21 @@ class Discrepancy:
                       and excl)
                 if ok:
                     passing.append(entry)
-                if ok and (best is None or tc < best[1]):
-                    best = (e, tc, fr, entry, v, ci, pinned)
-            if best is None:
+                    fits[e.name] = (e, tc, fr, entry, v, ci, pinned)
+            if not passing:
                 break
+            # The best held-out cost decides; among the candidates the held-out data cannot tell
+            # from it (within the significance margin), the information criterion does.
+            tc_best = min(a["held_out_cost"] for a in passing)
+            tie = [a for a in passing if a["held_out_cost"] - tc_best < self.min_improvement * a["held_out_cost"]]
+            best = fits[min(tie, key=lambda a: a["delta_bic"])["name"]]
             e, tc, fr, entry, v, ci, pinned = best
             entry["selected"] = True
+            if len(tie) > 1:
+                entry["selected_by"] = "delta_bic among held-out ties"
             # Alternatives the held-out data cannot tell from the winner: they pass on their own,
             # and choosing the winner after them would not lower the held-out cost significantly.
-            alts = [a["name"] for a in passing if a is not entry
-                    and a["held_out_cost"] - tc < self.min_improvement * a["held_out_cost"]]
+            alts = [a["name"] for a in tie if a is not entry]
             entry["confounded_with"] = alts
             if alts:
                 confounded.append({"round": rnd + 1, "selected": e.name, "alternatives": alts,
@@ -389,25 +405,71 @@ class Discrepancy:
             cur_train = float(state["o_train"].cost(K[None])[0])
         self.candidates_ = tried
         self.dropped_ = dropped
-        # The last round's joint fit (nuisance and selected effects, pinned) is the final one: the
-        # model has not changed since.
+        # The final model: restarted from the null model's nuisance (fitted alone, before any
+        # effect) plus the named effects, and refitted jointly (with the same pinning), so that
+        # the augmented model does not inherit what the rounds' refits left in the nuisance; the
+        # model "before" is the null model itself (see below).
         self.effects_ = []
+        self.final_fit_ = "null model (nothing named)"
         if selected and frj is not None:
-            self.effects_ = self._report(selected, vj, cij, frj, orig, pinj)
-            self.nuisance_ = self._report(nuisance, vj, cij, frj, orig)
-        if not self.effects_ and nuis_params:
-            if selected or dropped:
-                # Effects were tried and dropped: the nuisance of the model without them.
-                nuis_fit = gauss_newton(state["o_train"], K, nuis_params, self.max_iterations)
-                v, _ = reported(nuis_fit, nuisance)
-                values.update(v)
+            last_round = (copy.deepcopy(values), frj, vj, cij, pinj)
+            values = {**copy.deepcopy(null_values), **{s_.name: values[s_.name] for s_ in selected}}
+            K = rebase()
+            # Twice the iterations: the null nuisance is biased by the missing effects and has
+            # further to go than a round's warm-started refit.
+            frj, vj, cij, pinj, K_fit = fit_pinned(K, selected, 2 * self.max_iterations, grid=True)
+            costs = {"restart": None if frj is None else float(frj.cost), "last_round": float(last_round[1].cost)}
+            if frj is None or frj.cost > last_round[1].cost * (1 + 1e-6):
+                # The restart stopped short of the last round's joint fit (same model, same
+                # windows): keep that one, the better optimum of the same problem.
+                values, frj, vj, cij, pinj = last_round
                 K = rebase()
-                cur_test = float(state["o_test"].cost(K[None])[0])
-            self.nuisance_ = self._report(nuisance, values, {e.name: {p.name: nuis_fit.ci[f"{e.name}.{p.name}"]
-                                                                       for p in e.parameters} for e in nuisance},
-                                          nuis_fit, orig)
+                K_fit = K
+                self.final_fit_ = ("last round's joint fit (the restart from the null nuisance ended higher: "
+                                   f"training cost {costs['restart']:.6g} vs {costs['last_round']:.6g})")
+            else:
+                self.final_fit_ = ("restarted from the null model's nuisance plus the named effects (training cost "
+                                   f"{costs['restart']:.6g}; last round's joint fit {costs['last_round']:.6g})")
+            for s_ in [s_ for s_ in selected if frj is None or all_pinned(s_, pinj)]:
+                selected.remove(s_)
+                values.pop(s_.name, None)
+                dropped.append({"name": s_.name, "round": "final",
+                                "why": "every parameter's CI contains its nominal value in the final joint refit"})
+            if frj is not None and selected:
+                values.update({k: vj[k] for k in vj if k in {x.name for x in nuisance + selected}})
+                self.effects_ = self._report(selected, vj, cij, frj, orig, pinj)
+                self.nuisance_ = self._report(nuisance, vj, cij, frj, orig)
+                K = K_fit
+            else:
+                values = copy.deepcopy(null_values)
+                K = rebase()
+            cur_test = float(state["o_test"].cost(K[None])[0])
+        if not self.effects_:
+            # Nothing named: the null model (the nuisance fitted alone) is the final one.
+            values = copy.deepcopy(null_values)
+            K = rebase()
+            cur_test = base_test
+            if nuis_params:
+                self.nuisance_ = self._report(nuisance, values, {e.name: {p.name: nuis_fit.ci[f"{e.name}.{p.name}"]
+                                                                           for p in e.parameters} for e in nuisance},
+                                              nuis_fit, orig)
         names_sel = {e["name"] for e in self.effects_}
         self.confounded_ = [c for c in confounded if c["selected"] in names_sel]
+        # Candidates the fit windows support (information criterion, a CI excluding the nominal
+        # value) that the held-out windows do not confirm: typically an effect that only acts in
+        # a regime the held-out part of the log does not visit (contact damping: touch-downs).
+        last = {}
+        for c in tried:
+            if c["fully_fitted"] and c["name"] not in names_sel:
+                last[c["name"]] = c
+        self.unconfirmed_ = [
+            {"name": c["name"], "round": c["round"], "values": c["values"], "delta_bic": c["delta_bic"],
+             "relative_improvement": c["relative_improvement"], "ci_excludes_nominal": c["ci_excludes_nominal"],
+             "why": ("supported by the fit windows (delta BIC < 0, CI excludes the nominal value) but it does not "
+                     f"lower the held-out cost by {self.min_improvement:g} (relative {c['relative_improvement']:+.3f}): "
+                     "the held-out windows do not excite it, or it fits noise or model-form error; not named")}
+            for c in last.values() if c["delta_bic"] < 0 and c["ci_excludes_nominal"]
+            and c["relative_improvement"] < self.min_improvement]
         for e in self.effects_:
             e["confounded_with"] = sorted({a for c in self.confounded_ if c["selected"] == e["name"]
                                            for a in c["alternatives"]})
@@ -415,9 +477,9 @@ class Discrepancy:
         kn = train.knobs
         self.knobs_ = dict(zip(kn.names, K.tolist()))
         # Gaps before / after on the held-out windows.
-        # "Before": the nominal model with the final nuisance estimates (the shrink is the effects').
-        nuis_values = {e.name: values[e.name] for e in nuisance if e.name in values}
-        cfg_before = apply_effects(cfg, nuis_values) if nuis_values else cfg
+        # "Before": the null model, the nominal one with the nuisance fitted alone (what the
+        # workflow would predict without any effect); "after": the augmented model.
+        cfg_before = apply_effects(cfg, null_values) if null_values else cfg
         test_before = WindowPredictor(log, cfg_before, test_s, self.horizon, self.skip, self.warm, self.threads)
         pb, pa = test_before.predict(test_before.knobs.nominal[None]), test.predict(K[None])
         self.config_before_ = cfg_before
@@ -471,7 +533,8 @@ class Discrepancy:
                 + ", ".join(self.config_in_.estimated)) if self.config_in_.estimated else "",
             "held_out_cost": self.held_out_cost_, "candidates": self.candidates_,
             "unavailable": self.unavailable_, "windows": self.windows_,
-            "confounded": self.confounded_, "dropped": self.dropped_,
+            "confounded": self.confounded_, "dropped": self.dropped_, "unconfirmed": self.unconfirmed_,
+            "final_fit": self.final_fit_,
             "significant_before": self.localization_before_["significant"][:20],
             "significant_after": self.localization_after_["significant"][:20],
             "gap_ratio_before": self.localization_before_["overall"],
