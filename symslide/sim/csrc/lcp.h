@@ -79,7 +79,12 @@ SS_INLINE int ss_lu_pad(int m, double *restrict a, int *restrict piv) {
   for (int c = 0; c < m; ++c) {
     int p = c;
     double best = fabs(a[c * SS_MP + c]);
-    for (int r = c + 1; r < m; ++r) { double v = fabs(a[r * SS_MP + c]); if (v > best) { best = v; p = r; } }
+    for (int r = c + 1; r < m; ++r) {  /* (branch-free: the first largest, as ss_lu) */
+      const double v = fabs(a[r * SS_MP + c]);
+      const int gt = v > best;
+      p = gt ? r : p;
+      best = gt ? v : best;
+    }
     piv[c] = p;
     if (!(best > 0.0)) return 0;
     if (p != c) {
@@ -184,22 +189,35 @@ static int ss_lexmin(int n, const int *rows, int m, const double *col, const dou
   return best;
 }
 
+/* max |x_i| over n entries, NaN when one is not finite (one pass, four independent lanes). */
+static double ss_m_abs(int n, const double *x) {
+  double m[4] = {0.0, 0.0, 0.0, 0.0};
+  int bad = 0, i = 0;
+  for (; i + 4 <= n; i += 4)
+    for (int l = 0; l < 4; ++l) {
+      const double a = fabs(x[i + l]);
+      m[l] = a > m[l] ? a : m[l];
+      bad |= !(a <= 1.7976931348623157e308);
+    }
+  for (; i < n; ++i) { const double a = fabs(x[i]); m[0] = a > m[0] ? a : m[0]; bad |= !(a <= 1.7976931348623157e308); }
+  const double r = (m[0] > m[1] ? m[0] : m[1]) > (m[2] > m[3] ? m[2] : m[3]) ? (m[0] > m[1] ? m[0] : m[1]) : (m[2] > m[3] ? m[2] : m[3]);
+  return bad ? NAN : r;
+}
+
 /* Lemke's method on (M, q), M row-major n x n. On success z, w, *iters and zbasic (1 where z_i
  * is basic in the final complementary basis) are set and SS_OK returned; otherwise the failure
  * code, with the iteration and entering variable in att. */
-static int ss_lemke(int n, const double *M, const double *q, double tie_tol, long max_iterations,
-                    double *z, double *w, long *iters, int *zbasic, double *att, long *pivots,
-                    int avx2) {
+static int ss_lemke(int n, const double *M, const double *q, double mabs, double tie_tol,
+                    long max_iterations, double *z, double *w, long *iters, int *zbasic, double *att,
+                    long *pivots, int avx2) {
   double A[SS_NMAX * SS_NCP] __attribute__((aligned(64)));
   double b[SS_NMAX], colv[SS_NMAX];
   int basis[SS_NMAX], rows[SS_NMAX], varpos[2 * SS_NMAX + 1];
   const int ncp = (n + 1 + 3) / 4 * 4;  /* condensed columns, padded (zero beyond n + 1) */
   int i, j;
-  for (i = 0; i < n; ++i) {
-    if (!isfinite(q[i])) { att[0] = SS_NONFINITE; return SS_NONFINITE; }
-    for (j = 0; j < n; ++j)
-      if (!isfinite(M[i * n + j])) { att[0] = SS_NONFINITE; return SS_NONFINITE; }
-  }
+  /* mabs: max |M| (NaN when an entry is not finite), from ss_m_abs */
+  for (i = 0; i < n; ++i) if (!isfinite(q[i])) { att[0] = SS_NONFINITE; return SS_NONFINITE; }
+  if (!(mabs < INFINITY)) { att[0] = SS_NONFINITE; return SS_NONFINITE; }
   int all_nonneg = 1;
   for (i = 0; i < n; ++i) if (!(q[i] >= 0)) { all_nonneg = 0; break; }
   if (n == 0 || all_nonneg) {
@@ -210,10 +228,10 @@ static int ss_lemke(int n, const double *M, const double *q, double tie_tol, lon
   if (max_iterations <= 0) max_iterations = SS_LEMKE_ITER_FACTOR * (n + 1);
   /* Tableau [I, -M, -1], x_B = b - A[:, j] x_j; basis w. Condensed: the columns of z (-M) and
    * z0 (-1). The scale is the full tableau's largest entry (the identity's 1 at least). */
-  double scale = 1.0, amax = 1.0;
+  double scale = 1.0, amax = mabs > 1.0 ? mabs : 1.0;
   for (i = 0; i < n; ++i) {
     double *row = A + i * SS_NCP;
-    for (j = 0; j < n; ++j) { row[j] = -M[i * n + j]; double a = fabs(row[j]); if (a > amax) amax = a; }
+    for (j = 0; j < n; ++j) row[j] = -M[i * n + j];
     row[n] = -1.0;
     for (j = n + 1; j < ncp; ++j) row[j] = 0.0;
     b[i] = q[i];
@@ -329,14 +347,14 @@ static __attribute__((noinline)) int ss_solve_lcp(int n, const double *M, const 
   double scale = 1.0;
   for (int i = 0; i < n; ++i) { double a = fabs(q[i]); if (a > scale) scale = a; }
   for (int t = 0; t < SS_NTIES * SS_ATT_FIELDS; ++t) att[t] = 0.0;
+  const double mmax = ss_m_abs(n * n, M);
   for (int t = 0; t < SS_NTIES; ++t) {
     double *a = att + t * SS_ATT_FIELDS;
-    int code = ss_lemke(n, M, q, ss_tie_tolerances[t], max_iterations, z, w, iters, zbasic, a, pivots, avx2);
+    int code = ss_lemke(n, M, q, mmax, ss_tie_tolerances[t], max_iterations, z, w, iters, zbasic, a, pivots, avx2);
     if (code != SS_OK) continue;
     double res = ss_complementarity_residual(n, z, w);
     /* Round-off in w = M z + q grows with |M| |z|: the residual is judged against that scale. */
-    double mmax = 0.0, zmax = 0.0;
-    for (int i = 0; i < n * n; ++i) { const double a = fabs(M[i]); if (a > mmax) mmax = a; }
+    double zmax = 0.0;
     for (int i = 0; i < n; ++i) if (z[i] > zmax) zmax = z[i];
     const double scale_z = scale > mmax * zmax ? scale : mmax * zmax;
     int ok = res <= SS_LCP_TOLERANCE * scale_z;
