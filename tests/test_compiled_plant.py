@@ -162,6 +162,21 @@ def test_random_initial_states_agree(seed, compliant):
         xp = xn_p
 
 
+def test_stiff_monte_carlo_vehicle_lemke_agrees():
+    # One vehicle of the sim_batched benchmark's Monte Carlo batch: stiff, lightly damped contact
+    # and a small lateral load, so the wheels stick and slide and change friction facets while
+    # the normal forces ring. With the warm start off, the compiled Lemke (condensed tableau, the
+    # final basis solved as its z block) solves every step and must give the Python plant's.
+    contact = ContactParams(mode="compliant", stiffness=(82571.0, 71028.0, 31369.0),
+                            damping=(141.98, 131.68, 87.51), mu_roll=0.0915, mu_lateral=0.0709)
+    py, cp = _pair(SpatialPlant, three_wheel(), surface=CEILING, contact=contact)
+    cp.warm_start = False
+    x0 = py.resting_state()
+    w = np.array([-0.154, 0.176, WEIGHT + 9.3, 0.0, 0.0, 0.0])
+    _run_both(py, cp, x0, lambda k, x: w, 400)
+    assert cp.stats["lemke"] == 400 and cp.stats["pivots"] > 4000, cp.stats
+
+
 # --- step_many, warm start, batches ----------------------------------------------------------
 def _ceiling_push(mode="compliant", **kw):
     contact = ContactParams(mode=mode, stiffness=1e3, damping=40.0, **kw)
