@@ -4,10 +4,12 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from symslide.geometry import preset
 from symslide.synthesis import RobustTuner, UncertaintySets, clopper_pearson, scenario_bound
-from symslide.synthesis.robust import margins
+from symslide.synthesis.robust import margins, stationary_covariance
 
 
 def point_sets(**kw):
@@ -64,6 +66,13 @@ def test_one_point_set_recovers_the_grid_optimum():
     brute = max(margins(L, k, tuner.horizon, 1.0)["margin"].min() for k in grid)
     assert tuner.worst_case_margin_ == pytest.approx(brute, abs=0.02)
     assert np.ptp(best["final"]["margin"]) < 1e-9  # identical models
+    # A grid of gains in one call (one gain per repeated model) equals one call per gain.
+    from symslide.synthesis.robust import subset
+
+    ks = grid[::15]
+    one = np.stack([margins(L, k, 50, 1.0)["f_low"][:2] for k in ks]).reshape(-1, 3)
+    rep = subset(L, np.tile([0, 1], len(ks)))
+    assert np.allclose(margins(rep, np.repeat(ks, 2), 50, 1.0)["f_low"], one, rtol=0, atol=1e-12)
 
 
 def test_rigid_limit_toy_set_recovers_the_static_gain_bound():
@@ -82,6 +91,25 @@ def test_stiffer_contact_lowers_the_tuned_gain():
                         filters=(0.0,), sequential_passes=1).fit()
     assert stiff.best_["stable_gain"] < soft.best_["stable_gain"]
     assert stiff.k_n_ < soft.k_n_
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), rho=st.floats(0.1, 0.999), n=st.integers(1, 8))
+def test_stationary_covariance_solves_the_discrete_lyapunov_equation(seed, rho, n):
+    """Batched doubling against scipy's solver, down to slow modes (spectral radius 0.999)."""
+    from scipy.linalg import solve_discrete_lyapunov
+
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(3, n, n))
+    A *= rho / np.abs(np.linalg.eigvals(A)).max(axis=1)[:, None, None]
+    B = rng.normal(size=(3, n, 2))
+    Q = B @ B.transpose(0, 2, 1)
+    P = stationary_covariance(A, Q)
+    for a, q, p in zip(A, Q, P):
+        ref = solve_discrete_lyapunov(a, q)
+        assert np.allclose(p, ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
+    unstable = stationary_covariance(A * 1.01 / rho, Q)
+    assert np.all(np.isinf(unstable))
 
 
 def test_margin_budget_adds_up_and_the_friction_couple_is_bounded():

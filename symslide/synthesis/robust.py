@@ -82,24 +82,33 @@ class LinearModels:
     ar_phi: np.ndarray | None = None  # (6,) coloured disturbance noise d+ = phi d + e
     ar_chol: np.ndarray | None = None  # (6, 6) Cholesky factor of cov(e)
 
+    def _dk(self, k):
+        """k - k0 shaped to scale (S, ., .) arrays: k a scalar or one gain per model."""
+        dk = np.asarray(k, float) - self.k0
+        return dk if dk.ndim == 0 else dk[:, None, None]
+
     def at(self, k):
-        return self.A + (k - self.k0) * self.A_k
+        return self.A + self._dk(k) * self.A_k
 
     def augmented(self, k):
         """(A_aug, X0, C_f, C_tau) at gain k, with the AR(1) disturbance states appended (zero when none)."""
         A = self.at(k)
-        B_v = self.B_v + (k - self.k0) * self.B_v_k
-        C_tau = self.C_tau + (k - self.k0) * self.C_tau_k
+        B_v = self.B_v + self._dk(k) * self.B_v_k
+        C_tau = self.C_tau + self._dk(k) * self.C_tau_k
         S, m, _ = A.shape
         n_v = self.B_v.shape[2]
-        A_aug = np.zeros((S, m + 6, m + 6))
-        A_aug[:, :m, :m], A_aug[:, :m, m:] = A, self.B_d
-        X0 = np.zeros((S, m + 6, 6 + n_v + 6))
+        # Only the AR axes that are driven (an axis with no innovation stays at zero: no state).
+        live = (np.flatnonzero(np.any(self.ar_chol != 0, axis=1)) if self.ar_phi is not None
+                else np.zeros(0, int))
+        n_a = len(live)
+        A_aug = np.zeros((S, m + n_a, m + n_a))
+        A_aug[:, :m, :m], A_aug[:, :m, m:] = A, self.B_d[:, :, live]
+        X0 = np.zeros((S, m + n_a, 6 + n_v + 6))
         X0[:, :m, :6], X0[:, :m, 6:6 + n_v] = self.B_d, B_v
-        if self.ar_phi is not None:
-            A_aug[:, m:, m:] = np.diag(self.ar_phi)
-            X0[:, m:, 6 + n_v:] = self.ar_chol
-        pad = lambda C: np.concatenate([C, np.zeros(C.shape[:2] + (6,))], axis=2)  # noqa: E731
+        if n_a:
+            A_aug[:, m:, m:] = np.diag(self.ar_phi[live])
+            X0[:, m:, 6 + n_v:] = self.ar_chol[live]
+        pad = lambda C: np.concatenate([C, np.zeros(C.shape[:2] + (n_a,))], axis=2)  # noqa: E731
         return A_aug, X0, pad(self.C_f), pad(C_tau)
 
 
@@ -148,53 +157,97 @@ def concat(models: list[LinearModels]) -> LinearModels:
 
 
 # --- evaluation (numpy, every model at once) ---------------------------------------------------
-def margins(L: LinearModels, k: float, horizon: int, delta_F: float) -> dict:
-    """Worst-case normal-force margin and peak torque demand of every model at gain k.
+def stationary_covariance(A: np.ndarray, Q: np.ndarray, max_doublings: int = 40, tol: float = 1e-9) -> np.ndarray:
+    """P = sum_j A^j Q A^jT for every model (batched Smith doubling: 2^i terms after i steps).
 
-    Lower bound of each wheel's force: equilibrium, minus the l1 gain times the bounded part of
-    the disturbance, minus 3 sigma of the response to the pressure noise and the coloured
-    disturbance noise.
+    Exact to round-off where the spectral radius is below 1 (the sum converges; it stops once
+    max |A^(2^i)| < tol, whose square bounds the relative size of what is left); models where it
+    does not converge get an infinite covariance.
+    """
+    P, Ak = Q.copy(), A.copy()
+    done, diverged = np.zeros(len(A), bool), np.zeros(len(A), bool)
+    for _ in range(max_doublings):
+        live = ~(done | diverged)
+        if not live.any():
+            break
+        P[live] = P[live] + Ak[live] @ P[live] @ Ak[live].transpose(0, 2, 1)
+        Ak[live] = Ak[live] @ Ak[live]
+        size = np.abs(Ak).max(axis=(1, 2))
+        done |= live & (size < tol)
+        diverged |= live & ~(size < 1e100)  # growing powers (or NaN): the sum does not converge
+    P[~done] = np.inf
+    return P
+
+
+def margins(L: LinearModels, k, horizon: int, delta_F: float, budget: bool = False) -> dict:
+    """Worst-case normal-force margin and peak torque demand of every model at gain k (a scalar, or
+    one gain per model: a grid of gains is evaluated in one call on repeated models).
+
+    Lower bound of each wheel's force: equilibrium, minus the l1 gain (over ``horizon`` samples)
+    times the bounded part of the disturbance, minus the worst reversal of the sliding couple
+    (step response over ``horizon``, from the exact steady state), minus 3 sigma of the
+    stationary response to the pressure noise and the coloured disturbance noise (exact infinite
+    horizon: a discrete Lyapunov sum, since the axial force loop's integral mode decays over
+    seconds). ``budget``: also return where each wheel's bound goes, with the pressure noise's share
+    (one more covariance).
     """
     A = L.at(k)
     S, m, _ = A.shape
-    x_static = np.linalg.solve(np.eye(m) - A, (k - L.k0) * L.b_k[..., None])[..., 0]
+    eye = np.eye(m)
+    x_static = np.linalg.solve(eye - A, L._dk(k) * L.b_k[..., None])[..., 0]
+    C_tau_k = L.C_tau + L._dk(k) * L.C_tau_k
     f_star = L.f0 + np.einsum("sim,sm->si", L.C_f, x_static)
-    tau_star = L.tau0 + np.einsum("sim,sm->si", L.C_tau + (k - L.k0) * L.C_tau_k, x_static)
+    tau_star = L.tau0 + np.einsum("sim,sm->si", C_tau_k, x_static)
     A_aug, X, C_f, C_tau = L.augmented(k)
-    n_v = L.B_v.shape[2]
-    weight = np.concatenate([np.zeros((S, 6)), L.sigma ** 2, np.ones((S, 6))], axis=1)[:, None, :]
-    pressure_only = np.concatenate([np.zeros((S, 6)), L.sigma ** 2, np.zeros((S, 6))], axis=1)[:, None, :]
     nf = C_f.shape[1]
-    l1_f, l1_t = np.zeros((S, nf, 6)), np.zeros((S, 3, 6))
-    step_f, step_t = np.zeros((S, nf, 6)), np.zeros((S, 3, 6))
-    steps_f, steps_t = np.zeros((horizon, S, nf, 6)), np.zeros((horizon, S, 3, 6))
-    var_f, var_t, var_p = np.zeros((S, nf)), np.zeros((S, 3)), np.zeros((S, nf))
-    for j in range(horizon):
-        Yf, Yt = C_f @ X, C_tau @ X
-        l1_f += np.abs(Yf[..., :6])
-        l1_t += np.abs(Yt[..., :6])
-        step_f += Yf[..., :6]
-        step_t += Yt[..., :6]
-        steps_f[j], steps_t[j] = step_f, step_t
-        var_f += (Yf ** 2 * weight).sum(axis=2)
-        var_p += (Yf ** 2 * pressure_only).sum(axis=2)
-        var_t += (Yt ** 2 * weight).sum(axis=2)
-        X = A_aug @ X
-    # A reversal of the sliding couple from -M u to +M u (u the unit direction in the x_B-y_B plane,
-    # normal to the slide): the response 2 M s(t) - M s(inf), s the step response; worst u: the 2-norm.
-    rev_f = np.linalg.norm((2 * steps_f - step_f)[..., 3:5], axis=-1).max(axis=0)
-    rev_t = np.linalg.norm((2 * steps_t - step_t)[..., 3:5], axis=-1).max(axis=0)
+    # Noise: stationary covariance of the augmented state driven by the pressure noise (sigma per
+    # reading) and the AR(1) innovations (unit, through their Cholesky factor).
+    weight = np.concatenate([np.zeros((S, 6)), L.sigma ** 2, np.ones((S, 6))], axis=1)
+    pressure_only = np.concatenate([np.zeros((S, 6)), L.sigma ** 2, np.zeros((S, 6))], axis=1)
+    var = {}
+    for name, wgt in (("all", weight), ("pressure", pressure_only))[:2 if budget else 1]:
+        P = stationary_covariance(A_aug, X @ (wgt[:, :, None] * X.transpose(0, 2, 1)))
+        var[name] = (np.einsum("sin,snm,sim->si", C_f, P, C_f), np.einsum("sin,snm,sim->si", C_tau, P, C_tau))
+    var_f, var_t = var["all"]
+    # Bounded disturbance (l1 over the horizon) and the sliding couple's step response: only the
+    # disturbance columns that are used are propagated.
+    boxed = np.flatnonzero(np.any(L.w != 0, axis=0))
+    cols = np.unique(np.concatenate([boxed, [3, 4]])).astype(int)
+    sl = np.searchsorted(cols, [3, 4])
+    Xd = X[:, :, cols]
+    l1_f, l1_t = np.zeros((S, nf, len(cols))), np.zeros((S, 3, len(cols)))
+    step_f, step_t = np.zeros((S, nf, 2)), np.zeros((S, 3, 2))
+    rev_f, rev_t = np.zeros((S, nf)), np.zeros((S, 3))
+    # Steady state of a unit step of the couple, exact: C (I - A)^-1 B (the AR rows are not driven).
+    x_inf = np.linalg.solve(eye - A, L.B_d[:, :, 3:5])
+    inf_f, inf_t = L.C_f @ x_inf, C_tau_k @ x_inf
+    for _ in range(horizon):
+        Yf, Yt = C_f @ Xd, C_tau @ Xd
+        l1_f += np.abs(Yf)
+        l1_t += np.abs(Yt)
+        step_f += Yf[..., sl]
+        step_t += Yt[..., sl]
+        # A reversal from -M u to +M u (u the unit direction in the x_B-y_B plane, normal to the
+        # slide): the response 2 M s(t) - M s(inf); the worst u: the 2-norm.
+        np.maximum(rev_f, np.sqrt(((2 * step_f - inf_f) ** 2).sum(axis=-1)), out=rev_f)
+        np.maximum(rev_t, np.sqrt(((2 * step_t - inf_t) ** 2).sum(axis=-1)), out=rev_t)
+        Xd = A_aug @ Xd
+    rev_f = np.maximum(rev_f, np.linalg.norm(inf_f, axis=-1))  # the steady state after the reversal
+    rev_t = np.maximum(rev_t, np.linalg.norm(inf_t, axis=-1))
+    w_used = L.w[:, cols]
     M = L.slide[:, 3:5].max(axis=1)[:, None]
-    box, slide, noise = np.einsum("sij,sj->si", l1_f, L.w), rev_f * M, 3 * np.sqrt(var_f)
+    box, slide, noise = np.einsum("sij,sj->si", l1_f, w_used), rev_f * M, 3 * np.sqrt(var_f)
     f_low = f_star - box - slide - noise
-    tau_peak = np.abs(tau_star) + np.einsum("sij,sj->si", l1_t, L.w) + rev_t * M + 3 * np.sqrt(var_t)
-    tail = np.abs(C_f @ X).max(axis=(1, 2))  # size of the impulse responses past the horizon
+    tau_peak = np.abs(tau_star) + np.einsum("sij,sj->si", l1_t, w_used) + rev_t * M + 3 * np.sqrt(var_t)
+    tail = np.abs(C_f @ Xd).max(axis=(1, 2))  # size of the responses past the horizon (box, couple)
     # Where each wheel's bound goes (N): f_low = f_star - box - slide - noise; the noise term is
     # 3 sigma of pressure and wrench noise together (pressure alone: noise_pressure).
-    budget = {"f_star": f_star, "box": box, "slide_reversal": slide, "noise": noise,
-              "noise_pressure": 3 * np.sqrt(var_p)}
-    return {"margin": f_low.min(axis=1) - delta_F, "f_low": f_low, "f_star": f_star, "tau_peak": tau_peak,
-            "tail": tail, "budget": budget}
+    out = {"margin": f_low.min(axis=1) - delta_F, "f_low": f_low, "f_star": f_star, "tau_peak": tau_peak,
+           "tail": tail}
+    if budget:
+        out["budget"] = {"f_star": f_star, "box": box, "slide_reversal": slide, "noise": noise,
+                         "noise_pressure": 3 * np.sqrt(var["pressure"][0])}
+    return out
 
 
 def stable_gain(L: LinearModels, k_hi: float = 2.0, iterations: int = 30) -> float:
@@ -249,9 +302,11 @@ def solve_working_set(L: LinearModels, working: list[int], k_bounds, tau_bounds,
     W = subset(L, working)
     span = k_bounds[1] - k_bounds[0]
     ks = np.linspace(k_bounds[0] - 0.01 * span, k_bounds[1] + 0.01 * span, grid)  # B-splines are 0 outside
-    evals = [margins(W, k, horizon, delta_F) for k in ks]
-    f_low = np.stack([e["f_low"] for e in evals])  # (grid, |W|, N)
-    tau_peak = np.stack([e["tau_peak"] for e in evals])  # (grid, |W|, 3)
+    # Every (k, model) pair at once: the models repeated once per grid point.
+    rep = subset(L, np.tile(np.asarray(working, int), len(ks)))
+    ev = margins(rep, np.repeat(ks, len(working)), horizon, delta_F)
+    f_low = ev["f_low"].reshape(len(ks), len(working), -1)  # (grid, |W|, N)
+    tau_peak = ev["tau_peak"].reshape(len(ks), len(working), -1)  # (grid, |W|, 3)
     k, tau, t = ca.MX.sym("k"), ca.MX.sym("tau_max"), ca.MX.sym("t")
     g = []
     for j in range(len(working)):
@@ -303,6 +358,9 @@ class RobustTuner:
     horizon : int
         Samples of the impulse responses (the tail past it is reported).
     seed : int
+    infeasible : {"median", "worst"}
+        When no admissible gain holds every sampled model (worst-case margin < 0): maximize the
+        median model's worst-case margin ("median", default) or keep the worst case ("worst").
 
     Attributes (after ``fit``)
     --------------------------
@@ -320,6 +378,7 @@ class RobustTuner:
     seed: int = 0
     sequential_passes: int = 4  # at most; stops once the answer moves < 1 %
     max_cuts: int = 12
+    infeasible: str = "median"  # what decides when no gain holds every model: "median" model or "worst" case
     progress: bool = False
 
     def _log(self, msg):
@@ -362,24 +421,31 @@ class RobustTuner:
         self.samples_, self.results_, loops = samples, {}, {}
         for tf in self.filters:
             self._log(f"pressure filter {tf:g} s: linearizing {len(samples)} models")
-            k0 = 0.02
+            k0, infeasible_at = 0.02, None
             L = self.linear_models(samples, tf, k0, loops)
             if L.failed.size:
                 self._log(f"  {L.failed.size} models lose full contact under the static disturbance alone")
             for _ in range(self.sequential_passes):
                 # Optimize on the loop linearized at k0; re-linearize at the answer until it stays put.
                 K = stable_gain(L)
-                res = self._cutting_planes(L, K / self.gain_margin, (tau_recover, self.tau_physical), delta_F, k0)
+                if infeasible_at is None:
+                    res = self._cutting_planes(L, K / self.gain_margin, (tau_recover, self.tau_physical), delta_F, k0)
+                    if res["t"] < 0 and self.infeasible == "median":
+                        infeasible_at = res  # later passes refine the median design only
+                if infeasible_at is not None:
+                    res = self._median_design(L, K / self.gain_margin, (tau_recover, self.tau_physical), delta_F,
+                                              infeasible_at)
                 moved = abs(res["k_n"] - k0) > 0.01 * k0
                 k0 = res["k_n"]
                 if not moved:
                     break
                 L = self.linear_models(samples, tf, k0, loops)
             K = stable_gain(L)
-            final = margins(L, k0, self.horizon, delta_F)
+            final = margins(L, k0, self.horizon, delta_F, budget=True)
             worst = int(np.argmin(final["margin"]))
             lost = L.failed.size > 0  # a model without full-contact equilibrium has no margin at all
-            res.update(budget=self._budget(L, final, k0, K, delta_F, worst))
+            res.update(budget=self._budget(L, final, k0, K, delta_F, worst),
+                       median_margin=float(np.median(final["margin"])), objective=res.get("objective", "worst case"))
             res.update(pressure_filter=tf, stable_gain=K, stability_margin=K / k0,
                        worst_case_margin=float(final["margin"].min()) if not lost else -delta_F,
                        models_without_full_contact=int(L.failed.size),
@@ -390,13 +456,53 @@ class RobustTuner:
             self.results_[tf] = res
             self._log(f"  k_n {k0:.4f}, tau_max {res['tau_max']:.3f}, worst margin {res['worst_case_margin']:.3f} N, "
                       f"stable up to {K:.4f}")
-        best = max(self.results_.values(), key=lambda r: (round(r["worst_case_margin"], 9), -r["pressure_filter"]))
+        def score(r):  # the worst case decides; where no candidate holds it, the median model's worst case
+            if r["worst_case_margin"] >= 0 or self.infeasible != "median":
+                return (1, round(r["worst_case_margin"], 9), -r["pressure_filter"])
+            return (0, round(r["median_margin"], 9), -r["pressure_filter"])
+
+        best = max(self.results_.values(), key=score)
         self.best_ = best
         self.k_n_, self.tau_max_, self.pressure_filter_ = best["k_n"], best["tau_max"], best["pressure_filter"]
         self.worst_case_margin_, self.stability_margin_ = best["worst_case_margin"], best["stability_margin"]
         self.beta_ = scenario_bound(self.n_scenarios, self.epsilon, 3)
         self.seconds_ = time.perf_counter() - t0
         return self
+
+    def _median_design(self, L: LinearModels, k_max: float, tau_bounds, delta_F: float, worst_case: dict,
+                       grid: int = 8, sample: int = 150) -> dict:
+        """The gain when no admissible gain holds every model: the one that maximizes the median model's
+        worst-case margin (on up to ``sample`` models, a fixed subset), tau_max covering every model's
+        torque demand there. The worst-case optimum is kept in the result for the report.
+
+        Where the worst case is negative it is decided by models that no gain in the range holds
+        (the margin budget shows why); maximizing it then tunes for a lost cause, often at a gain
+        too low to recover contact. The median keeps the design about the models the gains can
+        change, and the worst case is still reported as it is.
+        """
+        rng = np.random.default_rng(self.seed)
+        rows = np.sort(rng.choice(len(L.A), min(sample, len(L.A)), replace=False))
+        W = subset(L, rows)
+        k_lo = min(1e-3, k_max / 2)
+
+        def medians(ks):
+            rep = subset(W, np.tile(np.arange(len(rows)), len(ks)))
+            m = margins(rep, np.repeat(ks, len(rows)), self.horizon, delta_F)["margin"].reshape(len(ks), -1)
+            return np.median(m, axis=1)
+
+        ks = np.geomspace(k_lo, k_max, grid)
+        med = medians(ks)
+        j = int(np.argmax(med))
+        fine = np.linspace(ks[max(j - 1, 0)], ks[min(j + 1, grid - 1)], 7)[1:-1]
+        med_fine = medians(fine)
+        k = float(fine[int(np.argmax(med_fine))])
+        check = margins(L, k, self.horizon, delta_F)
+        tau = float(np.clip(check["tau_peak"].max(), *tau_bounds))
+        return {"k_n": k, "tau_max": tau, "t": float(check["margin"].min()), "status": "median design",
+                "iterations": 2, "objective": "median model (worst case infeasible)",
+                "worst_case_design": {k2: worst_case[k2] for k2 in ("k_n", "tau_max", "t")},
+                "working_set": worst_case.get("working_set", []), "cuts": worst_case.get("cuts", 0),
+                "interpolation_gap": worst_case.get("interpolation_gap", 0.0)}
 
     def _budget(self, L: LinearModels, final: dict, k: float, K: float, delta_F: float, worst: int) -> dict:
         """Where the worst model's margin goes, at the chosen gain and at the ends of the admissible range.
@@ -415,7 +521,7 @@ class RobustTuner:
         W = subset(L, [worst])
         ends = {}
         for name, kk in (("k_low", min(1e-3, k)), ("k_high", K / self.gain_margin)):
-            ends[name] = {"k_n": float(kk), **at(margins(W, kk, self.horizon, delta_F), 0)}
+            ends[name] = {"k_n": float(kk), **at(margins(W, kk, self.horizon, delta_F, budget=True), 0)}
         return {"model": int(L.index[worst]), "at_k_n": {"k_n": float(k), **at(final, worst)}, **ends,
                 "models_holding": float(np.mean(final["margin"] >= 0.0))}
 
@@ -460,6 +566,8 @@ class RobustTuner:
             "horizon": self.horizon, "horizon_tail": b["horizon_tail"], "worst_model": b["worst_model"],
             "tau_demand": b["tau_demand"], "working_set": [int(i) for i in b["working_set"]],
             "margin_budget": b["budget"], "models_holding": b["budget"]["models_holding"],
+            "median_margin": b["median_margin"], "objective": b["objective"],
+            "worst_case_design": b.get("worst_case_design"),
             "candidates": {f"{tf:g}": {k: v for k, v in r.items() if k not in ("linear_models", "final", "working_set", "budget")}
                            for tf, r in self.results_.items()},
         }

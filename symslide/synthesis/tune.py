@@ -241,6 +241,10 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
                      ("pressure filter", _fmt(payload["pressure_filter"]), "s (0: none)"),
                      ("worst-case margin", _fmt(payload["worst_case_margin"]),
                       "N: min over models of (lowest wheel-force bound - delta_F)"),
+                     ("objective", payload["synthesis"].get("objective", "worst case"),
+                      "what decided the gains"),
+                     ("median model's margin", _fmt(payload["synthesis"].get("median_margin")),
+                      "N: the median over models of their worst-case margin"),
                      ("stability margin", _fmt(payload["stability_margin"]),
                       "gain factor to the first sampled model's instability"),
                      ("scenario bound", f"epsilon {payload['epsilon']}, beta {payload['beta']:.3g}",
@@ -250,9 +254,15 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
              _table(cand, ["filter", "k_n", "tau_max", "worst-case margin (N)", "stable up to k_n",
                            "models without full contact"])]
     if payload["worst_case_margin"] < 0:
+        wc = s.get("worst_case_design") or {}
         parts.append("<p class='failed'>The worst-case margin is negative: no gain in the admissible range keeps "
                      "every sampled model's worst-case wheel force above delta_F. The figure below shows which "
                      "models decide it (stiff contact limits k_n; high friction makes the sliding couple large).</p>")
+        if s.get("objective", "").startswith("median"):
+            parts.append(f"<p>The worst-case optimum (k_n = {_fmt(wc.get('k_n'))}, worst-case margin "
+                         f"{_fmt(wc.get('t'))} N) is decided by models no admissible gain holds; the gains above "
+                         f"maximize the median model's worst-case margin instead ({_fmt(s.get('median_margin'))} N), "
+                         "the worst case at them is reported as it is.</p>")
     b = s.get("margin_budget")
     if b:
         cols = ("f_star", "slide_reversal", "noise", "noise_pressure", "box", "delta_F", "margin")
