@@ -260,6 +260,30 @@ def test_config_from_log_without_surface_estimates_it(logs):
     assert cfg.raw["surface"]["point"][2] == pytest.approx(2.0, abs=0.005)
 
 
+def test_config_from_log_takes_stated_contact_values(logs):
+    """A contact value the metadata states is believed, not estimated; the others stay nuisance."""
+    log = logs("pgain", **PGAIN)
+    meta = copy.deepcopy(log.meta)
+    meta["contact"] = {"stiffness": 8e3, "mu_roll": 0.07}
+    cfg = config_from_log(Log(meta=meta, data=log.data))
+    assert "contact.stiffness" not in cfg.estimated and "contact.mu_roll" not in cfg.estimated
+    assert "contact.damping" in cfg.estimated
+    assert cfg.raw["contact"]["stiffness"] == 8e3
+    assert cfg.raw["contact"]["mu_lateral"] == cfg.raw["contact"]["mu_roll"] == 0.07  # isotropic unless stated
+
+
+def test_pressure_noise_floor_ignores_lifted_samples():
+    """Pressure readings are clipped at zero: a wheel lifted half of the time must not halve the
+    estimated noise of the loaded readings."""
+    from symslide.discrepancy.base import noise_floor
+
+    rng = np.random.default_rng(0)
+    loaded = 8.0 + 0.8 * rng.standard_normal(2000)
+    values = np.where((np.arange(2000) // 50) % 2 == 0, loaded, 0.0)
+    assert noise_floor(values, "fn_1") == pytest.approx(0.8, rel=0.15)  # all samples' MAD: 0.05
+    assert noise_floor(np.zeros(400), "fn_1") == pytest.approx(0.1)  # the resolution
+
+
 # --- slow: no effect, outside the library, full library, two effects, the virtual experiment ----
 @pytest.mark.slow
 def test_no_hidden_effect_names_none(logs):
@@ -480,13 +504,13 @@ BASE3 = {
 @pytest.mark.slow
 def test_three_wheel_com_offset_and_pressure_gain(logs):
     """Spatial (3-wheel) log with a CoM offset in the tip plane and a pressure gain on wheel 1.
-    Reduced candidate set and two rounds (time: the spatial predictor costs about three planar
-    ones): the effects that compete for the same channels (a force bias for the CoM's moment and
-    force, a pressure bias for the gain)."""
+    Reduced candidate set, two rounds, two full fits per round (time: the spatial predictor costs
+    about three planar ones): the effects that compete for the same channels (a force bias for
+    the CoM's moment and force, a pressure bias for the gain)."""
     log = logs("hidden-3wheel", base=BASE3, vehicle={"com_offset": [0.01, -0.008, 0.0]},
                sensors={"pressure_gain": [1.15, 1.0, 1.0]})
     d = Discrepancy(candidates=["com_offset", "force_bias", "pressure_gain", "pressure_bias"],
-                    max_effects=2).fit(log)
+                    max_effects=2, n_full=2).fit(log)
     assert sorted(_names(d)) == ["com_offset", "pressure_gain"], d.candidates_
     eff = {e["name"]: e for e in d.effects_}
     assert _within(eff["com_offset"], "x", 0.01, 1e-3)

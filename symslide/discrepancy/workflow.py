@@ -3,8 +3,11 @@
 1. Windows: non-overlapping prediction windows over the log; the first ``split`` of them (in
    time) fit, the rest are held out (a time-series split, never random).
 2. Nuisance: configuration values the log's metadata does not give (contact stiffness, damping,
-   friction of an unknown board) are fitted first and reported as nuisance, not as discoveries.
-3. Gap before: per-channel held-out gap of the nominal model (plus nuisance), localized.
+   friction of an unknown board) are fitted first (from the best point of a coarse grid) and
+   reported as nuisance, not as discoveries; values the metadata states (its ``contact`` block)
+   are believed, and a difference in them is an effect.
+3. Gap before: per-channel held-out gap of the null model (nominal plus the nuisance fitted
+   alone), localized.
 4. Greedy selection: every available effect of the library is screened (short fit, alone); the
    ``n_full`` best are fitted fully *jointly with the nuisance* (a nuisance fitted without the
    effect is biased by it: a contact stiffness and friction fitted to a log with a hidden force
@@ -20,13 +23,17 @@
    candidates whose held-out cost is within ``min_improvement`` of the best one's (the held-out
    data cannot tell them apart), the one with the lowest information criterion is added, and
    the others are reported as *confounded* with it (``confounded``). After each round
-   the nuisance and the selected effects are refitted jointly, with the same pinning; an effect
-   left with every parameter pinned is dropped (``dropped``). Repeat until nothing passes.
+   the nuisance and the selected effects are refitted jointly (warm, twice the iterations), with
+   the same pinning; an effect left with every parameter pinned is dropped (``dropped``). Repeat
+   until nothing passes. Fully fitted candidates that the fit windows support (BIC, CI) but the
+   held-out windows do not confirm are reported as ``unconfirmed`` (an effect that acts only in a
+   regime the held-out part does not visit), not named.
 5. The final model restarts from the null model's nuisance (fitted alone) plus the named effects
-   and refits them jointly (CIs, identifiability); gap before is the null model's, gap after the
-   final model's, and "unexplained" for
-   channels whose held-out gap is still above ``z_unexplained`` times their noise floor (with
-   the regions where it lives), instead of forcing a fit.
+   and refits them jointly (CIs, identifiability); if that ends above the last round's joint fit
+   (same problem), the latter is kept (``final_fit``). Gap before is the null model's, gap after
+   the final model's (the configuration written), and "unexplained" lists channels whose held-out
+   gap is still above ``z_unexplained`` times their noise floor (with the regions where it
+   lives), instead of forcing a fit.
 """
 
 from __future__ import annotations
@@ -382,16 +389,12 @@ class Discrepancy:
             selected.append(e)
             values.update(v)
             K = rebase()
-            if len(selected) == 1 and not any(p.knob in _BAKED for p in e.parameters):
-                # The candidate's full fit is already the joint fit of the nuisance and this effect
-                # on this very model (nothing baked changes): reuse it.
-                joint = (fr, v, ci, pinned)
-            else:
-                # Refit the nuisance and every selected effect jointly, on the model with them baked
-                # in, pinning what the data do not support.
-                frj, vj, cij, pinj, _ = fit_pinned(K, selected, self.max_iterations)
-                joint = (frj, vj, cij, pinj)
-            frj, vj, cij, pinj = joint
+            # Refit the nuisance and every selected effect jointly, on the model with them baked
+            # in, warm-started from the candidate's fit, pinning what the data do not support;
+            # twice the iterations, so that the next round screens against a converged model (a
+            # candidate fit stopped short leaves a misfit that a force scale or mass error
+            # "explains" on the fit windows, and the screening ranks them first).
+            frj, vj, cij, pinj, _ = fit_pinned(K, selected, 2 * self.max_iterations)
             # An effect with every parameter pinned to nominal in the joint fit is dropped.
             for s_ in [s_ for s_ in selected if all_pinned(s_, pinj)]:
                 selected.remove(s_)

@@ -60,10 +60,12 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> 
         "scores within the significance margin of the named one held out is listed as confounded with it "
         "(effects[].confounded_with).",
         "It cannot tell apart effects that act alike on the logged channels: a CoM offset in the tip plane "
-        "and a torque bias or a surface tilt under quasi-static pushing; a hidden mass error and the pair "
-        "force bias along z_B + force scale along x_B (named instead of it on generated data: the predictor's "
-        "mass error is exact in free flight only); a force-production scale and a mass error along z_B are "
-        "told apart only through the x_B (inertia) channels; a pressure gain and bias at a nearly constant load.",
+        "and a torque bias or a surface tilt under quasi-static pushing; a pitch-inertia error and a CoM offset "
+        "(held-out tie, broken by the information criterion, reported as confounded); a force-production scale "
+        "and a mass error along z_B are told apart only through the x_B (inertia) channels; a pressure gain and "
+        "bias at a nearly constant load. An effect acting only in a regime the held-out part does not visit "
+        "(contact damping: touch-downs) is fitted but not confirmed, and listed as unconfirmed, not named. "
+        "A wheel-distance error is not fitted (each distance needs a plant build).",
     ]
     return {
         "log": str(log_path) if log_path is not None else f"embedded:{DEFAULT_LOG}",
