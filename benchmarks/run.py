@@ -443,6 +443,60 @@ def synthesis_seconds(args) -> list[Result]:
                    "< 60 s over >= 1000 uncertainty scenarios")]
 
 
+# --- pipeline_seconds_clean -------------------------------------------------------------------
+_PIPELINE_KERNELS = """
+import numpy as np
+from symslide.geometry import preset
+from symslide.sim.compiled_plant import CompiledSpatialPlant
+from symslide.sim.scenario import load_scenario
+from symslide.stability import force_angle
+
+pts = preset("3-wheel").contact_points
+force_angle(pts, np.array([[0.0, 0.0, 10.0]]), np.zeros((1, 3)), backend="compiled")
+sc = load_scenario("ceiling-push-3wheel")
+CompiledSpatialPlant(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
+"""
+
+
+@benchmark("pipeline")
+def pipeline_seconds_clean(args) -> list[Result]:
+    """Derive, generate and compile from a clean tree: a fresh clone of HEAD and an empty kernel cache.
+
+    Steps, each a subprocess on the clone: ``symslide derive`` (every sympy derivation to the
+    casadi Functions, numpy modules and Markdown), ``python codegen/generate.py`` (the C
+    controller, then ``make all check``: its build and C tests), and the compiled hot paths (the
+    force-angle kernel and the 3-wheel plant step). The clone's derived artifacts must come out
+    byte-identical to the committed ones (``git status`` clean), or the benchmark fails.
+    """
+    import shutil
+    import tempfile
+
+    tmp = Path(tempfile.mkdtemp(prefix="symslide-pipeline-"))
+    try:
+        tree, cache, out = tmp / "tree", tmp / "cache", tmp / "controller"
+        subprocess.run(["git", "clone", "-q", str(REPO), str(tree)], check=True)
+        env = {**os.environ, "SYMSLIDE_CACHE": str(cache), "PYTHONPATH": str(tree)}
+        steps = {"derive": [sys.executable, "-m", "symslide.cli", "derive"],
+                 "generate_and_build_controller": [sys.executable, "codegen/generate.py", str(out)],
+                 "compile_kernels": [sys.executable, "-c", _PIPELINE_KERNELS]}
+        seconds = {}
+        for name, cmd in steps.items():
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
+            seconds[name] = time.perf_counter() - t0
+            if proc.returncode != 0:
+                raise RuntimeError(f"pipeline step {name} ({' '.join(cmd)}) failed:\n{proc.stdout[-2000:]}"
+                                   f"\n{proc.stderr[-2000:]}")
+        changed = subprocess.run(["git", "status", "--porcelain"], cwd=tree, capture_output=True, text=True).stdout
+        if changed.strip():
+            raise RuntimeError(f"derive on a clean clone changed committed artifacts:\n{changed}")
+        _notes["pipeline_steps_s"] = {k: round(v, 2) for k, v in seconds.items()}
+        return [Result("pipeline_seconds_clean", sum(seconds.values()), "s", "-", None, None,
+                       "< 60 s to derive, generate and compile from a clean tree")]
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 # --- machine and commit ---------------------------------------------------------------------
 _notes: dict[str, object] = {}
 
