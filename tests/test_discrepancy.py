@@ -129,6 +129,15 @@ def _names(d):
     return [e["name"] for e in d.effects_]
 
 
+def _summary(d, label):
+    """Named effects with estimates and CIs, and the time (shown with ``pytest -rP``)."""
+    for e in d.effects_:
+        print(label, e["name"], {p: (round(v, 6), [round(x, 6) for x in e["ci"][p]]) for p, v in e["parameters"].items()},
+              "confounded with", e["confounded_with"])
+    print(label, "unconfirmed", [(u["name"], u["values"]) for u in getattr(d, "unconfirmed_", [])],
+          "unexplained", [u["channel"] for u in d.unexplained_], f"{d.seconds_:.1f} s")
+
+
 def _contains(effect, param, true, rel_tol):
     lo, hi = effect["ci"][param]
     slack = rel_tol * abs(true)
@@ -300,6 +309,7 @@ def test_no_hidden_effect_names_none(logs):
 @pytest.mark.slow
 def test_pressure_gain_is_named_and_recovered(logs, tmp_path):
     d = Discrepancy(candidates=FAST, max_effects=1).fit(logs("pgain", **PGAIN))
+    _summary(d, "pgain")
     assert _names(d) == ["pressure_gain"]
     e = d.effects_[0]
     assert _contains(e, "wheel_1", 1.15, 0.02)
@@ -348,6 +358,7 @@ def test_hidden_effect_full_library(logs, tmp_path_factory, name, sections, effe
     else:
         log = logs(name, **sections)
     d = Discrepancy().fit(log)
+    _summary(d, name)
     assert _names(d) == [effect]
     for p, v in truth.items():
         assert _contains(d.effects_[0], p, v, tol)
@@ -358,6 +369,7 @@ def test_hidden_effect_full_library(logs, tmp_path_factory, name, sections, effe
 def test_two_hidden_effects(logs):
     d = Discrepancy().fit(logs("two", vehicle={"com_offset": [0.01, 0.0, 0.0]},
                                sensors={"pressure_gain": [1.15, 1.0]}))
+    _summary(d, "two")
     assert sorted(_names(d)) == ["com_offset", "pressure_gain"]
     eff = {e["name"]: e for e in d.effects_}
     assert _contains(eff["com_offset"], "x", 0.01, 0.01)
@@ -458,6 +470,7 @@ def test_every_library_effect_is_named(logs, name, sections, meta, effect, truth
         sections["vehicle"]["inertia"] = (np.diag([1.0, 1.3, 1.0]) @ J).tolist()
         meta["inertia"] = J.tolist()
     d = Discrepancy().fit(logs(f"hidden-{name}", meta=meta, **sections))
+    _summary(d, name)
     assert _names(d) == [effect], d.candidates_
     e = d.effects_[0]
     for p, v in truth.items():
@@ -480,6 +493,7 @@ def test_contact_damping_is_reported_unconfirmed(logs):
     of this log (the first 60 % in time): the fit finds it, the held-out windows (quasi-static
     sliding) cannot confirm it, and the workflow says so instead of naming it."""
     d = Discrepancy().fit(logs("hidden-damping", meta={"contact": {"damping": 60.0}}, contact={"damping": 120.0}))
+    _summary(d, "damping")
     assert _names(d) == []
     assert d.unexplained_ == []
     unconf = {u["name"]: u for u in d.unconfirmed_}
@@ -511,6 +525,7 @@ def test_three_wheel_com_offset_and_pressure_gain(logs):
                sensors={"pressure_gain": [1.15, 1.0, 1.0]})
     d = Discrepancy(candidates=["com_offset", "force_bias", "pressure_gain", "pressure_bias"],
                     max_effects=2, n_full=2).fit(log)
+    _summary(d, "3wheel")
     assert sorted(_names(d)) == ["com_offset", "pressure_gain"], d.candidates_
     eff = {e["name"]: e for e in d.effects_}
     assert _within(eff["com_offset"], "x", 0.01, 1e-3)
@@ -529,6 +544,7 @@ def test_three_wheel_friction_anisotropy(logs):
                contact={"mu_lateral": 0.12})
     d = Discrepancy(candidates=["friction_anisotropy", "friction", "force_bias", "com_offset"], n_full=2,
                     max_effects=2).fit(log)
+    _summary(d, "3wheel-aniso")
     assert _names(d) == ["friction_anisotropy"], d.candidates_
     assert _within(d.effects_[0], "ratio", 2.0, 0.1)
     assert d.unexplained_ == []
