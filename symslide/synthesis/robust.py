@@ -477,8 +477,8 @@ class RobustTuner:
 
         Where the worst case is negative it is decided by models that no gain in the range holds
         (the margin budget shows why); maximizing it then tunes for a lost cause, at a gain that
-        holds contact worse under sliding (in the simulator, k_n = 0.009 from the worst case tipped
-        three of four sampled runs that k_n = 0.037 held but one of). The median keeps the design about the models the gains can
+        holds contact worse under sliding (in the simulator, on the same four sampled runs, the
+        worst-case k_n = 0.009 tipped in three, k_n = 0.037 in one). The median keeps the design about the models the gains can
         change, and the worst case is still reported as it is.
         """
         rng = np.random.default_rng(self.seed)
