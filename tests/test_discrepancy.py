@@ -503,16 +503,10 @@ def test_contact_damping_is_reported_unconfirmed(logs):
     assert "contact.damping" not in d.config_in_.estimated
 
 
-BASE3 = {
-    "scenario": {"name": "hidden-3wheel", "model": "spatial", "duration": 5.0, "dt": 5e-4, "seed": 3},
-    "geometry": {"preset": "3-wheel"},
-    "contact": {"mode": "compliant", "stiffness": 5e3, "damping": 60.0, "mu_roll": 0.06, "mu_lateral": 0.06},
-    "sensors": {"pressure_noise": 0.1},
-    "reference": {"standoff": 0.05, "press_depth": 0.15, "approach_time": 0.8, "push_start": 0.8,
-                  "push_force": 15.0, "slide_start": 1.5, "slide_axes": ["x", "y"], "a_max": 1.0, "period": 1.75,
-                  "cycles": 2},
-    "controller": {"name": "normal-force", "rate_hz": 100.0},
-}
+BASE3 = {**copy.deepcopy(BASE),  # the planar test's flight on the 3-wheel tip, sliding along x and y
+         "scenario": {**BASE["scenario"], "name": "hidden-3wheel", "model": "spatial"},
+         "geometry": {"preset": "3-wheel"},
+         "reference": {**BASE["reference"], "slide_axes": ["x", "y"]}}
 
 
 @pytest.mark.slow
