@@ -7,6 +7,10 @@ parameters, validation, ``resting_state``, ``rotation``) whose ``step`` runs in 
   plant's own packed Function ``plant._packed.fn``, and the position rate the generated C of the
   derived kinematics: no equation is copied by hand. The tables that pick the blocks out of the
   packed vector are made by running the plant's own ``_terms`` on a vector of indices;
+* the wheel geometry is an input of the packed Function (the plant's wheel vector: per wheel
+  its centre in B, rim radius and, spatial, rolling direction; ``SpatialPlant.wheel_vector``),
+  carried in each instance's parameter vector, so one library serves every geometry with the
+  same number of wheels and a batch may give each vehicle its own wheel distance;
 * the hand-written C in ``symslide/sim/csrc`` mirrors ``_Plant.step``,
   ``ContactProblem.solve``/``_lcp``/``_reduced`` (the velocity-level LCP, rigid and compliant)
   and ``lcp.lemke``/``solve_lcp`` (lexicographic pivoting, the tie-tolerance retries, the
@@ -16,22 +20,23 @@ parameters, validation, ``resting_state``, ``rotation``) whose ``step`` runs in 
   (``WARM_TOLERANCE`` relative to the problem's scale); only if that fails does Lemke run.
 
 ``step_many(x, wrench, n)`` holds the wrench for n steps inside C. :class:`BatchedPlant`
-advances B independent vehicles (one geometry, vehicle, surface and time step: the plant bakes
-them into its model terms; each vehicle with its own contact parameters, friction and wrench)
-in one C call, on up to ``threads`` POSIX threads (a persistent pool).
+advances B independent vehicles (one vehicle, surface and time step: the plant bakes them into
+its model terms; each vehicle with its own wheel geometry, contact parameters, friction and
+wrench) in one C call, on up to ``threads`` POSIX threads (a persistent pool).
 
 A solver failure raises the plant's :class:`~symslide.sim.plant.SimulationError` with the step,
 the state, the wrench and the failing problem's data (its ``__cause__`` is the
 :class:`~symslide.sim.lcp.LCPError` carrying ``M`` and ``q``), as the Python plant does.
 
 The library is built once per machine per model (the plant's packed Function: plant kind,
-geometry, vehicle, surface and dt) with
+number of wheels, vehicle, surface and dt) with
 :mod:`symslide.model.compiled`'s cache and compiler; building needs a C compiler
 (:class:`~symslide.model.compiled.CompilerNotFoundError` otherwise).
 """
 
 from __future__ import annotations
 
+import copy
 import ctypes
 import dataclasses
 import functools
@@ -100,7 +105,8 @@ class _FixedPacked:
 
 def _terms_of_flat(plant, flat: np.ndarray):
     """The plant's own ``_terms`` applied to a given packed vector (no casadi evaluation)."""
-    proxy = SimpleNamespace(_packed=_FixedPacked(plant._packed, flat), geometry=plant.geometry)
+    proxy = SimpleNamespace(_packed=_FixedPacked(plant._packed, flat), geometry=plant.geometry,
+                            wheels=plant.wheels)
     return _base(plant)._terms(proxy, None)
 
 
@@ -116,7 +122,7 @@ def _c_double(x: float) -> str:
 
 # --- the generated library -------------------------------------------------------------------
 class _Model:
-    """The compiled step of one model (plant kind, geometry, vehicle, surface)."""
+    """The compiled step of one model (plant kind, number of wheels, vehicle, surface, dt)."""
 
     def __init__(self, plant):
         base = _base(plant)
@@ -125,6 +131,9 @@ class _Model:
         if n > MAX_WHEELS:
             raise ValueError(f"geometry: the compiled plant supports up to {MAX_WHEELS} wheels, got {n}")
         self.n_wheels, self.n_dof = n, plant.n_dof
+        self.n_wheel_params = plant.n_wheel_params
+        self.n_wheel_vector = n * plant.n_wheel_params
+        self.wheel_vector = type(plant).wheel_vector  # (points, radius, rolling) -> the vector
         self.n_x = 13 if self.spatial else 6
         fn = plant._packed.fn
         self.n_terms = int(fn.nnz_out(0))
@@ -145,7 +154,8 @@ class _Model:
         self.P = {k: i for i, k in enumerate(_P_SCALARS)}
         off = len(_P_SCALARS)
         self.P["STIFF"], self.P["DAMP"], self.P["DIRS"] = off, off + n, off + 2 * n
-        self.n_p = off + 2 * n + n * MAX_DIRECTIONS * self.n_t
+        self.P["WHEELS"] = off + 2 * n + n * MAX_DIRECTIONS * self.n_t  # the packed Function's wheel input
+        self.n_p = self.P["WHEELS"] + self.n_wheel_vector
         # Output of a step: normal forces, friction forces, modes, gaps, residual, iterations,
         # warm start used, contact points and contact forces (the StepInfo).
         T = self.n_t
@@ -257,10 +267,15 @@ class _Model:
         return isa
 
     # --- parameters ----------------------------------------------------------------------------
-    def params(self, contact: ContactParams, dt: float, warm_start: bool = True,
+    def params(self, contact: ContactParams, dt: float, wheels: np.ndarray, warm_start: bool = True,
                max_iterations: int = 0) -> np.ndarray:
-        """The instance parameter vector of ``contact`` and ``dt`` (validated by their owners)."""
+        """The instance parameter vector of ``contact``, ``dt`` and the wheel vector ``wheels``
+        (the plant's :meth:`~symslide.sim.plant.SpatialPlant.wheel_vector`; validated by their
+        owners)."""
         n = self.n_wheels
+        wheels = np.asarray(wheels, dtype=float)
+        if wheels.shape != (self.n_wheel_vector,):
+            raise ValueError(f"wheels: expected {self.n_wheel_vector} values, got shape {wheels.shape}")
         dirs = _directions(contact, n, self.n_t, self.n_dof)
         K = dirs.shape[1]
         if K > MAX_DIRECTIONS:
@@ -275,7 +290,8 @@ class _Model:
         p[P["DAMP"]:P["DAMP"] + n] = contact.per_wheel("damping", n)
         padded = np.zeros((n, self.n_t, MAX_DIRECTIONS))  # (wheel, tangent, direction) for C
         padded[:, :, :K] = dirs.transpose(0, 2, 1)
-        p[P["DIRS"]:] = padded.ravel()
+        p[P["DIRS"]:P["WHEELS"]] = padded.ravel()
+        p[P["WHEELS"]:] = wheels
         return p
 
     # --- results -----------------------------------------------------------------------------
@@ -397,7 +413,8 @@ class _CompiledStepInfo(StepInfo):
 
 def _model_key(plant) -> str:
     """What the compiled model depends on: the plant's packed Function itself (everything the
-    plant bakes into it: geometry, vehicle, surface, and dt through the midpoint bias)."""
+    plant bakes into it: number of wheels, vehicle, surface, and dt through the midpoint bias;
+    the wheel geometry is an input)."""
     return _base(plant).__name__ + ":" + plant._packed.fn.serialize()
 
 
@@ -434,7 +451,7 @@ class _Compiled:
         m = self._model
         self.isa = isa
         self._warm = bool(warm_start)
-        self._par = m.params(self.contact, self.dt, self._warm)
+        self._par = m.params(self.contact, self.dt, self.wheels, self._warm)
         self._par_contact = self.contact  # the contact the parameters were made from
         self._mem = np.zeros(m.n_mem)
         self._out = np.zeros(m.n_out)
@@ -506,7 +523,7 @@ class _Compiled:
             raise ValueError(f"wrench: expected shape {self._wshape}, got {wrench.shape}")
         m = self._model
         if self.contact is not self._par_contact:  # reassigned: as the Python plant, use the new one
-            par = m.params(self.contact, self.dt, self._warm, int(self._par[m.P["MAXIT"]]))
+            par = m.params(self.contact, self.dt, self.wheels, self._warm, int(self._par[m.P["MAXIT"]]))
             self._par[:] = par  # (in place: the C call holds its address)
             self._par_contact = self.contact
         self._xin[:] = x
@@ -638,15 +655,97 @@ def _available_cpus() -> int:
         return os.cpu_count() or 1
 
 
+@dataclass
+class _WheelGeometry:
+    """Per-instance wheel geometry of a batch: the arrays and the packed Function's vectors."""
+
+    points: np.ndarray  # (B, N, 3) m, contact points in B
+    radius: np.ndarray  # (B, N) m
+    rolling: np.ndarray | None  # (B, N, 3) in B (spatial), None (planar)
+    vectors: np.ndarray  # (B, n_wheel_vector)
+
+    @property
+    def size(self) -> int:
+        return len(self.points)
+
+    @classmethod
+    def of_plants(cls, plants) -> "_WheelGeometry":
+        spatial = _base(plants[0]) is SpatialPlant
+        g = [p.geometry for p in plants]
+        return cls(np.stack([e.contact_points for e in g]),
+                   np.stack([np.full(e.n_wheels, e.wheel_radius) for e in g]),
+                   np.stack([e.rolling_directions for e in g]) if spatial else None,
+                   np.stack([p.wheels for p in plants]))
+
+    @classmethod
+    def of_arrays(cls, plant, wheel_distance, wheel_points, rolling_directions, wheel_radius):
+        """From from_arrays' keywords; None when none is given."""
+        if wheel_distance is None and wheel_points is None and rolling_directions is None and wheel_radius is None:
+            return None
+        spatial = _base(plant) is SpatialPlant
+        geo, n = plant.geometry, plant.geometry.n_wheels
+        if wheel_distance is not None and wheel_points is not None:
+            raise ValueError("from_arrays: give wheel_distance or wheel_points, not both")
+        if rolling_directions is not None and not spatial:
+            raise ValueError("rolling_directions: the planar plant has none (its wheels roll in the x-z plane)")
+        sizes = {}
+        if wheel_distance is not None:
+            r_d = np.asarray(wheel_distance, dtype=float)
+            if r_d.ndim != 1:
+                raise ValueError(f"wheel_distance: expected shape (B,), got {r_d.shape}")
+            sizes["wheel_distance"] = len(r_d)
+            geos = [dataclasses.replace(geo, wheel_distance=float(r)) for r in r_d]  # validated there
+            points = np.stack([e.contact_points for e in geos])
+            rolling = np.stack([e.rolling_directions for e in geos]) if spatial else None
+        elif wheel_points is not None:
+            points = np.array(wheel_points, dtype=float)
+            if points.ndim != 3 or points.shape[1:] != (n, 3):
+                raise ValueError(f"wheel_points: expected shape (B, {n}, 3), got {points.shape}")
+            sizes["wheel_points"] = len(points)
+            rolling = None
+        else:
+            points, rolling = None, None
+        if rolling_directions is not None:
+            rolling = np.array(rolling_directions, dtype=float)
+            if rolling.ndim != 3 or rolling.shape[1:] != (n, 3):
+                raise ValueError(f"rolling_directions: expected shape (B, {n}, 3), got {rolling.shape}")
+            sizes["rolling_directions"] = len(rolling)
+        if wheel_radius is not None:
+            radius = np.array(wheel_radius, dtype=float)
+            if radius.ndim == 1:
+                radius = np.repeat(radius[:, None], n, axis=1)
+            if radius.ndim != 2 or radius.shape[1] != n:
+                raise ValueError(f"wheel_radius: expected shape (B,) or (B, {n}), got {np.shape(wheel_radius)}")
+            sizes["wheel_radius"] = len(radius)
+        if len(set(sizes.values())) > 1:
+            raise ValueError(f"from_arrays: the wheel geometry arrays disagree on B: {sizes}")
+        B = next(iter(sizes.values()))
+        if points is None:
+            points = np.repeat(geo.contact_points[None], B, axis=0)
+        if wheel_radius is None:
+            radius = np.full((B, n), geo.wheel_radius)
+        if spatial and rolling is None:
+            rolling = np.repeat(geo.rolling_directions[None], B, axis=0)
+        vectors = []
+        for b in range(B):
+            try:
+                vectors.append(type(plant).wheel_vector(points[b], radius[b], None if rolling is None else rolling[b]))
+            except ValueError as exc:
+                raise ValueError(f"from_arrays: instance {b}: {exc}") from None
+        return cls(points, radius, rolling, np.stack(vectors))
+
+
 class BatchedPlant:
     """B independent vehicles stepped together in C, optionally on several threads.
 
     Parameters
     ----------
     plants : sequence of SpatialPlant or PlanarPlant (Python or compiled)
-        One per instance. They must share the plant kind, geometry, vehicle, surface and ``dt``
-        (the plant bakes them into its model terms); each keeps its own ``contact``
-        parameters (mode, stiffness, damping, friction, directions, stabilization, margin).
+        One per instance. They must share the plant kind, number of wheels, vehicle, surface
+        and ``dt`` (the plant bakes them into its model terms); each keeps its own geometry
+        (wheel positions, rim radius, rolling directions: an input of the model terms) and
+        ``contact`` parameters (mode, stiffness, damping, friction, directions,
+        stabilization, margin).
     threads : int, optional
         Threads to split the batch over (contiguous chunks); default min(2, CPUs available).
     warm_start : bool
@@ -655,7 +754,18 @@ class BatchedPlant:
         Instruction-set variant of the C step (bit-identical results); 'auto' picks AVX2 where
         the CPU has it.
 
-    See :meth:`from_arrays` for a batch of one plant with per-instance parameter arrays.
+    See :meth:`from_arrays` for a batch of one plant with per-instance parameter arrays
+    (contact fields and the wheel geometry).
+
+    Attributes
+    ----------
+    wheel_points : (B, N, 3) ndarray
+        Each instance's wheel contact points in B (m; where the wheels touch the tip plane, as
+        ``EndEffector.contact_points``).
+    wheel_radius : (B, N) ndarray
+        Each instance's rim radii (m).
+    rolling_directions : (B, N, 3) ndarray or None
+        Each instance's rolling directions in B (spatial; None for the planar plant).
     """
 
     def __init__(self, plants, threads: int | None = None, warm_start: bool = True, isa: str = "auto"):
@@ -668,30 +778,58 @@ class BatchedPlant:
         for i, p in enumerate(plants[1:], start=1):
             if _base(p) is not kind:
                 raise ValueError(f"plants[{i}]: a {_base(p).__name__} in a batch of {kind.__name__}")
-            for key in ("geometry", "vehicle", "surface", "dt"):
+            if p.geometry.n_wheels != p0.geometry.n_wheels:
+                raise ValueError(f"plants[{i}].geometry: {p.geometry.n_wheels} wheels in a batch of "
+                                 f"{p0.geometry.n_wheels}-wheel plants")
+            for key in ("vehicle", "surface", "dt"):
                 if getattr(p, key) != getattr(p0, key):
                     raise ValueError(f"plants[{i}].{key}: differs from plants[0].{key}; a batch shares "
-                                     "geometry, vehicle, surface and dt (the model terms bake them in)")
+                                     "vehicle, surface and dt (the model terms bake them in)")
             if _model_key(p) != key0:  # anything else the plant bakes into its model terms
                 raise ValueError(f"plants[{i}]: its model terms differ from plants[0]'s")
-        made = self._make(p0, [p.contact for p in plants], threads, warm_start, isa)
+        geometry = _WheelGeometry.of_plants(plants)
+        made = self._make(p0, [p.contact for p in plants], threads, warm_start, isa, geometry)
         self.__dict__.update(made.__dict__)
 
     @classmethod
     def from_arrays(cls, plant, size: int | None = None, *, threads: int | None = None,
-                    warm_start: bool = True, isa: str = "auto", **contact) -> "BatchedPlant":
-        """A batch of ``plant`` with per-instance ContactParams fields.
+                    warm_start: bool = True, isa: str = "auto", wheel_distance=None, wheel_points=None,
+                    rolling_directions=None, wheel_radius=None, **contact) -> "BatchedPlant":
+        """A batch of ``plant`` with per-instance ContactParams fields and wheel geometry.
 
-        Each keyword (``stiffness``, ``damping``, ``mu_roll``, ``mu_lateral``, ``mode``,
+        Each contact keyword (``stiffness``, ``damping``, ``mu_roll``, ``mu_lateral``, ``mode``,
         ``stabilization``, ``activation_margin``, ``friction_directions``) is an array of B
         values, or (B, N) for the per-wheel fields. ``size`` gives B when no array does. The
         time step is the plant's: its model terms depend on it (the midpoint Coriolis bias).
+
+        The wheel geometry, per instance (default: the plant's for every instance):
+
+        wheel_distance : (B,) array, m
+            r_d: each instance's geometry is ``plant.geometry`` with this wheel distance (same
+            wheel angles, tip height and rim radius; rolling directions follow the geometry's
+            rule, which depends on the wheel angles only, so they do not change).
+        wheel_points : (B, N, 3) array, m
+            The wheel contact points in B (where each wheel touches the tip plane, as
+            ``EndEffector.contact_points``; the wheel centre is the rim radius behind it along
+            z_B). The planar plant uses x and z (y must be 0). Exclusive with wheel_distance.
+        rolling_directions : (B, N, 3) array
+            Spatial plant: each wheel's rolling direction in B (any length; the model projects
+            it on the surface and normalizes it: the rolling tangent t1, and t2 = n x t1).
+            Default: the plant's, unchanged when the points move (the wheels are moved, not
+            turned).
+        wheel_radius : (B,) or (B, N) array, m
+            Rim radii; default the plant geometry's.
+
+        All instances share one compiled library: the geometry is an input of the model terms.
         """
+        geometry = _WheelGeometry.of_arrays(plant, wheel_distance, wheel_points, rolling_directions, wheel_radius)
         arrays = {k: (np.asarray(v) if k != "mode" else np.asarray(v, dtype=object)) for k, v in contact.items()}
         unknown = set(arrays) - {f.name for f in dataclasses.fields(ContactParams)}
         if unknown:
             raise ValueError(f"from_arrays: unknown contact field(s) {sorted(unknown)}")
         lengths = {k: len(v) for k, v in arrays.items()}
+        if geometry is not None:
+            lengths["wheel geometry"] = geometry.size
         B = size if size is not None else (next(iter(lengths.values())) if lengths else 1)
         bad = {k: n for k, n in lengths.items() if n != B}
         if bad:
@@ -712,10 +850,12 @@ class BatchedPlant:
             c = dataclasses.replace(plant.contact, **fields)
             c.per_wheel("stiffness", plant.geometry.n_wheels)  # validate per-wheel lengths
             contacts.append(c)
-        return cls._make(plant, contacts, threads, warm_start, isa)
+        if geometry is None:
+            geometry = _WheelGeometry.of_plants([plant] * B)
+        return cls._make(plant, contacts, threads, warm_start, isa, geometry)
 
     @classmethod
-    def _make(cls, plant, contacts, threads, warm_start, isa) -> "BatchedPlant":
+    def _make(cls, plant, contacts, threads, warm_start, isa, geometry: "_WheelGeometry") -> "BatchedPlant":
         self = cls.__new__(cls)
         self._model = _model(plant)
         self._template = plant
@@ -723,10 +863,25 @@ class BatchedPlant:
         self.n, self.dt = len(contacts), plant.dt
         self.threads = min(2, _available_cpus()) if threads is None else max(1, int(threads))
         self.contact = list(contacts)
-        self._params = np.stack([self._model.params(c, plant.dt, warm_start) for c in contacts])
+        self._geometry = geometry
+        self._params = np.stack([self._model.params(c, plant.dt, w, warm_start)
+                                 for c, w in zip(contacts, geometry.vectors)])
         self._mem = np.zeros((self.n, self._model.n_mem))
         self._stats = np.zeros(len(_STATS), np.int64)
         return self
+
+    @property
+    def wheel_points(self) -> np.ndarray:
+        return self._geometry.points.copy()
+
+    @property
+    def wheel_radius(self) -> np.ndarray:
+        return self._geometry.radius.copy()
+
+    @property
+    def rolling_directions(self) -> np.ndarray | None:
+        r = self._geometry.rolling
+        return None if r is None else r.copy()
 
     @property
     def n_x(self) -> int:
@@ -751,8 +906,16 @@ class BatchedPlant:
         self._params[:, self._model.P["WARM"]] = np.broadcast_to(np.asarray(value, dtype=bool), (self.n,))
 
     def resting_state(self, *args, **kwargs) -> np.ndarray:
-        """(B, n_x): the template plant's resting state for every instance."""
-        return np.tile(self._template.resting_state(*args, **kwargs), (self.n, 1))
+        """(B, n_x): the template plant's ``resting_state(*args, **kwargs)`` for each
+        instance's wheel geometry."""
+        vectors = self._geometry.vectors
+        unique, inverse = np.unique(vectors, axis=0, return_inverse=True)
+        states = []
+        for w in unique:
+            plant = copy.copy(self._template)
+            plant.wheels = w
+            states.append(_base(plant).resting_state(plant, *args, **kwargs))
+        return np.stack(states)[np.asarray(inverse).reshape(-1)]
 
     def step(self, X, W, k: int = 0) -> tuple[np.ndarray, BatchStepInfo]:
         """Advance every instance one step: X (B, n_x), W (B, n_dof) or (n_dof,) for all."""

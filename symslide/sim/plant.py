@@ -138,8 +138,29 @@ def _midpoint_bias(coriolis, M, G, nu, dt: float, iterations: int = 6):
     return G + ca.mtimes(M, nu - nu_c) / dt
 
 
+def _wheel_radius(radius, n: int) -> np.ndarray:
+    rho = np.asarray(radius, dtype=float)
+    if rho.ndim > 1 or rho.size not in (1, n):
+        raise ValueError(f"wheel radius: expected a number or {n} values, got shape {rho.shape}")
+    rho = np.broadcast_to(rho.reshape(-1), (n,)) if rho.size == n else np.full(n, float(rho.reshape(-1)[0]))
+    if not np.all(np.isfinite(rho) & (rho > 0)):
+        raise ValueError(f"wheel radius: must be finite and > 0, got {rho.tolist()}")
+    return rho
+
+
 class _Plant:
+    """Common to both plants.
+
+    The wheel geometry enters the model terms at run time: the packed Function takes the state
+    and the *wheel vector* (:meth:`wheel_vector`: per wheel its centre in B, rim radius and, for
+    the spatial plant, rolling direction, exactly the derived ``wheel_contact_*`` inputs), so
+    one Function (and one compiled library) serves every geometry with the same number of
+    wheels. ``self.wheels`` is the vector of ``self.geometry``.
+    """
+
     n_dof: int
+    #: Entries of the wheel vector per wheel.
+    n_wheel_params: int
 
     def __init__(self, geometry: EndEffector, vehicle: Vehicle = Vehicle(), surface: Surface = Surface(),
                  contact: ContactParams = ContactParams(), dt: float = 1e-3):
@@ -147,6 +168,20 @@ class _Plant:
             raise ValueError(f"dt: must be > 0, got {dt!r}")
         self.geometry, self.vehicle, self.surface, self.contact, self.dt = geometry, vehicle, surface, contact, dt
         contact.per_wheel("stiffness", geometry.n_wheels)  # validates per-wheel lengths now
+
+    @classmethod
+    def geometry_wheels(cls, geometry: EndEffector) -> np.ndarray:
+        """The wheel vector of an end-effector geometry."""
+        raise NotImplementedError
+
+    @classmethod
+    def wheel_vector(cls, points, radius, rolling=None) -> np.ndarray:
+        """The packed Function's wheel input for contact points ``points`` (N, 3) in B (where
+        each wheel touches the tip plane, as ``EndEffector.contact_points``; its centre is
+        ``radius`` behind it along z_B, as ``EndEffector.wheel_centres``), rim radius
+        ``radius`` (scalar or (N,), m) and rolling directions ``rolling`` (N, 3) in B (any
+        length; spatial only)."""
+        raise NotImplementedError
 
     def step(self, x: np.ndarray, wrench: np.ndarray, k: int = 0) -> tuple[np.ndarray, StepInfo]:
         """Advance the state ``x`` by one time step under the actuation ``wrench`` (in B).
@@ -184,23 +219,49 @@ class SpatialPlant(_Plant):
         import casadi as ca
 
         super().__init__(*args, **kwargs)
+        self.wheels = self.geometry_wheels(self.geometry)
         self._kin = model.function("kinematics_spatial")
         rb, wheel = model.function("rigid_body_spatial"), model.function("wheel_contact_spatial")
         v, g, n = self.vehicle, self.geometry, self.geometry.n_wheels
         x = ca.SX.sym("x", 13)
+        wheels = ca.SX.sym("wheels", n * self.n_wheel_params)  # per wheel: centre (3), rho, rolling (3)
         params = (v.mass, v.inertia_entries, np.asarray(v.com_offset), v.gravity)
         M, _, G = rb(x[7:], x[3:7], *params)
         bias = _midpoint_bias(lambda nu: rb(nu, x[3:7], *params)[1], M, G, x[7:], self.dt)
         s, nrm = np.asarray(self.surface.point), self.surface.unit_normal
-        per_wheel = [wheel(x[:3], x[3:7], g.wheel_centres[i], g.wheel_radius, g.rolling_directions[i], s, nrm)
-                     for i in range(n)]
+        w = [wheels[7 * i:7 * (i + 1)] for i in range(n)]
+        per_wheel = [wheel(x[:3], x[3:7], w[i][:3], w[i][3], w[i][4:], s, nrm) for i in range(n)]
         blocks = [("M", M), ("bias", bias)]
         for k, key in enumerate(["gap", "normal", "point", "t1", "t2", "J_n", "J_t"]):
             blocks += [(f"{key}{i}", per_wheel[i][k]) for i in range(n)]
-        self._packed = _Packed("plant_terms_spatial", [x], blocks)
+        self._packed = _Packed("plant_terms_spatial", [x, wheels], blocks)
+
+    n_wheel_params = 7
+
+    @classmethod
+    def geometry_wheels(cls, geometry: EndEffector) -> np.ndarray:
+        return cls.wheel_vector(geometry.contact_points, geometry.wheel_radius, geometry.rolling_directions)
+
+    @classmethod
+    def wheel_vector(cls, points, radius, rolling=None) -> np.ndarray:
+        points, rolling = np.asarray(points, dtype=float), np.asarray(rolling, dtype=float)
+        if points.ndim != 2 or points.shape[1] != 3 or rolling.shape != points.shape:
+            raise ValueError(f"wheel points and rolling directions: expected two (N, 3) arrays, got "
+                             f"{points.shape} and {rolling.shape}")
+        n = len(points)
+        rho = _wheel_radius(radius, n)
+        if not (np.all(np.isfinite(points)) and np.all(np.isfinite(rolling))):
+            raise ValueError("wheel points and rolling directions: must be finite")
+        if np.any(np.linalg.norm(rolling[:, :2], axis=1) <= 1e-9 * np.linalg.norm(rolling, axis=1)) \
+                or np.any(np.linalg.norm(rolling, axis=1) == 0):
+            raise ValueError(f"rolling directions: each needs a component in the tip plane (x_B, y_B), "
+                             f"got {rolling.tolist()}")
+        centres = points.copy()
+        centres[:, 2] -= radius  # as EndEffector.wheel_centres
+        return np.column_stack([centres, rho, rolling]).ravel()
 
     def _terms(self, x):
-        b = self._packed(x)
+        b = self._packed(x, self.wheels)
         n = self.geometry.n_wheels
         stack = lambda key: np.stack([b[f"{key}{i}"] for i in range(n)])  # noqa: E731
         gaps = stack("gap").reshape(n)
@@ -282,23 +343,49 @@ class PlanarPlant(_Plant):
         s, n = np.asarray(self.surface.point), self.surface.unit_normal
         if abs(n[1]) > 1e-12 or abs(s[1]) > 1e-12:
             raise ValueError("surface: the planar plant needs a surface normal and point in the x-z plane")
+        self.wheels = self.geometry_wheels(self.geometry)
         self._kin = model.function("kinematics_planar")
         rb, wheel = model.function("rigid_body_planar"), model.function("wheel_contact_planar")
         v = self.vehicle
         J, c = np.asarray(v.inertia, dtype=float), np.asarray(v.com_offset, dtype=float)
-        centres = self.geometry.wheel_centres[:, [0, 2]]
         x = ca.SX.sym("x", 6)
+        wheels = ca.SX.sym("wheels", 2 * self.n_wheel_params)  # per wheel: centre (x, z), rho
         params = (v.mass, J[1, 1], c[[0, 2]], v.gravity)
         M, _, G = rb(x[3:], x[2], *params)
         bias = _midpoint_bias(lambda nu: rb(nu, x[2], *params)[1], M, G, x[3:], self.dt)
-        per_wheel = [wheel(x[:3], centres[i], self.geometry.wheel_radius, s[[0, 2]], n[[0, 2]]) for i in range(2)]
+        per_wheel = [wheel(x[:3], wheels[3 * i:3 * i + 2], wheels[3 * i + 2], s[[0, 2]], n[[0, 2]]) for i in range(2)]
         blocks = [("M", M), ("bias", bias)]
         for k, key in enumerate(["gap", "normal", "point", "tangent", "J_n", "J_t"]):
             blocks += [(f"{key}{i}", per_wheel[i][k]) for i in range(2)]
-        self._packed = _Packed("plant_terms_planar", [x], blocks)
+        self._packed = _Packed("plant_terms_planar", [x, wheels], blocks)
+
+    n_wheel_params = 3
+
+    @classmethod
+    def geometry_wheels(cls, geometry: EndEffector) -> np.ndarray:
+        return cls.wheel_vector(geometry.contact_points, geometry.wheel_radius)
+
+    @classmethod
+    def wheel_vector(cls, points, radius, rolling=None) -> np.ndarray:
+        """Planar: the x and z components of the points (their y must be 0: the plane of
+        motion); no rolling directions (the planar wheels roll in the plane)."""
+        points = np.asarray(points, dtype=float)
+        if points.shape != (2, 3):
+            raise ValueError(f"wheel points: the planar plant needs shape (2, 3), got {points.shape}")
+        if np.any(np.abs(points[:, 1]) > 1e-9):
+            raise ValueError(f"wheel points: the planar plant's wheels lie in the x-z plane (y = 0), got "
+                             f"y = {points[:, 1].tolist()}")
+        if rolling is not None:
+            raise ValueError("rolling directions: the planar plant has none (its wheels roll in the x-z plane)")
+        if not np.all(np.isfinite(points)):
+            raise ValueError("wheel points: must be finite")
+        rho = _wheel_radius(radius, 2)
+        centres = points.copy()
+        centres[:, 2] -= radius  # as EndEffector.wheel_centres
+        return np.column_stack([centres[:, [0, 2]], rho]).ravel()
 
     def _terms(self, x):
-        b = self._packed(x)
+        b = self._packed(x, self.wheels)
         gaps = np.array([b["gap0"][0, 0], b["gap1"][0, 0]])
         J_n = np.vstack([b["J_n0"].ravel(), b["J_n1"].ravel()])
         J_t = np.stack([b["J_t0"].reshape(1, 3), b["J_t1"].reshape(1, 3)])

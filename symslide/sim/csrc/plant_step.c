@@ -37,7 +37,7 @@
 #include "lcp.h"
 
 /* ---- the packed model terms and the kinematics -------------------------------------------- */
-static void ss_terms(const double *x, double *terms) {
+static void ss_terms(const double *x, const double *wheels, double *terms) {
   const casadi_real *arg[SS_SZ_ARG];
   casadi_real *res[SS_SZ_RES];
   casadi_int iw[SS_SZ_IW];
@@ -45,6 +45,7 @@ static void ss_terms(const double *x, double *terms) {
   for (int i = 0; i < SS_SZ_ARG; ++i) arg[i] = 0;
   for (int i = 0; i < SS_SZ_RES; ++i) res[i] = 0;
   arg[0] = x;
+  arg[1] = wheels;  /* the instance's wheel vector (centres, rims, rolling directions) */
   res[0] = terms;
   SS_TERMS(arg, res, iw, w, 0);
 }
@@ -532,7 +533,7 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
                         const int K, const int avx2) {
   double terms_local[SS_NTERMS];
   double *terms = terms_out ? terms_out : terms_local;
-  ss_terms(x, terms);
+  ss_terms(x, par + SS_P_WHEELS, terms);
   ss_ctx c;
   c.terms = terms; c.par = par; c.h = par[SS_P_DT]; c.rigid = par[SS_P_RIGID] != 0.0;
   const double h = c.h;
