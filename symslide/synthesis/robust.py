@@ -162,21 +162,47 @@ def stationary_covariance(A: np.ndarray, Q: np.ndarray, max_doublings: int = 40,
 
     Exact to round-off where the spectral radius is below 1 (the sum converges; it stops once
     max |A^(2^i)| < tol, whose square bounds the relative size of what is left); models where it
-    does not converge get an infinite covariance.
+    does not converge get an infinite covariance. Finished models leave the batch, so each
+    doubling costs only the models still converging.
     """
+    out = np.full(Q.shape, np.inf)
+    live = np.arange(len(A))
     P, Ak = Q.copy(), A.copy()
-    done, diverged = np.zeros(len(A), bool), np.zeros(len(A), bool)
     for _ in range(max_doublings):
-        live = ~(done | diverged)
-        if not live.any():
+        if not len(live):
             break
-        P[live] = P[live] + Ak[live] @ P[live] @ Ak[live].transpose(0, 2, 1)
-        Ak[live] = Ak[live] @ Ak[live]
+        P += Ak @ P @ Ak.transpose(0, 2, 1)
+        Ak = Ak @ Ak
         size = np.abs(Ak).max(axis=(1, 2))
-        done |= live & (size < tol)
-        diverged |= live & ~(size < 1e100)  # growing powers (or NaN): the sum does not converge
-    P[~done] = np.inf
-    return P
+        done = size < tol
+        gone = done | ~(size < 1e100)  # growing powers (or NaN): the sum does not converge
+        if gone.any():
+            out[live[done]] = P[done]
+            live, P, Ak = live[~gone], P[~gone], Ak[~gone]
+    return out
+
+
+def impulse_responses(A: np.ndarray, X: np.ndarray, C: np.ndarray, samples: int) -> np.ndarray:
+    """Y[s, t] = C_s A_s^t X_s for t < ``samples``, every model at once.
+
+    Blocked so that the work is a few large products instead of one small one per sample:
+    Z_j = C A^j for j < J and W_i = A^(J i) X, then C A^(J i + j) X = Z_j W_i in one product
+    (J about sqrt(samples)).
+    """
+    S, _, _ = A.shape
+    J = max(1, int(round(np.sqrt(samples))))
+    blocks = -(-samples // J)
+    Z = [C]
+    for _ in range(J - 1):
+        Z.append(Z[-1] @ A)
+    A_J = np.linalg.matrix_power(A, J)
+    W = [X]
+    for _ in range(blocks - 1):
+        W.append(A_J @ W[-1])
+    ny, c = C.shape[1], X.shape[2]
+    Y = np.concatenate(Z, axis=1) @ np.concatenate(W, axis=2)  # (S, J ny, blocks c)
+    Y = Y.reshape(S, J, ny, blocks, c).transpose(0, 3, 1, 2, 4).reshape(S, blocks * J, ny, c)
+    return Y[:, :samples]
 
 
 def margins(L: LinearModels, k, horizon: int, delta_F: float, budget: bool = False) -> dict:
@@ -200,6 +226,7 @@ def margins(L: LinearModels, k, horizon: int, delta_F: float, budget: bool = Fal
     tau_star = L.tau0 + np.einsum("sim,sm->si", C_tau_k, x_static)
     A_aug, X, C_f, C_tau = L.augmented(k)
     nf = C_f.shape[1]
+    C_y = np.concatenate([C_f, C_tau], axis=1)  # wheel forces, then torques
     # Noise: stationary covariance of the augmented state driven by the pressure noise (sigma per
     # reading) and the AR(1) innovations (unit, through their Cholesky factor).
     weight = np.concatenate([np.zeros((S, 6)), L.sigma ** 2, np.ones((S, 6))], axis=1)
@@ -207,55 +234,58 @@ def margins(L: LinearModels, k, horizon: int, delta_F: float, budget: bool = Fal
     var = {}
     for name, wgt in (("all", weight), ("pressure", pressure_only))[:2 if budget else 1]:
         P = stationary_covariance(A_aug, X @ (wgt[:, :, None] * X.transpose(0, 2, 1)))
-        var[name] = (np.einsum("sin,snm,sim->si", C_f, P, C_f), np.einsum("sin,snm,sim->si", C_tau, P, C_tau))
-    var_f, var_t = var["all"]
+        var[name] = np.einsum("sin,snm,sim->si", C_y, P, C_y)
+    var_f, var_t = var["all"][:, :nf], var["all"][:, nf:]
     # Bounded disturbance (l1 over the horizon) and the sliding couple's step response: only the
-    # disturbance columns that are used are propagated.
+    # disturbance columns that are used are propagated; one sample past the horizon for its tail.
     boxed = np.flatnonzero(np.any(L.w != 0, axis=0))
     cols = np.unique(np.concatenate([boxed, [3, 4]])).astype(int)
     sl = np.searchsorted(cols, [3, 4])
-    Xd = X[:, :, cols]
-    l1_f, l1_t = np.zeros((S, nf, len(cols))), np.zeros((S, 3, len(cols)))
-    step_f, step_t = np.zeros((S, nf, 2)), np.zeros((S, 3, 2))
-    rev_f, rev_t = np.zeros((S, nf)), np.zeros((S, 3))
+    Y = impulse_responses(A_aug, X[:, :, cols], C_y, horizon + 1)  # (S, horizon + 1, nf + 3, cols)
+    tail = np.abs(Y[:, horizon, :nf]).max(axis=(1, 2))  # size of the responses past the horizon
+    Y = Y[:, :horizon]
+    l1 = np.abs(Y).sum(axis=1)
     # Steady state of a unit step of the couple, exact: C (I - A)^-1 B (the AR rows are not driven).
     x_inf = np.linalg.solve(eye - A, L.B_d[:, :, 3:5])
-    inf_f, inf_t = L.C_f @ x_inf, C_tau_k @ x_inf
-    for _ in range(horizon):
-        Yf, Yt = C_f @ Xd, C_tau @ Xd
-        l1_f += np.abs(Yf)
-        l1_t += np.abs(Yt)
-        step_f += Yf[..., sl]
-        step_t += Yt[..., sl]
-        # A reversal from -M u to +M u (u the unit direction in the x_B-y_B plane, normal to the
-        # slide): the response 2 M s(t) - M s(inf); the worst u: the 2-norm.
-        np.maximum(rev_f, np.sqrt(((2 * step_f - inf_f) ** 2).sum(axis=-1)), out=rev_f)
-        np.maximum(rev_t, np.sqrt(((2 * step_t - inf_t) ** 2).sum(axis=-1)), out=rev_t)
-        Xd = A_aug @ Xd
-    rev_f = np.maximum(rev_f, np.linalg.norm(inf_f, axis=-1))  # the steady state after the reversal
-    rev_t = np.maximum(rev_t, np.linalg.norm(inf_t, axis=-1))
+    inf = np.concatenate([L.C_f @ x_inf, C_tau_k @ x_inf], axis=1)
+    # A reversal from -M u to +M u (u the unit direction in the x_B-y_B plane, normal to the
+    # slide): the response 2 M s(t) - M s(inf); the worst u: the 2-norm; and the steady state after it.
+    step = np.cumsum(Y[..., sl], axis=1)
+    rev = np.sqrt(((2 * step - inf[:, None]) ** 2).sum(axis=-1)).max(axis=1)
+    rev = np.maximum(rev, np.linalg.norm(inf, axis=-1))
     w_used = L.w[:, cols]
     M = L.slide[:, 3:5].max(axis=1)[:, None]
-    box, slide, noise = np.einsum("sij,sj->si", l1_f, w_used), rev_f * M, 3 * np.sqrt(var_f)
-    f_low = f_star - box - slide - noise
-    tau_peak = np.abs(tau_star) + np.einsum("sij,sj->si", l1_t, w_used) + rev_t * M + 3 * np.sqrt(var_t)
-    tail = np.abs(C_f @ Xd).max(axis=(1, 2))  # size of the responses past the horizon (box, couple)
+    box = np.einsum("sij,sj->si", l1, w_used)
+    noise = 3 * np.sqrt(var_f)
+    slide = rev[:, :nf] * M
+    f_low = f_star - box[:, :nf] - slide - noise
+    tau_peak = np.abs(tau_star) + box[:, nf:] + rev[:, nf:] * M + 3 * np.sqrt(var_t)
     # Where each wheel's bound goes (N): f_low = f_star - box - slide - noise; the noise term is
     # 3 sigma of pressure and wrench noise together (pressure alone: noise_pressure).
     out = {"margin": f_low.min(axis=1) - delta_F, "f_low": f_low, "f_star": f_star, "tau_peak": tau_peak,
            "tail": tail}
     if budget:
-        out["budget"] = {"f_star": f_star, "box": box, "slide_reversal": slide, "noise": noise,
-                         "noise_pressure": 3 * np.sqrt(var["pressure"][0])}
+        out["budget"] = {"f_star": f_star, "box": box[:, :nf], "slide_reversal": slide, "noise": noise,
+                         "noise_pressure": 3 * np.sqrt(var["pressure"][:, :nf])}
     return out
 
 
-def stable_gain(L: LinearModels, k_hi: float = 2.0, iterations: int = 30) -> float:
+def stable_gain(L: LinearModels, k_hi: float = 2.0, iterations: int = 30, hint: float | None = None) -> float:
     """Largest K with every model stable (spectral radius < 1) for k in (0, K]: a scan of all models, then
-    bisection on the models that go unstable first."""
+    bisection on the models that go unstable first.
+
+    ``hint`` (the answer on a nearby linearization) replaces the scan by two checks of all models,
+    stable at hint / 1.1 and not all stable at 1.1 hint, when both hold; otherwise the scan runs.
+    """
     def rho(M, k):
         return np.max(np.abs(np.linalg.eigvals(M.at(k))), axis=1)
 
+    if hint is not None and 0 < hint < k_hi:
+        lo, hi = hint / 1.1, min(hint * 1.1, k_hi)
+        if np.all(rho(L, lo) < 1.0):
+            unstable = np.flatnonzero(rho(L, hi) >= 1.0)
+            if unstable.size:
+                return _bisect_stable(subset(L, unstable), lo, hi, iterations, rho)
     grid = np.geomspace(1e-3, k_hi, 10)
     first = np.full(len(L.A), len(grid))  # index of the first unstable grid point, per model
     for j, k in enumerate(grid):
@@ -270,8 +300,10 @@ def stable_gain(L: LinearModels, k_hi: float = 2.0, iterations: int = 30) -> flo
     if j == 0:
         return 0.0
     # The answer lies in (grid[j-1], grid[j]); only models unstable by grid[j] can decide it.
-    M = subset(L, np.flatnonzero(first == j))
-    lo, hi = grid[j - 1], grid[j]
+    return _bisect_stable(subset(L, np.flatnonzero(first == j)), grid[j - 1], grid[j], iterations, rho)
+
+
+def _bisect_stable(M: LinearModels, lo: float, hi: float, iterations: int, rho) -> float:
     for _ in range(iterations):
         mid = np.sqrt(lo * hi)
         lo, hi = (mid, hi) if np.all(rho(M, mid) < 1.0) else (lo, mid)
@@ -419,55 +451,72 @@ class RobustTuner:
         samples = self.sets.sample(self.n_scenarios, base, seed=self.seed)
         tau_recover = self._recovery_torque(samples, base)
         self.samples_, self.results_, loops = samples, {}, {}
+        # One pass for every filter candidate, then the sequential passes for the best one only: a
+        # candidate behind after its first pass is reported as it stands (``passes``: 1).
+        state = {}
         for tf in self.filters:
             self._log(f"pressure filter {tf:g} s: linearizing {len(samples)} models")
-            k0, infeasible_at = 0.02, None
-            L = self.linear_models(samples, tf, k0, loops)
+            L = self.linear_models(samples, tf, 0.02, loops)
             if L.failed.size:
                 self._log(f"  {L.failed.size} models lose full contact under the static disturbance alone")
-            for _ in range(self.sequential_passes):
-                # Optimize on the loop linearized at k0; re-linearize at the answer until it stays put.
-                K = stable_gain(L)
-                if infeasible_at is None:
-                    res = self._cutting_planes(L, K / self.gain_margin, (tau_recover, self.tau_physical), delta_F, k0)
-                    if res["t"] < 0 and self.infeasible == "median":
-                        infeasible_at = res  # later passes refine the median design only
-                if infeasible_at is not None:
-                    res = self._median_design(L, K / self.gain_margin, (tau_recover, self.tau_physical), delta_F,
-                                              infeasible_at)
-                moved = abs(res["k_n"] - k0) > 0.01 * k0
-                k0 = res["k_n"]
-                if not moved:
-                    break
-                L = self.linear_models(samples, tf, k0, loops)
-            K = stable_gain(L)
-            final = margins(L, k0, self.horizon, delta_F, budget=True)
-            worst = int(np.argmin(final["margin"]))
-            lost = L.failed.size > 0  # a model without full-contact equilibrium has no margin at all
-            res.update(budget=self._budget(L, final, k0, K, delta_F, worst),
-                       median_margin=float(np.median(final["margin"])), objective=res.get("objective", "worst case"))
-            res.update(pressure_filter=tf, stable_gain=K, stability_margin=K / k0,
-                       worst_case_margin=float(final["margin"].min()) if not lost else -delta_F,
-                       models_without_full_contact=int(L.failed.size),
-                       worst_model=int(L.index[worst]) if not lost else int(L.failed[0]),
-                       tau_demand=float(final["tau_peak"].max()),
-                       spectral_radius_max=float(np.max(np.abs(np.linalg.eigvals(L.at(k0))))),
-                       horizon_tail=float(final["tail"].max()), linear_models=L, final=final)
-            self.results_[tf] = res
-            self._log(f"  k_n {k0:.4f}, tau_max {res['tau_max']:.3f}, worst margin {res['worst_case_margin']:.3f} N, "
-                      f"stable up to {K:.4f}")
-        def score(r):  # the worst case decides; where no candidate holds it, the median model's worst case
-            if r["worst_case_margin"] >= 0 or self.infeasible != "median":
-                return (1, round(r["worst_case_margin"], 9), -r["pressure_filter"])
-            return (0, round(r["median_margin"], 9), -r["pressure_filter"])
-
-        best = max(self.results_.values(), key=score)
+            state[tf] = self._passes(L, samples, tf, 0.02, loops, tau_recover, delta_F, passes=1)
+        best_tf = max(state, key=lambda tf: self._score(self.results_[tf]))
+        if self.sequential_passes > 1 and state[best_tf]["moved"]:
+            st = state[best_tf]
+            self._passes(st["L"], samples, best_tf, st["k0"], loops, tau_recover, delta_F,
+                         passes=self.sequential_passes - 1, K=st["K"], infeasible_at=st["infeasible_at"], done=1)
+        best = max(self.results_.values(), key=self._score)
         self.best_ = best
         self.k_n_, self.tau_max_, self.pressure_filter_ = best["k_n"], best["tau_max"], best["pressure_filter"]
         self.worst_case_margin_, self.stability_margin_ = best["worst_case_margin"], best["stability_margin"]
         self.beta_ = scenario_bound(self.n_scenarios, self.epsilon, 3)
         self.seconds_ = time.perf_counter() - t0
         return self
+
+    def _score(self, r: dict) -> tuple:
+        """The worst case decides; where no candidate holds it, the median model's worst case."""
+        if r["worst_case_margin"] >= 0 or self.infeasible != "median":
+            return (1, round(r["worst_case_margin"], 9), -r["pressure_filter"])
+        return (0, round(r["median_margin"], 9), -r["pressure_filter"])
+
+    def _passes(self, L: LinearModels, samples: Samples, tf: float, k0: float, loops: dict, tau_recover: float,
+                delta_F: float, passes: int, K: float | None = None, infeasible_at: dict | None = None,
+                done: int = 0) -> dict:
+        """Optimize on the loop linearized at k0, re-linearize at the answer, until it stays put (or
+        ``passes`` run out); record the candidate's result in ``results_[tf]``."""
+        moved = True
+        if K is None:
+            K = stable_gain(L)
+        for p in range(passes):
+            if infeasible_at is None:
+                res = self._cutting_planes(L, K / self.gain_margin, (tau_recover, self.tau_physical), delta_F, k0)
+                if res["t"] < 0 and self.infeasible == "median":
+                    infeasible_at = res  # later passes refine the median design only
+            if infeasible_at is not None:
+                res = self._median_design(L, K / self.gain_margin, (tau_recover, self.tau_physical), delta_F,
+                                          infeasible_at)
+            moved = abs(res["k_n"] - k0) > 0.01 * k0
+            k0 = res["k_n"]
+            if not moved:
+                break
+            L = self.linear_models(samples, tf, k0, loops)  # the final margins are at the answer's own linearization
+            K = stable_gain(L, hint=K)
+        final = margins(L, k0, self.horizon, delta_F, budget=True)
+        worst = int(np.argmin(final["margin"]))
+        lost = L.failed.size > 0  # a model without full-contact equilibrium has no margin at all
+        res.update(budget=self._budget(L, final, k0, K, delta_F, worst),
+                   median_margin=float(np.median(final["margin"])), objective=res.get("objective", "worst case"))
+        res.update(pressure_filter=tf, stable_gain=K, stability_margin=K / k0,
+                   worst_case_margin=float(final["margin"].min()) if not lost else -delta_F,
+                   models_without_full_contact=int(L.failed.size),
+                   worst_model=int(L.index[worst]) if not lost else int(L.failed[0]),
+                   tau_demand=float(final["tau_peak"].max()),
+                   spectral_radius_max=float(np.max(np.abs(np.linalg.eigvals(L.at(k0))))),
+                   horizon_tail=float(final["tail"].max()), linear_models=L, final=final, passes=done + p + 1)
+        self.results_[tf] = res
+        self._log(f"  k_n {k0:.4f}, tau_max {res['tau_max']:.3f}, worst margin {res['worst_case_margin']:.3f} N, "
+                  f"stable up to {K:.4f}")
+        return {"L": L, "k0": k0, "K": K, "infeasible_at": infeasible_at, "moved": moved}
 
     def _median_design(self, L: LinearModels, k_max: float, tau_bounds, delta_F: float, worst_case: dict,
                        grid: int = 8, sample: int = 150) -> dict:
