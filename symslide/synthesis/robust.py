@@ -459,12 +459,15 @@ class RobustTuner:
             L = self.linear_models(samples, tf, 0.02, loops)
             if L.failed.size:
                 self._log(f"  {L.failed.size} models lose full contact under the static disturbance alone")
-            state[tf] = self._passes(L, samples, tf, 0.02, loops, tau_recover, delta_F, passes=1)
+            state[tf] = self._passes(L, samples, tf, 0.02, loops, tau_recover, delta_F, passes=1,
+                                     relinearize_last=len(self.filters) == 1)
         best_tf = max(state, key=lambda tf: self._score(self.results_[tf]))
-        if self.sequential_passes > 1 and state[best_tf]["moved"]:
-            st = state[best_tf]
-            self._passes(st["L"], samples, best_tf, st["k0"], loops, tau_recover, delta_F,
-                         passes=self.sequential_passes - 1, K=st["K"], infeasible_at=st["infeasible_at"], done=1)
+        st = state[best_tf]
+        if self.sequential_passes > 1 and st["moved"]:
+            L = st["L"] if len(self.filters) == 1 else self.linear_models(samples, best_tf, st["k0"], loops)
+            self._passes(L, samples, best_tf, st["k0"], loops, tau_recover, delta_F,
+                         passes=self.sequential_passes - 1, K=stable_gain(L, hint=st["K"]),
+                         infeasible_at=st["infeasible_at"], done=1)
         best = max(self.results_.values(), key=self._score)
         self.best_ = best
         self.k_n_, self.tau_max_, self.pressure_filter_ = best["k_n"], best["tau_max"], best["pressure_filter"]
@@ -481,9 +484,13 @@ class RobustTuner:
 
     def _passes(self, L: LinearModels, samples: Samples, tf: float, k0: float, loops: dict, tau_recover: float,
                 delta_F: float, passes: int, K: float | None = None, infeasible_at: dict | None = None,
-                done: int = 0) -> dict:
+                done: int = 0, relinearize_last: bool = True) -> dict:
         """Optimize on the loop linearized at k0, re-linearize at the answer, until it stays put (or
-        ``passes`` run out); record the candidate's result in ``results_[tf]``."""
+        ``passes`` run out); record the candidate's result in ``results_[tf]``.
+
+        ``relinearize_last=False``: after the last pass the result is evaluated on the loop
+        linearized at the pass's start (first order in the gain's change; ``linearized_at`` says
+        where), for candidates that are compared before the best is refined."""
         moved = True
         if K is None:
             K = stable_gain(L)
@@ -499,8 +506,9 @@ class RobustTuner:
             k0 = res["k_n"]
             if not moved:
                 break
-            L = self.linear_models(samples, tf, k0, loops)  # the final margins are at the answer's own linearization
-            K = stable_gain(L, hint=K)
+            if p < passes - 1 or relinearize_last:  # the final margins at the answer's own linearization
+                L = self.linear_models(samples, tf, k0, loops)
+                K = stable_gain(L, hint=K)
         final = margins(L, k0, self.horizon, delta_F, budget=True)
         worst = int(np.argmin(final["margin"]))
         lost = L.failed.size > 0  # a model without full-contact equilibrium has no margin at all
@@ -512,7 +520,8 @@ class RobustTuner:
                    worst_model=int(L.index[worst]) if not lost else int(L.failed[0]),
                    tau_demand=float(final["tau_peak"].max()),
                    spectral_radius_max=float(np.max(np.abs(np.linalg.eigvals(L.at(k0))))),
-                   horizon_tail=float(final["tail"].max()), linear_models=L, final=final, passes=done + p + 1)
+                   horizon_tail=float(final["tail"].max()), linear_models=L, final=final, passes=done + p + 1,
+                   linearized_at=L.k0)
         self.results_[tf] = res
         self._log(f"  k_n {k0:.4f}, tau_max {res['tau_max']:.3f}, worst margin {res['worst_case_margin']:.3f} N, "
                   f"stable up to {K:.4f}")
