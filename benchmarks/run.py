@@ -17,6 +17,7 @@ import json  # noqa: E402
 import platform  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from dataclasses import asdict, dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -436,11 +437,22 @@ def synthesis_seconds(args) -> list[Result]:
 
     sets = UncertaintySets.identified()
     n = 200 if args.quick else 1000
+    cpu = time.process_time()
     tuner = RobustTuner(sets=sets, n_scenarios=n).fit()
+    cpu = time.process_time() - cpu
+    # The command as a user runs it (import, identification of the sets, synthesis, python-control
+    # analysis, stability map, JSON), without the Monte Carlo, which says its own time.
+    with tempfile.TemporaryDirectory() as tmp:
+        wall = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "symslide.cli", "tune", "--monte-carlo", "0", "--scenarios", str(n),
+                        "--json", str(Path(tmp) / "tune.json"), "--quiet"], check=True)
+        wall = time.perf_counter() - wall
     _notes["synthesis"] = {"scenarios": n, "k_n": tuner.k_n_, "tau_max": tuner.tau_max_,
-                           "worst_case_margin": tuner.worst_case_margin_, "filters": list(tuner.filters)}
-    return [Result("synthesis_seconds_3wheel", tuner.seconds_, "s", "-", None, None,
-                   "< 60 s over >= 1000 uncertainty scenarios")]
+                           "worst_case_margin": tuner.worst_case_margin_, "filters": list(tuner.filters),
+                           "fit_cpu_seconds": cpu}
+    target = "< 60 s over >= 1000 uncertainty scenarios"
+    return [Result("synthesis_seconds_3wheel", tuner.seconds_, "s", "-", None, None, target),
+            Result("tune_command_seconds_3wheel", wall, "s", "-", None, None, target)]
 
 
 # --- pipeline_seconds_clean -------------------------------------------------------------------
