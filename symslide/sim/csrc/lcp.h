@@ -74,13 +74,15 @@ typedef double ss_v4 __attribute__((vector_size(32)));
 typedef long long ss_m4 __attribute__((vector_size(32)));
 #define SS_V4(p) ((ss_v4 *)__builtin_assume_aligned((p), 32))
 static const ss_m4 ss_keep_after[4] = {{0, -1, -1, -1}, {0, 0, -1, -1}, {0, 0, 0, -1}, {0, 0, 0, 0}};
-SS_INLINE int ss_lu_pad(int m, double *restrict a, int *restrict piv) {
+/* ss_lu_padw: rows padded to LD columns (LD = 8 or 16, a compile-time constant: the row
+ * updates are LD / 4 vector operations); ss_lu_pad: LD = SS_MP. */
+SS_INLINE int ss_lu_padw(int m, double *restrict a, int *restrict piv, const int LD) {
   const int nq = (m + 3) / 4;
   for (int c = 0; c < m; ++c) {
     int p = c;
-    double best = fabs(a[c * SS_MP + c]);
+    double best = fabs(a[c * LD + c]);
     for (int r = c + 1; r < m; ++r) {  /* (branch-free: the first largest, as ss_lu) */
-      const double v = fabs(a[r * SS_MP + c]);
+      const double v = fabs(a[r * LD + c]);
       const int gt = v > best;
       p = gt ? r : p;
       best = gt ? v : best;
@@ -88,21 +90,21 @@ SS_INLINE int ss_lu_pad(int m, double *restrict a, int *restrict piv) {
     piv[c] = p;
     if (!(best > 0.0)) return 0;
     if (p != c) {
-      ss_v4 *vc = SS_V4(a + c * SS_MP), *vp = SS_V4(a + p * SS_MP);
+      ss_v4 *vc = SS_V4(a + c * LD), *vp = SS_V4(a + p * LD);
       for (int q = 0; q < nq; ++q) { const ss_v4 t = vc[q]; vc[q] = vp[q]; vp[q] = t; }
     }
-    const ss_v4 *vc = SS_V4(a + c * SS_MP);
+    const ss_v4 *vc = SS_V4(a + c * LD);
     const int q0 = c / 4;
     ss_v4 prow[SS_MP / 4];
-    for (int q = 0; q < SS_MP / 4; ++q)
+    for (int q = 0; q < LD / 4; ++q)
       prow[q] = (ss_v4)((ss_m4)vc[q] & (q < q0 ? ss_keep_after[3] : q == q0 ? ss_keep_after[c % 4] : ~ss_keep_after[3]));
-    const double d = a[c * SS_MP + c];
+    const double d = a[c * LD + c];
     for (int r = c + 1; r < m; ++r) {
-      double *ar = a + r * SS_MP;
+      double *ar = a + r * LD;
       const double f = ar[c] / d;
       if (f != 0.0) {
         ss_v4 *vr = SS_V4(ar);
-        vr[0] -= f * prow[0]; vr[1] -= f * prow[1]; vr[2] -= f * prow[2]; vr[3] -= f * prow[3];
+        for (int q = 0; q < LD / 4; ++q) vr[q] -= f * prow[q];
       }
       ar[c] = f;
     }
@@ -110,15 +112,20 @@ SS_INLINE int ss_lu_pad(int m, double *restrict a, int *restrict piv) {
   return 1;
 }
 
-SS_INLINE void ss_lu_pad_solve(int m, const double *restrict lu, const int *restrict piv,
-                               double *restrict bx) {
+SS_INLINE void ss_lu_padw_solve(int m, const double *restrict lu, const int *restrict piv,
+                                double *restrict bx, const int LD) {
   for (int c = 0; c < m; ++c) { int p = piv[c]; if (p != c) { double t = bx[c]; bx[c] = bx[p]; bx[p] = t; } }
-  for (int r = 1; r < m; ++r) { double s = bx[r]; for (int j = 0; j < r; ++j) s -= lu[r * SS_MP + j] * bx[j]; bx[r] = s; }
+  for (int r = 1; r < m; ++r) { double s = bx[r]; for (int j = 0; j < r; ++j) s -= lu[r * LD + j] * bx[j]; bx[r] = s; }
   for (int r = m - 1; r >= 0; --r) {
     double s = bx[r];
-    for (int j = r + 1; j < m; ++j) s -= lu[r * SS_MP + j] * bx[j];
-    bx[r] = s / lu[r * SS_MP + r];
+    for (int j = r + 1; j < m; ++j) s -= lu[r * LD + j] * bx[j];
+    bx[r] = s / lu[r * LD + r];
   }
+}
+
+SS_INLINE int ss_lu_pad(int m, double *restrict a, int *restrict piv) { return ss_lu_padw(m, a, piv, SS_MP); }
+SS_INLINE void ss_lu_pad_solve(int m, const double *restrict lu, const int *restrict piv, double *restrict bx) {
+  ss_lu_padw_solve(m, lu, piv, bx, SS_MP);
 }
 
 /* Lemke's tableau is kept condensed: only the n + 1 nonbasic columns (variables 0..n-1 are w,

@@ -232,6 +232,194 @@ SS_INLINE void ss_delta_nu(const ss_ctx *c, const ss_lcp *L, const double *z, do
   }
 }
 
+/* The linear system of a warm basis, reduced by its slacks. A wheel i whose slack s_i is basic
+ * (sliding), with its normal and at least one friction direction basic: its slack row says
+ * lambda_i = sum over its basic directions a of beta_a, and s_i enters only its friction rows,
+ * each with coefficient 1. Substituting the first and subtracting the wheel's first friction row
+ * (a_1) from its other ones removes lambda_i and s_i as unknowns, and the slack row and a
+ * friction row as equations: r = m - 2 |sliding| unknowns remain (the usual bases of a pushed
+ * three-wheel vehicle: 10 -> 6, 12 -> 6).
+ *   unknowns y_v: lambda_i (basic, wheels not sliding) and beta_a (basic); the velocity change
+ *     dnu = Minv A^T z = sum_v h_v y_v with h_v = Minv a~_v, a~_v the row of A of y_v (plus the
+ *     normal row of wheel i for a direction of a sliding wheel i: lambda_i moves with it);
+ *   equations (the basic rows of w = 0): normal i: a_n,i . dnu + c_i lambda_i + q_n,i,
+ *     friction a of a wheel not sliding: a_a . dnu + q_a, friction a != a_1 of a sliding wheel:
+ *     (a_a - a_a1) . dnu + q_a - q_a1; then s_i = -(a_a1 . dnu + q_a1).
+ * The same solution as the full system (up to round-off), from an r x r LU instead of m x m.
+ * Returns 1 with z and dnu set; 0 when the basis fails (a basic z negative beyond round-off:
+ * *flip its index; singular: *flip = -1); -2 when a slack is basic without its normal or any
+ * friction direction (the full system is solved instead). */
+SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb, double *z,
+                                 double *dnu, int *flip, const int K) {
+  const int k = L->k, nr = k + k * K, n = nr + k;
+  enum { V = (SS_NDOF + 3) / 4 };
+  for (int i = 0; i < k; ++i) {
+    if (!zb[nr + i]) continue;
+    int nf = 0;
+    for (int kk = 0; kk < K; ++kk) nf += zb[k + i * K + kk] != 0;
+    if (!zb[i] || nf == 0) return -2;
+  }
+  *flip = -1;
+  for (int i = 0; i < n; ++i) z[i] = 0.0;
+  ss_v4 Mc[SS_NDOF][V];  /* the columns of Minv, padded */
+  for (int e = 0; e < SS_NDOF; ++e)
+    for (int d = 0; d < 4 * V; ++d) Mc[e][d / 4][d % 4] = d < SS_NDOF ? c->Minv[d * SS_NDOF + e] : 0.0;
+  ss_v4 Lr[SS_NMAX][V], H[SS_NMAX][V];  /* equation rows l_u; h_v = Minv a~_v */
+  double rhs[SS_NMAX];
+  int var[SS_NMAX], eqn_n[SS_NW], first[SS_NW], last[SS_NW], r = 0;
+#define SS_ROW(DST, R_) do { const double *col_ = L->At + (R_); \
+    for (int d_ = 0; d_ < 4 * V; ++d_) (DST)[d_ / 4][d_ % 4] = d_ < SS_NDOF ? col_[d_ * SS_NROWS] : 0.0; } while (0)
+#define SS_MINV(DST, A_) do { for (int v_ = 0; v_ < V; ++v_) (DST)[v_] = (A_)[0][0] * Mc[0][v_]; \
+    for (int e_ = 1; e_ < SS_NDOF; ++e_) { const double ae_ = (A_)[e_ / 4][e_ % 4]; \
+      for (int v_ = 0; v_ < V; ++v_) (DST)[v_] += ae_ * Mc[e_][v_]; } } while (0)
+  for (int i = 0; i < k; ++i) {
+    const int sliding = zb[nr + i] != 0;
+    ss_v4 an[V];
+    SS_ROW(an, i);
+    eqn_n[i] = -1;
+    if (zb[i]) {  /* the normal row; its unknown lambda_i unless the wheel slides */
+      eqn_n[i] = r;
+      for (int v = 0; v < V; ++v) Lr[r][v] = an[v];
+      rhs[r] = -L->q[i];
+      if (!sliding) { var[r] = i; SS_MINV(H[r], an); }
+      else var[r] = -1;  /* (an equation without an unknown of its own: filled below) */
+      ++r;
+    }
+    first[i] = -1;
+    for (int kk = 0; kk < K; ++kk) {
+      const int row = k + i * K + kk;
+      if (!zb[row]) continue;
+      ss_v4 a[V];
+      SS_ROW(a, row);
+      if (!sliding) {
+        for (int v = 0; v < V; ++v) Lr[r][v] = a[v];
+        rhs[r] = -L->q[row];
+        var[r] = row;
+        SS_MINV(H[r], a);
+        ++r;
+        continue;
+      }
+      ss_v4 at[V];
+      for (int v = 0; v < V; ++v) at[v] = a[v] + an[v];
+      if (first[i] < 0) {  /* its unknown takes the normal row's slot */
+        first[i] = row;
+        var[eqn_n[i]] = row;
+        SS_MINV(H[eqn_n[i]], at);
+      } else {
+        ss_v4 a1[V];
+        SS_ROW(a1, first[i]);
+        for (int v = 0; v < V; ++v) Lr[r][v] = a[v] - a1[v];
+        rhs[r] = -(L->q[row] - L->q[first[i]]);
+        var[r] = row;
+        SS_MINV(H[r], at);
+        ++r;
+      }
+    }
+    last[i] = r;  /* the wheel's unknowns: slots eqn_n[i] (or its first direction) .. r - 1 */
+  }
+  if (r == 0) {  /* nothing basic */
+    for (int d = 0; d < SS_NDOF; ++d) dnu[d] = 0.0;
+    return 1;
+  }
+  /* R = [l_u . h_v] + compliance: c_i at (normal i, lambda_i), or at (normal i, beta_a) for
+   * each direction of a sliding wheel i. Rows padded to 8 or 16 columns for the LU. */
+  double R[SS_NMAX * SS_NMAX > SS_MP * SS_MP ? SS_NMAX * SS_NMAX : SS_MP * SS_MP] __attribute__((aligned(64)));
+  double y[SS_NMAX > SS_MP ? SS_NMAX : SS_MP] __attribute__((aligned(64)));
+  int piv[SS_NMAX];
+  const int ld = r <= 8 ? 8 : (r <= SS_MP ? SS_MP : r);
+  for (int u = 0; u < r; ++u) {
+    double *Ru = R + u * ld;
+    for (int v = 0; v < r; ++v) {
+      ss_v4 p = Lr[u][0] * H[v][0];
+      for (int q = 1; q < V; ++q) p += Lr[u][q] * H[v][q];
+      Ru[v] = (p[0] + p[1]) + (p[2] + p[3]);
+    }
+    for (int v = r; v < ld; ++v) Ru[v] = 0.0;
+    y[u] = rhs[u];
+  }
+  for (int i = 0; i < k; ++i) {
+    const int u = eqn_n[i];
+    if (u < 0) continue;
+    if (!zb[nr + i]) R[u * ld + u] += L->comp[i];  /* lambda_i's own slot */
+    else for (int v = u; v < last[i]; ++v) R[u * ld + v] += L->comp[i];
+  }
+  double rmax = 0.0;
+  if (ld <= SS_MP) {  /* max |R| over the padded rows (vectors; the padding is zero) */
+    ss_v4 mx = {0.0, 0.0, 0.0, 0.0};
+    const ss_v4 sign = {-0.0, -0.0, -0.0, -0.0};
+    for (int u = 0; u < r; ++u)
+      for (int q = 0; q < ld / 4; ++q) {
+        const ss_v4 a = (ss_v4)((ss_m4)SS_V4(R + u * ld)[q] & ~(ss_m4)sign);
+        const ss_m4 gt = a > mx;
+        mx = (ss_v4)((gt & (ss_m4)a) | (~gt & (ss_m4)mx));
+      }
+    rmax = (mx[0] > mx[1] ? mx[0] : mx[1]) > (mx[2] > mx[3] ? mx[2] : mx[3]) ? (mx[0] > mx[1] ? mx[0] : mx[1])
+                                                                            : (mx[2] > mx[3] ? mx[2] : mx[3]);
+  } else {
+    for (int i = 0; i < r * ld; ++i) { const double a = fabs(R[i]); if (a > rmax) rmax = a; }
+  }
+  int ok;
+  if (ld == 8) ok = ss_lu_padw(r, R, piv, 8);
+  else if (ld == SS_MP) ok = ss_lu_padw(r, R, piv, SS_MP);
+  else ok = ss_lu(r, R, piv);
+  if (!ok) return 0;
+  for (int u = 0; u < r; ++u) if (!(fabs(R[u * ld + u]) > SS_WARM_PIVOT_TOL * rmax)) return 0;
+  if (ld == 8) ss_lu_padw_solve(r, R, piv, y, 8);
+  else if (ld == SS_MP) ss_lu_padw_solve(r, R, piv, y, SS_MP);
+  else ss_lu_solve(r, R, piv, y);
+  /* dnu, then the derived unknowns (lambda and s of the sliding wheels) */
+  ss_v4 dv[V];
+  for (int q = 0; q < V; ++q) dv[q] = H[0][q] * y[0];
+  for (int v = 1; v < r; ++v)
+    for (int q = 0; q < V; ++q) dv[q] += H[v][q] * y[v];
+  for (int v = 0; v < r; ++v) z[var[v]] = y[v];
+  for (int i = 0; i < k; ++i) {
+    if (!zb[nr + i]) continue;
+    double lam = 0.0;
+    for (int kk = 0; kk < K; ++kk) lam += z[k + i * K + kk];
+    z[i] = lam;
+    ss_v4 a1[V];
+    SS_ROW(a1, first[i]);
+    ss_v4 p = a1[0] * dv[0];
+    for (int q = 1; q < V; ++q) p += a1[q] * dv[q];
+    z[nr + i] = -(((p[0] + p[1]) + (p[2] + p[3])) + L->q[first[i]]);
+  }
+  /* the basic z: the unknowns, then lambda and s of the sliding wheels */
+  int Zb[SS_NMAX], nz = r;
+  for (int v = 0; v < r; ++v) Zb[v] = var[v];
+  for (int i = 0; i < k; ++i) if (zb[nr + i]) { Zb[nz++] = i; Zb[nz++] = nr + i; }
+  double zmax = 0.0;
+  for (int a = 0; a < nz; ++a) { const double v = fabs(z[Zb[a]]); if (v > zmax || v != v) zmax = v; }
+  if (!(zmax < INFINITY)) return 0;
+  const double eps_z = SS_WARM_TOLERANCE * zmax;
+  double worst = 1.0;  /* violation / tolerance */
+  int clamped = 0;
+  for (int a = 0; a < nz; ++a) {
+    const double v = z[Zb[a]];
+    if (v < -eps_z && -v / eps_z > worst) { worst = -v / eps_z; *flip = Zb[a]; }
+    clamped |= v < 0.0;
+  }
+  if (*flip >= 0) return 0;
+  if (clamped) {  /* round-off negatives: z = max(z, 0) and dnu from it */
+    for (int v = 0; v < r; ++v) y[v] = y[v] > 0.0 ? y[v] : 0.0;
+    for (int q = 0; q < V; ++q) dv[q] = H[0][q] * y[0];
+    for (int v = 1; v < r; ++v)
+      for (int q = 0; q < V; ++q) dv[q] += H[v][q] * y[v];
+    for (int a = 0; a < nz; ++a) z[Zb[a]] = z[Zb[a]] > 0.0 ? z[Zb[a]] : 0.0;
+    for (int v = 0; v < r; ++v) z[var[v]] = y[v];
+    for (int i = 0; i < k; ++i) {
+      if (!zb[nr + i]) continue;
+      double lam = 0.0;
+      for (int kk = 0; kk < K; ++kk) lam += z[k + i * K + kk];
+      z[i] = lam;
+    }
+  }
+  for (int d = 0; d < SS_NDOF; ++d) dnu[d] = dv[d / 4][d % 4];
+#undef SS_ROW
+#undef SS_MINV
+  return 1;
+}
+
 /* One complementary basis ``zb`` (1 where z is basic): solve its linear system and verify every
  * complementarity condition to round-off, in each quantity's own units: basic z >= -tol max|z|,
  * nonbasic w >= -tol s_w and basic |w| <= tol s_w, with s_w = max |q| or |LM z| over the rows
@@ -242,6 +430,9 @@ SS_INLINE void ss_delta_nu(const ss_ctx *c, const ss_lcp *L, const double *z, do
 SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, double *z,
                                double *w, double *dnu, double *residual, int *flip, const int K) {
   const int k = L->k, nr = k + k * K, n = nr + k;
+  const int reduced = ss_solve_reduced_k(c, L, zb, z, dnu, flip, K);
+  if (reduced == 0) return 0;
+  if (reduced < 0) {  /* the full system */
   int Z[SS_NMAX], m = 0;
   for (int i = 0; i < n; ++i) { Z[m] = i; m += zb[i] != 0; }  /* (branch-free: bases vary) */
   *flip = -1;
@@ -348,6 +539,7 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
       for (int e = 0; e < SS_NDOF; ++e) acc += c->Minv[d * SS_NDOF + e] * sv[e / 4][e % 4];
       dnu[d] = acc;
     }
+  }
   }
   for (int r = 0; r < nr; ++r) w[r] = 0.0;
   for (int d = 0; d < SS_NDOF; ++d) {  /* w_top = A dnu, rows side by side */
