@@ -119,34 +119,50 @@ typedef struct {
 
 typedef struct {
   int k, K, nr, n;                 /* wheels, directions, rows on nu+, LCP size */
+  int have_d;                      /* the friction rows D of At are built */
   int act[SS_NW];                  /* wheel index of each LCP wheel */
-  double At[SS_NDOF * SS_NROWS];   /* [J_n; D] column-major: At[d * SS_NROWS + r] = A[r][d] */
+  double At[SS_NDOF * SS_NROWS];   /* [J_n; D] column-major: At[d * SS_NROWS + r] = A[r][d];
+                                    * the rows of D only when have_d */
+  double Jt[SS_NW][SS_NT][SS_NDOF]; /* each LCP wheel's tangent Jacobian rows */
+  const double *dir[SS_NW];        /* its friction polygon: dir[i][tt * SS_KMAX + kk] */
   double comp[SS_NW];
   double q[SS_NMAX];
   double LM[SS_NMAX * SS_NMAX];    /* row-major, only when built */
 } ss_lcp;
+
+/* Row r of A = [J_n; D] as a padded vector (the friction rows from J_t and the polygon, with
+ * the same operations as ss_build_d: bit-identical to At's). */
+#define SS_V ((SS_NDOF + 3) / 4)
+SS_INLINE void ss_row(const ss_lcp *L, int r, ss_v4 *dst) {
+  double a[4 * SS_V];
+  if (r < L->k) {
+    for (int d = 0; d < SS_NDOF; ++d) a[d] = L->At[d * SS_NROWS + r];
+  } else {
+    const int i = (r - L->k) / L->K, kk = (r - L->k) % L->K;
+    const double *dir = L->dir[i];
+    for (int d = 0; d < SS_NDOF; ++d) {
+      double v = dir[kk] * L->Jt[i][0][d];
+      for (int tt = 1; tt < SS_NT; ++tt) v += dir[tt * SS_KMAX + kk] * L->Jt[i][tt][d];
+      a[d] = v;
+    }
+  }
+  for (int d = SS_NDOF; d < 4 * SS_V; ++d) a[d] = 0.0;
+  for (int v = 0; v < SS_V; ++v) dst[v] = (ss_v4){a[4 * v], a[4 * v + 1], a[4 * v + 2], a[4 * v + 3]};
+}
 
 /* ContactProblem._lcp over the wheels ``wheels[0..k)``: A = [J_n; D] and q. */
 SS_INLINE void ss_build_k(const ss_ctx *c, const int *wheels, int k, ss_lcp *L, const int K) {
   const int nr = k + k * K, n = nr + k;
   const double h = c->h;
   const double *t = c->terms, *par = c->par;
-  L->k = k; L->K = K; L->nr = nr; L->n = n;
+  L->k = k; L->K = K; L->nr = nr; L->n = n; L->have_d = 0;
   for (int i = 0; i < k; ++i) {
     const int wh = wheels[i];
     L->act[i] = wh;
     for (int d = 0; d < SS_NDOF; ++d) L->At[d * SS_NROWS + i] = t[ss_idx_Jn[wh][d]];
-    /* D = einsum("ikt,itd->ikd", directions, J_t): the sum over the tangents in order */
-    const double *dir = par + SS_P_DIRS + wh * SS_NT * SS_KMAX;  /* dir[tt * SS_KMAX + kk] */
-    for (int d = 0; d < SS_NDOF; ++d) {
-      double *col = L->At + d * SS_NROWS + k + i * K;
-      const double j0 = t[ss_idx_Jt[wh][0][d]];
-      for (int kk = 0; kk < K; ++kk) col[kk] = dir[kk] * j0;
-      for (int tt = 1; tt < SS_NT; ++tt) {
-        const double jt = t[ss_idx_Jt[wh][tt][d]];
-        for (int kk = 0; kk < K; ++kk) col[kk] += dir[tt * SS_KMAX + kk] * jt;
-      }
-    }
+    for (int tt = 0; tt < SS_NT; ++tt)
+      for (int d = 0; d < SS_NDOF; ++d) L->Jt[i][tt][d] = t[ss_idx_Jt[wh][tt][d]];
+    L->dir[i] = par + SS_P_DIRS + wh * SS_NT * SS_KMAX;
     const double gap = t[ss_idx_gap[wh]];
     double phi0;
     if (c->rigid) {
@@ -161,24 +177,54 @@ SS_INLINE void ss_build_k(const ss_ctx *c, const int *wheels, int k, ss_lcp *L, 
     }
     L->q[nr + i] = phi0;  /* (parked here until q_n is summed below) */
   }
-  /* q_top = A nu* (each row summed over d in order; the rows side by side), q_n += phi0 */
-  double acc[SS_NROWS];
-  for (int r = 0; r < nr; ++r) acc[r] = 0.0;
-  for (int d = 0; d < SS_NDOF; ++d) {
-    const double v = c->nu_free[d], *col = L->At + d * SS_NROWS;
-    for (int r = 0; r < nr; ++r) acc[r] += col[r] * v;
+  /* q_n = J_n nu* + phi0 (summed over d in order); q_D = D nu* as the polygon times the slip
+   * velocity J_t nu* (sum_t dir_t (J_t nu*)_t: D's rows are not needed for it) */
+  for (int i = 0; i < k; ++i) {
+    double a = 0.0;
+    for (int d = 0; d < SS_NDOF; ++d) a += L->At[d * SS_NROWS + i] * c->nu_free[d];
+    L->q[i] = a + L->q[nr + i];
+    double vt[SS_NT];
+    for (int tt = 0; tt < SS_NT; ++tt) {
+      double b = 0.0;
+      for (int d = 0; d < SS_NDOF; ++d) b += L->Jt[i][tt][d] * c->nu_free[d];
+      vt[tt] = b;
+    }
+    const double *dir = L->dir[i];
+    double *qf = L->q + k + i * K;
+    for (int kk = 0; kk < K; ++kk) qf[kk] = dir[kk] * vt[0];
+    for (int tt = 1; tt < SS_NT; ++tt)
+      for (int kk = 0; kk < K; ++kk) qf[kk] += dir[tt * SS_KMAX + kk] * vt[tt];
   }
-  for (int i = 0; i < k; ++i) L->q[i] = acc[i] + L->q[nr + i];
-  for (int r = k; r < nr; ++r) L->q[r] = acc[r];
   for (int i = 0; i < k; ++i) L->q[nr + i] = 0.0;
+}
+
+/* D = einsum("ikt,itd->ikd", directions, J_t) into At's friction rows (the sum over the
+ * tangents in order): for Lemke's LCP matrix and the full basis system. */
+SS_INLINE void ss_build_d(ss_lcp *L) {
+  const int k = L->k, K = L->K;
+  for (int i = 0; i < k; ++i) {
+    const double *dir = L->dir[i];
+    for (int d = 0; d < SS_NDOF; ++d) {
+      double *col = L->At + d * SS_NROWS + k + i * K;
+      const double j0 = L->Jt[i][0][d];
+      for (int kk = 0; kk < K; ++kk) col[kk] = dir[kk] * j0;
+      for (int tt = 1; tt < SS_NT; ++tt) {
+        const double jt = L->Jt[i][tt][d];
+        for (int kk = 0; kk < K; ++kk) col[kk] += dir[tt * SS_KMAX + kk] * jt;
+      }
+    }
+  }
+  L->have_d = 1;
 }
 
 static void ss_build(const ss_ctx *c, const int *wheels, int k, ss_lcp *L, int K) {
   ss_build_k(c, wheels, k, L, K);
+  ss_build_d(L);
 }
 
 /* LM = [[A Minv A^T + diag(compliance), E], [I, -E^T, 0]] (ContactProblem._lcp). */
 SS_INLINE void ss_build_lm(const ss_ctx *c, ss_lcp *L) {
+  if (!L->have_d) ss_build_d(L);
   const int k = L->k, K = L->K, nr = L->nr, n = L->n;
   /* Each element summed in the same order as the textbook loops (over d, then over e), the
    * loops arranged so that the innermost runs along rows: it vectorizes. */
@@ -267,8 +313,7 @@ SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb
   ss_v4 Lr[SS_NMAX][V], H[SS_NMAX][V];  /* equation rows l_u; h_v = Minv a~_v */
   double rhs[SS_NMAX];
   int var[SS_NMAX], eqn_n[SS_NW], first[SS_NW], last[SS_NW], r = 0;
-#define SS_ROW(DST, R_) do { const double *col_ = L->At + (R_); \
-    for (int d_ = 0; d_ < 4 * V; ++d_) (DST)[d_ / 4][d_ % 4] = d_ < SS_NDOF ? col_[d_ * SS_NROWS] : 0.0; } while (0)
+#define SS_ROW(DST, R_) ss_row(L, (R_), (DST))
 #define SS_MINV(DST, A_) do { for (int v_ = 0; v_ < V; ++v_) (DST)[v_] = (A_)[0][0] * Mc[0][v_]; \
     for (int e_ = 1; e_ < SS_NDOF; ++e_) { const double ae_ = (A_)[e_ / 4][e_ % 4]; \
       for (int v_ = 0; v_ < V; ++v_) (DST)[v_] += ae_ * Mc[e_][v_]; } } while (0)
@@ -461,8 +506,7 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
     for (int d = 0; d < SS_NDOF; ++d)
       for (int e = 0; e < 4 * V; ++e) Mi[d][e / 4][e % 4] = e < SS_NDOF ? c->Minv[d * SS_NDOF + e] : 0.0;
     for (int a = 0; a < mt; ++a) {
-      const double *col = L->At + Z[a];
-      for (int e = 0; e < 4 * V; ++e) AZ[a][e / 4][e % 4] = e < SS_NDOF ? col[e * SS_NROWS] : 0.0;
+      ss_row(L, Z[a], AZ[a]);
       ss_v4 g[V];
       for (int v = 0; v < V; ++v) g[v] = AZ[a][0][0] * Mi[0][v];
       for (int d = 1; d < SS_NDOF; ++d) {
@@ -541,10 +585,21 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
     }
   }
   }
-  for (int r = 0; r < nr; ++r) w[r] = 0.0;
-  for (int d = 0; d < SS_NDOF; ++d) {  /* w_top = A dnu, rows side by side */
-    const double v = dnu[d], *col = L->At + d * SS_NROWS;
-    for (int r = 0; r < nr; ++r) w[r] += col[r] * v;
+  for (int i = 0; i < k; ++i) {  /* w_top = A dnu: J_n dnu, and D dnu as the polygon times J_t dnu */
+    double a = 0.0;
+    for (int d = 0; d < SS_NDOF; ++d) a += L->At[d * SS_NROWS + i] * dnu[d];
+    w[i] = a;
+    double vt[SS_NT];
+    for (int tt = 0; tt < SS_NT; ++tt) {
+      double b = 0.0;
+      for (int d = 0; d < SS_NDOF; ++d) b += L->Jt[i][tt][d] * dnu[d];
+      vt[tt] = b;
+    }
+    const double *dir = L->dir[i];
+    double *wf = w + k + i * K;
+    for (int kk = 0; kk < K; ++kk) wf[kk] = dir[kk] * vt[0];
+    for (int tt = 1; tt < SS_NT; ++tt)
+      for (int kk = 0; kk < K; ++kk) wf[kk] += dir[tt * SS_KMAX + kk] * vt[tt];
   }
   double sw = 0.0;  /* the scale of w: its summands */
 #define SS_SCALE(V) do { const double v_ = fabs(V); if (v_ > sw || v_ != v_) sw = v_; } while (0)
