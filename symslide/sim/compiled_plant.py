@@ -116,6 +116,17 @@ def _directions(contact: ContactParams, n_wheels: int, n_t: int, n_dof: int) -> 
                           1.0, contact).directions
 
 
+def _constant_block(fn: ca.Function, index: np.ndarray) -> bool:
+    """Whether the entries ``index`` of the packed Function's output depend on no input (the
+    body-frame mass matrix with the vehicle baked in)."""
+    if not fn.is_a("SXFunction"):
+        return False
+    sym = fn.sx_in()
+    out = fn.call(sym)[0]
+    block = ca.vertcat(*[out[int(i)] for i in np.asarray(index).ravel()])
+    return not ca.depends_on(block, ca.vertcat(*[ca.vec(s) for s in sym]))
+
+
 def _c_double(x: float) -> str:
     return f"{float(x).hex()} /* {float(x)!r} */"
 
@@ -163,8 +174,9 @@ class _Model:
                   "ITER": 3 * n + n * T + 1, "WARM": 3 * n + n * T + 2, "POINTS": 3 * n + n * T + 3,
                   "FORCES": 6 * n + n * T + 3}
         self.n_out = 9 * n + n * T + 3
-        # Instance memory: warm-start basis flags, then the M of the cached inverse and M^-1.
-        self.n_mem = n * (MAX_DIRECTIONS + 2) + 2 * self.n_dof ** 2 + 1
+        # Instance memory: the warm-start basis (a bit mask per wheel), then the M of the cached
+        # inverse, M^-1 and its flags (valid, diagonal).
+        self.n_mem = n + 2 * self.n_dof ** 2 + 2
         nmax = n * (MAX_DIRECTIONS + 2)
         self.nmax = nmax
         self.n_ties = len(_lcp.TIE_TOLERANCES)
@@ -204,6 +216,7 @@ class _Model:
             f"#define SS_NT {self.n_t}", f"#define SS_KMAX {MAX_DIRECTIONS}", f"#define SS_NTERMS {self.n_terms}",
             f"#define SS_KDEFAULT {_directions(ContactParams(), self.n_wheels, self.n_t, self.n_dof).shape[1]}",
             f"#define SS_NRATE {int(kin.nnz_out(0))}",
+            f"#define SS_M_CONSTANT {1 if _constant_block(fn, idx['M']) else 0}",
             f"#define SS_KIN_POSE_OFFSET {3 if self.spatial else 2}",
             f"#define SS_TERMS {fn.name()}", f"#define SS_KIN {kin.name()}",
             *(f"#define SS_{k.upper()} {v}" for k, v in sizes.items()),

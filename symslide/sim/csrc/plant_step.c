@@ -28,11 +28,12 @@
 #define SS_INLINE static inline __attribute__((always_inline))
 
 /* Instance memory layout (mirrored in compiled_plant.py). */
-#define SS_MEM_FLAGS 0                                /* SS_NW x SS_NFLAGS, 1.0 where z is basic */
-#define SS_MEM_MKEY (SS_NW * SS_NFLAGS)               /* the M of the cached inverse */
+#define SS_MEM_FLAGS 0                                /* SS_NW: per wheel, the bits of its basic z */
+#define SS_MEM_MKEY SS_NW                             /* the M of the cached inverse */
 #define SS_MEM_MINV (SS_MEM_MKEY + SS_NDOF * SS_NDOF) /* its inverse */
 #define SS_MEM_VALID (SS_MEM_MINV + SS_NDOF * SS_NDOF)
-#define SS_NMEM (SS_MEM_VALID + 1)
+#define SS_MEM_DIAG (SS_MEM_VALID + 1)                /* 1.0 when that inverse is diagonal */
+#define SS_NMEM (SS_MEM_DIAG + 1)
 
 #include "lcp.h"
 
@@ -114,6 +115,7 @@ typedef struct {
   double h;
   int rigid;
   const double *Minv;              /* row-major */
+  int minv_diag;                   /* Minv is diagonal (its other entries exactly zero) */
   double nu_free[SS_NDOF];
 } ss_ctx;
 
@@ -299,140 +301,154 @@ SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb
                                  double *dnu, int *flip, const int K) {
   const int k = L->k, nr = k + k * K, n = nr + k;
   enum { V = (SS_NDOF + 3) / 4 };
+  int r = 0;  /* unknowns */
   for (int i = 0; i < k; ++i) {
-    if (!zb[nr + i]) continue;
     int nf = 0;
     for (int kk = 0; kk < K; ++kk) nf += zb[k + i * K + kk] != 0;
-    if (!zb[i] || nf == 0) return -2;
+    if (zb[nr + i] && (!zb[i] || nf == 0)) return -2;
+    r += zb[nr + i] ? nf : nf + (zb[i] != 0);
   }
+  if (r > SS_MP) return -2;
   *flip = -1;
   for (int i = 0; i < n; ++i) z[i] = 0.0;
-  ss_v4 Mc[SS_NDOF][V];  /* the columns of Minv, padded */
-  for (int e = 0; e < SS_NDOF; ++e)
-    for (int d = 0; d < 4 * V; ++d) Mc[e][d / 4][d % 4] = d < SS_NDOF ? c->Minv[d * SS_NDOF + e] : 0.0;
-  ss_v4 Lr[SS_NMAX][V], H[SS_NMAX][V];  /* equation rows l_u; h_v = Minv a~_v */
-  double rhs[SS_NMAX];
-  int var[SS_NMAX], eqn_n[SS_NW], first[SS_NW], last[SS_NW], r = 0;
-#define SS_ROW(DST, R_) ss_row(L, (R_), (DST))
-#define SS_MINV(DST, A_) do { for (int v_ = 0; v_ < V; ++v_) (DST)[v_] = (A_)[0][0] * Mc[0][v_]; \
-    for (int e_ = 1; e_ < SS_NDOF; ++e_) { const double ae_ = (A_)[e_ / 4][e_ % 4]; \
-      for (int v_ = 0; v_ < V; ++v_) (DST)[v_] += ae_ * Mc[e_][v_]; } } while (0)
+  if (r == 0) {  /* nothing basic */
+    for (int d = 0; d < SS_NDOF; ++d) dnu[d] = 0.0;
+    return 1;
+  }
+  /* Equation rows l_u (padded vectors over the dofs), and the unknowns' rows a~_v transposed:
+   * At_r[d][v] (padded over v to ld columns, zero beyond r). */
+  const int ld = r <= 8 ? 8 : SS_MP, nq = ld / 4;
+  ss_v4 Lr[SS_MP][V];
+  double AtT[SS_NDOF][SS_MP] __attribute__((aligned(64))), Ht[SS_NDOF][SS_MP] __attribute__((aligned(64)));
+  double rhs[SS_MP];
+  int var[SS_MP], eqn_n[SS_NW], first[SS_NW], last[SS_NW];
+  for (int d = 0; d < SS_NDOF; ++d)
+    for (int q = 0; q < nq; ++q) SS_V4(AtT[d])[q] = (ss_v4){0.0, 0.0, 0.0, 0.0};
+  int u = 0;
+#define SS_PUT(V_, A_) do { for (int d_ = 0; d_ < SS_NDOF; ++d_) AtT[d_][V_] = (A_)[d_ / 4][d_ % 4]; } while (0)
   for (int i = 0; i < k; ++i) {
     const int sliding = zb[nr + i] != 0;
     ss_v4 an[V];
-    SS_ROW(an, i);
+    ss_row(L, i, an);
     eqn_n[i] = -1;
     if (zb[i]) {  /* the normal row; its unknown lambda_i unless the wheel slides */
-      eqn_n[i] = r;
-      for (int v = 0; v < V; ++v) Lr[r][v] = an[v];
-      rhs[r] = -L->q[i];
-      if (!sliding) { var[r] = i; SS_MINV(H[r], an); }
-      else var[r] = -1;  /* (an equation without an unknown of its own: filled below) */
-      ++r;
+      eqn_n[i] = u;
+      for (int v = 0; v < V; ++v) Lr[u][v] = an[v];
+      rhs[u] = -L->q[i];
+      var[u] = sliding ? -1 : i;  /* (sliding: the slot of its first direction, below) */
+      if (!sliding) SS_PUT(u, an);
+      ++u;
     }
     first[i] = -1;
+    ss_v4 a1[V];
     for (int kk = 0; kk < K; ++kk) {
       const int row = k + i * K + kk;
       if (!zb[row]) continue;
       ss_v4 a[V];
-      SS_ROW(a, row);
+      ss_row(L, row, a);
       if (!sliding) {
-        for (int v = 0; v < V; ++v) Lr[r][v] = a[v];
-        rhs[r] = -L->q[row];
-        var[r] = row;
-        SS_MINV(H[r], a);
-        ++r;
+        for (int v = 0; v < V; ++v) Lr[u][v] = a[v];
+        rhs[u] = -L->q[row];
+        var[u] = row;
+        SS_PUT(u, a);
+        ++u;
         continue;
       }
       ss_v4 at[V];
       for (int v = 0; v < V; ++v) at[v] = a[v] + an[v];
       if (first[i] < 0) {  /* its unknown takes the normal row's slot */
         first[i] = row;
+        for (int v = 0; v < V; ++v) a1[v] = a[v];
         var[eqn_n[i]] = row;
-        SS_MINV(H[eqn_n[i]], at);
+        SS_PUT(eqn_n[i], at);
       } else {
-        ss_v4 a1[V];
-        SS_ROW(a1, first[i]);
-        for (int v = 0; v < V; ++v) Lr[r][v] = a[v] - a1[v];
-        rhs[r] = -(L->q[row] - L->q[first[i]]);
-        var[r] = row;
-        SS_MINV(H[r], at);
-        ++r;
+        for (int v = 0; v < V; ++v) Lr[u][v] = a[v] - a1[v];
+        rhs[u] = -(L->q[row] - L->q[first[i]]);
+        var[u] = row;
+        SS_PUT(u, at);
+        ++u;
       }
     }
-    last[i] = r;  /* the wheel's unknowns: slots eqn_n[i] (or its first direction) .. r - 1 */
+    last[i] = u;  /* the wheel's unknowns: slots eqn_n[i] (or its first direction) .. u - 1 */
   }
-  if (r == 0) {  /* nothing basic */
-    for (int d = 0; d < SS_NDOF; ++d) dnu[d] = 0.0;
-    return 1;
-  }
-  /* R = [l_u . h_v] + compliance: c_i at (normal i, lambda_i), or at (normal i, beta_a) for
-   * each direction of a sliding wheel i. Rows padded to 8 or 16 columns for the LU. */
-  double R[SS_NMAX * SS_NMAX > SS_MP * SS_MP ? SS_NMAX * SS_NMAX : SS_MP * SS_MP] __attribute__((aligned(64)));
-  double y[SS_NMAX > SS_MP ? SS_NMAX : SS_MP] __attribute__((aligned(64)));
-  int piv[SS_NMAX];
-  const int ld = r <= 8 ? 8 : (r <= SS_MP ? SS_MP : r);
-  for (int u = 0; u < r; ++u) {
-    double *Ru = R + u * ld;
-    for (int v = 0; v < r; ++v) {
-      ss_v4 p = Lr[u][0] * H[v][0];
-      for (int q = 1; q < V; ++q) p += Lr[u][q] * H[v][q];
-      Ru[v] = (p[0] + p[1]) + (p[2] + p[3]);
+#undef SS_PUT
+  /* H^T = Minv A~^T (exactly Minv's diagonal times A~^T when Minv is diagonal: the dense sum
+   * would only add exact zeros), then R = L H^T row by row, along the unknowns. */
+  if (c->minv_diag) {
+    for (int d = 0; d < SS_NDOF; ++d) {
+      const double m = c->Minv[d * SS_NDOF + d];
+      for (int q = 0; q < nq; ++q) SS_V4(Ht[d])[q] = SS_V4(AtT[d])[q] * m;
     }
-    for (int v = r; v < ld; ++v) Ru[v] = 0.0;
-    y[u] = rhs[u];
-  }
-  for (int i = 0; i < k; ++i) {
-    const int u = eqn_n[i];
-    if (u < 0) continue;
-    if (!zb[nr + i]) R[u * ld + u] += L->comp[i];  /* lambda_i's own slot */
-    else for (int v = u; v < last[i]; ++v) R[u * ld + v] += L->comp[i];
-  }
-  double rmax = 0.0;
-  if (ld <= SS_MP) {  /* max |R| over the padded rows (vectors; the padding is zero) */
-    ss_v4 mx = {0.0, 0.0, 0.0, 0.0};
-    const ss_v4 sign = {-0.0, -0.0, -0.0, -0.0};
-    for (int u = 0; u < r; ++u)
-      for (int q = 0; q < ld / 4; ++q) {
-        const ss_v4 a = (ss_v4)((ss_m4)SS_V4(R + u * ld)[q] & ~(ss_m4)sign);
-        const ss_m4 gt = a > mx;
-        mx = (ss_v4)((gt & (ss_m4)a) | (~gt & (ss_m4)mx));
-      }
-    rmax = (mx[0] > mx[1] ? mx[0] : mx[1]) > (mx[2] > mx[3] ? mx[2] : mx[3]) ? (mx[0] > mx[1] ? mx[0] : mx[1])
-                                                                            : (mx[2] > mx[3] ? mx[2] : mx[3]);
   } else {
-    for (int i = 0; i < r * ld; ++i) { const double a = fabs(R[i]); if (a > rmax) rmax = a; }
+    for (int d = 0; d < SS_NDOF; ++d) {
+      for (int q = 0; q < nq; ++q) SS_V4(Ht[d])[q] = SS_V4(AtT[0])[q] * c->Minv[d * SS_NDOF];
+      for (int e = 1; e < SS_NDOF; ++e) {
+        const double m = c->Minv[d * SS_NDOF + e];
+        for (int q = 0; q < nq; ++q) SS_V4(Ht[d])[q] += SS_V4(AtT[e])[q] * m;
+      }
+    }
   }
-  int ok;
-  if (ld == 8) ok = ss_lu_padw(r, R, piv, 8);
-  else if (ld == SS_MP) ok = ss_lu_padw(r, R, piv, SS_MP);
-  else ok = ss_lu(r, R, piv);
+  double R[SS_MP * SS_MP] __attribute__((aligned(64)));
+  double y[SS_MP] __attribute__((aligned(64)));
+  int piv[SS_MP];
+  ss_v4 mx = {0.0, 0.0, 0.0, 0.0};
+  const ss_m4 absmask = ~(ss_m4)(ss_v4){-0.0, -0.0, -0.0, -0.0};
+  for (int uu = 0; uu < r; ++uu) {
+    ss_v4 *Ru = SS_V4(R + uu * ld);
+    const double l0 = Lr[uu][0][0];
+    for (int q = 0; q < nq; ++q) Ru[q] = SS_V4(Ht[0])[q] * l0;
+    for (int d = 1; d < SS_NDOF; ++d) {
+      const double ld_ = Lr[uu][d / 4][d % 4];
+      for (int q = 0; q < nq; ++q) Ru[q] += SS_V4(Ht[d])[q] * ld_;
+    }
+    y[uu] = rhs[uu];
+  }
+  /* compliance: c_i at (normal i, lambda_i), or at (normal i, beta_a) for each direction of a
+   * sliding wheel i (lambda_i = sum of them) */
+  for (int i = 0; i < k; ++i) {
+    const int e = eqn_n[i];
+    if (e < 0) continue;
+    if (!zb[nr + i]) R[e * ld + e] += L->comp[i];
+    else for (int v = e; v < last[i]; ++v) R[e * ld + v] += L->comp[i];
+  }
+  for (int uu = 0; uu < r; ++uu)
+    for (int q = 0; q < nq; ++q) {  /* max |R| (the padding is zero) */
+      const ss_v4 a = (ss_v4)((ss_m4)SS_V4(R + uu * ld)[q] & absmask);
+      const ss_m4 gt = a > mx;
+      mx = (ss_v4)((gt & (ss_m4)a) | (~gt & (ss_m4)mx));
+    }
+  const double m01 = mx[0] > mx[1] ? mx[0] : mx[1], m23 = mx[2] > mx[3] ? mx[2] : mx[3];
+  const double rmax = m01 > m23 ? m01 : m23;
+  const int ok = ld == 8 ? ss_lu_padw(r, R, piv, 8) : ss_lu_padw(r, R, piv, SS_MP);
   if (!ok) return 0;
-  for (int u = 0; u < r; ++u) if (!(fabs(R[u * ld + u]) > SS_WARM_PIVOT_TOL * rmax)) return 0;
+  for (int uu = 0; uu < r; ++uu) if (!(fabs(R[uu * ld + uu]) > SS_WARM_PIVOT_TOL * rmax)) return 0;
   if (ld == 8) ss_lu_padw_solve(r, R, piv, y, 8);
-  else if (ld == SS_MP) ss_lu_padw_solve(r, R, piv, y, SS_MP);
-  else ss_lu_solve(r, R, piv, y);
-  /* dnu, then the derived unknowns (lambda and s of the sliding wheels) */
+  else ss_lu_padw_solve(r, R, piv, y, SS_MP);
+  for (int v = r; v < ld; ++v) y[v] = 0.0;
+  /* dnu = H^T y, then the derived unknowns (lambda and s of the sliding wheels) */
   ss_v4 dv[V];
-  for (int q = 0; q < V; ++q) dv[q] = H[0][q] * y[0];
-  for (int v = 1; v < r; ++v)
-    for (int q = 0; q < V; ++q) dv[q] += H[v][q] * y[v];
+#define SS_DNU() do { for (int d_ = 0; d_ < 4 * V; ++d_) { double s_ = 0.0; \
+    if (d_ < SS_NDOF) { ss_v4 p_ = SS_V4(Ht[d_])[0] * SS_V4(y)[0]; \
+      for (int q_ = 1; q_ < nq; ++q_) p_ += SS_V4(Ht[d_])[q_] * SS_V4(y)[q_]; \
+      s_ = (p_[0] + p_[1]) + (p_[2] + p_[3]); } \
+    dv[d_ / 4][d_ % 4] = s_; } } while (0)
+  SS_DNU();
   for (int v = 0; v < r; ++v) z[var[v]] = y[v];
+  int Zb[SS_NMAX], nz = r;  /* the basic z: the unknowns, then lambda and s of the sliding wheels */
+  for (int v = 0; v < r; ++v) Zb[v] = var[v];
   for (int i = 0; i < k; ++i) {
     if (!zb[nr + i]) continue;
     double lam = 0.0;
     for (int kk = 0; kk < K; ++kk) lam += z[k + i * K + kk];
     z[i] = lam;
     ss_v4 a1[V];
-    SS_ROW(a1, first[i]);
+    ss_row(L, first[i], a1);
     ss_v4 p = a1[0] * dv[0];
     for (int q = 1; q < V; ++q) p += a1[q] * dv[q];
     z[nr + i] = -(((p[0] + p[1]) + (p[2] + p[3])) + L->q[first[i]]);
+    Zb[nz++] = i;
+    Zb[nz++] = nr + i;
   }
-  /* the basic z: the unknowns, then lambda and s of the sliding wheels */
-  int Zb[SS_NMAX], nz = r;
-  for (int v = 0; v < r; ++v) Zb[v] = var[v];
-  for (int i = 0; i < k; ++i) if (zb[nr + i]) { Zb[nz++] = i; Zb[nz++] = nr + i; }
   double zmax = 0.0;
   for (int a = 0; a < nz; ++a) { const double v = fabs(z[Zb[a]]); if (v > zmax || v != v) zmax = v; }
   if (!(zmax < INFINITY)) return 0;
@@ -447,9 +463,7 @@ SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb
   if (*flip >= 0) return 0;
   if (clamped) {  /* round-off negatives: z = max(z, 0) and dnu from it */
     for (int v = 0; v < r; ++v) y[v] = y[v] > 0.0 ? y[v] : 0.0;
-    for (int q = 0; q < V; ++q) dv[q] = H[0][q] * y[0];
-    for (int v = 1; v < r; ++v)
-      for (int q = 0; q < V; ++q) dv[q] += H[v][q] * y[v];
+    SS_DNU();
     for (int a = 0; a < nz; ++a) z[Zb[a]] = z[Zb[a]] > 0.0 ? z[Zb[a]] : 0.0;
     for (int v = 0; v < r; ++v) z[var[v]] = y[v];
     for (int i = 0; i < k; ++i) {
@@ -459,9 +473,8 @@ SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb
       z[i] = lam;
     }
   }
+#undef SS_DNU
   for (int d = 0; d < SS_NDOF; ++d) dnu[d] = dv[d / 4][d % 4];
-#undef SS_ROW
-#undef SS_MINV
   return 1;
 }
 
@@ -602,7 +615,8 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
       for (int kk = 0; kk < K; ++kk) wf[kk] += dir[tt * SS_KMAX + kk] * vt[tt];
   }
   double sw = 0.0;  /* the scale of w: its summands */
-#define SS_SCALE(V) do { const double v_ = fabs(V); if (v_ > sw || v_ != v_) sw = v_; } while (0)
+  int nan = 0;
+#define SS_SCALE(V) do { const double v_ = fabs(V); sw = v_ > sw ? v_ : sw; nan |= v_ != v_; } while (0)
   for (int i = 0; i < k; ++i) {
     const double lz = w[i] + L->comp[i] * z[i];
     SS_SCALE(lz); SS_SCALE(L->q[i]);
@@ -620,20 +634,21 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
     w[nr + i] = a + L->q[nr + i];
   }
 #undef SS_SCALE
-  if (!(sw < INFINITY)) return 0;
+  if (nan || !(sw < INFINITY)) return 0;
   const double eps_w = SS_WARM_TOLERANCE * sw;
-  double worst = 1.0, res = 0.0;
-  int bad = 0;
+  double wmin = -eps_w, res = 0.0;  /* the most violated nonbasic w: the first smallest below -eps_w */
+  int bad = 0, fl = -1;
   for (int i = 0; i < n; ++i) {
     const double wi = w[i];
-    if (zb[i]) {
-      if (!(fabs(wi) <= eps_w)) bad = 1;  /* w of a basic z must be zero: round-off trouble */
-    } else if (wi < -eps_w && -wi / eps_w > worst) {
-      worst = -wi / eps_w; *flip = i;
-    }
+    const int basic = zb[i] != 0;
+    bad |= basic & !(fabs(wi) <= eps_w);  /* w of a basic z must be zero: round-off trouble */
+    const int viol = !basic & (wi < wmin);
+    wmin = viol ? wi : wmin;
+    fl = viol ? i : fl;
     const double mi = fabs(z[i] < wi ? z[i] : wi);
-    if (mi > res) res = mi;
+    res = mi > res ? mi : res;
   }
+  *flip = fl;
   if (*flip >= 0 || bad) { if (bad) *flip = -1; return 0; }
   *residual = res;
   return 1;
@@ -785,16 +800,24 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
   c.terms = terms; c.par = par; c.h = par[SS_P_DT]; c.rigid = par[SS_P_RIGID] != 0.0;
   const double h = c.h;
   /* M^-1: the cached one when M is the same as last time, bit for bit. */
+  /* (SS_M_CONSTANT: the packed Function's M is a constant, e.g. body-frame Newton-Euler with the
+   * vehicle baked in: the cached inverse is its inverse, no comparison needed.) */
   double Mcur[SS_NDOF * SS_NDOF], Minv_new[SS_NDOF * SS_NDOF];
-  for (int i = 0; i < SS_NDOF; ++i)
-    for (int j = 0; j < SS_NDOF; ++j) Mcur[i * SS_NDOF + j] = terms[ss_idx_M[i][j]];
-  const int cached = mem[SS_MEM_VALID] != 0.0 &&
-                     memcmp(Mcur, mem + SS_MEM_MKEY, sizeof Mcur) == 0;
+  int cached = mem[SS_MEM_VALID] != 0.0;
+  if (!cached || !SS_M_CONSTANT) {
+    for (int i = 0; i < SS_NDOF; ++i)
+      for (int j = 0; j < SS_NDOF; ++j) Mcur[i * SS_NDOF + j] = terms[ss_idx_M[i][j]];
+    cached = cached && memcmp(Mcur, mem + SS_MEM_MKEY, sizeof Mcur) == 0;
+  }
   if (cached) {
     c.Minv = mem + SS_MEM_MINV;
+    c.minv_diag = mem[SS_MEM_DIAG] != 0.0;
   } else {
     if (!ss_inverse_dof(Mcur, Minv_new)) return 2;
     c.Minv = Minv_new;
+    c.minv_diag = 1;
+    for (int i = 0; i < SS_NDOF; ++i)
+      for (int j = 0; j < SS_NDOF; ++j) c.minv_diag &= i == j || Minv_new[i * SS_NDOF + j] == 0.0;
   }
   /* nu* = nu + h M^-1 (wrench - bias) */
   double rhs[SS_NDOF];
@@ -827,11 +850,11 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
     double z[SS_NMAX], w[SS_NMAX], dnu[SS_NDOF];
     const long maxit = (long)par[SS_P_MAXIT];
     if (par[SS_P_WARM] != 0.0) {
-      for (int i = 0; i < k; ++i) {
-        const double *f = mem + SS_MEM_FLAGS + L.act[i] * SS_NFLAGS;
-        zb[i] = f[0] != 0.0;
-        for (int kk = 0; kk < K; ++kk) zb[k + i * K + kk] = f[1 + kk] != 0.0;
-        zb[nr + i] = f[K + 1] != 0.0;
+      for (int i = 0; i < k; ++i) {  /* bit 0: normal, 1 .. K: friction, K + 1: slack */
+        const unsigned f = (unsigned)mem[SS_MEM_FLAGS + L.act[i]];
+        zb[i] = f & 1u;
+        for (int kk = 0; kk < K; ++kk) zb[k + i * K + kk] = (f >> (1 + kk)) & 1u;
+        zb[nr + i] = (f >> (K + 1)) & 1u;
       }
       ++stats[SS_S_WARM_TRIED];
       int repairs = 0;
@@ -872,10 +895,11 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
       const int wh = L.act[i];
       lam[wh] = z[i];
       /* friction = einsum("ik,ikt->it", beta, directions); zero impulses skipped (exact) */
-      for (int kk = 0; kk < K; ++kk) {
-        const double b = z[k + i * K + kk];
-        if (b == 0.0) continue;
-        for (int tt = 0; tt < SS_NT; ++tt) fric[wh * SS_NT + tt] += b * par[SS_P_DIRS + (wh * SS_NT + tt) * SS_KMAX + kk];
+      for (int tt = 0; tt < SS_NT; ++tt) {  /* (zero impulses add exact zeros) */
+        const double *dir = par + SS_P_DIRS + (wh * SS_NT + tt) * SS_KMAX;
+        double f = 0.0;
+        for (int kk = 0; kk < K; ++kk) f += z[k + i * K + kk] * dir[kk];
+        fric[wh * SS_NT + tt] = f;
       }
       mode[wh] = z[i] <= 0 ? 0 : (z[nr + i] > sthr ? 2 : 1);
     }
@@ -907,17 +931,18 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
   for (int i = 0; i < 3; ++i) x_next[3 + i] = nu_next[i];
 #endif
   /* The step succeeded: remember its basis (inactive wheels: separated) and M^-1. */
-  for (int i = 0; i < SS_NW * SS_NFLAGS; ++i) mem[SS_MEM_FLAGS + i] = 0.0;
+  for (int i = 0; i < SS_NW; ++i) mem[SS_MEM_FLAGS + i] = 0.0;
   for (int i = 0; i < L.k; ++i) {
-    double *f = mem + SS_MEM_FLAGS + L.act[i] * SS_NFLAGS;
-    f[0] = zb[i] != 0;
-    for (int kk = 0; kk < K; ++kk) f[1 + kk] = zb[L.k + i * K + kk] != 0;
-    f[K + 1] = zb[L.nr + i] != 0;
+    unsigned f = zb[i] != 0;
+    for (int kk = 0; kk < K; ++kk) f |= (unsigned)(zb[L.k + i * K + kk] != 0) << (1 + kk);
+    f |= (unsigned)(zb[L.nr + i] != 0) << (K + 1);
+    mem[SS_MEM_FLAGS + L.act[i]] = (double)f;
   }
   if (!cached) {
     memcpy(mem + SS_MEM_MKEY, Mcur, sizeof Mcur);
     memcpy(mem + SS_MEM_MINV, Minv_new, sizeof Minv_new);
     mem[SS_MEM_VALID] = 1.0;
+    mem[SS_MEM_DIAG] = c.minv_diag;
   }
   if (out) {  /* StepInfo: forces = impulses / h; contact forces fn n + sum_t ft_t t_t, in B */
     for (int i = 0; i < SS_NW; ++i) out[SS_O_LAM + i] = lam[i] / h;
