@@ -229,7 +229,8 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
     rows_sets = [(k, _fmt(v["value"]), v["source"]) for k, v in sets.items() if k not in ("wrench_ar_cov",)]
     s = payload["synthesis"]
     cand = [(f"{float(tf):g} s", _fmt(c["k_n"]), _fmt(c["tau_max"]), _fmt(c["worst_case_margin"]),
-             _fmt(c["stable_gain"]), c.get("models_without_full_contact", 0)) for tf, c in s["candidates"].items()]
+             _fmt(c.get("median_margin")), _fmt(c["stable_gain"]), c.get("models_without_full_contact", 0),
+             f"{c.get('passes', 1)} (at k_n = {_fmt(c.get('linearized_at'))})") for tf, c in s["candidates"].items()]
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>symslide gain synthesis</title>"
              f"<style>{_CSS}</style></head><body>",
              "<h1>Gain synthesis: k_n, torque limit, pressure filter</h1>",
@@ -251,8 +252,11 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
                       "Campi-Garatti, 3 decision variables (indicative: non-convex in k_n)")],
                     ["quantity", "value", "meaning"]),
              "<h3>Pressure-filter candidates</h3>",
-             _table(cand, ["filter", "k_n", "tau_max", "worst-case margin (N)", "stable up to k_n",
-                           "models without full contact"])]
+             _table(cand, ["filter", "k_n", "tau_max", "worst-case margin (N)", "median model's margin (N)",
+                           "stable up to k_n", "models without full contact", "passes (last linearization)"]),
+             "<p>Every candidate gets one pass on the loop linearized at k_n = 0.02; only the best is "
+             "re-linearized at its answer and refined, so a losing candidate's margins are first order in "
+             "its gain's change.</p>"]
     if payload["worst_case_margin"] < 0:
         wc = s.get("worst_case_design") or {}
         parts.append("<p class='failed'>The worst-case margin is negative: no gain in the admissible range keeps "
