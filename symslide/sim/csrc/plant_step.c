@@ -598,57 +598,99 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
     }
   }
   }
-  for (int i = 0; i < k; ++i) {  /* w_top = A dnu: J_n dnu, and D dnu as the polygon times J_t dnu */
+  /* w = LM z + q from the structure of LM, and the scale of w (its summands' largest magnitude):
+   * w_top = A dnu (J_n dnu, and D dnu as the polygon times J_t dnu), w_n = w_top + c z_n + q_n,
+   * w_D = w_top + s + q_D (four rows at a time when K is a multiple of 4), w_s = z_n - E^T beta. */
+  double sw = 0.0;
+  int nan = 0;
+#define SS_SCALE(V) do { const double v_ = fabs(V); sw = v_ > sw ? v_ : sw; nan |= v_ != v_; } while (0)
+  const ss_m4 absmask = ~(ss_m4)(ss_v4){-0.0, -0.0, -0.0, -0.0};
+  ss_v4 swv = {0.0, 0.0, 0.0, 0.0};
+  ss_m4 nanv = {0, 0, 0, 0};
+  for (int i = 0; i < k; ++i) {
     double a = 0.0;
     for (int d = 0; d < SS_NDOF; ++d) a += L->At[d * SS_NROWS + i] * dnu[d];
-    w[i] = a;
+    const double lz = a + L->comp[i] * z[i];
+    SS_SCALE(lz); SS_SCALE(L->q[i]);
+    w[i] = lz + L->q[i];
     double vt[SS_NT];
     for (int tt = 0; tt < SS_NT; ++tt) {
       double b = 0.0;
       for (int d = 0; d < SS_NDOF; ++d) b += L->Jt[i][tt][d] * dnu[d];
       vt[tt] = b;
     }
-    const double *dir = L->dir[i];
+    const double *dir = L->dir[i], *qf = L->q + k + i * K, s = z[nr + i];
     double *wf = w + k + i * K;
-    for (int kk = 0; kk < K; ++kk) wf[kk] = dir[kk] * vt[0];
-    for (int tt = 1; tt < SS_NT; ++tt)
-      for (int kk = 0; kk < K; ++kk) wf[kk] += dir[tt * SS_KMAX + kk] * vt[tt];
-  }
-  double sw = 0.0;  /* the scale of w: its summands */
-  int nan = 0;
-#define SS_SCALE(V) do { const double v_ = fabs(V); sw = v_ > sw ? v_ : sw; nan |= v_ != v_; } while (0)
-  for (int i = 0; i < k; ++i) {
-    const double lz = w[i] + L->comp[i] * z[i];
-    SS_SCALE(lz); SS_SCALE(L->q[i]);
-    w[i] = lz + L->q[i];
-    const double s = z[nr + i];
-    double a = z[i];
-    for (int kk = 0; kk < K; ++kk) {
-      const int r = k + i * K + kk;
-      const double lr = w[r] + s;
-      SS_SCALE(lr); SS_SCALE(L->q[r]);
-      w[r] = lr + L->q[r];
-      a -= z[r];
+    if (K % 4 == 0) {
+      for (int q = 0; q < K / 4; ++q) {
+        ss_v4 v = ss_loadu(dir + 4 * q) * vt[0];
+        for (int tt = 1; tt < SS_NT; ++tt) v += ss_loadu(dir + tt * SS_KMAX + 4 * q) * vt[tt];
+        const ss_v4 lr = v + s, qv = ss_loadu(qf + 4 * q);
+        const ss_v4 alr = (ss_v4)((ss_m4)lr & absmask), aq = (ss_v4)((ss_m4)qv & absmask);
+        ss_m4 gt = alr > swv;
+        swv = (ss_v4)((gt & (ss_m4)alr) | (~gt & (ss_m4)swv));
+        gt = aq > swv;
+        swv = (ss_v4)((gt & (ss_m4)aq) | (~gt & (ss_m4)swv));
+        nanv |= (lr != lr) | (qv != qv);
+        ss_storeu(wf + 4 * q, lr + qv);
+      }
+    } else {
+      for (int kk = 0; kk < K; ++kk) {
+        double v = dir[kk] * vt[0];
+        for (int tt = 1; tt < SS_NT; ++tt) v += dir[tt * SS_KMAX + kk] * vt[tt];
+        const double lr = v + s;
+        SS_SCALE(lr); SS_SCALE(qf[kk]);
+        wf[kk] = lr + qf[kk];
+      }
     }
-    SS_SCALE(a);
-    w[nr + i] = a + L->q[nr + i];
+    double b = z[i];
+    for (int kk = 0; kk < K; ++kk) b -= z[k + i * K + kk];
+    SS_SCALE(b);
+    w[nr + i] = b + L->q[nr + i];
   }
 #undef SS_SCALE
+  for (int l = 0; l < 4; ++l) { sw = swv[l] > sw ? swv[l] : sw; nan |= nanv[l] != 0; }
   if (nan || !(sw < INFINITY)) return 0;
+  /* The checks, four rows at a time: basic |w| <= eps_w, nonbasic w >= -eps_w (the most
+   * violated: the first smallest), and the residual max |min(z, w)|. */
   const double eps_w = SS_WARM_TOLERANCE * sw;
-  double wmin = -eps_w, res = 0.0;  /* the most violated nonbasic w: the first smallest below -eps_w */
-  int bad = 0, fl = -1;
-  for (int i = 0; i < n; ++i) {
+  const ss_v4 epsv = {eps_w, eps_w, eps_w, eps_w}, negv = -epsv;
+  const ss_v4 inf = {INFINITY, INFINITY, INFINITY, INFINITY};
+  ss_m4 badv = {0, 0, 0, 0};
+  ss_v4 minv = inf, resv = {0.0, 0.0, 0.0, 0.0};
+  int i = 0;
+  for (; i + 4 <= n; i += 4) {
+    const ss_v4 wv = ss_loadu(w + i), zv = ss_loadu(z + i);
+    const ss_m4 bm = {-(long long)(zb[i] != 0), -(long long)(zb[i + 1] != 0), -(long long)(zb[i + 2] != 0),
+                      -(long long)(zb[i + 3] != 0)};
+    const ss_v4 aw = (ss_v4)((ss_m4)wv & absmask);
+    badv |= bm & ~(aw <= epsv);
+    const ss_m4 viol = ~bm & (wv < negv) & (wv < minv);
+    minv = (ss_v4)((viol & (ss_m4)wv) | (~viol & (ss_m4)minv));
+    const ss_m4 zl = zv < wv;
+    const ss_v4 mn = (ss_v4)((zl & (ss_m4)zv) | (~zl & (ss_m4)wv));
+    const ss_v4 amn = (ss_v4)((ss_m4)mn & absmask);
+    const ss_m4 gt = amn > resv;
+    resv = (ss_v4)((gt & (ss_m4)amn) | (~gt & (ss_m4)resv));
+  }
+  int bad = 0;
+  double wmin = INFINITY, res = 0.0;
+  for (int l = 0; l < 4; ++l) {
+    bad |= badv[l] != 0;
+    wmin = minv[l] < wmin ? minv[l] : wmin;
+    res = resv[l] > res ? resv[l] : res;
+  }
+  for (; i < n; ++i) {
     const double wi = w[i];
     const int basic = zb[i] != 0;
     bad |= basic & !(fabs(wi) <= eps_w);  /* w of a basic z must be zero: round-off trouble */
-    const int viol = !basic & (wi < wmin);
-    wmin = viol ? wi : wmin;
-    fl = viol ? i : fl;
+    wmin = !basic & (wi < -eps_w) & (wi < wmin) ? wi : wmin;
     const double mi = fabs(z[i] < wi ? z[i] : wi);
     res = mi > res ? mi : res;
   }
-  *flip = fl;
+  *flip = -1;
+  if (wmin < -eps_w)
+    for (int j = 0; j < n; ++j) if (!zb[j] && w[j] == wmin) { *flip = j; break; }
   if (*flip >= 0 || bad) { if (bad) *flip = -1; return 0; }
   *residual = res;
   return 1;
