@@ -73,8 +73,8 @@ static void ss_lu_solve(int n, const double *lu, const int *piv, double *bx) {
 typedef double ss_v4 __attribute__((vector_size(32)));
 typedef long long ss_m4 __attribute__((vector_size(32)));
 #define SS_V4(p) ((ss_v4 *)__builtin_assume_aligned((p), 32))
-static inline ss_v4 ss_loadu(const double *p) { ss_v4 v; __builtin_memcpy(&v, p, sizeof v); return v; }
-static inline void ss_storeu(double *p, ss_v4 v) { __builtin_memcpy(p, &v, sizeof v); }
+SS_INLINE ss_v4 ss_loadu(const double *p) { ss_v4 v; __builtin_memcpy(&v, p, sizeof v); return v; }
+SS_INLINE void ss_storeu(double *p, ss_v4 v) { __builtin_memcpy(p, &v, sizeof v); }
 static const ss_m4 ss_keep_after[4] = {{0, -1, -1, -1}, {0, 0, -1, -1}, {0, 0, 0, -1}, {0, 0, 0, 0}};
 /* ss_lu_padw: rows padded to LD columns (LD = 8 or 16, a compile-time constant: the row
  * updates are LD / 4 vector operations); ss_lu_pad: LD = SS_MP. */

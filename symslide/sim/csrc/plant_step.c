@@ -297,14 +297,14 @@ SS_INLINE void ss_delta_nu(const ss_ctx *c, const ss_lcp *L, const double *z, do
  * Returns 1 with z and dnu set; 0 when the basis fails (a basic z negative beyond round-off:
  * *flip its index; singular: *flip = -1); -2 when a slack is basic without its normal or any
  * friction direction (the full system is solved instead). */
-SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb, double *z,
-                                 double *dnu, int *flip, const int K) {
+SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb, const unsigned *wm,
+                                 double *z, double *dnu, int *flip, const int K) {
   const int k = L->k, nr = k + k * K, n = nr + k;
   enum { V = (SS_NDOF + 3) / 4 };
+  const unsigned fmask = (1u << K) - 1u;
   int r = 0;  /* unknowns */
   for (int i = 0; i < k; ++i) {
-    int nf = 0;
-    for (int kk = 0; kk < K; ++kk) nf += zb[k + i * K + kk] != 0;
+    const int nf = __builtin_popcount((wm[i] >> 1) & fmask);
     if (zb[nr + i] && (!zb[i] || nf == 0)) return -2;
     r += zb[nr + i] ? nf : nf + (zb[i] != 0);
   }
@@ -341,9 +341,8 @@ SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb
     }
     first[i] = -1;
     ss_v4 a1[V];
-    for (int kk = 0; kk < K; ++kk) {
-      const int row = k + i * K + kk;
-      if (!zb[row]) continue;
+    for (unsigned fb = (wm[i] >> 1) & fmask; fb; fb &= fb - 1) {  /* the basic directions, in order */
+      const int row = k + i * K + __builtin_ctz(fb);
       ss_v4 a[V];
       ss_row(L, row, a);
       if (!sliding) {
@@ -438,8 +437,8 @@ SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb
   for (int v = 0; v < r; ++v) Zb[v] = var[v];
   for (int i = 0; i < k; ++i) {
     if (!zb[nr + i]) continue;
-    double lam = 0.0;
-    for (int kk = 0; kk < K; ++kk) lam += z[k + i * K + kk];
+    double lam = 0.0;  /* (over the basic directions: the others are exact zeros) */
+    for (unsigned fb = (wm[i] >> 1) & fmask; fb; fb &= fb - 1) lam += z[k + i * K + __builtin_ctz(fb)];
     z[i] = lam;
     ss_v4 a1[V];
     ss_row(L, first[i], a1);
@@ -469,7 +468,7 @@ SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb
     for (int i = 0; i < k; ++i) {
       if (!zb[nr + i]) continue;
       double lam = 0.0;
-      for (int kk = 0; kk < K; ++kk) lam += z[k + i * K + kk];
+      for (unsigned fb = (wm[i] >> 1) & fmask; fb; fb &= fb - 1) lam += z[k + i * K + __builtin_ctz(fb)];
       z[i] = lam;
     }
   }
@@ -485,10 +484,10 @@ SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb
  * w_top = A dnu + [compliance z_n; E s] + q_top, w_s = z_n - E^T beta.
  * Returns 1 when it verifies; else 0 with *flip the most violated index (relative to its
  * tolerance), or -1 when the basis is singular or the trouble is not a sign. */
-SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, double *z,
+SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, const unsigned *wm, double *z,
                                double *w, double *dnu, double *residual, int *flip, const int K) {
   const int k = L->k, nr = k + k * K, n = nr + k;
-  const int reduced = ss_solve_reduced_k(c, L, zb, z, dnu, flip, K);
+  const int reduced = ss_solve_reduced_k(c, L, zb, wm, z, dnu, flip, K);
   if (reduced == 0) return 0;
   if (reduced < 0) {  /* the full system */
   int Z[SS_NMAX], m = 0;
@@ -700,14 +699,18 @@ SS_INLINE int ss_solve_basis_k(const ss_ctx *c, const ss_lcp *L, const int *zb, 
  * most violated complementary pair (a wheel that loads or lifts, a slip direction that turns).
  * Whatever is accepted has verified to round-off, so it solves this step's LCP; otherwise
  * Lemke runs. zb is updated to the accepted basis. */
-SS_INLINE int ss_try_basis_k(const ss_ctx *c, const ss_lcp *L, int *zb, double *z, double *w,
-                             double *dnu, double *residual, int *repairs, int max_repairs,
+SS_INLINE int ss_try_basis_k(const ss_ctx *c, const ss_lcp *L, int *zb, unsigned *wm, double *z,
+                             double *w, double *dnu, double *residual, int *repairs, int max_repairs,
                              const int K) {
+  const int k = L->k, nr = k + k * K;
   for (int pass = 0; pass <= max_repairs; ++pass) {
     int flip;
-    if (ss_solve_basis_k(c, L, zb, z, w, dnu, residual, &flip, K)) { *repairs = pass; return 1; }
+    if (ss_solve_basis_k(c, L, zb, wm, z, w, dnu, residual, &flip, K)) { *repairs = pass; return 1; }
     if (flip < 0) return 0;
     zb[flip] = !zb[flip];
+    if (flip < k) wm[flip] ^= 1u;  /* (the wheel masks follow zb) */
+    else if (flip < nr) wm[(flip - k) / K] ^= 1u << (1 + (flip - k) % K);
+    else wm[flip - nr] ^= 1u << (K + 1);
   }
   return 0;
 }
@@ -879,6 +882,7 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
   long iterations = 0;
   int mode[SS_NW], warm_ok = 0;
   int zb[SS_NMAX];
+  unsigned wm[SS_NW];  /* the warm basis as a bit mask per LCP wheel (as in mem) */
   ss_lcp L;
   L.k = 0;
   for (int i = 0; i < SS_NW; ++i) { lam[i] = 0.0; mode[i] = 0; }
@@ -893,7 +897,7 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
     const long maxit = (long)par[SS_P_MAXIT];
     if (par[SS_P_WARM] != 0.0) {
       for (int i = 0; i < k; ++i) {  /* bit 0: normal, 1 .. K: friction, K + 1: slack */
-        const unsigned f = (unsigned)mem[SS_MEM_FLAGS + L.act[i]];
+        const unsigned f = wm[i] = (unsigned)mem[SS_MEM_FLAGS + L.act[i]];
         zb[i] = f & 1u;
         for (int kk = 0; kk < K; ++kk) zb[k + i * K + kk] = (f >> (1 + kk)) & 1u;
         zb[nr + i] = (f >> (K + 1)) & 1u;
@@ -905,7 +909,7 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
       /* Rigid contact with friction can have several LCP solutions (the matrix is not
        * monotone) and a repaired basis may be another one than Lemke's: rigid contact tries
        * the previous basis only. */
-      warm_ok = ss_try_basis_k(&c, &L, zb, z, w, dnu, &residual, &repairs, c.rigid ? 0 : SS_WARM_REPAIRS, K);
+      warm_ok = ss_try_basis_k(&c, &L, zb, wm, z, w, dnu, &residual, &repairs, c.rigid ? 0 : SS_WARM_REPAIRS, K);
       if (warm_ok && repairs) ++stats[SS_S_REPAIRED];
       if (!warm_ok) memcpy(zb, zb0, sizeof(int) * n);
     }
@@ -975,9 +979,12 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
   /* The step succeeded: remember its basis (inactive wheels: separated) and M^-1. */
   for (int i = 0; i < SS_NW; ++i) mem[SS_MEM_FLAGS + i] = 0.0;
   for (int i = 0; i < L.k; ++i) {
-    unsigned f = zb[i] != 0;
-    for (int kk = 0; kk < K; ++kk) f |= (unsigned)(zb[L.k + i * K + kk] != 0) << (1 + kk);
-    f |= (unsigned)(zb[L.nr + i] != 0) << (K + 1);
+    unsigned f = wm[i];  /* the accepted warm basis' masks; else from zb (Lemke's) */
+    if (!warm_ok) {
+      f = zb[i] != 0;
+      for (int kk = 0; kk < K; ++kk) f |= (unsigned)(zb[L.k + i * K + kk] != 0) << (1 + kk);
+      f |= (unsigned)(zb[L.nr + i] != 0) << (K + 1);
+    }
     mem[SS_MEM_FLAGS + L.act[i]] = (double)f;
   }
   if (!cached) {
