@@ -330,9 +330,11 @@ static int ss_lemke(int n, const double *M, const double *q, double mabs, double
         for (i = 0; i < n; ++i) xv[basis[i]] = xb[i];
       }
       for (i = 0; i < n; ++i) { double v = xv[n + i]; z[i] = v > 0.0 ? v : (v != v ? v : 0.0); }
+      int nzj[SS_NMAX], nnz = 0;  /* w = M z + q over the nonzero z (zeros add exact zeros) */
+      for (j = 0; j < n; ++j) { nzj[nnz] = j; nnz += z[j] != 0.0; }
       for (i = 0; i < n; ++i) {
         double s = 0.0;
-        for (j = 0; j < n; ++j) s += M[i * n + j] * z[j];
+        for (int t = 0; t < nnz; ++t) s += M[i * n + nzj[t]] * z[nzj[t]];
         w[i] = s + q[i];
       }
       for (i = 0; i < n; ++i) zbasic[i] = 0;

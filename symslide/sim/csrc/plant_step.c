@@ -1107,18 +1107,19 @@ typedef struct {
   double *mem, *Xout, *out;
   int64_t *status;
   int avx2, nthreads;
-  int64_t next[SS_MAXT], end[SS_MAXT]; /* each thread's home chunk: next vehicle (atomic), end */
+  struct { int64_t next, end; char pad[48]; } chunk[SS_MAXT] __attribute__((aligned(64)));
+      /* each thread's home chunk: next vehicle (atomic), end; one cache line each (no false sharing) */
 } ss_batch_job;
 
 /* Thread tid works through its home chunk (so a vehicle's data stays in one core's cache from
  * call to call), then takes blocks left in the other chunks (load balance). */
 static void ss_work(ss_batch_job *J, int tid, int64_t *stats) {
   for (int c = 0; c < J->nthreads; ++c) {
-   const int chunk = (tid + c) % J->nthreads;
+   const int ch = (tid + c) % J->nthreads;
    for (;;) {
-    const int64_t b0 = __atomic_fetch_add(&J->next[chunk], SS_BLOCK, __ATOMIC_RELAXED);
-    if (b0 >= J->end[chunk]) break;
-    const int64_t b1 = b0 + SS_BLOCK < J->end[chunk] ? b0 + SS_BLOCK : J->end[chunk];
+    const int64_t b0 = __atomic_fetch_add(&J->chunk[ch].next, SS_BLOCK, __ATOMIC_RELAXED);
+    if (b0 >= J->chunk[ch].end) break;
+    const int64_t b1 = b0 + SS_BLOCK < J->chunk[ch].end ? b0 + SS_BLOCK : J->chunk[ch].end;
     for (int64_t b = b0; b < b1; ++b) {
       double xa[SS_NX], xb[SS_NX];
       const double *wr = J->W + b * SS_NDOF, *par = J->P + b * SS_NP;
@@ -1238,7 +1239,7 @@ SYMSLIDE_EXPORT int64_t ss_batch(int64_t B, int64_t n_steps, const double *X, co
   if (threads > SS_MAXT) threads = SS_MAXT;
   if (threads > (B + SS_BLOCK - 1) / SS_BLOCK) threads = B > 0 ? (B + SS_BLOCK - 1) / SS_BLOCK : 1;
   int64_t st[SS_NSTATS] = {0};
-  J.nthreads = 1; J.next[0] = 0; J.end[0] = B;
+  J.nthreads = 1; J.chunk[0].next = 0; J.chunk[0].end = B;
   if (threads == 1) {
     ss_work(&J, 0, st);
     for (int s = 0; s < SS_NSTATS; ++s) stats[s] += st[s];
@@ -1257,7 +1258,7 @@ SYMSLIDE_EXPORT int64_t ss_batch(int64_t B, int64_t n_steps, const double *X, co
   pthread_mutex_lock(&ss_pool.lock);
   const int used = ss_pool_grow((int)threads);
   J.nthreads = used;
-  for (int t = 0; t < used; ++t) { J.next[t] = B * t / used; J.end[t] = B * (t + 1) / used; }
+  for (int t = 0; t < used; ++t) { J.chunk[t].next = B * t / used; J.chunk[t].end = B * (t + 1) / used; }
   ss_pool.job = &J;
   ss_pool.active = used - 1;
   __atomic_store_n(&ss_pool.pending, used - 1, __ATOMIC_RELEASE);
