@@ -125,6 +125,55 @@ SS_INLINE void ss_lu_padw_solve(int m, const double *restrict lu, const int *res
   }
 }
 
+/* ss_lu_padw and ss_lu_padw_solve in one pass for one right-hand side, carried in column m of
+ * the padded rows (m < LD): the elimination updates it as the forward substitution would (the
+ * same operations in the same order: row r's entry minus its factors times the pivot rows'
+ * entries, the row swaps applied as they happen), then back substitution into y. Returns 0
+ * when singular (an exact zero pivot); the U diagonal is left in a for the caller's checks,
+ * which must come before ss_back_padw. */
+SS_INLINE int ss_gauss_padw(int m, double *restrict a, const int LD) {
+  const int nq = (m + 1 + 3) / 4;  /* the columns of the matrix and the right-hand side */
+  for (int c = 0; c < m; ++c) {
+    int p = c;
+    double best = fabs(a[c * LD + c]);
+    for (int r = c + 1; r < m; ++r) {
+      const double v = fabs(a[r * LD + c]);
+      const int gt = v > best;
+      p = gt ? r : p;
+      best = gt ? v : best;
+    }
+    if (!(best > 0.0)) return 0;
+    if (p != c) {
+      ss_v4 *vc = SS_V4(a + c * LD), *vp = SS_V4(a + p * LD);
+      for (int q = 0; q < nq; ++q) { const ss_v4 t = vc[q]; vc[q] = vp[q]; vp[q] = t; }
+    }
+    const ss_v4 *vc = SS_V4(a + c * LD);
+    const int q0 = c / 4;
+    ss_v4 prow[SS_MP / 4];
+    for (int q = 0; q < LD / 4; ++q)
+      prow[q] = (ss_v4)((ss_m4)vc[q] & (q < q0 ? ss_keep_after[3] : q == q0 ? ss_keep_after[c % 4] : ~ss_keep_after[3]));
+    const double d = a[c * LD + c];
+    for (int r = c + 1; r < m; ++r) {
+      double *ar = a + r * LD;
+      const double f = ar[c] / d;
+      if (f != 0.0) {
+        ss_v4 *vr = SS_V4(ar);
+        for (int q = 0; q < LD / 4; ++q) vr[q] -= f * prow[q];
+      }
+      ar[c] = f;
+    }
+  }
+  return 1;
+}
+
+SS_INLINE void ss_back_padw(int m, const double *restrict a, double *restrict y, const int LD) {
+  for (int r = m - 1; r >= 0; --r) {
+    double s = a[r * LD + m];
+    for (int j = r + 1; j < m; ++j) s -= a[r * LD + j] * y[j];
+    y[r] = s / a[r * LD + r];
+  }
+}
+
 SS_INLINE int ss_lu_pad(int m, double *restrict a, int *restrict piv) { return ss_lu_padw(m, a, piv, SS_MP); }
 SS_INLINE void ss_lu_pad_solve(int m, const double *restrict lu, const int *restrict piv, double *restrict bx) {
   ss_lu_padw_solve(m, lu, piv, bx, SS_MP);
@@ -303,16 +352,15 @@ static int ss_lemke(int n, const double *M, const double *q, double mabs, double
         Zl[p] = i; p += zi;
       }
       for (j = 0; j < 2 * n + 1; ++j) xv[j] = 0.0;
-      if (complementary && p <= SS_MP) {
+      if (complementary && p < SS_MP) {  /* (the right-hand side in column p) */
         double Mzz[SS_MP * SS_MP] __attribute__((aligned(64))), y[SS_MP];
         for (int a = 0; a < p; ++a) {
           for (int c = 0; c < p; ++c) Mzz[a * SS_MP + c] = M[Zl[a] * n + Zl[c]];
-          for (int c = p; c < SS_MP; ++c) Mzz[a * SS_MP + c] = 0.0;
-          y[a] = -q[Zl[a]];
+          Mzz[a * SS_MP + p] = -q[Zl[a]];
+          for (int c = p + 1; c < SS_MP; ++c) Mzz[a * SS_MP + c] = 0.0;
         }
-        for (int a = p; a < SS_MP; ++a) y[a] = 0.0;
-        if (p == 0 || ss_lu_pad(p, Mzz, piv)) {
-          ss_lu_pad_solve(p, Mzz, piv, y);
+        if (p == 0 || ss_gauss_padw(p, Mzz, SS_MP)) {
+          ss_back_padw(p, Mzz, y, SS_MP);
           for (int a = 0; a < p; ++a) xv[n + Zl[a]] = y[a];
         } else {
           for (i = 0; i < n; ++i) xv[basis[i]] = b[i];

@@ -308,7 +308,7 @@ SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb
     if (zb[nr + i] && (!zb[i] || nf == 0)) return -2;
     r += zb[nr + i] ? nf : nf + (zb[i] != 0);
   }
-  if (r > SS_MP) return -2;
+  if (r >= SS_MP) return -2;
   *flip = -1;
   for (int i = 0; i < n; ++i) z[i] = 0.0;
   if (r == 0) {  /* nothing basic */
@@ -317,7 +317,7 @@ SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb
   }
   /* Equation rows l_u (padded vectors over the dofs), and the unknowns' rows a~_v transposed:
    * At_r[d][v] (padded over v to ld columns, zero beyond r). */
-  const int ld = r <= 8 ? 8 : SS_MP, nq = ld / 4;
+  const int ld = r < 8 ? 8 : SS_MP, nq = ld / 4;  /* (r < ld: the right-hand side in column r) */
   ss_v4 Lr[SS_MP][V];
   double AtT[SS_NDOF][SS_MP] __attribute__((aligned(64))), Ht[SS_NDOF][SS_MP] __attribute__((aligned(64)));
   double rhs[SS_MP];
@@ -389,7 +389,6 @@ SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb
   }
   double R[SS_MP * SS_MP] __attribute__((aligned(64)));
   double y[SS_MP] __attribute__((aligned(64)));
-  int piv[SS_MP];
   ss_v4 mx = {0.0, 0.0, 0.0, 0.0};
   const ss_m4 absmask = ~(ss_m4)(ss_v4){-0.0, -0.0, -0.0, -0.0};
   for (int uu = 0; uu < r; ++uu) {
@@ -418,11 +417,12 @@ SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb
     }
   const double m01 = mx[0] > mx[1] ? mx[0] : mx[1], m23 = mx[2] > mx[3] ? mx[2] : mx[3];
   const double rmax = m01 > m23 ? m01 : m23;
-  const int ok = ld == 8 ? ss_lu_padw(r, R, piv, 8) : ss_lu_padw(r, R, piv, SS_MP);
+  for (int uu = 0; uu < r; ++uu) R[uu * ld + r] = y[uu];
+  const int ok = ld == 8 ? ss_gauss_padw(r, R, 8) : ss_gauss_padw(r, R, SS_MP);
   if (!ok) return 0;
   for (int uu = 0; uu < r; ++uu) if (!(fabs(R[uu * ld + uu]) > SS_WARM_PIVOT_TOL * rmax)) return 0;
-  if (ld == 8) ss_lu_padw_solve(r, R, piv, y, 8);
-  else ss_lu_padw_solve(r, R, piv, y, SS_MP);
+  if (ld == 8) ss_back_padw(r, R, y, 8);
+  else ss_back_padw(r, R, y, SS_MP);
   for (int v = r; v < ld; ++v) y[v] = 0.0;
   /* dnu = H^T y, then the derived unknowns (lambda and s of the sliding wheels) */
   ss_v4 dv[V];
