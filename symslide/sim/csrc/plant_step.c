@@ -297,27 +297,14 @@ SS_INLINE void ss_delta_nu(const ss_ctx *c, const ss_lcp *L, const double *z, do
  * Returns 1 with z and dnu set; 0 when the basis fails (a basic z negative beyond round-off:
  * *flip its index; singular: *flip = -1); -2 when a slack is basic without its normal or any
  * friction direction (the full system is solved instead). */
-SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb, const unsigned *wm,
-                                 double *z, double *dnu, int *flip, const int K) {
-  const int k = L->k, nr = k + k * K, n = nr + k;
+SS_INLINE int ss_reduced_solve_ld(const ss_ctx *c, const ss_lcp *L, const int *zb, const unsigned *wm,
+                                  double *z, double *dnu, int *flip, const int K, const int r, const int ld) {
+  const int k = L->k, nr = k + k * K;
   enum { V = (SS_NDOF + 3) / 4 };
   const unsigned fmask = (1u << K) - 1u;
-  int r = 0;  /* unknowns */
-  for (int i = 0; i < k; ++i) {
-    const int nf = __builtin_popcount((wm[i] >> 1) & fmask);
-    if (zb[nr + i] && (!zb[i] || nf == 0)) return -2;
-    r += zb[nr + i] ? nf : nf + (zb[i] != 0);
-  }
-  if (r >= SS_MP) return -2;
-  *flip = -1;
-  for (int i = 0; i < n; ++i) z[i] = 0.0;
-  if (r == 0) {  /* nothing basic */
-    for (int d = 0; d < SS_NDOF; ++d) dnu[d] = 0.0;
-    return 1;
-  }
   /* Equation rows l_u (padded vectors over the dofs), and the unknowns' rows a~_v transposed:
    * At_r[d][v] (padded over v to ld columns, zero beyond r). */
-  const int ld = r < 8 ? 8 : SS_MP, nq = ld / 4;  /* (r < ld: the right-hand side in column r) */
+  const int nq = ld / 4;
   ss_v4 Lr[SS_MP][V];
   double AtT[SS_NDOF][SS_MP] __attribute__((aligned(64))), Ht[SS_NDOF][SS_MP] __attribute__((aligned(64)));
   double rhs[SS_MP];
@@ -340,7 +327,7 @@ SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb
       ++u;
     }
     first[i] = -1;
-    ss_v4 a1[V];
+    ss_v4 a1[V] = {{0.0}};
     for (unsigned fb = (wm[i] >> 1) & fmask; fb; fb &= fb - 1) {  /* the basic directions, in order */
       const int row = k + i * K + __builtin_ctz(fb);
       ss_v4 a[V];
@@ -476,6 +463,31 @@ SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb
   for (int d = 0; d < SS_NDOF; ++d) dnu[d] = dv[d / 4][d % 4];
   return 1;
 }
+
+/* The entry point of the reduced solve: the basis' shape, then the body for its padded width. */
+SS_INLINE int ss_solve_reduced_k(const ss_ctx *c, const ss_lcp *L, const int *zb, const unsigned *wm,
+                                 double *z, double *dnu, int *flip, const int K) {
+  const int k = L->k, nr = k + k * K, n = nr + k;
+  enum { V = (SS_NDOF + 3) / 4 };
+  const unsigned fmask = (1u << K) - 1u;
+  int r = 0;  /* unknowns */
+  for (int i = 0; i < k; ++i) {
+    const int nf = __builtin_popcount((wm[i] >> 1) & fmask);
+    if (zb[nr + i] && (!zb[i] || nf == 0)) return -2;
+    r += zb[nr + i] ? nf : nf + (zb[i] != 0);
+  }
+  if (r >= SS_MP) return -2;
+  *flip = -1;
+  for (int i = 0; i < n; ++i) z[i] = 0.0;
+  if (r == 0) {  /* nothing basic */
+    for (int d = 0; d < SS_NDOF; ++d) dnu[d] = 0.0;
+    return 1;
+  }
+  /* (r < ld: the right-hand side in column r; ld a compile-time constant in each copy) */
+  return r < 8 ? ss_reduced_solve_ld(c, L, zb, wm, z, dnu, flip, K, r, 8)
+               : ss_reduced_solve_ld(c, L, zb, wm, z, dnu, flip, K, r, SS_MP);
+}
+
 
 /* One complementary basis ``zb`` (1 where z is basic): solve its linear system and verify every
  * complementarity condition to round-off, in each quantity's own units: basic z >= -tol max|z|,
