@@ -177,6 +177,24 @@ def test_stiff_monte_carlo_vehicle_lemke_agrees():
     assert cp.stats["lemke"] == 400 and cp.stats["pivots"] > 4000, cp.stats
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("angles", [(45.0, 135.0, 225.0, 315.0), (0.0, 60.0, 120.0, 180.0, 240.0, 300.0)])
+def test_four_and_six_wheels_compliant_agree(angles):
+    # More wheels: larger warm bases (six wheels can exceed the reduced solve's 15 unknowns and
+    # take the full basis system). Compliant contact only: with four or more rigid wheels the
+    # normal impulses are statically indeterminate and the LCP has several solutions (the warm
+    # start and Lemke may pick different ones, before and after the current solver alike).
+    contact = ContactParams(mode="compliant", stiffness=3e3, damping=40.0, mu_roll=0.1, mu_lateral=0.08)
+    py, cp = _pair(SpatialPlant, EndEffector(0.084, 0.3, angles), surface=CEILING, contact=contact)
+    x0 = py.resting_state(tilt=(0.02, -0.03), standoff=0.001)
+
+    def push(k, x):
+        return np.array([0.6 * np.sin(k * 4e-3), 0.3, WEIGHT + 10.0, 0.0, 0.0, 0.1 * np.sin(k * 3e-3)])
+
+    _run_both(py, cp, x0, push, 600)
+    assert cp.stats["warm_accepted"] > 0.9 * cp.stats["warm_tried"]
+
+
 # --- step_many, warm start, batches ----------------------------------------------------------
 def _ceiling_push(mode="compliant", **kw):
     contact = ContactParams(mode=mode, stiffness=1e3, damping=40.0, **kw)

@@ -16,8 +16,11 @@ parameters, validation, ``resting_state``, ``rotation``) whose ``step`` runs in 
   and ``lcp.lemke``/``solve_lcp`` (lexicographic pivoting, the tie-tolerance retries, the
   verification), and the plants' ``_integrate``;
 * a warm start tries the previous step's complementary basis first: the linear system of that
-  basis is solved and every complementarity condition verified to round-off
-  (``WARM_TOLERANCE`` relative to the problem's scale); only if that fails does Lemke run.
+  basis is solved (reduced by the sliding wheels' slacks: a sliding wheel's normal impulse is
+  the sum of its basic friction impulses) and every complementarity condition of the full LCP
+  verified to round-off (``WARM_TOLERANCE`` relative to the problem's scale); only if that
+  fails does Lemke run. The results agree with the Python plant to round-off, not bit for bit
+  (other summation orders).
 
 ``step_many(x, wrench, n)`` holds the wrench for n steps inside C. :class:`BatchedPlant`
 advances B independent vehicles (one vehicle, surface and time step: the plant bakes them into

@@ -11,11 +11,16 @@
  *   ContactProblem._reduced
  *   *Plant._integrate      semi-implicit Euler, exact quaternion exponential (spatial)
  * plus a warm start: the previous step's complementary basis is tried first (its linear system
- * solved, the complementarity conditions verified to round-off); Lemke runs only when it fails.
+ * solved, reduced by the sliding wheels' slacks to r = m - 2 |sliding| unknowns, and every
+ * complementarity condition of the full LCP verified to round-off); Lemke runs only when it
+ * fails. The friction rows' q and w are the polygon times the slip velocity J_t v (D's rows are
+ * built only for Lemke and the full basis system).
  *
- * Per instance, a small memory (SS_NMEM doubles) carries the warm-start basis and M^-1 with the
- * M it was computed from: M is reused bit for bit when the packed terms give the same M again
- * (body-frame Newton-Euler: M is constant), so the inverse is exactly the one computed before.
+ * Per instance, a small memory (SS_NMEM doubles) carries the warm-start basis (a bit mask per
+ * wheel) and M^-1 with the M it was computed from: M is reused bit for bit when the packed terms
+ * give the same M again (body-frame Newton-Euler: M is constant; when the generator sees the
+ * packed M is a constant, SS_M_CONSTANT, it is not even compared), so the inverse is exactly the
+ * one computed before; a diagonal inverse is used as such (the dense sums would add exact zeros).
  *
  * Fixed-size stack buffers (SS_NW <= 6 wheels, SS_KMAX = 8 friction directions); no malloc.
  */
