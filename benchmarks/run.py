@@ -292,23 +292,13 @@ def sim_batched_steps_per_s(args) -> list[Result]:
     base = CompiledSpatialPlant(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
     B, n_steps = (64, 500) if args.quick else (256, 2000)
     period = 10  # plant steps per controller period
-    rng = np.random.default_rng(0)
-    # DESIGN.md's ranges: stiffness 1e3-1e5 N/m per wheel, damping ratio 0.1-1, mu 0.04-0.1.
-    stiffness = 10 ** rng.uniform(3, 5, (B, 3))
-    zeta = rng.uniform(0.1, 1.0, (B, 1))
-    damping = 2 * zeta * np.sqrt(stiffness * sc.vehicle.mass / 3)
-    mu_roll, mu_lateral = rng.uniform(0.04, 0.1, B), rng.uniform(0.04, 0.1, B)
-    x0 = base.resting_state()
-    W = np.tile(_push_wrench(base, x0), (B, 1))
-    W[:, 2] += rng.uniform(-3.0, 3.0, B)  # 7-13 N push
-    W[:, :2] += rng.uniform(-0.2, 0.2, (B, 2))  # below the friction limit: pushing, not sliding
-    X0 = np.tile(x0, (B, 1))
+    contact, X0, W = _mc_vehicles(base, B)
+    x0 = X0[0]
 
     old = _allow_cores(2)
     try:
         cores = len(os.sched_getaffinity(0))
-        batch = BatchedPlant.from_arrays(base, stiffness=stiffness, damping=damping, mu_roll=mu_roll,
-                                         mu_lateral=mu_lateral, threads=2)
+        batch = BatchedPlant.from_arrays(base, threads=2, **contact)
         # Check: instance 0 of the batch is a single plant with its parameters, bit for bit.
         single = CompiledSpatialPlant(sc.geometry, sc.vehicle, sc.surface, batch.contact[0], sc.dt)
         Y, _ = batch.run(X0, W, 200)
@@ -340,8 +330,7 @@ def sim_batched_steps_per_s(args) -> list[Result]:
         np.testing.assert_array_equal(per_period(), X_stepped)  # the same steps, bit for bit
         rate_period = best_rate(per_period, B * n_steps, max(1, args.repeats - 2))
         rate_run = best_rate(held, B * n_steps, max(1, args.repeats - 2))
-        one = BatchedPlant.from_arrays(base, stiffness=stiffness, damping=damping, mu_roll=mu_roll,
-                                       mu_lateral=mu_lateral, threads=1)
+        one = BatchedPlant.from_arrays(base, threads=1, **contact)
         rate_1 = best_rate(lambda: one.run(X0, W, n_steps), B * n_steps, max(1, args.repeats - 2))
         # For context: the same batch with the scenario's nominal contact for every vehicle.
         nominal = BatchedPlant.from_arrays(base, size=B, threads=2)
@@ -383,6 +372,109 @@ def sim_batched_steps_per_s(args) -> list[Result]:
         Result("sim_batched_steps_per_s_nominal_contact", rate_nominal, "steps/s", peer, peer_rate,
                rate_nominal / peer_rate, None),
     ]
+
+
+def _mc_vehicles(base, B: int):
+    """The sim_batched benchmarks' Monte Carlo vehicles: per-vehicle contact fields (for
+    BatchedPlant.from_arrays), the start states (B, 13) and the wrenches (B, 6). DESIGN.md's
+    ranges: stiffness 1e3-1e5 N/m per wheel, damping ratio 0.1-1, mu 0.04-0.1; a 7-13 N push
+    and +-0.2 N lateral, below the friction limit (pushing, not sliding)."""
+    sc = _sim_scenario()
+    rng = np.random.default_rng(0)
+    stiffness = 10 ** rng.uniform(3, 5, (B, 3))
+    zeta = rng.uniform(0.1, 1.0, (B, 1))
+    damping = 2 * zeta * np.sqrt(stiffness * sc.vehicle.mass / 3)
+    mu_roll, mu_lateral = rng.uniform(0.04, 0.1, B), rng.uniform(0.04, 0.1, B)
+    x0 = base.resting_state()
+    W = np.tile(_push_wrench(base, x0), (B, 1))
+    W[:, 2] += rng.uniform(-3.0, 3.0, B)  # 7-13 N push
+    W[:, :2] += rng.uniform(-0.2, 0.2, (B, 2))
+    contact = dict(stiffness=stiffness, damping=damping, mu_roll=mu_roll, mu_lateral=mu_lateral)
+    return contact, np.tile(x0, (B, 1)), W
+
+
+_PLANT_DRIVER = r"""/* callgrind driver: ss_batch once per plant step, one thread, as BatchedPlant.step. */
+#include <dlfcn.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+typedef int64_t (*batch_fn)(int64_t, int64_t, const double *, const double *, const double *, double *,
+                            double *, double *, int64_t *, int64_t, int64_t *, int64_t);
+static double *load(const char *path, size_t n) {
+  FILE *f = fopen(path, "rb");
+  double *a = malloc(n * sizeof(double));
+  if (!f || fread(a, sizeof(double), n, f) != n) { fprintf(stderr, "cannot read %s\n", path); exit(1); }
+  fclose(f);
+  return a;
+}
+int main(int argc, char **argv) {  /* lib X W P B nx ndof np nmem nout steps avx2 */
+  const int B = atoi(argv[5]), nx = atoi(argv[6]), ndof = atoi(argv[7]), np_ = atoi(argv[8]);
+  const int nmem = atoi(argv[9]), nout = atoi(argv[10]), steps = atoi(argv[11]), avx2 = atoi(argv[12]);
+  void *h = dlopen(argv[1], RTLD_NOW);
+  if (!h) { fprintf(stderr, "%s\n", dlerror()); return 1; }
+  batch_fn f = (batch_fn)dlsym(h, "ss_batch");
+  double *X = load(argv[2], (size_t)B * nx), *W = load(argv[3], (size_t)B * ndof), *P = load(argv[4], (size_t)B * np_);
+  double *mem = calloc((size_t)B * nmem, sizeof(double)), *Y = malloc(sizeof(double) * B * nx);
+  double *out = malloc(sizeof(double) * B * nout);
+  int64_t *status = calloc(2 * (size_t)B, sizeof(int64_t)), stats[16] = {0};
+  for (int k = 0; k < steps; ++k) {
+    if (f(B, 1, X, W, P, mem, Y, out, status, 1, stats, avx2)) { fprintf(stderr, "step %d failed\n", k); return 2; }
+    double *t = X; X = Y; Y = t;
+  }
+  printf("steps %ld lemke %ld\n", (long)stats[0], (long)stats[4]);
+  return 0;
+}
+"""
+
+
+@benchmark("sim_batched_instructions")
+def sim_batched_instructions(args) -> list[Result]:
+    """Instructions per plant step of the sim_batched benchmark's Monte Carlo batch (callgrind,
+    load-independent): the compiled library driven from C, one ss_batch call per plant step for
+    all B vehicles, one thread; counted inside ss_batch only."""
+    import shutil
+    import tempfile
+
+    from symslide.model import compiled
+    from symslide.sim.compiled_plant import BatchedPlant, CompiledSpatialPlant
+
+    valgrind = shutil.which("valgrind")
+    if valgrind is None or not compiled.compiler_available():
+        raise RuntimeError("sim_batched_instructions needs valgrind and a C compiler")
+    sc = _sim_scenario()
+    base = CompiledSpatialPlant(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
+    B, n_steps = (64, 200) if args.quick else (256, 2000)
+    contact, X0, W = _mc_vehicles(base, B)
+    batch = BatchedPlant.from_arrays(base, threads=1, **contact)
+    m = batch._model
+    # Check the driver's loop against BatchedPlant.step first (bit for bit).
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        for name, a in (("X", X0), ("W", W), ("P", batch._params)):
+            np.ascontiguousarray(a, dtype=np.float64).tofile(d / f"{name}.bin")
+        (d / "driver.c").write_text(_PLANT_DRIVER)
+        cc = compiled.compiler_command()
+        subprocess.run([*cc, "-O2", "-o", str(d / "driver"), str(d / "driver.c"), "-ldl"], check=True)
+        avx2 = int(batch.isa == "avx2")
+        argv = [str(d / "driver"), str(m.path), *(str(d / f"{n}.bin") for n in "XWP"),
+                *(str(v) for v in (B, m.n_x, m.n_dof, m.n_p, m.n_mem, m.n_out, n_steps, avx2))]
+        out = d / "callgrind.out"
+        proc = subprocess.run([valgrind, "--tool=callgrind", f"--callgrind-out-file={out}",
+                               "--toggle-collect=ss_batch", *argv], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"callgrind failed: {proc.stderr[-2000:]}")
+        collected = [ln for ln in proc.stderr.splitlines() if "Collected" in ln]
+        instructions = int(collected[-1].split(":")[-1].replace(",", "").strip())
+        lemke = int(proc.stdout.split()[3])
+    X = X0
+    for k in range(n_steps):
+        X, _ = batch.step(X, W, k)
+    if batch.stats["lemke"] != lemke:
+        raise RuntimeError(f"the driver's run differs from BatchedPlant.step: {lemke} vs {batch.stats['lemke']} Lemke calls")
+    per_step = instructions / (B * n_steps)
+    _notes["sim_batched_instructions_steps"] = B * n_steps
+    _notes["sim_batched_instructions_lemke_fraction"] = lemke / (B * n_steps)
+    return [Result("sim_batched_instructions_per_step", per_step, "instructions/step", "—", None, None, None)]
 
 
 # --- controller_instructions_per_step, controller_speedup_vs_python ---------------------------
