@@ -22,16 +22,22 @@ from .base import DiscrepancyError
 from .effects import Effect
 from .replay import WindowPredictor
 
-__all__ = ["Objective", "FitResult", "gauss_newton", "grid_start"]
+__all__ = ["Objective", "FitResult", "gauss_newton", "grid_start", "robust_window_cost", "window_weights"]
 
 
 class Objective:
-    """Weighted residual vector of a predictor: r = (prediction - measurement) / floor, per channel."""
+    """Weighted residual vector of a predictor: r = (prediction - measurement) / floor, per channel.
 
-    def __init__(self, predictor: WindowPredictor, floors: dict[str, float]):
+    With a window scale ``tau`` (the held-out score), :meth:`cost` sums the windows' costs
+    compressed above ``tau`` (:func:`robust_window_cost`); the residuals themselves (what
+    Gauss-Newton fits) and :meth:`channel_ms` are never compressed.
+    """
+
+    def __init__(self, predictor: WindowPredictor, floors: dict[str, float], tau: float | None = None):
         self.predictor = predictor
         self.floors = floors
         self.channels = [c for c in predictor.channels if c in floors]
+        self.tau = tau
 
     def residuals(self, K) -> tuple[np.ndarray, dict]:
         """(V, W, m) weighted residuals per window, and the raw per-channel residuals."""
@@ -39,15 +45,50 @@ class Objective:
         r = np.concatenate([pred.residuals[c] / self.floors[c] for c in self.channels], axis=2)
         return r, pred.residuals
 
+    def window_costs(self, K) -> np.ndarray:
+        """(V, W) plain cost of each window."""
+        r, _ = self.residuals(K)
+        return np.sum(r ** 2, axis=2)
+
     def cost(self, K) -> np.ndarray:
         r, _ = self.residuals(K)
-        return np.sum(r ** 2, axis=(1, 2))
+        return np.sum(robust_window_cost(np.sum(r ** 2, axis=2), self.tau), axis=1)
+
+    def window_ms(self, K) -> list[tuple[dict, np.ndarray]]:
+        """Per knob vector: ({channel: (W,) mean of (residual / floor)^2 per window}, (W,) plain
+        window costs)."""
+        r, raw = self.residuals(K)
+        costs = np.sum(r ** 2, axis=2)
+        V = len(np.atleast_2d(K))
+        return [({c: np.mean((raw[c][v] / self.floors[c]) ** 2, axis=1) for c in self.channels}, costs[v])
+                for v in range(V)]
 
     def channel_ms(self, K) -> list[dict]:
-        """Per knob vector: {channel: mean of (residual / floor)^2}, and the total cost."""
+        """Per knob vector: {channel: mean of (residual / floor)^2} over every scored sample (plain:
+        the per-channel significance test of the workflow; only :meth:`cost` is compressed)."""
         _, raw = self.residuals(K)
         V = len(np.atleast_2d(K))
         return [{c: float(np.mean((raw[c][v] / self.floors[c]) ** 2)) for c in self.channels} for v in range(V)]
+
+
+def robust_window_cost(costs: np.ndarray, tau: float | None) -> np.ndarray:
+    """Window costs compressed above the scale ``tau``: c for c <= tau, tau (1 + ln(c / tau))
+    above (None: c). Above a typical window's cost a window counts by its *relative* change
+    (halving it is worth tau ln 2, whatever its size), so that a window the model cannot predict
+    at all (an impact a sample early: tens of newtons on an FT channel whose floor is 0.1 N)
+    neither decides a comparison alone nor lets an effect that nudges its timing pass, while an
+    effect that explains such a window (contact damping at a touch-down) still gains much."""
+    c = np.asarray(costs, float)
+    if tau is None or not tau > 0:
+        return c
+    return np.where(c <= tau, c, tau * (1.0 + np.log(np.maximum(c, tau) / tau)))
+
+
+def window_weights(costs: np.ndarray, tau: float | None) -> np.ndarray:
+    """Compressed / plain cost of each window (1 at or below ``tau``): the weight of a window's
+    squared residuals in the held-out gap ratios."""
+    c = np.asarray(costs, float)
+    return np.where(c > 0, robust_window_cost(c, tau) / np.where(c > 0, c, 1.0), 1.0)
 
 
 @dataclass
@@ -145,13 +186,18 @@ def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[Effect
     J = np.zeros((W, r0.shape[1], P))
     r = r0
     message = "converged"
-    for it in range(1, max_iterations + 1):
-        U = np.vstack([u] + [u + s * fd_step * e for e in np.eye(P) for s in (1, -1)])
+
+    def jacobian():
+        """Central differences at u, the 2P perturbed vectors in one batch (the residuals at u,
+        ``r``, are known: from the start or the accepted line-search step)."""
+        U = np.vstack([u + s * fd_step * e for e in np.eye(P) for s in (1, -1)])
         U = np.clip(U, lo - 10 * fd_step, hi + 10 * fd_step)
         R, _ = objective.residuals(knobs_of(U))
-        r = R[0]
         for j in range(P):
-            J[..., j] = (R[1 + 2 * j] - R[2 + 2 * j]) / (U[1 + 2 * j, j] - U[2 + 2 * j, j])
+            J[..., j] = (R[2 * j] - R[2 * j + 1]) / (U[2 * j, j] - U[2 * j + 1, j])
+
+    for it in range(1, max_iterations + 1):
+        jacobian()
         cost = float(np.sum(r ** 2))
         Jf, rf = J.reshape(-1, P), r.reshape(-1)
         H = Jf.T @ Jf
@@ -174,11 +220,12 @@ def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[Effect
         du = np.asarray(sol["x"]).ravel()
         # Line search on the step, in one batch: full, half, quarter.
         trial = np.vstack([u + a * du for a in (1.0, 0.5, 0.25)])
-        costs = objective.cost(knobs_of(trial))
+        R_trial, _ = objective.residuals(knobs_of(trial))
+        costs = np.sum(R_trial ** 2, axis=(1, 2))
         best = int(np.argmin(costs))
         if costs[best] < cost:
             decrease = (cost - costs[best]) / max(cost, 1e-300)
-            u = trial[best]
+            u, r = trial[best], R_trial[best]
             history.append(float(costs[best]))
             lam = max(lam / 3, 1e-6)
             if decrease < tol:
@@ -192,11 +239,7 @@ def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[Effect
     else:
         message = f"stopped after {max_iterations} iterations"
     # Final Jacobian at the solution for the covariance and the diagnostics.
-    U = np.vstack([u] + [u + s * fd_step * e for e in np.eye(P) for s in (1, -1)])
-    R, _ = objective.residuals(knobs_of(U))
-    r = R[0]
-    for j in range(P):
-        J[..., j] = (R[1 + 2 * j] - R[2 + 2 * j]) / (U[1 + 2 * j, j] - U[2 + 2 * j, j])
+    jacobian()
     cost = float(np.sum(r ** 2))
     Jf = J.reshape(-1, P)
     H = Jf.T @ Jf

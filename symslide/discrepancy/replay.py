@@ -14,8 +14,9 @@ derived model, nothing re-derived here):
 * actuator delay and lag, force-production scale and bias: the low-level chain applied to the
   logged command (delay, first-order lag, saturation as in :mod:`symslide.sim.lowlevel`; a
   fractional delay is interpolated between plant steps so that it can be fitted smoothly);
-* contact stiffness, damping, friction level and anisotropy: per-instance contact parameters of
-  the batched plant;
+* contact stiffness, damping, friction level and anisotropy, and the wheel distance (knob
+  ``wheel_delta``: true minus configured r_d, m): per-instance contact parameters and wheel
+  geometry of the batched plant;
 * pressure-sensor gain, bias and delay: the sensor model applied to the predicted normal forces;
 * CoM offset, mass and inertia error: the compiled plant bakes the vehicle into its model terms,
   so a vehicle different from the baked one is applied as the wrench that gives the same free
@@ -49,7 +50,7 @@ __all__ = ["KNOBS", "Knobs", "WindowPredictor", "Prediction", "closed_loop", "me
 def _knob_names(n_wheels: int) -> list[str]:
     names = ["com_x", "com_y", "com_z", "mass_delta", "inertia_xx", "inertia_yy", "inertia_zz",
              "lag_tau", "delay", "fscale_x", "fscale_y", "fscale_z", "fbias_x", "fbias_y", "fbias_z",
-             "stiffness", "damping", "mu", "mu_ratio", "tilt_x", "tilt_y", "pdelay"]
+             "stiffness", "damping", "mu", "mu_ratio", "tilt_x", "tilt_y", "pdelay", "wheel_delta"]
     names += [f"pgain_{i + 1}" for i in range(n_wheels)] + [f"pbias_{i + 1}" for i in range(n_wheels)]
     return names
 
@@ -179,8 +180,9 @@ class WindowPredictor:
     ----------
     log : Log
     config : ModelConfig
-        The model; its scenario's geometry, vehicle, surface and time step are baked into the
-        compiled plant, everything else is a knob (:class:`Knobs`).
+        The model; its scenario's vehicle, surface and time step are baked into the compiled
+        plant, everything else is a knob (:class:`Knobs`; the wheel distance relative to the
+        scenario's, a per-instance geometry of the batched plant).
     starts : array of int
         Window start samples.
     horizon : int
@@ -193,6 +195,10 @@ class WindowPredictor:
     threads : int, optional
         Threads of the batched plant.
     """
+
+    #: Step a log sample's plant steps in one C call where the wrench is held over it (same
+    #: result as one call per step; False: one call per plant step, for checking that).
+    hold_runs = True
 
     def __init__(self, log: Log, config: ModelConfig, starts, horizon: int = 25, skip: int = 3,
                  warm: int = 20, threads: int | None = None):
@@ -237,6 +243,7 @@ class WindowPredictor:
         self.R_meas, self.p_meas = log.rotation(), log.position()
         self._vehicle_fn = None
         self._gravity_fn = None
+        self._batches: dict = {}  # recent batched plants by their contact / geometry arrays
         self.evaluations = 0
 
     # --- the low-level chain -----------------------------------------------------------
@@ -304,6 +311,39 @@ class WindowPredictor:
             self._vehicle_fn = ca.Function("vehicle_equivalent", [x, w, m, Jd, rc], [weq])
         return self._vehicle_fn
 
+    def _rigid_body(self, X: np.ndarray, m, J, rc):
+        """(M, C nu, G) of the derived model (its generated numpy module, vectorized over the
+        rows of X) for vehicles m (B,), J (B, 3) principal inertias, rc (B, 3) CoM offsets; the
+        products of inertia are the baked vehicle's."""
+        v = self.sc.vehicle
+        B = len(X)
+        m = np.broadcast_to(np.asarray(m, float), (B,))[:, None]
+        J = np.broadcast_to(np.asarray(J, float), (B, 3))
+        rc = np.broadcast_to(np.asarray(rc, float), (B, 3))
+        g = np.array([v.gravity], float)
+        if self.planar:
+            rb = model.numpy_module("planar").rigid_body_planar
+            return rb(X[:, 3:], X[:, 2:3], m, J[:, 1:2], rc[:, [0, 2]], g)
+        rb = model.numpy_module("spatial").rigid_body_spatial
+        J6 = np.concatenate([J, np.broadcast_to(np.asarray(v.inertia_entries[3:], float), (B, 3))], axis=1)
+        return rb(X[:, 7:], X[:, 3:7], m, J6, rc, g)
+
+    def _vehicle_wrench(self, X: np.ndarray, W: np.ndarray, m, J, rc) -> np.ndarray:
+        """b_0 + M_0 M^-1 (w - b) (b = C nu + G) at states X (B, n_x), wrenches W (B, n_dof):
+        the wrench on the baked vehicle that gives the free acceleration of the vehicle (m, J, rc)
+        (the same expression as :meth:`_vehicle`, evaluated in numpy)."""
+        v = self.sc.vehicle
+        M0, C0, G0 = self._rigid_body(X, v.mass, np.asarray(v.inertia_entries[:3], float),
+                                      np.asarray(v.com_offset, float))
+        M1, C1, G1 = self._rigid_body(X, m, J, rc)
+        return C0 + G0 + np.einsum("bij,bj->bi", M0, np.linalg.solve(M1, (W - C1 - G1)[..., None])[..., 0])
+
+    def _gravity_wrench(self, X: np.ndarray) -> np.ndarray:
+        """G of the baked vehicle at states X (B, n_x) (numpy form of :meth:`_gravity`)."""
+        v = self.sc.vehicle
+        return self._rigid_body(X, v.mass, np.asarray(v.inertia_entries[:3], float),
+                                np.asarray(v.com_offset, float))[2]
+
     def _vehicle_args(self, K: np.ndarray):
         kn, v = self.knobs, self.sc.vehicle
         J0 = v.inertia_entries
@@ -329,7 +369,6 @@ class WindowPredictor:
         """Predict every window for every knob vector ``K`` (V, n_knobs); residuals per channel."""
         from scipy.spatial.transform import Rotation
 
-        from ..sim.compiled_plant import BatchedPlant
         from ..sim.plant import SimulationError
 
         K = np.atleast_2d(np.asarray(K, dtype=float))
@@ -350,10 +389,17 @@ class WindowPredictor:
         # moves like the scaled one, and its contact forces times s are the true ones.
         s_m = (self.sc.vehicle.mass + K[:, kn.index("mass_delta")]) / self.sc.vehicle.mass  # (V,)
         s_m = np.maximum(s_m, 1e-3)
-        batch = BatchedPlant.from_arrays(self.template, size=B, threads=self.threads,
-                                         stiffness=rep(np.maximum(K[:, kn.index("stiffness")], 1.0) / s_m),
-                                         damping=rep(np.maximum(K[:, kn.index("damping")], 0.0) / s_m),
-                                         mu_roll=rep(mu), mu_lateral=rep(mu_l))
+        geometry = {}
+        r_delta = K[:, kn.index("wheel_delta")]
+        if np.any(r_delta != 0):
+            # Wheel-distance error: each instance's geometry is the scenario's with r_d + delta
+            # (the batched plant's per-instance wheel geometry; the contact points follow it).
+            r_d = float(self.sc.geometry.wheel_distance)
+            geometry["wheel_distance"] = rep(np.maximum(r_d + r_delta, 0.05 * r_d))
+        contact = dict(stiffness=rep(np.maximum(K[:, kn.index("stiffness")], 1.0) / s_m),
+                       damping=rep(np.maximum(K[:, kn.index("damping")], 0.0) / s_m),
+                       mu_roll=rep(mu), mu_lateral=rep(mu_l), **geometry)
+        batch = self._batch(B, contact)
         s_b = rep(s_m)  # (B,)
         X = np.tile(self.X0, (V, 1))
         # Surface tilt: work in the world rotated by R_t^T about the surface point (the true
@@ -373,32 +419,39 @@ class WindowPredictor:
         Xs = np.zeros((B, H, X.shape[1]))
         ft = np.zeros((B, H, 6))
         ft_point = np.asarray(self.sc.geometry.ft_point, float)
-        fn_map = None
-        if vehicle_on or tilted:
-            fn_map = self._vehicle().map(B, "serial")
-            args = (rep(vm).T, rep(vJ).T, rep(vr).T)
-            if tilted:
-                g_fn = self._gravity().map(B, "serial")
-                RtB = np.repeat(Rt, W, axis=0)
-        for s in range(H * ns):
+        if vehicle_on:
+            args = (rep(vm), rep(vJ), rep(vr))
+        if tilted:
+            RtB = np.repeat(Rt, W, axis=0)
+        # Where the wrench is held over a log sample for every instance and nothing depends on
+        # the state within it (no vehicle or tilt wrench) and no reading needs the plant steps
+        # inside the sample (no pressure delay), the sample's plant steps are one C call.
+        held = self.hold_runs and not (vehicle_on or tilted) and not np.any(K[:, kn.index("pdelay")] > 0)
+        if held:
+            blocks = applied.reshape(B, H, ns, -1)
+            held_rows = np.all(blocks == blocks[:, :, :1], axis=(0, 2, 3))  # (H,)
+        s = 0
+        while s < H * ns:
+            n_run = ns if held and s % ns == 0 and held_rows[s // ns] else 1
             Wt = applied[:, s]
-            if fn_map is not None:
+            if vehicle_on or tilted:
                 Xt = self._rotate_states(X, RtB, s_pt) if tilted else X  # the true world's state
                 if vehicle_on:
                     # The vehicle difference at the true state, applied as a wrench: b_0 +
                     # M_0 M^-1 (w - b) is also the wrench of the scaled vehicle divided by s.
-                    Wt = np.asarray(fn_map(Xt.T, Wt.T, *args)).T
+                    Wt = self._vehicle_wrench(Xt, Wt, *args)
                 if tilted:
-                    Wt = Wt + np.asarray(g_fn(X.T)).T - np.asarray(g_fn(Xt.T)).T
+                    Wt = Wt + self._gravity_wrench(X) - self._gravity_wrench(Xt)
             try:
-                X, info = batch.step(X, Wt, s)
+                X, info = batch.run(X, Wt, n_run, s)
             except SimulationError as exc:
                 raise DiscrepancyError(f"window predictor: the plant failed at window-step {s} "
                                        f"(batch of {V} parameter vectors x {W} windows starting at samples "
                                        f"{self.starts.tolist()}): {exc}") from exc
-            fn_hist[:, s] = info.normal_forces * s_b[:, None]
-            if (s + 1) % ns == 0:
-                j = (s + 1) // ns - 1
+            s += n_run
+            fn_hist[:, s - 1] = info.normal_forces * s_b[:, None]  # (steps inside a run: not read)
+            if s % ns == 0:
+                j = s // ns - 1
                 Xs[:, j] = X
                 f = info.contact_forces * s_b[:, None, None]
                 r = info.contact_points - ft_point
@@ -456,6 +509,24 @@ class WindowPredictor:
                 if c in self.measured:
                     put(c, ft[..., i])
         return Prediction({k: res[k] for k in self.channels}, rows, pred)
+
+    def _batch(self, B: int, contact: dict):
+        """The batched plant with these per-instance contact and geometry arrays: built once and
+        reused (its remembered bases reset, which makes it a fresh batch) while the arrays repeat,
+        as they do across the Gauss-Newton batches of an effect fitted alone (building the B
+        instances' contact parameters costs about as much as stepping them)."""
+        from ..sim.compiled_plant import BatchedPlant
+
+        key = (B,) + tuple((k, np.asarray(v, float).tobytes()) for k, v in sorted(contact.items()))
+        batch = self._batches.pop(key, None)
+        if batch is None:
+            batch = BatchedPlant.from_arrays(self.template, size=B, threads=self.threads, **contact)
+        else:
+            batch.reset_warm_start()
+        self._batches[key] = batch  # most recent last
+        while len(self._batches) > 4:
+            self._batches.pop(next(iter(self._batches)))
+        return batch
 
     def _gravity(self):
         if self._gravity_fn is None:
