@@ -67,12 +67,16 @@ EFFECT_NAMES = ("com_offset", "force_scale", "force_bias", "actuator_lag", "actu
                 "wheel_distance_error")
 
 
-def library(planar: bool, n_wheels: int, max_pressure_delay: float = 0.02) -> dict[str, Effect]:
+def library(planar: bool, n_wheels: int, max_pressure_delay: float = 0.02,
+            wheel_distance: float | None = None) -> dict[str, Effect]:
     """The candidate effects for a planar or spatial model with ``n_wheels`` wheels.
 
     Planar models have no y axis (CoM y, force y, tilt about x) and no lateral friction
     (anisotropy); those parameters are left out, and ``friction_anisotropy`` is unavailable.
+    ``wheel_distance`` (the model's r_d, m) bounds the wheel-distance error: the true r_d is
+    kept above half the nominal one (default bound: -0.05 m).
     """
+    wd_lower = -0.05 if wheel_distance is None else max(-0.05, -0.5 * float(wheel_distance))
     axes = "xz" if planar else "xyz"
     P = Parameter
     wheels = range(1, n_wheels + 1)
@@ -113,12 +117,8 @@ def library(planar: bool, n_wheels: int, max_pressure_delay: float = 0.02) -> di
         Effect("inertia_error", tuple(P(a, f"inertia_{a}", "1", 0.1, -0.8, 2.0)
                                       for a in (("yy",) if planar else ("xx", "yy", "zz"))),
                "relative error of the principal inertias"),
-        Effect("wheel_distance_error", (P("delta", "", "m", 0.005, -0.05, 0.05),),
-               "true wheel distance - nominal", available=False,
-               why_not="the compiled plant bakes the geometry in and each wheel distance needs its own "
-                       "plant build (a C compile, ~10 s), so neither the finite-difference Jacobian nor a "
-                       "profile over it fits the workflow; not fitted (a wheel-distance error shows as a "
-                       "pressure-difference vs torque misfit, i.e. pressure gains or unexplained fn)"),
+        Effect("wheel_distance_error", (P("delta", "wheel_delta", "m", 0.005, wd_lower, 0.05),),
+               "true wheel distance r_d - nominal (same wheel angles, tip height and rim radius)"),
     ]
     return {e.name: e for e in effects}
 
@@ -128,8 +128,9 @@ def apply_effects(config: ModelConfig, effects: dict[str, dict[str, float]], nom
 
     ``effects`` maps effect names to {parameter: value} as reported (absolute knob values; a
     mass error as kg added). Values go to the scenario keys of the simulator where one exists
-    (delays rounded to plant steps there, the exact value kept under ``[discrepancy]``); force
-    scale and bias, which the simulator has no block for, go to ``[discrepancy]`` only.
+    (delays rounded to plant steps there, the exact value kept under ``[discrepancy]``; a
+    wheel-distance error as ``geometry.wheel_distance`` = nominal + delta); force scale and bias,
+    which the simulator has no block for, go to ``[discrepancy]`` only.
     """
     out = config.copy()
     raw = out.raw
@@ -183,6 +184,8 @@ def apply_effects(config: ModelConfig, effects: dict[str, dict[str, float]], nom
         elif name == "pressure_delay":
             raw.setdefault("sensors", {})["pressure_delay_steps"] = int(round(values["delay"] / sc.dt))
             ex[name] = values
+        elif name == "wheel_distance_error":
+            raw.setdefault("geometry", {})["wheel_distance"] = float(sc.geometry.wheel_distance + values["delta"])
         elif name in ("force_scale", "force_bias"):
             ex[name] = values
         else:

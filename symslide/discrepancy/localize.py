@@ -5,6 +5,9 @@ channel's noise floor (estimated from the data, :func:`~symslide.discrepancy.bas
 it is a z-like ratio: about 1 where the model explains the channel down to its noise, larger
 where it does not. :func:`localize` breaks the ratio down by region: time segments, contact
 modes (free flight, partial contact, full contact), static vs sliding, acceleration level.
+:func:`window_regimes` labels whole prediction windows by contact regime (a touch-down or
+lift-off inside the window, free flight, partial contact, full contact static or sliding), for
+the workflow's regime-aware time-series split.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ import numpy as np
 
 from ..io.log import Log
 
-__all__ = ["regions", "localize", "gap_per_channel"]
+__all__ = ["regions", "localize", "gap_per_channel", "window_regimes", "REGIMES"]
 
 
 def regions(log: Log, n_segments: int = 6, delta_F: float = 1.0) -> dict[str, np.ndarray]:
@@ -48,13 +51,51 @@ def regions(log: Log, n_segments: int = 6, delta_F: float = 1.0) -> dict[str, np
     return out
 
 
+#: Window regimes of :func:`window_regimes`, in the order they are reported.
+REGIMES = ("touch-down / lift-off", "free flight", "partial contact", "contact, static", "contact, sliding")
+
+
+def window_regimes(log: Log, starts, horizon: int, delta_F: float = 1.0, v_slide: float = 0.02) -> list[str]:
+    """The contact regime of each prediction window (log rows ``start .. start + horizon``).
+
+    ``touch-down / lift-off``: some wheel's pressure reading is below ``delta_F`` and above
+    ``2 delta_F`` inside the window (it lands or lifts; the factor 2 keeps a reading that noise
+    moves around ``delta_F`` from counting); otherwise the wheels' loading decides ("free
+    flight": none above ``delta_F``, "partial contact": some) and, with every wheel loaded, the
+    median tangential speed of the window ("contact, sliding" from ``v_slide`` m/s, else
+    "contact, static"). A log without pressure columns is taken to be in contact throughout.
+    """
+    starts = np.asarray(starts, dtype=int)
+    names = [f"fn_{i + 1}" for i in range(log.n_wheels)]
+    fn = log.normal_forces() if log.has(*names) else None
+    v_b = np.einsum("tji,tj->ti", log.rotation(), log.velocity())
+    speed = np.hypot(v_b[:, 0], v_b[:, 1])
+    out = []
+    for s in starts:
+        rows = slice(int(s), int(s) + int(horizon) + 1)
+        if fn is not None:
+            f = fn[rows]
+            if np.any((f.min(axis=0) < delta_F) & (f.max(axis=0) > 2 * delta_F)):
+                out.append(REGIMES[0])
+                continue
+            loaded = np.median(f, axis=0) > delta_F
+            if not loaded.any():
+                out.append(REGIMES[1])
+                continue
+            if not loaded.all():
+                out.append(REGIMES[2])
+                continue
+        out.append(REGIMES[4] if np.median(speed[rows]) >= v_slide else REGIMES[3])
+    return out
+
+
 def gap_per_channel(residuals: dict[str, np.ndarray]) -> dict[str, float]:
     """RMS of each channel's residuals (any shape), in the channel's units."""
     return {c: float(np.sqrt(np.mean(np.asarray(r) ** 2))) for c, r in residuals.items()}
 
 
 def localize(log: Log, residuals: dict[str, np.ndarray], samples: np.ndarray, floors: dict[str, float],
-             threshold: float = 3.0, min_samples: int = 20) -> dict:
+             threshold: float = 3.0, min_samples: int = 20, window_weights=None) -> dict:
     """Per channel and region: gap / noise floor over the scored samples in the region.
 
     Parameters
@@ -64,13 +105,17 @@ def localize(log: Log, residuals: dict[str, np.ndarray], samples: np.ndarray, fl
     floors : {channel: noise floor}
     threshold : float
         Ratio above which the disagreement counts as significant.
+    window_weights : (W,) array, optional
+        Weights of the windows in ``overall`` (the workflow's: each window's compressed / plain
+        held-out cost, :func:`~symslide.discrepancy.fit.window_weights`); the per-region table and
+        ``overall_unweighted`` are not weighted.
 
     Returns
     -------
     dict
         ``table`` {region: {channel: ratio}} (regions with fewer than ``min_samples`` scored
         samples left out), ``significant`` [{channel, region, ratio}] sorted by ratio,
-        ``overall`` {channel: ratio}.
+        ``overall`` {channel: ratio} (windows weighted), ``overall_unweighted``.
     """
     masks = regions(log)
     rows = samples.ravel()
@@ -81,8 +126,15 @@ def localize(log: Log, residuals: dict[str, np.ndarray], samples: np.ndarray, fl
             continue
         table[name] = {c: float(np.sqrt(np.mean(np.asarray(r).ravel()[sel] ** 2)) / floors[c])
                        for c, r in residuals.items()}
-    overall = {c: float(np.sqrt(np.mean(np.asarray(r) ** 2)) / floors[c]) for c, r in residuals.items()}
+    raw = {c: float(np.sqrt(np.mean(np.asarray(r) ** 2)) / floors[c]) for c, r in residuals.items()}
+    overall = raw
+    if window_weights is not None:
+        w = np.asarray(window_weights, float)
+        w = w / w.mean()
+        overall = {c: float(np.sqrt(np.mean(w[:, None] * np.asarray(r) ** 2)) / floors[c])
+                   for c, r in residuals.items()}
     significant = sorted(({"channel": c, "region": reg, "ratio": v}
                           for reg, row in table.items() for c, v in row.items() if v > threshold),
                          key=lambda d: -d["ratio"])
-    return {"table": table, "significant": significant, "overall": overall, "threshold": threshold}
+    return {"table": table, "significant": significant, "overall": overall, "overall_unweighted": raw,
+            "threshold": threshold}

@@ -1,7 +1,26 @@
 """The model-gap workflow as an estimator: ``Discrepancy(...).fit(log)``.
 
-1. Windows: non-overlapping prediction windows over the log; the first ``split`` of them (in
-   time) fit, the rest are held out (a time-series split, never random).
+1. Windows: non-overlapping prediction windows over the log, split into fitting and held-out
+   windows by time, never at random. The default split is *regime-aware* (``split_by="regime"``):
+   every window is labelled by its contact regime (a touch-down or lift-off inside it, free
+   flight, partial contact, full contact static or sliding;
+   :func:`~symslide.discrepancy.localize.window_regimes`), and of each regime the earliest
+   ``split`` of its windows fit and the latest are held out (a regime with a single window fits).
+   A plain time split (the first ``split`` of all windows fit, ``split_by="time"``) puts every
+   touch-down of an approach-push-slide log in the fit part, so that an effect acting only there
+   (contact damping) can be fitted but never confirmed held out; the regime-aware split holds out
+   the last touch-down as it holds out the last stretch of sliding. Both keep windows whole
+   (time-contiguous blocks of ``horizon`` samples, each predicted from its own measured start).
+   Held-out scores compress each window's cost above the current model's median window cost tau
+   (c -> tau (1 + ln(c / tau)), ``robust_held_out``; tau is set at the start of each selection
+   round, so that a round's candidates are compared at one scale): a held-out impact that the
+   model predicts a sample early (tens of newtons on an FT channel with a 0.1 N floor) would
+   otherwise decide every comparison alone and let effects that nudge its timing pass, while an
+   effect that explains such a window (contact damping at a touch-down) still gains
+   tau ln(before / after). Windows the augmented model still predicts worse than 10x its median
+   are listed in ``outlier_windows_``; the gap ratios that decide "unexplained" weight the windows
+   the same way (compressed / plain cost, at the model's own median); the per-channel RMS gaps
+   before / after are plain.
 2. Nuisance: configuration values the log's metadata does not give (contact stiffness, damping,
    friction of an unknown board) are fitted first (from the best point of a coarse grid) and
    reported as nuisance, not as discoveries; values the metadata states (its ``contact`` block)
@@ -26,8 +45,8 @@
    the nuisance and the selected effects are refitted jointly (warm, twice the iterations), with
    the same pinning; an effect left with every parameter pinned is dropped (``dropped``). Repeat
    until nothing passes. Fully fitted candidates that the fit windows support (BIC, CI) but the
-   held-out windows do not confirm are reported as ``unconfirmed`` (an effect that acts only in a
-   regime the held-out part does not visit), not named.
+   held-out windows do not confirm (too small a held-out improvement, or one spread below the
+   noise of every channel) are reported as ``unconfirmed``, with the reason, not named.
 5. The final model restarts from the null model's nuisance (fitted alone) plus the named effects
    and refits them jointly (CIs, identifiability); if that ends above the last round's joint fit
    (same problem), the latter is kept (``final_fit``). Gap before is the null model's, gap after
@@ -46,16 +65,19 @@ import numpy as np
 from ..io.log import Log
 from .base import RESOLUTION, DiscrepancyError, ModelConfig, config_from_log, noise_floor, unit_of
 from .effects import apply_effects, library
-from .fit import Objective, gauss_newton
-from .localize import gap_per_channel, localize
+from .fit import Objective, gauss_newton, robust_window_cost, window_weights
+from .localize import REGIMES, gap_per_channel, localize, window_regimes
 from .replay import WindowPredictor, measured_channels
 
 __all__ = ["Discrepancy"]
 
-#: Knobs that the compiled plant bakes in: after a rebase the knob is relative to the baked value;
-#: each maps the baked (reported) offset to the conversion knob -> reported value.
+#: Knobs relative to a value the configuration carries (the compiled plant bakes the vehicle and
+#: the surface in; the wheel distance is the scenario's geometry, the knob its difference): after
+#: a rebase the knob is relative to the rebased value; each maps the rebased (reported) offset to
+#: the conversion knob -> reported value.
 _BAKED = {
     "mass_delta": lambda off: (lambda k: off + k),
+    "wheel_delta": lambda off: (lambda k: off + k),
     "tilt_x": lambda off: (lambda k: off + k),
     "tilt_y": lambda off: (lambda k: off + k),
     "inertia_xx": lambda off: (lambda k: (1 + off) * (1 + k) - 1),
@@ -67,6 +89,7 @@ _BAKED = {
 #: Inverse of :data:`_BAKED`: baked offset -> (reported value -> knob).
 _BAKED_INV = {
     "mass_delta": lambda off: (lambda r: r - off),
+    "wheel_delta": lambda off: (lambda r: r - off),
     "tilt_x": lambda off: (lambda r: r - off),
     "tilt_y": lambda off: (lambda r: r - off),
     "inertia_xx": lambda off: (lambda r: (1 + r) / (1 + off) - 1),
@@ -96,12 +119,24 @@ class Discrepancy:
     max_windows : int
         At most this many windows (evenly spread) over the log.
     split : float
-        Fraction of the windows (the earliest) used for fitting.
+        Fraction of the windows (the earliest; of each contact regime with ``split_by="regime"``)
+        used for fitting.
+    split_by : {"regime", "time"}
+        ``"regime"`` (default): the time-series split is made per contact regime of the windows,
+        so that the held-out part holds the latest share of each regime (touch-downs too);
+        ``"time"``: the earliest ``split`` of all windows fit.
+    robust_held_out : bool
+        Held-out scores compress each window's cost above the current model's median window cost
+        (:func:`~symslide.discrepancy.fit.robust_window_cost`; the scale is set at the start of
+        each selection round); the held-out windows the augmented model predicts worse than 10x
+        its median are listed in ``outlier_windows_``. False: plain sums.
     min_improvement : float
         Relative held-out cost decrease an effect must bring.
     min_channel_drop : float
         ... and the decrease of mean (residual / noise floor)^2 it must bring in at least one
-        channel: a channel already explained down to its noise cannot be improved significantly.
+        channel: a channel already explained down to its noise cannot be improved significantly
+        (over the held-out windows; with ``robust_held_out`` without those that both models
+        predict worse than 10x their median window).
     z_unexplained : float
         Held-out gap / noise floor above which a channel stays "unexplained".
     max_effects : int
@@ -124,14 +159,18 @@ class Discrepancy:
     dropped_ : list of dict
         {name, round, why}: effects selected once and dropped (every parameter pinned).
     unconfirmed_ : list of dict
-        {name, round, values, delta_bic, relative_improvement, why}: fully fitted candidates that
-        the fit windows support but the held-out windows do not confirm (not named).
+        {name, round, values, delta_bic, relative_improvement, max_channel_drop, why}: fully fitted
+        candidates that the fit windows support but the held-out windows do not confirm (not named).
     nuisance_ : list of dict
         The nuisance estimates, same shape.
     gap_before_, gap_after_ : dict
         Held-out RMS gap per channel (channel units), nominal (with nuisance) and augmented.
     unexplained_ : list of dict
         {channel, ratio, regions}; empty when all is explained.
+    outlier_windows_ : list of dict
+        {start, t, regime, cost_over_median, worst_channel}: held-out windows that the augmented
+        model predicts worse than 10x its median window (their cost counts logarithmically in the
+        held-out scores: windows the model cannot predict, an impact a sample early, say).
     config_ : ModelConfig
         The augmented configuration.
     candidates_ : list of dict
@@ -141,16 +180,20 @@ class Discrepancy:
     """
 
     def __init__(self, config: ModelConfig | None = None, candidates=None, horizon: int = 25, skip: int = 3,
-                 max_windows: int = 60, split: float = 0.6, min_improvement: float = 0.03,
+                 max_windows: int = 60, split: float = 0.6, split_by: str = "regime", robust_held_out: bool = True,
+                 min_improvement: float = 0.03,
                  min_channel_drop: float = 0.5, z_unexplained: float = 5.0, max_effects: int = 3,
                  max_iterations: int = 6, screen_iterations: int = 2, n_full: int = 3,
                  threads: int | None = None):
         if not 0.2 <= split <= 0.9:
             raise DiscrepancyError(f"split: the fitting fraction must be in [0.2, 0.9], got {split}")
+        if split_by not in ("regime", "time"):
+            raise DiscrepancyError(f"split_by: 'regime' or 'time', got {split_by!r}")
         if horizon < skip + 2:
             raise DiscrepancyError(f"horizon: need at least skip + 2 = {skip + 2} samples, got {horizon}")
         self.config, self.candidates = config, None if candidates is None else list(candidates)
         self.horizon, self.skip, self.max_windows, self.split = int(horizon), int(skip), int(max_windows), split
+        self.split_by, self.robust_held_out = split_by, bool(robust_held_out)
         self.min_improvement, self.z_unexplained = min_improvement, z_unexplained
         self.max_effects, self.max_iterations, self.threads = max_effects, max_iterations, threads
         self.min_channel_drop, self.screen_iterations, self.n_full = min_channel_drop, screen_iterations, n_full
@@ -158,7 +201,8 @@ class Discrepancy:
 
     # --- steps ----------------------------------------------------------------------------------
     def windows(self, log: Log) -> tuple[np.ndarray, np.ndarray]:
-        """Window starts (fitting, held out): non-overlapping, evenly thinned to ``max_windows``."""
+        """Window starts (fitting, held out): non-overlapping, evenly thinned to ``max_windows``,
+        split by time (per contact regime with ``split_by="regime"``); regimes in ``regimes_``."""
         T = log.n_samples
         first, last = self.warm, T - self.horizon - 1
         n_fit_min = 4
@@ -170,7 +214,18 @@ class Discrepancy:
         if len(starts) > self.max_windows:
             starts = starts[np.round(np.linspace(0, len(starts) - 1, self.max_windows)).astype(int)]
         n_fit = int(round(self.split * len(starts)))
-        return starts[:n_fit], starts[n_fit:]
+        self.regimes_ = dict(zip(starts.tolist(), window_regimes(log, starts, self.horizon)))
+        if self.split_by == "time":
+            return starts[:n_fit], starts[n_fit:]
+        held = np.zeros(len(starts), bool)
+        labels = np.array([self.regimes_[int(s)] for s in starts])
+        for regime in REGIMES:
+            idx = np.flatnonzero(labels == regime)  # in time order
+            n_held = min(max(int(round((1 - self.split) * len(idx))), 1), len(idx) - 1) if len(idx) > 1 else 0
+            held[idx[len(idx) - n_held:]] = True
+        if (~held).sum() < n_fit_min or held.sum() < 1:
+            return starts[:n_fit], starts[n_fit:]  # too few windows per regime: the plain time split
+        return starts[~held], starts[held]
 
     def fit(self, log: Log) -> "Discrepancy":
         """Run the workflow on ``log``; results in the trailing-underscore attributes."""
@@ -184,7 +239,7 @@ class Discrepancy:
         train_s, test_s = self.windows(log)
         sc = cfg.scenario()
         max_pdelay = (self.skip * int(round(1 / (float(log.meta["sample_rate_hz"]) * sc.dt))) - 1) * sc.dt
-        lib = library(planar, n, max_pressure_delay=max_pdelay)
+        lib = library(planar, n, max_pressure_delay=max_pdelay, wheel_distance=sc.geometry.wheel_distance)
         train = WindowPredictor(log, cfg, train_s, self.horizon, self.skip, self.warm, self.threads)
         test = WindowPredictor(log, cfg, test_s, self.horizon, self.skip, self.warm, self.threads)
         measured = measured_channels(log, planar)
@@ -202,13 +257,15 @@ class Discrepancy:
         self.unavailable_ = [{"name": e.name, "why": e.why_not} for e in lib.values() if not e.available]
         values: dict[str, dict[str, float]] = {}  # effect -> {param: reported value}, cumulative
         state = {}
+        held_tau: dict = {}  # "tau": the held-out window cost scale, set from the null model
 
         def rebase():
             """Predictors on the configuration with ``values`` folded in (baked effects exact)."""
             c = apply_effects(cfg, values) if values else cfg
             tr = WindowPredictor(log, c, train_s, self.horizon, self.skip, self.warm, self.threads)
             te = WindowPredictor(log, c, test_s, self.horizon, self.skip, self.warm, self.threads)
-            state.update(cfg=c, train=tr, test=te, o_train=Objective(tr, floors), o_test=Objective(te, floors),
+            state.update(cfg=c, train=tr, test=te, o_train=Objective(tr, floors),
+                         o_test=Objective(te, floors, held_tau.get("tau")),
                          K=tr.knobs.nominal.copy(), baked=copy.deepcopy(values))
             return state["K"]
 
@@ -288,13 +345,25 @@ class Discrepancy:
             values.update(v)
             K = rebase()
         null_values = copy.deepcopy(values)  # the null model: the nuisance fitted alone
+        # Held-out window costs compressed above the current model's median window cost (set at
+        # the start of every round: the candidates of a round are compared at one scale): a window
+        # the model cannot predict at all does not decide the comparisons (robust_window_cost).
+        def set_scale(K_):
+            wc = state["o_test"].window_costs(K_[None])[0]
+            held_tau["tau"] = state["o_test"].tau = float(np.median(wc)) if self.robust_held_out else None
+            return float(np.sum(robust_window_cost(wc, held_tau["tau"]))), wc
+
+        set_scale(K)
+        tau0 = self.held_out_tau_ = held_tau["tau"]  # the null model's: the scale of held_out_cost_
         base_test = float(state["o_test"].cost(K[None])[0])
         cur_test, cur_train = base_test, float(state["o_train"].cost(K[None])[0])
         selected, tried, dropped, confounded = [], [], [], []
         frj = vj = cij = None
         pinj: dict = {}
         for rnd in range(self.max_effects):
-            ms_cur = state["o_test"].channel_ms(K[None])[0]
+            if rnd > 0:
+                cur_test, _ = set_scale(K)  # this round's scale: the current model's median window
+            ms_cur = state["o_test"].window_ms(K[None])[0]
             # The null candidate: the nuisance alone refitted from the current model, with the
             # same iterations as a candidate's full fit. A fully fitted candidate is compared with
             # it (nested models with the same nuisance freedom), not with the current model:
@@ -309,8 +378,8 @@ class Discrepancy:
                 if fr0 is not None:
                     null_train = min(cur_train, float(fr0.cost))
                     null_test = min(cur_test, float(state["o_test"].cost(K_null[None])[0]))
-                    ms_null = state["o_test"].channel_ms(K_null[None])[0]
-                    ms_null = {c: min(ms_null[c], ms_cur[c]) for c in ms_null}
+                    mn, cn = state["o_test"].window_ms(K_null[None])[0]
+                    ms_null = ({c: np.minimum(mn[c], ms_cur[0][c]) for c in mn}, np.minimum(cn, ms_cur[1]))
             # Screen every candidate with a short fit, then fit the most promising fully.
             screen = []
             for e in pool:
@@ -339,7 +408,7 @@ class Discrepancy:
                         Kc[state["train"].knobs.index(k)] = val
                     v, ci = reported(fr, [e])
                     fr_cost, n_free, dead = fr.cost, len(e.parameters), fr.dead
-                ms = state["o_test"].channel_ms(Kc[None])[0]
+                ms = state["o_test"].window_ms(Kc[None])[0]
                 tc = float(state["o_test"].cost(Kc[None])[0])
                 # Reference: the null candidate for a full fit (nuisance refitted too), else the
                 # current model (a screening fit leaves the nuisance as it is).
@@ -351,7 +420,7 @@ class Discrepancy:
                 excl = [f"{e.name}.{p.name}" for p in e.parameters if f"{e.name}.{p.name}" not in pinned
                         and not (ci[e.name][p.name][0] <= _nominal(orig, p) <= ci[e.name][p.name][1])]
                 rel = (ref_test - tc) / max(ref_test, 1e-300)
-                drop = {c: ms_ref[c] - ms[c] for c in ms}
+                drop = self._channel_drop(ms_ref, ms)
                 best_drop = max(drop.values())
                 entry = {"round": rnd + 1, "name": e.name, "held_out_cost": tc, "relative_improvement": rel,
                          "channel_drop": max(drop, key=drop.get), "max_channel_drop": best_drop,
@@ -465,14 +534,24 @@ class Discrepancy:
         for c in tried:
             if c["fully_fitted"] and c["name"] not in names_sel:
                 last[c["name"]] = c
+        def why_unconfirmed(c):
+            if c["relative_improvement"] < self.min_improvement:
+                return ("supported by the fit windows (delta BIC < 0, CI excludes the nominal value) but it does not "
+                        f"lower the held-out cost by {self.min_improvement:g} (relative "
+                        f"{c['relative_improvement']:+.3f}): the held-out windows do not excite it, or it fits noise "
+                        "or model-form error; not named")
+            return ("supported by the fit windows (delta BIC < 0, CI excludes the nominal value) and it lowers the "
+                    f"held-out cost (relative {c['relative_improvement']:+.3f}), but in no held-out channel does the "
+                    f"mean (residual / noise floor)^2 drop by {self.min_channel_drop:g} (largest: "
+                    f"{c['max_channel_drop']:.3g} in {c['channel_drop']}): the gain is spread below the noise of "
+                    "every channel; not named")
+
         self.unconfirmed_ = [
             {"name": c["name"], "round": c["round"], "values": c["values"], "delta_bic": c["delta_bic"],
-             "relative_improvement": c["relative_improvement"], "ci_excludes_nominal": c["ci_excludes_nominal"],
-             "why": ("supported by the fit windows (delta BIC < 0, CI excludes the nominal value) but it does not "
-                     f"lower the held-out cost by {self.min_improvement:g} (relative {c['relative_improvement']:+.3f}): "
-                     "the held-out windows do not excite it, or it fits noise or model-form error; not named")}
+             "relative_improvement": c["relative_improvement"], "max_channel_drop": c["max_channel_drop"],
+             "ci_excludes_nominal": c["ci_excludes_nominal"], "why": why_unconfirmed(c)}
             for c in last.values() if c["delta_bic"] < 0 and c["ci_excludes_nominal"]
-            and c["relative_improvement"] < self.min_improvement]
+            and (c["relative_improvement"] < self.min_improvement or c["max_channel_drop"] < self.min_channel_drop)]
         for e in self.effects_:
             e["confounded_with"] = sorted({a for c in self.confounded_ if c["selected"] == e["name"]
                                            for a in c["alternatives"]})
@@ -490,11 +569,29 @@ class Discrepancy:
         res_a = {c: r[0] for c, r in pa.residuals.items()}
         self.gap_before_, self.gap_after_ = gap_per_channel(res_b), gap_per_channel(res_a)
         self.units_ = {c: unit_of(c) for c in res_b}
-        self.held_out_cost_ = {"nominal": float(Objective(test_before, floors).cost(test_before.knobs.nominal[None])[0]),
-                               "nominal_first_nuisance": base_test, "augmented": cur_test}
+        self.held_out_cost_ = {"nominal": float(Objective(test_before, floors, tau0).cost(
+                                   test_before.knobs.nominal[None])[0]),
+                               "nominal_first_nuisance": base_test,
+                               "augmented": float(Objective(test, floors, tau0).cost(K[None])[0]),
+                               "scale": tau0}
         self.values_ = values
-        self.localization_before_ = localize(log, res_b, pb.samples, floors, self.z_unexplained)
-        self.localization_after_ = localize(log, res_a, pa.samples, floors, self.z_unexplained)
+        def window_cost(res):  # plain cost of each held-out window
+            return sum(np.sum((res[ch] / floors[ch]) ** 2, axis=1) for ch in res)
+
+        def weights(c):  # compressed / plain, at the model's own median window
+            return window_weights(c, float(np.median(c)) if self.robust_held_out else None)
+
+        cb, ca = window_cost(res_b), window_cost(res_a)
+        self.localization_before_ = localize(log, res_b, pb.samples, floors, self.z_unexplained,
+                                             window_weights=weights(cb))
+        self.localization_after_ = localize(log, res_a, pa.samples, floors, self.z_unexplained,
+                                            window_weights=weights(ca))
+        med_a = float(np.median(ca))
+        self.outlier_windows_ = [
+            {"start": int(s_), "t": [float(log.t[s_]), float(log.t[min(s_ + self.horizon, log.n_samples - 1)])],
+             "regime": self.regimes_[int(s_)], "cost_over_median": float(c_ / med_a),
+             "worst_channel": max(res_a, key=lambda ch: float(np.sum((res_a[ch][w_] / floors[ch]) ** 2)))}
+            for w_, (s_, c_) in enumerate(zip(test_s, ca)) if med_a > 0 and c_ > 10 * med_a]
         self.residuals_before_, self.residuals_after_, self.samples_ = res_b, res_a, pb.samples
         self.predicted_after_ = {c: v[0] for c, v in pa.predicted.items()}
         self.unexplained_ = []
@@ -505,10 +602,26 @@ class Discrepancy:
                                           "unit": unit_of(c), "regions": where})
         self.config_ = apply_effects(cfg, values) if values else cfg.copy()
         self.windows_ = {"fit": train_s.tolist(), "held_out": test_s.tolist(), "horizon": self.horizon,
-                         "skip": self.skip}
+                         "skip": self.skip, "split_by": self.split_by,
+                         "regimes": {r: {"fit": [s_ for s_ in train_s.tolist() if self.regimes_[s_] == r],
+                                         "held_out": [s_ for s_ in test_s.tolist() if self.regimes_[s_] == r]}
+                                     for r in REGIMES if r in self.regimes_.values()}}
         self.seconds_ = time.perf_counter() - t0
         self.log_ = log
         return self
+
+    def _channel_drop(self, ref, cand) -> dict:
+        """Per channel: decrease of the mean (residual / floor)^2 over the held-out windows from
+        ``ref`` to ``cand`` (each ({channel: per-window means}, per-window costs)). With
+        ``robust_held_out``, windows that both models predict worse than 10x their median window
+        are left out: a window neither can predict (an impact a sample early) says nothing about
+        the candidate, while one the candidate brings back (contact damping at a touch-down)
+        counts."""
+        (mr, cr), (mc, cc) = ref, cand
+        keep = np.ones(len(cr), bool)
+        if self.robust_held_out:
+            keep = ~((cr > 10 * np.median(cr)) & (cc > 10 * np.median(cc)))
+        return {c: float(np.mean(mr[c][keep]) - np.mean(mc[c][keep])) for c in mc}
 
     def _report(self, effects, values, ci, fr, orig, pinned=None) -> list[dict]:
         out = []
@@ -542,6 +655,10 @@ class Discrepancy:
             "significant_after": self.localization_after_["significant"][:20],
             "gap_ratio_before": self.localization_before_["overall"],
             "gap_ratio_after": self.localization_after_["overall"],
+            "gap_ratio_before_unweighted": self.localization_before_["overall_unweighted"],
+            "gap_ratio_after_unweighted": self.localization_after_["overall_unweighted"],
+            "held_out_window_scale": self.held_out_tau_,
+            "outlier_windows": self.outlier_windows_,
             "seconds": self.seconds_,
             "method": ("multi-step-ahead prediction over short windows from measured states with the logged "
                        "command; Gauss-Newton with central finite-difference Jacobians (the contact plant is "

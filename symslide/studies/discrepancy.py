@@ -50,8 +50,11 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> 
     shrink = {c: 1 - res["gap_after"][c] / res["gap_before"][c] for c in res["gap_before"] if res["gap_before"][c] > 0}
     notes = [
         "Gap: RMS of the multi-step-ahead prediction error (0.25 s windows from measured states, logged "
-        "command) on the held-out windows (the last 40 % in time); ratios are gap / noise floor estimated "
-        "from the data.",
+        "command) on the held-out windows (the latest 40 % of the windows of each contact regime: touch-down "
+        "/ lift-off, static contact, sliding; whole windows, never random); ratios are gap / noise floor "
+        "estimated from the data. Held-out scores compress a window's cost above the median window's "
+        "(logarithmically), so that a window the model cannot predict at all (an impact a sample early) does "
+        "not decide the selection alone; such windows are listed as outlier windows.",
         "Nuisance first: " + res["nuisance_note"],
         "Confidence intervals are cluster-robust over windows and do not include model-form bias. An "
         "effect parameter whose CI contains its nominal value is pinned to it (not carried over as a chance "
@@ -63,9 +66,12 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> 
         "and a torque bias or a surface tilt under quasi-static pushing; a pitch-inertia error and a CoM offset "
         "(held-out tie, broken by the information criterion, reported as confounded); a force-production scale "
         "and a mass error along z_B are told apart only through the x_B (inertia) channels; a pressure gain and "
-        "bias at a nearly constant load. An effect acting only in a regime the held-out part does not visit "
-        "(contact damping: touch-downs) is fitted but not confirmed, and listed as unconfirmed, not named. "
-        "A wheel-distance error is not fitted (each distance needs a plant build).",
+        "bias at a nearly constant load. An effect acting only in a regime the held-out part does not visit is "
+        "fitted but not confirmed, and listed as unconfirmed, not named (the regime-aware split holds out a "
+        "touch-down, so contact damping can be confirmed when the log has at least two touch-down windows). "
+        "A wheel-distance error shows in the rocking at touch-downs and in the pressure difference per torque; "
+        "it is fitted as a per-instance geometry of the batched plant, and a fit whose held-out gain is spread "
+        "below the noise of every channel is listed as unconfirmed.",
     ]
     return {
         "log": str(log_path) if log_path is not None else f"embedded:{DEFAULT_LOG}",
