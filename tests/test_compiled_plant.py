@@ -280,6 +280,40 @@ def test_batched_plant_equals_independent_single_steps():
     np.testing.assert_array_equal(Y, X)
 
 
+def test_friction_directions_pick_their_library_and_agree():
+    # A library is built for one number of friction directions (its loops unrolled), or for any
+    # when a batch's instances differ: the same IEEE operations either way, so a mixed batch
+    # equals single plants on their own fixed-K libraries bit for bit, and a plant whose contact
+    # is reassigned to another K moves to that K's library.
+    base = _ceiling_push(mu_roll=0.08, mu_lateral=0.08)
+    ks = np.array([4, 8, 6, 4])
+    batch = BatchedPlant.from_arrays(base, friction_directions=ks, threads=2)
+    assert batch._model.k_fixed == 0
+    singles = [_ceiling_push(mu_roll=0.08, mu_lateral=0.08, friction_directions=int(k)) for k in ks]
+    assert [s._model.k_fixed for s in singles] == ks.tolist()
+    assert len({s.library for s in singles} | {batch._model.path}) == 4
+    py = SpatialPlant(three_wheel(), surface=CEILING, contact=singles[0].contact)
+    x0 = singles[0].resting_state(tilt=(0.02, -0.03), standoff=0.001)
+    X, xs, xp = np.tile(x0, (len(ks), 1)), [x0] * len(ks), x0
+    for k in range(300):
+        W = np.array([1.1 * np.sin(k * 4e-3), 0.4 * np.cos(k * 3e-3), WEIGHT + 10.0, 0.0, 0.0, 0.0])
+        start_p, start_c = xp, xs[0]
+        X, _ = batch.step(X, W, k)
+        for b, s in enumerate(singles):
+            xs[b], info = s.step(xs[b], W, k)
+            if b == 0:
+                xp, ip = py.step(xp, W, k)
+                _assert_agree(xp, xs[0], ip, info, k, SPATIAL_SCALE, start_p, start_c, py.vehicle.mass, py.dt, 6)
+    np.testing.assert_array_equal(X, np.stack(xs))
+    # Reassigned to 8 directions: plant 0 now steps as plant 1 does.
+    singles[0].contact = singles[1].contact
+    singles[0].reset_warm_start(), singles[1].reset_warm_start()
+    ya, _ = singles[0].step_many(x0, W, 50)
+    yb, _ = singles[1].step_many(x0, W, 50)
+    np.testing.assert_array_equal(ya, yb)
+    assert singles[0].library == singles[1].library
+
+
 def test_batched_plant_returns_fresh_arrays_and_leaves_inputs_alone():
     """run() copies through fixed C buffers: what it returned earlier must not change with later
     calls, its inputs must not be written, and a shared wrench broadcasts."""

@@ -136,9 +136,11 @@ def _c_double(x: float) -> str:
 
 # --- the generated library -------------------------------------------------------------------
 class _Model:
-    """The compiled step of one model (plant kind, number of wheels, vehicle, surface, dt)."""
+    """The compiled step of one model (plant kind, number of wheels, vehicle, surface, dt) for
+    ``k_fixed`` friction directions per wheel (0: any, read from each instance's parameters)."""
 
-    def __init__(self, plant):
+    def __init__(self, plant, k_fixed: int):
+        self.k_fixed = int(k_fixed)
         base = _base(plant)
         self.spatial = base is SpatialPlant
         n = plant.geometry.n_wheels
@@ -191,7 +193,7 @@ class _Model:
         self.E["QSUB"] = self.E["MSUB"] + nmax * nmax
         self.n_err = self.E["QSUB"] + nmax
         self.source = self._source(plant, fn, idx)
-        stem = f"plant_{'spatial' if self.spatial else 'planar'}{n}"
+        stem = f"plant_{'spatial' if self.spatial else 'planar'}{n}_k{self.k_fixed or 'any'}"
         self.lib, self.path = _compiled._load(stem, self.source)
         self._bind()
 
@@ -217,7 +219,7 @@ class _Model:
             f"#define SS_SPATIAL {1 if self.spatial else 0}",
             f"#define SS_NX {self.n_x}", f"#define SS_NDOF {self.n_dof}", f"#define SS_NW {self.n_wheels}",
             f"#define SS_NT {self.n_t}", f"#define SS_KMAX {MAX_DIRECTIONS}", f"#define SS_NTERMS {self.n_terms}",
-            f"#define SS_KDEFAULT {_directions(ContactParams(), self.n_wheels, self.n_t, self.n_dof).shape[1]}",
+            f"#define SS_KFIXED {self.k_fixed}",
             f"#define SS_NRATE {int(kin.nnz_out(0))}",
             f"#define SS_M_CONSTANT {1 if _constant_block(fn, idx['M']) else 0}",
             f"#define SS_KIN_POSE_OFFSET {3 if self.spatial else 2}",
@@ -297,6 +299,9 @@ class _Model:
         if K > MAX_DIRECTIONS:
             raise ValueError(f"contact.friction_directions: the compiled plant supports up to "
                              f"{MAX_DIRECTIONS}, got {K}")
+        if self.k_fixed and K != self.k_fixed:  # the library's loops are unrolled for k_fixed
+            raise ValueError(f"contact.friction_directions: {K}, but this compiled library is built "
+                             f"for {self.k_fixed} (use _model(plant, contacts))")
         p = np.zeros(self.n_p)
         P = self.P
         p[P["DT"]], p[P["RIGID"]], p[P["K"]] = dt, contact.mode == "rigid", K
@@ -434,13 +439,23 @@ def _model_key(plant) -> str:
     return _base(plant).__name__ + ":" + plant._packed.fn.serialize()
 
 
-def _model(plant) -> _Model:
-    """The compiled model of ``plant``, built (or loaded from the cache) once per process."""
-    key = _model_key(plant)
+def _friction_k(plant, contact: ContactParams) -> int:
+    """Friction directions per wheel of ``contact`` in ``plant`` (2 in the plane)."""
+    n_t = 2 if _base(plant) is SpatialPlant else 1
+    return _directions(contact, plant.geometry.n_wheels, n_t, plant.n_dof).shape[1]
+
+
+def _model(plant, contacts=None) -> _Model:
+    """The compiled model of ``plant`` for ``contacts`` (default: the plant's own), built (or
+    loaded from the cache) once per process: for their number of friction directions when they
+    share it, else for any."""
+    ks = {_friction_k(plant, c) for c in (contacts or [plant.contact])}
+    k_fixed = ks.pop() if len(ks) == 1 else 0
+    key = f"{_model_key(plant)}:K{k_fixed}"
     with _LOCK:
         model = _MODELS.get(key)
         if model is None:
-            model = _MODELS[key] = _Model(plant)
+            model = _MODELS[key] = _Model(plant, k_fixed)
         return model
 
 
@@ -539,6 +554,9 @@ class _Compiled:
             raise ValueError(f"wrench: expected shape {self._wshape}, got {wrench.shape}")
         m = self._model
         if self.contact is not self._par_contact:  # reassigned: as the Python plant, use the new one
+            if m.k_fixed and _friction_k(self, self.contact) != m.k_fixed:
+                self._model = m = _model(self)  # the library for the new number of directions
+                self.isa = self._isa
             par = m.params(self.contact, self.dt, self.wheels, self._warm, int(self._par[m.P["MAXIT"]]))
             self._par[:] = par  # (in place: the C call holds its address)
             self._par_contact = self.contact
@@ -873,7 +891,7 @@ class BatchedPlant:
     @classmethod
     def _make(cls, plant, contacts, threads, warm_start, isa, geometry: "_WheelGeometry") -> "BatchedPlant":
         self = cls.__new__(cls)
-        self._model = _model(plant)
+        self._model = _model(plant, contacts)
         self._template = plant
         self.isa = self._model.isa(isa)
         self.n, self.dt = len(contacts), plant.dt

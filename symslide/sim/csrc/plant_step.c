@@ -1033,26 +1033,26 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
   return 0;
 }
 
-/* The step, specialized for the default number of friction directions, once per instruction
- * set: ``flatten`` compiles the whole warm path inline for that target (Lemke, the rare path,
- * is called: one copy, with its pivot kernel in both variants). Without FMA (-ffp-contract=off)
- * and without reassociation both perform the same IEEE operations in the same order: the
- * results are bit-identical; AVX2 only widens the vectorized loops. */
+/* The step, once per instruction set. A library is built for one number of friction directions
+ * K (SS_KFIXED, the one its plants use: the loops over K unroll) or, for a batch whose instances
+ * differ in K, for any (SS_KFIXED 0: K read from the parameters). ``flatten`` compiles the whole
+ * warm path inline for that target (Lemke, the rare path, is called: one copy, with its pivot
+ * kernel in both variants). Without FMA (-ffp-contract=off) and without reassociation every copy
+ * performs the same IEEE operations in the same order: the results are bit-identical; AVX2 only
+ * widens the vectorized loops. (One library holding both the fixed-K and the any-K copies took
+ * three times as long to compile: the any-K copies were two thirds of it.) */
 #define SS_STEP_ARGS const double *x, const double *wrench, const double *par, double *mem, \
   double *x_next, double *out, double *terms_out, double *err, int64_t *stats
 #define SS_STEP_PASS x, wrench, par, mem, x_next, out, terms_out, err, stats
-static __attribute__((flatten, noinline)) int ss_step1_default(SS_STEP_ARGS) {
-  const int K = (int)par[SS_P_K];
-  if (K == SS_KDEFAULT) return ss_step_k(SS_STEP_PASS, SS_KDEFAULT, 0);
-  return ss_step_k(SS_STEP_PASS, K, 0);
-}
+#if SS_KFIXED > 0
+#define SS_STEP_K(avx2) ss_step_k(SS_STEP_PASS, SS_KFIXED, avx2)
+#else
+#define SS_STEP_K(avx2) ss_step_k(SS_STEP_PASS, (int)par[SS_P_K], avx2)
+#endif
+static __attribute__((flatten, noinline)) int ss_step1_default(SS_STEP_ARGS) { return SS_STEP_K(0); }
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
 #define SS_X86_64 1
-static __attribute__((flatten, noinline, target("avx2"))) int ss_step1_avx2(SS_STEP_ARGS) {
-  const int K = (int)par[SS_P_K];
-  if (K == SS_KDEFAULT) return ss_step_k(SS_STEP_PASS, SS_KDEFAULT, 1);
-  return ss_step_k(SS_STEP_PASS, K, 1);
-}
+static __attribute__((flatten, noinline, target("avx2"))) int ss_step1_avx2(SS_STEP_ARGS) { return SS_STEP_K(1); }
 SYMSLIDE_EXPORT int64_t ss_cpu_has_avx2(void) { __builtin_cpu_init(); return __builtin_cpu_supports("avx2") ? 1 : 0; }
 #else
 SYMSLIDE_EXPORT int64_t ss_cpu_has_avx2(void) { return 0; }
