@@ -32,9 +32,11 @@ the state, the wrench and the failing problem's data (its ``__cause__`` is the
 :class:`~symslide.sim.lcp.LCPError` carrying ``M`` and ``q``), as the Python plant does.
 
 The library is built once per machine per model (the plant's packed Function: plant kind,
-number of wheels, vehicle, surface and dt) with
-:mod:`symslide.model.compiled`'s cache and compiler; building needs a C compiler
-(:class:`~symslide.model.compiled.CompilerNotFoundError` otherwise).
+number of wheels, vehicle, surface and dt) and number of friction directions (the plants' own,
+its loops unrolled; a batch whose instances differ in it gets a library for any number) with
+:mod:`symslide.model.compiled`'s cache and compiler (about 15 s for the 3-wheel plant with gcc
+-O3); building needs a C compiler (:class:`~symslide.model.compiled.CompilerNotFoundError`
+otherwise).
 """
 
 from __future__ import annotations
