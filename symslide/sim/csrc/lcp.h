@@ -76,10 +76,12 @@ typedef long long ss_m4 __attribute__((vector_size(32)));
 SS_INLINE ss_v4 ss_loadu(const double *p) { ss_v4 v; __builtin_memcpy(&v, p, sizeof v); return v; }
 SS_INLINE void ss_storeu(double *p, ss_v4 v) { __builtin_memcpy(p, &v, sizeof v); }
 static const ss_m4 ss_keep_after[4] = {{0, -1, -1, -1}, {0, 0, -1, -1}, {0, 0, 0, -1}, {0, 0, 0, 0}};
-/* ss_lu_padw: rows padded to LD columns (LD = 8 or 16, a compile-time constant: the row
- * updates are LD / 4 vector operations); ss_lu_pad: LD = SS_MP. */
-SS_INLINE int ss_lu_padw(int m, double *restrict a, int *restrict piv, const int LD) {
-  const int nq = (m + 3) / 4;
+/* The elimination of ss_lu_padw and ss_gauss_padw, rows padded to LD columns (LD = 8 or 16, a
+ * compile-time constant: the row updates are LD / 4 vector operations): partial pivoting on the
+ * first m columns, row swaps over the first nc columns (m; m + 1 with a right-hand side), the
+ * pivots recorded in piv unless it is null (a constant where it is inlined). */
+SS_INLINE int ss_elim_padw(int m, int nc, double *restrict a, int *restrict piv, const int LD) {
+  const int nq = (nc + 3) / 4;
   for (int c = 0; c < m; ++c) {
     int p = c;
     double best = fabs(a[c * LD + c]);
@@ -89,7 +91,7 @@ SS_INLINE int ss_lu_padw(int m, double *restrict a, int *restrict piv, const int
       p = gt ? r : p;
       best = gt ? v : best;
     }
-    piv[c] = p;
+    if (piv) piv[c] = p;
     if (!(best > 0.0)) return 0;
     if (p != c) {
       ss_v4 *vc = SS_V4(a + c * LD), *vp = SS_V4(a + p * LD);
@@ -112,6 +114,11 @@ SS_INLINE int ss_lu_padw(int m, double *restrict a, int *restrict piv, const int
     }
   }
   return 1;
+}
+
+/* ss_lu_padw: the LU, rows padded to LD columns; ss_lu_pad: LD = SS_MP. */
+SS_INLINE int ss_lu_padw(int m, double *restrict a, int *restrict piv, const int LD) {
+  return ss_elim_padw(m, m, a, piv, LD);
 }
 
 SS_INLINE void ss_lu_padw_solve(int m, const double *restrict lu, const int *restrict piv,
@@ -132,38 +139,7 @@ SS_INLINE void ss_lu_padw_solve(int m, const double *restrict lu, const int *res
  * when singular (an exact zero pivot); the U diagonal is left in a for the caller's checks,
  * which must come before ss_back_padw. */
 SS_INLINE int ss_gauss_padw(int m, double *restrict a, const int LD) {
-  const int nq = (m + 1 + 3) / 4;  /* the columns of the matrix and the right-hand side */
-  for (int c = 0; c < m; ++c) {
-    int p = c;
-    double best = fabs(a[c * LD + c]);
-    for (int r = c + 1; r < m; ++r) {
-      const double v = fabs(a[r * LD + c]);
-      const int gt = v > best;
-      p = gt ? r : p;
-      best = gt ? v : best;
-    }
-    if (!(best > 0.0)) return 0;
-    if (p != c) {
-      ss_v4 *vc = SS_V4(a + c * LD), *vp = SS_V4(a + p * LD);
-      for (int q = 0; q < nq; ++q) { const ss_v4 t = vc[q]; vc[q] = vp[q]; vp[q] = t; }
-    }
-    const ss_v4 *vc = SS_V4(a + c * LD);
-    const int q0 = c / 4;
-    ss_v4 prow[SS_MP / 4];
-    for (int q = 0; q < LD / 4; ++q)
-      prow[q] = (ss_v4)((ss_m4)vc[q] & (q < q0 ? ss_keep_after[3] : q == q0 ? ss_keep_after[c % 4] : ~ss_keep_after[3]));
-    const double d = a[c * LD + c];
-    for (int r = c + 1; r < m; ++r) {
-      double *ar = a + r * LD;
-      const double f = ar[c] / d;
-      if (f != 0.0) {
-        ss_v4 *vr = SS_V4(ar);
-        for (int q = 0; q < LD / 4; ++q) vr[q] -= f * prow[q];
-      }
-      ar[c] = f;
-    }
-  }
-  return 1;
+  return ss_elim_padw(m, m + 1, a, 0, LD);  /* the columns of the matrix and the right-hand side */
 }
 
 SS_INLINE void ss_back_padw(int m, const double *restrict a, double *restrict y, const int LD) {
