@@ -41,8 +41,9 @@ inertia_error         J_yy x 1.3, metadata: nominal inertia         0.03 (named;
                                                                    accelerate the pitch)
 contact_damping       120 N s/m, metadata believes 60             6 N s/m (5 %)
 wheel_distance_error  r_d 92 mm, metadata: the preset's 84 mm      1 mm (the fit's bias on
-                                                                   these logs: -0.6 mm at +6,
-                                                                   -0.9 at +8, -0.4 at -8 mm)
+                      (also 76 and 100 mm, held-out gain in the     these logs: -0.6 mm at +6,
+                      FT force and torque together)                -0.9 at +8, -0.4 at -8,
+                                                                   -0.2 at +16 mm)
 com_offset (3-wheel)  (10, -8, 0) mm, with a pressure gain 1.15    1 mm (z: 2 mm), gain 0.03
                                                                    (xfail: the gain is left
                                                                    unconfirmed, see the test)
@@ -60,9 +61,11 @@ can hold impacts that the model predicts a sample early (a hidden pressure bias 
 through the normal-force loop: tens of newtons of FT error against a 0.1 N floor); held-out scores
 therefore compress a window's cost above the null model's median window cost (logarithmically),
 so that such a window neither decides the selection nor makes a channel "unexplained" alone. The
-wheel distance is a per-instance geometry of the batched plant (no plant build per distance); at
-+10 mm it is fitted (10.8 mm) and lowers the held-out cost, but no channel's mean squared
-normalized residual drops by ``min_channel_drop``, so it is listed as unconfirmed, not named.
+wheel distance is a per-instance geometry of the batched plant (no plant build per distance). Its
+held-out gain shows in the FT force and torque together; the channel test sums the drops of
+mean squared normalized residual over the channels (with the largest channel's drop instead,
++8 mm was named and +12 or +16 mm, fitted to 0.4 mm, were left unconfirmed, the gain split
+between ft_fx and ft_ty).
 
 The 3-wheel tests use reduced candidate sets (the effects that compete for the same channels) and
 at most two rounds, for time; so does the fast pressure-gain test.
@@ -557,6 +560,11 @@ HIDDEN = [
     # batched plant; no rebuild per distance).
     ("wheel_distance_error", {"geometry": {"wheel_distance": 0.092}}, {"geometry": {"wheel_distance": 0.084}},
      "wheel_distance_error", {"delta": 0.008}, {"delta": 1e-3}),
+    # Shorter and much longer: the net channel drop (FT force and torque together) names both.
+    ("wheel_distance_shorter", {"geometry": {"wheel_distance": 0.076}}, {"geometry": {"wheel_distance": 0.084}},
+     "wheel_distance_error", {"delta": -0.008}, {"delta": 1e-3}),
+    ("wheel_distance_longer", {"geometry": {"wheel_distance": 0.100}}, {"geometry": {"wheel_distance": 0.084}},
+     "wheel_distance_error", {"delta": 0.016}, {"delta": 1e-3}),
 ]
 
 #: The configuration key a believed contact value (metadata ``contact`` block) stands for.
@@ -626,10 +634,10 @@ BASE3 = {**copy.deepcopy(BASE),  # the planar test's flight on the 3-wheel tip, 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
     "regime-aware split: the CoM offset, named first, is fitted on windows that take up part of the "
-    "gain's load pattern (x 9.7, y -8.5 mm vs 10, -8); the pressure gain then lowers the held-out "
-    "cost by 5 % (delta BIC -123) but fn_1's mean squared normalized residual drops by 0.39 < "
-    "min_channel_drop 0.5, so it is listed as unconfirmed, not named (with split_by='time' both are "
-    "named: gain 1.152, drop 0.57)"))
+    "gain's load pattern (x 9.7, y -8.5 mm vs 10, -8); the pressure gain (1.115) then lowers the "
+    "held-out cost by 5 % (delta BIC -123) and fn_1's mean squared normalized residual by 0.39, but "
+    "the other channels' rise by 0.34: the net drop 0.06 < min_channel_drop 0.5, so it is listed as "
+    "unconfirmed, not named (with split_by='time' both are named: gain 1.152)"))
 def test_three_wheel_com_offset_and_pressure_gain(logs):
     """Spatial (3-wheel) log with a CoM offset in the tip plane and a pressure gain on wheel 1.
     Reduced candidate set, two rounds, two full fits per round (time: the spatial predictor costs

@@ -36,7 +36,11 @@
    contains their nominal value are pinned to it and the rest refitted (a force scale along x
    that the data do not support stays 1, instead of carrying a chance fit over to held-out data).
    A candidate passes when it lowers the held-out cost by at least ``min_improvement``
-   (relative), lowers the information criterion
+   (relative) and the held-out mean (residual / noise floor)^2, summed over the channels, by at
+   least ``min_channel_drop`` (an absolute test in units of the noise: channels explained down
+   to their noise cannot be improved significantly; summed, because one effect may show in two
+   channels at once, an FT force and torque say, and an effect that helps one channel while
+   hurting others gets only the net), lowers the information criterion
    (BIC with windows x channels as the effective sample size, because residuals inside a window
    are correlated) and keeps a parameter whose CI excludes its nominal value. Of the passing
    candidates whose held-out cost is within ``min_improvement`` of the best one's (the held-out
@@ -45,8 +49,8 @@
    the nuisance and the selected effects are refitted jointly (warm, twice the iterations), with
    the same pinning; an effect left with every parameter pinned is dropped (``dropped``). Repeat
    until nothing passes. Fully fitted candidates that the fit windows support (BIC, CI) but the
-   held-out windows do not confirm (too small a held-out improvement, or one spread below the
-   noise of every channel) are reported as ``unconfirmed``, with the reason, not named.
+   held-out windows do not confirm (too small a held-out improvement, or one below the noise
+   floors) are reported as ``unconfirmed``, with the reason, not named.
 5. The final model restarts from the null model's nuisance (fitted alone) plus the named effects
    and refits them jointly (CIs, identifiability); if that ends above the last round's joint fit
    (same problem), the latter is kept (``final_fit``). Gap before is the null model's, gap after
@@ -133,10 +137,13 @@ class Discrepancy:
     min_improvement : float
         Relative held-out cost decrease an effect must bring.
     min_channel_drop : float
-        ... and the decrease of mean (residual / noise floor)^2 it must bring in at least one
-        channel: a channel already explained down to its noise cannot be improved significantly
-        (over the held-out windows; with ``robust_held_out`` without those that both models
-        predict worse than 10x their median window).
+        ... and the decrease of the mean (residual / noise floor)^2, summed over the channels, it
+        must bring: channels already explained down to their noise cannot be improved
+        significantly (over the held-out windows; with ``robust_held_out`` without those that
+        both models predict worse than 10x their median window). Summed rather than the largest
+        channel's: a wheel-distance error shows in the FT force and torque together, and which of
+        the two crossed a per-channel threshold decided the outcome (+8 mm named, +12 and +16 mm
+        fitted to 0.4 mm and left unconfirmed).
     z_unexplained : float
         Held-out gap / noise floor above which a channel stays "unexplained".
     max_effects : int
@@ -159,7 +166,7 @@ class Discrepancy:
     dropped_ : list of dict
         {name, round, why}: effects selected once and dropped (every parameter pinned).
     unconfirmed_ : list of dict
-        {name, round, values, delta_bic, relative_improvement, max_channel_drop, why}: fully fitted
+        {name, round, values, delta_bic, relative_improvement, total_channel_drop, max_channel_drop, why}: fully fitted
         candidates that the fit windows support but the held-out windows do not confirm (not named).
     nuisance_ : list of dict
         The nuisance estimates, same shape.
@@ -421,14 +428,15 @@ class Discrepancy:
                         and not (ci[e.name][p.name][0] <= _nominal(orig, p) <= ci[e.name][p.name][1])]
                 rel = (ref_test - tc) / max(ref_test, 1e-300)
                 drop = self._channel_drop(ms_ref, ms)
-                best_drop = max(drop.values())
+                total_drop = float(sum(drop.values()))  # net: channels made worse count against
                 entry = {"round": rnd + 1, "name": e.name, "held_out_cost": tc, "relative_improvement": rel,
-                         "channel_drop": max(drop, key=drop.get), "max_channel_drop": best_drop,
+                         "channel_drop": max(drop, key=drop.get), "max_channel_drop": max(drop.values()),
+                         "total_channel_drop": total_drop,
                          "delta_bic": float(bic), "reference_held_out_cost": ref_test,
                          "ci_excludes_nominal": excl, "pinned": sorted(pinned),
                          "values": v[e.name], "dead": dead, "fully_fitted": full, "selected": False}
                 tried.append(entry)
-                ok = (full and rel >= self.min_improvement and best_drop >= self.min_channel_drop and bic < 0
+                ok = (full and rel >= self.min_improvement and total_drop >= self.min_channel_drop and bic < 0
                       and excl)
                 if ok:
                     passing.append(entry)
@@ -541,17 +549,18 @@ class Discrepancy:
                         f"{c['relative_improvement']:+.3f}): the held-out windows do not excite it, or it fits noise "
                         "or model-form error; not named")
             return ("supported by the fit windows (delta BIC < 0, CI excludes the nominal value) and it lowers the "
-                    f"held-out cost (relative {c['relative_improvement']:+.3f}), but in no held-out channel does the "
-                    f"mean (residual / noise floor)^2 drop by {self.min_channel_drop:g} (largest: "
-                    f"{c['max_channel_drop']:.3g} in {c['channel_drop']}): the gain is spread below the noise of "
-                    "every channel; not named")
+                    f"held-out cost (relative {c['relative_improvement']:+.3f}), but the held-out mean (residual / "
+                    f"noise floor)^2 summed over the channels drops by {c['total_channel_drop']:.3g} < "
+                    f"{self.min_channel_drop:g} (largest channel: {c['max_channel_drop']:.3g} in {c['channel_drop']}): "
+                    "below the noise floors; not named")
 
         self.unconfirmed_ = [
             {"name": c["name"], "round": c["round"], "values": c["values"], "delta_bic": c["delta_bic"],
-             "relative_improvement": c["relative_improvement"], "max_channel_drop": c["max_channel_drop"],
-             "ci_excludes_nominal": c["ci_excludes_nominal"], "why": why_unconfirmed(c)}
+             "relative_improvement": c["relative_improvement"], "total_channel_drop": c["total_channel_drop"],
+             "max_channel_drop": c["max_channel_drop"], "ci_excludes_nominal": c["ci_excludes_nominal"],
+             "why": why_unconfirmed(c)}
             for c in last.values() if c["delta_bic"] < 0 and c["ci_excludes_nominal"]
-            and (c["relative_improvement"] < self.min_improvement or c["max_channel_drop"] < self.min_channel_drop)]
+            and (c["relative_improvement"] < self.min_improvement or c["total_channel_drop"] < self.min_channel_drop)]
         for e in self.effects_:
             e["confounded_with"] = sorted({a for c in self.confounded_ if c["selected"] == e["name"]
                                            for a in c["alternatives"]})

@@ -70,8 +70,8 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> 
         "fitted but not confirmed, and listed as unconfirmed, not named (the regime-aware split holds out a "
         "touch-down, so contact damping can be confirmed when the log has at least two touch-down windows). "
         "A wheel-distance error shows in the rocking at touch-downs and in the pressure difference per torque; "
-        "it is fitted as a per-instance geometry of the batched plant, and a fit whose held-out gain is spread "
-        "below the noise of every channel is listed as unconfirmed.",
+        "it is fitted as a per-instance geometry of the batched plant (named from about 6 mm on the planar test "
+        "logs; smaller errors are fitted and listed as unconfirmed).",
     ]
     return {
         "log": str(log_path) if log_path is not None else f"embedded:{DEFAULT_LOG}",
