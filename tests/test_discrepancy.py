@@ -521,6 +521,17 @@ def test_virtual_experiment_runs_and_reports_honestly(tmp_path):
     assert (tmp_path / "index.html").exists()
     # Whatever it names, the held-out gap must not grow.
     assert d.held_out_cost_["augmented"] <= d.held_out_cost_["nominal"] * 1.0001
+    # No named parameter sits on a bound of its admissible range (no interior optimum there): such
+    # parameters are pinned to nominal, without a CI (quick mode once named force_scale with x and y
+    # at the 0.5 bound, CIs [0.05, 0.95], and the x / y position gaps grew by 60-125 %).
+    lib = library(False, 3)
+    for e in d.effects_:
+        for p in lib[e["name"]].parameters:
+            value = e["parameters"][p.name]
+            if p.name in e["pinned_at_bound"]:
+                assert value == e["nominal"][p.name] and e["ci"][p.name] == [None, None]
+            else:
+                assert p.lower < value < p.upper, (e["name"], p.name, value)
 
 
 # --- slow: every other effect of the library hidden at a realistic magnitude ----------------------

@@ -108,6 +108,7 @@ class FitResult:
     correlated: list  # [(a, b, rho)] with |rho| > 0.95
     history: list = field(default_factory=list)
     message: str = ""
+    at_bound: dict = field(default_factory=dict)  # "effect.param" -> the bound of its range it ends on
 
 
 def _to_u(p, value):
@@ -265,5 +266,11 @@ def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[Effect
     names = [f"{e.name}.{p.name}" for e, p in params]
     correlated = [(names[a], names[b], float(corr[a, b])) for a in range(P) for b in range(a + 1, P)
                   if abs(corr[a, b]) > 0.95]
+    # A parameter that ends on a bound of its admissible range has no interior optimum there: its
+    # CI (from the local curvature) means nothing, and the data want a value the effect cannot
+    # physically take (the signature of another effect acting on the same channels).
+    span = hi - lo
+    at_bound = {names[j]: values[names[j]] for j in range(P)
+                if min(u[j] - lo[j], hi[j] - u[j]) <= 1e-6 * span[j]}
     return FitResult(knobs_out, values, ci, cost, cost_start, it, W, int(r.size), sv.tolist(), dead,
-                     correlated, history, message)
+                     correlated, history, message, at_bound)

@@ -116,6 +116,13 @@ def _fmt(v) -> str:
     return str(v)
 
 
+def _pin_note(effect: dict, p: str) -> str:
+    if p in effect.get("pinned_at_bound", {}):
+        return (f"pinned to nominal: its fit ran into {_fmt(effect['pinned_at_bound'][p])}, a bound of its "
+                "admissible range (no interior optimum; another effect on the same channels?)")
+    return "pinned to nominal (CI contains it)" if p in effect.get("pinned", []) else ""
+
+
 def write_report(d, out_dir: Path, quick: bool = False, extra_note: str = "") -> dict:
     """Write the figures and ``index.html`` of a fitted :class:`Discrepancy` into ``out_dir``."""
     out = Path(out_dir)
@@ -127,7 +134,7 @@ def write_report(d, out_dir: Path, quick: bool = False, extra_note: str = "") ->
             figure_candidates(d, out / "discrepancy-candidates.png", quick)]
     res = d.to_dict()
     eff_rows = [[e["name"], p, _fmt(v), e["units"][p], f"[{_fmt(e['ci'][p][0])}, {_fmt(e['ci'][p][1])}]",
-                 _fmt(e["nominal"][p]), "pinned to nominal (CI contains it)" if p in e.get("pinned", []) else ""]
+                 _fmt(e["nominal"][p]), _pin_note(e, p)]
                 for e in res["effects"] for p, v in e["parameters"].items()]
     conf = res.get("confounded", [])
     conf_html = (_table([[c["selected"], ", ".join(c["alternatives"]),

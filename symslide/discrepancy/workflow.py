@@ -34,7 +34,9 @@
    windows against the *null candidate* (the nuisance alone refitted the same way, so that what
    the nuisance refit gains is not credited to the effect). Parameters whose confidence interval
    contains their nominal value are pinned to it and the rest refitted (a force scale along x
-   that the data do not support stays 1, instead of carrying a chance fit over to held-out data).
+   that the data do not support stays 1, instead of carrying a chance fit over to held-out data);
+   so are parameters whose fit ends on a bound of their admissible range (``pinned_at_bound``:
+   no interior optimum, the CI means nothing, and the data want a value the effect cannot take).
    A candidate passes when it lowers the held-out cost by at least ``min_improvement``
    (relative) and the held-out mean (residual / noise floor)^2, summed over the channels, by at
    least ``min_channel_drop`` (an absolute test in units of the noise: channels explained down
@@ -303,14 +305,19 @@ class Discrepancy:
 
         def fit_pinned(K, effects, iterations, grid=False):
             """Fit the nuisance and ``effects`` jointly; pin to its nominal value every effect
-            parameter whose CI contains it, refit the rest (warm start), until none does.
+            parameter whose CI contains it or that ends on a bound of its admissible range (no
+            interior optimum: the data want a value the effect cannot take), refit the rest (warm
+            start), until none does.
 
             Returns (fit, values, ci, pinned, K_fit); ``fit`` is None when nothing was left to fit.
-            ``pinned`` maps "effect.param" to the CI it had when it was pinned.
+            ``pinned`` maps "effect.param" to the CI it had when it was pinned (None, None on a
+            bound); the fit's ``pinned_at_bound`` maps those pinned on a bound to the value they
+            ran into.
             """
             kn = state["train"].knobs
             K0 = np.array(K, dtype=float)
             pinned: dict[str, list] = {}
+            at_bound: dict[str, float] = {}
             fr = None
             for _ in range(1 + sum(len(e.parameters) for e in effects)):
                 free = nuis_params + [(e, p) for e in effects for p in e.parameters
@@ -323,14 +330,19 @@ class Discrepancy:
                     K0[kn.index(k)] = val
                 v, ci = reported(fr, effects, K0)
                 new = [(e, p) for e in effects for p in e.parameters if f"{e.name}.{p.name}" not in pinned
-                       and ci[e.name][p.name][0] <= _nominal(orig, p) <= ci[e.name][p.name][1]]
+                       and (ci[e.name][p.name][0] <= _nominal(orig, p) <= ci[e.name][p.name][1]
+                            or f"{e.name}.{p.name}" in fr.at_bound)]
                 if not new:
                     break
                 for e, p in new:
-                    pinned[f"{e.name}.{p.name}"] = ci[e.name][p.name]
+                    key = f"{e.name}.{p.name}"
+                    pinned[key] = ci[e.name][p.name]
+                    if key in fr.at_bound:  # no CI: the curvature on a bound says nothing
+                        at_bound[key], pinned[key] = v[e.name][p.name], [None, None]
                     K0[kn.index(p.knob)] = knob_for(e, p, _nominal(orig, p))
             if fr is None:
                 return None, {}, {}, pinned, K0
+            fr.pinned_at_bound = at_bound
             v, ci = reported(fr, nuisance + list(effects), K0)
             for key, c in pinned.items():
                 en, pn = key.split(".")
@@ -641,6 +653,8 @@ class Discrepancy:
                         "ci": {p.name: list(ci.get(e.name, {}).get(p.name, [None, None])) for p in e.parameters},
                         "nominal": {p.name: _nominal(orig, p) for p in e.parameters},
                         "pinned": [p.name for p in e.parameters if f"{e.name}.{p.name}" in pinned],
+                        "pinned_at_bound": {p.name: v for k, v in getattr(fr, "pinned_at_bound", {}).items()
+                                            for p in e.parameters if k == f"{e.name}.{p.name}"},
                         "identifiability": {"dead": [k for k in fr.dead if k in keys],
                                             "correlated": [c for c in fr.correlated if c[0] in keys or c[1] in keys],
                                             "singular_values": fr.singular_values},

@@ -58,7 +58,9 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> 
         "Nuisance first: " + res["nuisance_note"],
         "Confidence intervals are cluster-robust over windows and do not include model-form bias. An "
         "effect parameter whose CI contains its nominal value is pinned to it (not carried over as a chance "
-        "fit); an effect left with every parameter pinned is not named.",
+        "fit), and so is one whose fit ends on a bound of its admissible range (no interior optimum: the data "
+        "want a value the effect cannot take, the signature of another effect on the same channels; listed in "
+        "effects[].pinned_at_bound); an effect left with every parameter pinned is not named.",
         "Candidates are fitted jointly with the nuisance contact parameters; a candidate that passes and "
         "scores within the significance margin of the named one held out is listed as confounded with it "
         "(effects[].confounded_with).",
