@@ -532,6 +532,13 @@ def test_virtual_experiment_runs_and_reports_honestly(tmp_path):
                 assert value == e["nominal"][p.name] and e["ci"][p.name] == [None, None]
             else:
                 assert p.lower < value < p.upper, (e["name"], p.name, value)
+    # Nuisance parameters on a bound are reported (not pinned: the model needs a value).
+    for e in d.nuisance_:
+        if e["name"] in ("contact_stiffness", "contact_damping", "friction"):  # not baked: knob = value
+            for p in lib[e["name"]].parameters:
+                value = e["parameters"][p.name]
+                on_bound = any(np.isclose(value, b, rtol=1e-4, atol=1e-9) for b in (p.lower, p.upper))
+                assert (p.name in e["at_bound"]) == on_bound, (e["name"], p.name, value, e["at_bound"])
 
 
 # --- slow: every other effect of the library hidden at a realistic magnitude ----------------------

@@ -148,7 +148,8 @@ def write_report(d, out_dir: Path, quick: bool = False, extra_note: str = "") ->
     drop_html += (_table([[x["name"], "; ".join(f"{k} = {_fmt(v)}" for k, v in x["values"].items()),
                            _fmt(x["delta_bic"]), x["why"]] for x in unconf],
                          ["effect", "fitted values", "delta BIC (fit part)", "why not named"]) if unconf else "")
-    nuis_rows = [[e["name"], p, _fmt(v), e["units"][p], f"[{_fmt(e['ci'][p][0])}, {_fmt(e['ci'][p][1])}]"]
+    nuis_rows = [[e["name"], p, _fmt(v), e["units"][p], f"[{_fmt(e['ci'][p][0])}, {_fmt(e['ci'][p][1])}]",
+                  "on a bound of its admissible range: the CI means nothing" if p in e.get("at_bound", {}) else ""]
                  for e in res["nuisance"] for p, v in e["parameters"].items()]
     gap_rows = [[c, d.units_[c], _fmt(res["gap_before"][c]), _fmt(res["gap_after"][c]),
                  _fmt(res["gap_ratio_before"][c]), _fmt(res["gap_ratio_after"][c]),
@@ -171,7 +172,7 @@ def write_report(d, out_dir: Path, quick: bool = False, extra_note: str = "") ->
         f"gap is below {d.z_unexplained:g} x its noise floor.</p>",
         "<h2>Nuisance parameters</h2>",
         f"<p>{html.escape(res['nuisance_note'])}</p>" + (_table(nuis_rows, ["effect", "parameter", "value", "unit",
-                                                                            "95 % CI"]) if nuis_rows else ""),
+                                                                            "95 % CI", "note"]) if nuis_rows else ""),
         "<h2>Held-out gap per channel</h2>",
         _table(gap_rows, ["channel", "unit", "RMS before", "RMS after", "/floor before", "/floor after", "shrink"]),
     ]

@@ -655,6 +655,9 @@ class Discrepancy:
                         "pinned": [p.name for p in e.parameters if f"{e.name}.{p.name}" in pinned],
                         "pinned_at_bound": {p.name: v for k, v in getattr(fr, "pinned_at_bound", {}).items()
                                             for p in e.parameters if k == f"{e.name}.{p.name}"},
+                        # free parameters that end on a bound (nuisance: reported, not pinned)
+                        "at_bound": {p.name: values[e.name][p.name] for p in e.parameters
+                                     if f"{e.name}.{p.name}" in fr.at_bound},
                         "identifiability": {"dead": [k for k in fr.dead if k in keys],
                                             "correlated": [c for c in fr.correlated if c[0] in keys or c[1] in keys],
                                             "singular_values": fr.singular_values},
