@@ -30,7 +30,7 @@ class Objective:
 
     With a window scale ``tau`` (the held-out score), :meth:`cost` sums the windows' costs
     compressed above ``tau`` (:func:`robust_window_cost`); the residuals themselves (what
-    Gauss-Newton fits) and :meth:`channel_ms` are never compressed.
+    Gauss-Newton fits) and :meth:`window_ms` are never compressed.
     """
 
     def __init__(self, predictor: WindowPredictor, floors: dict[str, float], tau: float | None = None):
@@ -62,13 +62,6 @@ class Objective:
         V = len(np.atleast_2d(K))
         return [({c: np.mean((raw[c][v] / self.floors[c]) ** 2, axis=1) for c in self.channels}, costs[v])
                 for v in range(V)]
-
-    def channel_ms(self, K) -> list[dict]:
-        """Per knob vector: {channel: mean of (residual / floor)^2} over every scored sample (plain:
-        the per-channel significance test of the workflow; only :meth:`cost` is compressed)."""
-        _, raw = self.residuals(K)
-        V = len(np.atleast_2d(K))
-        return [{c: float(np.mean((raw[c][v] / self.floors[c]) ** 2)) for c in self.channels} for v in range(V)]
 
 
 def robust_window_cost(costs: np.ndarray, tau: float | None) -> np.ndarray:

@@ -19,6 +19,16 @@ from ..io.log import Log
 __all__ = ["regions", "localize", "gap_per_channel", "window_regimes", "REGIMES"]
 
 
+#: Tangential speed (m/s) from which full contact counts as sliding.
+SLIDE_SPEED = 0.02
+
+
+def _tangential_speed(log: Log) -> np.ndarray:
+    """Per sample: speed in the body's x-y plane (the tip plane), m/s."""
+    v_b = np.einsum("tji,tj->ti", log.rotation(), log.velocity())
+    return np.hypot(v_b[:, 0], v_b[:, 1])
+
+
 def regions(log: Log, n_segments: int = 6, delta_F: float = 1.0) -> dict[str, np.ndarray]:
     """Boolean masks over the log's samples: time segments, contact modes, sliding, acceleration."""
     T = log.n_samples
@@ -37,13 +47,10 @@ def regions(log: Log, n_segments: int = 6, delta_F: float = 1.0) -> dict[str, np
         out["full contact"] = full
     else:
         full = np.ones(T, bool)
-    v = log.velocity()
-    R = log.rotation()
-    v_b = np.einsum("tji,tj->ti", R, v)
-    speed = np.hypot(v_b[:, 0], v_b[:, 1])
-    out["contact, static"] = full & (speed < 0.02)
-    out["contact, sliding"] = full & (speed >= 0.02)
-    acc = np.gradient(v, t, axis=0)
+    speed = _tangential_speed(log)
+    out["contact, static"] = full & (speed < SLIDE_SPEED)
+    out["contact, sliding"] = full & (speed >= SLIDE_SPEED)
+    acc = np.gradient(log.velocity(), t, axis=0)
     a = np.linalg.norm(acc, axis=1)
     out["|a| < 0.3 m/s^2"] = a < 0.3
     out["|a| 0.3-1 m/s^2"] = (a >= 0.3) & (a < 1.0)
@@ -55,7 +62,7 @@ def regions(log: Log, n_segments: int = 6, delta_F: float = 1.0) -> dict[str, np
 REGIMES = ("touch-down / lift-off", "free flight", "partial contact", "contact, static", "contact, sliding")
 
 
-def window_regimes(log: Log, starts, horizon: int, delta_F: float = 1.0, v_slide: float = 0.02) -> list[str]:
+def window_regimes(log: Log, starts, horizon: int, delta_F: float = 1.0, v_slide: float = SLIDE_SPEED) -> list[str]:
     """The contact regime of each prediction window (log rows ``start .. start + horizon``).
 
     ``touch-down / lift-off``: some wheel's pressure reading is below ``delta_F`` and above
@@ -68,8 +75,7 @@ def window_regimes(log: Log, starts, horizon: int, delta_F: float = 1.0, v_slide
     starts = np.asarray(starts, dtype=int)
     names = [f"fn_{i + 1}" for i in range(log.n_wheels)]
     fn = log.normal_forces() if log.has(*names) else None
-    v_b = np.einsum("tji,tj->ti", log.rotation(), log.velocity())
-    speed = np.hypot(v_b[:, 0], v_b[:, 1])
+    speed = _tangential_speed(log)
     out = []
     for s in starts:
         rows = slice(int(s), int(s) + int(horizon) + 1)
