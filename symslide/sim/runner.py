@@ -236,6 +236,10 @@ def simulate(sc: Scenario, controller: Controller | str | None = None, plant: st
     if bar is not None:
         bar.close()
     log = _make_log(rows, sc, loop)
+    # A run that ends early (non-finite state, solver failure) is a failure, not an outcome: the log
+    # says so in its metadata, and the summary's status, so no reader takes its tail for a result.
+    log.meta["run"] = ({"status": "completed"} if error is None else
+                       {"status": "diverged", "t": float(k * dt), "step": int(k), "reason": error})
     summary = tipover_summary(log, sc.gains.delta_F)
     summary.update(scenario=sc.name, controller=loop.controller.name, plant=plant, duration=duration,
                    steps=k + 1, wall_seconds=time.perf_counter() - t0, complementarity_residual_max=residual_max,
@@ -302,7 +306,21 @@ def tipover_summary(log: Log, delta_F: float = 1.0, settle: float = 0.1) -> dict
     seconds in a row (so the bounces of the first touch do not count); from then on a
     tip-over is any sample where some wheel is below delta_F while another is not, and a
     detachment any sample with no wheel in contact.
+
+    ``status`` is ``"completed"``, or ``"diverged"`` (with ``diverged_t`` and ``reason``) when
+    the log's metadata ``run`` says the simulation ended early: then the outcome describes only
+    the part before and is no result.
     """
+    summary = _tipover_outcome(log, delta_F, settle)
+    run = log.meta.get("run") if isinstance(log.meta.get("run"), dict) else {}
+    if run.get("status") == "diverged":
+        summary.update(status="diverged", diverged_t=run.get("t"), reason=run.get("reason"), unstable=True)
+    else:
+        summary["status"] = "completed"
+    return summary
+
+
+def _tipover_outcome(log: Log, delta_F: float, settle: float) -> dict:
     fn = log.normal_forces(true=True)
     t = log.t
     in_contact = fn >= delta_F
