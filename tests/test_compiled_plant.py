@@ -31,7 +31,7 @@ from symslide.geometry import EndEffector, planar_two_wheel, three_wheel
 from symslide.model.compiled import compiler_available
 from symslide.sim import lcp as lcp_module
 from symslide.sim.contact import ContactParams, Surface
-from symslide.sim.plant import PlanarPlant, SimulationError, SpatialPlant
+from symslide.sim.plant import PlanarPlant, SimulationError, SpatialPlant, Vehicle
 
 pytestmark = pytest.mark.skipif(not compiler_available(), reason="no C compiler")
 
@@ -416,10 +416,19 @@ def test_batched_plant_from_plants_checks_compatibility():
     Y, info = batch.run(X, W, 2000)
     np.testing.assert_allclose(info.normal_forces, 10.0 / 3, rtol=1e-6)
     assert np.all(info.gaps[1] > -1e-9) and np.all(info.gaps[0] < -1e-3)  # rigid vs compliant
-    with pytest.raises(ValueError, match=r"plants\[1\].surface"):
-        BatchedPlant([a, SpatialPlant(three_wheel(), surface=FLOOR)])
-    with pytest.raises(ValueError, match=r"plants\[1\].dt"):  # dt is baked into the model terms
+    with pytest.raises(ValueError, match=r"plants\[1\].dt"):  # a batch shares its time grid
         BatchedPlant([a, SpatialPlant(three_wheel(), surface=CEILING, dt=5e-4)])
+    # Vehicle and surface are inputs of the model terms: a batch may mix them, each instance
+    # stepping as its own plant does.
+    heavy = CompiledSpatialPlant(three_wheel(), Vehicle(mass=5.0, com_offset=(0.01, 0.0, 0.0)), surface=FLOOR)
+    mixed = BatchedPlant([a, heavy])
+    X = np.stack([a.resting_state(standoff=0.001), heavy.resting_state(standoff=0.001)])
+    np.testing.assert_array_equal(mixed.resting_state(standoff=0.001), X)
+    Y, _ = mixed.run(X, W, 50)
+    for i, single in enumerate((a, heavy)):
+        single.reset_warm_start()
+        y, _ = single.step_many(X[i], W[i], 50)
+        np.testing.assert_array_equal(Y[i], y)
     with pytest.raises(ValueError, match=r"X: expected shape"):
         batch.step(X[:1], W)
 

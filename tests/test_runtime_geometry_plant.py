@@ -24,7 +24,7 @@ from symslide import model
 from symslide.geometry import EndEffector, GeometryError, planar_two_wheel, three_wheel
 from symslide.model.compiled import compile_count, compiler_available
 from symslide.sim.contact import ContactParams, Surface
-from symslide.sim.plant import PlanarPlant, SpatialPlant, _midpoint_bias, _Packed
+from symslide.sim.plant import PlanarPlant, SpatialPlant, Vehicle, _midpoint_bias, _Packed
 
 pytestmark = pytest.mark.skipif(not compiler_available(), reason="no C compiler")
 
@@ -65,7 +65,7 @@ def _baked_packed(plant) -> _Packed:
         blocks += [(f"{key}{i}", per_wheel[i][k]) for i in range(g.n_wheels)]
     packed = _Packed("baked", [x], blocks)
     baked_fn = packed.fn
-    packed.fn = lambda x, wheels: baked_fn(x)  # the plant passes its wheel vector: ignored
+    packed.fn = lambda x, wheels, env=None: baked_fn(x)  # the plant passes its wheel and env vectors: ignored
     return packed
 
 
@@ -89,13 +89,15 @@ def _random_states(plant, n, seed):
                                            (SpatialPlant, three_wheel(0.06)), (PlanarPlant, planar_two_wheel(0.11)),
                                            (SpatialPlant, EndEffector(0.2, 0.05, (90.0, 200.0, 340.0),
                                                                       rolling_angles_deg=(0.0, 10.0, 20.0)))])
-def test_model_terms_with_the_wheel_vector_equal_the_baked_ones_bit_for_bit(cls, geometry):
-    plant = cls(geometry, surface=CEILING)
+def test_model_terms_with_the_wheel_and_env_vectors_equal_the_baked_ones(cls, geometry):
+    # Geometry, vehicle, surface and dt as inputs: the same terms to round-off (the midpoint
+    # bias multiplies by the env's M^-1 where the baked one had casadi fold the solve with M).
+    plant = cls(geometry, vehicle=Vehicle(com_offset=(0.004, -0.002, 0.01)), surface=CEILING)
     baked = _baked_packed(plant)
     for x in _random_states(plant, 100, 7):
-        new = np.asarray(plant._packed.fn(x, plant.wheels)).ravel()
+        new = np.asarray(plant._packed.fn(x, plant.wheels, plant.env)).ravel()
         old = np.asarray(baked.fn(x, None)).ravel()
-        np.testing.assert_array_equal(new, old)
+        np.testing.assert_allclose(new, old, rtol=1e-12, atol=1e-12)
 
 
 # --- trajectories ----------------------------------------------------------------------------
@@ -227,8 +229,7 @@ def test_geometry_arguments_are_checked():
         BatchedPlant.from_arrays(planar, wheel_points=[planar_two_wheel().contact_points + [0, 0.01, 0]])
     with pytest.raises(ValueError, match="2 wheels in a batch of 3-wheel"):
         BatchedPlant([spatial, SpatialPlant(EndEffector(0.08, 0.3, (0, 180)), surface=CEILING)])
-    other_vehicle = dataclasses.replace(spatial.vehicle, mass=5.0)
-    with pytest.raises(ValueError, match="vehicle: differs"):
-        BatchedPlant([spatial, SpatialPlant(three_wheel(), vehicle=other_vehicle, surface=CEILING)])
+    with pytest.raises(ValueError, match=r"values per field.*vehicles"):
+        BatchedPlant.from_arrays(spatial, wheel_distance=[0.08, 0.09], vehicles=[spatial.vehicle])
     planar_batch = BatchedPlant.from_arrays(planar, wheel_distance=[0.07])
     assert planar_batch.rolling_directions is None and planar_batch.wheel_radius.shape == (1, 2)

@@ -23,16 +23,16 @@ parameters, validation, ``resting_state``, ``rotation``) whose ``step`` runs in 
   (other summation orders).
 
 ``step_many(x, wrench, n)`` holds the wrench for n steps inside C. :class:`BatchedPlant`
-advances B independent vehicles (one vehicle, surface and time step: the plant bakes them into
-its model terms; each vehicle with its own wheel geometry, contact parameters, friction and
-wrench) in one C call, on up to ``threads`` POSIX threads (a persistent pool).
+advances B independent vehicles (one time step; each vehicle with its own mass properties,
+surface, wheel geometry, contact parameters, friction and wrench: inputs of the model terms or
+of the solver) in one C call, on up to ``threads`` POSIX threads (a persistent pool).
 
 A solver failure raises the plant's :class:`~symslide.sim.plant.SimulationError` with the step,
 the state, the wrench and the failing problem's data (its ``__cause__`` is the
 :class:`~symslide.sim.lcp.LCPError` carrying ``M`` and ``q``), as the Python plant does.
 
-The library is built once per machine per model (the plant's packed Function: plant kind,
-number of wheels, vehicle, surface and dt) and number of friction directions (the plants' own,
+The library is built once per machine per model (the plant's packed Function: plant kind and
+number of wheels; vehicle, surface, dt and the wheel geometry are its inputs) and number of friction directions (the plants' own,
 its loops unrolled; a batch whose instances differ in it gets a library for any number) with
 :mod:`symslide.model.compiled`'s cache and compiler (about 15 s for the 3-wheel plant with gcc
 -O3); building needs a C compiler (:class:`~symslide.model.compiled.CompilerNotFoundError`
@@ -57,7 +57,7 @@ import numpy as np
 
 from ..model import compiled as _compiled
 from . import lcp as _lcp
-from .contact import ContactParams, ContactProblem
+from .contact import ContactParams, ContactProblem, Surface
 from .lcp import LCPError
 from .plant import PlanarPlant, SimulationError, SpatialPlant, StepInfo, _Packed
 
@@ -111,7 +111,7 @@ class _FixedPacked:
 def _terms_of_flat(plant, flat: np.ndarray):
     """The plant's own ``_terms`` applied to a given packed vector (no casadi evaluation)."""
     proxy = SimpleNamespace(_packed=_FixedPacked(plant._packed, flat), geometry=plant.geometry,
-                            wheels=plant.wheels)
+                            wheels=plant.wheels, env=plant.env)
     return _base(plant)._terms(proxy, None)
 
 
@@ -122,14 +122,15 @@ def _directions(contact: ContactParams, n_wheels: int, n_t: int, n_dof: int) -> 
 
 
 def _constant_block(fn: ca.Function, index: np.ndarray) -> bool:
-    """Whether the entries ``index`` of the packed Function's output depend on no input (the
-    body-frame mass matrix with the vehicle baked in)."""
+    """Whether the entries ``index`` of the packed Function's output depend neither on the state
+    nor on the wheels (the body-frame mass matrix: a function of the instance's vehicle, the
+    environment input, alone)."""
     if not fn.is_a("SXFunction"):
         return False
     sym = fn.sx_in()
     out = fn.call(sym)[0]
     block = ca.vertcat(*[out[int(i)] for i in np.asarray(index).ravel()])
-    return not ca.depends_on(block, ca.vertcat(*[ca.vec(s) for s in sym]))
+    return not ca.depends_on(block, ca.vertcat(*[ca.vec(s) for s in sym[:2]]))
 
 
 def _c_double(x: float) -> str:
@@ -138,7 +139,7 @@ def _c_double(x: float) -> str:
 
 # --- the generated library -------------------------------------------------------------------
 class _Model:
-    """The compiled step of one model (plant kind, number of wheels, vehicle, surface, dt) for
+    """The compiled step of one model (plant kind, number of wheels) for
     ``k_fixed`` friction directions per wheel (0: any, read from each instance's parameters)."""
 
     def __init__(self, plant, k_fixed: int):
@@ -173,7 +174,9 @@ class _Model:
         off = len(_P_SCALARS)
         self.P["STIFF"], self.P["DAMP"], self.P["DIRS"] = off, off + n, off + 2 * n
         self.P["WHEELS"] = off + 2 * n + n * MAX_DIRECTIONS * self.n_t  # the packed Function's wheel input
-        self.n_p = self.P["WHEELS"] + self.n_wheel_vector
+        self.P["ENV"] = self.P["WHEELS"] + self.n_wheel_vector  # its environment input (vehicle, surface, dt)
+        self.n_env = plant.n_env
+        self.n_p = self.P["ENV"] + self.n_env
         # Output of a step: normal forces, friction forces, modes, gaps, residual, iterations,
         # warm start used, contact points and contact forces (the StepInfo).
         T = self.n_t
@@ -287,15 +290,21 @@ class _Model:
         return isa
 
     # --- parameters ----------------------------------------------------------------------------
-    def params(self, contact: ContactParams, dt: float, wheels: np.ndarray, warm_start: bool = True,
-               max_iterations: int = 0) -> np.ndarray:
-        """The instance parameter vector of ``contact``, ``dt`` and the wheel vector ``wheels``
-        (the plant's :meth:`~symslide.sim.plant.SpatialPlant.wheel_vector`; validated by their
-        owners)."""
+    def params(self, contact: ContactParams, dt: float, wheels: np.ndarray, env: np.ndarray,
+               warm_start: bool = True, max_iterations: int = 0) -> np.ndarray:
+        """The instance parameter vector of ``contact``, ``dt``, the wheel vector ``wheels``
+        (the plant's :meth:`~symslide.sim.plant.SpatialPlant.wheel_vector`) and the environment
+        vector ``env`` (:meth:`~symslide.sim.plant.SpatialPlant.env_vector`: vehicle, surface,
+        dt; validated by their owners)."""
         n = self.n_wheels
         wheels = np.asarray(wheels, dtype=float)
         if wheels.shape != (self.n_wheel_vector,):
             raise ValueError(f"wheels: expected {self.n_wheel_vector} values, got shape {wheels.shape}")
+        env = np.asarray(env, dtype=float)
+        if env.shape != (self.n_env,):
+            raise ValueError(f"env: expected {self.n_env} values, got shape {env.shape}")
+        if env[-self.n_dof ** 2 - 1] != dt:
+            raise ValueError(f"env: its dt {env[-self.n_dof ** 2 - 1]!r} differs from dt {dt!r}")
         dirs = _directions(contact, n, self.n_t, self.n_dof)
         K = dirs.shape[1]
         if K > MAX_DIRECTIONS:
@@ -314,7 +323,8 @@ class _Model:
         padded = np.zeros((n, self.n_t, MAX_DIRECTIONS))  # (wheel, tangent, direction) for C
         padded[:, :, :K] = dirs.transpose(0, 2, 1)
         p[P["DIRS"]:P["WHEELS"]] = padded.ravel()
-        p[P["WHEELS"]:] = wheels
+        p[P["WHEELS"]:P["ENV"]] = wheels
+        p[P["ENV"]:] = env
         return p
 
     # --- results -----------------------------------------------------------------------------
@@ -435,9 +445,8 @@ class _CompiledStepInfo(StepInfo):
 
 
 def _model_key(plant) -> str:
-    """What the compiled model depends on: the plant's packed Function itself (everything the
-    plant bakes into it: number of wheels, vehicle, surface, and dt through the midpoint bias;
-    the wheel geometry is an input)."""
+    """What the compiled model depends on: the plant's packed Function itself (the plant kind
+    and number of wheels; the wheel geometry, vehicle, surface and dt are its inputs)."""
     return _base(plant).__name__ + ":" + plant._packed.fn.serialize()
 
 
@@ -484,7 +493,7 @@ class _Compiled:
         m = self._model
         self.isa = isa
         self._warm = bool(warm_start)
-        self._par = m.params(self.contact, self.dt, self.wheels, self._warm)
+        self._par = m.params(self.contact, self.dt, self.wheels, self.env, self._warm)
         self._par_contact = self.contact  # the contact the parameters were made from
         self._mem = np.zeros(m.n_mem)
         self._out = np.zeros(m.n_out)
@@ -559,7 +568,7 @@ class _Compiled:
             if m.k_fixed and _friction_k(self, self.contact) != m.k_fixed:
                 self._model = m = _model(self)  # the library for the new number of directions
                 self.isa = self._isa
-            par = m.params(self.contact, self.dt, self.wheels, self._warm, int(self._par[m.P["MAXIT"]]))
+            par = m.params(self.contact, self.dt, self.wheels, self.env, self._warm, int(self._par[m.P["MAXIT"]]))
             self._par[:] = par  # (in place: the C call holds its address)
             self._par_contact = self.contact
         self._xin[:] = x
@@ -684,6 +693,17 @@ class _BatchInfo(BatchStepInfo):
         return self._block("FORCES", 3 * self._m.n_wheels, (self._B, self._m.n_wheels, 3))
 
 
+def _resting_state(plant, *args, **kwargs) -> np.ndarray:
+    """The plant class's ``resting_state`` for the surface of the plant's environment vector."""
+    e = plant.env
+    if _base(plant) is SpatialPlant:
+        point, normal = e[11:14], e[14:17]
+    else:
+        point, normal = (e[5], 0.0, e[6]), (e[7], 0.0, e[8])
+    plant.surface = Surface(tuple(float(v) for v in point), tuple(float(v) for v in normal))
+    return _base(plant).resting_state(plant, *args, **kwargs)
+
+
 def _available_cpus() -> int:
     try:
         return len(os.sched_getaffinity(0))
@@ -777,11 +797,11 @@ class BatchedPlant:
     Parameters
     ----------
     plants : sequence of SpatialPlant or PlanarPlant (Python or compiled)
-        One per instance. They must share the plant kind, number of wheels, vehicle, surface
-        and ``dt`` (the plant bakes them into its model terms); each keeps its own geometry
-        (wheel positions, rim radius, rolling directions: an input of the model terms) and
-        ``contact`` parameters (mode, stiffness, damping, friction, directions,
-        stabilization, margin).
+        One per instance. They must share the plant kind, number of wheels and ``dt`` (the
+        batch's time grid); each keeps its own vehicle (mass, inertia, CoM offset, gravity),
+        surface and geometry (wheel positions, rim radius, rolling directions: inputs of the
+        model terms) and ``contact`` parameters (mode, stiffness, damping, friction,
+        directions, stabilization, margin).
     threads : int, optional
         Threads to split the batch over (contiguous chunks); default min(2, CPUs available).
     warm_start : bool
@@ -817,20 +837,21 @@ class BatchedPlant:
             if p.geometry.n_wheels != p0.geometry.n_wheels:
                 raise ValueError(f"plants[{i}].geometry: {p.geometry.n_wheels} wheels in a batch of "
                                  f"{p0.geometry.n_wheels}-wheel plants")
-            for key in ("vehicle", "surface", "dt"):
-                if getattr(p, key) != getattr(p0, key):
-                    raise ValueError(f"plants[{i}].{key}: differs from plants[0].{key}; a batch shares "
-                                     "vehicle, surface and dt (the model terms bake them in)")
+            if p.dt != p0.dt:
+                raise ValueError(f"plants[{i}].dt: {p.dt} differs from plants[0].dt {p0.dt}; a batch "
+                                 "shares its time step")
             if _model_key(p) != key0:  # anything else the plant bakes into its model terms
                 raise ValueError(f"plants[{i}]: its model terms differ from plants[0]'s")
         geometry = _WheelGeometry.of_plants(plants)
-        made = self._make(p0, [p.contact for p in plants], threads, warm_start, isa, geometry)
+        made = self._make(p0, [p.contact for p in plants], threads, warm_start, isa, geometry,
+                          np.stack([p.env for p in plants]))
         self.__dict__.update(made.__dict__)
 
     @classmethod
     def from_arrays(cls, plant, size: int | None = None, *, threads: int | None = None,
                     warm_start: bool = True, isa: str = "auto", wheel_distance=None, wheel_points=None,
-                    rolling_directions=None, wheel_radius=None, **contact) -> "BatchedPlant":
+                    rolling_directions=None, wheel_radius=None, vehicles=None, surfaces=None,
+                    **contact) -> "BatchedPlant":
         """A batch of ``plant`` with per-instance ContactParams fields and wheel geometry.
 
         Each contact keyword (``stiffness``, ``damping``, ``mu_roll``, ``mu_lateral``, ``mode``,
@@ -856,7 +877,11 @@ class BatchedPlant:
         wheel_radius : (B,) or (B, N) array, m
             Rim radii; default the plant geometry's.
 
-        All instances share one compiled library: the geometry is an input of the model terms.
+        vehicles, surfaces : sequences of B Vehicle / Surface, optional
+            Each instance's mass properties and work surface; default the plant's.
+
+        All instances share one compiled library: the geometry, vehicle and surface are inputs
+        of the model terms.
         """
         geometry = _WheelGeometry.of_arrays(plant, wheel_distance, wheel_points, rolling_directions, wheel_radius)
         arrays = {k: (np.asarray(v) if k != "mode" else np.asarray(v, dtype=object)) for k, v in contact.items()}
@@ -866,6 +891,9 @@ class BatchedPlant:
         lengths = {k: len(v) for k, v in arrays.items()}
         if geometry is not None:
             lengths["wheel geometry"] = geometry.size
+        for key, seq in (("vehicles", vehicles), ("surfaces", surfaces)):
+            if seq is not None:
+                lengths[key] = len(seq)
         B = size if size is not None else (next(iter(lengths.values())) if lengths else 1)
         bad = {k: n for k, n in lengths.items() if n != B}
         if bad:
@@ -888,10 +916,14 @@ class BatchedPlant:
             contacts.append(c)
         if geometry is None:
             geometry = _WheelGeometry.of_plants([plant] * B)
-        return cls._make(plant, contacts, threads, warm_start, isa, geometry)
+        vehicles = [plant.vehicle] * B if vehicles is None else list(vehicles)
+        surfaces = [plant.surface] * B if surfaces is None else list(surfaces)
+        env = np.stack([type(plant).env_vector(v, s, plant.dt) for v, s in zip(vehicles, surfaces)])
+        return cls._make(plant, contacts, threads, warm_start, isa, geometry, env)
 
     @classmethod
-    def _make(cls, plant, contacts, threads, warm_start, isa, geometry: "_WheelGeometry") -> "BatchedPlant":
+    def _make(cls, plant, contacts, threads, warm_start, isa, geometry: "_WheelGeometry",
+              env: np.ndarray) -> "BatchedPlant":
         self = cls.__new__(cls)
         self._model = _model(plant, contacts)
         self._template = plant
@@ -900,8 +932,9 @@ class BatchedPlant:
         self.threads = min(2, _available_cpus()) if threads is None else max(1, int(threads))
         self.contact = list(contacts)
         self._geometry = geometry
-        self._params = np.stack([self._model.params(c, plant.dt, w, warm_start)
-                                 for c, w in zip(contacts, geometry.vectors)])
+        self._env = env
+        self._params = np.stack([self._model.params(c, plant.dt, w, e, warm_start)
+                                 for c, w, e in zip(contacts, geometry.vectors, env)])
         self._mem = np.zeros((self.n, self._model.n_mem))
         self._stats = np.zeros(len(_STATS), np.int64)
         return self
@@ -943,14 +976,15 @@ class BatchedPlant:
 
     def resting_state(self, *args, **kwargs) -> np.ndarray:
         """(B, n_x): the template plant's ``resting_state(*args, **kwargs)`` for each
-        instance's wheel geometry."""
-        vectors = self._geometry.vectors
+        instance's wheel geometry, vehicle and surface."""
+        nw = self._geometry.vectors.shape[1]
+        vectors = np.hstack([self._geometry.vectors, self._env])
         unique, inverse = np.unique(vectors, axis=0, return_inverse=True)
         states = []
-        for w in unique:
+        for row in unique:
             plant = copy.copy(self._template)
-            plant.wheels = w
-            states.append(_base(plant).resting_state(plant, *args, **kwargs))
+            plant.wheels, plant.env = row[:nw], row[nw:]
+            states.append(_resting_state(plant, *args, **kwargs))
         return np.stack(states)[np.asarray(inverse).reshape(-1)]
 
     def step(self, X, W, k: int = 0) -> tuple[np.ndarray, BatchStepInfo]:

@@ -121,20 +121,22 @@ class _Packed:
         return {key: flat[a:a + r * c].reshape((r, c), order="F") for key, a, (r, c) in self.layout}
 
 
-def _midpoint_bias(coriolis, M, G, nu, dt: float, iterations: int = 6):
+def _midpoint_bias(coriolis, M, G, nu, dt, Minv=None, iterations: int = 6):
     """Effective bias b such that nu + dt M^-1 (w - b) applies C(nu) nu at the implicit midpoint.
 
     The Coriolis term does no work (nu^T C(nu) nu = 0), so evaluating it at the midpoint
     (nu + nu_c) / 2 of its own update nu_c = nu - dt M^-1 C nu leaves the kinetic energy exactly
     unchanged; explicit evaluation would add O(dt^2) energy every step in fast spins. The
     midpoint equation is solved by fixed-point iteration unrolled into the expression graph
-    (contraction ~ dt |omega|); gravity stays explicit.
+    (contraction ~ dt |omega|); gravity stays explicit. ``Minv`` (M^-1, an input when the
+    vehicle is) replaces the solve with M.
     """
     import casadi as ca
 
-    nu_c = nu - dt * ca.solve(M, coriolis(nu))
+    inv = (lambda r: ca.solve(M, r)) if Minv is None else (lambda r: ca.mtimes(Minv, r))
+    nu_c = nu - dt * inv(coriolis(nu))
     for _ in range(iterations):
-        nu_c = nu - dt * ca.solve(M, coriolis((nu + nu_c) / 2))
+        nu_c = nu - dt * inv(coriolis((nu + nu_c) / 2))
     return G + ca.mtimes(M, nu - nu_c) / dt
 
 
@@ -220,21 +222,37 @@ class SpatialPlant(_Plant):
 
         super().__init__(*args, **kwargs)
         self.wheels = self.geometry_wheels(self.geometry)
+        self.env = self.env_vector(self.vehicle, self.surface, self.dt)
         self._kin = model.function("kinematics_spatial")
         rb, wheel = model.function("rigid_body_spatial"), model.function("wheel_contact_spatial")
-        v, g, n = self.vehicle, self.geometry, self.geometry.n_wheels
+        n = self.geometry.n_wheels
         x = ca.SX.sym("x", 13)
         wheels = ca.SX.sym("wheels", n * self.n_wheel_params)  # per wheel: centre (3), rho, rolling (3)
-        params = (v.mass, v.inertia_entries, np.asarray(v.com_offset), v.gravity)
+        env = ca.SX.sym("env", self.n_env)  # vehicle, surface, dt, M^-1 (env_vector)
+        params = (env[0], env[1:7], env[7:10], env[10])
+        s, nrm, dt, Minv = env[11:14], env[14:17], env[17], ca.reshape(env[18:54], 6, 6).T
         M, _, G = rb(x[7:], x[3:7], *params)
-        bias = _midpoint_bias(lambda nu: rb(nu, x[3:7], *params)[1], M, G, x[7:], self.dt)
-        s, nrm = np.asarray(self.surface.point), self.surface.unit_normal
+        bias = _midpoint_bias(lambda nu: rb(nu, x[3:7], *params)[1], M, G, x[7:], dt, Minv)
         w = [wheels[7 * i:7 * (i + 1)] for i in range(n)]
         per_wheel = [wheel(x[:3], x[3:7], w[i][:3], w[i][3], w[i][4:], s, nrm) for i in range(n)]
         blocks = [("M", M), ("bias", bias)]
         for k, key in enumerate(["gap", "normal", "point", "t1", "t2", "J_n", "J_t"]):
             blocks += [(f"{key}{i}", per_wheel[i][k]) for i in range(n)]
-        self._packed = _Packed("plant_terms_spatial", [x, wheels], blocks)
+        self._packed = _Packed("plant_terms_spatial", [x, wheels, env], blocks)
+
+    n_env = 54
+
+    @classmethod
+    def env_vector(cls, vehicle: Vehicle, surface: Surface, dt: float) -> np.ndarray:
+        """The packed Function's environment input: mass, inertia entries (6), CoM offset (3),
+        gravity, surface point (3) and unit normal (3), dt, and M^-1 (36, row-major; M is
+        constant in B, so its inverse is computed once here)."""
+        v = vehicle
+        params = (v.mass, v.inertia_entries, np.asarray(v.com_offset, dtype=float), v.gravity)
+        M = np.asarray(model.function("rigid_body_spatial")(np.zeros(6), np.array([1.0, 0, 0, 0]), *params)[0])
+        return np.concatenate([[v.mass], v.inertia_entries, np.asarray(v.com_offset, dtype=float), [v.gravity],
+                               np.asarray(surface.point, dtype=float), surface.unit_normal, [dt],
+                               np.linalg.inv(M).ravel()])
 
     n_wheel_params = 7
 
@@ -261,7 +279,7 @@ class SpatialPlant(_Plant):
         return np.column_stack([centres, rho, rolling]).ravel()
 
     def _terms(self, x):
-        b = self._packed(x, self.wheels)
+        b = self._packed(x, self.wheels, self.env)
         n = self.geometry.n_wheels
         stack = lambda key: np.stack([b[f"{key}{i}"] for i in range(n)])  # noqa: E731
         gaps = stack("gap").reshape(n)
@@ -344,20 +362,35 @@ class PlanarPlant(_Plant):
         if abs(n[1]) > 1e-12 or abs(s[1]) > 1e-12:
             raise ValueError("surface: the planar plant needs a surface normal and point in the x-z plane")
         self.wheels = self.geometry_wheels(self.geometry)
+        self.env = self.env_vector(self.vehicle, self.surface, self.dt)
         self._kin = model.function("kinematics_planar")
         rb, wheel = model.function("rigid_body_planar"), model.function("wheel_contact_planar")
-        v = self.vehicle
-        J, c = np.asarray(v.inertia, dtype=float), np.asarray(v.com_offset, dtype=float)
         x = ca.SX.sym("x", 6)
         wheels = ca.SX.sym("wheels", 2 * self.n_wheel_params)  # per wheel: centre (x, z), rho
-        params = (v.mass, J[1, 1], c[[0, 2]], v.gravity)
+        env = ca.SX.sym("env", self.n_env)  # vehicle, surface, dt, M^-1 (env_vector)
+        params = (env[0], env[1], env[2:4], env[4])
+        s, n, dt, Minv = env[5:7], env[7:9], env[9], ca.reshape(env[10:19], 3, 3).T
         M, _, G = rb(x[3:], x[2], *params)
-        bias = _midpoint_bias(lambda nu: rb(nu, x[2], *params)[1], M, G, x[3:], self.dt)
-        per_wheel = [wheel(x[:3], wheels[3 * i:3 * i + 2], wheels[3 * i + 2], s[[0, 2]], n[[0, 2]]) for i in range(2)]
+        bias = _midpoint_bias(lambda nu: rb(nu, x[2], *params)[1], M, G, x[3:], dt, Minv)
+        per_wheel = [wheel(x[:3], wheels[3 * i:3 * i + 2], wheels[3 * i + 2], s, n) for i in range(2)]
         blocks = [("M", M), ("bias", bias)]
         for k, key in enumerate(["gap", "normal", "point", "tangent", "J_n", "J_t"]):
             blocks += [(f"{key}{i}", per_wheel[i][k]) for i in range(2)]
-        self._packed = _Packed("plant_terms_planar", [x, wheels], blocks)
+        self._packed = _Packed("plant_terms_planar", [x, wheels, env], blocks)
+
+    n_env = 19
+
+    @classmethod
+    def env_vector(cls, vehicle: Vehicle, surface: Surface, dt: float) -> np.ndarray:
+        """The packed Function's environment input: mass, J_yy, CoM offset (x, z), gravity,
+        surface point (x, z) and unit normal (x, z), dt, and M^-1 (9, row-major)."""
+        v = vehicle
+        J, c = np.asarray(v.inertia, dtype=float), np.asarray(v.com_offset, dtype=float)
+        params = (v.mass, J[1, 1], c[[0, 2]], v.gravity)
+        M = np.asarray(model.function("rigid_body_planar")(np.zeros(3), 0.0, *params)[0])
+        s, n = np.asarray(surface.point, dtype=float), surface.unit_normal
+        return np.concatenate([[v.mass, J[1, 1], c[0], c[2], v.gravity, s[0], s[2], n[0], n[2], dt],
+                               np.linalg.inv(M).ravel()])
 
     n_wheel_params = 3
 
@@ -385,7 +418,7 @@ class PlanarPlant(_Plant):
         return np.column_stack([centres[:, [0, 2]], rho]).ravel()
 
     def _terms(self, x):
-        b = self._packed(x, self.wheels)
+        b = self._packed(x, self.wheels, self.env)
         gaps = np.array([b["gap0"][0, 0], b["gap1"][0, 0]])
         J_n = np.vstack([b["J_n0"].ravel(), b["J_n1"].ravel()])
         J_t = np.stack([b["J_t0"].reshape(1, 3), b["J_t1"].reshape(1, 3)])

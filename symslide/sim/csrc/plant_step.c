@@ -19,7 +19,7 @@
  * Per instance, a small memory (SS_NMEM doubles) carries the warm-start basis (a bit mask per
  * wheel) and M^-1 with the M it was computed from: M is reused bit for bit when the packed terms
  * give the same M again (body-frame Newton-Euler: M is constant; when the generator sees the
- * packed M is a constant, SS_M_CONSTANT, it is not even compared), so the inverse is exactly the
+ * packed M depends on the vehicle input alone, SS_M_CONSTANT, it is not even compared), so the inverse is exactly the
  * one computed before; a diagonal inverse is used as such (the dense sums would add exact zeros).
  *
  * Fixed-size stack buffers (SS_NW <= 6 wheels, SS_KMAX = 8 friction directions); no malloc.
@@ -43,7 +43,7 @@
 #include "lcp.h"
 
 /* ---- the packed model terms and the kinematics -------------------------------------------- */
-static void ss_terms(const double *x, const double *wheels, double *terms) {
+static void ss_terms(const double *x, const double *wheels, const double *env, double *terms) {
   const casadi_real *arg[SS_SZ_ARG];
   casadi_real *res[SS_SZ_RES];
   casadi_int iw[SS_SZ_IW];
@@ -52,6 +52,7 @@ static void ss_terms(const double *x, const double *wheels, double *terms) {
   for (int i = 0; i < SS_SZ_RES; ++i) res[i] = 0;
   arg[0] = x;
   arg[1] = wheels;  /* the instance's wheel vector (centres, rims, rolling directions) */
+  arg[2] = env;     /* its environment: vehicle, surface, dt, M^-1 */
   res[0] = terms;
   SS_TERMS(arg, res, iw, w, 0);
 }
@@ -857,13 +858,14 @@ SS_INLINE int ss_step_k(const double *x, const double *wrench, const double *par
                         const int K, const int avx2) {
   double terms_local[SS_NTERMS];
   double *terms = terms_out ? terms_out : terms_local;
-  ss_terms(x, par + SS_P_WHEELS, terms);
+  ss_terms(x, par + SS_P_WHEELS, par + SS_P_ENV, terms);
   ss_ctx c;
   c.terms = terms; c.par = par; c.h = par[SS_P_DT]; c.rigid = par[SS_P_RIGID] != 0.0;
   const double h = c.h;
   /* M^-1: the cached one when M is the same as last time, bit for bit. */
-  /* (SS_M_CONSTANT: the packed Function's M is a constant, e.g. body-frame Newton-Euler with the
-   * vehicle baked in: the cached inverse is its inverse, no comparison needed.) */
+  /* (SS_M_CONSTANT: the packed Function's M depends on the instance's vehicle only, not on the
+   * state or the wheels, e.g. body-frame Newton-Euler: the cached inverse is its inverse, no
+   * comparison needed; the memory is reset with the parameters.) */
   double Mcur[SS_NDOF * SS_NDOF], Minv_new[SS_NDOF * SS_NDOF];
   int cached = mem[SS_MEM_VALID] != 0.0;
   if (!cached || !SS_M_CONSTANT) {
