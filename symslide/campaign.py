@@ -90,6 +90,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from .errors import InputError
+
 __all__ = [
     "CampaignError",
     "CampaignRun",
@@ -134,7 +136,7 @@ _CAMPAIGN_KEYS = {"name", "scenarios", "design", "samples", "seed", "seeds", "re
                   "duration", "description"}
 
 
-class CampaignError(ValueError):
+class CampaignError(InputError):
     """A campaign spec or run list is invalid; the message names the file and the key."""
 
 

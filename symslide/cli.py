@@ -1,48 +1,120 @@
-"""The ``symslide`` command: derive, stability, study, reproduce."""
+"""The ``symslide`` command: derive, stability, study, reproduce.
+
+Exit codes (see :mod:`symslide.errors`): 0 success, 1 the run failed (a diverged simulation, a
+solver, compiler or verification failure), 2 bad input (a file, value or option; the message
+names it), 130 interrupted. An expected failure is one line on stderr; ``--debug`` (or
+``SYMSLIDE_DEBUG=1``) adds the traceback. Every output path is checked before the work starts,
+and an output folder holding files symslide did not write is refused unless ``--force``.
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
+import contextlib
+import math
+import os
 import runpy
 import sys
 import time
+import traceback
+import warnings
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
+
+from .errors import (EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_RUN_FAILED, InputError, RunError, SymslideError,
+                     SymslideWarning)
+from .output import OutputFolder, check_output_dir, check_output_file, save_figure, write_json
 
 __all__ = ["main", "CliError"]
 
 DERIVATIONS = ("force_angle", "planar", "spatial", "control", "closed_loop")
 
+#: Log table extensions (``--out LOG``).
+LOG_SUFFIXES = (".csv", ".parquet")
+#: Figure extensions matplotlib writes (``--figure``).
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".eps", ".ps", ".tif", ".tiff", ".webp")
+#: What ``make -C DIR`` adds to a generated controller's folder (left alone by the clobber check).
+CODEGEN_BUILD_PRODUCTS = ("*.o", "*.a", "*.so", "tests/test_controller", "tests/test_controller_san", "*.dSYM/*")
+#: Largest |value| accepted in a log's columns by the commands that compute with it (SI units).
+LOG_MAGNITUDE_LIMIT = 1e9
 
-class CliError(Exception):
+
+class CliError(InputError):
     """A user-facing error: printed to stderr, exit status 2."""
 
 
 def _write_json(path: str | None, payload: dict[str, Any]) -> None:
-    if not path:
-        return
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(payload, indent=2, default=_jsonable) + "\n")
+    # The one JSON writer (symslide.output.write_json): strict, atomic, umask mode.
+    write_json(path, payload)
 
 
-def _jsonable(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON serializable: {type(value).__name__}")
+# --- option values -------------------------------------------------------------------------
+def _number(kind: type, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False):
+    """An argparse ``type``: a finite ``kind`` in [lo, hi] (or (lo, hi] with lo_open)."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except (TypeError, ValueError):
+            raise argparse.ArgumentTypeError(f"expected {'a whole number' if kind is int else 'a number'}, "
+                                             f"got {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+        if lo is not None and (value <= lo if lo_open else value < lo):
+            raise argparse.ArgumentTypeError(f"must be {'>' if lo_open else '>='} {lo:g}, got {text!r}")
+        if hi is not None and value > hi:
+            raise argparse.ArgumentTypeError(f"must be <= {hi:g}, got {text!r}")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
+POSITIVE = _number(float, lo=0.0, lo_open=True)
+NONNEGATIVE = _number(float, lo=0.0)
+COUNT = _number(int, lo=1)
+NONNEGATIVE_INT = _number(int, lo=0)
+
+
+def _brief(text: Any, limit: int = 200) -> str:
+    """The first line of ``text``, at most ``limit`` characters (stderr gets one line per failure)."""
+    lines = str(text).strip().splitlines() or [""]
+    line = lines[0].rstrip()
+    if len(line) > limit:
+        line = line[:limit].rstrip() + " ..."
+    elif len(lines) > 1:
+        line += " ..."
+    return line
+
+
+def _log_input_checks(log, where: str) -> None:
+    """Warn on a diverged run's log; refuse magnitudes no SI log of this platform holds."""
+    run = log.meta.get("run")
+    if isinstance(run, dict) and run.get("status") == "diverged":
+        t = run.get("t")
+        warnings.warn(f"{where}: this log is from a simulation that diverged"
+                      + (f" at t = {t:.6g} s" if isinstance(t, (int, float)) else "")
+                      + f" ({_brief(run.get('reason', 'no reason given'), 120)}); the numbers describe the part before, "
+                        "not an outcome", SymslideWarning, stacklevel=2)
+    for name, col in log.data.items():
+        arr = np.asarray(col)
+        if arr.dtype.kind not in "fiu" or arr.size == 0:
+            continue
+        mag = np.abs(arr.astype(float))
+        k = int(np.argmax(mag))
+        if mag[k] > LOG_MAGNITUDE_LIMIT:
+            raise InputError(f"{where}: row {k + 1} (t = {float(log.t[k]):.6g} s), column {name}: "
+                             f"|value| = {mag[k]:.3g} exceeds {LOG_MAGNITUDE_LIMIT:g}; not a plausible value "
+                             "in SI units (m, N, rad, s)")
 
 
 # --- derive ------------------------------------------------------------------------------
 def cmd_derive(args: argparse.Namespace) -> int:
     from .symbolic.export import REPO
 
+    check_output_file(args.json, "--json") if args.json else None
     folder = REPO / "derivations"
     if not folder.is_dir():
         raise CliError(
@@ -67,12 +139,14 @@ def cmd_derive(args: argparse.Namespace) -> int:
 # --- stability ---------------------------------------------------------------------------
 def cmd_stability(args: argparse.Namespace) -> int:
     from . import stability
-    from .io import LogError, read_log
+    from .io import read_log
 
-    try:
-        log = read_log(args.log)
-    except (LogError, FileNotFoundError) as exc:
-        raise CliError(str(exc)) from None
+    if args.json:
+        check_output_file(args.json, "--json", inputs=[args.log])
+    if args.figure:
+        check_output_file(args.figure, "--figure", suffixes=FIGURE_SUFFIXES, inputs=[args.log])
+    log = read_log(args.log)
+    _log_input_checks(log, str(args.log))
     geometry = log.geometry
     if args.r_d_scale != 1.0 or args.h_scale != 1.0:
         geometry = geometry.scaled(wheel_distance=args.r_d_scale, tip_height=args.h_scale)
@@ -80,8 +154,10 @@ def cmd_stability(args: argparse.Namespace) -> int:
     fa = stability.force_angle(geometry.contact_points, f_r, m_r)
     below = fa.alpha < 0
     dt = np.diff(log.t, append=log.t[-1])
+    run = log.meta.get("run") if isinstance(log.meta.get("run"), dict) else {}
     payload: dict[str, Any] = {
         "log": str(args.log),
+        "run_status": run.get("status", "unknown"),
         "geometry": geometry.to_meta(),
         "wrench": "commanded, d'Alembert (inertial)" if args.inertial else "commanded (paper eq. fr_mr)",
         "n_samples": int(log.n_samples),
@@ -92,6 +168,8 @@ def cmd_stability(args: argparse.Namespace) -> int:
         "seconds_below_zero": float(dt[below].sum()),
         "predicted_tipover_intervals": stability.flag_intervals(log.t, below),
     }
+    if run.get("status") == "diverged":
+        payload["diverged_t"], payload["diverged_reason"] = run.get("t"), run.get("reason")
     if log.has(*[f"fn_{i + 1}" for i in range(log.n_wheels)]):
         fn = log.normal_forces()
         mask = stability.contact_mask(fn, args.delta_f)
@@ -110,6 +188,7 @@ def cmd_stability(args: argparse.Namespace) -> int:
         f"{args.log}: alpha min {payload['alpha_min']:.4g} at t = {payload['alpha_min_t']:.2f} s; "
         f"below zero {100 * payload['fraction_below_zero']:.1f} % of samples in "
         f"{len(payload['predicted_tipover_intervals'])} interval(s)"
+        + ("; the run DIVERGED (see the warning)" if run.get("status") == "diverged" else "")
     )
     return 0
 
@@ -129,8 +208,15 @@ def _alpha_figure(t, alpha, below, path) -> None:
     ax.set_ylabel("alpha")
     ax.legend(loc="upper right")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
+
+
+def _check_log_out(path: str, option: str, inputs: Sequence[str | None] = ()) -> Path:
+    """A log output: .csv or .parquet, and its NAME.meta.json sidecar, both writable."""
+    out = check_output_file(path, option, suffixes=LOG_SUFFIXES, inputs=inputs)
+    check_output_file(out.with_suffix(".meta.json"), f"{option} (its metadata file)", inputs=inputs)
+    return out
 
 
 # --- simulate ----------------------------------------------------------------------------
@@ -139,6 +225,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from .sim.runner import simulate
     from .sim.scenario import load_scenario
 
+    scenario_file = args.scenario if Path(args.scenario).is_file() else None
+    if args.out:
+        _check_log_out(args.out, "--out", inputs=[scenario_file])
+    if args.json:
+        check_output_file(args.json, "--json", inputs=[scenario_file, args.out])
     scenario = load_scenario(args.scenario)
     result = simulate(scenario, controller=args.controller, plant=args.plant, progress=not args.quiet,
                       duration=args.duration)
@@ -146,6 +237,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         write_log(result.log, Path(args.out))
     _write_json(args.json, result.summary)
     s = result.summary
+    if result.error:
+        print(f"{scenario.name} with {s['controller']} ({s['plant']}): DIVERGED at t = {s.get('diverged_t', 0):.4g} s "
+              f"(no outcome)" + (f"; log {args.out} (marked diverged)" if args.out else ""))
+        raise RunError(f"the simulation diverged: {_brief(result.error)}"
+                       + (f" (the full reason in {args.json})" if args.json else ""))
     outcome = "tip-over" if s["tipover"] else "no tip-over"
     if s["unstable"]:
         outcome += ", unstable"
@@ -153,9 +249,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
           f"{s['max_abs_en'] if s['max_abs_en'] is None else round(s['max_abs_en'], 3)} N; "
           f"complementarity residual {s['complementarity_residual_max']:.2g}"
           + (f"; log {args.out}" if args.out else ""))
-    if result.error:
-        print(f"symslide simulate: error: {result.error}", file=sys.stderr)
-        return 1
     return 0
 
 
@@ -166,25 +259,35 @@ def cmd_codegen(args: argparse.Namespace) -> int:
 
     if not (args.out or args.verify or args.check):
         raise CliError("codegen: give --out DIR (generate), --verify (prove it) and/or --check DIR (staleness)")
+    if args.json:
+        check_output_file(args.json, "--json")
+    if args.check and not Path(args.check).is_dir():
+        raise CliError(f"--check {args.check}: no such folder")
+    if args.out:
+        try:
+            for n in args.wheels:  # a bad count is bad input, found before the folder is looked at
+                generator.function_for(n)
+        except CodegenError as exc:
+            raise CliError(f"--wheels: {exc}") from None
+    folder = OutputFolder(args.out, "--out", force=args.force, ignore=CODEGEN_BUILD_PRODUCTS) if args.out else None
     payload: dict[str, Any] = {}
-    try:
-        if args.check:
-            problems = generator.stale(args.check)
-            payload["check"] = {"folder": args.check, "stale": problems}
-            for line in problems:
-                print(f"stale: {line}", file=sys.stderr)
-            if problems:
-                _write_json(args.json, payload)
-                print(f"codegen: {args.check} is stale; regenerate with `symslide codegen --out {args.check}`",
-                      file=sys.stderr)
-                return 1
-            print(f"codegen: {args.check} is up to date")
-        if args.out:
-            written = generator.write(args.out, args.wheels)
-            payload["generated"] = {"out": args.out, "files": [str(p) for p in written]}
-            print(f"codegen: {len(written)} files in {args.out}; build with `make -C {args.out}`")
-    except CodegenError as exc:
-        raise CliError(f"codegen: {exc}") from None
+    with folder or contextlib.nullcontext():
+        try:
+            if args.check:
+                problems = generator.stale(args.check)
+                payload["check"] = {"folder": args.check, "stale": problems}
+                for line in problems:
+                    print(f"stale: {line}", file=sys.stderr)
+                if problems:
+                    _write_json(args.json, payload)
+                    raise RunError(f"{args.check} is stale; regenerate with `symslide codegen --out {args.check}`")
+                print(f"codegen: {args.check} is up to date")
+            if args.out:
+                written = generator.write(args.out, args.wheels)
+                payload["generated"] = {"out": args.out, "files": [str(p) for p in written]}
+                print(f"codegen: {len(written)} files in {args.out}; build with `make -C {args.out}`")
+        except CodegenError as exc:
+            raise CliError(f"codegen: {exc}") from None
     if args.verify:
         from .codegen.verify import verify
 
@@ -201,20 +304,33 @@ def cmd_codegen(args: argparse.Namespace) -> int:
               f"{sum(r['same_outcome'] and r['max_abs_state_diff'] <= 1e-9 for r in result['closed_loop'])}/"
               f"{len(result['closed_loop'])} closed loops match")
         _write_json(args.json, payload)
-        return 0 if result["passed"] else 1
+        if not result["passed"]:
+            raise RunError("the verification failed: the C controller and the Python controller disagree "
+                           f"(details in {args.json})" if args.json else "the verification failed")
+        return 0
     _write_json(args.json, payload)
     return 0
 
 
 # --- studies -----------------------------------------------------------------------------
+def _check_log_in(path: str | None, option: str = "--log") -> None:
+    if path and not Path(path).exists() and not Path(path).with_suffix(".csv").exists() \
+            and not Path(path).with_suffix(".parquet").exists():
+        raise CliError(f"{option} {path}: no such file")
+
+
 def cmd_study(args: argparse.Namespace) -> int:
     from .studies import STUDIES
 
     if args.name not in STUDIES:
         raise CliError(f"study: unknown study {args.name!r}; known: {sorted(STUDIES)}")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    result = STUDIES[args.name].run(out, log_path=Path(args.log) if args.log else None, quick=args.quick)
+    _check_log_in(args.log)
+    if args.json:
+        check_output_file(args.json, "--json", inputs=[args.log])
+    with OutputFolder(args.out, "--out", force=args.force) as folder:
+        out = folder.path
+        out.mkdir(parents=True, exist_ok=True)
+        result = STUDIES[args.name].run(out, log_path=Path(args.log) if args.log else None, quick=args.quick)
     _write_json(args.json, result)
     print(f"{args.name}: figures and numbers in {out}")
     return 0
@@ -223,12 +339,16 @@ def cmd_study(args: argparse.Namespace) -> int:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from .studies import StudyError, run_all
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    try:
-        summary = run_all(out, quick=args.quick, log_path=Path(args.log) if args.log else None)
-    except StudyError as exc:
-        raise CliError(f"{exc}; the page {out / 'index.html'} shows what ran and the tracebacks") from None
+    _check_log_in(args.log)
+    if args.json:
+        check_output_file(args.json, "--json", inputs=[args.log])
+    with OutputFolder(args.out, "--out", force=args.force) as folder:
+        out = folder.path
+        out.mkdir(parents=True, exist_ok=True)
+        try:
+            summary = run_all(out, quick=args.quick, log_path=Path(args.log) if args.log else None)
+        except StudyError as exc:
+            raise RunError(f"{exc}; the page {out / 'index.html'} shows what ran and the tracebacks") from None
     _write_json(args.json, summary)
     print(f"reproduce: {out / 'index.html'} and {out / 'summary.json'}")
     return 0
@@ -236,23 +356,19 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 # --- tune --------------------------------------------------------------------------------------
 def cmd_tune(args: argparse.Namespace) -> int:
-    from .sim.scenario import ScenarioError
-    from .synthesis import SynthesisError, tune
+    from .synthesis import tune
 
     n, runs = args.scenarios, args.monte_carlo
     if args.quick:
         n, runs = min(n, 200), min(runs, 10)
     if n < 10:
-        raise CliError(f"tune: --scenarios must be >= 10, got {n}")
-    if runs < 0:
-        raise CliError(f"tune: --monte-carlo must be >= 0, got {runs}")
-    try:
+        raise CliError(f"--scenarios must be >= 10, got {n}")
+    if args.json:
+        check_output_file(args.json, "--json")
+    folder = OutputFolder(args.report, "--report", force=args.force) if args.report else None
+    with folder or contextlib.nullcontext():
         out = tune(args.scenario, n_scenarios=n, mc_runs=runs, report_dir=args.report, quick=args.quick,
                    workers=args.workers, scheduler=args.scheduler, progress=not args.quiet, seed=args.seed)
-    except (ScenarioError, FileNotFoundError, KeyError) as exc:
-        raise CliError(f"tune: {exc}") from None
-    except SynthesisError as exc:
-        raise CliError(f"tune: the synthesis failed: {exc}") from None
     _write_json(args.json, out)
     mc = out.get("monte_carlo")
     print(f"tune: k_n = {out['k_n']:.4f}, tau_max = {out['tau_max']:.3f} N m, filter {out['pressure_filter']:g} s, "
@@ -269,6 +385,13 @@ def cmd_import(args: argparse.Namespace) -> int:
         from .io.rosbag import import_bag
     except ImportError as exc:  # pragma: no cover - the extra is missing
         raise CliError(f"import: needs the rosbags package; install symslide[ros] ({exc})") from None
+    if not Path(args.bag).exists():
+        raise CliError(f"{args.bag}: no such bag file or folder")
+    if not Path(args.map).is_file():
+        raise CliError(f"--map {args.map}: no such file")
+    _check_log_out(args.out, "--out", inputs=[args.bag, args.map])
+    if args.json:
+        check_output_file(args.json, "--json", inputs=[args.bag, args.map, args.out])
     log = import_bag(Path(args.bag), Path(args.map), out=Path(args.out))
     ros = log.meta["ros"]
     payload = {"bag": str(args.bag), "mapping": str(args.map), "log": str(args.out), "n_samples": log.n_samples,
@@ -284,9 +407,14 @@ def cmd_import(args: argparse.Namespace) -> int:
 def cmd_campaign(args: argparse.Namespace) -> int:
     from .campaign import run_campaign
 
+    if not Path(args.spec).is_file():
+        raise CliError(f"{args.spec}: no such campaign spec")
     out_dir = Path(args.out) if args.out else Path(f"{Path(args.spec).stem}-campaign")
-    result = run_campaign(Path(args.spec), out_dir, scheduler=args.scheduler, workers=args.workers,
-                          progress=not args.quiet, fresh=args.fresh, reuse_stale=args.reuse_stale)
+    if args.json:
+        check_output_file(args.json, "--json", inputs=[args.spec])
+    with OutputFolder(out_dir, "--out", force=args.force):
+        result = run_campaign(Path(args.spec), out_dir, scheduler=args.scheduler, workers=args.workers,
+                              progress=not args.quiet, fresh=args.fresh, reuse_stale=args.reuse_stale)
     _write_json(args.json, result.summary)
     s = result.summary
     print(f"campaign {s['name']}: {s['n_runs']} runs ({s['computed']} computed, {s['reused']} reused, "
@@ -301,17 +429,27 @@ def cmd_discrepancy(args: argparse.Namespace) -> int:
     from .discrepancy.report import write_report
     from .io import read_log
 
+    if args.json:
+        check_output_file(args.json, "--json", inputs=[args.log, args.model])
+    config_out = args.config_out or (Path(args.report) / "augmented.toml" if args.report else None)
+    if args.config_out:
+        check_output_file(args.config_out, "--config-out", suffixes=(".toml",), inputs=[args.log, args.model])
+    folder = OutputFolder(args.report, "--report", force=args.force) if args.report else None
     log = read_log(args.log)
+    _log_input_checks(log, str(args.log))
     config = load_config(args.model) if args.model else None
     kw = {"max_windows": 40, "max_effects": 2} if args.quick else {}
-    d = Discrepancy(config, candidates=args.candidates, **kw).fit(log)
-    result = d.to_dict()
-    config_out = args.config_out or (Path(args.report) / "augmented.toml" if args.report else None)
-    if config_out:
-        d.config_.write(Path(config_out))
-        result["augmented_config"] = str(config_out)
-    if args.report:
-        result["report"] = write_report(d, Path(args.report), quick=args.quick)
+    with folder or contextlib.nullcontext():
+        try:
+            d = Discrepancy(config, candidates=args.candidates, **kw).fit(log)
+        except np.linalg.LinAlgError as exc:
+            raise RunError(f"the fit failed on {args.log}: {exc}") from None
+        result = d.to_dict()
+        if config_out:
+            d.config_.write(Path(config_out))
+            result["augmented_config"] = str(config_out)
+        if args.report:
+            result["report"] = write_report(d, Path(args.report), quick=args.quick)
     _write_json(args.json, result)
     named = ", ".join(e["name"] for e in result["effects"]) or "none"
     unexplained = ", ".join(u["channel"] for u in result["unexplained"]) or "none"
@@ -327,17 +465,24 @@ def build_parser() -> argparse.ArgumentParser:
         description="Contact dynamics, tip-over analysis and normal-force control for "
                     "push-and-slide aerial robots with non-actuated wheels.",
     )
+    parser.add_argument("--debug", action="store_true", default=False,
+                        help="show the traceback of a failure (also SYMSLIDE_DEBUG=1)")
+    # --debug also after the command; SUPPRESS keeps a subcommand from resetting the top-level value.
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show the traceback of a failure (also SYMSLIDE_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
+    force_help = "write into an output folder that holds files symslide did not write (they may be overwritten)"
 
-    p = sub.add_parser("derive", help="derive the symbolic models and regenerate the library's artifacts",
+    p = sub.add_parser("derive", parents=[common], help="derive the symbolic models and regenerate the library's artifacts",
                        description="Run the sympy derivations in derivations/ and write the serialized "
                                    "casadi Functions, generated numpy modules and derivations/out/*.md.")
     p.add_argument("--only", nargs="+", metavar="NAME", help=f"derive only these ({', '.join(DERIVATIONS)})")
     p.add_argument("--json", metavar="PATH", help="write timings and artifact paths here")
     p.set_defaults(func=cmd_derive)
 
-    p = sub.add_parser("stability", help="force-angle measure and contact criterion on a log",
+    p = sub.add_parser("stability", parents=[common], help="force-angle measure and contact criterion on a log",
                        description="Compute the force-angle tip-over stability measure alpha over a log "
                                    "(CSV or Parquet, symslide log format) from its commanded wrench.")
     p.add_argument("log", help="log file (NAME.csv or NAME.parquet with NAME.meta.json)")
@@ -345,12 +490,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--figure", metavar="PNG", help="plot alpha over time with the predicted tip-over intervals")
     p.add_argument("--inertial", action="store_true",
                    help="subtract the measured inertia (d'Alembert) from the commanded wrench")
-    p.add_argument("--r-d-scale", type=float, default=1.0, help="scale the wheel distance r_d (design what-if)")
-    p.add_argument("--h-scale", type=float, default=1.0, help="scale the tip height h (design what-if)")
-    p.add_argument("--delta-f", type=float, default=1.0, help="contact margin delta_F for the normal-force criterion, N")
+    p.add_argument("--r-d-scale", type=POSITIVE, default=1.0, help="scale the wheel distance r_d (design what-if; > 0)")
+    p.add_argument("--h-scale", type=POSITIVE, default=1.0, help="scale the tip height h (design what-if; > 0)")
+    p.add_argument("--delta-f", type=NONNEGATIVE, default=1.0,
+                   help="contact margin delta_F for the normal-force criterion, N (>= 0)")
     p.set_defaults(func=cmd_stability)
 
-    p = sub.add_parser("simulate", help="simulate a scenario in closed loop and write its log",
+    p = sub.add_parser("simulate", parents=[common], help="simulate a scenario in closed loop and write its log",
                        description="Simulate a scenario (a TOML file or a preset) with the complementarity-"
                                    "contact plant, the low-level system, the sensors and a controller.")
     p.add_argument("scenario", help="scenario TOML file or preset name (see symslide.sim.scenario.PRESET_NAMES)")
@@ -358,7 +504,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override the scenario's controller (generated-c: the generated C normal-force controller)")
     p.add_argument("--plant", choices=["symslide", "compiled", "mujoco"], default="symslide",
                    help="the plant: symslide (Python), compiled (the same, generated C), or the MuJoCo peer")
-    p.add_argument("--duration", type=float, help="override the scenario's duration, s")
+    p.add_argument("--duration", type=POSITIVE, help="override the scenario's duration, s (> 0)")
     p.add_argument("--out", metavar="LOG", help="write the log here (.csv or .parquet, plus .meta.json)")
     p.add_argument("--json", metavar="PATH", help="write the summary (tip-over intervals, max |e_n|, residual)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -366,7 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .codegen.verify import CLOSED_LOOP_DURATION, CLOSED_LOOP_SCENARIOS
 
-    p = sub.add_parser("codegen", help="generate the C controller, check it is current, prove it against Python",
+    p = sub.add_parser("codegen", parents=[common], help="generate the C controller, check it is current, prove it against Python",
                        description="Generate the C99 normal-force controller from the derived model (DIR/"
                                    "symslide_controller.h/.c, generated laws, Makefile, README, C tests); --verify "
                                    "runs the differential test and the closed loops against the Python controller.")
@@ -380,33 +526,36 @@ def build_parser() -> argparse.ArgumentParser:
                    help="closed-loop scenarios (default: the paper's)")
     p.add_argument("--plants", nargs="+", default=["symslide", "mujoco"], choices=["symslide", "compiled", "mujoco"],
                    help="closed-loop plants (default: symslide mujoco)")
-    p.add_argument("--duration", type=float, default=CLOSED_LOOP_DURATION,
+    p.add_argument("--duration", type=POSITIVE, default=CLOSED_LOOP_DURATION,
                    help=f"simulated seconds per closed-loop run (default {CLOSED_LOOP_DURATION:g})")
     p.add_argument("--full", action="store_true", help="run every scenario to its own end")
-    p.add_argument("--cases", type=int, default=8000, help="differential cases per wheel count and parameter set")
-    p.add_argument("--seed", type=int, default=0, help="seed of the differential cases")
-    p.add_argument("--jobs", type=int, default=2, help="parallel processes for the closed loops")
+    p.add_argument("--cases", type=COUNT, default=8000, help="differential cases per wheel count and parameter set")
+    p.add_argument("--seed", type=NONNEGATIVE_INT, default=0, help="seed of the differential cases")
+    p.add_argument("--jobs", type=COUNT, default=2, help="parallel processes for the closed loops (>= 1)")
+    p.add_argument("--force", action="store_true", help=force_help)
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_codegen)
 
-    p = sub.add_parser("study", help="run one study of the paper", description="Run one study; see `reproduce` for all.")
+    p = sub.add_parser("study", parents=[common], help="run one study of the paper", description="Run one study; see `reproduce` for all.")
     p.add_argument("name", help="study name (force-angle, design-guidelines, ...)")
     p.add_argument("--out", default="study-out", help="output folder for figures")
     p.add_argument("--log", help="log to analyse (default: the embedded virtual experiment)")
     p.add_argument("--quick", action="store_true", help="a smaller, faster version")
     p.add_argument("--json", metavar="PATH", help="write the study's numbers here")
+    p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(func=cmd_study)
 
-    p = sub.add_parser("reproduce", help="run every study and write DIR/index.html and DIR/summary.json",
+    p = sub.add_parser("reproduce", parents=[common], help="run every study and write DIR/index.html and DIR/summary.json",
                        description="Run every study on the embedded defaults and write an HTML page with "
                                    "the figures and tables, and summary.json.")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--quick", action="store_true", help="a smaller, faster version")
     p.add_argument("--log", help="log to analyse instead of the embedded virtual experiment")
     p.add_argument("--json", metavar="PATH", help="also write the summary here")
+    p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(func=cmd_reproduce)
 
-    p = sub.add_parser("discrepancy", help="find, name and fix the gap between the model and a log",
+    p = sub.add_parser("discrepancy", parents=[common], help="find, name and fix the gap between the model and a log",
                        description="Multi-step-ahead replay of a log through the model, localization of the "
                                    "gap, fit and greedy selection of candidate effects (held-out scored), "
                                    "the augmented model configuration and an HTML report.")
@@ -419,9 +568,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                         "(default DIR/augmented.toml)")
     p.add_argument("--candidates", nargs="+", metavar="EFFECT", help="consider only these effects")
     p.add_argument("--quick", action="store_true", help="fewer windows, at most two effects")
+    p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(func=cmd_discrepancy)
 
-    p = sub.add_parser("import", help="convert a ROS 1 or ROS 2 bag to a log (CSV or Parquet)",
+    p = sub.add_parser("import", parents=[common], help="convert a ROS 1 or ROS 2 bag to a log (CSV or Parquet)",
                        description="Convert a ROS bag (ROS 1 .bag file or ROS 2 bag directory) to the symslide "
                                    "log format: topics, units and frames as the mapping TOML says "
                                    "(see symslide.io.rosbag), resampled onto one time base.")
@@ -431,7 +581,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="PATH", help="write what was converted (topics, samples, span) here")
     p.set_defaults(func=cmd_import)
 
-    p = sub.add_parser("campaign", help="run a grid or random design of simulations and aggregate tip-over rates",
+    p = sub.add_parser("campaign", parents=[common], help="run a grid or random design of simulations and aggregate tip-over rates",
                        description="Run a campaign (TOML spec: scenarios x parameters x seeds, see "
                                    "symslide.campaign) on a local process pool or a Dask cluster; resumable: "
                                    "finished runs in OUT/runs are kept. Writes OUT/results.parquet and "
@@ -440,45 +590,106 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="output folder (default: ./NAME-campaign for SPEC NAME.toml)")
     p.add_argument("--json", metavar="PATH", help="also write the summary here")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (tcp://host:8786); default: local pool")
-    p.add_argument("--workers", type=int, help="local pool size (default: all cores); 1 runs in this process")
+    p.add_argument("--workers", type=COUNT, help="local pool size (default: all cores; >= 1); 1 runs in this process")
     p.add_argument("--fresh", action="store_true", help="discard finished runs in OUT and start over")
     p.add_argument("--reuse-stale", action="store_true",
                    help="keep finished runs computed by another version of the simulator/model (default: redo them)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(func=cmd_campaign)
 
-    p = sub.add_parser("tune", help="robust synthesis of k_n, tau_max and the pressure filter, with a certificate",
+    p = sub.add_parser("tune", parents=[common], help="robust synthesis of k_n, tau_max and the pressure filter, with a certificate",
                        description="Worst-case synthesis over sampled models of the identified uncertainty sets "
                                    "(sampled closed loop linearized from the model; ipopt epigraph), a Monte "
                                    "Carlo certificate in the complementarity-contact simulator against the "
                                    "paper's k_n = 0.5, python-control analysis, and the HTML report.")
     p.add_argument("--scenario", default="paper-3wheel", help="scenario giving the loop's structure (preset or TOML)")
-    p.add_argument("--scenarios", type=int, default=1000, metavar="N", help="sampled models (default 1000)")
-    p.add_argument("--monte-carlo", type=int, default=60, metavar="N",
+    p.add_argument("--scenarios", type=_number(int, lo=10), default=1000, metavar="N",
+                   help="sampled models (>= 10; default 1000)")
+    p.add_argument("--monte-carlo", type=NONNEGATIVE_INT, default=60, metavar="N",
                    help="certificate runs per arm (0: none; default 60)")
     p.add_argument("--report", metavar="DIR", help="write DIR/index.html and its figures")
     p.add_argument("--json", metavar="OUT", help="write the numbers here")
     p.add_argument("--quick", action="store_true", help="200 models, 10 certificate runs, one pass")
-    p.add_argument("--workers", type=int, help="local pool size for the certificate")
+    p.add_argument("--workers", type=COUNT, help="local pool size for the certificate (>= 1)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the certificate")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=NONNEGATIVE_INT, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(func=cmd_tune)
     return parser
 
 
+def _failure(exc: BaseException) -> tuple[int, str]:
+    """The exit code and the one-line message of a failure."""
+    from .sim.plant import SimulationError
+
+    if isinstance(exc, SymslideError):
+        return exc.exit_code, str(exc)
+    if isinstance(exc, SimulationError):
+        return EXIT_RUN_FAILED, f"the simulation failed: {exc}"
+    if isinstance(exc, np.linalg.LinAlgError):
+        return EXIT_RUN_FAILED, f"a linear-algebra step failed: {exc}"
+    if isinstance(exc, OSError):
+        reason = exc.strerror or str(exc)
+        names = [n for n in (exc.filename, getattr(exc, "filename2", None)) if n]
+        return EXIT_BAD_INPUT, (f"{' -> '.join(map(str, names))}: {reason}" if names else reason)
+    if isinstance(exc, KeyError):
+        # Legacy library errors: a KeyError's str() is the repr of its argument.
+        return EXIT_BAD_INPUT, str(exc.args[0]) if exc.args else "missing key"
+    if isinstance(exc, ValueError):
+        return EXIT_BAD_INPUT, str(exc)
+    if isinstance(exc, MemoryError):
+        return EXIT_RUN_FAILED, "out of memory"
+    return EXIT_RUN_FAILED, (f"internal error ({type(exc).__name__}: {exc}); this is a bug in symslide, "
+                             "rerun with --debug for the traceback")
+
+
+@contextlib.contextmanager
+def _one_line_warnings(prog: str, debug: bool) -> Iterator[None]:
+    """Warnings as one line each on stderr (``PROG: warning: ...``), not Python's two-line form."""
+    if debug:
+        yield
+        return
+    with warnings.catch_warnings():
+        def show(message, category, filename, lineno, file=None, line=None):
+            kind = "" if issubclass(category, (SymslideWarning, UserWarning)) else f" ({category.__name__})"
+            print(f"{prog}: warning: {message}{kind}", file=sys.stderr)
+
+        warnings.showwarning = show
+        yield
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; returns its exit code (0, 1 run failed, 2 bad input, 130 interrupted)."""
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
-        return args.func(args)
-    except CliError as exc:
-        print(f"symslide {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except (ValueError, KeyError, FileNotFoundError) as exc:
-        # Library errors (LogError, GeometryError, ...) name the bad input; show them plainly.
-        print(f"symslide {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0, re-raised) or a bad option (2, returned: one exit path)
+        if exc.code in (0, None):
+            raise
+        return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
+    debug = bool(getattr(args, "debug", False)) or os.environ.get("SYMSLIDE_DEBUG", "") not in ("", "0")
+    prog = f"symslide {args.command}"
+    with _one_line_warnings(prog, debug):
+        try:
+            return int(args.func(args) or 0)
+        except KeyboardInterrupt:
+            if debug:
+                traceback.print_exc()
+            print(f"{prog}: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        except BrokenPipeError:
+            # stdout closed early (`symslide ... | head`): nothing left to tell.
+            with contextlib.suppress(OSError):
+                sys.stdout = open(os.devnull, "w")
+            return EXIT_RUN_FAILED
+        except Exception as exc:  # noqa: BLE001 - the one place failures become exit codes
+            code, message = _failure(exc)
+            if debug:
+                traceback.print_exc()
+            print(f"{prog}: error: {message if debug else _brief(message, 400)}", file=sys.stderr)
+            return code
 
 
 if __name__ == "__main__":

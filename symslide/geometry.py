@@ -8,6 +8,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from .errors import InputError
+
 __all__ = [
     "GeometryError",
     "EndEffector",
@@ -20,7 +22,7 @@ __all__ = [
 ]
 
 
-class GeometryError(ValueError):
+class GeometryError(InputError):
     """An end-effector description is invalid; the message names the field."""
 
 

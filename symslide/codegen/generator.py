@@ -12,6 +12,7 @@ import casadi as ca
 
 from . import layout
 from .layout import MAX_WHEELS, MEASUREMENTS, OUTPUTS, PARAMS, SUPPORTED_WHEELS
+from ..errors import RunError
 
 __all__ = ["FILES", "GEN_PREFIX", "TEMPLATES", "CodegenError", "function_for", "generated_function",
            "render", "write", "stale", "source_hash"]
@@ -25,7 +26,7 @@ _CASADI_OPTIONS = {"with_header": False, "casadi_int": "int", "casadi_real": "do
                    "with_mem": False}
 
 
-class CodegenError(RuntimeError):
+class CodegenError(RunError):
     """The derived Functions do not fit the shell (an unknown input, a sparse output, ...)."""
 
 

@@ -17,12 +17,13 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..io.log import Log
+from ..errors import InputError
 
 __all__ = ["DiscrepancyError", "ModelConfig", "config_from_log", "load_config", "channel_names",
            "RESOLUTION", "noise_floor", "unit_of", "toml_dumps"]
 
 
-class DiscrepancyError(ValueError):
+class DiscrepancyError(InputError):
     """Bad input to the discrepancy workflow, or a failed fit; the message names the input or
     carries the problem data."""
 

@@ -9,7 +9,6 @@ import json
 import math
 import os
 import re
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +17,8 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from symslide.geometry import EndEffector, GeometryError
+from ..errors import InputError
+from ..plausibility import check_platform
 
 __all__ = [
     "FORMAT",
@@ -71,7 +72,7 @@ _META_KEY = "symslide"  # Parquet key-value metadata key
 _IN_MEMORY = "<in-memory log>"
 
 
-class LogError(ValueError):
+class LogError(InputError):
     """A log (table or metadata) is invalid or unreadable; the message names file, row, column."""
 
 
@@ -819,22 +820,26 @@ def read_log(path: str | os.PathLike) -> Log:
         meta, meta_where = sidecar if sidecar is not None else embedded
         _check_meta(meta, meta_where)
     # Metadata was checked above under its own name; Log() re-checks it and checks the table.
-    return Log(meta, data, table)
+    log = Log(meta, data, table)
+    geometry = log.geometry
+    push = log.data.get("ref_fz")
+    check_platform(meta_where, labels={"wheel_distance": "geometry.wheel_distance",
+                                       "tip_height": "geometry.tip_height", "push_force": "ref_fz (largest)"},
+                   wheel_distance=geometry.wheel_distance, tip_height=geometry.tip_height, mass=meta.get("mass"),
+                   push_force=None if push is None or len(push) == 0 else float(np.max(np.abs(push))))
+    return log
 
 
 # --- writing ----------------------------------------------------------------------------
 
 
 def _atomic_write(target: Path, write: Any) -> None:
-    """Write through a temporary file in the same directory, so no half-written log remains."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write through a temporary file in the same directory, so no half-written log remains.
+
+    The file gets the umask's mode (``mkstemp`` alone would leave it 0600)."""
+    from ..output import atomic_write
+
+    atomic_write(target, write)
 
 
 def _write_csv(target: Path, data: Mapping[str, np.ndarray], where: str) -> None:

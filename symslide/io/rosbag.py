@@ -108,6 +108,7 @@ from typing import Any, Mapping as TMapping, Sequence
 import numpy as np
 
 from .log import Log, LogError, write_log
+from ..errors import InputError
 
 __all__ = [
     "BagError",
@@ -124,7 +125,7 @@ __all__ = [
 ]
 
 
-class BagError(ValueError):
+class BagError(InputError):
     """A bag or a mapping cannot be converted; the message names the file, topic and key."""
 
 

@@ -18,6 +18,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from ..errors import RunError
+
 __all__ = [
     "AUTO_MIN_SAMPLES",
     "CFLAGS",
@@ -54,7 +56,7 @@ _LOADED: dict[Path, ctypes.CDLL] = {}
 _COMPILES = 0
 
 
-class CompilerNotFoundError(RuntimeError):
+class CompilerNotFoundError(RunError):
     """No C compiler to build a kernel with (and no cached build of it)."""
 
 

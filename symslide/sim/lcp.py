@@ -15,10 +15,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import RunError
+
 __all__ = ["LCPError", "LCPResult", "lemke", "solve_lcp", "solve_lcp_qp", "complementarity_residual"]
 
 
-class LCPError(RuntimeError):
+class LCPError(RunError):
     """The solver failed; carries the problem data so that the failure can be reproduced."""
 
     def __init__(self, message: str, M: np.ndarray, q: np.ndarray, **info):

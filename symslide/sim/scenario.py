@@ -24,8 +24,9 @@ are errors that name the key, and the paper's scenarios ship as presets
 from __future__ import annotations
 
 import copy
+import math
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
@@ -37,6 +38,8 @@ from ..geometry import EndEffector, GeometryError, preset
 from .contact import ContactParams, Surface
 from .plant import Vehicle
 from .reference import PushSlideReference
+from ..errors import InputError
+from ..plausibility import check_platform
 
 __all__ = ["ScenarioError", "Scenario", "load_scenario", "scenario_from_dict", "PRESET_NAMES"]
 
@@ -58,7 +61,7 @@ SECTIONS = {
 _PRESET_DIR = "scenarios"
 
 
-class ScenarioError(ValueError):
+class ScenarioError(InputError):
     """A scenario is invalid; the message names the file and the key."""
 
 
@@ -105,6 +108,77 @@ def _check_keys(raw: Mapping[str, Any], where: str) -> None:
         bad = sorted(set(value) - keys)
         if bad:
             raise ScenarioError(f"{where}: {section}.{bad[0]}: unknown key; known in [{section}]: {sorted(keys)}")
+
+
+#: Keys where +-inf is meaningful ("no limit"); NaN is refused everywhere.
+_INF_ALLOWED = {("actuator", "torque_limit"), ("actuator", "force_limit"), ("uncertainty", "lower"),
+                ("uncertainty", "upper")}
+#: Sections made of numbers only.
+_NUMERIC_SECTIONS = {"actuator", "sensors"}
+
+
+_PLAUSIBILITY_LABELS = {"wheel_distance": "geometry.wheel_distance", "tip_height": "geometry.tip_height",
+                        "mass": "vehicle.mass", "push_force": "reference.push_force"}
+
+
+def _numeric_default(value: Any) -> bool:
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, (int, float)):
+        return True
+    return isinstance(value, tuple) and len(value) > 0 and all(_numeric_default(v) for v in value)
+
+
+def _numeric_fields() -> dict[str, set[str]]:
+    """Per section, the keys whose default is a number or a tuple of numbers (so must be numbers)."""
+    out: dict[str, set[str]] = {}
+    for section, cls in (("vehicle", Vehicle), ("contact", ContactParams), ("reference", PushSlideReference),
+                         ("controller", Gains), ("geometry", EndEffector)):
+        keys = set()
+        for f in fields(cls):
+            if f.default is not MISSING and _numeric_default(f.default):
+                keys.add(f.name)
+            elif f.default_factory is not MISSING:  # type: ignore[misc]
+                try:
+                    if _numeric_default(_tuple(f.default_factory())):  # type: ignore[misc]
+                        keys.add(f.name)
+                except Exception:  # noqa: BLE001 - a factory that needs arguments: no rule
+                    pass
+        out[section] = keys
+    out["geometry"] |= {"wheel_distance", "tip_height", "ft_offset", "wheel_radius", "wheel_angles_deg",
+                        "rolling_angles_deg"}
+    out["scenario"] = {"duration", "dt"}
+    out["controller"].add("rate_hz")
+    out["surface"] = {"point", "normal", "height", "tilt_deg"}
+    return out
+
+
+def _check_values(raw: Mapping[str, Any], where: str) -> None:
+    """Numbers where numbers belong (not strings or booleans), and no NaN (nor inf, but for limits).
+
+    TOML has ``nan`` and ``inf`` literals; without this a NaN ``com_offset`` reached the plant
+    and ended the run at its first step, and ``mass = "heavy"`` gave a numpy ufunc message.
+    """
+    numeric = _numeric_fields()
+
+    def walk(value: Any, section: str, key: str, label: str, must_be_number: bool) -> None:
+        if isinstance(value, list):
+            for i, v in enumerate(value):
+                walk(v, section, key, f"{label}[{i}]", must_be_number)
+            return
+        if isinstance(value, float) and math.isnan(value):
+            raise ScenarioError(f"{where}: {label}: must be a number, got nan")
+        if isinstance(value, float) and math.isinf(value) and (section, key) not in _INF_ALLOWED:
+            raise ScenarioError(f"{where}: {label}: must be finite, got {value}")
+        if must_be_number and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            raise ScenarioError(f"{where}: {label}: expected a number, got {value!r}")
+
+    for section, table in raw.items():
+        if not isinstance(table, Mapping):
+            continue
+        for key, value in table.items():
+            must = section in _NUMERIC_SECTIONS or key in numeric.get(section, ())
+            walk(value, section, key, f"{section}.{key}", must)
 
 
 def _tuple(v):
@@ -165,6 +239,7 @@ def _surface(raw: Mapping[str, Any], where: str, model: str) -> Surface:
 def scenario_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     """Validate a scenario given as nested dicts (the parsed TOML)."""
     _check_keys(raw, source)
+    _check_values(raw, source)
     sc = dict(raw.get("scenario", {}))
     model = sc.get("model", "spatial")
     if model not in ("spatial", "planar"):
@@ -213,6 +288,8 @@ def scenario_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Scenar
     seed = sc.get("seed", 0)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ScenarioError(f"{source}: scenario.seed: a whole number >= 0, got {seed!r}")
+    check_platform(source, stacklevel=3, labels=_PLAUSIBILITY_LABELS, wheel_distance=geometry.wheel_distance, tip_height=geometry.tip_height,
+                   mass=vehicle.mass, push_force=reference.push_force)
     return Scenario(
         name=str(sc.get("name", Path(source).stem)), model=model, duration=duration, dt=dt, seed=seed,
         geometry=geometry, vehicle=vehicle, surface=surface, contact=contact, reference=reference,

@@ -17,6 +17,7 @@ import numpy as np
 import symslide
 from symslide.studies import design_guidelines, discrepancy, force_angle, synthesis, uncertainty
 from symslide.studies.validation import RECOVERY, ROBUSTNESS, THREE_WHEEL
+from ..errors import RunError
 
 __all__ = ["Study", "StudyError", "STUDIES", "jsonable", "run_all", "write_json", "script_main"]
 
@@ -41,7 +42,7 @@ class Study:
                                   quick=quick))
 
 
-class StudyError(RuntimeError):
+class StudyError(RunError):
     """One or more studies failed; raised by ``run_all`` after it has written what it could.
 
     Attributes

@@ -24,11 +24,12 @@ from ..control.gains import Gains
 from ..geometry import EndEffector
 from ..sim.plant import Vehicle
 from ..sim.scenario import Scenario
+from ..errors import RunError
 
 __all__ = ["THETA", "LoopParameters", "SampledLoop", "Linearization", "LinearizationError"]
 
 
-class LinearizationError(RuntimeError):
+class LinearizationError(RunError):
     """The equilibrium could not be found; the message carries the problem data."""
 
 

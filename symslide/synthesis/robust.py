@@ -43,11 +43,12 @@ import numpy as np
 from ..sim.scenario import Scenario, load_scenario
 from .closed_loop import THETA, Linearization, LoopParameters, SampledLoop
 from .sets import Samples, UncertaintySets
+from ..errors import RunError
 
 __all__ = ["RobustTuner", "SynthesisError", "scenario_bound", "LinearModels"]
 
 
-class SynthesisError(RuntimeError):
+class SynthesisError(RunError):
     """The optimization failed; the message carries the problem data."""
 
 
