@@ -82,7 +82,7 @@ def compile_count() -> int:
     return _COMPILES
 
 
-def _build(stem: str, source: str) -> Path:
+def _build(stem: str, source: str, extra: dict[str, str] | None = None) -> Path:
     """The shared library built from ``source``: from the cache, or compiled into it.
 
     The file name carries a hash of the source, the compiler command, the flags and the
@@ -92,8 +92,10 @@ def _build(stem: str, source: str) -> Path:
     """
     global _COMPILES
     cc = compiler_command()
+    extra = dict(extra or {})
     key = hashlib.sha256("\0".join(
-        [source, " ".join(cc), " ".join(CFLAGS), platform.system(), platform.machine()]
+        [source, *(f"{k}\0{v}" for k, v in sorted(extra.items())), " ".join(cc), " ".join(CFLAGS),
+         platform.system(), platform.machine()]
     ).encode()).hexdigest()[:20]
     directory = cache_dir()
     target = directory / f"{stem}-{key}.so"
@@ -116,7 +118,10 @@ def _build(stem: str, source: str) -> Path:
     with tmpdir as tmp:
         c_file, so_file = Path(tmp) / f"{stem}.c", Path(tmp) / f"{stem}.so"
         c_file.write_text(source)
-        cmd = [exe, *cc[1:], *CFLAGS, "-o", str(so_file), str(c_file), "-lm"]
+        for name, text in extra.items():  # further files of the library (headers, sources)
+            (Path(tmp) / name).write_text(text)
+        others = [str(Path(tmp) / name) for name in sorted(extra) if name.endswith(".c")]
+        cmd = [exe, *cc[1:], *CFLAGS, f"-I{tmp}", "-o", str(so_file), str(c_file), *others, "-lm", "-lpthread"]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0 or not so_file.exists():
             raise RuntimeError(
@@ -129,9 +134,9 @@ def _build(stem: str, source: str) -> Path:
     return target
 
 
-def _load(stem: str, source: str) -> tuple[ctypes.CDLL, Path]:
+def _load(stem: str, source: str, extra: dict[str, str] | None = None) -> tuple[ctypes.CDLL, Path]:
     with _LOCK:
-        path = _build(stem, source)
+        path = _build(stem, source, extra)
         lib = _LOADED.get(path)
         if lib is None:
             lib = _LOADED[path] = ctypes.CDLL(str(path))

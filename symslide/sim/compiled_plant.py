@@ -61,7 +61,7 @@ from .contact import ContactParams, ContactProblem, Surface
 from .lcp import LCPError
 from .plant import PlanarPlant, SimulationError, SpatialPlant, StepInfo, _Packed
 
-__all__ = ["CompiledSpatialPlant", "CompiledPlanarPlant", "BatchedPlant", "BatchStepInfo",
+__all__ = ["CompiledSpatialPlant", "CompiledPlanarPlant", "BatchedPlant", "BatchStepInfo", "PlantKernel",
            "compiled_plant", "MAX_WHEELS", "MAX_DIRECTIONS", "WARM_TOLERANCE"]
 
 CSRC = Path(__file__).resolve().parent / "csrc"
@@ -198,9 +198,25 @@ class _Model:
         self.E["QSUB"] = self.E["MSUB"] + nmax * nmax
         self.n_err = self.E["QSUB"] + nmax
         self.source = self._source(plant, fn, idx)
-        stem = f"plant_{'spatial' if self.spatial else 'planar'}{n}_k{self.k_fixed or 'any'}"
-        self.lib, self.path = _compiled._load(stem, self.source)
+        stem = f"{self.stem}_{'spatial' if self.spatial else 'planar'}{n}_k{self.k_fixed or 'any'}"
+        self.lib, self.path = _compiled._load(stem, self.source, self.extra_sources())
         self._bind()
+
+    #: The library's file name stem.
+    stem = "plant"
+
+    def extra_functions(self, plant) -> list:
+        """casadi Functions generated into the step's translation unit besides the model terms
+        and the kinematics (an extension's; none here)."""
+        return []
+
+    def tail(self, plant) -> str:
+        """C appended to the step's translation unit (an extension's; none here)."""
+        return ""
+
+    def extra_sources(self) -> dict[str, str]:
+        """Further files of the library (name -> text; ``.c`` files are compiled with it)."""
+        return {}
 
     # --- C source --------------------------------------------------------------------------
     def _source(self, plant, fn: ca.Function, idx: dict) -> str:
@@ -209,7 +225,10 @@ class _Model:
                                                  "casadi_real": "double", "with_mem": False})
         cg.add(fn)
         cg.add(kin)
-        sizes = {k: max(1, int(getattr(fn, k)()), int(getattr(kin, k)()))
+        extra = self.extra_functions(plant)
+        for f in extra:
+            cg.add(f)
+        sizes = {k: max(1, *(int(getattr(f, k)()) for f in (fn, kin, *extra)))
                  for k in ("sz_arg", "sz_res", "sz_iw", "sz_w")}
         pivot_tol = inspect.signature(_lcp.lemke).parameters["pivot_tol"].default
         tolerance = inspect.signature(_lcp.solve_lcp).parameters["tolerance"].default
@@ -253,7 +272,7 @@ class _Model:
                   '#define SYMSLIDE_EXPORT __attribute__((visibility("default")))\n'
                   "#define CASADI_SYMBOL_EXPORT /* the casadi functions stay internal */\n")
         return (header + "/* ---- casadi CodeGenerator output ---- */\n" + cg.dump()
-                + "/* ---- generated configuration ---- */\n" + config + step)
+                + "/* ---- generated configuration ---- */\n" + config + step + self.tail(plant))
 
     def _bind(self) -> None:
         vp, i64 = ctypes.c_void_p, ctypes.c_int64
@@ -391,6 +410,11 @@ class _Model:
             return SimulationError(f"{where}step {k} (t = {k * dt:.6g} s): the compiled step failed in a "
                                    f"batch but not alone at state {x!r} with wrench {w!r}")
         return self.failure(int(code[0]), err, x, w, k, dt, where)
+
+
+#: The compiled step of one plant kind: what an extension (the compiled closed loop) builds on,
+#: through the hooks ``stem``, ``extra_functions``, ``tail`` and ``extra_sources``.
+PlantKernel = _Model
 
 
 class _CompiledStepInfo(StepInfo):

@@ -305,6 +305,33 @@ class WrenchUncertainty:
         label = f"{f[0]:g}" if np.all(f == f[0]) else "(" + ", ".join(f"{v:g}" for v in f) + ")"
         return WrenchUncertainty(_Scaled(self._source, f), mask=self.mask, kind=f"{self.kind} x {label}")
 
+    def as_table(self, duration: float) -> dict:
+        """The uncertainty as data, for the compiled closed loop, over [0, duration]:
+
+        ``kind`` 0 (constant: ``values`` (6,)), 1 (series, linear interpolation), 3 (series,
+        zero-order hold) with ``times`` (T,) and ``values`` (T, 6) and ``outside`` (0 hold, 1
+        zero), or 2 (the bounded random walk's grid: ``values`` (T, 6) at multiples of
+        ``period``); ``factor`` (6,) the scale, ``mask`` (6,). Raises ValueError for a custom
+        source (a Python callable has no table)."""
+        src, factor = self._source, np.ones(6)
+        if isinstance(src, _Scaled):
+            src, factor = src.source, src.factor
+        table = {"factor": np.asarray(factor, dtype=float), "mask": self.mask.astype(float), "outside": 0,
+                 "period": 0.0, "times": np.zeros(0)}
+        if isinstance(src, _Constant):
+            return {**table, "kind": 0, "values": src.bias.copy()}
+        if isinstance(src, _Bounded):
+            src.reset()
+            if src.kind == "uniform-constant":
+                return {**table, "kind": 0, "values": np.asarray(src._grid[0], dtype=float).copy()}
+            src._extend(int(np.floor(max(duration, 0.0) / src.walk_dt)) + 3)
+            return {**table, "kind": 2, "values": np.asarray(src._grid, dtype=float), "period": src.walk_dt}
+        if isinstance(src, _Series):
+            return {**table, "kind": 1 if src.interpolation == "linear" else 3, "times": src.times.copy(),
+                    "values": src.values.copy(), "outside": int(src.outside == "zero")}
+        raise ValueError(f"WrenchUncertainty ({self.kind}): a custom source has no table for the compiled "
+                         "closed loop; use constant, series or bounded")
+
     def raw(self, t) -> np.ndarray:
         """Unmasked values at time(s) ``t``: (6,) or (T, 6)."""
         return np.asarray(self._source(t), dtype=float)

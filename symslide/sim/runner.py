@@ -26,7 +26,8 @@ from .plant import PlanarPlant, SimulationError, SpatialPlant, quaternion_from_r
 from .scenario import Scenario, ScenarioError
 from .sensors import FTSensor, MomentumObserver, PressureSensors
 
-__all__ = ["ClosedLoop", "SimulationResult", "simulate", "build_loop", "tipover_summary"]
+__all__ = ["ClosedLoop", "Blocks", "SimulationResult", "simulate", "build_loop", "build_blocks", "initial_state",
+           "make_log", "log_rows", "tipover_summary"]
 
 
 @dataclass
@@ -65,11 +66,27 @@ class ClosedLoop:
         return x[:3].copy(), x[3:7].copy(), R @ x[7:10], x[10:13].copy()
 
     def initial_state(self) -> np.ndarray:
-        ref = self.scenario.reference(0.0)
-        if self.planar:
-            th = planar_angle(quaternion_from_rotation(ref.attitude))
-            return np.array([ref.position[0], ref.position[2], th, 0.0, 0.0, 0.0])
-        return np.concatenate([ref.position, quaternion_from_rotation(ref.attitude), np.zeros(6)])
+        return initial_state(self.scenario)
+
+
+def initial_state(sc: Scenario) -> np.ndarray:
+    """The plant state a run starts from: at rest at the reference's start pose."""
+    ref = sc.reference(0.0)
+    if sc.model == "planar":
+        th = planar_angle(quaternion_from_rotation(ref.attitude))
+        return np.array([ref.position[0], ref.position[2], th, 0.0, 0.0, 0.0])
+    return np.concatenate([ref.position, quaternion_from_rotation(ref.attitude), np.zeros(6)])
+
+
+@dataclass
+class Blocks:
+    """Every block of a scenario's closed loop but the plant (they hold its parameters)."""
+
+    controller: Controller
+    lowlevel: LowLevelSystem
+    pressure: PressureSensors
+    ft: FTSensor
+    observer: MomentumObserver
 
 
 def _uncertainty(sc: Scenario) -> WrenchUncertainty:
@@ -113,11 +130,23 @@ def _identified(sc: Scenario, u: dict, mask) -> WrenchUncertainty:
     else:
         path = Path(name) if Path(name).is_absolute() else Path(sc.source).parent / name
     # Touchdown impacts show up as F_unc only because the estimator lags the FT sensor; drop them.
-    ident = identify(read_log(path), settle=float(u.get("settle", 0.1)))
+    ident = _identification(path, float(u.get("settle", 0.1)), identify, read_log)
     # Identified in contact: replayed from the push start, and zero outside the recorded span.
     return ident.to_wrench_uncertainty(u.get("kind", "series"), mask=mask, seed=sc.seed,
                                        quantile=u.get("quantile"), t0=sc.reference.push_start,
                                        duration=sc.duration, outside="zero")
+
+
+_IDENTIFIED: dict = {}
+
+
+def _identification(path: Path, settle: float, identify, read_log):
+    """The identification of a log, once per (file, modification time, settle) per process: a
+    Monte Carlo builds thousands of scenarios on the same log."""
+    key = (str(path.resolve()), path.stat().st_mtime_ns if path.exists() else None, settle)
+    if key not in _IDENTIFIED:
+        _IDENTIFIED[key] = identify(read_log(path), settle=settle)
+    return _IDENTIFIED[key]
 
 
 def _read_series(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -156,6 +185,13 @@ def build_loop(sc: Scenario, controller: Controller | str | None = None, plant: 
         p = cls(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
     else:
         raise ScenarioError(f"plant: expected 'symslide', 'compiled' or 'mujoco', got {plant!r}")
+    b = build_blocks(sc, controller)
+    return ClosedLoop(sc, p, b.controller, b.lowlevel, b.pressure, b.ft, b.observer)
+
+
+def build_blocks(sc: Scenario, controller: Controller | str | None = None) -> Blocks:
+    """The controller, low-level system and sensors of a scenario (``controller`` defaults to
+    the scenario's)."""
     if controller is None or isinstance(controller, str):
         controller = make_controller(controller or sc.controller, sc.geometry, sc.vehicle, sc.gains,
                                      sc.controller_rate_hz)
@@ -173,7 +209,7 @@ def build_loop(sc: Scenario, controller: Controller | str | None = None, plant: 
     ft = FTSensor.for_geometry(sc.geometry, n_axes=6, noise_std=s.get("ft_noise", 0.0), seed=sc.seed)
     observer = MomentumObserver(vehicle=sc.vehicle, n_axes=3 if sc.model == "planar" else 6, dt=sc.dt,
                                 gain=s.get("observer_gain", 30.0), seed=sc.seed)
-    return ClosedLoop(sc, p, controller, LowLevelSystem(actuator, _uncertainty(sc)), pressure, ft, observer)
+    return Blocks(controller, LowLevelSystem(actuator, _uncertainty(sc)), pressure, ft, observer)
 
 
 def simulate(sc: Scenario, controller: Controller | str | None = None, plant: str = "symslide",
@@ -235,15 +271,25 @@ def simulate(sc: Scenario, controller: Controller | str | None = None, plant: st
             break
     if bar is not None:
         bar.close()
-    log = _make_log(rows, sc, loop)
+    return make_result(rows, sc, loop.controller.name, loop.controller.rate_hz, plant=plant, duration=duration,
+                       steps=k + 1, wall_seconds=time.perf_counter() - t0, residual_max=residual_max,
+                       penetration_max=penetration_max, error=error, error_t=float(k * dt), error_step=int(k))
+
+
+def make_result(rows: dict, sc: Scenario, controller: str, rate_hz: float, *, plant: str, duration: float,
+                steps: int, wall_seconds: float, residual_max: float, penetration_max: float,
+                error: str | None, error_t: float, error_step: int, **extra) -> SimulationResult:
+    """The log and summary of a run from its recorded rows (both closed-loop backends)."""
+    log = make_log(rows, sc, controller, rate_hz)
     # A run that ends early (non-finite state, solver failure) is a failure, not an outcome: the log
     # says so in its metadata, and the summary's status, so no reader takes its tail for a result.
     log.meta["run"] = ({"status": "completed"} if error is None else
-                       {"status": "diverged", "t": float(k * dt), "step": int(k), "reason": error})
+                       {"status": "diverged", "t": error_t, "step": error_step, "reason": error})
     summary = tipover_summary(log, sc.gains.delta_F)
-    summary.update(scenario=sc.name, controller=loop.controller.name, plant=plant, duration=duration,
-                   steps=k + 1, wall_seconds=time.perf_counter() - t0, complementarity_residual_max=residual_max,
-                   penetration_max=penetration_max, error=error, unstable=summary["unstable"] or error is not None)
+    summary.update(scenario=sc.name, controller=controller, plant=plant, duration=duration,
+                   steps=steps, wall_seconds=wall_seconds, complementarity_residual_max=residual_max,
+                   penetration_max=penetration_max, error=error, unstable=summary["unstable"] or error is not None,
+                   **extra)
     return SimulationResult(log, summary, error)
 
 
@@ -282,18 +328,37 @@ def _record(rows, loop: ClosedLoop, t, x, cmd6, est6, reading, ref, out, info, n
 
 
 def _make_log(rows, sc: Scenario, loop: ClosedLoop) -> Log:
-    rename = {"est_f_x": "est_fx", "est_f_y": "est_fy", "est_f_z": "est_fz", "est_t_x": "est_tx",
-              "est_t_y": "est_ty", "est_t_z": "est_tz", "ft_f_x": "ft_fx", "ft_f_y": "ft_fy", "ft_f_z": "ft_fz",
-              "ft_t_x": "ft_tx", "ft_t_y": "ft_ty", "ft_t_z": "ft_tz", "cmd_f_x": "cmd_fx", "cmd_f_y": "cmd_fy",
-              "cmd_f_z": "cmd_fz", "cmd_t_x": "cmd_tx", "cmd_t_y": "cmd_ty", "cmd_t_z": "cmd_tz"}
+    return make_log(rows, sc, loop.controller.name, loop.controller.rate_hz)
+
+
+#: Column groups of a simulated log, in the order the rows are recorded: name, components.
+LOG_GROUPS = (("pos", ("x", "y", "z")), ("quat", ("w", "x", "y", "z")), ("vel", ("x", "y", "z")),
+              ("omega", ("x", "y", "z")), ("cmd_f", ("x", "y", "z")), ("cmd_t", ("x", "y", "z")),
+              ("est_f", ("x", "y", "z")), ("est_t", ("x", "y", "z")), ("ft_f", ("x", "y", "z")),
+              ("ft_t", ("x", "y", "z")))
+
+
+def log_rows(n_wheels: int) -> list[str]:
+    """The recorded row names of a run, in order (before the log's renames)."""
+    names = ["t"] + [f"{key}_{c}" for key, comps in LOG_GROUPS for c in comps]
+    for i in range(n_wheels):
+        names += [f"fn_{i + 1}", f"true_fn_{i + 1}", f"true_gap_{i + 1}"]
+    return names + ["ref_x", "ref_y", "ref_z", "ref_vx", "ref_vy", "ref_vz", "ref_ax", "ref_ay", "ref_az",
+                    "ref_fz", "contact_mask"]
+
+
+def make_log(rows: dict, sc: Scenario, controller: str, rate_hz: float) -> Log:
+    """The log (the log format) of recorded rows: name -> values per controller tick."""
+    rename = {f"{g}_{c}": f"{g[:-2]}_{g[-1]}{c}" for g in ("est_f", "est_t", "ft_f", "ft_t", "cmd_f", "cmd_t")
+              for c in "xyz"}
     data = {rename.get(k, k): np.asarray(v) for k, v in rows.items()}
     g = sc.gains
     meta = {
         "format": "symslide-log/1", "source": "simulation",
         "description": f"symslide scenario {sc.name}: {sc.description}".strip(),
-        "sample_rate_hz": loop.controller.rate_hz, "geometry": sc.geometry.to_meta(), "mass": sc.vehicle.mass,
+        "sample_rate_hz": rate_hz, "geometry": sc.geometry.to_meta(), "mass": sc.vehicle.mass,
         "inertia": [list(r) for r in np.asarray(sc.vehicle.inertia, float)], "gravity": sc.vehicle.gravity,
-        "controller": {"name": loop.controller.name, "rate_hz": loop.controller.rate_hz, "params": g.to_dict()},
+        "controller": {"name": controller, "rate_hz": rate_hz, "params": g.to_dict()},
         "surface": {"point": list(sc.surface.point), "normal": list(sc.surface.normal)},
     }
     return Log(meta=meta, data=data)

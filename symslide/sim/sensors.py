@@ -8,11 +8,23 @@ import numpy as np
 
 from .. import model
 from ..geometry import EndEffector
-from .lowlevel import (DelayLine, FirstOrderLag, Port, _count, _generator, _n_axes, _per_axis, _positive,
-                       from_planar, to_planar)
+from .lowlevel import (DelayLine, FirstOrderLag, Port, _count, _n_axes, _per_axis, _positive, from_planar,
+                       to_planar)
+from .noise import CounterNormal
 from .plant import StepInfo, Vehicle
 
 __all__ = ["PressureSensors", "FTSensor", "MomentumObserver"]
+
+
+def _noise_stream(name: str, seed, rng, tag: str):
+    """The block's noise: ``rng`` (a numpy Generator) if given, else the counter-based stream of
+    (``seed``, ``tag``), which the compiled closed loop draws identically."""
+    if rng is not None:
+        if not isinstance(rng, np.random.Generator):
+            raise ValueError(f"{name}.rng: must be a numpy.random.Generator, got {type(rng).__name__}")
+        return rng
+    _count(f"{name}.seed", seed)
+    return CounterNormal(int(seed), tag)
 
 
 def _normal_forces(source) -> np.ndarray:
@@ -46,8 +58,9 @@ class PressureSensors:
     delay_steps : int
         Delay in plant steps.
     seed, rng
-        Noise stream: ``rng`` if given (``reset`` then continues it), else seeded from ``seed``
-        (``reset`` replays the same noise).
+        Noise stream: ``rng`` (a numpy Generator) if given (``reset`` then continues it), else
+        the counter-based stream of ``seed`` (:mod:`symslide.sim.noise`; ``reset`` replays the
+        same noise, and the compiled closed loop draws the same).
 
     Inputs: ``normal_forces`` (n_wheels, N; or a StepInfo). Outputs: ``pressure`` (n_wheels, N).
     State: filter, delay line, noise stream.
@@ -95,7 +108,7 @@ class PressureSensors:
         return (Port("pressure", self.n_wheels, "measured normal force per wheel, N, >= 0"),)
 
     def reset(self) -> None:
-        self._rng = _generator("PressureSensors", self.seed, self.rng, "PressureSensors")
+        self._rng = _noise_stream("PressureSensors", self.seed, self.rng, "PressureSensors")
         self._filter.reset()
         self._delay.reset()
 
@@ -163,7 +176,7 @@ class FTSensor:
         return (Port("wrench", self.n_axes, "contact wrench about the mounting point, B axes"),)
 
     def reset(self) -> None:
-        self._rng = _generator("FTSensor", self.seed, self.rng, "FTSensor")
+        self._rng = _noise_stream("FTSensor", self.seed, self.rng, "FTSensor")
 
     def measure(self, info: StepInfo) -> np.ndarray:
         w = info.wrench_at(self.point)
@@ -243,7 +256,7 @@ class MomentumObserver:
 
     def reset(self, x0=None) -> None:
         """Forget the past; the first ``step`` (or ``x0``) sets p_0 = M nu_0 and r = 0."""
-        self._rng = _generator("MomentumObserver", self.seed, self.rng, "MomentumObserver")
+        self._rng = _noise_stream("MomentumObserver", self.seed, self.rng, "MomentumObserver")
         self._integral = np.zeros(self.n_axes)
         self.residual = np.zeros(self.n_axes)
         self._p0 = None if x0 is None else self._terms(x0)[0]
