@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import model
+from .errors import InputError
 from .geometry import EndEffector, GeometryError, support_edges
 
 __all__ = [
@@ -57,12 +58,30 @@ class ForceAngle:
     edge_end: np.ndarray
 
 
+def _numbers(name: str, value) -> np.ndarray:
+    """``value`` as a float array, or an InputError naming ``name`` (not numpy's bare message)."""
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        shown = repr(value)
+        raise InputError(f"{name}: expected numbers, got {shown[:80] + ' ...' if len(shown) > 80 else shown}") from None
+
+
+def _finite_rows(name: str, arr: np.ndarray) -> None:
+    ok = np.isfinite(arr).reshape(len(arr), -1).all(axis=1) if arr.ndim else np.isfinite(arr)
+    if not np.all(ok):
+        k = int(np.argmin(ok))
+        raise InputError(f"{name}: sample {k} is not finite: {np.asarray(arr[k]).tolist()}")
+
+
 def _samples(name: str, value) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
+    arr = _numbers(name, value)
+    shape = arr.shape
     if arr.ndim == 1:
         arr = arr[None, :]
     if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name}: expected shape (T, 3) or (3,), got {np.shape(value)}")
+        raise InputError(f"{name}: expected shape (T, 3) or (3,), got {shape}")
+    _finite_rows(name, arr)
     return arr
 
 
@@ -92,11 +111,22 @@ def force_angle(points, f_r, m_r, *, backend: str = "auto") -> ForceAngle:
         axes pass through wheel 1 and wheel 2, normal to the plane of motion.
     """
     if backend not in ("auto", "compiled", "numpy"):
-        raise ValueError(f"backend: expected 'auto', 'compiled' or 'numpy', got {backend!r}")
-    start, end = support_edges(points)
+        raise InputError(f"backend: expected 'auto', 'compiled' or 'numpy', got {backend!r}")
+    start, end = support_edges(_numbers("points", points))
     f_r, m_r = _samples("f_r", f_r), _samples("m_r", m_r)
     if len(f_r) != len(m_r) and 1 not in (len(f_r), len(m_r)):
-        raise ValueError(f"f_r has {len(f_r)} samples but m_r has {len(m_r)}")
+        raise InputError(f"f_r has {len(f_r)} samples but m_r has {len(m_r)}")
+    result = _force_angle(start, end, f_r, m_r, backend)
+    if not np.all(np.isfinite(result.alpha)):
+        k = int(np.argmin(np.isfinite(result.alpha)))
+        kf, km = min(k, len(f_r) - 1), min(k, len(m_r) - 1)
+        raise InputError(f"force_angle: sample {k}: the measure is not finite (|f_r| = "
+                         f"{np.max(np.abs(f_r[kf])):.3g}, |m_r| = {np.max(np.abs(m_r[km])):.3g}): "
+                         "the wrench is too large to evaluate in double precision")
+    return result
+
+
+def _force_angle(start, end, f_r, m_r, backend: str) -> ForceAngle:
     from .model import compiled
 
     kernel = None
@@ -120,9 +150,10 @@ def force_angle(points, f_r, m_r, *, backend: str = "auto") -> ForceAngle:
             measure=out["measure"], edge_start=start, edge_end=end,
         )
     fa = model.numpy_module("force_angle")
-    theta, sigma, d_norm, f_star_norm, measure, *_ = fa.edge_measure(
-        start[:, None, :], end[:, None, :], f_r[None, :, :], m_r[None, :, :]
-    )
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported by force_angle, once
+        theta, sigma, d_norm, f_star_norm, measure, *_ = fa.edge_measure(
+            start[:, None, :], end[:, None, :], f_r[None, :, :], m_r[None, :, :]
+        )
     measure = measure.T
     critical = np.argmin(measure, axis=1)
     return ForceAngle(
@@ -172,10 +203,28 @@ def static_normal_forces(geometry: EndEffector | np.ndarray, f_r, m_r) -> np.nda
     return np.asarray(f_n).T
 
 
+def _delta(delta_F) -> float:
+    try:
+        value = float(delta_F)
+    except (TypeError, ValueError):
+        raise InputError(f"delta_F: expected a number, got {delta_F!r}") from None
+    if not np.isfinite(value):
+        raise InputError(f"delta_F: must be finite, got {delta_F!r}")
+    return value
+
+
 def contact_mask(fn, delta_F: float = 1.0) -> np.ndarray:
-    """Wheels judged in contact by the normal-force criterion: f_ni >= delta_F, (T, N) bool."""
-    fn = np.asarray(fn, dtype=float)
-    return np.nan_to_num(fn, nan=-np.inf) >= delta_F
+    """Wheels judged in contact by the normal-force criterion: f_ni >= delta_F, (T, N) bool.
+
+    Raises InputError on a NaN force (no reading is not "out of contact": say which) or a
+    non-finite delta_F.
+    """
+    fn = _numbers("fn", fn)
+    delta = _delta(delta_F)
+    if np.isnan(fn).any():
+        where = np.argwhere(np.isnan(np.atleast_2d(fn)))[0]
+        raise InputError(f"fn: sample {int(where[0])}, wheel {int(where[1]) + 1}: NaN normal force")
+    return fn >= delta
 
 
 def mask_bits(mask) -> np.ndarray:
@@ -198,12 +247,35 @@ def planar_contact_condition(fn, delta_F: float = 1.0) -> np.ndarray:
 
 def normal_force_margin(fn, delta_F: float = 1.0) -> np.ndarray:
     """min_i f_ni - delta_F per sample: negative where some wheel is judged out of contact."""
-    return np.min(np.asarray(fn, dtype=float), axis=-1) - delta_F
+    fn = _numbers("fn", fn)
+    if np.isnan(fn).any():
+        where = np.argwhere(np.isnan(np.atleast_2d(fn)))[0]
+        raise InputError(f"fn: sample {int(where[0])}, wheel {int(where[1]) + 1}: NaN normal force")
+    return np.min(fn, axis=-1) - _delta(delta_F)
 
 
 def flag_intervals(t, flag) -> list[list[float]]:
-    """[first, last] sample times of each run of True in ``flag`` (e.g. alpha < 0, a wheel out)."""
-    t = np.asarray(t, dtype=float)
-    edges = np.diff(np.concatenate([[0], np.asarray(flag, dtype=np.int8), [0]]))
+    """[first, last] sample times of each run of True in ``flag`` (e.g. alpha < 0, a wheel out).
+
+    ``t`` and ``flag`` are 1-D of one length; ``t`` finite and non-decreasing; ``flag``
+    booleans (or 0/1). Anything else raises InputError.
+    """
+    t = _numbers("t", t)
+    raw = np.asarray(flag)
+    if t.ndim != 1 or raw.ndim != 1:
+        raise InputError(f"flag_intervals: t and flag must be 1-D, got shapes {t.shape} and {raw.shape}")
+    if len(t) != len(raw):
+        raise InputError(f"flag_intervals: t has {len(t)} samples but flag has {len(raw)}")
+    if not np.all(np.isfinite(t)):
+        raise InputError(f"t: sample {int(np.argmin(np.isfinite(t)))} is not finite")
+    if len(t) > 1 and np.any(np.diff(t) < 0):
+        k = int(np.argmax(np.diff(t) < 0)) + 1
+        raise InputError(f"t: decreases at sample {k} ({t[k - 1]:.6g} -> {t[k]:.6g})")
+    if raw.dtype != bool:
+        values = _numbers("flag", raw)
+        if not np.all((values == 0) | (values == 1)):
+            raise InputError("flag: expected booleans (or 0/1)")
+        raw = values.astype(bool)
+    edges = np.diff(np.concatenate([[0], raw.astype(np.int8), [0]]))
     starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
     return [[float(t[a]), float(t[b])] for a, b in zip(starts, stops)]

@@ -11,6 +11,7 @@ import math
 import numpy as np
 
 from .. import model
+from ..errors import InputError
 from ..geometry import EndEffector
 from ..sim.plant import Vehicle
 from .base import ControlOutput, Controller, Measurements
@@ -38,7 +39,14 @@ class _Derived(Controller):
             raise ValueError(f"controller.rate_hz: must be > 0, got {rate_hz!r}")
         self.geometry, self.vehicle, self.gains, self.rate_hz = geometry, vehicle, gains, rate_hz
         self.planar = geometry.is_planar
-        self.fn = model.function(self._function_name())
+        name = self._function_name()
+        if name not in model.available_functions():
+            served = sorted(int(f.rsplit("_", 1)[1]) for f in model.available_functions()
+                            if f.startswith("normal_force_controller_") and f.rsplit("_", 1)[1].isdigit())
+            raise InputError(f"controller {self.name}: derived for the planar model and for "
+                             f"{', '.join(map(str, served))} wheels; this geometry has {geometry.n_wheels} wheels "
+                             "(the impedance controller serves any count)")
+        self.fn = model.function(name)
         self.reset()
 
     def _common(self, m: Measurements) -> dict:
