@@ -642,9 +642,10 @@ class CampaignResult:
 
 
 def _atomic_json(path: Path, payload: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(payload, indent=1, default=_plain, allow_nan=False) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    # symslide's one JSON writer: strict (NaN -> null, listed), atomic, the umask's mode.
+    from .output import write_json
+
+    write_json(path, payload, indent=1)
 
 
 def _load_rows(runs_dir: Path, wanted: Mapping[str, CampaignRun], reuse_stale: bool = False

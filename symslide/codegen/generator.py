@@ -13,6 +13,7 @@ import casadi as ca
 from . import layout
 from .layout import MAX_WHEELS, MEASUREMENTS, OUTPUTS, PARAMS, SUPPORTED_WHEELS
 from ..errors import RunError
+from ..output import atomic_write_text
 
 __all__ = ["FILES", "GEN_PREFIX", "TEMPLATES", "CodegenError", "function_for", "generated_function",
            "render", "write", "stale", "source_hash"]
@@ -362,8 +363,7 @@ def write(out: str | Path, wheels=SUPPORTED_WHEELS) -> list[Path]:
     written = []
     for rel, text in files.items():
         path = out / rel
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text)
+        atomic_write_text(path, text)  # a reader (make) never sees half a file; the umask's mode
         written.append(path)
     return written
 

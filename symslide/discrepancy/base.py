@@ -18,6 +18,7 @@ import numpy as np
 
 from ..io.log import Log
 from ..errors import InputError
+from ..output import atomic_write_text
 
 __all__ = ["DiscrepancyError", "ModelConfig", "config_from_log", "load_config", "channel_names",
            "RESOLUTION", "noise_floor", "unit_of", "toml_dumps"]
@@ -129,7 +130,7 @@ class ModelConfig:
         """Write the configuration as TOML (readable by :func:`load_config`)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(toml_dumps(self.raw))
+        atomic_write_text(path, toml_dumps(self.raw))
         return path
 
 

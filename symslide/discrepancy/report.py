@@ -11,6 +11,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from ..report.figures import paper_style, save_figure
+from ..output import atomic_write_text
 
 __all__ = ["write_report", "figure_gaps", "figure_localization", "figure_residuals", "figure_candidates"]
 
@@ -180,7 +181,7 @@ def write_report(d, out_dir: Path, quick: bool = False, extra_note: str = "") ->
     parts.append("<h2>Not in the search</h2>" + _table([[u["name"], u["why"]] for u in res["unavailable"]],
                                                         ["effect", "why"]))
     parts.append("<h2>All numbers</h2><pre>" + html.escape(json.dumps(_plain(res), indent=1)[:20000]) + "</pre>")
-    (out / "index.html").write_text("\n".join(parts), encoding="utf-8")
+    atomic_write_text(out / "index.html", "\n".join(parts))
     return {"figures": figs, "page": str(out / "index.html")}
 
 

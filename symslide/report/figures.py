@@ -12,6 +12,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
+from ..output import save_figure as atomic_save_figure
+
 __all__ = [
     "PAPER_RC",
     "PREDICTED_BAND",
@@ -102,5 +104,5 @@ def save_figure(fig: Figure, path: Path, quick: bool = False) -> str:
     """Write ``fig`` as PNG (lower resolution when ``quick``) and return its file name."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=80 if quick else 160)
+    atomic_save_figure(fig, path, dpi=80 if quick else 160)  # through a temporary file, renamed
     return path.name

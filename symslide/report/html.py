@@ -6,6 +6,8 @@ import html
 from pathlib import Path
 from typing import Any, Mapping
 
+from ..output import atomic_write_text
+
 __all__ = ["write_index", "render_index", "format_value"]
 
 # Keys a study result renders in their own way rather than in the number tables.
@@ -143,5 +145,5 @@ def write_index(out_dir: Path, summary: Mapping[str, Any]) -> Path:
     """Write ``out_dir/index.html`` for a ``run_all`` summary; figures are linked by file name."""
     path = Path(out_dir) / "index.html"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(render_index(summary), encoding="utf-8")
+    atomic_write_text(path, render_index(summary))
     return path

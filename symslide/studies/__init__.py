@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -85,11 +84,10 @@ def jsonable(value: Any) -> Any:
 
 
 def write_json(path: Path, payload: Any) -> Path:
-    """Write ``payload`` as strict, indented JSON (creating the folder)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(jsonable(payload), indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    return path
+    """Write ``payload`` as strict, indented JSON (creating the folder; symslide.output's writer)."""
+    from symslide.output import write_json as _write
+
+    return _write(Path(path), jsonable(payload))
 
 
 def _run_one(study: Study, out_dir: Path, log_path: Path | None, quick: bool) -> dict:

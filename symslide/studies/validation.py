@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..sim.scenario import load_scenario
+from ..output import save_figure
 from .simruns import Run, RunResult, quick_version, run_batch
 
 __all__ = ["ROBUSTNESS", "RECOVERY", "THREE_WHEEL", "robustness", "recovery", "three_wheel",
@@ -69,7 +70,7 @@ def _figure(rows, path: Path, ylabel: str, title: str, step: bool = False) -> st
     axes[-1, 0].set_xlabel("t [s]")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path.name
 
@@ -435,7 +436,7 @@ def analysis_figure(pa: dict, path: Path) -> str:
                  "cell: max |e_n| [N] and ✓/✗ = the paper's outcome or not; under each value: matches / compared",
                  fontsize=9)
     fig.tight_layout(rect=(0, 0.05, 1, 0.95))
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path.name
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import html
-import json
 import time
 from pathlib import Path
 
@@ -13,6 +12,7 @@ from .certify import MonteCarlo, sample_scenario
 from .closed_loop import THETA, LoopParameters, SampledLoop
 from .robust import RobustTuner
 from .sets import UncertaintySets
+from ..output import atomic_write_text, save_figure, write_json
 
 __all__ = ["tune", "stability_map", "loop_analysis", "write_report"]
 
@@ -150,7 +150,7 @@ def _fig_stability(path: Path, smap: dict, k_tuned: float, rigid_bound: float) -
     np.atleast_1d(axes)[0].set_ylabel("k_n")
     np.atleast_1d(axes)[0].legend(fontsize=7, loc="upper right")
     fig.colorbar(im, ax=axes, label="spectral radius (white: 1)")
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    save_figure(fig, path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -168,7 +168,7 @@ def _fig_worst(path: Path, trace: dict) -> None:
     a2.plot(trace["t"], trace["tilt_deg"], color="k", lw=0.8)
     a2.set_ylabel("beta (deg)")
     a2.set_xlabel("t (s)")
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    save_figure(fig, path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -189,7 +189,7 @@ def _fig_margins(path: Path, tuner: RobustTuner) -> None:
     ax.set_xlabel("contact stiffness per wheel (N/m)")
     ax.set_ylabel("worst-case margin (N)")
     ax.set_title("per sampled model at the tuned gains (colour: friction)", fontsize=9)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    save_figure(fig, path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -224,7 +224,7 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
     _fig_worst(out / "worst-case.png", trace)
     payload["worst_case_run"] = {"sample": trace["sample"], "summary": trace["summary"], "error": trace["error"],
                                  "theta": trace["theta"]}
-    (out / "stability-map.json").write_text(json.dumps(smap))
+    write_json(out / "stability-map.json", smap, indent=None)
     sets = payload["uncertainty_sets"]
     rows_sets = [(k, _fmt(v["value"]), v["source"]) for k, v in sets.items() if k not in ("wrench_ar_cov",)]
     s = payload["synthesis"]
@@ -319,5 +319,5 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
     parts.append(_table(rows_sets, ["set", "value", "source"]))
     parts.append("</body></html>")
     path = out / "index.html"
-    path.write_text("\n".join(parts))
+    atomic_write_text(path, "\n".join(parts))
     return path
