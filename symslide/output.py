@@ -42,18 +42,18 @@ MANIFEST = ".symslide-manifest.json"
 NON_FINITE_KEY = "non_finite"
 
 _umask_lock = threading.Lock()
-_umask_value: int | None = None
 
 
 def file_mode() -> int:
-    """The mode of a new regular file under the process umask (``0o666 & ~umask``)."""
-    global _umask_value
+    """The mode of a new regular file under the process umask (``0o666 & ~umask``).
+
+    Read each time (the umask can change); reading it means setting it, so the two calls are
+    serialized against this module's other writers.
+    """
     with _umask_lock:
-        if _umask_value is None:
-            mask = os.umask(0o022)
-            os.umask(mask)
-            _umask_value = mask
-    return 0o666 & ~_umask_value
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return 0o666 & ~mask
 
 
 def _real_target(path: Path) -> Path:
@@ -342,8 +342,8 @@ def check_output_dir(path: str | os.PathLike, option: str | None = None, *, forc
             if foreign:
                 shown = ", ".join(foreign[:4]) + (f" and {len(foreign) - 4} more" if len(foreign) > 4 else "")
                 raise OutputError(
-                    f"{what}: holds files symslide did not write ({shown}); they could be overwritten. "
-                    "Use a new or empty folder, or pass --force to write there anyway")
+                    f"{what}: holds files symslide did not write, or changed since ({shown}); they could be "
+                    "overwritten. Use a new or empty folder, or pass --force to write there anyway")
     else:
         _check_parent(p, what)
     return p
