@@ -478,6 +478,106 @@ def sim_batched_instructions(args) -> list[Result]:
 
 
 # --- controller_instructions_per_step, controller_speedup_vs_python ---------------------------
+def _closed_loop_scenario(seed: int = 0):
+    """ceiling-push-3wheel with the identified uncertainty replayed and 10 % pressure noise."""
+    sc = _sim_scenario()
+    return sc.replace(uncertainty={"source": "identified", "log": "embedded", "kind": "series"},
+                      sensors={"pressure_noise": 0.10}, scenario={"seed": int(seed)})
+
+
+def _mujoco_rollout_rate(sc, B: int, n_steps: int, threads: int, repeats: int) -> tuple[float, str]:
+    """mujoco.rollout stepping the matched 3-wheel model open loop (the pushing wrench as
+    xfrc_applied), B rollouts of n_steps on ``threads`` MjData."""
+    import mujoco
+    from mujoco import rollout
+
+    from symslide.sim.mujoco_peer import MujocoPlant
+    from symslide.sim.plant import SpatialPlant
+
+    py = SpatialPlant(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
+    x0 = py.resting_state()
+    peer = MujocoPlant(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
+    peer.step(x0, _push_wrench(py, x0), 0)  # loads qpos, qvel and xfrc_applied
+    m = peer.model
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state = np.zeros(mujoco.mj_stateSize(m, spec))
+    mujoco.mj_getState(m, peer.data, state, spec)
+    xspec = mujoco.mjtState.mjSTATE_XFRC_APPLIED
+    xfrc = np.zeros(mujoco.mj_stateSize(m, xspec))
+    mujoco.mj_getState(m, peer.data, xfrc, xspec)
+    initial = np.tile(state, (B, 1))
+    control = np.tile(xfrc, (B, 1, 1))
+    datas = [mujoco.MjData(m) for _ in range(threads)]
+    out = np.zeros((B, n_steps, state.size))
+    work = lambda: rollout.rollout(m, datas, initial, control, control_spec=xspec, nstep=n_steps,  # noqa: E731
+                                   state=out, persistent_pool=True)
+    work()
+    rate = best_rate(work, B * n_steps, repeats)
+    return rate, (f"mujoco.rollout (MuJoCo {mujoco.__version__}), {threads} threads, the matched 3-wheel model "
+                  "of symslide.sim.mujoco_peer open loop (pushing wrench as xfrc_applied), no controller or sensors")
+
+
+@benchmark("closed_loop")
+def closed_loop_steps_per_s(args) -> list[Result]:
+    """The compiled closed loop (plant, low level, sensors, observer, generated C controller),
+    batched on 2 threads, on ceiling-push-3wheel with the identified uncertainty and 10 % pressure
+    noise; peers in the same run: the Python closed loop and mujoco.rollout on the same model."""
+    from symslide.loop import CompiledLoop
+    from symslide.sim.runner import simulate
+
+    B, duration = (32, 2.0) if args.quick else (128, 8.0)
+    scenarios = [_closed_loop_scenario(seed) for seed in range(B)]
+    old = _allow_cores(2)
+    try:
+        threads = min(2, len(os.sched_getaffinity(0)))
+        CompiledLoop(scenarios[:2], duration=0.1).run()  # builds (or loads) the library
+        n_steps = int(round(duration / scenarios[0].dt))
+
+        def batch():
+            CompiledLoop(scenarios, duration=duration, threads=threads).run()
+
+        rate = best_rate(batch, B * n_steps, max(1, min(3, args.repeats)))
+        n_py = 300 if args.quick else 1000
+        rate_py = best_rate(lambda: simulate(scenarios[0], duration=n_py * scenarios[0].dt), n_py, 1)
+        try:
+            peer_rate, peer = _mujoco_rollout_rate(scenarios[0], B, n_steps, threads, max(1, min(3, args.repeats)))
+        except ImportError:
+            peer_rate, peer = None, "mujoco.rollout (MuJoCo not installed: no peer)"
+    finally:
+        os.sched_setaffinity(0, old)
+    _notes["closed_loop_batch"] = f"{B} instances x {duration} s (seeds 0..{B - 1}), {threads} threads"
+    return [
+        Result("closed_loop_steps_per_s", rate, "steps/s", "the Python closed loop (sim.runner.simulate)", rate_py,
+               rate / rate_py, ">= 1e6 plant steps/s, 2 cores, batched"),
+        Result("closed_loop_vs_mujoco_rollout", rate / peer_rate if peer_rate else float("nan"), "x", peer, peer_rate,
+               rate / peer_rate if peer_rate else None, ">= 1 (our loop with controller and sensors vs MuJoCo's plant)"),
+    ]
+
+
+@benchmark("monte_carlo")
+def monte_carlo_seconds_1000(args) -> list[Result]:
+    """1000 certificate samples of 10 s each (the tune command's Monte Carlo: sampled models of the
+    identified sets, the paper's k_n = 0.5), end to end from sampling to verdicts, compiled loop."""
+    from symslide.synthesis.certify import MonteCarlo
+    from symslide.synthesis.sets import UncertaintySets
+
+    runs = 100 if args.quick else 1000
+    old = _allow_cores(2)
+    try:
+        sets = UncertaintySets.identified()
+        mc = MonteCarlo(sets, runs=runs, duration=10.0, progress=False)
+        mc.verdicts({"k_n": 0.5, "tau_max": 5.0}, runs=8)  # the library, built or loaded
+        start = time.perf_counter()
+        report = mc.verdicts({"k_n": 0.5, "tau_max": 5.0})
+        seconds = time.perf_counter() - start
+    finally:
+        os.sched_setaffinity(0, old)
+    _notes["monte_carlo_violation_rate"] = report["violation_rate"]
+    scale = 1000 / runs
+    return [Result("monte_carlo_seconds_1000", seconds * scale, "s", "", None, None,
+                   "< 60 s for 1000 samples of 10 s, sampling to verdicts")]
+
+
 @benchmark("controller")
 def controller_cost(args) -> list[Result]:
     """The generated C controller (symslide codegen): callgrind instructions per step, and time per

@@ -101,6 +101,7 @@ __all__ = [
     "load_spec",
     "expand",
     "run_one",
+    "result_row",
     "aggregate",
     "run_campaign",
     "code_fingerprint",
@@ -269,32 +270,50 @@ def run_one(run: CampaignRun) -> dict[str, Any]:
         Identification, parameters and metrics; ``status = "failed"`` with the traceback in
         ``error`` where something raised.
     """
-    row: dict[str, Any] = {"run_id": run.run_id, "index": run.index, "scenario": run.scenario, "seed": run.seed,
-                           "controller": run.controller, "plant": run.plant, "duration": run.duration}
-    row.update({m: None for m in METRICS})
-    row["params"] = dict(run.params)
-    row["code"] = code_fingerprint()
+    row = _new_row(run)
     t0 = time.perf_counter()
     try:
         from .sim.runner import simulate
 
         sc = run.build()
         res = simulate(sc, controller=run.controller, plant=run.plant, duration=run.duration)
-        s = res.summary
-        row.update(
-            status="ok" if res.error is None else "error", controller=s["controller"],
-            duration=float(s["duration"]), tipover=bool(s["tipover"]), detached=bool(s["detached"]),
-            unstable=bool(s["unstable"]), full_contact_reached=bool(s["full_contact_reached"]),
-            first_full_contact_t=s["first_full_contact_t"],
-            tipover_seconds=float(sum(b - a for a, b in s["tipover_intervals"])),
-            max_abs_en=s["max_abs_en"], max_tilt_deg=s.get("max_tilt_deg"),
-            complementarity_residual_max=float(s["complementarity_residual_max"]), steps=int(s["steps"]),
-            error=res.error)
-        row.update(_margins(res.log, sc.gains.delta_F, s["first_full_contact_t"]))
+        _fill_row(row, sc, res)
     except Exception as exc:  # noqa: BLE001 - a campaign reports failures, it does not stop on them
         row.update(status="failed", error=f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}")
     row["wall_seconds"] = time.perf_counter() - t0
     return row
+
+
+def _new_row(run: CampaignRun) -> dict[str, Any]:
+    row: dict[str, Any] = {"run_id": run.run_id, "index": run.index, "scenario": run.scenario, "seed": run.seed,
+                           "controller": run.controller, "plant": run.plant, "duration": run.duration}
+    row.update({m: None for m in METRICS})
+    row["params"] = dict(run.params)
+    row["code"] = code_fingerprint()
+    return row
+
+
+def result_row(run: CampaignRun, sc, res) -> dict[str, Any]:
+    """The row of ``run`` from a finished simulation ``res`` of its scenario ``sc`` (a
+    :class:`~symslide.sim.runner.SimulationResult` of either closed-loop backend)."""
+    row = _new_row(run)
+    _fill_row(row, sc, res)
+    row["wall_seconds"] = float(res.summary.get("wall_seconds", 0.0))
+    return row
+
+
+def _fill_row(row: dict, sc, res) -> None:
+    s = res.summary
+    row.update(
+        status="ok" if res.error is None else "error", controller=s["controller"],
+        duration=float(s["duration"]), tipover=bool(s["tipover"]), detached=bool(s["detached"]),
+        unstable=bool(s["unstable"]), full_contact_reached=bool(s["full_contact_reached"]),
+        first_full_contact_t=s["first_full_contact_t"],
+        tipover_seconds=float(sum(b - a for a, b in s["tipover_intervals"])),
+        max_abs_en=s["max_abs_en"], max_tilt_deg=s.get("max_tilt_deg"),
+        complementarity_residual_max=float(s["complementarity_residual_max"]), steps=int(s["steps"]),
+        error=res.error)
+    row.update(_margins(res.log, sc.gains.delta_F, s["first_full_contact_t"]))
 
 
 # --- the spec -------------------------------------------------------------------------------

@@ -5,7 +5,10 @@ run of the nonlinear plant with mode switching (rigid or compliant contact, the 
 low-level uncertainty replayed, 10 % pressure noise, an initial contact angle to recover from,
 then push and slide), once with the tuned gains and once with the baseline on the same sample.
 A violation is any tip-over after full contact was first reached, an unstable run, or a run that
-never reached full contact. Runs go through ``symslide.campaign`` (resumable, local pool or Dask).
+never reached full contact. With ``backend="compiled"`` (the default) every run of an arm is an
+instance of one batch of the compiled closed loop (:func:`symslide.loop.simulate_batch`: no
+compiler call per sample); ``backend="campaign"`` sends them through ``symslide.campaign``
+(resumable, local pool or Dask).
 """
 
 from __future__ import annotations
@@ -77,6 +80,7 @@ class MonteCarlo:
     workers: int | None = None
     scheduler: object = None
     progress: bool = True
+    backend: str = "compiled"
 
     def base(self) -> Scenario:
         sc = load_scenario(self.scenario) if isinstance(self.scenario, str) else self.scenario
@@ -89,18 +93,50 @@ class MonteCarlo:
         return [sample_scenario(sc, samples, i, k_n, tau_max, pressure_filter, self.sets.pressure_noise,
                                 seed=self.seed + i, duration=self.duration) for i in range(self.runs)]
 
+    def verdicts(self, gains: dict, runs: int | None = None) -> dict:
+        """One arm on the compiled closed loop: ``runs`` (default ``self.runs``) fresh samples with
+        ``gains`` (k_n, tau_max, pressure_filter), sampled, simulated as one batch and judged.
+
+        Returns the rows (as :func:`symslide.campaign.run_one` makes them), the violation
+        count and rate and the seconds from sampling to verdicts."""
+        from ..campaign import result_row
+        from ..loop import simulate_batch
+
+        t0 = time.perf_counter()
+        saved, self.runs = self.runs, self.runs if runs is None else int(runs)
+        try:
+            scenarios = self.scenarios(gains["k_n"], gains["tau_max"], gains.get("pressure_filter", 0.0))
+        finally:
+            self.runs = saved
+        results = simulate_batch(scenarios, duration=self.duration, progress=self.progress)
+        rows = [result_row(CampaignRun.from_scenario(sc, params={"sample": i}, plant="compiled", index=i), sc, res)
+                for i, (sc, res) in enumerate(zip(scenarios, results))]
+        bad = [violated(r) for r in rows]
+        return {"rows": rows, "violations": int(sum(bad)), "violation_rate": float(np.mean(bad)),
+                "seconds": time.perf_counter() - t0}
+
     def certify(self, tuned: dict, baseline: dict, out_dir) -> dict:
         """Run both arms; ``tuned``/``baseline``: dicts with k_n, tau_max, pressure_filter."""
         t0 = time.perf_counter()
         arms = {"tuned": tuned, "baseline": baseline}
-        runs, labels = [], []
-        for name, g in arms.items():
-            for i, sc in enumerate(self.scenarios(g["k_n"], g["tau_max"], g.get("pressure_filter", 0.0))):
-                runs.append(CampaignRun.from_scenario(sc, params={"arm": name, "sample": i}, plant=self.plant))
-                labels.append(name)
-        result = run_campaign(runs, out_dir, scheduler=self.scheduler, workers=self.workers,
-                              progress=self.progress, name="monte-carlo")
-        rows = sorted(result.rows, key=lambda r: r["index"])
+        if self.backend == "compiled":
+            rows, labels = [], []
+            for name, g in arms.items():
+                arm = self.verdicts(g)["rows"]
+                for r in arm:
+                    r["params"]["arm"] = name
+                    r["index"] = len(rows)
+                    rows.append(r)
+                    labels.append(name)
+        else:
+            runs, labels = [], []
+            for name, g in arms.items():
+                for i, sc in enumerate(self.scenarios(g["k_n"], g["tau_max"], g.get("pressure_filter", 0.0))):
+                    runs.append(CampaignRun.from_scenario(sc, params={"arm": name, "sample": i}, plant=self.plant))
+                    labels.append(name)
+            result = run_campaign(runs, out_dir, scheduler=self.scheduler, workers=self.workers,
+                                  progress=self.progress, name="monte-carlo")
+            rows = sorted(result.rows, key=lambda r: r["index"])
         stiffness = self.samples_.theta[:, THETA.index("stiffness")]
         rigid = self.samples_.rigid
         report = {"runs": self.runs, "seconds": time.perf_counter() - t0, "arms": {}}
