@@ -129,56 +129,89 @@ def _numeric_default(value: Any) -> bool:
     return isinstance(value, tuple) and len(value) > 0 and all(_numeric_default(v) for v in value)
 
 
-def _numeric_fields() -> dict[str, set[str]]:
-    """Per section, the keys whose default is a number or a tuple of numbers (so must be numbers)."""
-    out: dict[str, set[str]] = {}
+#: Shapes of keys whose dataclass default does not say it: "scalar", "int", "str", "list" (flat
+#: numbers), or n (exactly n numbers).
+_SHAPES: dict[tuple[str, str], Any] = {
+    ("scenario", "duration"): "scalar", ("scenario", "dt"): "scalar", ("controller", "rate_hz"): "scalar",
+    ("surface", "height"): "scalar", ("surface", "tilt_deg"): 2, ("surface", "point"): 3,
+    ("surface", "normal"): 3, ("geometry", "n_wheels"): "int", ("geometry", "wheel_angles_deg"): "list",
+    ("geometry", "rolling_angles_deg"): "list", ("geometry", "preset"): "str", ("vehicle", "com_offset"): 3,
+    ("vehicle", "inertia"): "3x3", ("geometry", "wheel_distance"): "scalar", ("geometry", "tip_height"): "scalar",
+    ("geometry", "ft_offset"): "scalar", ("geometry", "wheel_radius"): "scalar",
+}
+
+
+def _field_shapes() -> dict[tuple[str, str], Any]:
+    """Per (section, key), the shape its value must have (from the dataclass defaults and types)."""
+    out: dict[tuple[str, str], Any] = {}
     for section, cls in (("vehicle", Vehicle), ("contact", ContactParams), ("reference", PushSlideReference),
-                         ("controller", Gains), ("geometry", EndEffector)):
-        keys = set()
+                         ("controller", Gains)):
         for f in fields(cls):
-            if f.default is not MISSING and _numeric_default(f.default):
-                keys.add(f.name)
-            elif f.default_factory is not MISSING:  # type: ignore[misc]
-                try:
-                    if _numeric_default(_tuple(f.default_factory())):  # type: ignore[misc]
-                        keys.add(f.name)
-                except Exception:  # noqa: BLE001 - a factory that needs arguments: no rule
-                    pass
-        out[section] = keys
-    out["geometry"] |= {"wheel_distance", "tip_height", "ft_offset", "wheel_radius", "wheel_angles_deg",
-                        "rolling_angles_deg"}
-    out["scenario"] = {"duration", "dt"}
-    out["controller"].add("rate_hz")
-    out["surface"] = {"point", "normal", "height", "tilt_deg"}
+            if f.default is MISSING or not _numeric_default(f.default):
+                continue
+            either = "tuple" in str(f.type) and "|" in str(f.type)  # float | tuple: one or per wheel / axis
+            if isinstance(f.default, tuple):
+                out[(section, f.name)] = "list"
+            else:
+                out[(section, f.name)] = "scalar-or-list" if either else "scalar"
+    out.update(_SHAPES)
     return out
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def _check_values(raw: Mapping[str, Any], where: str) -> None:
-    """Numbers where numbers belong (not strings or booleans), and no NaN (nor inf, but for limits).
+    """Numbers where numbers belong, of the right shape, and no NaN (nor inf, but for limits).
 
     TOML has ``nan`` and ``inf`` literals; without this a NaN ``com_offset`` reached the plant
-    and ended the run at its first step, and ``mass = "heavy"`` gave a numpy ufunc message.
+    and ended the run at its first step, ``mass = "heavy"`` gave a numpy ufunc message and
+    ``tilt_deg = 0`` a Python unpacking error.
     """
-    numeric = _numeric_fields()
+    shapes = _field_shapes()
 
-    def walk(value: Any, section: str, key: str, label: str, must_be_number: bool) -> None:
+    def walk(value: Any, section: str, key: str, label: str) -> None:
         if isinstance(value, list):
             for i, v in enumerate(value):
-                walk(v, section, key, f"{label}[{i}]", must_be_number)
+                walk(v, section, key, f"{label}[{i}]")
             return
         if isinstance(value, float) and math.isnan(value):
             raise ScenarioError(f"{where}: {label}: must be a number, got nan")
         if isinstance(value, float) and math.isinf(value) and (section, key) not in _INF_ALLOWED:
             raise ScenarioError(f"{where}: {label}: must be finite, got {value}")
-        if must_be_number and (isinstance(value, bool) or not isinstance(value, (int, float))):
+
+    def shape(value: Any, rule: Any, label: str) -> None:
+        flat = isinstance(value, list) and all(_is_number(v) for v in value)
+        if rule == "scalar" and not _is_number(value):
             raise ScenarioError(f"{where}: {label}: expected a number, got {value!r}")
+        if rule == "int" and not (isinstance(value, int) and not isinstance(value, bool)):
+            raise ScenarioError(f"{where}: {label}: expected a whole number, got {value!r}")
+        if rule == "str" and not isinstance(value, str):
+            raise ScenarioError(f"{where}: {label}: expected a string, got {value!r}")
+        if rule == "list" and not (flat and value):
+            raise ScenarioError(f"{where}: {label}: expected a list of numbers, got {value!r}")
+        if rule == "scalar-or-list" and not (_is_number(value) or (flat and value)):
+            raise ScenarioError(f"{where}: {label}: expected a number or a list of numbers, got {value!r}")
+        if isinstance(rule, int) and not isinstance(rule, bool) and not (flat and len(value) == rule):
+            raise ScenarioError(f"{where}: {label}: expected {rule} numbers, got {value!r}")
+        if rule == "3x3" and not (isinstance(value, list) and len(value) == 3
+                                  and all(isinstance(r, list) and len(r) == 3 and all(map(_is_number, r))
+                                          for r in value)):
+            raise ScenarioError(f"{where}: {label}: expected a 3x3 matrix (three lists of three numbers), "
+                                f"got {value!r}")
 
     for section, table in raw.items():
         if not isinstance(table, Mapping):
             continue
         for key, value in table.items():
-            must = section in _NUMERIC_SECTIONS or key in numeric.get(section, ())
-            walk(value, section, key, f"{section}.{key}", must)
+            label = f"{section}.{key}"
+            rule = shapes.get((section, key))
+            if rule is None and section in _NUMERIC_SECTIONS:
+                rule = "scalar-or-list"
+            if rule is not None:
+                shape(value, rule, label)
+            walk(value, section, key, label)
 
 
 def _tuple(v):
