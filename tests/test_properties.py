@@ -151,7 +151,7 @@ JSON_VALUES = st.recursive(
     max_leaves=10,
 )
 META_KEYS = ["format", "sample_rate_hz", "mass", "gravity", "inertia", "geometry", "surface", "controller",
-             "source", "description"]
+             "source", "description", "run"]
 GEOMETRY_KEYS = ["n_wheels", "wheel_distance", "tip_height", "ft_offset", "wheel_radius", "wheel_angles_deg"]
 
 
@@ -164,6 +164,17 @@ def test_any_metadata_value_is_valid_or_a_log_error(key, value):
     else:
         meta[key] = value
     _valid_or_log_error("\n".join(_LINES) + "\n", meta)
+
+
+@pytest.mark.parametrize("run, ok", [
+    ({"status": "completed"}, True), ({"status": "diverged", "t": 2.1, "reason": "non-finite state"}, True),
+    ({"status": "exploded"}, False), ({"status": "diverged", "t": "soon"}, False), (5, False),
+    ({"status": "diverged", "reason": 3}, False),
+])
+def test_the_run_marker_of_a_simulated_log_is_checked(run, ok):
+    meta = {**_META, "run": run}
+    log = _valid_or_log_error("\n".join(_LINES) + "\n", meta)
+    assert (log is not None) == ok
 
 
 @FAST

@@ -218,7 +218,31 @@ def _check_meta(meta: Any, where: str) -> EndEffector:
     _positive(meta, "gravity", where)
     _check_controller(meta, where)
     _check_surface(meta, where)
+    _check_run(meta, where)
     return geometry
+
+
+#: Values of the optional metadata ``run.status`` (written by symslide's simulator).
+RUN_STATUSES = ("completed", "diverged")
+
+
+def _check_run(meta: Mapping[str, Any], where: str) -> None:
+    """Optional ``run``: how the simulation that wrote the log ended.
+
+    ``{"status": "completed"}``, or ``{"status": "diverged", "t": ..., "reason": ...}`` when it
+    ended early (non-finite state, solver failure): the rows stop there and are no outcome.
+    """
+    run = meta.get("run")
+    if run is None:
+        return
+    if not isinstance(run, Mapping):
+        raise LogError(f"{where}: run: expected an object, got {run!r}")
+    if run.get("status") not in RUN_STATUSES:
+        raise LogError(f"{where}: run.status: expected one of {list(RUN_STATUSES)}, got {run.get('status')!r}")
+    if "t" in run and not (_is_number(run["t"]) and math.isfinite(run["t"])):
+        raise LogError(f"{where}: run.t: expected a finite number, got {run['t']!r}")
+    if "reason" in run and not isinstance(run["reason"], str):
+        raise LogError(f"{where}: run.reason: expected a string, got {run['reason']!r}")
 
 
 def _to_json(value: Any) -> Any:
