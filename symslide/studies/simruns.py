@@ -1,4 +1,6 @@
-"""Batches of closed-loop simulations for the validation studies, run on a local process pool."""
+"""Batches of closed-loop simulations for the validation studies: the compiled closed loop for the
+symslide plant (one batch per library kind), a local process pool for the Python backend (the
+MuJoCo peer)."""
 
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ class Run:
     label: str
     scenario: Scenario
     controller: str
-    plant: str = "symslide"
+    plant: str = "symslide"  # "symslide": the compiled closed loop; "mujoco": the Python loop on the peer
 
 
 @dataclass
@@ -46,7 +48,10 @@ def paper_plane_errors(fn: np.ndarray) -> np.ndarray:
 
 
 def _one(run: Run) -> RunResult:
-    res = simulate(run.scenario, controller=run.controller, plant=run.plant)
+    return _result(run, simulate(run.scenario, controller=run.controller, plant=run.plant))
+
+
+def _result(run: Run, res) -> RunResult:
     log = res.log
     fn = log.normal_forces(true=True)
     beta = planar_contact_condition(fn, run.scenario.gains.delta_F) if fn.shape[1] == 2 else None
@@ -55,6 +60,15 @@ def _one(run: Run) -> RunResult:
 
 def run_batch(runs: Sequence[Run], workers: int | None = None, progress: bool = True) -> dict[str, RunResult]:
     """Run every simulation, in parallel when more than one core is there; keyed by label."""
+    from ..loop import simulate_batch
+
+    compiled = [r for r in runs if r.plant == "symslide"]
+    done = simulate_batch([r.scenario.replace(controller={"name": r.controller}) for r in compiled],
+                          progress=progress)
+    out = {r.label: _result(r, res) for r, res in zip(compiled, done)}
+    runs = [r for r in runs if r.plant != "symslide"]
+    if not runs:
+        return out
     workers = workers or min(len(runs), os.cpu_count() or 1)
     if workers <= 1:
         results = [_one(r) for r in runs]
@@ -73,7 +87,7 @@ def run_batch(runs: Sequence[Run], workers: int | None = None, progress: bool = 
                     bar.update()
             if bar is not None:
                 bar.close()
-    return {r.label: r for r in results}
+    return {**out, **{r.label: r for r in results}}
 
 
 def quick_version(sc: Scenario) -> Scenario:
