@@ -222,17 +222,21 @@ def _check_log_out(path: str, option: str, inputs: Sequence[str | None] = ()) ->
 # --- simulate ----------------------------------------------------------------------------
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .io import write_log
-    from .sim.runner import simulate
+    from .loop import simulate
     from .sim.scenario import load_scenario
 
+    backend = args.backend or ("python" if args.plant else "compiled")
+    if backend == "compiled" and args.plant:
+        raise InputError(f"--plant {args.plant}: the compiled backend steps its own plant (the generated C of "
+                         "the symslide plant); use --backend python to choose the plant")
     scenario_file = args.scenario if Path(args.scenario).is_file() else None
     if args.out:
         _check_log_out(args.out, "--out", inputs=[scenario_file])
     if args.json:
         check_output_file(args.json, "--json", inputs=[scenario_file, args.out])
     scenario = load_scenario(args.scenario)
-    result = simulate(scenario, controller=args.controller, plant=args.plant, progress=not args.quiet,
-                      duration=args.duration)
+    result = simulate(scenario, backend=backend, controller=args.controller, plant=args.plant or "symslide",
+                      progress=not args.quiet, duration=args.duration)
     if args.out:
         write_log(result.log, Path(args.out))
     _write_json(args.json, result.summary)
@@ -502,8 +506,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="scenario TOML file or preset name (see symslide.sim.scenario.PRESET_NAMES)")
     p.add_argument("--controller", choices=["normal-force", "impedance", "generated-c"],
                    help="override the scenario's controller (generated-c: the generated C normal-force controller)")
-    p.add_argument("--plant", choices=["symslide", "compiled", "mujoco"], default="symslide",
-                   help="the plant: symslide (Python), compiled (the same, generated C), or the MuJoCo peer")
+    p.add_argument("--backend", choices=["compiled", "python"],
+                   help="the closed loop: compiled (default: every block in C, the generated C controller) or "
+                        "python (the Python blocks; the default when --plant is given)")
+    p.add_argument("--plant", choices=["symslide", "compiled", "mujoco"],
+                   help="python backend: the plant, symslide (Python, default), compiled (its generated C step) "
+                        "or the MuJoCo peer")
     p.add_argument("--duration", type=POSITIVE, help="override the scenario's duration, s (> 0)")
     p.add_argument("--out", metavar="LOG", help="write the log here (.csv or .parquet, plus .meta.json)")
     p.add_argument("--json", metavar="PATH", help="write the summary (tip-over intervals, max |e_n|, residual)")
