@@ -38,6 +38,9 @@ __all__ = [
 
 #: The manifest symslide writes into each output folder (relative path -> size and SHA-256).
 MANIFEST = ".symslide-manifest.json"
+#: Lines appended while a command runs (one per file written), folded into the manifest at its
+#: end: a command killed on the way (a campaign is resumable) still leaves its files recognized.
+JOURNAL = ".symslide-manifest.journal"
 #: Key under which write_json lists the JSON pointers of non-finite numbers it wrote as null.
 NON_FINITE_KEY = "non_finite"
 
@@ -96,7 +99,35 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    _journal(target)
     return target
+
+
+#: The output folders of the running command (OutputFolder.__enter__ .. __exit__).
+_ACTIVE: list["OutputFolder"] = []
+
+
+def _journal(target: Path) -> None:
+    """Append ``target`` to the journal of each active output folder holding it."""
+    if not _ACTIVE:
+        return
+    try:
+        full = target.resolve()
+    except OSError:
+        return
+    for folder in list(_ACTIVE):
+        try:
+            rel = full.relative_to(folder.resolved).as_posix()
+        except ValueError:
+            continue
+        try:
+            st = os.stat(full)
+            line = json.dumps({"path": rel, "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+                               "sha256": _sha256(full)}) + "\n"
+            with open(folder.path / JOURNAL, "a", encoding="utf-8") as fh:  # O_APPEND: one write, whole lines
+                fh.write(line)
+        except OSError:
+            pass
 
 
 def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8") -> Path:
@@ -262,12 +293,26 @@ def _manifest_path(folder: Path) -> Path:
 
 
 def _load_manifest(folder: Path) -> dict[str, dict]:
+    """The manifest's entries, updated by the journal of a run that did not finish."""
+    out: dict[str, dict] = {}
     try:
         raw = json.loads(_manifest_path(folder).read_text(encoding="utf-8"))
+        files = raw.get("files") if isinstance(raw, dict) else None
+        if isinstance(files, dict):
+            out.update({k: v for k, v in files.items() if isinstance(v, dict)})
     except (OSError, ValueError):
-        return {}
-    files = raw.get("files") if isinstance(raw, dict) else None
-    return {k: v for k, v in files.items() if isinstance(v, dict)} if isinstance(files, dict) else {}
+        pass
+    try:
+        lines = (folder / JOURNAL).read_text(encoding="utf-8").splitlines()
+    except (OSError, ValueError):
+        lines = []
+    for line in lines:
+        try:
+            entry = json.loads(line)
+            out[str(entry["path"])] = {k: entry[k] for k in ("size", "mtime_ns", "sha256")}
+        except (ValueError, KeyError, TypeError):
+            continue  # a line torn by a kill
+    return out
 
 
 def _sha256(path: Path) -> str:
@@ -285,7 +330,7 @@ def _walk(folder: Path) -> dict[str, os.stat_result]:
         for name in sorted(files):
             full = Path(root) / name
             rel = full.relative_to(folder).as_posix()
-            if rel == MANIFEST or (name.startswith(".") and name.endswith(".tmp")):
+            if rel in (MANIFEST, JOURNAL) or (name.startswith(".") and name.endswith(".tmp")):
                 continue
             try:
                 out[rel] = os.lstat(full)
@@ -364,9 +409,13 @@ class OutputFolder:
             if self.path.is_dir() else {}
 
     def __enter__(self) -> "OutputFolder":
+        self.resolved = self.path.resolve()
+        _ACTIVE.append(self)
         return self
 
     def __exit__(self, *exc: Any) -> bool:
+        if self in _ACTIVE:
+            _ACTIVE.remove(self)
         self.write_manifest()
         return False
 
@@ -389,5 +438,6 @@ class OutputFolder:
                                                      "folder unless --force", "files": entries}
         try:
             write_json(_manifest_path(self.path), payload, indent=1)
+            (self.path / JOURNAL).unlink(missing_ok=True)
         except OSError:
             pass

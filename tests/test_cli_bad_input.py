@@ -133,7 +133,7 @@ CASES = [
     ("simulate heavy.toml --quiet", 2, ["heavy.toml", "vehicle.mass", "expected a number", "'heavy'"]),
     ("simulate nancom.toml --quiet", 2, ["nancom.toml", "vehicle.com_offset[0]", "nan"]),
     ("simulate infmass.toml --quiet", 2, ["infmass.toml", "vehicle.mass", "finite"]),
-    ("simulate w100.toml --quiet --duration 0.01", 2, ["normal-force", "100 wheels"]),
+    ("simulate w100.toml --quiet --duration 0.01", 2, ["100"]),  # which layer refuses depends on the backend
     ("simulate no-such-preset", 2, ["no-such-preset", "presets"]),
 ]
 
@@ -250,9 +250,12 @@ def test_codegen_recognizes_its_own_folder_and_refuses_an_edited_one(work, capsy
 
 # --- a diverged run is a failure everywhere -------------------------------------------------------
 def test_a_diverged_simulation_fails_and_marks_its_log(work, capsys):
-    """push_force = 1e6 in a paper-d copy: the state blows up at ~2.1 s (a 2.3 s run, ~3 s)."""
+    """push_force = 1e6 in a paper-d copy: the Python loop's state blows up at ~2.1 s (a 2.3 s run, ~3 s).
+
+    (The compiled loop's generated C controller sanitizes its inputs, so it does not diverge here.)"""
     (work / "big.toml").write_text(PAPER_D.read_text().replace("push_force = 7.5", "push_force = 1e6"))
-    code = main(["simulate", "big.toml", "--duration", "2.3", "--quiet", "--out", "big.csv", "--json", "big.json"])
+    code = main(["simulate", "big.toml", "--backend", "python", "--duration", "2.3", "--quiet", "--out", "big.csv",
+                 "--json", "big.json"])
     captured = capsys.readouterr()
     assert code == 1
     assert "no tip-over" not in captured.out and "DIVERGED" in captured.out
@@ -298,3 +301,34 @@ def test_implausible_log_warns_and_still_runs(work, capsys):
     err = capsys.readouterr().err
     assert "geometry.wheel_distance = 84 m is far outside" in err and "mass = 4040 kg is far outside" in err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 2
+
+
+def test_the_normal_force_controller_names_the_wheel_counts_it_serves():
+    from symslide.control.laws import NormalForceController
+    from symslide.errors import InputError
+    from symslide.geometry import EndEffector
+
+    geometry = EndEffector(wheel_distance=0.084, tip_height=0.3, wheel_angles_deg=tuple(3.6 * i for i in range(100)))
+    with pytest.raises(InputError, match=r"3, 4, 5, 6 wheels; this geometry has 100 wheels"):
+        NormalForceController(geometry)
+
+
+def test_a_killed_command_still_leaves_its_files_recognized(tmp_path):
+    """The journal: files written inside an OutputFolder are recorded as they land, so a command
+    killed before its end (a resumable campaign) does not make its own folder foreign."""
+    from symslide.errors import OutputError
+    from symslide.output import JOURNAL, OutputFolder, atomic_write_text, check_output_dir
+
+    out = tmp_path / "o"
+    folder = OutputFolder(out, "--out").__enter__()
+    try:
+        atomic_write_text(out / "runs" / "a.json", "{}\n")
+        assert (out / JOURNAL).is_file()
+        check_output_dir(out, "--out")  # killed here: no manifest yet, the journal is enough
+        (out / "runs" / "a.json").write_text('{"edited": true}\n')
+        with pytest.raises(OutputError, match="a.json"):
+            check_output_dir(out, "--out")
+    finally:
+        folder.__exit__(None, None, None)
+    assert not (out / JOURNAL).exists() and (out / ".symslide-manifest.json").is_file()
+    check_output_dir(out, "--out")  # the edit happened during the run: the manifest takes it as written
