@@ -9,7 +9,7 @@ from typing import Callable
 import numpy as np
 
 from .. import model
-from .plant import Vehicle
+from ..vocabulary import PLANAR_AXES, SPATIAL_AXES, Vehicle, from_planar, to_planar
 
 __all__ = [
     "Port",
@@ -28,8 +28,8 @@ __all__ = [
     "gravity_compensation",
 ]
 
-SPATIAL_AXES = ("f_x", "f_y", "f_z", "tau_x", "tau_y", "tau_z")
-PLANAR_AXES = ("f_x", "f_z", "tau")  # tau about -y_B, as the planar model's omega
+# SPATIAL_AXES, PLANAR_AXES, to_planar and from_planar (the planar conventions) live in
+# symslide.vocabulary; re-exported here.
 
 
 @dataclass(frozen=True)
@@ -111,23 +111,6 @@ def planar_axes() -> np.ndarray:
     plane is (x_B, z_B), so the torque acting in it is the one about y_B (see ``to_planar``).
     """
     return np.array([True, False, True, False, True, False])
-
-
-def to_planar(w6) -> np.ndarray:
-    """(..., 6) spatial wrench in B -> (..., 3) planar (f_x, f_z, tau about -y_B) = (f_x, f_z, -tau_y).
-
-    The sign follows the planar model, whose theta, omega and torque are about -y_B (DESIGN.md).
-    """
-    w6 = np.asarray(w6, dtype=float)
-    return np.stack([w6[..., 0], w6[..., 2], -w6[..., 4]], axis=-1)
-
-
-def from_planar(w3) -> np.ndarray:
-    """(..., 3) planar wrench -> (..., 6) spatial wrench in B (zeros off the plane)."""
-    w3 = np.asarray(w3, dtype=float)
-    out = np.zeros(w3.shape[:-1] + (6,))
-    out[..., 0], out[..., 2], out[..., 4] = w3[..., 0], w3[..., 1], -w3[..., 2]
-    return out
 
 
 # ---------------------------------------------------------------------------------------------

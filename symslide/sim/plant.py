@@ -13,9 +13,11 @@ import numpy as np
 
 from .. import model
 from ..geometry import EndEffector
+from ..vocabulary import Vehicle, quaternion_from_rotation, shepperd_quaternion
 from .contact import MODES, ContactParams, ContactProblem, Surface
 from .lcp import LCPError
 
+# Vehicle and quaternion_from_rotation live in symslide.vocabulary; re-exported here.
 __all__ = ["Vehicle", "StepInfo", "SpatialPlant", "PlanarPlant", "SimulationError", "rotation",
            "quaternion_from_rotation"]
 
@@ -27,30 +29,6 @@ def rotation(quat) -> np.ndarray:
 
 class SimulationError(RuntimeError):
     """A step failed; the message names the step, the state and the solver's problem data."""
-
-
-@dataclass(frozen=True)
-class Vehicle:
-    """Mass properties. ``com_offset`` is the true CoM in B (the body frame is at the nominal one)."""
-
-    mass: float = 4.04
-    inertia: tuple = ((0.0784, 0.0, 0.0), (0.0, 0.0818, 0.0), (0.0, 0.0, 0.1534))
-    com_offset: tuple = (0.0, 0.0, 0.0)
-    gravity: float = 9.81
-
-    def __post_init__(self):
-        if not (np.isfinite(self.mass) and self.mass > 0):
-            raise ValueError(f"vehicle.mass: must be > 0, got {self.mass!r}")
-        J = np.asarray(self.inertia, dtype=float)
-        if J.shape != (3, 3) or not np.allclose(J, J.T) or np.any(np.linalg.eigvalsh(J) <= 0):
-            raise ValueError(f"vehicle.inertia: must be a symmetric positive definite 3x3, got {self.inertia!r}")
-        if not (np.isfinite(self.gravity) and self.gravity >= 0):
-            raise ValueError(f"vehicle.gravity: must be >= 0, got {self.gravity!r}")
-
-    @property
-    def inertia_entries(self) -> np.ndarray:
-        J = np.asarray(self.inertia, dtype=float)
-        return np.array([J[0, 0], J[1, 1], J[2, 2], J[0, 1], J[0, 2], J[1, 2]])
 
 
 @dataclass
@@ -311,39 +289,13 @@ class SpatialPlant(_Plant):
         x_b = ref - z_b * (ref @ z_b)
         x_b /= np.linalg.norm(x_b)
         R0 = np.column_stack([x_b, np.cross(z_b, x_b), z_b])
-        q = _rot_to_quat(R0)
+        q = shepperd_quaternion(R0)
         q = _quat_mul(q, _exp_quat(np.array([tilt[0], 0, 0])))
         q = _quat_mul(q, _exp_quat(np.array([0, tilt[1], 0])))
         x = np.concatenate([np.zeros(3), q, np.zeros(6)])
         gaps = self._terms(x)[2]
         x[:3] = -n * (gaps.min() - standoff)  # move along -n... toward the surface
         return x
-
-
-def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix, with w >= 0."""
-    return _canonical(_rot_to_quat(np.asarray(R, float)))
-
-
-def _canonical(q: np.ndarray) -> np.ndarray:
-    q = q / np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
-
-
-def _rot_to_quat(R: np.ndarray) -> np.ndarray:
-    t = np.trace(R)
-    if t > 0:
-        s = 2 * np.sqrt(1 + t)
-        return np.array([s / 4, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
-    i = int(np.argmax(np.diag(R)))
-    j, k = (i + 1) % 3, (i + 2) % 3
-    s = 2 * np.sqrt(1 + R[i, i] - R[j, j] - R[k, k])
-    q = np.empty(4)
-    q[0] = (R[k, j] - R[j, k]) / s
-    q[1 + i] = s / 4
-    q[1 + j] = (R[j, i] + R[i, j]) / s
-    q[1 + k] = (R[k, i] + R[i, k]) / s
-    return q
 
 
 class PlanarPlant(_Plant):
