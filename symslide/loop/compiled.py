@@ -173,14 +173,24 @@ class _Instance:
     rate_hz: float
 
 
+@dataclass
+class _Law:
+    """The controller's name and rate: the compiled loop runs the law itself in C."""
+
+    name: str
+    rate_hz: float
+
+
 def _instance(sc: Scenario, kern: _LoopKernel, duration: float) -> _Instance:
     """A scenario as its instance's parameter vector (validated by the Python blocks it builds)."""
     where = sc.source or sc.name
-    blocks = build_blocks(sc)
-    ctrl = blocks.controller
-    if ctrl.name not in CONTROLLER_KINDS:
+    if sc.controller not in CONTROLLER_KINDS:
         raise ScenarioError(f"{where}: controller.name: the compiled loop runs {sorted(CONTROLLER_KINDS)}, "
-                            f"got {ctrl.name!r}")
+                            f"got {sc.controller!r}")
+    if not sc.controller_rate_hz > 0:
+        raise ScenarioError(f"{where}: controller.rate_hz: must be > 0, got {sc.controller_rate_hz!r}")
+    blocks = build_blocks(sc, _Law(sc.controller, float(sc.controller_rate_hz)))
+    ctrl = blocks.controller
     for block in (blocks.pressure, blocks.ft, blocks.observer):
         if block.rng is not None:
             raise ValueError(f"{type(block).__name__}.rng: a numpy Generator cannot be drawn in C; give a seed")

@@ -31,6 +31,7 @@ typedef struct {
   int p_head;
   double p0[SS_NDOF], integral[SS_NDOF];
   int64_t n_press, n_ft, n_obs;   /* draw counters of the noise streams */
+  int64_t u_index;                 /* the uncertainty series' last sample index (time only grows) */
   symslide_controller_t ctrl;
   double imp_integral;
   int has_info;
@@ -75,6 +76,25 @@ static inline double cl_normal(uint64_t key, int64_t k) {
   const double r = sqrt(-2.0 * log(cl_uniform(key, 2 * pair)));
   const double angle = 6.283185307179586 * cl_uniform(key, 2 * pair + 1);
   return r * ((k & 1) ? sin(angle) : cos(angle));
+}
+/* Draws start .. start + n - 1; a pair's two draws share one logarithm (sincos). */
+static inline void cl_normals(uint64_t key, int64_t start, int n, double *out) {
+  for (int j = 0; j < n;) {
+    const int64_t k = start + j;
+    if ((k & 1) == 0 && j + 1 < n) {
+      const int64_t pair = k >> 1;
+      const double r = sqrt(-2.0 * log(cl_uniform(key, 2 * pair)));
+      const double angle = 6.283185307179586 * cl_uniform(key, 2 * pair + 1);
+      double sn, cs;
+      __builtin_sincos(angle, &sn, &cs);
+      out[j] = r * cs;
+      out[j + 1] = r * sn;
+      j += 2;
+    } else {
+      out[j] = cl_normal(key, k);
+      j += 1;
+    }
+  }
 }
 static inline uint64_t cl_key(const double *q) { return ((uint64_t)q[0] << 32) | (uint64_t)q[1]; }
 
@@ -230,24 +250,26 @@ static void cl_observer(const double *Q, cl_state *S, const double *x, const dou
   double p[SS_NDOF], bias[SS_NDOF];
   cl_observer_terms(Q, x, p, bias);
   const double kd = Q[CL_Q_OBS_KD], dt = Q[CL_Q_DT];
-  const uint64_t key = cl_key(Q + CL_Q_OBS_KEY);
+  double z[SS_NDOF] = {0};
+  int noisy = 0;
+  for (int i = 0; i < SS_NDOF; ++i) noisy |= Q[CL_Q_OBS_NOISE + i] != 0.0;
+  if (noisy) cl_normals(cl_key(Q + CL_Q_OBS_KEY), S->n_obs, SS_NDOF, z);  /* the counter advances either way */
   for (int i = 0; i < SS_NDOF; ++i) {
     const double r = kd * (p[i] - S->p0[i] - S->integral[i]);
     S->integral[i] = S->integral[i] + dt * (w_a[i] - bias[i] + r);
-    const double sd = Q[CL_Q_OBS_NOISE + i];
-    est[i] = r + Q[CL_Q_OBS_BIAS + i] + (sd != 0.0 ? sd * cl_normal(key, S->n_obs + i) : 0.0);
+    est[i] = r + Q[CL_Q_OBS_BIAS + i] + Q[CL_Q_OBS_NOISE + i] * z[i];
   }
   S->n_obs += SS_NDOF;
 }
 
 /* ---- the pressure sensors (PressureSensors.measure) --------------------------------------- */
 static void cl_pressure(const double *Q, cl_state *S, const double *fn) {
-  const uint64_t key = cl_key(Q + CL_Q_P_KEY);
-  double y[SS_NW];
+  double y[SS_NW], z[SS_NW];
+  cl_normals(cl_key(Q + CL_Q_P_KEY), S->n_press, SS_NW, z);
   for (int i = 0; i < SS_NW; ++i) {
     const double reading = Q[CL_Q_P_GAIN + i] * fn[i] + Q[CL_Q_P_BIAS + i];
     const double sigma = hypot(Q[CL_Q_P_FRAC + i] * fabs(reading), Q[CL_Q_P_FLOOR + i]);
-    double noisy = reading + sigma * cl_normal(key, S->n_press + i);
+    double noisy = reading + sigma * z[i];
     noisy = noisy > 0.0 ? noisy : 0.0;  /* np.maximum(., 0): NaN stays NaN */
     if (isnan(reading + sigma)) noisy = NAN;
     const double a = Q[CL_Q_P_A + i];
@@ -265,7 +287,7 @@ static void cl_pressure(const double *Q, cl_state *S, const double *fn) {
 }
 
 /* ---- the low-level system (LowLevelSystem.step) ------------------------------------------- */
-static void cl_uncertainty(const double *Q, const double *tables, double t, double *v) {
+static void cl_uncertainty(const double *Q, const double *tables, double t, double *v, int64_t *hint) {
   double raw[6];
   const int kind = (int)Q[CL_Q_U_KIND];
   if (kind == 0) {
@@ -283,8 +305,17 @@ static void cl_uncertainty(const double *Q, const double *tables, double t, doub
     } else {  /* a series: linear (1) or zero-order hold (3); outside: hold or zero */
       double tq = t < T[0] ? T[0] : t;
       tq = tq > T[n - 1] ? T[n - 1] : tq;
-      int64_t lo = 0, hi = n;  /* searchsorted(side="right") - 1 */
-      while (lo < hi) { const int64_t mid = (lo + hi) / 2; if (T[mid] <= tq) lo = mid + 1; else hi = mid; }
+      /* searchsorted(side="right") - 1: the first index with T > tq, minus one; walked from the
+       * last step's (the time grows by dt per step), bisected when the hint is off. */
+      int64_t lo = *hint;
+      if (lo < 0 || lo > n || (lo > 0 && T[lo - 1] > tq)) {
+        int64_t a = 0, b = n;
+        while (a < b) { const int64_t mid = (a + b) / 2; if (T[mid] <= tq) a = mid + 1; else b = mid; }
+        lo = a;
+      } else {
+        while (lo < n && T[lo] <= tq) ++lo;
+      }
+      *hint = lo;
       int64_t i = lo - 1;
       i = i < 0 ? 0 : (i > n - 1 ? n - 1 : i);
       if (kind == 1 && n > 1) {
@@ -312,7 +343,7 @@ static void cl_lowlevel(const double *Q, const double *tables, cl_state *S, doub
     S->act_head = (S->act_head + 1) % d;
   }
   double unc[6];
-  cl_uncertainty(Q, tables, t, unc);
+  cl_uncertainty(Q, tables, t, unc, &S->u_index);
   for (int i = 0; i < 6; ++i) {
     const double a = Q[CL_Q_A_A + i];
     double y = a * S->lag[i] + (1.0 - a) * u[i];
@@ -363,9 +394,9 @@ static int cl_tick(const double *Q, cl_state *S, double t, double *row) {
       for (int j = 0; j < 3; ++j) { f[j] += F[j]; tq[j] += c[j]; }
     }
     const double w6[6] = {f[0], f[1], f[2], tq[0], tq[1], tq[2]};  /* six axes in both models */
-    const uint64_t key = cl_key(Q + CL_Q_FT_KEY);
-    for (int i = 0; i < 6; ++i)
-      ft[i] = w6[i] + Q[CL_Q_FT_BIAS + i] + Q[CL_Q_FT_NOISE + i] * cl_normal(key, S->n_ft + i);
+    double z[6];
+    cl_normals(cl_key(Q + CL_Q_FT_KEY), S->n_ft, 6, z);
+    for (int i = 0; i < 6; ++i) ft[i] = w6[i] + Q[CL_Q_FT_BIAS + i] + Q[CL_Q_FT_NOISE + i] * z[i];
     S->n_ft += 6;
   }
   for (int i = 0; i < 6; ++i) row[CL_R_FT + i] = ft[i];
