@@ -659,8 +659,15 @@ def _one_line_warnings(prog: str, debug: bool) -> Iterator[None]:
     if debug:
         yield
         return
+    seen: set[tuple[type, str]] = set()
     with warnings.catch_warnings():
         def show(message, category, filename, lineno, file=None, line=None):
+            # Once per finding: a scenario re-validated after a change (``NAME (modified)``)
+            # repeats its plausibility warnings under another file label.
+            key = (category, str(message).split(": ", 1)[-1])
+            if key in seen:
+                return
+            seen.add(key)
             kind = "" if issubclass(category, (SymslideWarning, UserWarning)) else f" ({category.__name__})"
             print(f"{prog}: warning: {message}{kind}", file=sys.stderr)
 
