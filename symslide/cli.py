@@ -424,6 +424,11 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     print(f"campaign {s['name']}: {s['n_runs']} runs ({s['computed']} computed, {s['reused']} reused, "
           f"{s['stale']} stale redone, {s['failed']} failed); tip-over rate {s['overall']['tipover_rate']:.3f}; "
           f"table {result.table_path}, summary {result.summary_path}")
+    if s["failed"]:
+        # A run that raised is no outcome (a diverged one is: status "error"); it is redone on resume.
+        first = (s.get("failures") or [{}])[0].get("error") or "see the summary"
+        raise RunError(f"{s['failed']} of {s['n_runs']} runs raised and are not kept (first: {_brief(first, 160)}; "
+                       f"all in {result.summary_path}); run the campaign again to redo them")
     return 0
 
 

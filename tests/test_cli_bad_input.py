@@ -332,3 +332,18 @@ def test_a_killed_command_still_leaves_its_files_recognized(tmp_path):
         folder.__exit__(None, None, None)
     assert not (out / JOURNAL).exists() and (out / ".symslide-manifest.json").is_file()
     check_output_dir(out, "--out")  # the edit happened during the run: the manifest takes it as written
+
+
+def test_a_campaign_with_runs_that_raised_exits_1(work, monkeypatch, capsys):
+    import symslide.campaign as campaign
+    from types import SimpleNamespace
+
+    summary = {"name": "x", "n_runs": 4, "computed": 4, "reused": 0, "stale": 0, "failed": 1,
+               "overall": {"tipover_rate": 0.25},
+               "failures": [{"run_id": "r1", "error": "ScenarioError: scenario.model: expected 'spatial'\n  trace"}]}
+    monkeypatch.setattr(campaign, "run_campaign", lambda *a, **k: SimpleNamespace(
+        summary=summary, table_path=work / "o" / "results.parquet", summary_path=work / "o" / "summary.json"))
+    assert main(["campaign", "spec.toml", "--out", "o", "--json", "c.json"]) == 1
+    err = capsys.readouterr().err
+    assert "1 of 4 runs raised" in err and "scenario.model" in err and "Traceback" not in err
+    assert _strict((work / "c.json").read_text())["failed"] == 1  # the summary is written first
