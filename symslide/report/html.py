@@ -8,12 +8,13 @@ from typing import Any, Mapping
 
 from ..output import atomic_write_text
 
-__all__ = ["write_index", "render_index", "format_value"]
+__all__ = ["write_index", "render_index", "format_value", "CSS"]
 
 # Keys a study result renders in their own way rather than in the number tables.
 _SPECIAL = ("figures", "command", "notes")
 
-_CSS = """
+#: The style sheet of every symslide HTML report (the studies index, the gain-synthesis report).
+CSS = """
 body { font-family: Georgia, 'DejaVu Serif', serif; max-width: 62rem; margin: 2rem auto;
        padding: 0 1rem; color: #222; line-height: 1.45; }
 h1 { font-size: 1.5rem; margin-bottom: .2rem; } h2 { font-size: 1.2rem; margin-top: 2.2rem;
@@ -135,7 +136,7 @@ def render_index(summary: Mapping[str, Any]) -> str:
     body = "".join(_study_section(n, e) for n, e in studies.items())
     return (f"<!DOCTYPE html>\n<html lang=en><head><meta charset=utf-8>"
             f"<meta name=viewport content='width=device-width, initial-scale=1'>"
-            f"<title>symslide studies</title><style>{_CSS}</style></head><body>"
+            f"<title>symslide studies</title><style>{CSS}</style></head><body>"
             f"<h1>symslide: the paper's studies</h1><p class=meta>{meta}</p><p>{toc}</p>"
             f"{banner}{body}<p class=meta>Numbers also in <a href='summary.json'>summary.json</a>.</p>"
             f"</body></html>\n")

@@ -199,7 +199,7 @@ class _Model:
         self.n_err = self.E["QSUB"] + nmax
         self.source = self._source(plant, fn, idx)
         stem = f"{self.stem}_{'spatial' if self.spatial else 'planar'}{n}_k{self.k_fixed or 'any'}"
-        self.lib, self.path = _compiled._load(stem, self.source, self.extra_sources())
+        self.lib, self.path = _compiled.load_kernel(stem, self.source, self.extra_sources())
         self._bind()
 
     #: The library's file name stem.
@@ -220,7 +220,7 @@ class _Model:
 
     # --- C source --------------------------------------------------------------------------
     def _source(self, plant, fn: ca.Function, idx: dict) -> str:
-        kin = _compiled._restricted(plant._kin, [plant._kin.name_out(0)], "symslide_plant_rate")
+        kin = _compiled.restricted_function(plant._kin, [plant._kin.name_out(0)], "symslide_plant_rate")
         cg = ca.CodeGenerator("symslide_plant", {"with_header": False, "casadi_int": "long long int",
                                                  "casadi_real": "double", "with_mem": False})
         cg.add(fn)

@@ -211,7 +211,7 @@ def _fmt(v):
 
 def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = False) -> Path:
     """DIR/index.html with the sets, gains, margins, stability region, worst case, Monte Carlo, loop analysis."""
-    from ..report.html import _CSS
+    from ..report.html import CSS
 
     out.mkdir(parents=True, exist_ok=True)
     smap = stability_map(tuner, tuner.pressure_filter_, stiffness=np.geomspace(1e3, 1e5, 9 if quick else 21),
@@ -232,7 +232,7 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
              _fmt(c.get("median_margin")), _fmt(c["stable_gain"]), c.get("models_without_full_contact", 0),
              f"{c.get('passes', 1)} (at k_n = {_fmt(c.get('linearized_at'))})") for tf, c in s["candidates"].items()]
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>symslide gain synthesis</title>"
-             f"<style>{_CSS}</style></head><body>",
+             f"<style>{CSS}</style></head><body>",
              "<h1>Gain synthesis: k_n, torque limit, pressure filter</h1>",
              f"<p class='meta'>{s['scenarios']} sampled models, synthesis {s['seconds']:.1f} s; "
              "regenerate with <code>symslide tune --report DIR --json OUT</code></p>",
