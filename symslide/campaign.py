@@ -15,7 +15,8 @@ Spec
     seed = 0                  # random only: seed of the draws
     seeds = [0, 1, 2]         # simulation seeds (sensor noise) per point; or replicates = 3
     controller = "normal-force"  # optional: override the scenarios' controller
-    plant = "compiled"        # "compiled" (default, generated C), "symslide" or "mujoco"
+    plant = "compiled"        # "compiled" (default: the compiled closed loop, in batches), "symslide"
+                              # (the Python loop and plant) or "mujoco" (the Python loop on the peer)
     duration = 4.0            # optional: override the scenarios' duration, s
 
     [overrides]               # optional: fixed changes to every scenario, by section
@@ -101,6 +102,7 @@ __all__ = [
     "load_spec",
     "expand",
     "run_one",
+    "run_batch",
     "result_row",
     "aggregate",
     "run_campaign",
@@ -273,15 +275,50 @@ def run_one(run: CampaignRun) -> dict[str, Any]:
     row = _new_row(run)
     t0 = time.perf_counter()
     try:
-        from .sim.runner import simulate
+        from .loop import simulate
 
         sc = run.build()
-        res = simulate(sc, controller=run.controller, plant=run.plant, duration=run.duration)
+        backend = "compiled" if run.plant == "compiled" else "python"
+        res = simulate(sc, backend=backend, controller=run.controller,
+                       plant="symslide" if backend == "compiled" else run.plant, duration=run.duration)
         _fill_row(row, sc, res)
     except Exception as exc:  # noqa: BLE001 - a campaign reports failures, it does not stop on them
         row.update(status="failed", error=f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}")
     row["wall_seconds"] = time.perf_counter() - t0
     return row
+
+
+def run_batch(runs: Sequence[CampaignRun], threads: int | None = None) -> list[dict[str, Any]]:
+    """The rows of runs on the compiled closed loop, simulated as batches (one per library kind,
+    time step and duration: :func:`symslide.loop.simulate_batch`), in the order given; a run
+    whose scenario cannot be built or simulated gets a ``failed`` row, as in :func:`run_one`."""
+    from .loop import simulate_batch
+
+    rows: list[dict[str, Any] | None] = [None] * len(runs)
+    built = []
+    for i, run in enumerate(runs):
+        try:
+            sc = run.build()
+            if run.controller is not None:
+                sc = sc.replace(controller={"name": run.controller})
+            built.append((i, sc))
+        except Exception as exc:  # noqa: BLE001 - reported in the row, as run_one does
+            row = _new_row(run)
+            row.update(status="failed", error=f"{type(exc).__name__}: {exc}", wall_seconds=0.0)
+            rows[i] = row
+    try:
+        groups: dict[Any, list[int]] = {}
+        for j, (i, _) in enumerate(built):  # None: each scenario's own duration
+            groups.setdefault(runs[i].duration, []).append(j)
+        results: list[Any] = [None] * len(built)
+        for d, idx in groups.items():
+            for j, res in zip(idx, simulate_batch([built[j][1] for j in idx], duration=d, threads=threads)):
+                results[j] = res
+    except Exception:  # noqa: BLE001 - a failing batch: each run alone, so the failure is its own row
+        return [rows[i] if rows[i] is not None else run_one(runs[i]) for i in range(len(runs))]
+    for (i, sc), res in zip(built, results):
+        rows[i] = result_row(runs[i], sc, res)
+    return rows
 
 
 def _new_row(run: CampaignRun) -> dict[str, Any]:
@@ -295,7 +332,7 @@ def _new_row(run: CampaignRun) -> dict[str, Any]:
 
 def result_row(run: CampaignRun, sc, res) -> dict[str, Any]:
     """The row of ``run`` from a finished simulation ``res`` of its scenario ``sc`` (a
-    :class:`~symslide.sim.runner.SimulationResult` of either closed-loop backend)."""
+    :class:`~symslide.loop.python.SimulationResult` of either closed-loop backend)."""
     row = _new_row(run)
     _fill_row(row, sc, res)
     row["wall_seconds"] = float(res.summary.get("wall_seconds", 0.0))
@@ -696,6 +733,16 @@ def _finite_or_none(row: dict) -> dict:
     return row
 
 
+#: Most runs per batch of the compiled closed loop (a campaign's progress and resume granularity).
+_BATCH = 32
+
+
+def _batch_size(n: int) -> int:
+    """Runs per batch for n compiled runs: up to _BATCH, and at least eight batches, so that a
+    small campaign still writes its rows (and can be resumed) as it goes."""
+    return max(1, min(_BATCH, n // 8))
+
+
 def _execute(todo: list[CampaignRun], scheduler: Any, workers: int | None,
              on_row: Callable[[dict], None]) -> str:
     """Run ``todo``, calling ``on_row`` in this process as each finishes; the scheduler's name."""
@@ -714,10 +761,17 @@ def _execute(todo: list[CampaignRun], scheduler: Any, workers: int | None,
             except (OSError, TimeoutError, ValueError) as exc:
                 raise CampaignError(f"scheduler {scheduler!r}: cannot connect: {exc}") from None
         try:
-            futures = client.map(run_one, todo, pure=False)
+            # Compiled runs go to the workers as batches (one task a batch), the rest one by one.
+            compiled = [r for r in todo if r.plant == "compiled"]
+            size = _batch_size(len(compiled))
+            chunks = [compiled[i:i + size] for i in range(0, len(compiled), size)]
+            futures = (client.map(run_batch, chunks, pure=False)
+                       + client.map(run_one, [r for r in todo if r.plant != "compiled"], pure=False))
             try:
                 for fut in as_completed(futures):
-                    on_row(fut.result())
+                    out = fut.result()
+                    for row in (out if isinstance(out, list) else [out]):
+                        on_row(row)
             except BaseException:
                 client.cancel(futures)
                 raise
@@ -725,6 +779,15 @@ def _execute(todo: list[CampaignRun], scheduler: Any, workers: int | None,
         finally:
             if client is not scheduler:
                 client.close()
+    compiled = [r for r in todo if r.plant == "compiled"]
+    if compiled:  # batches of the compiled closed loop, in this process, across its threads
+        size = _batch_size(len(compiled))
+        for start in range(0, len(compiled), size):
+            for row in run_batch(compiled[start:start + size], threads=workers):
+                on_row(row)
+        todo = [r for r in todo if r.plant != "compiled"]
+        if not todo:
+            return f"compiled closed loop, batches of {size}"
     n = min(len(todo), workers or os.cpu_count() or 1)
     if n <= 1:
         for run in todo:
@@ -744,7 +807,7 @@ def _execute(todo: list[CampaignRun], scheduler: Any, workers: int | None,
 
 def _warm_up(runs: Iterable[CampaignRun]) -> None:
     """Build the compiled plants once here, so that workers do not all compile at the start."""
-    from .sim.runner import build_loop
+    from .loop.python import build_loop
 
     seen = set()
     for run in runs:

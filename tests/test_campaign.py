@@ -162,14 +162,22 @@ def test_rows_from_other_code_are_redone(serial, tmp_path):
 
 @pytest.fixture
 def spec_file(tmp_path):
+    # The Python backend: a run takes about a second, so the command can be killed between runs
+    # (the compiled loop finishes this campaign within one poll of the test).
     path = tmp_path / "camp.toml"
     ref = ", ".join(f"{k} = {v}" for k, v in SHORT.items())
     path.write_text(f'[campaign]\nname = "tiny"\nscenarios = ["paper-a"]\nduration = 1.8\nseeds = [0, 1]\n'
-                    f'[overrides]\nreference = {{ {ref} }}\n[parameters]\nk_n = [0.1, 0.5]\n')
+                    f'plant = "symslide"\n[overrides]\nreference = {{ {ref} }}\n[parameters]\nk_n = [0.1, 0.5]\n')
     return path
 
 
-def test_cli_killed_then_resumed(serial, spec_file, tmp_path):
+@pytest.fixture(scope="module")
+def serial_python(tmp_path_factory):
+    return run_campaign(spec(plant="symslide"), tmp_path_factory.mktemp("serial-python"), workers=1, progress=False)
+
+
+def test_cli_killed_then_resumed(serial_python, spec_file, tmp_path):
+    serial = serial_python
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "symslide.cli", "campaign", str(spec_file), "--out", str(out), "--workers", "1",
            "--quiet", "--json", str(tmp_path / "s.json")]
@@ -209,11 +217,19 @@ def test_dask_local_cluster_gives_the_same_aggregate(serial, tmp_path):
     assert [r["run_id"] for r in result.rows] == [r["run_id"] for r in serial.rows]
 
 
-def test_local_pool_gives_the_same_aggregate(serial, tmp_path):
+def test_compiled_batches_on_two_threads_give_the_same_aggregate(serial, tmp_path):
     result = run_campaign(spec(), tmp_path, workers=2, progress=False)
-    assert result.summary["scheduler"] == "local pool of 2"
+    assert result.summary["scheduler"].startswith("compiled closed loop")
     for key in AGGREGATES:
         assert result.summary[key] == serial.summary[key]
+
+
+def test_the_python_backend_runs_on_a_local_pool(tmp_path):
+    raw = spec(plant="symslide", duration=0.6)
+    raw["parameters"] = {"k_n": [0.1]}
+    result = run_campaign(raw, tmp_path, workers=2, progress=False)
+    assert result.summary["scheduler"] == "local pool of 2"
+    assert [r["status"] for r in result.rows] == ["ok", "ok"]
 
 
 def test_duplicate_runs_are_rejected(tmp_path):
