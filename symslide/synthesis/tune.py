@@ -70,7 +70,7 @@ def loop_analysis(tuner: RobustTuner, k_n: float, pressure_filter: float) -> dic
 
 def _worst_trace(tuner: RobustTuner, k_n: float, tau_max: float, pressure_filter: float, duration: float) -> dict:
     """Simulate the synthesis's worst model with the tuned gains: e_n and tilt over time."""
-    from ..sim.runner import simulate
+    from ..loop.python import simulate
 
     i = tuner.best_["worst_model"]
     sc = MonteCarlo(tuner.sets, tuner.scenario).base()
@@ -108,7 +108,8 @@ def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, re
     mc = None
     if mc_runs > 0:
         work = Path(report_dir or ".symslide-tune") / "monte-carlo"
-        mc = MonteCarlo(sets, scenario, runs=mc_runs, workers=workers, scheduler=scheduler, progress=progress)
+        mc = MonteCarlo(sets, scenario, runs=mc_runs, workers=workers, scheduler=scheduler, progress=progress,
+                        backend="campaign" if scheduler is not None else "compiled")
         cert = mc.certify(tuned, BASELINE, work)
         a, b = cert["arms"]["tuned"], cert["arms"]["baseline"]
         better = [name for name, v in b["by_stiffness"].items()
