@@ -59,6 +59,19 @@ def file_mode() -> int:
     return 0o666 & ~mask
 
 
+def _in_place(path: Path) -> bool:
+    """Write ``path`` directly, not through a rename: a device, a FIFO, or a stream named by
+    /dev or /proc (``--json /dev/stdout``: renaming over it would replace the link, or the file
+    the shell redirected to, behind the shell's back)."""
+    if str(path).startswith(("/dev/", "/proc/")) and os.path.exists(path):
+        return True
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return False
+    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+
 def _real_target(path: Path) -> Path:
     # Write through a symlink to the file it names (rename would replace the link itself).
     try:
@@ -74,18 +87,12 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
     unchanged. An existing target that is not a regular file (``/dev/stdout``, a FIFO) is
     written in place instead: a rename would replace the device node.
     """
+    if _in_place(Path(path)):
+        write(Path(path))
+        return Path(path)
     target = _real_target(Path(path))
-    try:
-        st = os.stat(target)
-    except FileNotFoundError:
-        st = None
-    except OSError as exc:
-        raise OutputError(f"{target}: cannot write: {exc.strerror or exc}") from None
-    if st is not None and not stat.S_ISREG(st.st_mode):
-        if stat.S_ISDIR(st.st_mode):
-            raise OutputError(f"{target}: is a folder, expected a file")
-        write(target)
-        return target
+    if target.is_dir():
+        raise OutputError(f"{target}: is a folder, expected a file")
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
@@ -259,19 +266,15 @@ def check_output_file(path: str | os.PathLike, option: str | None = None, *,
     what = _label(option, p)
     if suffixes is not None and p.suffix.lower() not in tuple(s.lower() for s in suffixes):
         raise OutputError(f"{what}: the extension must be one of {', '.join(suffixes)}, got {p.suffix or 'none'!r}")
+    if _in_place(p):
+        if not os.access(p, os.W_OK):
+            raise OutputError(f"{what}: not writable")
+        return p
     target = _real_target(p)
     if target.is_dir():
         raise OutputError(f"{what}: is a folder, expected a file")
     if os.path.lexists(target) and not target.is_file():
-        try:
-            mode = os.stat(target).st_mode
-        except OSError as exc:
-            raise OutputError(f"{what}: cannot write: {exc.strerror or exc}") from None
-        if not (stat.S_ISCHR(mode) or stat.S_ISFIFO(mode)):
-            raise OutputError(f"{what}: exists and is not a regular file")
-        if not os.access(target, os.W_OK):
-            raise OutputError(f"{what}: not writable")
-        return p
+        raise OutputError(f"{what}: exists and is not a regular file (a dangling link?)")
     if target.is_file() and not os.access(target, os.W_OK):
         # A rename would still replace it, but the user marked it read-only: say so.
         raise OutputError(f"{what}: the file is read-only")
@@ -284,7 +287,8 @@ def check_output_file(path: str | os.PathLike, option: str | None = None, *,
         except OSError:
             same = False
         if same:
-            raise OutputError(f"{what}: is also an input; refusing to overwrite it")
+            raise OutputError(f"{what}: is also another input or output of this command; refusing to "
+                              "overwrite it")
     return p
 
 

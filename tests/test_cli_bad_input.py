@@ -90,7 +90,7 @@ CASES = [
     ("stability log.csv --json adir", 2, ["--json adir", "is a folder"]),
     ("stability log.csv --json afile/x.json", 2, ["--json afile/x.json", "afile is a file"]),
     ("stability log.csv --json /sys/x.json", 2, ["--json /sys/x.json", "cannot create files in /sys"]),
-    ("stability log.csv --json log.csv", 2, ["is also an input"]),
+    ("stability log.csv --json log.csv", 2, ["--json log.csv", "refusing to overwrite"]),
     ("stability log.csv --figure alpha.txt", 2, ["--figure alpha.txt", "extension"]),
     ("codegen --out afile", 2, ["--out afile", "is a file"]),
     ("codegen --out cg", 2, ["--out cg", "did not write", "Makefile", "--force"]),
@@ -347,3 +347,14 @@ def test_a_campaign_with_runs_that_raised_exits_1(work, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert "1 of 4 runs raised" in err and "scenario.model" in err and "Traceback" not in err
     assert _strict((work / "c.json").read_text())["failed"] == 1  # the summary is written first
+
+
+def test_json_to_a_stream_is_written_in_place(work, capsys):
+    """--json /dev/null, /dev/stdout: written in place, no temporary file in /dev, no rename over
+    the device or the link (a rename would replace /dev/null with a regular file)."""
+    before = {p.name for p in Path("/dev").iterdir()}
+    assert main(["stability", "log.csv", "--json", "/dev/null"]) == 0
+    assert Path("/dev/null").is_char_device()
+    assert main(["stability", "log.csv", "--json", "/dev/stdout"]) == 0
+    assert Path("/dev/stdout").is_symlink()
+    assert not [n for n in {p.name for p in Path("/dev").iterdir()} - before if n.endswith(".tmp")]
