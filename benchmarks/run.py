@@ -523,7 +523,7 @@ def closed_loop_steps_per_s(args) -> list[Result]:
     batched on 2 threads, on ceiling-push-3wheel with the identified uncertainty and 10 % pressure
     noise; peers in the same run: the Python closed loop and mujoco.rollout on the same model."""
     from symslide.loop import CompiledLoop
-    from symslide.sim.runner import simulate
+    from symslide.loop.python import simulate
 
     B, duration = (32, 2.0) if args.quick else (128, 8.0)
     scenarios = [_closed_loop_scenario(seed) for seed in range(B)]
@@ -766,8 +766,23 @@ def main(argv=None) -> int:
         out = BENCHMARKS[name](args)
         results.extend(out if isinstance(out, list) else [out])
     doc = {"commit": commit(), "machine": machine(), "results": [asdict(r) for r in results]}
+    if args.only and args.out.exists():
+        # A partial run updates its rows in the file and keeps the others, each row saying the
+        # commit and machine notes it was measured on.
+        old = json.loads(args.out.read_text())
+        mine = {r["name"] for r in doc["results"]}
+        for r in doc["results"]:
+            r["commit"] = doc["commit"]
+        kept = [r for r in old.get("results", []) if r["name"] not in mine]
+        for r in kept:
+            r.setdefault("commit", old.get("commit"))
+        notes = {**old.get("machine", {}), **doc["machine"]}
+        doc = {"commit": doc["commit"], "machine": notes, "results": kept + doc["results"],
+               "partial_runs": old.get("partial_runs", []) + [{"commit": doc["commit"], "only": sorted(args.only)}]}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(doc, indent=2) + "\n")
+    tmp = args.out.with_name(args.out.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    os.replace(tmp, args.out)
     width = max(len(r.name) for r in results) if results else 0
     for r in results:
         ratio = f"{r.ratio:,.0f}x peer" if r.ratio is not None else ""
