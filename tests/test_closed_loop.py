@@ -133,7 +133,7 @@ def test_errors_name_the_problem(scenario):
 @pytest.mark.slow
 def test_equilibrium_matches_the_complementarity_simulator():
     """Independent engine: the LCP plant's steady normal forces under a static push with a CoM offset."""
-    from symslide.sim.runner import simulate
+    from symslide.loop.python import simulate
 
     sc = load_scenario("ceiling-push-3wheel").replace(
         scenario={"duration": 4.5}, reference={"slide_start": 100.0},

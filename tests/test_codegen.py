@@ -14,7 +14,8 @@ from symslide.codegen import generator, layout
 from symslide.codegen.bindings import GeneratedController, load_library
 from symslide.codegen.reference import python_controller_step, reference_step_many
 from symslide.codegen.verify import compare_outputs, differential
-from symslide.control import Gains, Measurements, NormalForceController, make_controller
+from symslide.control import Gains, Measurements, NormalForceController
+from symslide.loop import make_controller
 from symslide.geometry import planar_two_wheel, three_wheel
 from symslide.symbolic.export import REPO
 
@@ -200,6 +201,7 @@ def test_hypothesis_c_matches_python_long(lib, n, row, integral):
 
 # --- the closed-loop block --------------------------------------------------------------------------
 def test_make_controller_builds_the_generated_c_block():
+    # The closed loop resolves generated-c (symslide.control does not import codegen).
     ctrl = make_controller("generated-c", three_wheel())
     assert isinstance(ctrl, GeneratedController) and ctrl.name == "generated-c"
     out = ctrl(_nominal(3))
@@ -250,7 +252,7 @@ def test_bad_parameters_name_the_field(lib):
 
 
 def test_closed_loop_with_the_c_controller_reproduces_python():
-    from symslide.sim.runner import simulate
+    from symslide.loop.python import simulate
     from symslide.sim.scenario import load_scenario
 
     sc = load_scenario("paper-a")  # approach and touchdown; the compiled complementarity plant, for speed

@@ -144,3 +144,15 @@ def test_impedance_baseline_uses_attitude_not_pressure():
     tilted = planar_quaternion(0.05)  # 0.05 rad about -y
     out = ImpedanceController(planar_two_wheel(), V, G)(_meas([5, 5], quat=tilted, ref_quat=UP))
     assert out.wrench[4] > 0  # torque about +y brings theta (about -y) back to zero
+
+
+def test_generated_c_is_resolved_by_the_loop_not_by_control():
+    # control does not import codegen (tests/test_layers.py): it names where generated-c is built.
+    from symslide.control import make_controller
+    from symslide.loop import make_controller as loop_make_controller
+
+    with pytest.raises(ValueError, match="symslide.loop.make_controller"):
+        make_controller("generated-c", planar_two_wheel())
+    with pytest.raises(ValueError, match=r"unknown controller 'pid'; known: \['generated-c', 'impedance', 'normal-force'\]"):
+        loop_make_controller("pid", planar_two_wheel())
+    assert loop_make_controller("impedance", planar_two_wheel()).name == "impedance"

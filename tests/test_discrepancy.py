@@ -102,7 +102,7 @@ def _simulate(tmp_path_factory, name, meta=None, base=None, **sections) -> Log:
     """Simulate ``base`` (default BASE) with ``sections`` changed; ``meta`` overrides metadata
     keys of the log (what the experimenter believes: a nominal mass, a level surface, a board's
     stiffness), so that the data plant hides the difference."""
-    from symslide.sim.runner import simulate
+    from symslide.loop.python import simulate
     from symslide.sim.scenario import scenario_from_dict
 
     raw = copy.deepcopy(BASE if base is None else base)

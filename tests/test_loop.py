@@ -1,4 +1,4 @@
-"""The compiled closed loop (symslide.loop) against the Python backend (symslide.sim.runner).
+"""The compiled closed loop (symslide.loop) against the Python backend (symslide.loop.python).
 
 The Python backend here steps the compiled plant (``plant="compiled"``): the plant's own step is
 checked against the Python plant in test_compiled_plant.py (to round-off per step; in closed

@@ -269,7 +269,7 @@ def test_interface_and_errors():
 
 
 def test_paper_a_runs_closed_loop_in_the_mujoco_peer():
-    from symslide.sim.runner import build_loop, simulate
+    from symslide.loop.python import build_loop, simulate
     from symslide.sim.scenario import load_scenario
 
     sc = load_scenario("paper-a")

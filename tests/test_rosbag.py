@@ -412,7 +412,7 @@ def test_missing_bag_and_mapping_files(tmp_path):
 def test_simulated_log_through_a_bag_is_accepted_by_discrepancy(tmp_path):
     """A simulated flight, written as a ROS 2 bag and imported back, goes through the model-gap workflow."""
     from symslide.cli import main
-    from symslide.sim.runner import simulate
+    from symslide.loop.python import simulate
     from symslide.sim.scenario import scenario_from_dict
 
     raw = {"scenario": {"name": "bagged", "model": "planar", "duration": 5.0, "dt": 5e-4, "seed": 3},

@@ -7,7 +7,7 @@ from symslide.control import Controller, ControlOutput
 from symslide.io import read_log, write_log
 from symslide.sim import contact as contact_module
 from symslide.sim.lcp import LCPError
-from symslide.sim.runner import simulate
+from symslide.loop.python import simulate
 from symslide.sim.scenario import PRESET_NAMES, ScenarioError, load_scenario, scenario_from_dict
 
 
@@ -113,7 +113,7 @@ def test_solver_failure_is_reported_with_step_and_data(monkeypatch):
 def test_injected_uncertainty_shows_up_in_the_true_push():
     """f_Z^sim = f_Z - F_unc,z: the force loop regulates the estimate, so the true push is short
     by the injected axial error (the paper's Sec. Simulator Setup)."""
-    from symslide.sim.runner import build_loop
+    from symslide.loop.python import build_loop
 
     sc = load_scenario("paper-a").replace(uncertainty={"source": "constant", "bias": [0, 0, 2.0, 0, 0, 0]})
     result = simulate(sc, duration=3.0)
@@ -124,7 +124,7 @@ def test_injected_uncertainty_shows_up_in_the_true_push():
 
 
 def test_identified_uncertainty_replays_from_the_push_and_scales():
-    from symslide.sim.runner import build_loop
+    from symslide.loop.python import build_loop
 
     sc = load_scenario("paper-d")
     base = build_loop(sc).lowlevel.uncertainty

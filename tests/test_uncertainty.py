@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from symslide.io.log import Log, LogError, read_log
 from symslide.sim.lowlevel import WrenchUncertainty
-from symslide.sim.runner import _read_series  # the reader behind the scenario key uncertainty.file
+from symslide.loop.python import _read_series  # the reader behind the scenario key uncertainty.file
 from symslide.sim.sensors import FTSensor
 from symslide.studies import STUDIES
 from symslide.studies.force_angle import default_log_path

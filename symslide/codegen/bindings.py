@@ -17,7 +17,7 @@ from ..control.base import ControlOutput, Controller, Measurements
 from ..control.gains import Gains
 from ..geometry import EndEffector
 from ..model.compiled import CompilerNotFoundError, cache_dir, compiler_command
-from ..sim.plant import Vehicle
+from ..vocabulary import Vehicle
 from . import generator, layout
 from .layout import MAX_WHEELS, MEASUREMENTS, OUTPUTS, PARAMS
 

@@ -53,8 +53,7 @@ def recorded_measurements(scenario: str = "paper-3wheel", duration: float = 4.0,
     The run covers approach (free flight), touchdown (tip-over and recovery) and the push
     (full contact), so the cost is that of the modes the controller meets.
     """
-    from ..control import make_controller
-    from ..sim.runner import simulate
+    from ..loop.python import make_controller, simulate
     from ..sim.scenario import load_scenario
 
     sc = load_scenario(scenario)

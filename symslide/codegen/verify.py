@@ -196,7 +196,7 @@ def closed_loop(scenario: str, plant: str, duration: float | None = CLOSED_LOOP_
     ``library`` (a loaded :class:`~symslide.codegen.bindings.ControllerLibrary`) or ``directory``
     (a generated folder) selects the C; default: generated in memory from the current model.
     """
-    from ..sim.runner import simulate
+    from ..loop.python import simulate
     from ..sim.scenario import load_scenario
     from .bindings import GeneratedController, load_library
 

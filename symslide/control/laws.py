@@ -6,30 +6,19 @@ measurements to its inputs and its outputs back (the shell: state, sanitizing, c
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from .. import model
 from ..errors import InputError
 from ..geometry import EndEffector
-from ..sim.plant import Vehicle
+from ..vocabulary import Vehicle, planar_angle, planar_quaternion
 from .base import ControlOutput, Controller, Measurements
 from .gains import Gains
 
+# planar_angle and planar_quaternion (the planar conventions) live in symslide.vocabulary;
+# re-exported here.
 __all__ = ["NormalForceController", "ImpedanceController", "CONTROLLERS", "make_controller",
            "planar_angle", "planar_quaternion"]
-
-
-def planar_angle(quat) -> float:
-    """Planar body angle (about -y) of a quaternion that rotates about y only."""
-    w, _, y, _ = np.asarray(quat, dtype=float)
-    # libm's atan2 (math), as the generated C calls it: numpy's may use other (SIMD) variants.
-    return float(-2.0 * math.atan2(float(y), float(w)))
-
-
-def planar_quaternion(theta: float) -> np.ndarray:
-    return np.array([np.cos(theta / 2), 0.0, -np.sin(theta / 2), 0.0])
 
 
 class _Derived(Controller):
@@ -139,13 +128,19 @@ CONTROLLERS = {"normal-force": NormalForceController, "impedance": ImpedanceCont
 
 def make_controller(name: str, geometry: EndEffector, vehicle: Vehicle = Vehicle(), gains: Gains = Gains(),
                     rate_hz: float = 100.0) -> Controller:
-    if name == "generated-c":  # the generated C controller (symslide.codegen), built on first use
-        from ..codegen.bindings import GeneratedController
+    """The controller block ``name`` (a key of :data:`CONTROLLERS`).
 
-        return GeneratedController(geometry, vehicle, gains, rate_hz)
+    The generated C controller (``generated-c``) is not built here: it lives in
+    :mod:`symslide.codegen`, a layer this one does not import; the closed loop resolves it
+    (:func:`symslide.loop.make_controller`).
+    """
     try:
         cls = CONTROLLERS[name]
     except KeyError:
-        known = sorted([*CONTROLLERS, "generated-c"])
-        raise ValueError(f"controller.name: unknown controller {name!r}; known: {known}") from None
+        if name == "generated-c":
+            raise ValueError("controller.name: 'generated-c' (the generated C controller) is built by "
+                             "symslide.loop.make_controller, above symslide.codegen; symslide.control "
+                             f"builds {sorted(CONTROLLERS)}") from None
+        raise ValueError(f"controller.name: unknown controller {name!r}; known: {sorted(CONTROLLERS)} "
+                         "(and 'generated-c', through symslide.loop.make_controller)") from None
     return cls(geometry, vehicle, gains, rate_hz)

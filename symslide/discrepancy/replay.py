@@ -30,7 +30,7 @@ derived model, nothing re-derived here):
   gravity difference is applied the same way through G of the derived model.
 
 :func:`closed_loop` re-simulates the whole log with the configured controller driven by the
-logged references, through the simulator's own blocks (:func:`symslide.sim.runner.build_loop`).
+logged references, through the simulator's own blocks (:func:`symslide.loop.python.build_loop`).
 """
 
 from __future__ import annotations
@@ -574,9 +574,9 @@ def closed_loop(log: Log, config: ModelConfig, t_end: float | None = None):
     produces (the simulator has no block for them). Returns the simulated log (the log format).
     """
     from ..control import Measurements
-    from ..sim.lowlevel import from_planar, to_planar
+    from ..loop.python import build_loop, make_log, record_sample
     from ..sim.plant import SimulationError
-    from ..sim.runner import _make_log, _record, build_loop
+    from ..vocabulary import from_planar, to_planar
 
     sc = config.scenario()
     loop = build_loop(sc, plant="compiled")
@@ -603,7 +603,7 @@ def closed_loop(log: Log, config: ModelConfig, t_end: float | None = None):
     cmd6, est6, reading, info = np.zeros(6), np.zeros(6), np.zeros(sc.geometry.n_wheels), None
     error = None
 
-    class _Ref:  # what runner._record reads of a reference sample
+    class _Ref:  # what loop.python.record_sample reads of a reference sample
         pass
 
     for k in range(n_rows * every):
@@ -622,7 +622,7 @@ def closed_loop(log: Log, config: ModelConfig, t_end: float | None = None):
                                 ref_force=ref.push_force)
             out = loop.controller(meas)
             cmd6 = np.asarray(out.wrench, dtype=float)
-            _record(rows, loop, t[0] + tk, x, cmd6, est6, reading, ref, out, info, sc.geometry.n_wheels)
+            record_sample(rows, loop, t[0] + tk, x, cmd6, est6, reading, ref, out, info, sc.geometry.n_wheels)
         applied6 = loop.lowlevel.step(cmd6, tk) * scale + bias
         cmd_plant = to_planar(cmd6) if planar else cmd6
         try:
@@ -637,14 +637,14 @@ def closed_loop(log: Log, config: ModelConfig, t_end: float | None = None):
         if not np.all(np.isfinite(x)):
             error = f"step {k}: the state became non-finite"
             break
-    sim = _make_log(rows, sc, loop)
+    sim = make_log(rows, sc, loop.controller.name, loop.controller.rate_hz)
     return sim, error
 
 
 def _reference_attitude(log: Log) -> np.ndarray:
     """The attitude reference: facing the surface (its normal from the metadata, or the mean
     attitude of the log's in-contact samples when the log has no surface)."""
-    from ..sim.plant import quaternion_from_rotation
+    from ..vocabulary import quaternion_from_rotation
 
     q = log.quaternion()
     if "surface" in log.meta:

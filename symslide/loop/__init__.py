@@ -2,17 +2,18 @@
 
 ``simulate(sc, backend="compiled")`` runs one scenario; ``simulate_batch(scenarios)`` many, on
 the compiled loop across threads (:mod:`symslide.loop.compiled`). The Python backend is
-:func:`symslide.sim.runner.simulate`, the reference both are tested against.
+:func:`symslide.loop.python.simulate`, the reference both are tested against.
 """
 
 from __future__ import annotations
 
-from ..sim.runner import SimulationResult
-from ..sim.runner import simulate as simulate_python
 from ..sim.scenario import Scenario
 from .compiled import CompiledLoop, kernel_key, simulate_batch
+from .python import SimulationResult, make_controller
+from .python import simulate as simulate_python
 
-__all__ = ["BACKENDS", "simulate", "simulate_batch", "CompiledLoop", "kernel_key"]
+__all__ = ["BACKENDS", "simulate", "simulate_batch", "simulate_python", "make_controller", "SimulationResult",
+           "CompiledLoop", "kernel_key"]
 
 #: The closed-loop backends.
 BACKENDS = ("compiled", "python")
@@ -27,7 +28,7 @@ def simulate(sc: Scenario, backend: str = "compiled", controller: str | None = N
     sc : Scenario
     backend : {"compiled", "python"}
         ``compiled``: the whole loop in C (:class:`CompiledLoop`); ``python``: the Python blocks
-        (:func:`symslide.sim.runner.simulate`), with ``plant`` ``symslide`` (the Python plant),
+        (:func:`symslide.loop.python.simulate`), with ``plant`` ``symslide`` (the Python plant),
         ``compiled`` (its C step) or ``mujoco``.
     controller : str, optional
         Overrides the scenario's controller (``normal-force``, ``impedance``; ``generated-c``

@@ -1,4 +1,4 @@
-"""The closed loop compiled: every block of :func:`symslide.sim.runner.simulate` in C, a batch of
+"""The closed loop compiled: every block of :func:`symslide.loop.python.simulate` in C, a batch of
 independent scenarios stepped across threads.
 
 One library per (model kind, number of wheels, friction directions), built once per machine and
@@ -11,7 +11,7 @@ the uncertainty (constant, series or the bounded random walk's grid), the initia
 the reference. The sensors draw the counter-based noise of :mod:`symslide.sim.noise`, so a
 seeded run is the run of the Python backend, to round-off.
 
-Results come back as :class:`~symslide.sim.runner.SimulationResult` per scenario (the log
+Results come back as :class:`~symslide.loop.python.SimulationResult` per scenario (the log
 format and the same summary); a failing instance ends with its error (step, state, problem data)
 and does not stop the others.
 """
@@ -30,11 +30,12 @@ import numpy as np
 from .. import model
 from ..codegen import generator, layout
 from ..sim.compiled_plant import MAX_WHEELS, PlantKernel
-from ..sim.plant import PlanarPlant, SpatialPlant, quaternion_from_rotation
+from ..sim.plant import PlanarPlant, SpatialPlant
 from ..sim.noise import stream_key
 from ..sim.reference import surface_frame
-from ..sim.runner import SimulationResult, build_blocks, initial_state, log_rows, make_result
 from ..sim.scenario import Scenario, ScenarioError
+from ..vocabulary import quaternion_from_rotation
+from .python import SimulationResult, build_blocks, initial_state, log_rows, make_result
 
 __all__ = ["CompiledLoop", "simulate_batch", "MAX_DELAY_STEPS", "MAX_SLIDE_SEGMENTS"]
 

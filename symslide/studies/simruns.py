@@ -11,7 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..sim.runner import simulate
+from ..loop.python import simulate
 from ..sim.scenario import Scenario
 from ..stability import planar_contact_condition
 

@@ -1,6 +1,12 @@
-"""The closed loop: plant at the plant rate, controller at its own rate with zero-order hold, logged.
+"""The closed loop's Python backend: plant at the plant rate, controller at its own rate with
+zero-order hold, logged (the reference the compiled backend, :mod:`symslide.loop.compiled`, is
+tested against).
 
-The caller wires the blocks; this module only does what every simulation shares:
+It sits in the loop layer, above the plant, blocks, controllers and codegen it wires: the
+scenario's identified uncertainty (``source = "identified"``, :mod:`symslide.uncertainty`) and
+the generated C controller (``generated-c``, :mod:`symslide.codegen`) are resolved here, so
+neither ``symslide.sim`` nor ``symslide.control`` imports them. The caller wires the blocks;
+this module only does what every simulation shares:
 
     reference ─► controller ─(ZOH)─► low-level system ─► plant ─► sensors ─► controller
 
@@ -17,21 +23,26 @@ from pathlib import Path
 
 import numpy as np
 
-from ..control import Controller, Measurements, make_controller
-from ..control.laws import planar_angle, planar_quaternion
+from .. import control
+from ..control import CONTROLLERS, Controller, Gains, Measurements
+from ..geometry import EndEffector
 from ..io.log import Log
+from ..sim.lowlevel import ActuatorModel, LowLevelSystem, WrenchUncertainty, all_axes, planar_axes
+from ..sim.plant import PlanarPlant, SimulationError, SpatialPlant, rotation
+from ..sim.scenario import Scenario, ScenarioError
+from ..sim.sensors import FTSensor, MomentumObserver, PressureSensors
 from ..stability import flag_intervals
-from .lowlevel import ActuatorModel, LowLevelSystem, WrenchUncertainty, all_axes, from_planar, planar_axes, to_planar
-from .plant import PlanarPlant, SimulationError, SpatialPlant, quaternion_from_rotation, rotation
-from .scenario import Scenario, ScenarioError
-from .sensors import FTSensor, MomentumObserver, PressureSensors
+from ..vocabulary import Vehicle, from_planar, planar_angle, planar_quaternion, quaternion_from_rotation, to_planar
 
 __all__ = ["ClosedLoop", "Blocks", "SimulationResult", "simulate", "build_loop", "build_blocks", "initial_state",
-           "make_log", "log_rows", "tipover_summary"]
+           "make_controller", "record_sample", "make_log", "log_rows", "tipover_summary"]
 
 
 @dataclass
 class SimulationResult:
+    """One closed-loop run (either backend): its log (the log format), its summary
+    (:func:`tipover_summary` plus run data) and the error that ended it early, if any."""
+
     log: Log
     summary: dict
     error: str | None = None
@@ -172,21 +183,41 @@ def build_loop(sc: Scenario, controller: Controller | str | None = None, plant: 
         p = cls(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
     elif plant == "compiled":
         # The same plant, its step generated and compiled (same results to round-off).
-        from .compiled_plant import CompiledPlanarPlant, CompiledSpatialPlant
+        from ..sim.compiled_plant import CompiledPlanarPlant, CompiledSpatialPlant
 
         cls = CompiledPlanarPlant if sc.model == "planar" else CompiledSpatialPlant
         p = cls(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
     elif plant == "mujoco":
         if sc.model == "planar":
-            from .mujoco_planar import MujocoPlanarPlant as cls
+            from ..sim.mujoco_planar import MujocoPlanarPlant as cls
         else:
-            from .mujoco_peer import MujocoPlant as cls
+            from ..sim.mujoco_peer import MujocoPlant as cls
 
         p = cls(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
     else:
         raise ScenarioError(f"plant: expected 'symslide', 'compiled' or 'mujoco', got {plant!r}")
     b = build_blocks(sc, controller)
     return ClosedLoop(sc, p, b.controller, b.lowlevel, b.pressure, b.ft, b.observer)
+
+
+def make_controller(name: str, geometry: EndEffector, vehicle: Vehicle = Vehicle(), gains: Gains = Gains(),
+                    rate_hz: float = 100.0) -> Controller:
+    """The controller block ``name``: a block of :mod:`symslide.control` (``normal-force``,
+    ``impedance``) or the generated C controller of :mod:`symslide.codegen` (``generated-c``,
+    built on first use).
+
+    The closed loop resolves ``generated-c``, not :func:`symslide.control.make_controller`: the
+    loop sits above both the controllers and the generated code, and the controllers do not
+    import codegen.
+    """
+    if name == "generated-c":
+        from ..codegen.bindings import GeneratedController
+
+        return GeneratedController(geometry, vehicle, gains, rate_hz)
+    if name not in CONTROLLERS:
+        known = sorted([*CONTROLLERS, "generated-c"])
+        raise ValueError(f"controller.name: unknown controller {name!r}; known: {known}")
+    return control.make_controller(name, geometry, vehicle, gains, rate_hz)
 
 
 def build_blocks(sc: Scenario, controller: Controller | str | None = None) -> Blocks:
@@ -250,7 +281,7 @@ def simulate(sc: Scenario, controller: Controller | str | None = None, plant: st
                                 ref_force=ref.push_force)
             out = loop.controller(meas)
             cmd6 = np.asarray(out.wrench, dtype=float)
-            _record(rows, loop, t, x, cmd6, est6, reading, ref, out, info, n)
+            record_sample(rows, loop, t, x, cmd6, est6, reading, ref, out, info, n)
             if bar is not None:
                 bar.update(every)
         applied6 = loop.lowlevel.step(cmd6, t)
@@ -299,7 +330,15 @@ def _progress(total: int, name: str):
     return tqdm(total=total, desc=name, unit="step", unit_scale=True, leave=False)
 
 
-def _record(rows, loop: ClosedLoop, t, x, cmd6, est6, reading, ref, out, info, n) -> None:
+def record_sample(rows: dict, loop: ClosedLoop, t: float, x, cmd6, est6, reading, ref, out, info, n: int) -> None:
+    """Append one controller tick to ``rows`` (name -> values, the order of :func:`log_rows`).
+
+    ``x`` is the plant state, ``cmd6`` / ``est6`` the commanded and observed wrenches (spatial,
+    in B), ``reading`` the pressure readings, ``ref`` the reference sample (``position``,
+    ``velocity``, ``acceleration``, ``push_force``), ``out`` the controller's output (its
+    ``contact_mask``), ``info`` the last plant step's :class:`~symslide.sim.plant.StepInfo` (None
+    before the first step) and ``n`` the wheel count. :func:`make_log` turns the rows into a log.
+    """
     p, q, v, w = loop.spatial_state(x)
     ft = loop.ft.measure(info) if info is not None else np.zeros(6)
     true_fn = info.normal_forces if info is not None else np.zeros(n)
@@ -325,10 +364,6 @@ def _record(rows, loop: ClosedLoop, t, x, cmd6, est6, reading, ref, out, info, n
         rows.setdefault(f"ref_{name}", []).append(float(val))
     rows.setdefault("ref_fz", []).append(float(ref.push_force))
     rows.setdefault("contact_mask", []).append(int(out.contact_mask))
-
-
-def _make_log(rows, sc: Scenario, loop: ClosedLoop) -> Log:
-    return make_log(rows, sc, loop.controller.name, loop.controller.rate_hz)
 
 
 #: Column groups of a simulated log, in the order the rows are recorded: name, components.
