@@ -50,6 +50,13 @@ def _write_json(path: str | None, payload: dict[str, Any]) -> None:
     write_json(path, payload)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with a bad option or value as one stderr line (not the usage block), exit 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
 # --- option values -------------------------------------------------------------------------
 def _number(kind: type, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False):
     """An argparse ``type``: a finite ``kind`` in [lo, hi] (or (lo, hi] with lo_open)."""
@@ -469,7 +476,7 @@ def cmd_discrepancy(args: argparse.Namespace) -> int:
 
 # --- parser ------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="symslide",
         description="Contact dynamics, tip-over analysis and normal-force control for "
                     "push-and-slide aerial robots with non-actuated wheels.",
@@ -477,7 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", default=False,
                         help="show the traceback of a failure (also SYMSLIDE_DEBUG=1)")
     # --debug also after the command; SUPPRESS keeps a subcommand from resetting the top-level value.
-    common = argparse.ArgumentParser(add_help=False)
+    common = _Parser(add_help=False)
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="show the traceback of a failure (also SYMSLIDE_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -153,6 +153,7 @@ def test_bad_input_is_one_line_and_changes_nothing(work, capsys, line, code, nee
     assert "Traceback" not in err
     errors = [ln for ln in err.splitlines() if ": error: " in ln]
     assert len(errors) == 1, err
+    assert not [ln for ln in err.splitlines() if ": warning: " not in ln and ": error: " not in ln], err  # no usage
     for needle in needles:
         assert needle in errors[0], (needle, err)
     after = _snapshot(work)
