@@ -242,6 +242,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.json:
         check_output_file(args.json, "--json", inputs=[scenario_file, args.out])
     scenario = load_scenario(args.scenario)
+    period = 1.0 / scenario.controller_rate_hz
+    if args.duration is not None and args.duration < period:
+        raise CliError(f"--duration {args.duration:g}: shorter than one control period of {scenario.name} "
+                       f"({period:g} s): the log would have no rows")
     result = simulate(scenario, backend=backend, controller=args.controller, plant=args.plant or "symslide",
                       progress=not args.quiet, duration=args.duration)
     if args.out:
@@ -325,9 +329,15 @@ def cmd_codegen(args: argparse.Namespace) -> int:
 
 # --- studies -----------------------------------------------------------------------------
 def _check_log_in(path: str | None, option: str = "--log") -> None:
-    if path and not Path(path).exists() and not Path(path).with_suffix(".csv").exists() \
+    """Read and check a study's log before the studies start (its errors name file, row, column)."""
+    if not path:
+        return
+    if not Path(path).exists() and not Path(path).with_suffix(".csv").exists() \
             and not Path(path).with_suffix(".parquet").exists():
         raise CliError(f"{option} {path}: no such file")
+    from .io import read_log
+
+    _log_input_checks(read_log(path), str(path))
 
 
 def cmd_study(args: argparse.Namespace) -> int:

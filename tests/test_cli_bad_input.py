@@ -81,6 +81,7 @@ def work(tmp_path, monkeypatch):
     (tmp_path / "w100.toml").write_text(PAPER_3.read_text().replace(
         'preset = "3-wheel"', f'preset = "3-wheel"\nwheel_angles_deg = [{angles}]'))
     (tmp_path / "spec.toml").write_text("[campaign]\nname = 'x'\n")
+    (tmp_path / "bin.toml").write_bytes(b"\xff\xfe[scenario]\n")
     return tmp_path
 
 
@@ -135,6 +136,12 @@ CASES = [
     ("simulate infmass.toml --quiet", 2, ["infmass.toml", "vehicle.mass", "finite"]),
     ("simulate w100.toml --quiet --duration 0.01", 2, ["100"]),  # which layer refuses depends on the backend
     ("simulate no-such-preset", 2, ["no-such-preset", "presets"]),
+    ("simulate bin.toml", 2, ["bin.toml", "not UTF-8"]),
+    ("simulate adir", 2, ["adir", "is a folder"]),
+    ("discrepancy log.csv --model bin.toml --quick", 2, ["bin.toml", "not UTF-8"]),
+    ("simulate paper-d --duration 1e-9 --quiet", 2, ["--duration 1e-09", "shorter than one control period"]),
+    ("study force-angle --quick --out s --log huge.csv", 2, ["huge.csv", "row 5", "cmd_fz"]),
+    ("reproduce --quick --out r --log huge.csv", 2, ["huge.csv", "row 5", "cmd_fz"]),
 ]
 
 

@@ -181,9 +181,13 @@ def load_config(path: str | Path) -> ModelConfig:
             return ModelConfig(copy.deepcopy(sc.raw), sc.source)
         raise DiscrepancyError(f"--model {path}: no such file or scenario preset")
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise DiscrepancyError(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise DiscrepancyError(f"{path}: not UTF-8 text (TOML is UTF-8) at byte {exc.start}") from None
+    except IsADirectoryError:
+        raise DiscrepancyError(f"--model {path}: is a folder, expected a TOML file") from None
     cfg = ModelConfig(raw, str(path))
     cfg.scenario()  # validates, naming the file and key
     return cfg
