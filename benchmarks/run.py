@@ -548,7 +548,7 @@ def closed_loop_steps_per_s(args) -> list[Result]:
     _notes["closed_loop_batch"] = f"{B} instances x {duration} s (seeds 0..{B - 1}), {threads} threads"
     _notes["closed_loop_setup_ms_per_instance"] = 1e3 * setup
     return [
-        Result("closed_loop_steps_per_s", rate, "steps/s", "the Python closed loop (sim.runner.simulate)", rate_py,
+        Result("closed_loop_steps_per_s", rate, "steps/s", "the Python closed loop (loop.python.simulate)", rate_py,
                rate / rate_py, ">= 1e6 plant steps/s, 2 cores, batched"),
         Result("closed_loop_vs_mujoco_rollout", rate / peer_rate if peer_rate else float("nan"), "x", peer, peer_rate,
                rate / peer_rate if peer_rate else None, ">= 1 (our loop with controller and sensors vs MuJoCo's plant)"),

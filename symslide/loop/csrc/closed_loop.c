@@ -1,4 +1,4 @@
-/* symslide compiled closed loop: symslide.sim.runner.simulate, step for step, for a batch of
+/* symslide compiled closed loop: symslide.loop.python.simulate, step for step, for a batch of
  * independent instances on POSIX threads.
  *
  *   reference -> controller (every CL_EVERY plant steps, zero-order hold) -> low-level system
