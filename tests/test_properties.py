@@ -398,3 +398,36 @@ def test_strict_json_nulls_and_lists_every_non_finite_value(payload):
             assert _resolve(doc, pointer) is None
     else:
         assert "non_finite" not in doc
+
+
+# --- geometry and in-memory logs ----------------------------------------------------------------
+GEOMETRY_VALUES = (st.floats(allow_nan=True, allow_infinity=True) | st.integers(-5, 5) | st.text(max_size=3)
+                   | st.lists(st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=2), max_size=7))
+
+
+@FAST
+@given(key=st.sampled_from(["wheel_distance", "tip_height", "wheel_angles_deg", "ft_offset", "wheel_radius",
+                            "rolling_angles_deg"]), value=GEOMETRY_VALUES)
+def test_an_end_effector_is_valid_or_a_geometry_error(key, value):
+    from symslide.geometry import EndEffector, GeometryError
+
+    kw = {"wheel_distance": 0.084, "tip_height": 0.3, "wheel_angles_deg": (90.0, 210.0, 330.0), key: value}
+    try:
+        ee = EndEffector(**kw)
+    except GeometryError as exc:
+        assert key in str(exc) or "wheel" in str(exc) or "points" in str(exc), exc
+        return
+    assert np.all(np.isfinite(ee.contact_points)) and ee.wheel_distance > 0 and ee.tip_height > 0
+
+
+@FAST
+@given(column=st.sampled_from(["t", "pos_x", "quat_w", "cmd_fz", "fn_1"]), row=st.integers(0, 4),
+       value=st.sampled_from([math.nan, math.inf, -math.inf]))
+def test_write_log_refuses_non_finite_data_and_writes_nothing(column, row, value):
+    log = _read("\n".join(_LINES[:6]) + "\n")
+    data = {k: np.array(v, dtype=float) for k, v in log.data.items()}
+    data[column][row] = value
+    with tempfile.TemporaryDirectory() as d:
+        with pytest.raises(LogError, match=column):
+            write_log((log.meta, data), Path(d) / "z.csv")
+        assert list(Path(d).iterdir()) == []
