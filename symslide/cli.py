@@ -151,7 +151,7 @@ def cmd_stability(args: argparse.Namespace) -> int:
     if args.json:
         check_output_file(args.json, "--json", inputs=[args.log])
     if args.figure:
-        check_output_file(args.figure, "--figure", suffixes=FIGURE_SUFFIXES, inputs=[args.log])
+        check_output_file(args.figure, "--figure", suffixes=FIGURE_SUFFIXES, inputs=[args.log, args.json])
     log = read_log(args.log)
     _log_input_checks(log, str(args.log))
     geometry = log.geometry
@@ -663,7 +663,12 @@ def _failure(exc: BaseException) -> tuple[int, str]:
     if isinstance(exc, OSError):
         reason = exc.strerror or str(exc)
         names = [n for n in (exc.filename, getattr(exc, "filename2", None)) if n]
-        return EXIT_BAD_INPUT, (f"{' -> '.join(map(str, names))}: {reason}" if names else reason)
+        # A path that is missing, of the wrong kind or not permitted is bad input; a full disk or an
+        # I/O error is the run failing.
+        bad_path = isinstance(exc, (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError,
+                                    FileExistsError))
+        return (EXIT_BAD_INPUT if bad_path else EXIT_RUN_FAILED), (
+            f"{' -> '.join(map(str, names))}: {reason}" if names else reason)
     if isinstance(exc, KeyError):
         # Legacy library errors: a KeyError's str() is the repr of its argument.
         return EXIT_BAD_INPUT, str(exc.args[0]) if exc.args else "missing key"

@@ -93,6 +93,7 @@ CASES = [
     ("stability log.csv --json /sys/x.json", 2, ["--json /sys/x.json", "cannot create files in /sys"]),
     ("stability log.csv --json log.csv", 2, ["--json log.csv", "refusing to overwrite"]),
     ("stability log.csv --figure alpha.txt", 2, ["--figure alpha.txt", "extension"]),
+    ("stability log.csv --json a.png --figure a.png", 2, ["--figure a.png", "refusing to overwrite"]),
     ("codegen --out afile", 2, ["--out afile", "is a file"]),
     ("codegen --out cg", 2, ["--out cg", "did not write", "Makefile", "--force"]),
     ("codegen --out new --wheels 9", 2, ["--wheels", "n_wheels"]),
@@ -216,9 +217,10 @@ def _compiler_missing():
     (_simulation_error, 1, "the simulation failed: step 12"),
     (_compiler_missing, 1, "no C compiler"),
     (lambda: PermissionError(13, "Permission denied", "/x/out.json"), 2, "/x/out.json: Permission denied"),
+    (lambda: OSError(28, "No space left on device", "/x/big.csv"), 1, "/x/big.csv: No space left on device"),
     (lambda: np.linalg.LinAlgError("SVD did not converge"), 1, "SVD did not converge"),
     (lambda: TypeError("unsupported operand"), 1, "internal error (TypeError: unsupported operand)"),
-], ids=["ctrl-c", "simulation", "compiler", "oserror", "linalg", "bug"])
+], ids=["ctrl-c", "simulation", "compiler", "oserror", "disk-full", "linalg", "bug"])
 def test_failures_become_exit_codes_without_traceback(work, monkeypatch, capsys, make_exc, code, needle):
     _stub(monkeypatch, make_exc())
     assert main(["stability", "log.csv"]) == code
