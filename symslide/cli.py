@@ -27,7 +27,7 @@ from .errors import (EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_RUN_FAILED, InputErr
                      SymslideWarning)
 from .output import OutputFolder, check_output_dir, check_output_file, save_figure, write_json
 
-__all__ = ["main", "CliError"]
+__all__ = ["main", "CliError", "guarded"]
 
 DERIVATIONS = ("force_angle", "planar", "spatial", "control", "closed_loop")
 
@@ -702,20 +702,15 @@ def _one_line_warnings(prog: str, debug: bool) -> Iterator[None]:
         yield
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run one command; returns its exit code (0, 1 run failed, 2 bad input, 130 interrupted)."""
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:  # argparse: --help (0, re-raised) or a bad option (2, returned: one exit path)
-        if exc.code in (0, None):
-            raise
-        return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
-    debug = bool(getattr(args, "debug", False)) or os.environ.get("SYMSLIDE_DEBUG", "") not in ("", "0")
-    prog = f"symslide {args.command}"
+def guarded(prog: str, call, debug: bool = False) -> int:
+    """Run ``call()`` and turn what it raises into one stderr line and an exit code.
+
+    The one place expected failures become exit codes (``main`` and the thin study scripts of
+    ``studies/`` use it): 0 (or what ``call`` returns), 1 run failed, 2 bad input, 130 interrupted.
+    """
     with _one_line_warnings(prog, debug):
         try:
-            return int(args.func(args) or 0)
+            return int(call() or 0)
         except KeyboardInterrupt:
             if debug:
                 traceback.print_exc()
@@ -732,6 +727,23 @@ def main(argv: Sequence[str] | None = None) -> int:
                 traceback.print_exc()
             print(f"{prog}: error: {message if debug else _brief(message, 400)}", file=sys.stderr)
             return code
+
+
+def debug_requested(args: argparse.Namespace | None = None) -> bool:
+    """``--debug`` was given, or ``SYMSLIDE_DEBUG`` is set (not "0")."""
+    return bool(getattr(args, "debug", False)) or os.environ.get("SYMSLIDE_DEBUG", "") not in ("", "0")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; returns its exit code (0, 1 run failed, 2 bad input, 130 interrupted)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0, re-raised) or a bad option (2, returned: one exit path)
+        if exc.code in (0, None):
+            raise
+        return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
+    return guarded(f"symslide {args.command}", lambda: args.func(args), debug_requested(args))
 
 
 if __name__ == "__main__":

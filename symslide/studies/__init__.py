@@ -169,13 +169,19 @@ def script_main(name: str, argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="lower-resolution figures")
     parser.add_argument("--json", metavar="PATH", help="write the study's numbers here")
     args = parser.parse_args(argv)
-    try:
+
+    def run() -> int:
+        from symslide.output import check_output_file
+
+        if args.json:
+            check_output_file(args.json, "--json", inputs=[args.log])
         result = study.run(Path(args.out), log_path=Path(args.log) if args.log else None, quick=args.quick)
-    except (ValueError, KeyError, FileNotFoundError) as exc:
-        # Library errors (LogError, GeometryError) name the bad input; no traceback needed.
-        print(f"{name}: error: {exc}", file=sys.stderr)
-        return 2
-    if args.json:
-        write_json(Path(args.json), result)
-    print(f"{name}: {', '.join(result['figures'])} in {args.out}")
-    return 0
+        if args.json:
+            write_json(Path(args.json), result)
+        print(f"{name}: {', '.join(result['figures'])} in {args.out}")
+        return 0
+
+    from symslide.cli import debug_requested, guarded
+
+    # The CLI's one failure path: one line on stderr, exit 2 bad input / 1 failed / 130 interrupted.
+    return guarded(name, run, debug_requested())
