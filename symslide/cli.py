@@ -25,7 +25,7 @@ import numpy as np
 
 from .errors import (EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_RUN_FAILED, InputError, RunError, SymslideError,
                      SymslideWarning)
-from .output import OutputFolder, check_output_dir, check_output_file, save_figure, write_json
+from .output import OutputFolder, check_output_file, save_figure, write_json
 
 __all__ = ["main", "CliError", "guarded"]
 
@@ -121,7 +121,8 @@ def _log_input_checks(log, where: str) -> None:
 def cmd_derive(args: argparse.Namespace) -> int:
     from .symbolic.export import REPO
 
-    check_output_file(args.json, "--json") if args.json else None
+    if args.json:
+        check_output_file(args.json, "--json")
     folder = REPO / "derivations"
     if not folder.is_dir():
         raise CliError(
