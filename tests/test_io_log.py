@@ -161,6 +161,7 @@ def assert_bit_exact(a: Log, b: Log) -> None:
 
 
 @pytest.mark.parametrize("ext", ["csv", "parquet"])
+@pytest.mark.filterwarnings("ignore::symslide.errors.PlausibilityWarning")  # random logs: any magnitude
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(log=random_logs())
 def test_round_trip_is_bit_exact(tmp_path_factory, ext, log):
