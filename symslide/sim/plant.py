@@ -92,7 +92,10 @@ class _Packed:
             shape = (expr.size1(), expr.size2())
             self.layout.append((key, start, shape))
             start += shape[0] * shape[1]
-        self.fn = ca.Function(name, inputs, [ca.vertcat(*[ca.vec(e) for _, e in blocks])])
+        # Common subexpressions merged: the midpoint bias inlines the rigid body seven times, and
+        # its vehicle-only parts (an input) are the same each time (identical operations: the same
+        # numbers, about a sixth fewer instructions).
+        self.fn = ca.Function(name, inputs, [ca.vertcat(*[ca.vec(e) for _, e in blocks])], {"cse": True})
 
     def __call__(self, *args) -> dict[str, np.ndarray]:
         flat = np.asarray(self.fn(*args)).ravel()
