@@ -431,3 +431,41 @@ def test_write_log_refuses_non_finite_data_and_writes_nothing(column, row, value
         with pytest.raises(LogError, match=column):
             write_log((log.meta, data), Path(d) / "z.csv")
         assert list(Path(d).iterdir()) == []
+
+
+# --- the command line ---------------------------------------------------------------------------
+OPTION_TEXT = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.integers(-10**6, 10**6).map(str),
+    st.sampled_from(["nan", "-inf", "1e999", "0", "-0", "1e-320", "", "abc", "0x1p3", "1_0", " 2"]),
+)
+
+
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(option=st.sampled_from(["--delta-f", "--r-d-scale", "--h-scale"]), text=OPTION_TEXT)
+def test_stability_options_are_used_or_refused_by_name(option, text, capsys):
+    from symslide.cli import main
+
+    with tempfile.TemporaryDirectory() as d:
+        log = Path(d) / "small.csv"
+        log.write_text("\n".join(_LINES) + "\n")
+        (Path(d) / "small.meta.json").write_text(json.dumps(_META))
+        out = Path(d) / "s.json"
+        code = main(["stability", str(log), option, text, "--json", str(out)])
+        err = capsys.readouterr().err
+        assert "Traceback" not in err
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        usable = math.isfinite(value) and (value >= 0 if option == "--delta-f" else value > 0)
+        if code == 0:
+            assert usable, (text, err)  # only finite values in range are accepted
+            assert math.isfinite(_strict(out.read_text())["alpha_min"])
+        else:
+            assert code == 2 and not out.exists(), err
+            # refused by name: the option, or the geometry field an extreme scale breaks
+            assert option in err if not usable else any(k in err for k in ("wheel_distance", "tip_height",
+                                                                           "force_angle", "points")), err
+            assert len(err.strip().splitlines()) <= 3, err
