@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import stat
@@ -368,3 +369,13 @@ def test_json_to_a_stream_is_written_in_place(work, capsys):
     assert main(["stability", "log.csv", "--json", "/dev/stdout"]) == 0
     assert Path("/dev/stdout").is_symlink()
     assert not [n for n in {p.name for p in Path("/dev").iterdir()} - before if n.endswith(".tmp")]
+
+
+def test_a_study_result_nulls_and_flags_undefined_numbers(tmp_path):
+    from symslide.studies import Study
+
+    study = Study("x", "X", lambda out, log_path=None, quick=False: {"a": 1.0, "b": [math.nan, 2.0],
+                                                                     "c": {"d": math.inf}})
+    result = study.run(tmp_path)
+    assert result["b"][0] is None and result["c"]["d"] is None
+    assert result["non_finite"] == ["/b/0", "/c/d"]

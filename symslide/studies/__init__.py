@@ -37,8 +37,17 @@ class Study:
         """Run the study into ``out_dir``; return its numbers as plain JSON types."""
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        return jsonable(self.func(out_dir, log_path=None if log_path is None else Path(log_path),
-                                  quick=quick))
+        raw = self.func(out_dir, log_path=None if log_path is None else Path(log_path), quick=quick)
+        result = jsonable(raw)
+        try:  # strict JSON: an undefined number is null, and listed as such
+            from symslide.output import strict_json
+
+            replaced = strict_json(raw)[1]
+        except TypeError:
+            replaced = []
+        if replaced and isinstance(result, dict):
+            result["non_finite"] = sorted(set(replaced))
+        return result
 
 
 class StudyError(RunError):
