@@ -655,10 +655,10 @@ def _failure(exc: BaseException) -> tuple[int, str]:
     """The exit code and the one-line message of a failure."""
     from .sim.plant import SimulationError
 
+    if isinstance(exc, SimulationError):  # a RunError: exit 1
+        return EXIT_RUN_FAILED, f"the simulation failed: {exc}"
     if isinstance(exc, SymslideError):
         return exc.exit_code, str(exc)
-    if isinstance(exc, SimulationError):
-        return EXIT_RUN_FAILED, f"the simulation failed: {exc}"
     if isinstance(exc, np.linalg.LinAlgError):
         return EXIT_RUN_FAILED, f"a linear-algebra step failed: {exc}"
     if isinstance(exc, OSError):

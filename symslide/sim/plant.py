@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import model
+from ..errors import RunError
 from ..geometry import EndEffector
 from ..vocabulary import Vehicle, quaternion_from_rotation, shepperd_quaternion
 from .contact import MODES, ContactParams, ContactProblem, Surface
@@ -27,8 +28,9 @@ def rotation(quat) -> np.ndarray:
     return np.asarray(model.function("kinematics_spatial")(np.asarray(quat, float), np.zeros(6))[2])
 
 
-class SimulationError(RuntimeError):
-    """A step failed; the message names the step, the state and the solver's problem data."""
+class SimulationError(RunError):
+    """A step failed; the message names the step, the state and the solver's problem data (a
+    :class:`~symslide.errors.RunError`, so also a RuntimeError)."""
 
 
 @dataclass
