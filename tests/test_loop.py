@@ -26,14 +26,14 @@ TWIST = [f"vel_{c}" for c in "xyz"] + [f"omega_{c}" for c in "xyz"]
 
 
 def _agree(a, b, tol=1e-9):
-    """Pose within ``tol``; the twist within 10 tol (a rigid impact turns a round-off difference
-    in when a wheel touches into a larger one in the velocity jump, for that sample)."""
+    """The state (pose and twist) within ``tol``, the same contact-mask sequence, every other
+    column to round-off of its size, the same outcome."""
     assert a.error == b.error
     assert a.log.t.shape == b.log.t.shape
     for c in POSE:
         np.testing.assert_allclose(b.log.data[c], a.log.data[c], rtol=0, atol=tol, err_msg=c)
     for c in TWIST:
-        np.testing.assert_allclose(b.log.data[c], a.log.data[c], rtol=0, atol=10 * tol, err_msg=c)
+        np.testing.assert_allclose(b.log.data[c], a.log.data[c], rtol=0, atol=tol, err_msg=c)
     np.testing.assert_array_equal(b.log.data["contact_mask"], a.log.data["contact_mask"])
     for c in a.log.data:  # every other column (forces, sensors, commands) to round-off of its size
         scale = 1.0 + np.max(np.abs(a.log.data[c]))

@@ -72,12 +72,18 @@ class ClosedLoop:
             q = planar_quaternion(th)
             R = rotation(q)
             v_b = np.array([x[3], 0.0, x[4]])
-            return np.array([x[0], 0.0, x[1]]), q, R @ v_b, np.array([0.0, -x[5], 0.0])
+            return np.array([x[0], 0.0, x[1]]), q, _matvec(R, v_b), np.array([0.0, -x[5], 0.0])
         R = rotation(x[3:7])
-        return x[:3].copy(), x[3:7].copy(), R @ x[7:10], x[10:13].copy()
+        return x[:3].copy(), x[3:7].copy(), _matvec(R, x[7:10]), x[10:13].copy()
 
     def initial_state(self) -> np.ndarray:
         return initial_state(self.scenario)
+
+
+def _matvec(A, x) -> np.ndarray:
+    """A x summed left to right per row (as the compiled loop does; a BLAS matrix-vector
+    product may fuse or reorder the sums, which moves the last bit)."""
+    return (np.asarray(A, dtype=float) * np.asarray(x, dtype=float)).sum(axis=1)
 
 
 def initial_state(sc: Scenario) -> np.ndarray:

@@ -277,7 +277,8 @@ class MomentumObserver:
             nu = x[3:]
             J = np.asarray(v.inertia, dtype=float)
             M, Cv, G = self._rb(nu, x[2], v.mass, J[1, 1], r_c[[0, 2]], v.gravity)
-        return np.asarray(M) @ nu, np.asarray(Cv).ravel() + np.asarray(G).ravel()
+        # M nu summed left to right per row (a BLAS product may fuse or reorder: the last bit)
+        return (np.asarray(M) * nu).sum(axis=1), np.asarray(Cv).ravel() + np.asarray(G).ravel()
 
     def step(self, x, w_commanded) -> np.ndarray:
         """Estimate at the state ``x`` (step k), then account for ``w_commanded`` held over step k.
