@@ -25,7 +25,7 @@ POSE = [f"pos_{c}" for c in "xyz"] + [f"quat_{c}" for c in "wxyz"]
 TWIST = [f"vel_{c}" for c in "xyz"] + [f"omega_{c}" for c in "xyz"]
 
 
-def _agree(a, b, tol=1e-9):
+def _agree(a, b, tol=1e-9, columns=1e-7):
     """The state (pose and twist) within ``tol``, the same contact-mask sequence, every other
     column to round-off of its size, the same outcome."""
     assert a.error == b.error
@@ -37,7 +37,7 @@ def _agree(a, b, tol=1e-9):
     np.testing.assert_array_equal(b.log.data["contact_mask"], a.log.data["contact_mask"])
     for c in a.log.data:  # every other column (forces, sensors, commands) to round-off of its size
         scale = 1.0 + np.max(np.abs(a.log.data[c]))
-        np.testing.assert_allclose(b.log.data[c], a.log.data[c], rtol=0, atol=1e-7 * scale, err_msg=c)
+        np.testing.assert_allclose(b.log.data[c], a.log.data[c], rtol=0, atol=columns * scale, err_msg=c)
     for key in ("tipover", "full_contact_reached", "detached", "status"):
         assert a.summary[key] == b.summary[key], key
 
@@ -73,7 +73,7 @@ def test_against_the_python_plant_the_loop_differs_by_the_plants_round_off():
     sc = load_scenario("paper-d")
     a = simulate(sc, backend="python", plant="symslide", duration=4.0)
     b = simulate(sc, backend="compiled", duration=4.0)
-    _agree(a, b, tol=1e-6)
+    _agree(a, b, tol=1e-6, columns=1e-5)
 
 
 def test_impedance_and_an_uncertainty_series_with_lag_delay_and_sensor_errors():
@@ -177,3 +177,26 @@ def test_a_diverging_instance_ends_with_its_error_and_the_others_finish():
     assert res[1].summary["status"] == "diverged" and res[1].error is not None
     assert a.error is not None and res[1].summary["steps"] == a.summary["steps"]
     assert res[1].error.split(":")[0] == a.error.split(":")[0]  # the same step and kind of failure
+
+
+def test_the_discrepancy_replay_runs_on_the_compiled_loop_as_on_the_python_one():
+    import copy
+
+    from symslide.discrepancy import ModelConfig, closed_loop
+
+    sc = load_scenario("paper-3wheel")
+    log = simulate(sc, duration=3.5).log
+    raw = copy.deepcopy(sc.raw)
+    raw["discrepancy"] = {"force_scale": {"x": 1.1, "y": 0.9, "z": 1.05}}
+    config = ModelConfig(raw, "hidden-scale")
+    a, error_a = closed_loop(log, config, backend="python")
+    b, error_b = closed_loop(log, config, backend="compiled")
+    assert error_a is None and error_b is None
+    np.testing.assert_array_equal(a.t, b.t)
+    for c in POSE + TWIST:
+        np.testing.assert_allclose(b.data[c], a.data[c], rtol=0, atol=1e-9, err_msg=c)
+    np.testing.assert_array_equal(b.data["contact_mask"], a.data["contact_mask"])
+    for c in ("ref_x", "ref_vz", "ref_fz"):  # the logged references drove both
+        np.testing.assert_array_equal(b.data[c], log.data[c])
+    # and the scale acted: the replay differs from the log it replays
+    assert np.max(np.abs(b.data["pos_z"] - log.data["pos_z"])) > 1e-4

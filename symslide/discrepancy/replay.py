@@ -566,13 +566,17 @@ class WindowPredictor:
         return X
 
 
-def closed_loop(log: Log, config: ModelConfig, t_end: float | None = None):
+def closed_loop(log: Log, config: ModelConfig, t_end: float | None = None, backend: str = "compiled"):
     """Re-simulate the log in closed loop: the configured controller, driven by the logged
     references, from the logged initial state, through the simulator's blocks.
 
     The force-production scale and bias of ``config.extra`` act on the wrench the low level
-    produces (the simulator has no block for them). Returns the simulated log (the log format).
+    produces (the simulator has no block for them). ``backend``: ``compiled`` (the compiled
+    closed loop, :class:`symslide.loop.Replay`) or ``python`` (the Python blocks, the
+    reference). Returns the simulated log (the log format) and the error (None: completed).
     """
+    if backend not in ("compiled", "python"):
+        raise ValueError(f"backend: expected 'compiled' or 'python', got {backend!r}")
     from ..control import Measurements
     from ..loop.python import build_loop, make_log, record_sample
     from ..sim.plant import SimulationError
@@ -594,6 +598,16 @@ def closed_loop(log: Log, config: ModelConfig, t_end: float | None = None):
         raise DiscrepancyError(f"{log._where}: closed-loop replay needs the ref_x, ref_y, ref_z columns")
     ref_fz = log["ref_fz"] if "ref_fz" in log else np.zeros(len(t))
     q_ref = _reference_attitude(log)
+    if backend == "compiled":
+        from ..loop import CompiledLoop, Replay
+
+        zeros = np.zeros((len(t), 3))
+        table = np.column_stack([refs["p"], zeros if refs["v"] is None else refs["v"],
+                                 zeros if refs["a"] is None else refs["a"], ref_fz])[:n_rows]
+        replay = Replay(table, q_ref, log_state(log, np.array([0]), planar)[0], t0=float(t[0]),
+                        wrench_scale=scale, wrench_bias=bias)
+        res = CompiledLoop([sc], duration=n_rows * every * sc.dt, replays=[replay]).run()[0]
+        return res.log, res.error
     loop.controller.reset()
     loop.lowlevel.reset()
     loop.pressure.reset()

@@ -8,12 +8,12 @@ the compiled loop across threads (:mod:`symslide.loop.compiled`). The Python bac
 from __future__ import annotations
 
 from ..sim.scenario import Scenario
-from .compiled import CompiledLoop, kernel_key, simulate_batch
+from .compiled import CompiledLoop, Replay, kernel_key, simulate_batch
 from .python import SimulationResult, make_controller
 from .python import simulate as simulate_python
 
 __all__ = ["BACKENDS", "simulate", "simulate_batch", "simulate_python", "make_controller", "SimulationResult",
-           "CompiledLoop", "kernel_key"]
+           "CompiledLoop", "Replay", "kernel_key"]
 
 #: The closed-loop backends.
 BACKENDS = ("compiled", "python")

@@ -37,7 +37,7 @@ from ..sim.scenario import Scenario, ScenarioError
 from ..vocabulary import quaternion_from_rotation
 from .python import SimulationResult, build_blocks, initial_state, log_rows, make_result
 
-__all__ = ["CompiledLoop", "simulate_batch", "MAX_DELAY_STEPS", "MAX_SLIDE_SEGMENTS"]
+__all__ = ["CompiledLoop", "Replay", "simulate_batch", "MAX_DELAY_STEPS", "MAX_SLIDE_SEGMENTS"]
 
 CSRC = Path(__file__).resolve().parent / "csrc"
 MAX_DELAY_STEPS = 64  #: the C delay lines' length (actuator and pressure delays, plant steps)
@@ -59,6 +59,7 @@ def _fields(n_wheels: int, n_ctrl: int, n_p: int) -> list[tuple[str, int]]:
             ("P_GAIN", n), ("P_BIAS", n), ("P_FRAC", n), ("P_FLOOR", n), ("P_A", n), ("P_DELAY", 1), ("P_KEY", 2),
             ("FT_OFFSET", 1), ("FT_BIAS", 6), ("FT_NOISE", 6), ("FT_KEY", 2),
             ("OBS_KD", 1), ("OBS_BIAS", 6), ("OBS_NOISE", 6), ("OBS_KEY", 2), ("OBS_VEH", 11),
+            ("REF_KIND", 1), ("REF_TAB", 1), ("REF_LEN", 1), ("W_SCALE", 6), ("W_BIAS", 6), ("T0", 1),
             ("PLANT", n_p)]
 
 
@@ -172,6 +173,53 @@ class _Instance:
     every: int
     controller: str
     rate_hz: float
+    reference: np.ndarray | None = None
+
+
+@dataclass
+class Replay:
+    """An instance driven by a logged reference instead of its scenario's (the discrepancy
+    workflow's closed-loop replay).
+
+    Parameters
+    ----------
+    reference : (T, 10) array
+        Per controller tick: the position (3, W), velocity (3), acceleration (3) references and
+        the push force along z_B; the last row is held after T ticks.
+    ref_quaternion : (4,) array
+        The attitude reference B -> W (w, x, y, z).
+    x0 : array
+        The initial plant state.
+    t0 : float
+        Added to the recorded times (the log's first time stamp).
+    wrench_scale, wrench_bias : (6,) arrays
+        The wrench acting on the plant is (produced - uncertainty) * scale + bias (a force
+        production error the low level has no block for).
+    """
+
+    reference: np.ndarray
+    ref_quaternion: np.ndarray
+    x0: np.ndarray
+    t0: float = 0.0
+    wrench_scale: np.ndarray | None = None
+    wrench_bias: np.ndarray | None = None
+
+    def apply(self, inst: "_Instance", kern: "_LoopKernel") -> None:
+        Q, q = kern.Q, inst.q
+        ref = np.ascontiguousarray(self.reference, dtype=float)
+        if ref.ndim != 2 or ref.shape[1] != 10 or len(ref) == 0 or not np.all(np.isfinite(ref)):
+            raise ValueError(f"Replay.reference: expected a finite (T, 10) array, got shape {ref.shape}")
+        x0 = np.asarray(self.x0, dtype=float)
+        if x0.shape != (kern.n_x,) or not np.all(np.isfinite(x0)):
+            raise ValueError(f"Replay.x0: expected {kern.n_x} finite numbers, got shape {x0.shape}")
+        inst.reference, inst.x0 = ref, x0
+        q[Q["REF_KIND"]], q[Q["T0"]] = 1.0, float(self.t0)
+        q[Q["QREF"]:Q["QREF"] + 4] = np.asarray(self.ref_quaternion, dtype=float)
+        for name, value, default in (("W_SCALE", self.wrench_scale, 1.0), ("W_BIAS", self.wrench_bias, 0.0)):
+            v = np.full(6, default) if value is None else np.asarray(value, dtype=float)
+            if v.shape != (6,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"Replay.{name.lower()}: expected 6 finite numbers, got {value!r}")
+            q[Q[name]:Q[name] + 6] = v
 
 
 @dataclass
@@ -232,6 +280,7 @@ def _instance(sc: Scenario, kern: _LoopKernel, duration: float) -> _Instance:
         q[Q["U_CONST"]:Q["U_CONST"] + 6] = table["values"]
     q[Q["U_MASK"]:Q["U_MASK"] + 6], q[Q["U_SCALE"]:Q["U_SCALE"] + 6] = table["mask"], table["factor"]
     q[Q["U_PERIOD"]], q[Q["U_OUTSIDE"]] = table["period"], table["outside"]
+    q[Q["W_SCALE"]:Q["W_SCALE"] + 6] = 1.0
     # Sensors.
     n = sc.geometry.n_wheels
     p = blocks.pressure
@@ -266,6 +315,10 @@ def _tables(instances: list[_Instance], kern: _LoopKernel, Qs: np.ndarray) -> np
     """The uncertainty series of a batch in one buffer (times then row-major values per table)."""
     parts, off = [np.zeros(1)], 1
     for b, inst in enumerate(instances):
+        if inst.reference is not None:
+            Qs[b, kern.Q["REF_TAB"]], Qs[b, kern.Q["REF_LEN"]] = off, len(inst.reference)
+            parts.append(inst.reference.ravel())
+            off += inst.reference.size
         t = inst.table
         if t["kind"] == 0:
             continue
@@ -289,9 +342,11 @@ class CompiledLoop:
         Simulated time, s; default each scenario's (they must agree).
     threads : int, optional
         Threads the batch is split over; default min(2, CPUs available).
+    replays : sequence of Replay or None, optional
+        Per scenario: drive it by a logged reference from a given state (None: its own).
     """
 
-    def __init__(self, scenarios, duration: float | None = None, threads: int | None = None):
+    def __init__(self, scenarios, duration: float | None = None, threads: int | None = None, replays=None):
         self.scenarios = list(scenarios)
         if not self.scenarios:
             raise ValueError("scenarios: need at least one")
@@ -313,6 +368,13 @@ class CompiledLoop:
             raise ValueError(f"threads: must be >= 1, got {threads!r}")
         self.kernel = _kernel(self.scenarios[0])
         self.instances = [_instance(sc, self.kernel, self.duration) for sc in self.scenarios]
+        if replays is not None:
+            replays = list(replays)
+            if len(replays) != len(self.instances):
+                raise ValueError(f"replays: {len(replays)} for {len(self.instances)} scenarios")
+            for inst, rep in zip(self.instances, replays):
+                if rep is not None:
+                    rep.apply(inst, self.kernel)
         self.stats = np.zeros(8, np.int64)
 
     def run(self, progress: bool = False, chunk_steps: int = 1000) -> list[SimulationResult]:

@@ -145,7 +145,15 @@ static void cl_spatial_state(const double *x, double *p, double *q, double *v, d
 }
 
 /* ---- the reference (PushSlideReference.__call__) ------------------------------------------ */
-static void cl_reference(const double *Q, double t, double *pos, double *vel, double *acc, double *fz) {
+static void cl_reference(const double *Q, const double *tables, double t, int64_t tick, double *pos, double *vel,
+                         double *acc, double *fz) {
+  if (Q[CL_Q_REF_KIND] != 0.0) {  /* a logged reference: one row per controller tick */
+    const int64_t n = (int64_t)Q[CL_Q_REF_LEN];
+    const double *row = tables + (int64_t)Q[CL_Q_REF_TAB] + 10 * (tick < n ? tick : n - 1);
+    for (int i = 0; i < 3; ++i) { pos[i] = row[i]; vel[i] = row[3 + i]; acc[i] = row[6 + i]; }
+    *fz = row[9];
+    return;
+  }
   double s = t / Q[CL_Q_APPROACH];
   s = s < 0.0 ? 0.0 : s;
   s = s > 1.0 ? 1.0 : s;
@@ -351,18 +359,18 @@ static void cl_lowlevel(const double *Q, const double *tables, cl_state *S, doub
     y = y < lo ? lo : y;   /* np.clip */
     y = y > hi ? hi : y;
     S->lag[i] = y;
-    applied[i] = y - unc[i];
+    applied[i] = (y - unc[i]) * Q[CL_Q_W_SCALE + i] + Q[CL_Q_W_BIAS + i];  /* scale 1, bias 0 but in a replay */
   }
 }
 
 /* ---- one controller tick: measurements, the law, the log row ------------------------------- */
-static int cl_tick(const double *Q, cl_state *S, double t, double *row) {
+static int cl_tick(const double *Q, const double *tables, cl_state *S, double t, int64_t tick, double *row) {
   symslide_measurements_t m;
   memset(&m, 0, sizeof m);
   cl_spatial_state(S->x, m.position, m.quaternion, m.velocity, m.omega);
   for (int i = 0; i < 6; ++i) m.est_wrench[i] = S->est6[i];
   for (int i = 0; i < SS_NW; ++i) m.pressure[i] = S->reading[i];
-  cl_reference(Q, t, m.ref_position, m.ref_velocity, m.ref_acceleration, &m.ref_force);
+  cl_reference(Q, tables, t, tick, m.ref_position, m.ref_velocity, m.ref_acceleration, &m.ref_force);
   for (int i = 0; i < 4; ++i) m.ref_quaternion[i] = Q[CL_Q_QREF + i];
   int mode = 0, mask = 0;
   if (Q[CL_Q_CTRL] == 0.0) {
@@ -377,7 +385,7 @@ static int cl_tick(const double *Q, cl_state *S, double t, double *row) {
     cl_impedance(S, &g, &m, S->cmd6, &mode, &mask);
   }
   if (!row) return 0;
-  row[CL_R_T] = t;
+  row[CL_R_T] = Q[CL_Q_T0] + t;
   for (int i = 0; i < 3; ++i) { row[CL_R_POS + i] = m.position[i]; row[CL_R_VEL + i] = m.velocity[i];
                                 row[CL_R_OMEGA + i] = m.omega[i]; }
   for (int i = 0; i < 4; ++i) row[CL_R_QUAT + i] = m.quaternion[i];
@@ -420,7 +428,7 @@ static int cl_step(const double *Q, const double *tables, cl_state *S, double *r
   const double t = (double)k * Q[CL_Q_DT];
   if (k % every == 0) {
     const int64_t tick = k / every;
-    const int rc = cl_tick(Q, S, t, tick < n_ticks ? rec + tick * CL_NREC : 0);
+    const int rc = cl_tick(Q, tables, S, t, tick, tick < n_ticks ? rec + tick * CL_NREC : 0);
     if (rc) { S->code = 5; return 1; }
   }
   double applied[6], cmd_plant[SS_NDOF];
