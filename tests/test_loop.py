@@ -98,6 +98,12 @@ def test_a_batch_steps_each_instance_as_alone_and_in_order():
         for c in res.log.data:
             np.testing.assert_array_equal(res.log.data[c], alone.log.data[c])
     assert not np.array_equal(batch[0].log.data["fn_1"], batch[1].log.data["fn_1"])
+    # the same numbers as arrays per instance, without logs
+    loop = CompiledLoop(scs, duration=2.5)
+    assert loop.run(results=False) == []
+    for b, res in enumerate(batch):
+        np.testing.assert_array_equal(loop.arrays_["true_fn_2"][b], res.log.data["true_fn_2"])
+    assert loop.steps_.tolist() == [2500] * 3 and not loop.failed_.any()
 
 
 def _varied(i: int, rng):

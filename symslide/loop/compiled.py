@@ -377,8 +377,23 @@ class CompiledLoop:
                     rep.apply(inst, self.kernel)
         self.stats = np.zeros(8, np.int64)
 
-    def run(self, progress: bool = False, chunk_steps: int = 1000) -> list[SimulationResult]:
-        """Simulate every instance; one result (log and summary) per scenario, in order."""
+    def run(self, progress: bool = False, chunk_steps: int = 1000, results: bool = True) -> list[SimulationResult]:
+        """Simulate every instance; one result (log and summary) per scenario, in order.
+
+        Parameters
+        ----------
+        progress : bool
+            A progress bar over the batch's plant steps.
+        chunk_steps : int
+            Plant steps per C call (the progress bar's and Ctrl-C's granularity).
+        results : bool
+            Make each instance's log and summary (False: the arrays only, an empty list).
+
+        Afterwards, per instance: ``arrays_`` (log row name -> (B, ticks) array at the
+        controller rate; rows after an instance's failure are zero, see ``steps_``),
+        ``steps_`` (B,) the plant steps each took, ``failed_`` (B,) bool, ``final_states_``
+        (B, n_x).
+        """
         kern, inst = self.kernel, self.instances
         B = len(inst)
         Qs = np.stack([i.q for i in inst])
@@ -417,6 +432,12 @@ class CompiledLoop:
         kern.lib.cl_read(B, states.ctypes.data, status.ctypes.data, X.ctypes.data, W.ctypes.data,
                          mem.ctypes.data, maxima.ctypes.data)
         self.final_states_ = X
+        self.failed_ = status[:, 1] != 0
+        self.steps_ = np.where(self.failed_, status[:, 1], n_steps)
+        names = _record_columns(self.scenarios[0].geometry.n_wheels)
+        self.arrays_ = {name: rec[:, :, col] for name, col in names.items()}
+        if not results:
+            return []
         return [self._result(b, rec[b], status[b], X[b], W[b], Qs[b], mem[b], maxima[b], wall / B)
                 for b in range(B)]
 
