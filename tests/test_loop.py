@@ -173,9 +173,9 @@ def test_bad_batches_and_parameters_are_refused_with_the_reason():
 
 
 def test_a_diverging_instance_ends_with_its_error_and_the_others_finish():
-    # The impedance law does not saturate its force (the generated normal-force controller
-    # clamps it at force_max): a 1e6 N push drives both backends' state to overflow.
-    good = load_scenario("paper-d").replace(controller={"name": "impedance"})
+    # A 1e6 N push drives both backends' state to overflow (the loop runs the generated
+    # controller without its plausibility clamps, as the Python controller has none).
+    good = load_scenario("paper-d")
     bad = good.replace(reference={"push_force": 1e6})
     a = simulate(bad, backend="python", plant="compiled", duration=3.0)
     res = CompiledLoop([good, bad], duration=3.0).run()
@@ -183,6 +183,7 @@ def test_a_diverging_instance_ends_with_its_error_and_the_others_finish():
     assert res[1].summary["status"] == "diverged" and res[1].error is not None
     assert a.error is not None and res[1].summary["steps"] == a.summary["steps"]
     assert res[1].error.split(":")[0] == a.error.split(":")[0]  # the same step and kind of failure
+    assert res[1].summary["controller_fault_ticks"] == a.summary["controller_fault_ticks"] == 0
 
 
 def test_the_discrepancy_replay_runs_on_the_compiled_loop_as_on_the_python_one():

@@ -43,6 +43,12 @@ CSRC = Path(__file__).resolve().parent / "csrc"
 MAX_DELAY_STEPS = 64  #: the C delay lines' length (actuator and pressure delays, plant steps)
 MAX_SLIDE_SEGMENTS = 8  #: slide axes one after the other in a reference
 CONTROLLER_KINDS = {"normal-force": 0, "generated-c": 0, "impedance": 1}
+#: The generated controller's plausibility limits and output force saturation in the loop: off
+#: (the Python controllers have none, and the backends must agree in every regime, a diverging
+#: one included); what the C shell still flags (a non-finite input) is counted in the summary's
+#: ``controller_fault_ticks``, as the Python backend counts its controller's fault flag.
+NO_CLAMP = {k: 1e300 for k in ("force_max", "position_max", "velocity_max", "acceleration_max", "omega_max",
+                               "quaternion_max", "wrench_max", "pressure_max", "force_ref_max")}
 _LOCK = threading.RLock()
 _KERNELS: dict[tuple, "_LoopKernel"] = {}
 
@@ -266,7 +272,7 @@ def _instance(sc: Scenario, kern: _LoopKernel, duration: float) -> _Instance:
         q[Q["AXES"] + 3 * i:Q["AXES"] + 3 * i + 3] = frame[:, 0 if axis == "x" else 1]
     q[Q["QREF"]:Q["QREF"] + 4] = quaternion_from_rotation(r.attitude())
     q[Q["CTRLP"]:Q["CTRLP"] + kern.n_ctrl] = layout.pack_params(
-        layout.params_from(sc.geometry, sc.vehicle, sc.gains, ctrl.rate_hz))
+        layout.params_from(sc.geometry, sc.vehicle, sc.gains, ctrl.rate_hz, **NO_CLAMP))
     # The low-level system.
     act = blocks.lowlevel.actuator
     if act.delay_steps > MAX_DELAY_STEPS:
@@ -428,7 +434,7 @@ class CompiledLoop:
         if bar is not None:
             bar.close()
         status, X = np.zeros((B, 3), np.int64), np.zeros((B, kern.n_x))
-        W, mem, maxima = np.zeros((B, kern.n_dof)), np.zeros((B, kern.n_mem)), np.zeros((B, 2))
+        W, mem, maxima = np.zeros((B, kern.n_dof)), np.zeros((B, kern.n_mem)), np.zeros((B, 3))
         kern.lib.cl_read(B, states.ctypes.data, status.ctypes.data, X.ctypes.data, W.ctypes.data,
                          mem.ctypes.data, maxima.ctypes.data)
         self.final_states_ = X
@@ -457,7 +463,7 @@ class CompiledLoop:
         return make_result(rows, sc, inst.controller, inst.rate_hz, plant="compiled", duration=self.duration,
                            steps=last + 1, wall_seconds=wall, residual_max=float(maxima[0]),
                            penetration_max=float(maxima[1]), error=error, error_t=float(last * sc.dt),
-                           error_step=int(last), backend="compiled")
+                           error_step=int(last), backend="compiled", controller_fault_ticks=int(maxima[2]))
 
     def _error(self, code: int, k: int, x, w, q, mem, dt: float) -> str:
         kern = self.kernel

@@ -276,6 +276,7 @@ def simulate(sc: Scenario, controller: Controller | str | None = None, plant: st
     bar = _progress(n_steps, sc.name) if progress else None
     t0 = time.perf_counter()
     residual_max, penetration_max = 0.0, 0.0
+    fault_ticks = 0  # controller ticks with a non-finite input (replaced, flagged by the shell)
     for k in range(n_steps):
         t = k * dt
         if k % every == 0:
@@ -286,6 +287,7 @@ def simulate(sc: Scenario, controller: Controller | str | None = None, plant: st
                                 ref_acceleration=ref.acceleration, ref_quaternion=quaternion_from_rotation(ref.attitude),
                                 ref_force=ref.push_force)
             out = loop.controller(meas)
+            fault_ticks += bool(out.fault)
             cmd6 = np.asarray(out.wrench, dtype=float)
             record_sample(rows, loop, t, x, cmd6, est6, reading, ref, out, info, n)
             if bar is not None:
@@ -310,7 +312,8 @@ def simulate(sc: Scenario, controller: Controller | str | None = None, plant: st
         bar.close()
     return make_result(rows, sc, loop.controller.name, loop.controller.rate_hz, plant=plant, duration=duration,
                        steps=k + 1, wall_seconds=time.perf_counter() - t0, residual_max=residual_max,
-                       penetration_max=penetration_max, error=error, error_t=float(k * dt), error_step=int(k))
+                       penetration_max=penetration_max, error=error, error_t=float(k * dt), error_step=int(k),
+                       controller_fault_ticks=fault_ticks)
 
 
 def make_result(rows: dict, sc: Scenario, controller: str, rate_hz: float, *, plant: str, duration: float,

@@ -32,6 +32,7 @@ typedef struct {
   double p0[SS_NDOF], integral[SS_NDOF];
   int64_t n_press, n_ft, n_obs;   /* draw counters of the noise streams */
   int64_t u_index;                 /* the uncertainty series' last sample index (time only grows) */
+  int64_t fault_ticks;             /* controller ticks whose shell flagged an input */
   symslide_controller_t ctrl;
   double imp_integral;
   int has_info;
@@ -377,6 +378,7 @@ static int cl_tick(const double *Q, const double *tables, cl_state *S, double t,
     symslide_output_t o;
     const int rc = symslide_controller_step(&S->ctrl, &m, &o);
     if (rc != SYMSLIDE_OK) return rc;
+    S->fault_ticks += o.fault != 0;
     for (int i = 0; i < 6; ++i) S->cmd6[i] = o.wrench[i];
     mode = o.mode;
     mask = (int)o.contact_mask;
@@ -554,8 +556,8 @@ SYMSLIDE_EXPORT int64_t cl_run(int64_t B, int64_t k_end, const double *Qs, int64
   return failed;
 }
 
-/* Per instance: k, failed step + 1, code; x; the last plant wrench; the plant memory; and the
- * residual and penetration maxima. */
+/* Per instance: k, failed step + 1, code; x; the last plant wrench; the plant memory; the
+ * residual and penetration maxima and the controller's fault ticks. */
 SYMSLIDE_EXPORT void cl_read(int64_t B, const void *states, int64_t *status, double *X, double *W, double *mem,
                              double *maxima) {
   const cl_state *S = (const cl_state *)states;
@@ -564,7 +566,8 @@ SYMSLIDE_EXPORT void cl_read(int64_t B, const void *states, int64_t *status, dou
     memcpy(X + b * SS_NX, S[b].x, sizeof S[b].x);
     memcpy(W + b * SS_NDOF, S[b].w_plant, sizeof S[b].w_plant);
     memcpy(mem + b * SS_NMEM, S[b].mem, sizeof S[b].mem);
-    maxima[2 * b] = S[b].residual_max; maxima[2 * b + 1] = S[b].penetration_max;
+    maxima[3 * b] = S[b].residual_max; maxima[3 * b + 1] = S[b].penetration_max;
+    maxima[3 * b + 2] = (double)S[b].fault_ticks;
   }
 }
 
