@@ -535,8 +535,10 @@ def closed_loop_steps_per_s(args) -> list[Result]:
         start = time.perf_counter()
         loop = CompiledLoop(scenarios, duration=duration, threads=threads)  # scenarios -> parameters
         setup = (time.perf_counter() - start) / B
-        # run(): stepping every block in C, then each instance's log and summary
-        rate = best_rate(loop.run, B * n_steps, max(1, min(3, args.repeats)))
+        # The loop: every block stepped in C, per-instance arrays out (run(results=False)); and
+        # the same with each instance's log and summary made in Python (run()).
+        rate = best_rate(lambda: loop.run(results=False), B * n_steps, max(1, min(3, args.repeats)))
+        rate_logs = best_rate(loop.run, B * n_steps, max(1, min(3, args.repeats)))
         n_py = 300 if args.quick else 1000
         rate_py = best_rate(lambda: simulate(scenarios[0], duration=n_py * scenarios[0].dt), n_py, 1)
         try:
@@ -552,6 +554,8 @@ def closed_loop_steps_per_s(args) -> list[Result]:
                rate / rate_py, ">= 1e6 plant steps/s, 2 cores, batched"),
         Result("closed_loop_vs_mujoco_rollout", rate / peer_rate if peer_rate else float("nan"), "x", peer, peer_rate,
                rate / peer_rate if peer_rate else None, ">= 1 (our loop with controller and sensors vs MuJoCo's plant)"),
+        Result("closed_loop_steps_per_s_with_logs", rate_logs, "steps/s", "the Python closed loop (loop.python.simulate)",
+               rate_py, rate_logs / rate_py, None),
     ]
 
 
