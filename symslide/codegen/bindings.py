@@ -21,7 +21,7 @@ from ..vocabulary import Vehicle
 from . import generator, layout
 from .layout import MAX_WHEELS, MEASUREMENTS, OUTPUTS, PARAMS
 
-__all__ = ["BIND_CFLAGS", "ControllerLibrary", "GeneratedController", "build_shared", "load_library"]
+__all__ = ["BIND_CFLAGS", "c_unpack", "ControllerLibrary", "GeneratedController", "build_shared", "load_library"]
 
 #: Flags of the shared library the bindings load: the Makefile's, plus -fPIC.
 BIND_CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2", "-ffp-contract=off", "-fPIC",
@@ -30,19 +30,25 @@ _LOCK = threading.RLock()
 _LIBS: dict[str, "ControllerLibrary"] = {}
 
 
+def c_unpack(fields, var: str, src: str, to_int: str = "symslide_bind_int") -> str:
+    """C statements filling the struct ``*var`` from the flat double array ``src`` in the order
+    of ``fields`` (``layout.PARAMS`` or ``MEASUREMENTS``); an ``int`` field goes through
+    ``to_int``; the loops use an ``int i`` the caller declares."""
+    lines, k = [], 0
+    for f in fields:
+        if f.ctype == "int":
+            lines.append(f"  {var}->{f.name} = {to_int}({src}[{k}]);")
+        elif f.size == 1:
+            lines.append(f"  {var}->{f.name} = {src}[{k}];")
+        else:
+            lines.append(f"  for (i = 0; i < {f.size}; ++i) {var}->{f.name}[i] = {src}[{k} + i];")
+        k += f.size
+    return "\n".join(lines)
+
+
 def _glue() -> str:
     """Flat-array entry points (packing per ``layout``), for ctypes; not part of the flight library."""
-    def unpack(fields, var, src):
-        lines, k = [], 0
-        for f in fields:
-            if f.ctype == "int":
-                lines.append(f"  {var}->{f.name} = symslide_bind_int({src}[{k}]);")
-            elif f.size == 1:
-                lines.append(f"  {var}->{f.name} = {src}[{k}];")
-            else:
-                lines.append(f"  for (i = 0; i < {f.size}; ++i) {var}->{f.name}[i] = {src}[{k} + i];")
-            k += f.size
-        return "\n".join(lines)
+    unpack = c_unpack
 
     def pack(fields, var, dst):
         lines, k = [], 0

@@ -29,6 +29,7 @@ import numpy as np
 
 from .. import model
 from ..codegen import generator, layout
+from ..codegen.bindings import c_unpack
 from ..sim.compiled_plant import MAX_WHEELS, PlantKernel
 from ..sim.plant import PlanarPlant, SpatialPlant
 from ..sim.noise import stream_key
@@ -71,18 +72,9 @@ def _fields(n_wheels: int, n_ctrl: int, n_p: int) -> list[tuple[str, int]]:
 
 def _c_unpack_params() -> str:
     """``cl_symslide_params``: the controller's flat parameters (``layout.PARAMS``) into its struct."""
-    lines, k = [], 0
-    for f in layout.PARAMS:
-        if f.ctype == "int":
-            lines.append(f"  p->{f.name} = (int)flat[{k}];")
-        elif f.size == 1:
-            lines.append(f"  p->{f.name} = flat[{k}];")
-        else:
-            lines.append(f"  for (int i = 0; i < {f.size}; ++i) p->{f.name}[i] = flat[{k} + i];")
-        k += f.size
-    body = "\n".join(lines)
+    body = c_unpack(layout.PARAMS, "p", "flat", to_int="(int)")
     return (f"static int cl_symslide_params(const double *flat, symslide_params_t *p) {{\n"
-            f"  memset(p, 0, sizeof *p);\n{body}\n  return 0;\n}}\n")
+            f"  int i;\n  memset(p, 0, sizeof *p);\n{body}\n  return 0;\n}}\n")
 
 
 class _LoopKernel(PlantKernel):
