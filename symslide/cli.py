@@ -25,6 +25,7 @@ import numpy as np
 
 from .errors import (EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_RUN_FAILED, InputError, RunError, SymslideError,
                      SymslideWarning)
+from .codegen import BUILD_PRODUCTS as CODEGEN_BUILD_PRODUCTS  # make's files: left alone by the clobber check
 from .output import OutputFolder, check_output_file, save_figure, write_json
 
 __all__ = ["main", "CliError", "guarded"]
@@ -35,8 +36,6 @@ DERIVATIONS = ("force_angle", "planar", "spatial", "control", "closed_loop")
 LOG_SUFFIXES = (".csv", ".parquet")
 #: Figure extensions matplotlib writes (``--figure``).
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".eps", ".ps", ".tif", ".tiff", ".webp")
-#: What ``make -C DIR`` adds to a generated controller's folder (left alone by the clobber check).
-CODEGEN_BUILD_PRODUCTS = ("*.o", "*.a", "*.so", "tests/test_controller", "tests/test_controller_san", "*.dSYM/*")
 #: Largest |value| accepted in a log's columns by the commands that compute with it (SI units).
 LOG_MAGNITUDE_LIMIT = 1e9
 
