@@ -38,14 +38,139 @@ __all__ = ["ClosedLoop", "Blocks", "SimulationResult", "simulate", "build_loop",
            "make_controller", "record_sample", "make_log", "log_rows", "tipover_summary"]
 
 
-@dataclass
+@dataclass(repr=False)
 class SimulationResult:
-    """One closed-loop run (either backend): its log (the log format), its summary
-    (:func:`tipover_summary` plus run data) and the error that ended it early, if any."""
+    """One closed-loop run (either backend): its log, its summary and the error that ended it.
+
+    What :func:`symslide.simulate` returns (a list of them for a list of scenarios); modelled on
+    python-control's ``TimeResponseData``: the data as attributes, :meth:`to_pandas` for a
+    table, :meth:`plot` for a first look.
+
+    Attributes
+    ----------
+    log : symslide.io.Log
+        Every controller tick in the log format (pose, twist, wrenches, sensors, references and
+        the ground truth ``true_fn_*`` / ``true_gap_*``); metadata ``run`` says whether the run
+        completed.
+    summary : dict
+        The tip-over outcome (:func:`tipover_summary`: ``status``, ``full_contact_reached``,
+        ``tipover``, ``tipover_intervals``, ``max_abs_en``, ``unstable``, ...) plus run data
+        (``scenario``, ``controller``, ``plant``, ``duration``, ``steps``, ``wall_seconds``, ...).
+    error : str or None
+        Why the run ended early (a diverged state, a solver failure); None if it completed.
+
+    Examples
+    --------
+    >>> import symslide as ss
+    >>> res = ss.simulate("paper-a", duration=1.0)
+    >>> res.summary["status"], res.error
+    ('completed', None)
+    >>> res.t[:3]
+    array([0.  , 0.01, 0.02])
+    >>> res
+    SimulationResult(scenario='paper-a', controller='normal-force', samples=100, status='completed')
+    """
 
     log: Log
     summary: dict
     error: str | None = None
+
+    def __repr__(self) -> str:
+        s = self.summary
+        return (f"SimulationResult(scenario={s.get('scenario')!r}, controller={s.get('controller')!r}, "
+                f"samples={self.log.n_samples}, status={s.get('status')!r})")
+
+    @property
+    def t(self) -> np.ndarray:
+        """(T,) sample times of the log, s."""
+        return self.log.t
+
+    def to_pandas(self):
+        """The log's columns as a table.
+
+        Returns
+        -------
+        pandas.DataFrame
+            One row per controller tick, indexed by ``t`` (s), one column per log column
+            (``pos_x`` ... ``contact_mask``, ``true_fn_1`` ...); needs pandas.
+
+        Examples
+        --------
+        >>> import symslide as ss
+        >>> df = ss.simulate("paper-a", duration=0.5).to_pandas()
+        >>> df.index.name, len(df)
+        ('t', 50)
+        >>> df[["fn_1", "fn_2"]].shape
+        (50, 2)
+        """
+        import pandas as pd
+
+        data = {name: values for name, values in self.log.data.items() if name != "t"}
+        return pd.DataFrame(data, index=pd.Index(self.log.t, name="t"))
+
+    def plot(self, fig=None):
+        """Plot the wheels' normal forces, the normal-force error e_n and the attitude.
+
+        Parameters
+        ----------
+        fig : matplotlib.figure.Figure, optional
+            Draw into this (empty) figure; default a new pyplot figure.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+            Three axes sharing the time axis: the true normal forces ``true_fn_i`` (the
+            measured ``fn_i`` dotted), e_n (f_n1 - f_n2 with two wheels, f_n(i+1) - f_n(i) with
+            more) and roll, pitch and yaw in degrees. Nothing is shown: call
+            ``matplotlib.pyplot.show()`` or save it.
+
+        Examples
+        --------
+        >>> import matplotlib.pyplot as plt
+        >>> import symslide as ss
+        >>> fig = ss.simulate("paper-a", duration=0.5).plot()
+        >>> [ax.get_ylabel() for ax in fig.axes]
+        ['normal force (N)', 'e_n (N)', 'attitude (deg)']
+        >>> plt.close(fig)
+        """
+        if fig is None:
+            import matplotlib.pyplot as plt
+
+            fig = plt.figure(figsize=(7.0, 6.0))
+        axes = fig.subplots(3, 1, sharex=True)
+        log, t = self.log, self.log.t
+        n = log.n_wheels
+        true = log.has(*(f"true_fn_{i + 1}" for i in range(n)))
+        fn = log.normal_forces(true=true)
+        for i in range(n):
+            line, = axes[0].plot(t, fn[:, i], label=f"wheel {i + 1}")
+            if true and log.has(f"fn_{i + 1}"):
+                axes[0].plot(t, log[f"fn_{i + 1}"], ":", color=line.get_color(), lw=0.8)
+        axes[0].set_ylabel("normal force (N)")
+        if true:
+            axes[0].set_title("ground truth; dotted: pressure sensors", fontsize="small")
+        axes[0].legend(loc="best", fontsize="small")
+        if n == 2:
+            axes[1].plot(t, fn[:, 0] - fn[:, 1], label="f_n1 - f_n2")
+        else:
+            e = np.roll(fn, -1, axis=1) - fn
+            for i in range(n):
+                axes[1].plot(t, e[:, i], label=f"f_n{(i + 1) % n + 1} - f_n{i + 1}")
+        axes[1].axhline(0.0, color="0.6", lw=0.6)
+        axes[1].set_ylabel("e_n (N)")
+        axes[1].legend(loc="best", fontsize="small")
+        w, x, y, z = np.asarray(log.quaternion(), float).T
+        roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+        pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+        yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        for name, angle in (("roll", roll), ("pitch", pitch), ("yaw", yaw)):
+            axes[2].plot(t, np.degrees(angle), label=name)
+        axes[2].set_ylabel("attitude (deg)")
+        axes[2].set_xlabel("t (s)")
+        axes[2].legend(loc="best", fontsize="small")
+        s = self.summary
+        fig.suptitle(f"{s.get('scenario', '')}: {s.get('controller', '')}, {s.get('status', '')}")
+        return fig
 
 
 @dataclass
