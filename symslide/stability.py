@@ -109,6 +109,28 @@ def force_angle(points, f_r, m_r, *, backend: str = "auto") -> ForceAngle:
         ``alpha`` (T,), ``theta`` (T, E), ``critical_edge`` (T,) and the intermediate terms.
         Edge i joins point i to point i+1 (the last back to the first); with N = 2 the two
         axes pass through wheel 1 and wheel 2, normal to the plane of motion.
+
+    See Also
+    --------
+    resultant_wrench : f_r and m_r of a log.
+
+    Examples
+    --------
+    A planar tip pushing 10 N straight at the surface, then with a 0.5 N m tilting torque:
+
+    >>> import symslide as ss
+    >>> points = ss.planar_two_wheel().contact_points
+    >>> round(float(ss.force_angle(points, [0, 0, 10.0], [0, 0, 0]).alpha[0]), 3)
+    0.229
+    >>> round(float(ss.force_angle(points, [0, 0, 10.0], [0, 0.5, 0]).alpha[0]), 3)
+    0.038
+
+    Along a log (here two seconds of the embedded virtual experiment's slide):
+
+    >>> log = ss.data.virtual_experiment().slice(10.0, 12.0)
+    >>> fa = ss.force_angle(log.geometry.contact_points, *ss.resultant_wrench(log))
+    >>> fa.alpha.shape, bool(fa.alpha.min() > 0)
+    ((201,), True)
     """
     if backend not in ("auto", "compiled", "numpy"):
         raise InputError(f"backend: expected 'auto', 'compiled' or 'numpy', got {backend!r}")

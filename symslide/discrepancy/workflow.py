@@ -186,6 +186,22 @@ class Discrepancy:
         Every candidate tried in every round with its held-out cost.
     localization_before_, localization_after_ : dict
         :func:`~symslide.discrepancy.localize.localize` of the held-out residuals.
+
+    Examples
+    --------
+    Six seconds of the embedded virtual experiment, one candidate effect, few windows (the
+    defaults consider the whole library on the whole log):
+
+    >>> import symslide as ss
+    >>> log = ss.data.virtual_experiment().slice(6.0, 12.0)
+    >>> d = ss.Discrepancy(candidates=["force_scale"], max_windows=8, max_effects=1,
+    ...                    max_iterations=2, n_full=1).fit(log)
+    >>> [e["name"] for e in d.effects_]
+    ['force_scale']
+    >>> round(d.effects_[0]["parameters"]["z"], 2)  # the thrust along z_B is 5 % short
+    0.95
+    >>> bool(d.held_out_cost_["augmented"] < d.held_out_cost_["nominal"])
+    True
     """
 
     def __init__(self, config: ModelConfig | None = None, candidates=None, horizon: int = 25, skip: int = 3,

@@ -826,6 +826,15 @@ def read_log(path: str | os.PathLike) -> Log:
     LogError
         On any violation of the format; the message names the file and, where relevant, the
         row (1-based, with its ``t``) and the column.
+
+    Examples
+    --------
+    >>> import symslide as ss
+    >>> log = ss.read_log(ss.data.path())
+    >>> log.n_wheels, log.n_samples
+    (3, 4000)
+    >>> log.normal_forces().shape
+    (4000, 3)
     """
     table, kind = _resolve(path)
     sidecar = _read_sidecar(table)
@@ -907,6 +916,19 @@ def write_log(log: Log | tuple[Mapping[str, Any], Mapping[str, Any]], path: str 
     ------
     LogError
         If the log is invalid (nothing is written) or the extension is not supported.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import symslide as ss
+    >>> log = ss.data.virtual_experiment().slice(10.0, 11.0)
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     table = ss.write_log(log, Path(folder) / "slide.csv")
+    ...     print(table.name, sorted(p.name for p in table.parent.iterdir()))
+    ...     ss.read_log(table).n_samples == log.n_samples
+    slide.csv ['slide.csv', 'slide.meta.json']
+    True
     """
     target = Path(path)
     kind = target.suffix.lower()

@@ -341,7 +341,36 @@ PRESET_NAMES = sorted(_preset_files())
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
-    """A scenario from a TOML file, or a preset by name (``symslide simulate --help`` lists them)."""
+    """A scenario from a TOML file, or a preset by name.
+
+    Parameters
+    ----------
+    name_or_path : str or path-like
+        A scenario TOML file, or a preset: ``paper-a`` ... ``paper-d`` (the paper's robustness
+        cases), ``paper-recovery-0``/``10``/``20``, ``paper-3wheel``, ``ceiling-push-3wheel``
+        (``symslide simulate --help`` lists them). A file of that name wins over a preset.
+
+    Returns
+    -------
+    Scenario
+        Geometry, vehicle, surface, contact, low-level system, sensors, reference, controller
+        and gains; ``sc.replace(section={...})`` changes values (checked again).
+
+    Raises
+    ------
+    ScenarioError
+        No such file or preset, invalid TOML, or a bad value (the key is named).
+
+    Examples
+    --------
+    >>> import symslide as ss
+    >>> sc = ss.load_scenario("paper-3wheel")
+    >>> sc.geometry.n_wheels, sc.model
+    (3, 'spatial')
+    >>> stiff = sc.replace(contact={"stiffness": 1e5})
+    >>> stiff.name == sc.name
+    True
+    """
     path = Path(name_or_path)
     presets = _preset_files()
     if not path.exists() and str(name_or_path) in presets:

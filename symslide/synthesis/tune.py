@@ -89,7 +89,52 @@ def _worst_trace(tuner: RobustTuner, k_n: float, tau_max: float, pressure_filter
 
 def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, report_dir=None, quick: bool = False,
          workers=None, scheduler=None, progress: bool = True, seed: int = 0, filters=(0.0, 0.02)) -> dict:
-    """Synthesize, certify, analyse and (optionally) write the report; returns the JSON payload."""
+    """Worst-case tuning of k_n, tau_max and the pressure filter, with a Monte Carlo certificate.
+
+    What ``symslide tune`` runs: the worst case over ``n_scenarios`` sampled models of the
+    identified uncertainty sets (the sampled closed loop linearized per contact mode; casadi/ipopt
+    epigraph), then a certificate in the complementarity simulator against the paper's
+    k_n = 0.5, the python-control loop analysis and, optionally, the HTML report.
+
+    Parameters
+    ----------
+    scenario : str, path-like or Scenario
+        The scenario giving the loop's structure (a preset name or a TOML file).
+    n_scenarios : int
+        Sampled models of the uncertainty sets (>= 10).
+    mc_runs : int
+        Certificate runs per arm (tuned and paper gains); 0: no certificate.
+    report_dir : str or path-like, optional
+        Write ``index.html`` and its figures here; the certificate's runs go to
+        ``report_dir/monte-carlo`` (default ``.symslide-tune/monte-carlo``).
+    quick : bool
+        Two sequential passes instead of four, a lighter report.
+    workers : int, optional
+        Local pool size for the certificate.
+    scheduler : str, optional
+        Dask scheduler address for the certificate.
+    progress : bool
+        Progress output.
+    seed : int
+        Seed of the sampled models and the certificate.
+    filters : sequence of float
+        Pressure-filter time constants (s) tried.
+
+    Returns
+    -------
+    dict
+        The JSON of ``symslide tune --json``: ``k_n``, ``tau_max``, ``pressure_filter``,
+        ``worst_case_margin`` (N), ``stability_margin``, ``scenarios``, ``models_holding``,
+        ``synthesis``, ``uncertainty_sets``, ``loop_analysis``, ``total_seconds`` and, with
+        ``mc_runs > 0``, ``monte_carlo`` (violation rates and Clopper-Pearson intervals).
+
+    Examples
+    --------
+    >>> import symslide as ss
+    >>> out = ss.tune("paper-3wheel", n_scenarios=10, mc_runs=0, quick=True, progress=False)
+    >>> out["scenarios"], bool(0 < out["k_n"] < 1), "monte_carlo" in out
+    (10, True, False)
+    """
     t0 = time.perf_counter()
     sets = UncertaintySets.identified()
     tuner = RobustTuner(sets=sets, scenario=scenario, n_scenarios=n_scenarios, seed=seed, progress=progress,
