@@ -253,7 +253,20 @@ class Discrepancy:
         return starts[~held], starts[held]
 
     def fit(self, log: Log) -> "Discrepancy":
-        """Run the workflow on ``log``; results in the trailing-underscore attributes."""
+        """Run the workflow on ``log``; results in the trailing-underscore attributes.
+
+        Parameters
+        ----------
+        log : symslide.io.Log
+            A log with the commanded wrench (``cmd_*``); what it measures (pose, twist,
+            pressure, FT) is compared with the model's window predictions.
+
+        Returns
+        -------
+        Discrepancy
+            ``self``, fitted (``effects_``, ``gap_before_``, ``gap_after_``, ... ; see the
+            class's Examples).
+        """
         t0 = time.perf_counter()
         cfg = self.config if self.config is not None else config_from_log(log)
         self.config_in_ = cfg
