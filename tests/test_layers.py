@@ -12,18 +12,20 @@ The table, lowest first:
 0. vocabulary: ``symslide.vocabulary`` (vehicle, rotations, planar conventions),
    ``symslide.geometry``, ``symslide.errors``, and the helpers those and every layer use:
    ``symslide.output`` (atomic, checked outputs), ``symslide.plausibility`` (platform
-   warnings), ``symslide.data`` (the embedded log).
+   warnings).
 1. model: ``symslide.symbolic``, ``symslide.model``, ``symslide.stability``, and
    ``symslide.io``: the log reader's ``Log.rotation`` evaluates the derived kinematics
-   (``symslide.model``), so io sits here, not in the vocabulary.
+   (``symslide.model``), so io sits here, not in the vocabulary; ``symslide.data`` (the
+   embedded data sets, returned as logs of ``symslide.io``).
 2. blocks: ``symslide.sim``, ``symslide.control``, ``symslide.codegen``.
 3. loop: ``symslide.loop`` (the assembled closed loop, both backends; it resolves the
    identified uncertainty and the generated C controller), ``symslide.uncertainty``.
 4. studies and front: ``symslide.studies``, ``symslide.synthesis``, ``symslide.discrepancy``,
    ``symslide.campaign``, ``symslide.report``, ``symslide.cli``, ``symslide`` (its
-   ``__init__``), and ``symslide.codegen.verify`` / ``symslide.codegen.cost``: they verify and
-   time the generated controller in closed loops, so they consume the loop layer and sit
-   above it (the ``symslide.codegen`` package does not re-export them).
+   ``__init__``) and ``symslide.api`` (the front door's functions), and
+   ``symslide.codegen.verify`` / ``symslide.codegen.cost``: they verify and time the
+   generated controller in closed loops, so they consume the loop layer and sit above it
+   (the ``symslide.codegen`` package does not re-export them).
 
 A new module must be placed in the table: an unmapped one fails the test.
 """
@@ -44,12 +46,13 @@ LAYER_NAMES = ("vocabulary", "model", "blocks", "loop", "studies/front")
 #: Module prefix -> layer (the longest matching prefix decides).
 LAYERS = {
     "symslide.vocabulary": VOCABULARY, "symslide.geometry": VOCABULARY, "symslide.errors": VOCABULARY,
-    "symslide.output": VOCABULARY, "symslide.plausibility": VOCABULARY, "symslide.data": VOCABULARY,
+    "symslide.output": VOCABULARY, "symslide.plausibility": VOCABULARY, "symslide.data": MODEL,
     "symslide.symbolic": MODEL, "symslide.model": MODEL, "symslide.stability": MODEL, "symslide.io": MODEL,
     "symslide.sim": BLOCKS, "symslide.control": BLOCKS, "symslide.codegen": BLOCKS,
     "symslide.loop": LOOP, "symslide.uncertainty": LOOP,
     "symslide.studies": FRONT, "symslide.synthesis": FRONT, "symslide.discrepancy": FRONT,
     "symslide.campaign": FRONT, "symslide.report": FRONT, "symslide.cli": FRONT, "symslide": FRONT,
+    "symslide.api": FRONT,
     "symslide.codegen.verify": FRONT, "symslide.codegen.cost": FRONT,
 }
 
