@@ -102,11 +102,13 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
     try:
         write(Path(tmp))
         os.chmod(tmp, file_mode())
+        # Journaled before the rename (the rename keeps size and mtime): a kill between the two
+        # leaves the new file recognized, or the old one, which its earlier entry still covers.
+        _journal(target, Path(tmp))
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    _journal(target)
     return target
 
 
@@ -114,23 +116,25 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
 _ACTIVE: list["OutputFolder"] = []
 
 
-def _journal(target: Path) -> None:
-    """Append ``target`` to the journal of each active output folder holding it."""
+def _journal(target: Path, content: Path | None = None) -> None:
+    """Append ``target`` (with the size, mtime and hash of ``content``, default the target
+    itself) to the journal of each active output folder holding it."""
     if not _ACTIVE:
         return
     try:
         full = target.resolve()
     except OSError:
         return
+    source = full if content is None else content
     for folder in list(_ACTIVE):
         try:
             rel = full.relative_to(folder.resolved).as_posix()
         except ValueError:
             continue
         try:
-            st = os.stat(full)
+            st = os.stat(source)
             line = json.dumps({"path": rel, "size": st.st_size, "mtime_ns": st.st_mtime_ns,
-                               "sha256": _sha256(full)}) + "\n"
+                               "sha256": _sha256(source)}) + "\n"
             with open(folder.path / JOURNAL, "a", encoding="utf-8") as fh:  # O_APPEND: one write, whole lines
                 fh.write(line)
         except OSError:
@@ -296,14 +300,15 @@ def _manifest_path(folder: Path) -> Path:
     return folder / MANIFEST
 
 
-def _load_manifest(folder: Path) -> dict[str, dict]:
-    """The manifest's entries, updated by the journal of a run that did not finish."""
-    out: dict[str, dict] = {}
+def _load_manifest(folder: Path) -> dict[str, list[dict]]:
+    """Per file, the versions symslide wrote: the manifest's entry and those of the journal of a
+    run that did not finish (any of them identifies the file as symslide's)."""
+    out: dict[str, list[dict]] = {}
     try:
         raw = json.loads(_manifest_path(folder).read_text(encoding="utf-8"))
         files = raw.get("files") if isinstance(raw, dict) else None
         if isinstance(files, dict):
-            out.update({k: v for k, v in files.items() if isinstance(v, dict)})
+            out.update({k: [v] for k, v in files.items() if isinstance(v, dict)})
     except (OSError, ValueError):
         pass
     try:
@@ -313,7 +318,7 @@ def _load_manifest(folder: Path) -> dict[str, dict]:
     for line in lines:
         try:
             entry = json.loads(line)
-            out[str(entry["path"])] = {k: entry[k] for k in ("size", "mtime_ns", "sha256")}
+            out.setdefault(str(entry["path"]), []).append({k: entry[k] for k in ("size", "mtime_ns", "sha256")})
         except (ValueError, KeyError, TypeError):
             continue  # a line torn by a kill
     return out
@@ -347,17 +352,18 @@ def _matches(rel: str, patterns: Sequence[str]) -> bool:
     return any(fnmatch.fnmatch(rel, pat) for pat in patterns)
 
 
-def _ours(rel: str, st: os.stat_result, entry: dict | None, folder: Path) -> bool:
-    if entry is None:
-        return False
-    if entry.get("size") != st.st_size:
-        return False
-    if entry.get("mtime_ns") == st.st_mtime_ns:
+def _ours(rel: str, st: os.stat_result, entries: list[dict] | None, folder: Path) -> bool:
+    """Whether the file is one of the versions symslide recorded (size, then mtime or hash)."""
+    sized = [e for e in entries or () if e.get("size") == st.st_size]
+    if any(e.get("mtime_ns") == st.st_mtime_ns for e in sized):
         return True
+    if not sized:
+        return False
     try:
-        return entry.get("sha256") == _sha256(folder / rel)
+        digest = _sha256(folder / rel)
     except OSError:
         return False
+    return any(e.get("sha256") == digest for e in sized)
 
 
 def foreign_files(folder: str | os.PathLike, ignore: Sequence[str] = ()) -> list[str]:
