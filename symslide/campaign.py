@@ -105,6 +105,7 @@ __all__ = [
     "run_batch",
     "result_row",
     "aggregate",
+    "wilson_interval",
     "run_campaign",
     "code_fingerprint",
 ]
@@ -587,7 +588,7 @@ def expand(spec: str | Path | Mapping[str, Any]) -> list[CampaignRun]:
 # --- aggregation ----------------------------------------------------------------------------
 
 
-def _wilson(k: int, n: int, z: float = 1.959963984540054) -> list[float] | None:
+def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> list[float] | None:
     if n == 0:
         return None
     p = k / n
@@ -614,7 +615,7 @@ def _group(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return {
         "n_runs": len(rows), "n_finished": n, "n_failed": len(rows) - n,
         "n_error": sum(r["status"] == "error" for r in done),
-        "tipovers": k, "tipover_rate": k / n if n else None, "tipover_ci95": _wilson(k, n),
+        "tipovers": k, "tipover_rate": k / n if n else None, "tipover_ci95": wilson_interval(k, n),
         "unstable_rate": rate("unstable"), "detached_rate": rate("detached"),
         "full_contact_rate": rate("full_contact_reached"),
         "min_fn_margin": _stats([r["min_fn_margin"] for r in done]),

@@ -374,3 +374,23 @@ def test_parameter_analysis_runs_through_the_campaign(tmp_path):
     again = v.parameter_analysis(tmp_path, cases, quick=True, grid=(("mu", (0.1,), ("d",)),), workers=1,
                                  progress=False)
     assert again["runs"]["reused"] == 3  # resumable: nothing is simulated twice
+
+
+def test_outcome_probabilities_count_the_seeds_single_runs():
+    """P(tip-over) per cell is the fraction of its seeds whose own run tips over (compiled loop)."""
+    from symslide.loop import simulate
+    from symslide.studies import validation as V
+
+    sc = V._variant(V._scenario("paper-d", True, None), "uncertainty_scale", 4.0, 0.5)
+    cells = {("d", "impedance"): (sc, "impedance"), ("d", "normal_force"): (sc, "normal-force")}
+    probs = V.outcome_probabilities(cells, seeds=4)
+    for (case, approach), (s, ctrl) in cells.items():
+        alone = [simulate(s.replace(scenario={"seed": k}, controller={"name": ctrl})).summary for k in range(4)]
+        cell = probs[case][approach]
+        assert cell["tipovers"] == sum(r["tipover"] for r in alone)
+        assert cell["p_tipover"] == cell["tipovers"] / 4
+        lo, hi = cell["p_tipover_ci95"]
+        assert 0 <= lo <= cell["p_tipover"] <= hi <= 1
+        assert cell["worst_abs_en"] == max(r["max_abs_en"] for r in alone)
+        assert cell["paper_tipover"] == V.PAPER_OUTCOMES[approach][case]
+    assert probs["d"]["impedance"]["p_tipover"] == 1.0  # at 4x the identified level impedance always tips

@@ -13,7 +13,7 @@ from .simruns import Run, RunResult, quick_version, run_batch
 __all__ = ["ROBUSTNESS", "RECOVERY", "THREE_WHEEL", "robustness", "recovery", "three_wheel",
            "PAPER_OUTCOMES", "APPROACHES", "parameter_analysis", "summarize_analysis", "analysis_runs",
            "analysis_figure", "loop_margins", "damping_ratio", "friction_thresholds", "ANALYSIS_FULL",
-           "ANALYSIS_QUICK", "BASELINE"]
+           "ANALYSIS_QUICK", "BASELINE", "outcome_probabilities", "probabilities_figure"]
 
 CASES = ("a", "b", "c", "d")
 APPROACHES = ("impedance", "impedance_2rd", "normal_force")
@@ -470,6 +470,58 @@ def parameter_analysis(out_dir: Path, cases: dict, *, quick: bool = False, uncer
     return pa
 
 
+def outcome_probabilities(scenarios: dict, seeds: int, progress: bool = False) -> dict:
+    """P(tip-over), P(unstable) and |e_n| over ``seeds`` seeds (the sensor-noise realization) per
+    case and approach, on the compiled closed loop: ``scenarios`` maps (case, approach) to
+    (scenario, controller)."""
+    from ..campaign import wilson_interval
+    from ..loop import simulate_batch
+
+    keys = list(scenarios)
+    batch = [scenarios[k][0].replace(scenario={"seed": s}, controller={"name": scenarios[k][1]})
+             for k in keys for s in range(seeds)]
+    results = simulate_batch(batch, progress=progress)
+    out: dict = {}
+    for i, (case, approach) in enumerate(keys):
+        rows = [r.summary for r in results[i * seeds:(i + 1) * seeds]]
+        tip = sum(bool(r["tipover"]) for r in rows)
+        unstable = sum(bool(r["unstable"]) for r in rows)
+        en = [r["max_abs_en"] for r in rows if r["max_abs_en"] is not None]
+        out.setdefault(case, {})[approach] = {
+            "runs": seeds, "tipovers": tip, "p_tipover": tip / seeds, "p_tipover_ci95": wilson_interval(tip, seeds),
+            "unstable": unstable, "p_unstable": unstable / seeds, "p_unstable_ci95": wilson_interval(unstable, seeds),
+            "worst_abs_en": max(en) if en else None, "median_abs_en": float(np.median(en)) if en else None,
+            "paper_tipover": PAPER_OUTCOMES[approach][case]}
+    return out
+
+
+def probabilities_figure(probs: dict, path: Path) -> str:
+    """P(tip-over) per case and approach with 95 % intervals; the paper's outcome marked."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    width = 0.26
+    for j, a in enumerate(APPROACHES):
+        x = np.arange(len(CASES)) + (j - 1) * width
+        p = np.array([probs[c][a]["p_tipover"] for c in CASES])
+        ci = np.array([probs[c][a]["p_tipover_ci95"] for c in CASES])
+        ax.errorbar(x, p, yerr=[p - ci[:, 0], ci[:, 1] - p], fmt="o", color=COLORS[a], ecolor=COLORS[a],
+                    capsize=4, lw=1.2, ms=7, label=LABELS[a])
+        paper = [1.0 if PAPER_OUTCOMES[a][c] else 0.0 for c in CASES]
+        ax.scatter(x, paper, marker="_", s=300, color="k", zorder=3, label="paper" if j == 0 else None)
+    n = probs[CASES[0]][APPROACHES[0]]["runs"]
+    ax.set_xticks(np.arange(len(CASES)), [f"case ({c})" for c in CASES])
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_ylabel("P(tip-over)")
+    ax.set_title(f"Tip-over probability over {n} seeds (sensor noise), 95 % Wilson intervals; black bars: the paper",
+                 fontsize=10)
+    ax.legend(fontsize=8, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.12))
+    ax.grid(axis="y", alpha=0.3)
+    save_figure(fig, path, bbox_inches="tight")
+    plt.close(fig)
+    return path.name
+
+
 def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = False,
                uncertainty: dict | None = None, analysis_grid=None, workers: int | None = None) -> dict:
     """Cases (a)-(d) with impedance at r_d, impedance at 2 r_d and normal-force control at r_d,
@@ -487,6 +539,10 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
                  for r in runs if r.label[0] in CASES]
     res = run_batch(runs, workers=workers)
     cases = {c: {a: _outcome(res[f"{c}/{a}"]) for a in APPROACHES} for c in CASES}
+    # The same cells over seeds: a single run's verdict can be a coin flip.
+    seeds = 20 if quick else 50
+    probs = outcome_probabilities({(r.label[0], r.label[2:]): (r.scenario, r.controller)
+                                   for r in runs if r.label[0] in CASES and r.plant == "symslide"}, seeds)
     peer_cases = ({c: {a: _outcome(res[f"mujoco/{c}/{a}"]) for a in APPROACHES} for c in CASES}
                   if peer else "skipped (quick run or mujoco not installed)")
     # Which parameter decides the table: contact stiffness, friction and the uncertainty level,
@@ -504,7 +560,8 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
               for c in CASES]
     figures = [_figure(e_rows, out_dir / "robustness-en.png", "$e_n$ [N]", "Force difference error $e_n = f_{n1} - f_{n2}$"),
                _figure(b_rows, out_dir / "robustness-beta.png", r"$\beta$", "Contact condition (true normal forces)", step=True),
-               analysis_figure(pa, out_dir / "robustness-parameters.png")]
+               analysis_figure(pa, out_dir / "robustness-parameters.png"),
+               probabilities_figure(probs, out_dir / "robustness-probabilities.png")]
     matches = sum(v for row in agreement.values() for v in row.values())
     if peer:
         same = {c: {a: cases[c][a]["tipover"] == peer_cases[c][a]["tipover"] for a in APPROACHES} for c in CASES}
@@ -512,12 +569,16 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
         same = None
     return {"cases": cases, "mujoco_cases": peer_cases, "plants_agree_on_tipover": same,
             "paper_tipover": PAPER_OUTCOMES, "agrees_with_paper": agreement,
+            "probabilities": probs,
             "uncertainty_scale_sweep_case_d": sweep, "first_failing_uncertainty_scale_case_d": first_tip,
             "parameter_analysis": pa,
             "agreement_count": f"{matches} of {len(CASES) * len(APPROACHES)}",
             "uncertainty": uncertainty or load_scenario("paper-a").uncertainty or {"source": "none"},
             "figures": figures, "command": _command("robustness", out_dir, quick),
-            "notes": ["tip-over: some wheel below delta_F = 1 N while another is in contact, after full "
+            "notes": [f"probabilities: each case and approach over {seeds} seeds (the sensor-noise realization; "
+                      "the replayed uncertainty series is the same in every run), compiled closed loop, with 95 % "
+                      "Wilson intervals; 'cases' is the single run on the scenario's own seed",
+                      "tip-over: some wheel below delta_F = 1 N while another is in contact, after full "
                       "contact was first held for 0.1 s (true normal forces)",
                       "unstable: solver failure, non-finite state, tilt beyond 45 deg or detached at the end",
                       "uncertainty_scale_sweep_case_d: case (d) with the identified lateral and torque "
