@@ -394,3 +394,29 @@ def test_outcome_probabilities_count_the_seeds_single_runs():
         assert cell["worst_abs_en"] == max(r["max_abs_en"] for r in alone)
         assert cell["paper_tipover"] == V.PAPER_OUTCOMES[approach][case]
     assert probs["d"]["impedance"]["p_tipover"] == 1.0  # at 4x the identified level impedance always tips
+
+
+def test_phase_s50_and_the_paper_region_on_known_curves():
+    from symslide.studies import phase as P
+
+    s50, bracket = P._s50([[1.0, 0.0], [2.0, 0.25], [4.0, 0.75], [8.0, 1.0]])
+    assert bracket == [2.0, 4.0] and s50 == pytest.approx(np.sqrt(8.0))  # halfway in log s
+    assert P._s50([[1.0, 0.0], [8.0, 0.4]]) == (None, None)
+    paper = {"imp": {"a": True}, "nf": {"a": False}}
+    smap = {"a": {"imp": {"stiffness": [1e3, "rigid"], "s": [1.0, 2.0], "p": [[0.2, 0.9], [0.6, 1.0]]},
+                  "nf": {"stiffness": [1e3, "rigid"], "s": [1.0, 2.0], "p": [[0.0, 0.1], [0.0, 0.7]]}}}
+    assert P.paper_table_region(smap, paper) == [{"stiffness": 1e3, "s": 2.0}, {"stiffness": "rigid", "s": 1.0}]
+
+
+def test_phase_curve_is_refined_where_it_crosses_one_half():
+    from symslide.studies import phase as P
+    from symslide.studies import validation as V
+
+    sc = V._scenario("paper-d", True, None)
+    out = P.phase_curves({("d", "impedance"): (sc, "impedance")}, seeds=4, refine=2)
+    row = out["d"]["impedance"]
+    s = [p[0] for p in row["curve"]]
+    assert s == sorted(s) and len(s) == len(P.SCALES) + 2  # two bisections inside the crossing
+    assert row["curve"][0][1] == 0.0 and row["curve"][-1][1] == 1.0  # none at 0.5x, all at 8x
+    lo, hi = row["s50_ci"]
+    assert lo <= row["s50"] <= hi

@@ -8,6 +8,7 @@ import numpy as np
 
 from ..sim.scenario import load_scenario
 from ..output import save_figure
+from .phase import paper_table_region, phase_curves, phase_figure, stiffness_map
 from .simruns import Run, RunResult, quick_version, run_batch
 
 __all__ = ["ROBUSTNESS", "RECOVERY", "THREE_WHEEL", "robustness", "recovery", "three_wheel",
@@ -541,8 +542,18 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
     cases = {c: {a: _outcome(res[f"{c}/{a}"]) for a in APPROACHES} for c in CASES}
     # The same cells over seeds: a single run's verdict can be a coin flip.
     seeds = 20 if quick else 50
-    probs = outcome_probabilities({(r.label[0], r.label[2:]): (r.scenario, r.controller)
-                                   for r in runs if r.label[0] in CASES and r.plant == "symslide"}, seeds)
+    cells = {(r.label[0], r.label[2:]): (r.scenario, r.controller)
+             for r in runs if r.label[0] in CASES and r.plant == "symslide"}
+    probs = outcome_probabilities(cells, seeds)
+    # Where the table holds and where it breaks: P(tip-over) against the uncertainty scale, and
+    # over (contact stiffness, scale) (issue 17's maps).
+    zeta = damping_ratio(load_scenario("paper-a"))
+    phase = phase_curves(cells, seeds, refine=2 if quick else 3)
+    smap = stiffness_map(cells, 10 if quick else 20, zeta=zeta)
+    for c in CASES:
+        for a in APPROACHES:
+            phase[c][a]["stiffness_map"] = smap[c][a]
+    region = paper_table_region(smap, PAPER_OUTCOMES)
     peer_cases = ({c: {a: _outcome(res[f"mujoco/{c}/{a}"]) for a in APPROACHES} for c in CASES}
                   if peer else "skipped (quick run or mujoco not installed)")
     # Which parameter decides the table: contact stiffness, friction and the uncertainty level,
@@ -561,7 +572,8 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
     figures = [_figure(e_rows, out_dir / "robustness-en.png", "$e_n$ [N]", "Force difference error $e_n = f_{n1} - f_{n2}$"),
                _figure(b_rows, out_dir / "robustness-beta.png", r"$\beta$", "Contact condition (true normal forces)", step=True),
                analysis_figure(pa, out_dir / "robustness-parameters.png"),
-               probabilities_figure(probs, out_dir / "robustness-probabilities.png")]
+               probabilities_figure(probs, out_dir / "robustness-probabilities.png"),
+               phase_figure(phase, out_dir / "robustness-phase.png", COLORS, LABELS, PAPER_OUTCOMES)]
     matches = sum(v for row in agreement.values() for v in row.values())
     if peer:
         same = {c: {a: cases[c][a]["tipover"] == peer_cases[c][a]["tipover"] for a in APPROACHES} for c in CASES}
@@ -569,13 +581,19 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
         same = None
     return {"cases": cases, "mujoco_cases": peer_cases, "plants_agree_on_tipover": same,
             "paper_tipover": PAPER_OUTCOMES, "agrees_with_paper": agreement,
-            "probabilities": probs,
+            "probabilities": probs, "phase": phase, "paper_table_region": region,
             "uncertainty_scale_sweep_case_d": sweep, "first_failing_uncertainty_scale_case_d": first_tip,
             "parameter_analysis": pa,
             "agreement_count": f"{matches} of {len(CASES) * len(APPROACHES)}",
             "uncertainty": uncertainty or load_scenario("paper-a").uncertainty or {"source": "none"},
             "figures": figures, "command": _command("robustness", out_dir, quick),
-            "notes": [f"probabilities: each case and approach over {seeds} seeds (the sensor-noise realization; "
+            "notes": [f"phase: per case and approach, P(tip-over) over {seeds} seeds against the uncertainty scale s "
+                      "(lateral and torque axes; grid 0.5-8 refined by bisection in log s at P = 1/2: curve, s50, "
+                      "s50_ci from the grid points' 95 % Wilson intervals) and stiffness_map over (contact stiffness "
+                      f"1e3-1e5 N/m and rigid, damping ratio {zeta:.2f}) x s, {10 if quick else 20} seeds a point; "
+                      "paper_table_region: the map's points where all twelve cells of the paper's table hold "
+                      "(P > 1/2 where the paper tips, < 1/2 elsewhere)",
+                      f"probabilities: each case and approach over {seeds} seeds (the sensor-noise realization; "
                       "the replayed uncertainty series is the same in every run), compiled closed loop, with 95 % "
                       "Wilson intervals; 'cases' is the single run on the scenario's own seed",
                       "tip-over: some wheel below delta_F = 1 N while another is in contact, after full "
