@@ -8,7 +8,7 @@ import numpy as np
 
 from ..sim.scenario import load_scenario
 from ..output import save_figure
-from .phase import paper_table_region, phase_curves, phase_figure, stiffness_map
+from .phase import AXIAL_SCALES, axial_variant, paper_table_region, phase_curves, phase_figure, stiffness_map
 from .simruns import Run, RunResult, quick_version, run_batch
 
 __all__ = ["ROBUSTNESS", "RECOVERY", "THREE_WHEEL", "robustness", "recovery", "three_wheel",
@@ -549,10 +549,12 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
     # over (contact stiffness, scale) (issue 17's maps).
     zeta = damping_ratio(load_scenario("paper-a"))
     phase = phase_curves(cells, seeds, refine=2 if quick else 3)
+    axial = phase_curves(cells, seeds, refine=2 if quick else 3, variant=axial_variant, scales=AXIAL_SCALES)
     smap = stiffness_map(cells, 10 if quick else 20, zeta=zeta)
     for c in CASES:
         for a in APPROACHES:
             phase[c][a]["stiffness_map"] = smap[c][a]
+            phase[c][a]["axial"] = axial[c][a]
     region = paper_table_region(smap, PAPER_OUTCOMES)
     peer_cases = ({c: {a: _outcome(res[f"mujoco/{c}/{a}"]) for a in APPROACHES} for c in CASES}
                   if peer else "skipped (quick run or mujoco not installed)")
@@ -573,7 +575,7 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
                _figure(b_rows, out_dir / "robustness-beta.png", r"$\beta$", "Contact condition (true normal forces)", step=True),
                analysis_figure(pa, out_dir / "robustness-parameters.png"),
                probabilities_figure(probs, out_dir / "robustness-probabilities.png"),
-               phase_figure(phase, out_dir / "robustness-phase.png", COLORS, LABELS, PAPER_OUTCOMES)]
+               phase_figure(phase, out_dir / "robustness-phase.png", COLORS, LABELS, PAPER_OUTCOMES, axial)]
     matches = sum(v for row in agreement.values() for v in row.values())
     if peer:
         same = {c: {a: cases[c][a]["tipover"] == peer_cases[c][a]["tipover"] for a in APPROACHES} for c in CASES}
@@ -587,12 +589,15 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
             "agreement_count": f"{matches} of {len(CASES) * len(APPROACHES)}",
             "uncertainty": uncertainty or load_scenario("paper-a").uncertainty or {"source": "none"},
             "figures": figures, "command": _command("robustness", out_dir, quick),
-            "notes": [f"phase: per case and approach, P(tip-over) over {seeds} seeds against the uncertainty scale s "
+            "notes": [f"phase: per case and approach, P(failure: tip-over or unstable) over {seeds} seeds (p_tipover and "
+                      "p_unstable apart) against the uncertainty scale s "
                       "(lateral and torque axes; grid 0.5-8 refined by bisection in log s at P = 1/2: curve, s50, "
                       "s50_ci from the grid points' 95 % Wilson intervals) and stiffness_map over (contact stiffness "
                       f"1e3-1e5 N/m and rigid, damping ratio {zeta:.2f}) x s, {10 if quick else 20} seeds a point; "
+                      "phase[case][approach].axial: the same against the identified axial force error's scale "
+                      "(lateral and torque as identified; the paper's level, axial error about the push, is about 4)",
                       "paper_table_region: the map's points where all twelve cells of the paper's table hold "
-                      "(P > 1/2 where the paper tips, < 1/2 elsewhere)",
+                      "(P(failure) > 1/2 where the paper tips or is unstable, < 1/2 elsewhere)",
                       f"probabilities: each case and approach over {seeds} seeds (the sensor-noise realization; "
                       "the replayed uncertainty series is the same in every run), compiled closed loop, with 95 % "
                       "Wilson intervals; 'cases' is the single run on the scenario's own seed",
