@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SCALES", "AXIAL_SCALES", "STIFFNESS", "scale_variant", "axial_variant", "probability", "phase_curves",
+__all__ = ["SCALES", "AXIAL_SCALES", "STIFFNESS", "scale_variant", "axial_variant", "seed_runs", "probability",
+           "phase_curves",
            "stiffness_map",
            "paper_table_region", "phase_figure"]
 
@@ -41,20 +42,25 @@ def scale_variant(sc, s: float, stiffness=None, zeta: float = 0.5):
     return sc
 
 
-def probability(cells: dict, seeds: int) -> dict:
-    """Failures per cell over ``seeds`` seeds: ``cells`` maps a key to (scenario, controller);
-    returns key -> (failed, runs, tip-overs, unstable), failed = tipped over or unstable (a run
-    that never reaches full contact, leaves the surface or tilts past 45 deg counts as unstable).
-    One batch of the compiled loop."""
+def seed_runs(cells: dict, seeds: int, progress: bool = False) -> dict:
+    """The summaries of each cell's runs over seeds 0 .. seeds - 1 (the sensor-noise realization):
+    ``cells`` maps a key to (scenario, controller); returns key -> list of summaries. One batch of
+    the compiled loop."""
     from ..loop import simulate_batch
 
     keys = list(cells)
     batch = [cells[k][0].replace(scenario={"seed": s}, controller={"name": cells[k][1]})
              for k in keys for s in range(seeds)]
-    results = simulate_batch(batch)
+    results = simulate_batch(batch, progress=progress)
+    return {k: [r.summary for r in results[i * seeds:(i + 1) * seeds]] for i, k in enumerate(keys)}
+
+
+def probability(cells: dict, seeds: int) -> dict:
+    """Failures per cell over ``seeds`` seeds (:func:`seed_runs`): key -> (failed, runs,
+    tip-overs, unstable), failed = tipped over or unstable (a run that never reaches full contact,
+    leaves the surface or tilts past 45 deg counts as unstable)."""
     out = {}
-    for i, k in enumerate(keys):
-        rows = [r.summary for r in results[i * seeds:(i + 1) * seeds]]
+    for k, rows in seed_runs(cells, seeds).items():
         tip = sum(bool(r["tipover"]) for r in rows)
         unstable = sum(bool(r["unstable"]) for r in rows)
         failed = sum(bool(r["tipover"] or r["unstable"]) for r in rows)

@@ -8,7 +8,8 @@ import numpy as np
 
 from ..sim.scenario import load_scenario
 from ..output import save_figure
-from .phase import AXIAL_SCALES, axial_variant, paper_table_region, phase_curves, phase_figure, stiffness_map
+from .phase import (AXIAL_SCALES, axial_variant, paper_table_region, phase_curves, phase_figure, seed_runs,
+                    stiffness_map)
 from .simruns import Run, RunResult, quick_version, run_batch
 
 __all__ = ["ROBUSTNESS", "RECOVERY", "THREE_WHEEL", "robustness", "recovery", "three_wheel",
@@ -476,15 +477,9 @@ def outcome_probabilities(scenarios: dict, seeds: int, progress: bool = False) -
     case and approach, on the compiled closed loop: ``scenarios`` maps (case, approach) to
     (scenario, controller)."""
     from ..campaign import wilson_interval
-    from ..loop import simulate_batch
 
-    keys = list(scenarios)
-    batch = [scenarios[k][0].replace(scenario={"seed": s}, controller={"name": scenarios[k][1]})
-             for k in keys for s in range(seeds)]
-    results = simulate_batch(batch, progress=progress)
     out: dict = {}
-    for i, (case, approach) in enumerate(keys):
-        rows = [r.summary for r in results[i * seeds:(i + 1) * seeds]]
+    for (case, approach), rows in seed_runs(scenarios, seeds, progress).items():
         tip = sum(bool(r["tipover"]) for r in rows)
         unstable = sum(bool(r["unstable"]) for r in rows)
         en = [r["max_abs_en"] for r in rows if r["max_abs_en"] is not None]
