@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["Vehicle", "SPATIAL_AXES", "PLANAR_AXES", "to_planar", "from_planar", "planar_angle",
-           "planar_quaternion", "quaternion_from_rotation", "shepperd_quaternion"]
+           "planar_quaternion", "quaternion_from_rotation", "shepperd_quaternion", "matvec"]
 
 #: The six wrench axes, in B.
 SPATIAL_AXES = ("f_x", "f_y", "f_z", "tau_x", "tau_y", "tau_z")
@@ -108,3 +108,9 @@ def shepperd_quaternion(R: np.ndarray) -> np.ndarray:
     q[1 + j] = (R[j, i] + R[i, j]) / s
     q[1 + k] = (R[k, i] + R[i, k]) / s
     return q
+
+
+def matvec(A, x) -> np.ndarray:
+    """A x summed left to right per row, as the compiled closed loop sums it (a BLAS
+    matrix-vector product may fuse or reorder the sums, which moves the last bit)."""
+    return (np.asarray(A, dtype=float) * np.asarray(x, dtype=float)).sum(axis=-1)

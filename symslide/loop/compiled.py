@@ -32,11 +32,11 @@ from ..codegen import generator, layout
 from ..codegen.bindings import c_unpack
 from ..sim.compiled_plant import MAX_WHEELS, PlantKernel
 from ..sim.plant import PlanarPlant, SpatialPlant
-from ..sim.noise import stream_key
+from ..sim.noise import CounterNormal
 from ..sim.reference import surface_frame
 from ..sim.scenario import Scenario, ScenarioError
 from ..vocabulary import quaternion_from_rotation
-from .python import SimulationResult, build_blocks, initial_state, log_rows, make_result
+from .python import SimulationResult, build_plant_side, initial_state, log_rows, make_result
 
 __all__ = ["CompiledLoop", "Replay", "simulate_batch", "MAX_DELAY_STEPS", "MAX_SLIDE_SEGMENTS"]
 
@@ -52,6 +52,22 @@ NO_CLAMP = {k: 1e300 for k in ("force_max", "position_max", "velocity_max", "acc
                                "quaternion_max", "wrench_max", "pressure_max", "force_ref_max")}
 _LOCK = threading.RLock()
 _KERNELS: dict[tuple, "_LoopKernel"] = {}
+
+
+def _offsets(fields) -> tuple[dict[str, int], int]:
+    """Name -> offset of consecutive (name, size) fields, and the total size."""
+    out, off = {}, 0
+    for name, size in fields:
+        out[name] = off
+        off += size
+    return out, off
+
+
+def _record(n_wheels: int) -> list[tuple[str, int]]:
+    """The columns of a log row the C loop records at each controller tick (CL_R_*)."""
+    n = n_wheels
+    return [("T", 1), ("POS", 3), ("QUAT", 4), ("VEL", 3), ("OMEGA", 3), ("CMD", 6), ("EST", 6), ("FT", 6),
+            ("FN", n), ("TRUEFN", n), ("GAP", n), ("REF", 9), ("FZ", 1), ("MASK", 1), ("MODE", 1)]
 
 
 def _fields(n_wheels: int, n_ctrl: int, n_p: int) -> list[tuple[str, int]]:
@@ -87,11 +103,7 @@ class _LoopKernel(PlantKernel):
         self._wheels = plant.geometry.n_wheels
         self._planar = isinstance(plant, PlanarPlant)
         super().__init__(plant, k_fixed)
-        self.Q, off = {}, 0
-        for name, size in _fields(self.n_wheels, self.n_ctrl, self.n_p):
-            self.Q[name] = off
-            off += size
-        self.n_q = off
+        self.Q, self.n_q = _offsets(_fields(self.n_wheels, self.n_ctrl, self.n_p))
         vp, i64 = ctypes.c_void_p, ctypes.c_int64
         lib = self.lib
         lib.cl_init.argtypes, lib.cl_init.restype = [i64, vp, i64, vp, vp, vp], i64
@@ -113,11 +125,11 @@ class _LoopKernel(PlantKernel):
     def tail(self, plant) -> str:
         kind = "planar" if isinstance(plant, PlanarPlant) else "spatial"
         n_p = self.P["ENV"] + plant.n_env
-        offsets, off = [], 0
-        for name, size in _fields(plant.geometry.n_wheels, layout.flat_size(layout.PARAMS), n_p):
-            offsets.append(f"#define CL_Q_{name} {off}")
-            off += size
-        defs = "\n".join([*offsets, f"#define CL_NQ {off}", "#define SS_KINFULL kinematics_spatial",
+        q, n_q = _offsets(_fields(plant.geometry.n_wheels, layout.flat_size(layout.PARAMS), n_p))
+        r, n_rec = _offsets(_record(plant.geometry.n_wheels))
+        defs = "\n".join([*(f"#define CL_Q_{k} {v}" for k, v in q.items()), f"#define CL_NQ {n_q}",
+                          *(f"#define CL_R_{k} {v}" for k, v in r.items()), f"#define CL_NREC {n_rec}",
+                          "#define SS_KINFULL kinematics_spatial",
                           f"#define SS_RB rigid_body_{kind}", f"#define SS_IMP impedance_controller_{kind}"])
         source = (CSRC / "closed_loop.c").read_text().replace("#define CL_MAXD 64", f"#define CL_MAXD {MAX_DELAY_STEPS}")
         return ("\n/* ---- the closed loop (symslide/loop/csrc/closed_loop.c) ---- */\n" + defs + "\n"
@@ -153,12 +165,6 @@ def _kernel(sc: Scenario) -> _LoopKernel:
 
 def _key_pair(key: int) -> list[float]:
     return [float(key >> 32), float(key & 0xFFFFFFFF)]
-
-
-def _lag_coefficient(time_constant, dt: float) -> np.ndarray:
-    T = np.asarray(time_constant, dtype=float)
-    with np.errstate(divide="ignore"):
-        return np.where(T > 0, np.exp(-dt / T), 0.0)  # as FirstOrderLag
 
 
 @dataclass
@@ -220,14 +226,6 @@ class Replay:
             q[Q[name]:Q[name] + 6] = v
 
 
-@dataclass
-class _Law:
-    """The controller's name and rate: the compiled loop runs the law itself in C."""
-
-    name: str
-    rate_hz: float
-
-
 def _instance(sc: Scenario, kern: _LoopKernel, duration: float) -> _Instance:
     """A scenario as its instance's parameter vector (validated by the Python blocks it builds)."""
     where = sc.source or sc.name
@@ -236,16 +234,16 @@ def _instance(sc: Scenario, kern: _LoopKernel, duration: float) -> _Instance:
                             f"got {sc.controller!r}")
     if not sc.controller_rate_hz > 0:
         raise ScenarioError(f"{where}: controller.rate_hz: must be > 0, got {sc.controller_rate_hz!r}")
-    blocks = build_blocks(sc, _Law(sc.controller, float(sc.controller_rate_hz)))
-    ctrl = blocks.controller
-    for block in (blocks.pressure, blocks.ft, blocks.observer):
-        if block.rng is not None:
+    lowlevel, pressure, ft, obs = build_plant_side(sc)  # the controller runs in C: no Python block for it
+    for block in (pressure, ft, obs):
+        if not isinstance(block.noise_stream, CounterNormal):
             raise ValueError(f"{type(block).__name__}.rng: a numpy Generator cannot be drawn in C; give a seed")
+    rate_hz = float(sc.controller_rate_hz)
     Q, q = kern.Q, np.zeros(kern.n_q)
     dt = sc.dt
     n_steps = int(round(duration / dt))
-    every = int(round(1.0 / (ctrl.rate_hz * dt)))
-    q[Q["EVERY"]], q[Q["CTRL"]], q[Q["DT"]] = every, CONTROLLER_KINDS[ctrl.name], dt
+    every = int(round(1.0 / (rate_hz * dt)))
+    q[Q["EVERY"]], q[Q["CTRL"]], q[Q["DT"]] = every, CONTROLLER_KINDS[sc.controller], dt
     # The reference (PushSlideReference), its constants as it computes them.
     r = sc.reference
     frame = surface_frame(r.surface_normal)
@@ -264,15 +262,15 @@ def _instance(sc: Scenario, kern: _LoopKernel, duration: float) -> _Instance:
         q[Q["AXES"] + 3 * i:Q["AXES"] + 3 * i + 3] = frame[:, 0 if axis == "x" else 1]
     q[Q["QREF"]:Q["QREF"] + 4] = quaternion_from_rotation(r.attitude())
     q[Q["CTRLP"]:Q["CTRLP"] + kern.n_ctrl] = layout.pack_params(
-        layout.params_from(sc.geometry, sc.vehicle, sc.gains, ctrl.rate_hz, **NO_CLAMP))
+        layout.params_from(sc.geometry, sc.vehicle, sc.gains, rate_hz, **NO_CLAMP))
     # The low-level system.
-    act = blocks.lowlevel.actuator
+    act = lowlevel.actuator
     if act.delay_steps > MAX_DELAY_STEPS:
         raise ScenarioError(f"{where}: actuator.delay_steps: the compiled loop takes up to {MAX_DELAY_STEPS}")
-    q[Q["A_A"]:Q["A_A"] + 6] = _lag_coefficient(act.time_constant, dt)
+    q[Q["A_A"]:Q["A_A"] + 6] = act.lag_coefficient
     q[Q["A_LO"]:Q["A_LO"] + 6], q[Q["A_HI"]:Q["A_HI"] + 6] = act.lower, act.upper
     q[Q["A_DELAY"]] = act.delay_steps
-    table = blocks.lowlevel.uncertainty.as_table(duration)
+    table = lowlevel.uncertainty.as_table(duration)
     q[Q["U_KIND"]] = table["kind"]
     if table["kind"] == 0:
         q[Q["U_CONST"]:Q["U_CONST"] + 6] = table["values"]
@@ -281,23 +279,21 @@ def _instance(sc: Scenario, kern: _LoopKernel, duration: float) -> _Instance:
     q[Q["W_SCALE"]:Q["W_SCALE"] + 6] = 1.0
     # Sensors.
     n = sc.geometry.n_wheels
-    p = blocks.pressure
+    p = pressure
     if p.delay_steps > MAX_DELAY_STEPS:
         raise ScenarioError(f"{where}: sensors.pressure_delay_steps: the compiled loop takes up to {MAX_DELAY_STEPS}")
     for name, value in (("P_GAIN", p.gain), ("P_BIAS", p.bias), ("P_FRAC", p.noise_fraction),
-                        ("P_FLOOR", p.noise_floor), ("P_A", _lag_coefficient(p.time_constant, dt))):
+                        ("P_FLOOR", p.noise_floor), ("P_A", p.filter_coefficient)):
         q[Q[name]:Q[name] + n] = value
     q[Q["P_DELAY"]] = p.delay_steps
-    q[Q["P_KEY"]:Q["P_KEY"] + 2] = _key_pair(stream_key(p.seed, "PressureSensors"))
-    ft = blocks.ft
+    q[Q["P_KEY"]:Q["P_KEY"] + 2] = _key_pair(p.noise_stream.key)
     q[Q["FT_OFFSET"]] = ft.ft_offset
     q[Q["FT_BIAS"]:Q["FT_BIAS"] + 6], q[Q["FT_NOISE"]:Q["FT_NOISE"] + 6] = ft.bias, ft.noise_std
-    q[Q["FT_KEY"]:Q["FT_KEY"] + 2] = _key_pair(stream_key(ft.seed, "FTSensor"))
-    obs = blocks.observer
+    q[Q["FT_KEY"]:Q["FT_KEY"] + 2] = _key_pair(ft.noise_stream.key)
     na = obs.n_axes
     q[Q["OBS_KD"]] = obs.discrete_gain
     q[Q["OBS_BIAS"]:Q["OBS_BIAS"] + na], q[Q["OBS_NOISE"]:Q["OBS_NOISE"] + na] = obs.bias, obs.noise_std
-    q[Q["OBS_KEY"]:Q["OBS_KEY"] + 2] = _key_pair(stream_key(obs.seed, "MomentumObserver"))
+    q[Q["OBS_KEY"]:Q["OBS_KEY"] + 2] = _key_pair(obs.noise_stream.key)
     v = obs.vehicle
     J, c = np.asarray(v.inertia, dtype=float), np.asarray(v.com_offset, dtype=float)
     veh = ([v.mass, *v.inertia_entries, *c, v.gravity] if na == 6 else [v.mass, J[1, 1], c[0], c[2], v.gravity])
@@ -306,7 +302,7 @@ def _instance(sc: Scenario, kern: _LoopKernel, duration: float) -> _Instance:
     cls = PlanarPlant if sc.model == "planar" else SpatialPlant
     q[Q["PLANT"]:Q["PLANT"] + kern.n_p] = kern.params(sc.contact, dt, cls.geometry_wheels(sc.geometry),
                                                       cls.env_vector(sc.vehicle, sc.surface, dt))
-    return _Instance(sc, q, initial_state(sc), table, n_steps, every, ctrl.name, ctrl.rate_hz)
+    return _Instance(sc, q, initial_state(sc), table, n_steps, every, sc.controller, rate_hz)
 
 
 def _tables(instances: list[_Instance], kern: _LoopKernel, Qs: np.ndarray) -> np.ndarray:
@@ -470,21 +466,21 @@ class CompiledLoop:
 
 
 def _record_columns(n: int) -> dict[str, int]:
-    """Row name -> column of closed_loop.c's record (CL_R_*)."""
-    cols = {"t": 0}
-    for i, c in enumerate("xyz"):
-        cols[f"pos_{c}"], cols[f"vel_{c}"], cols[f"omega_{c}"] = 1 + i, 8 + i, 11 + i
-        cols[f"cmd_f_{c}"], cols[f"cmd_t_{c}"] = 14 + i, 17 + i
-        cols[f"est_f_{c}"], cols[f"est_t_{c}"] = 20 + i, 23 + i
-        cols[f"ft_f_{c}"], cols[f"ft_t_{c}"] = 26 + i, 29 + i
+    """Log row name -> column of the C loop's record (:func:`_record`)."""
+    R, _ = _offsets(_record(n))
+    cols = {"t": R["T"]}
     for i, c in enumerate("wxyz"):
-        cols[f"quat_{c}"] = 4 + i
+        cols[f"quat_{c}"] = R["QUAT"] + i
+    for i, c in enumerate("xyz"):
+        cols.update({f"pos_{c}": R["POS"] + i, f"vel_{c}": R["VEL"] + i, f"omega_{c}": R["OMEGA"] + i,
+                     f"ref_{c}": R["REF"] + i, f"ref_v{c}": R["REF"] + 3 + i, f"ref_a{c}": R["REF"] + 6 + i})
+        for block in ("CMD", "EST", "FT"):
+            key = block.lower()
+            cols[f"{key}_f_{c}"], cols[f"{key}_t_{c}"] = R[block] + i, R[block] + 3 + i
     for i in range(n):
-        cols[f"fn_{i + 1}"], cols[f"true_fn_{i + 1}"], cols[f"true_gap_{i + 1}"] = 32 + i, 32 + n + i, 32 + 2 * n + i
-    ref = 32 + 3 * n
-    for i, name in enumerate(["ref_x", "ref_y", "ref_z", "ref_vx", "ref_vy", "ref_vz", "ref_ax", "ref_ay", "ref_az",
-                              "ref_fz", "contact_mask"]):
-        cols[name] = ref + i
+        cols[f"fn_{i + 1}"], cols[f"true_fn_{i + 1}"] = R["FN"] + i, R["TRUEFN"] + i
+        cols[f"true_gap_{i + 1}"] = R["GAP"] + i
+    cols["ref_fz"], cols["contact_mask"] = R["FZ"], R["MASK"]
     return cols
 
 

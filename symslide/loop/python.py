@@ -32,10 +32,11 @@ from ..sim.plant import PlanarPlant, SimulationError, SpatialPlant, rotation
 from ..sim.scenario import Scenario, ScenarioError
 from ..sim.sensors import FTSensor, MomentumObserver, PressureSensors
 from ..stability import flag_intervals
-from ..vocabulary import Vehicle, from_planar, planar_angle, planar_quaternion, quaternion_from_rotation, to_planar
+from ..vocabulary import (Vehicle, from_planar, matvec, planar_angle, planar_quaternion, quaternion_from_rotation,
+                          to_planar)
 
-__all__ = ["ClosedLoop", "Blocks", "SimulationResult", "simulate", "build_loop", "build_blocks", "initial_state",
-           "make_controller", "record_sample", "make_log", "log_rows", "tipover_summary"]
+__all__ = ["ClosedLoop", "Blocks", "SimulationResult", "simulate", "build_loop", "build_blocks", "build_plant_side",
+           "initial_state", "make_controller", "record_sample", "make_log", "log_rows", "tipover_summary"]
 
 
 @dataclass(repr=False)
@@ -197,18 +198,12 @@ class ClosedLoop:
             q = planar_quaternion(th)
             R = rotation(q)
             v_b = np.array([x[3], 0.0, x[4]])
-            return np.array([x[0], 0.0, x[1]]), q, _matvec(R, v_b), np.array([0.0, -x[5], 0.0])
+            return np.array([x[0], 0.0, x[1]]), q, matvec(R, v_b), np.array([0.0, -x[5], 0.0])
         R = rotation(x[3:7])
-        return x[:3].copy(), x[3:7].copy(), _matvec(R, x[7:10]), x[10:13].copy()
+        return x[:3].copy(), x[3:7].copy(), matvec(R, x[7:10]), x[10:13].copy()
 
     def initial_state(self) -> np.ndarray:
         return initial_state(self.scenario)
-
-
-def _matvec(A, x) -> np.ndarray:
-    """A x summed left to right per row (as the compiled loop does; a BLAS matrix-vector
-    product may fuse or reorder the sums, which moves the last bit)."""
-    return (np.asarray(A, dtype=float) * np.asarray(x, dtype=float)).sum(axis=1)
 
 
 def initial_state(sc: Scenario) -> np.ndarray:
@@ -357,6 +352,12 @@ def build_blocks(sc: Scenario, controller: Controller | str | None = None) -> Bl
     if controller is None or isinstance(controller, str):
         controller = make_controller(controller or sc.controller, sc.geometry, sc.vehicle, sc.gains,
                                      sc.controller_rate_hz)
+    return Blocks(controller, *build_plant_side(sc))
+
+
+def build_plant_side(sc: Scenario) -> tuple[LowLevelSystem, PressureSensors, FTSensor, MomentumObserver]:
+    """The low-level system and the sensors of a scenario (every block but the controller and
+    the plant)."""
     a = sc.actuator
     inf = np.inf
     f_lim, t_lim = a.get("force_limit", inf), a.get("torque_limit", inf)
@@ -371,7 +372,7 @@ def build_blocks(sc: Scenario, controller: Controller | str | None = None) -> Bl
     ft = FTSensor.for_geometry(sc.geometry, n_axes=6, noise_std=s.get("ft_noise", 0.0), seed=sc.seed)
     observer = MomentumObserver(vehicle=sc.vehicle, n_axes=3 if sc.model == "planar" else 6, dt=sc.dt,
                                 gain=s.get("observer_gain", 30.0), seed=sc.seed)
-    return Blocks(controller, LowLevelSystem(actuator, _uncertainty(sc)), pressure, ft, observer)
+    return LowLevelSystem(actuator, _uncertainty(sc)), pressure, ft, observer
 
 
 def simulate(sc: Scenario, controller: Controller | str | None = None, plant: str = "symslide",

@@ -369,6 +369,11 @@ class FirstOrderLag:
         self.reset()
 
     @property
+    def coefficient(self) -> np.ndarray:
+        """a = exp(-dt / T) per axis (0 where T = 0): y+ = a y + (1 - a) u."""
+        return self._a.copy()
+
+    @property
     def input_ports(self):
         return (Port("u", self.size),)
 
@@ -549,6 +554,11 @@ class ActuatorModel:
     @property
     def produced(self) -> np.ndarray:
         return self._lag.state.copy()
+
+    @property
+    def lag_coefficient(self) -> np.ndarray:
+        """The lag's a = exp(-dt / T) per axis (see FirstOrderLag)."""
+        return self._lag.coefficient
 
     def reset(self, initial=None) -> None:
         """Empty the delay line; start the lag at ``initial`` (default zero, e.g. set it to the

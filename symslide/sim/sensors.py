@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import model
+from ..vocabulary import matvec
 from ..geometry import EndEffector
 from .lowlevel import (DelayLine, FirstOrderLag, Port, _count, _n_axes, _per_axis, _positive, from_planar,
                        to_planar)
@@ -14,6 +15,15 @@ from .noise import CounterNormal
 from .plant import StepInfo, Vehicle
 
 __all__ = ["PressureSensors", "FTSensor", "MomentumObserver"]
+
+
+class _NoiseStreamMixin:
+    @property
+    def noise_stream(self):
+        """The block's noise: its numpy Generator (``rng``) or its counter-based stream
+        (:class:`~symslide.sim.noise.CounterNormal`: key and draw counter, as the compiled loop
+        draws it)."""
+        return self._rng
 
 
 def _noise_stream(name: str, seed, rng, tag: str):
@@ -32,7 +42,7 @@ def _normal_forces(source) -> np.ndarray:
 
 
 @dataclass(eq=False)
-class PressureSensors:
+class PressureSensors(_NoiseStreamMixin):
     """One pressure sensor under each wheel, read once per plant step.
 
     Per wheel: reading = gain f_n + bias; plus Gaussian noise with
@@ -112,6 +122,11 @@ class PressureSensors:
         self._filter.reset()
         self._delay.reset()
 
+    @property
+    def filter_coefficient(self) -> np.ndarray:
+        """The acquisition filter's a = exp(-dt / T) per wheel (see FirstOrderLag)."""
+        return self._filter.coefficient
+
     def sigma(self, reading) -> np.ndarray:
         """Noise standard deviation for a noise-free ``reading`` (n_wheels,)."""
         return np.hypot(self.noise_fraction * np.abs(reading), self.noise_floor)
@@ -127,7 +142,7 @@ class PressureSensors:
 
 
 @dataclass(eq=False)
-class FTSensor:
+class FTSensor(_NoiseStreamMixin):
     """The 6-axis FT sensor between vehicle and end-effector, at (0, 0, h_ft) in B, axes of B.
 
     It reads the contact wrench about its mounting point: the force of the surface on the wheels
@@ -192,7 +207,7 @@ class FTSensor:
 
 
 @dataclass(eq=False)
-class MomentumObserver:
+class MomentumObserver(_NoiseStreamMixin):
     """Generalized-momentum observer of the external wrench (De Luca; Haddadin), in B.
 
     With the body-frame Newton-Euler model M nu' + Cv + G = w_a + w_e and M constant in B, the
@@ -277,8 +292,7 @@ class MomentumObserver:
             nu = x[3:]
             J = np.asarray(v.inertia, dtype=float)
             M, Cv, G = self._rb(nu, x[2], v.mass, J[1, 1], r_c[[0, 2]], v.gravity)
-        # M nu summed left to right per row (a BLAS product may fuse or reorder: the last bit)
-        return (np.asarray(M) * nu).sum(axis=1), np.asarray(Cv).ravel() + np.asarray(G).ravel()
+        return matvec(M, nu), np.asarray(Cv).ravel() + np.asarray(G).ravel()
 
     def step(self, x, w_commanded) -> np.ndarray:
         """Estimate at the state ``x`` (step k), then account for ``w_commanded`` held over step k.

@@ -44,24 +44,7 @@ typedef struct {
   double w_plant[SS_NDOF];
 } cl_state;
 
-/* Record columns: t, pos 3, quat 4, vel 3, omega 3, cmd 6, est 6, ft 6, fn N, true_fn N,
- * true_gap N, ref_pos 3, ref_vel 3, ref_acc 3, ref_fz, contact_mask, mode. */
-#define CL_R_T 0
-#define CL_R_POS 1
-#define CL_R_QUAT 4
-#define CL_R_VEL 8
-#define CL_R_OMEGA 11
-#define CL_R_CMD 14
-#define CL_R_EST 20
-#define CL_R_FT 26
-#define CL_R_FN 32
-#define CL_R_TRUEFN (32 + SS_NW)
-#define CL_R_GAP (32 + 2 * SS_NW)
-#define CL_R_REF (32 + 3 * SS_NW)
-#define CL_R_FZ (CL_R_REF + 9)
-#define CL_R_MASK (CL_R_FZ + 1)
-#define CL_R_MODE (CL_R_FZ + 2)
-#define CL_NREC (CL_R_FZ + 3)
+/* The record's columns CL_R_* and CL_NREC are generated (loop/compiled.py, RECORD). */
 
 /* ---- counter-based normal draws (symslide/sim/noise.py) ---------------------------------- */
 static inline uint64_t cl_mix(uint64_t z) {
