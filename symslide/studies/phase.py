@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SCALES", "AXIAL_SCALES", "STIFFNESS", "scale_variant", "axial_variant", "seed_runs", "probability",
+__all__ = ["SCALES", "AXIAL_SCALES", "STIFFNESS", "scale_variant", "stiffness_variant", "axial_variant", "seed_runs", "probability",
            "phase_curves",
            "stiffness_map",
            "paper_table_region", "phase_figure"]
@@ -28,18 +28,22 @@ AXIAL_SCALES = (0.5, 1.0, 2.0, 4.0, 8.0)
 STIFFNESS = (1e3, 1e4, 1e5, "rigid")
 
 
-def scale_variant(sc, s: float, stiffness=None, zeta: float = 0.5):
-    """``sc`` with its uncertainty scaled by ``s`` on the lateral and torque axes (the axial error as
-    identified) and, given, its contact stiffness (damping at the damping ratio ``zeta``)."""
-    sc = sc.replace(uncertainty={"scale": [s, s, 1.0, s, s, s]})
+def stiffness_variant(sc, stiffness, zeta: float):
+    """``sc`` with compliant contact of ``stiffness`` (N/m; damping at the damping ratio ``zeta``
+    for its share of the vehicle's mass per wheel), or ``"rigid"``: the rigid contact mode."""
     if stiffness == "rigid":
         return sc.replace(contact={"mode": "rigid"})
-    if stiffness is not None:
-        k = float(stiffness)
-        n = sc.geometry.n_wheels
-        sc = sc.replace(contact={"mode": "compliant", "stiffness": k,
-                                 "damping": float(2.0 * zeta * np.sqrt(k * sc.vehicle.mass / n))})
-    return sc
+    k = float(stiffness)
+    n = sc.geometry.n_wheels
+    return sc.replace(contact={"mode": "compliant", "stiffness": k,
+                               "damping": float(2.0 * zeta * np.sqrt(k * sc.vehicle.mass / n))})
+
+
+def scale_variant(sc, s: float, stiffness=None, zeta: float = 0.5):
+    """``sc`` with its uncertainty scaled by ``s`` on the lateral and torque axes (the axial error as
+    identified) and, given, its contact stiffness (:func:`stiffness_variant`)."""
+    sc = sc.replace(uncertainty={"scale": [s, s, 1.0, s, s, s]})
+    return sc if stiffness is None else stiffness_variant(sc, stiffness, zeta)
 
 
 def seed_runs(cells: dict, seeds: int, progress: bool = False) -> dict:

@@ -8,8 +8,8 @@ import numpy as np
 
 from ..sim.scenario import load_scenario
 from ..output import save_figure
-from .phase import (AXIAL_SCALES, axial_variant, paper_table_region, phase_curves, phase_figure, seed_runs,
-                    stiffness_map)
+from .phase import (AXIAL_SCALES, axial_variant, paper_table_region, phase_curves, phase_figure, scale_variant,
+                    seed_runs, stiffness_map, stiffness_variant)
 from .simruns import Run, RunResult, quick_version, run_batch
 
 __all__ = ["ROBUSTNESS", "RECOVERY", "THREE_WHEEL", "robustness", "recovery", "three_wheel",
@@ -115,16 +115,11 @@ def _value_key(value) -> str:
 def _variant(sc, parameter: str, value, zeta: float):
     """``sc`` with one parameter set to ``value``."""
     if parameter == "contact_stiffness":
-        if value == "rigid":
-            return sc.replace(contact={"mode": "rigid"})
-        n = sc.geometry.n_wheels
-        return sc.replace(contact={"stiffness": float(value),
-                                   "damping": float(2.0 * zeta * np.sqrt(float(value) * sc.vehicle.mass / n))})
+        return stiffness_variant(sc, value, zeta)
     if parameter == "mu":
         return sc.replace(contact={"mu_roll": float(value), "mu_lateral": float(value)})
     if parameter == "uncertainty_scale":
-        k = float(value)
-        return sc.replace(uncertainty={"scale": [k, k, 1.0, k, k, k]})
+        return scale_variant(sc, float(value))
     raise ValueError(f"parameter: expected one of {sorted(BASELINE)}, got {parameter!r}")
 
 
