@@ -86,12 +86,14 @@ class MonteCarlo:
         sc = load_scenario(self.scenario) if isinstance(self.scenario, str) else self.scenario
         return sc.replace(reference={"cycles": 1})
 
-    def scenarios(self, k_n: float, tau_max: float, pressure_filter: float) -> list[Scenario]:
+    def scenarios(self, k_n: float, tau_max: float, pressure_filter: float, runs: int | None = None) -> list[Scenario]:
+        """The simulator scenarios of ``runs`` (default ``self.runs``) sampled models with these gains."""
+        runs = self.runs if runs is None else int(runs)
         sc = self.base()
-        samples = self.sets.sample(self.runs, LoopParameters.from_scenario(sc), seed=self.seed)
+        samples = self.sets.sample(runs, LoopParameters.from_scenario(sc), seed=self.seed)
         self.samples_ = samples
         return [sample_scenario(sc, samples, i, k_n, tau_max, pressure_filter, self.sets.pressure_noise,
-                                seed=self.seed + i, duration=self.duration) for i in range(self.runs)]
+                                seed=self.seed + i, duration=self.duration) for i in range(runs)]
 
     def verdicts(self, gains: dict, runs: int | None = None) -> dict:
         """One arm on the compiled closed loop: ``runs`` (default ``self.runs``) fresh samples with
@@ -103,11 +105,7 @@ class MonteCarlo:
         from ..loop import simulate_batch
 
         t0 = time.perf_counter()
-        saved, self.runs = self.runs, self.runs if runs is None else int(runs)
-        try:
-            scenarios = self.scenarios(gains["k_n"], gains["tau_max"], gains.get("pressure_filter", 0.0))
-        finally:
-            self.runs = saved
+        scenarios = self.scenarios(gains["k_n"], gains["tau_max"], gains.get("pressure_filter", 0.0), runs)
         results = simulate_batch(scenarios, duration=self.duration, progress=self.progress)
         rows = [result_row(CampaignRun.from_scenario(sc, params={"sample": i}, plant="compiled", index=i), sc, res)
                 for i, (sc, res) in enumerate(zip(scenarios, results))]
