@@ -340,17 +340,24 @@ def _check_log_in(path: str | None, option: str = "--log") -> None:
     _log_input_checks(read_log(path), str(path))
 
 
+def _study_folder(args: argparse.Namespace) -> OutputFolder:
+    """The output folder of ``study`` and ``reproduce`` (created), after checking the log and
+    ``--json`` before any work."""
+    _check_log_in(args.log)
+    if args.json:
+        check_output_file(args.json, "--json", inputs=[args.log])
+    folder = OutputFolder(args.out, "--out", force=args.force)
+    folder.path.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
 def cmd_study(args: argparse.Namespace) -> int:
     from .studies import STUDIES
 
     if args.name not in STUDIES:
         raise CliError(f"study: unknown study {args.name!r}; known: {sorted(STUDIES)}")
-    _check_log_in(args.log)
-    if args.json:
-        check_output_file(args.json, "--json", inputs=[args.log])
-    with OutputFolder(args.out, "--out", force=args.force) as folder:
+    with _study_folder(args) as folder:
         out = folder.path
-        out.mkdir(parents=True, exist_ok=True)
         result = STUDIES[args.name].run(out, log_path=Path(args.log) if args.log else None, quick=args.quick)
     _write_json(args.json, result)
     print(f"{args.name}: figures and numbers in {out}")
@@ -360,12 +367,8 @@ def cmd_study(args: argparse.Namespace) -> int:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from .studies import StudyError, run_all
 
-    _check_log_in(args.log)
-    if args.json:
-        check_output_file(args.json, "--json", inputs=[args.log])
-    with OutputFolder(args.out, "--out", force=args.force) as folder:
+    with _study_folder(args) as folder:
         out = folder.path
-        out.mkdir(parents=True, exist_ok=True)
         try:
             summary = run_all(out, quick=args.quick, log_path=Path(args.log) if args.log else None)
         except StudyError as exc:
