@@ -129,7 +129,8 @@ def force_angle_samples_per_s(args) -> list[Result]:
 def _sim_scenario():
     """The ceiling-push-3wheel scenario's plant (3 wheels, compliant 1e3 N/m, 40 N s/m, mu 0.05,
     dt 1e-3), resting on the ceiling, and its pushing wrench: gravity compensated plus 10 N
-    along z_B."""
+    along z_B.
+    """
     from symslide.sim.scenario import load_scenario
 
     sc = load_scenario("ceiling-push-3wheel")
@@ -147,7 +148,8 @@ def _push_wrench(plant, x) -> np.ndarray:
 def _mujoco_raw_rate(sc, x0, wrench, n_steps, repeats, reference_z):
     """MuJoCo's own step on the same model and time step: raw ``mujoco.mj_step`` in a loop with
     ``xfrc_applied`` set every step. The model is symslide.sim.mujoco_peer.MujocoPlant's (contact
-    matched to the compliant law) when it is there, else a minimal one built here."""
+    matched to the compliant law) when it is there, else a minimal one built here.
+    """
     import mujoco
 
     try:
@@ -285,7 +287,8 @@ def _allow_cores(n: int) -> set[int]:
 @benchmark("sim_batched")
 def sim_batched_steps_per_s(args) -> list[Result]:
     """A Monte Carlo batch of the 3-wheel plant (contact stiffness, damping, friction and push per
-    vehicle) stepped by BatchedPlant on 2 threads, against the single-run compiled stepper."""
+    vehicle) stepped by BatchedPlant on 2 threads, against the single-run compiled stepper.
+    """
     from symslide.sim.compiled_plant import BatchedPlant, CompiledSpatialPlant
 
     sc = _sim_scenario()
@@ -378,7 +381,8 @@ def _mc_vehicles(base, B: int):
     """The sim_batched benchmarks' Monte Carlo vehicles: per-vehicle contact fields (for
     BatchedPlant.from_arrays), the start states (B, 13) and the wrenches (B, 6). DESIGN.md's
     ranges: stiffness 1e3-1e5 N/m per wheel, damping ratio 0.1-1, mu 0.04-0.1; a 7-13 N push
-    and +-0.2 N lateral, below the friction limit (pushing, not sliding)."""
+    and +-0.2 N lateral, below the friction limit (pushing, not sliding).
+    """
     sc = _sim_scenario()
     rng = np.random.default_rng(0)
     stiffness = 10 ** rng.uniform(3, 5, (B, 3))
@@ -431,7 +435,8 @@ int main(int argc, char **argv) {  /* lib X W P B nx ndof np nmem nout steps avx
 def sim_batched_instructions(args) -> list[Result]:
     """Instructions per plant step of the sim_batched benchmark's Monte Carlo batch (callgrind,
     load-independent): the compiled library driven from C, one ss_batch call per plant step for
-    all B vehicles, one thread; counted inside ss_batch only."""
+    all B vehicles, one thread; counted inside ss_batch only.
+    """
     import shutil
     import tempfile
 
@@ -487,7 +492,8 @@ def _closed_loop_scenario(seed: int = 0):
 
 def _mujoco_rollout_rate(sc, B: int, n_steps: int, threads: int, repeats: int) -> tuple[float, str]:
     """mujoco.rollout stepping the matched 3-wheel model open loop (the pushing wrench as
-    xfrc_applied), B rollouts of n_steps on ``threads`` MjData."""
+    xfrc_applied), B rollouts of n_steps on ``threads`` MjData.
+    """
     import mujoco
     from mujoco import rollout
 
@@ -521,7 +527,8 @@ def _mujoco_rollout_rate(sc, B: int, n_steps: int, threads: int, repeats: int) -
 def closed_loop_steps_per_s(args) -> list[Result]:
     """The compiled closed loop (plant, low level, sensors, observer, generated C controller),
     batched on 2 threads, on ceiling-push-3wheel with the identified uncertainty and 10 % pressure
-    noise; peers in the same run: the Python closed loop and mujoco.rollout on the same model."""
+    noise; peers in the same run: the Python closed loop and mujoco.rollout on the same model.
+    """
     from symslide.loop import CompiledLoop
     from symslide.loop.python import simulate
 
@@ -562,7 +569,8 @@ def closed_loop_steps_per_s(args) -> list[Result]:
 @benchmark("monte_carlo")
 def monte_carlo_seconds_1000(args) -> list[Result]:
     """1000 certificate samples of 10 s each (the tune command's Monte Carlo: sampled models of the
-    identified sets, the paper's k_n = 0.5), end to end from sampling to verdicts, compiled loop."""
+    identified sets, the paper's k_n = 0.5), end to end from sampling to verdicts, compiled loop.
+    """
     from symslide.synthesis.certify import MonteCarlo
     from symslide.synthesis.sets import UncertaintySets
 
@@ -587,7 +595,8 @@ def monte_carlo_seconds_1000(args) -> list[Result]:
 def controller_cost(args) -> list[Result]:
     """The generated C controller (symslide codegen): callgrind instructions per step, and time per
     step against the Python reference block, on measurements recorded in the paper-3wheel closed
-    loop (approach, touchdown, push: every mode). Checked against the Python block first."""
+    loop (approach, touchdown, push: every mode). Checked against the Python block first.
+    """
     from symslide.codegen import cost, layout
     from symslide.codegen.bindings import load_library
     from symslide.codegen.reference import python_controller_step
@@ -629,7 +638,8 @@ def controller_cost(args) -> list[Result]:
 @benchmark("synthesis")
 def synthesis_seconds(args) -> list[Result]:
     """`symslide tune`'s synthesis (no Monte Carlo): 1000 sampled models of the identified sets, 3 wheels,
-    both pressure-filter candidates, sequential re-linearization; wall time of RobustTuner.fit."""
+    both pressure-filter candidates, sequential re-linearization; wall time of RobustTuner.fit.
+    """
     from symslide.synthesis import RobustTuner, UncertaintySets
 
     sets = UncertaintySets.identified()

@@ -15,8 +15,15 @@ the torque is saturated per axis at tau_max.
 
 import sympy as sp
 
-from symslide.symbolic.control import (attitude_error, clamp, contact_flags, edge_errors, indicator,
-                                       normal_force_torque, torque_directions)
+from symslide.symbolic.control import (
+    attitude_error,
+    clamp,
+    contact_flags,
+    edge_errors,
+    indicator,
+    normal_force_torque,
+    torque_directions,
+)
 from symslide.symbolic.export import Derivation
 from symslide.symbolic.frames import quat_to_rot, rot_y, vec
 from symslide.symbolic.program import Program

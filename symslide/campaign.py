@@ -292,7 +292,8 @@ def run_one(run: CampaignRun) -> dict[str, Any]:
 def run_batch(runs: Sequence[CampaignRun], threads: int | None = None) -> list[dict[str, Any]]:
     """The rows of runs on the compiled closed loop, simulated as batches (one per library kind,
     time step and duration: :func:`symslide.loop.simulate_batch`), in the order given; a run
-    whose scenario cannot be built or simulated gets a ``failed`` row, as in :func:`run_one`."""
+    whose scenario cannot be built or simulated gets a ``failed`` row, as in :func:`run_one`.
+    """
     from .loop import simulate_batch
 
     rows: list[dict[str, Any] | None] = [None] * len(runs)
@@ -333,7 +334,8 @@ def _new_row(run: CampaignRun) -> dict[str, Any]:
 
 def result_row(run: CampaignRun, sc, res) -> dict[str, Any]:
     """The row of ``run`` from a finished simulation ``res`` of its scenario ``sc`` (a
-    :class:`~symslide.loop.python.SimulationResult` of either closed-loop backend)."""
+    :class:`~symslide.loop.python.SimulationResult` of either closed-loop backend).
+    """
     row = _new_row(run)
     _fill_row(row, sc, res)
     row["wall_seconds"] = float(res.summary.get("wall_seconds", 0.0))
@@ -740,7 +742,8 @@ _BATCH = 32
 
 def _batch_size(n: int) -> int:
     """Runs per batch for n compiled runs: up to _BATCH, and at least eight batches, so that a
-    small campaign still writes its rows (and can be resumed) as it goes."""
+    small campaign still writes its rows (and can be resumed) as it goes.
+    """
     return max(1, min(_BATCH, n // 8))
 
 

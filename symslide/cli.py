@@ -23,9 +23,16 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from .errors import (EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_RUN_FAILED, InputError, RunError, SymslideError,
-                     SymslideWarning)
 from .codegen import BUILD_PRODUCTS as CODEGEN_BUILD_PRODUCTS  # make's files: left alone by the clobber check
+from .errors import (
+    EXIT_BAD_INPUT,
+    EXIT_INTERRUPTED,
+    EXIT_RUN_FAILED,
+    InputError,
+    RunError,
+    SymslideError,
+    SymslideWarning,
+)
 from .output import OutputFolder, check_output_file, save_figure, write_json
 
 __all__ = ["main", "CliError", "guarded"]
@@ -342,7 +349,8 @@ def _check_log_in(path: str | None, option: str = "--log") -> None:
 
 def _study_folder(args: argparse.Namespace) -> OutputFolder:
     """The output folder of ``study`` and ``reproduce`` (created), after checking the log and
-    ``--json`` before any work."""
+    ``--json`` before any work.
+    """
     _check_log_in(args.log)
     if args.json:
         check_output_file(args.json, "--json", inputs=[args.log])

@@ -62,7 +62,8 @@ def file_mode() -> int:
 def _in_place(path: Path) -> bool:
     """Write ``path`` directly, not through a rename: a device, a FIFO, or a stream named by
     /dev or /proc (``--json /dev/stdout``: renaming over it would replace the link, or the file
-    the shell redirected to, behind the shell's back)."""
+    the shell redirected to, behind the shell's back).
+    """
     if str(path).startswith(("/dev/", "/proc/")) and os.path.exists(path):
         return True
     try:
@@ -118,7 +119,8 @@ _ACTIVE: list["OutputFolder"] = []
 
 def _journal(target: Path, content: Path | None = None) -> None:
     """Append ``target`` (with the size, mtime and hash of ``content``, default the target
-    itself) to the journal of each active output folder holding it."""
+    itself) to the journal of each active output folder holding it.
+    """
     if not _ACTIVE:
         return
     try:
@@ -302,7 +304,8 @@ def _manifest_path(folder: Path) -> Path:
 
 def _load_manifest(folder: Path) -> dict[str, list[dict]]:
     """Per file, the versions symslide wrote: the manifest's entry and those of the journal of a
-    run that did not finish (any of them identifies the file as symslide's)."""
+    run that did not finish (any of them identifies the file as symslide's).
+    """
     out: dict[str, list[dict]] = {}
     try:
         raw = json.loads(_manifest_path(folder).read_text(encoding="utf-8"))

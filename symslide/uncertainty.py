@@ -728,7 +728,8 @@ class IdentifiedUncertainty:
 
     def save_csv(self, path: str | os.PathLike) -> Path:
         """Write ``t`` and the six columns (header ``t,f_x,f_y,f_z,tau_x,tau_y,tau_z``): the
-        layout the scenario key ``uncertainty.file`` reads. Floats are written round-trip exact."""
+        layout the scenario key ``uncertainty.file`` reads. Floats are written round-trip exact.
+        """
         self._check()
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -738,7 +739,8 @@ class IdentifiedUncertainty:
 
     def to_dict(self, confidence: float = 0.99) -> dict:
         """JSON-able summary: per-axis mean, std, min, max, quantiles and AR(1) parameters; the
-        min/max and 1-99 % bounds; the ellipsoid with its empirical coverage; the AR(1) model."""
+        min/max and 1-99 % bounds; the ellipsoid with its empirical coverage; the AR(1) model.
+        """
         self._check()
         v = self.values
         qs = np.quantile(v, QUANTILES, axis=0)

@@ -94,7 +94,8 @@ def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
 
 def shepperd_quaternion(R: np.ndarray) -> np.ndarray:
     """The quaternion (w, x, y, z) of a rotation matrix by Shepperd's method, as computed: neither
-    normalized nor given the sign w >= 0 (:func:`quaternion_from_rotation` does both)."""
+    normalized nor given the sign w >= 0 (:func:`quaternion_from_rotation` does both).
+    """
     t = np.trace(R)
     if t > 0:
         s = 2 * np.sqrt(1 + t)
@@ -112,5 +113,6 @@ def shepperd_quaternion(R: np.ndarray) -> np.ndarray:
 
 def matvec(A, x) -> np.ndarray:
     """A x summed left to right per row, as the compiled closed loop sums it (a BLAS
-    matrix-vector product may fuse or reorder the sums, which moves the last bit)."""
+    matrix-vector product may fuse or reorder the sums, which moves the last bit).
+    """
     return (np.asarray(A, dtype=float) * np.asarray(x, dtype=float)).sum(axis=-1)

@@ -346,8 +346,9 @@ def test_a_killed_command_still_leaves_its_files_recognized(tmp_path):
 
 
 def test_a_campaign_with_runs_that_raised_exits_1(work, monkeypatch, capsys):
-    import symslide.campaign as campaign
     from types import SimpleNamespace
+
+    import symslide.campaign as campaign
 
     summary = {"name": "x", "n_runs": 4, "computed": 4, "reused": 0, "stale": 0, "failed": 1,
                "overall": {"tipover_rate": 0.25},

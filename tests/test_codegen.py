@@ -15,8 +15,8 @@ from symslide.codegen.bindings import GeneratedController, load_library
 from symslide.codegen.reference import python_controller_step, reference_step_many
 from symslide.codegen.verify import compare_outputs, differential
 from symslide.control import Gains, Measurements, NormalForceController
-from symslide.loop import make_controller
 from symslide.geometry import planar_two_wheel, three_wheel
+from symslide.loop import make_controller
 from symslide.symbolic.export import REPO
 
 GENERATED = REPO / "codegen" / "generated"

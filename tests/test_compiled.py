@@ -8,7 +8,8 @@ import sys
 import casadi as ca
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from symslide import model
 from symslide.geometry import EndEffector, four_wheel, planar_two_wheel, support_edges, three_wheel

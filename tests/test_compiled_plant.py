@@ -25,7 +25,8 @@ import functools
 
 import numpy as np
 import pytest
-from hypothesis import example, given, settings, strategies as st
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from symslide.geometry import EndEffector, planar_two_wheel, three_wheel
 from symslide.model.compiled import compiler_available
@@ -35,8 +36,7 @@ from symslide.sim.plant import PlanarPlant, SimulationError, SpatialPlant, Vehic
 
 pytestmark = pytest.mark.skipif(not compiler_available(), reason="no C compiler")
 
-from symslide.sim.compiled_plant import (  # noqa: E402
-    BatchedPlant, CompiledPlanarPlant, CompiledSpatialPlant, compiled_plant)
+from symslide.sim.compiled_plant import BatchedPlant, CompiledPlanarPlant, CompiledSpatialPlant, compiled_plant  # noqa: E402
 
 FLOOR = Surface(point=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0))
 CEILING = Surface(point=(0.0, 0.0, 2.0), normal=(0.0, 0.0, -1.0))

@@ -2,7 +2,8 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from symslide import model
 from symslide.control import Gains, ImpedanceController, Measurements, NormalForceController
@@ -98,8 +99,8 @@ def test_torque_restores_a_lifted_wheel(ee):
 
 def test_planar_restoring_sign_in_the_plant():
     """DESIGN.md: tau_1 = k_n e_n with e_n = f_n1 - f_n2 restores full contact."""
-    from symslide.sim.plant import PlanarPlant
     from symslide.sim.contact import Surface
+    from symslide.sim.plant import PlanarPlant
 
     plant = PlanarPlant(planar_two_wheel(), V, Surface((0, 0, 2.0), (0, 0, -1.0)))
     x = plant.resting_state()

@@ -2,7 +2,8 @@
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings, strategies as st
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from symslide import model
 from symslide.geometry import EndEffector, four_wheel, planar_two_wheel, support_edges, three_wheel

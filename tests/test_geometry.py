@@ -4,10 +4,18 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
-from symslide.geometry import (EndEffector, GeometryError, four_wheel, planar_two_wheel, preset,
-                               support_edges, three_wheel)
+from symslide.geometry import (
+    EndEffector,
+    GeometryError,
+    four_wheel,
+    planar_two_wheel,
+    preset,
+    support_edges,
+    three_wheel,
+)
 
 
 def test_presets_match_the_paper():

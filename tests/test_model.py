@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 import sympy as sp
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from symslide import model
 from symslide.geometry import four_wheel, planar_two_wheel, three_wheel

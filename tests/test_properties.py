@@ -43,6 +43,7 @@ def _strict(text: str):
 # --- the error hierarchy ------------------------------------------------------------------------
 def test_every_library_error_is_a_symslide_error():
     from symslide.campaign import CampaignError
+    from symslide.cli import CliError
     from symslide.codegen.generator import CodegenError
     from symslide.discrepancy.base import DiscrepancyError
     from symslide.geometry import GeometryError
@@ -52,7 +53,6 @@ def test_every_library_error_is_a_symslide_error():
     from symslide.studies import StudyError
     from symslide.synthesis.closed_loop import LinearizationError
     from symslide.synthesis.robust import SynthesisError
-    from symslide.cli import CliError
 
     inputs = (LogError, GeometryError, ScenarioError, DiscrepancyError, CampaignError, BagError, CliError)
     runs = (CompilerNotFoundError, LCPError, StudyError, LinearizationError, SynthesisError, CodegenError)

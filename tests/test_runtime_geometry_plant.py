@@ -14,7 +14,6 @@ number of wheels. Checked here:
 * no new compile for a new geometry; the API's checks.
 """
 
-import dataclasses
 
 import casadi as ca
 import numpy as np
@@ -28,8 +27,9 @@ from symslide.sim.plant import PlanarPlant, SpatialPlant, Vehicle, _midpoint_bia
 
 pytestmark = pytest.mark.skipif(not compiler_available(), reason="no C compiler")
 
-from symslide.sim.compiled_plant import BatchedPlant, CompiledPlanarPlant, CompiledSpatialPlant  # noqa: E402
 from test_compiled_plant import PLANAR_SCALE, SPATIAL_SCALE, WEIGHT, _assert_agree  # noqa: E402
+
+from symslide.sim.compiled_plant import BatchedPlant, CompiledPlanarPlant, CompiledSpatialPlant  # noqa: E402
 
 CEILING = Surface(point=(0.0, 0.0, 2.0), normal=(0.0, 0.0, -1.0))
 

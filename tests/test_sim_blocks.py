@@ -2,14 +2,25 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from symslide import model
 from symslide.geometry import planar_two_wheel, three_wheel
 from symslide.sim.contact import ContactParams
-from symslide.sim.lowlevel import (ActuatorModel, DelayLine, FirstOrderLag, LowLevelSystem, WrenchUncertainty,
-                                   ZeroOrderHold, all_axes, from_planar, gravity_compensation, planar_axes,
-                                   to_planar)
+from symslide.sim.lowlevel import (
+    ActuatorModel,
+    DelayLine,
+    FirstOrderLag,
+    LowLevelSystem,
+    WrenchUncertainty,
+    ZeroOrderHold,
+    all_axes,
+    from_planar,
+    gravity_compensation,
+    planar_axes,
+    to_planar,
+)
 from symslide.sim.plant import PlanarPlant, SpatialPlant, StepInfo, Vehicle
 from symslide.sim.sensors import FTSensor, MomentumObserver, PressureSensors
 

@@ -2,13 +2,13 @@
 
 import numpy as np
 import pytest
-from hypothesis import example, given, settings, strategies as st
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from symslide import model
-from symslide.geometry import EndEffector, three_wheel
+from symslide.geometry import EndEffector, planar_two_wheel, three_wheel
 from symslide.sim.contact import ContactParams, Surface
 from symslide.sim.plant import PlanarPlant, SimulationError, SpatialPlant, Vehicle
-from symslide.geometry import planar_two_wheel
 
 FLOOR = Surface(point=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0))
 CEILING = Surface(point=(0.0, 0.0, 2.0), normal=(0.0, 0.0, -1.0))

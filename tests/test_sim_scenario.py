@@ -5,9 +5,9 @@ import pytest
 
 from symslide.control import Controller, ControlOutput
 from symslide.io import read_log, write_log
+from symslide.loop.python import simulate
 from symslide.sim import contact as contact_module
 from symslide.sim.lcp import LCPError
-from symslide.loop.python import simulate
 from symslide.sim.scenario import PRESET_NAMES, ScenarioError, load_scenario, scenario_from_dict
 
 

@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from symslide.io.log import Log, LogError, read_log
-from symslide.sim.lowlevel import WrenchUncertainty
 from symslide.loop.python import _read_series  # the reader behind the scenario key uncertainty.file
+from symslide.sim.lowlevel import WrenchUncertainty
 from symslide.sim.sensors import FTSensor
 from symslide.studies import STUDIES
 from symslide.studies.force_angle import default_log_path

@@ -13,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..control.base import ControlOutput, Controller, Measurements
+from ..control.base import Controller, ControlOutput, Measurements
 from ..control.gains import Gains
 from ..geometry import EndEffector
 from ..model.compiled import CompilerNotFoundError, cache_dir, compiler_command
 from ..vocabulary import Vehicle
 from . import generator, layout
-from .layout import MAX_WHEELS, MEASUREMENTS, OUTPUTS, PARAMS
+from .layout import MEASUREMENTS, OUTPUTS, PARAMS
 
 __all__ = ["BIND_CFLAGS", "c_unpack", "ControllerLibrary", "GeneratedController", "build_shared", "load_library"]
 
@@ -33,7 +33,8 @@ _LIBS: dict[str, "ControllerLibrary"] = {}
 def c_unpack(fields, var: str, src: str, to_int: str = "symslide_bind_int") -> str:
     """C statements filling the struct ``*var`` from the flat double array ``src`` in the order
     of ``fields`` (``layout.PARAMS`` or ``MEASUREMENTS``); an ``int`` field goes through
-    ``to_int``; the loops use an ``int i`` the caller declares."""
+    ``to_int``; the loops use an ``int i`` the caller declares.
+    """
     lines, k = [], 0
     for f in fields:
         if f.ctype == "int":

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import casadi as ca
 
-from . import layout
-from .layout import MAX_WHEELS, MEASUREMENTS, OUTPUTS, PARAMS, SUPPORTED_WHEELS
 from ..errors import RunError
 from ..output import atomic_write_text
+from . import layout
+from .layout import MAX_WHEELS, MEASUREMENTS, OUTPUTS, PARAMS, SUPPORTED_WHEELS
 
 __all__ = ["FILES", "GEN_PREFIX", "TEMPLATES", "CodegenError", "function_for", "generated_function",
            "render", "write", "stale", "source_hash"]

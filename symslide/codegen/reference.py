@@ -51,7 +51,7 @@ def sanitize(params: dict, meas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """libm's atan2 per element (the C shell's; numpy's SIMD variants can differ by an ulp)."""
+    """Libm's atan2 per element (the C shell's; numpy's SIMD variants can differ by an ulp)."""
     return np.array([math.atan2(a, b) for a, b in zip(y.tolist(), x.tolist())])
 
 

@@ -1,6 +1,6 @@
 """High-level controllers: the paper's normal-force control and the impedance baseline."""
 
-from .base import ControlOutput, Controller, Measurements
+from .base import Controller, ControlOutput, Measurements
 from .gains import Gains
 from .laws import CONTROLLERS, ImpedanceController, NormalForceController, make_controller
 

@@ -12,7 +12,7 @@ from .. import model
 from ..errors import InputError
 from ..geometry import EndEffector
 from ..vocabulary import Vehicle, planar_angle, planar_quaternion
-from .base import ControlOutput, Controller, Measurements
+from .base import Controller, ControlOutput, Measurements
 from .gains import Gains
 
 # planar_angle and planar_quaternion (the planar conventions) live in symslide.vocabulary;

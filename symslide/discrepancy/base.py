@@ -16,8 +16,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..io.log import Log
 from ..errors import InputError
+from ..io.log import Log
 from ..output import atomic_write_text
 
 __all__ = ["DiscrepancyError", "ModelConfig", "config_from_log", "load_config", "channel_names",
@@ -26,7 +26,8 @@ __all__ = ["DiscrepancyError", "ModelConfig", "config_from_log", "load_config", 
 
 class DiscrepancyError(InputError):
     """Bad input to the discrepancy workflow, or a failed fit; the message names the input or
-    carries the problem data."""
+    carries the problem data.
+    """
 
 
 #: Smallest gap a channel can resolve (measurement resolution of a motion-capture system, a

@@ -56,7 +56,8 @@ class Objective:
 
     def window_ms(self, K) -> list[tuple[dict, np.ndarray]]:
         """Per knob vector: ({channel: (W,) mean of (residual / floor)^2 per window}, (W,) plain
-        window costs)."""
+        window costs).
+        """
         r, raw = self.residuals(K)
         costs = np.sum(r ** 2, axis=2)
         V = len(np.atleast_2d(K))
@@ -70,7 +71,8 @@ def robust_window_cost(costs: np.ndarray, tau: float | None) -> np.ndarray:
     (halving it is worth tau ln 2, whatever its size), so that a window the model cannot predict
     at all (an impact a sample early: tens of newtons on an FT channel whose floor is 0.1 N)
     neither decides a comparison alone nor lets an effect that nudges its timing pass, while an
-    effect that explains such a window (contact damping at a touch-down) still gains much."""
+    effect that explains such a window (contact damping at a touch-down) still gains much.
+    """
     c = np.asarray(costs, float)
     if tau is None or not tau > 0:
         return c
@@ -79,7 +81,8 @@ def robust_window_cost(costs: np.ndarray, tau: float | None) -> np.ndarray:
 
 def window_weights(costs: np.ndarray, tau: float | None) -> np.ndarray:
     """Compressed / plain cost of each window (1 at or below ``tau``): the weight of a window's
-    squared residuals in the held-out gap ratios."""
+    squared residuals in the held-out gap ratios.
+    """
     c = np.asarray(costs, float)
     return np.where(c > 0, robust_window_cost(c, tau) / np.where(c > 0, c, 1.0), 1.0)
 
@@ -114,7 +117,8 @@ def _from_u(p, u):
 
 def grid_start(objective: Objective, K0: np.ndarray, params: list[tuple[Effect, object]]) -> np.ndarray:
     """K0 with each parameter that has a ``grid`` moved, one parameter after the other, to the
-    best of its grid values and its current value (each parameter's values in one batch)."""
+    best of its grid values and its current value (each parameter's values in one batch).
+    """
     kn = objective.predictor.knobs
     K = np.array(K0, dtype=float)
     for _, p in params:
@@ -183,7 +187,8 @@ def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[Effect
 
     def jacobian():
         """Central differences at u, the 2P perturbed vectors in one batch (the residuals at u,
-        ``r``, are known: from the start or the accepted line-search step)."""
+        ``r``, are known: from the start or the accepted line-search step).
+        """
         U = np.vstack([u + s * fd_step * e for e in np.eye(P) for s in (1, -1)])
         U = np.clip(U, lo - 10 * fd_step, hi + 10 * fd_step)
         R, _ = objective.residuals(knobs_of(U))

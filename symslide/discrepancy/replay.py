@@ -146,7 +146,8 @@ def _rotvec(R: np.ndarray) -> np.ndarray:
 
 def measured_channels(log: Log, planar: bool) -> dict[str, np.ndarray]:
     """The log's measured values of every residual channel the predictor produces (att: zero,
-    the attitude residual is taken relative to the measurement)."""
+    the attitude residual is taken relative to the measurement).
+    """
     n = log.n_wheels
     out = {}
     p, v, w = log.position(), log.velocity(), log.omega()
@@ -166,7 +167,8 @@ def measured_channels(log: Log, planar: bool) -> dict[str, np.ndarray]:
 @dataclass
 class Prediction:
     """Residuals of a batch: ``residuals[channel]`` (n_vectors, n_windows, n_scored) and the
-    scored sample indices (n_windows, n_scored)."""
+    scored sample indices (n_windows, n_scored).
+    """
 
     residuals: dict
     samples: np.ndarray
@@ -314,7 +316,8 @@ class WindowPredictor:
     def _rigid_body(self, X: np.ndarray, m, J, rc):
         """(M, C nu, G) of the derived model (its generated numpy module, vectorized over the
         rows of X) for vehicles m (B,), J (B, 3) principal inertias, rc (B, 3) CoM offsets; the
-        products of inertia are the baked vehicle's."""
+        products of inertia are the baked vehicle's.
+        """
         v = self.sc.vehicle
         B = len(X)
         m = np.broadcast_to(np.asarray(m, float), (B,))[:, None]
@@ -331,7 +334,8 @@ class WindowPredictor:
     def _vehicle_wrench(self, X: np.ndarray, W: np.ndarray, m, J, rc) -> np.ndarray:
         """b_0 + M_0 M^-1 (w - b) (b = C nu + G) at states X (B, n_x), wrenches W (B, n_dof):
         the wrench on the baked vehicle that gives the free acceleration of the vehicle (m, J, rc)
-        (the same expression as :meth:`_vehicle`, evaluated in numpy)."""
+        (the same expression as :meth:`_vehicle`, evaluated in numpy).
+        """
         v = self.sc.vehicle
         M0, C0, G0 = self._rigid_body(X, v.mass, np.asarray(v.inertia_entries[:3], float),
                                       np.asarray(v.com_offset, float))
@@ -514,7 +518,8 @@ class WindowPredictor:
         """The batched plant with these per-instance contact and geometry arrays: built once and
         reused (its remembered bases reset, which makes it a fresh batch) while the arrays repeat,
         as they do across the Gauss-Newton batches of an effect fitted alone (building the B
-        instances' contact parameters costs about as much as stepping them)."""
+        instances' contact parameters costs about as much as stepping them).
+        """
         from ..sim.compiled_plant import BatchedPlant
 
         key = (B,) + tuple((k, np.asarray(v, float).tobytes()) for k, v in sorted(contact.items()))
@@ -657,7 +662,8 @@ def closed_loop(log: Log, config: ModelConfig, t_end: float | None = None, backe
 
 def _reference_attitude(log: Log) -> np.ndarray:
     """The attitude reference: facing the surface (its normal from the metadata, or the mean
-    attitude of the log's in-contact samples when the log has no surface)."""
+    attitude of the log's in-contact samples when the log has no surface).
+    """
     from ..vocabulary import quaternion_from_rotation
 
     q = log.quaternion()

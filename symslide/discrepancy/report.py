@@ -10,8 +10,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from ..report.figures import paper_style, save_figure
 from ..output import atomic_write_text
+from ..report.figures import paper_style, save_figure
 
 __all__ = ["write_report", "figure_gaps", "figure_localization", "figure_residuals", "figure_candidates"]
 

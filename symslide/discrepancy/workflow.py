@@ -227,7 +227,8 @@ class Discrepancy:
     # --- steps ----------------------------------------------------------------------------------
     def windows(self, log: Log) -> tuple[np.ndarray, np.ndarray]:
         """Window starts (fitting, held out): non-overlapping, evenly thinned to ``max_windows``,
-        split by time (per contact regime with ``split_by="regime"``); regimes in ``regimes_``."""
+        split by time (per contact regime with ``split_by="regime"``); regimes in ``regimes_``.
+        """
         T = log.n_samples
         first, last = self.warm, T - self.horizon - 1
         n_fit_min = 4
@@ -666,7 +667,8 @@ class Discrepancy:
         ``robust_held_out``, windows that both models predict worse than 10x their median window
         are left out: a window neither can predict (an impact a sample early) says nothing about
         the candidate, while one the candidate brings back (contact damping at a touch-down)
-        counts."""
+        counts.
+        """
         (mr, cr), (mc, cc) = ref, cand
         keep = np.ones(len(cr), bool)
         if self.robust_held_out:

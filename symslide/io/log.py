@@ -17,6 +17,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from symslide.geometry import EndEffector, GeometryError
+
 from ..errors import InputError
 from ..plausibility import check_platform
 
@@ -869,7 +870,8 @@ def read_log(path: str | os.PathLike) -> Log:
 def _atomic_write(target: Path, write: Any) -> None:
     """Write through a temporary file in the same directory, so no half-written log remains.
 
-    The file gets the umask's mode (``mkstemp`` alone would leave it 0600)."""
+    The file gets the umask's mode (``mkstemp`` alone would leave it 0600).
+    """
     from ..output import atomic_write
 
     atomic_write(target, write)

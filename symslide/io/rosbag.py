@@ -103,12 +103,13 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping as TMapping, Sequence
+from typing import Any, Sequence
+from typing import Mapping as TMapping
 
 import numpy as np
 
-from .log import Log, LogError, write_log
 from ..errors import InputError
+from .log import Log, LogError, write_log
 
 __all__ = [
     "BagError",

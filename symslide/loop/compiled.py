@@ -31,8 +31,8 @@ from .. import model
 from ..codegen import generator, layout
 from ..codegen.bindings import c_unpack
 from ..sim.compiled_plant import MAX_WHEELS, PlantKernel
-from ..sim.plant import PlanarPlant, SpatialPlant
 from ..sim.noise import CounterNormal
+from ..sim.plant import PlanarPlant, SpatialPlant
 from ..sim.reference import surface_frame
 from ..sim.scenario import Scenario, ScenarioError
 from ..vocabulary import quaternion_from_rotation

@@ -32,8 +32,15 @@ from ..sim.plant import PlanarPlant, SimulationError, SpatialPlant, rotation
 from ..sim.scenario import Scenario, ScenarioError
 from ..sim.sensors import FTSensor, MomentumObserver, PressureSensors
 from ..stability import flag_intervals
-from ..vocabulary import (Vehicle, from_planar, matvec, planar_angle, planar_quaternion, quaternion_from_rotation,
-                          to_planar)
+from ..vocabulary import (
+    Vehicle,
+    from_planar,
+    matvec,
+    planar_angle,
+    planar_quaternion,
+    quaternion_from_rotation,
+    to_planar,
+)
 
 __all__ = ["ClosedLoop", "Blocks", "SimulationResult", "simulate", "build_loop", "build_blocks", "build_plant_side",
            "initial_state", "make_controller", "record_sample", "make_log", "log_rows", "tipover_summary"]
@@ -257,7 +264,8 @@ def _uncertainty_source(sc: Scenario, u: dict, mask) -> WrenchUncertainty:
 
 def _identified(sc: Scenario, u: dict, mask) -> WrenchUncertainty:
     """The paper's identified F_unc, tau_unc (FT sensor vs estimator) from a log, replayed from
-    the scenario's push start (series), or as a set or noise model drawn with the seed."""
+    the scenario's push start (series), or as a set or noise model drawn with the seed.
+    """
     from ..io import read_log
     from ..uncertainty import identify
 
@@ -279,7 +287,8 @@ _IDENTIFIED: dict = {}
 
 def _identification(path: Path, settle: float, identify, read_log):
     """The identification of a log, once per (file, modification time, settle) per process: a
-    Monte Carlo builds thousands of scenarios on the same log."""
+    Monte Carlo builds thousands of scenarios on the same log.
+    """
     key = (str(path.resolve()), path.stat().st_mtime_ns if path.exists() else None, settle)
     if key not in _IDENTIFIED:
         _IDENTIFIED[key] = identify(read_log(path), settle=settle)
@@ -348,7 +357,8 @@ def make_controller(name: str, geometry: EndEffector, vehicle: Vehicle = Vehicle
 
 def build_blocks(sc: Scenario, controller: Controller | str | None = None) -> Blocks:
     """The controller, low-level system and sensors of a scenario (``controller`` defaults to
-    the scenario's)."""
+    the scenario's).
+    """
     if controller is None or isinstance(controller, str):
         controller = make_controller(controller or sc.controller, sc.geometry, sc.vehicle, sc.gains,
                                      sc.controller_rate_hz)
@@ -357,7 +367,8 @@ def build_blocks(sc: Scenario, controller: Controller | str | None = None) -> Bl
 
 def build_plant_side(sc: Scenario) -> tuple[LowLevelSystem, PressureSensors, FTSensor, MomentumObserver]:
     """The low-level system and the sensors of a scenario (every block but the controller and
-    the plant)."""
+    the plant).
+    """
     a = sc.actuator
     inf = np.inf
     f_lim, t_lim = a.get("force_limit", inf), a.get("torque_limit", inf)

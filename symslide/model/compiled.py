@@ -139,7 +139,8 @@ def _build(stem: str, source: str, extra: dict[str, str] | None = None) -> Path:
 def load_kernel(stem: str, source: str, extra: dict[str, str] | None = None) -> tuple[ctypes.CDLL, Path]:
     """The shared library of the C ``source`` (file ``stem``.c, with the further files ``extra``:
     name -> text), built once per machine into :func:`cache_dir` (keyed by the sources, the
-    compiler and its flags) and loaded once per process: (the loaded library, its path)."""
+    compiler and its flags) and loaded once per process: (the loaded library, its path).
+    """
     with _LOCK:
         path = _build(stem, source, extra)
         lib = _LOADED.get(path)

@@ -124,7 +124,8 @@ def _directions(contact: ContactParams, n_wheels: int, n_t: int, n_dof: int) -> 
 def _constant_block(fn: ca.Function, index: np.ndarray) -> bool:
     """Whether the entries ``index`` of the packed Function's output depend neither on the state
     nor on the wheels (the body-frame mass matrix: a function of the instance's vehicle, the
-    environment input, alone)."""
+    environment input, alone).
+    """
     if not fn.is_a("SXFunction"):
         return False
     sym = fn.sx_in()
@@ -140,7 +141,8 @@ def _c_double(x: float) -> str:
 # --- the generated library -------------------------------------------------------------------
 class _Model:
     """The compiled step of one model (plant kind, number of wheels) for
-    ``k_fixed`` friction directions per wheel (0: any, read from each instance's parameters)."""
+    ``k_fixed`` friction directions per wheel (0: any, read from each instance's parameters).
+    """
 
     def __init__(self, plant, k_fixed: int):
         self.k_fixed = int(k_fixed)
@@ -206,8 +208,9 @@ class _Model:
     stem = "plant"
 
     def extra_functions(self, plant) -> list:
-        """casadi Functions generated into the step's translation unit besides the model terms
-        and the kinematics (an extension's; none here)."""
+        """Casadi Functions generated into the step's translation unit besides the model terms
+        and the kinematics (an extension's; none here).
+        """
         return []
 
     def tail(self, plant) -> str:
@@ -314,7 +317,8 @@ class _Model:
         """The instance parameter vector of ``contact``, ``dt``, the wheel vector ``wheels``
         (the plant's :meth:`~symslide.sim.plant.SpatialPlant.wheel_vector`) and the environment
         vector ``env`` (:meth:`~symslide.sim.plant.SpatialPlant.env_vector`: vehicle, surface,
-        dt; validated by their owners)."""
+        dt; validated by their owners).
+        """
         n = self.n_wheels
         wheels = np.asarray(wheels, dtype=float)
         if wheels.shape != (self.n_wheel_vector,):
@@ -419,7 +423,8 @@ PlantKernel = _Model
 
 class _CompiledStepInfo(StepInfo):
     """A StepInfo whose fields are views into the step's output vector, made on first access
-    (most callers read a few fields, and building all of them costs more than the C step)."""
+    (most callers read a few fields, and building all of them costs more than the C step).
+    """
 
     def __init__(self, out: np.ndarray, model: _Model):  # noqa: D107 - no dataclass __init__
         self._o, self._m = out, model
@@ -470,7 +475,8 @@ class _CompiledStepInfo(StepInfo):
 
 def _model_key(plant) -> str:
     """What the compiled model depends on: the plant's packed Function itself (the plant kind
-    and number of wheels; the wheel geometry, vehicle, surface and dt are its inputs)."""
+    and number of wheels; the wheel geometry, vehicle, surface and dt are its inputs).
+    """
     return _base(plant).__name__ + ":" + plant._packed.fn.serialize()
 
 
@@ -483,7 +489,8 @@ def _friction_k(plant, contact: ContactParams) -> int:
 def _model(plant, contacts=None) -> _Model:
     """The compiled model of ``plant`` for ``contacts`` (default: the plant's own), built (or
     loaded from the cache) once per process: for their number of friction directions when they
-    share it, else for any."""
+    share it, else for any.
+    """
     ks = {_friction_k(plant, c) for c in (contacts or [plant.contact])}
     k_fixed = ks.pop() if len(ks) == 1 else 0
     key = f"{_model_key(plant)}:K{k_fixed}"
@@ -556,7 +563,8 @@ class _Compiled:
     def lemke_max_iterations(self) -> int:
         """Lemke's pivot budget per attempt; 0 (default) is lcp.lemke's own, 50 (n + 1).
 
-        A test hook: a small budget makes every attempt fail, to exercise the error path."""
+        A test hook: a small budget makes every attempt fail, to exercise the error path.
+        """
         return int(self._par[self._model.P["MAXIT"]])
 
     @lemke_max_iterations.setter
@@ -572,7 +580,8 @@ class _Compiled:
 
     def reset_warm_start(self) -> None:
         """Forget the remembered basis (the next step starts from 'all wheels separated') and
-        the cached mass-matrix inverse."""
+        the cached mass-matrix inverse.
+        """
         self._mem[:] = 0.0
 
     @property
@@ -669,7 +678,8 @@ class BatchStepInfo:
 
 class _BatchInfo(BatchStepInfo):
     """A BatchStepInfo whose fields are views into the step's output array, made on first
-    access (building all of them costs more per call than most callers read)."""
+    access (building all of them costs more per call than most callers read).
+    """
 
     def __init__(self, out: np.ndarray, model: "_Model", B: int):  # noqa: D107 - no dataclass __init__
         self._o, self._m, self._B = out, model, B
@@ -1000,7 +1010,8 @@ class BatchedPlant:
 
     def resting_state(self, *args, **kwargs) -> np.ndarray:
         """(B, n_x): the template plant's ``resting_state(*args, **kwargs)`` for each
-        instance's wheel geometry, vehicle and surface."""
+        instance's wheel geometry, vehicle and surface.
+        """
         nw = self._geometry.vectors.shape[1]
         vectors = np.hstack([self._geometry.vectors, self._env])
         unique, inverse = np.unique(vectors, axis=0, return_inverse=True)
@@ -1046,7 +1057,8 @@ class BatchedPlant:
 
     def _buffers(self) -> SimpleNamespace:
         """Fixed input and output buffers of the C call and their addresses (made again if the
-        parameter, memory or statistics arrays were replaced)."""
+        parameter, memory or statistics arrays were replaced).
+        """
         buf = self.__dict__.get("_buf")
         if buf is None or buf.arrays != (self._params, self._mem, self._stats):
             m, B = self._model, self.n

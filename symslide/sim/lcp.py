@@ -43,7 +43,7 @@ class LCPResult:
 
 
 def complementarity_residual(z: np.ndarray, w: np.ndarray) -> float:
-    """max over i of |min(z_i, w_i)|: zero exactly at a solution."""
+    """Max over i of |min(z_i, w_i)|: zero exactly at a solution."""
     if len(z) == 0:
         return 0.0
     return float(np.max(np.abs(np.minimum(z, w))))

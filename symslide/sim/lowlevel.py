@@ -86,7 +86,8 @@ def _n_axes(name: str, value) -> int:
 
 def _generator(name: str, seed, rng, tag: str) -> np.random.Generator:
     """The block's random stream: ``rng`` if given, else one seeded from ``seed`` and the block's
-    ``tag``, so that two block types given the same seed still draw independent noise."""
+    ``tag``, so that two block types given the same seed still draw independent noise.
+    """
     if rng is not None:
         if not isinstance(rng, np.random.Generator):
             raise ValueError(f"{name}.rng: must be a numpy.random.Generator, got {type(rng).__name__}")
@@ -283,7 +284,8 @@ class WrenchUncertainty:
 
     def scaled(self, factor) -> "WrenchUncertainty":
         """The same uncertainty multiplied by ``factor``, one number or one per axis (a
-        sensitivity study's knob)."""
+        sensitivity study's knob).
+        """
         f = _per_axis("WrenchUncertainty.scaled: factor", factor, 6, minimum=0.0)
         label = f"{f[0]:g}" if np.all(f == f[0]) else "(" + ", ".join(f"{v:g}" for v in f) + ")"
         return WrenchUncertainty(_Scaled(self._source, f), mask=self.mask, kind=f"{self.kind} x {label}")
@@ -295,7 +297,8 @@ class WrenchUncertainty:
         zero-order hold) with ``times`` (T,) and ``values`` (T, 6) and ``outside`` (0 hold, 1
         zero), or 2 (the bounded random walk's grid: ``values`` (T, 6) at multiples of
         ``period``); ``factor`` (6,) the scale, ``mask`` (6,). Raises ValueError for a custom
-        source (a Python callable has no table)."""
+        source (a Python callable has no table).
+        """
         src, factor = self._source, np.ones(6)
         if isinstance(src, _Scaled):
             src, factor = src.source, src.factor
@@ -370,7 +373,7 @@ class FirstOrderLag:
 
     @property
     def coefficient(self) -> np.ndarray:
-        """a = exp(-dt / T) per axis (0 where T = 0): y+ = a y + (1 - a) u."""
+        """A = exp(-dt / T) per axis (0 where T = 0): y+ = a y + (1 - a) u."""
         return self._a.copy()
 
     @property
@@ -562,7 +565,8 @@ class ActuatorModel:
 
     def reset(self, initial=None) -> None:
         """Empty the delay line; start the lag at ``initial`` (default zero, e.g. set it to the
-        hover wrench to start a run in trimmed flight)."""
+        hover wrench to start a run in trimmed flight).
+        """
         self._delay.initial = np.zeros(self.n_axes) if initial is None else \
             _per_axis("ActuatorModel.reset: initial", initial, self.n_axes)
         self._delay.reset()
@@ -571,7 +575,8 @@ class ActuatorModel:
     def step(self, command) -> np.ndarray:
         """Advance one plant step with ``command`` held; return the wrench produced over it (the
         lag's value at the end of the step, as the plant's semi-implicit step uses end-of-step
-        velocities)."""
+        velocities).
+        """
         command = _per_axis("ActuatorModel.step: command", command, self.n_axes)
         return self._lag.step(self._delay.step(command))
 
@@ -641,7 +646,8 @@ class LowLevelSystem:
 
     def step(self, command, t: float | None = None) -> np.ndarray:
         """One plant step: ``command`` (n_axes) held over it; ``t`` defaults to t0 + k dt, the
-        start of the step, where the uncertainty is sampled."""
+        start of the step, where the uncertainty is sampled.
+        """
         t = self.t0 + self.k * self.dt if t is None else float(t)
         self.produced = self.actuator.step(command)
         unc = self.uncertainty.value(t)

@@ -141,7 +141,8 @@ def _fmt(values) -> str:
 def build_mjcf(geometry: EndEffector, vehicle: Vehicle, surface: Surface, dt: float,
                friction: np.ndarray | None = None, impratio: float = 1.0) -> str:
     """The MJCF text of the scenario. Contact solver parameters are placeholders here;
-    :class:`MujocoPlant` writes the matched ones into the compiled model."""
+    :class:`MujocoPlant` writes the matched ones into the compiled model.
+    """
     n = geometry.n_wheels
     mu = np.ones(n) if friction is None else np.asarray(friction, dtype=float)
     centres = geometry.wheel_centres
@@ -311,7 +312,8 @@ class MujocoPlant:
 
     def resting_state(self, tilt: tuple[float, float] = (0.0, 0.0), standoff: float = 0.0) -> np.ndarray:
         """As SpatialPlant.resting_state (it is delegated to it): the tip plane facing the surface
-        at ``standoff`` (m), tilted by (about x_B, about y_B) in rad, at rest."""
+        at ``standoff`` (m), tilted by (about x_B, about y_B) in rad, at rest.
+        """
         return self._reference.resting_state(tilt=tilt, standoff=standoff)
 
     def _load(self, x, wrench) -> np.ndarray:
@@ -329,7 +331,8 @@ class MujocoPlant:
 
     def acceleration(self, x, wrench) -> np.ndarray:
         """MuJoCo's twist rate nu' = (v', omega') of O_B in B at state x under ``wrench``
-        (contacts included), from ``mj_forward``: v' = R^T a_W - omega x v."""
+        (contacts included), from ``mj_forward``: v' = R^T a_W - omega x v.
+        """
         x, wrench = np.asarray(x, dtype=float), np.asarray(wrench, dtype=float)
         R = self._load(x, wrench)
         mujoco.mj_forward(self.model, self.data)
@@ -362,7 +365,8 @@ class MujocoPlant:
 
     def _info(self, x, R) -> MujocoStepInfo:
         """StepInfo from MuJoCo's contacts of the step (every wheel has one: the pairs' detection
-        buffer keeps separated wheels in ``mjData.contact`` as inactive contacts)."""
+        buffer keeps separated wheels in ``mjData.contact`` as inactive contacts).
+        """
         m, d, n = self.model, self.data, self.geometry.n_wheels
         gaps = np.full(n, np.inf)
         pos = np.full((n, 3), np.nan)

@@ -79,7 +79,8 @@ def build_planar_mjcf(geometry: EndEffector, vehicle: Vehicle, surface: Surface,
                       friction: np.ndarray | None = None, impratio: float = 1.0) -> str:
     """The MJCF text of a planar scenario: the spatial peer's model with the free joint replaced by
     slide x, slide z and a hinge about -y (in that order). Contact solver parameters are
-    placeholders; :class:`MujocoPlanarPlant` writes the matched ones into the compiled model."""
+    placeholders; :class:`MujocoPlanarPlant` writes the matched ones into the compiled model.
+    """
     xml = _peer.build_mjcf(geometry, vehicle, surface, dt, friction, impratio)
     if xml.count(_FREE_JOINT) != 1:
         raise RuntimeError("symslide.sim.mujoco_peer.build_mjcf no longer emits the free joint "
@@ -174,7 +175,8 @@ class MujocoPlanarPlant:
 
     def resting_state(self, theta: float = 0.0, standoff: float = 0.0) -> np.ndarray:
         """As PlanarPlant.resting_state (delegated to it): facing the surface at body angle
-        ``theta`` and ``standoff`` (m), at rest."""
+        ``theta`` and ``standoff`` (m), at rest.
+        """
         return self._reference.resting_state(theta=theta, standoff=standoff)
 
     def _load(self, x, wrench) -> np.ndarray:
@@ -192,7 +194,8 @@ class MujocoPlanarPlant:
     def acceleration(self, x, wrench) -> np.ndarray:
         """MuJoCo's planar twist rate (v_x', v_z', omega') in B at state x under ``wrench``
         (contacts included), from ``mj_forward``: v_B' = R^T a_W - omega_B x v_B, with
-        omega_B = (0, -omega, 0)."""
+        omega_B = (0, -omega, 0).
+        """
         x, wrench = np.asarray(x, dtype=float), np.asarray(wrench, dtype=float)
         self._load(x, wrench)
         mujoco.mj_forward(self.model, self.data)
@@ -226,7 +229,8 @@ class MujocoPlanarPlant:
 
     def _info(self, x, R) -> MujocoStepInfo:
         """The spatial peer's StepInfo extraction at the embedded pose (x, 0, z), reduced to
-        PlanarPlant's layout: one tangent (along the line), y = 0 in points and forces."""
+        PlanarPlant's layout: one tangent (along the line), y = 0 in points and forces.
+        """
         info = _peer.MujocoPlant._info(self, np.array([x[0], 0.0, x[1]]), R)
         info.friction_forces = info.friction_forces[:, :1].copy()
         for a in (info.contact_points, info.contact_forces, info.mujoco_contact_pos):

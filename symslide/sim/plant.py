@@ -30,7 +30,8 @@ def rotation(quat) -> np.ndarray:
 
 class SimulationError(RunError):
     """A step failed; the message names the step, the state and the solver's problem data (a
-    :class:`~symslide.errors.RunError`, so also a RuntimeError)."""
+    :class:`~symslide.errors.RunError`, so also a RuntimeError).
+    """
 
 
 @dataclass
@@ -165,7 +166,8 @@ class _Plant:
         each wheel touches the tip plane, as ``EndEffector.contact_points``; its centre is
         ``radius`` behind it along z_B, as ``EndEffector.wheel_centres``), rim radius
         ``radius`` (scalar or (N,), m) and rolling directions ``rolling`` (N, 3) in B (any
-        length; spatial only)."""
+        length; spatial only).
+        """
         raise NotImplementedError
 
     def step(self, x: np.ndarray, wrench: np.ndarray, k: int = 0) -> tuple[np.ndarray, StepInfo]:
@@ -229,7 +231,8 @@ class SpatialPlant(_Plant):
     def env_vector(cls, vehicle: Vehicle, surface: Surface, dt: float) -> np.ndarray:
         """The packed Function's environment input: mass, inertia entries (6), CoM offset (3),
         gravity, surface point (3) and unit normal (3), dt, and M^-1 (36, row-major; M is
-        constant in B, so its inverse is computed once here)."""
+        constant in B, so its inverse is computed once here).
+        """
         v = vehicle
         params = (v.mass, v.inertia_entries, np.asarray(v.com_offset, dtype=float), v.gravity)
         M = np.asarray(model.function("rigid_body_spatial")(np.zeros(6), np.array([1.0, 0, 0, 0]), *params)[0])
@@ -286,7 +289,8 @@ class SpatialPlant(_Plant):
 
     def resting_state(self, tilt: tuple[float, float] = (0.0, 0.0), standoff: float = 0.0) -> np.ndarray:
         """A state with the tip plane facing the surface at ``standoff`` (m), tilted by
-        (about x_B, about y_B) in rad, at rest."""
+        (about x_B, about y_B) in rad, at rest.
+        """
         n = self.surface.unit_normal
         z_b = -n  # interaction axis toward the surface
         # Attitude: z_B along -n, then the tilt about the body axes.
@@ -305,7 +309,8 @@ class SpatialPlant(_Plant):
 
 class PlanarPlant(_Plant):
     """The paper's planar two-wheel system. State x = (x, z, theta, v_x, v_z, omega), theta and
-    omega about -y; the surface is a line in the world (x, z) plane."""
+    omega about -y; the surface is a line in the world (x, z) plane.
+    """
 
     n_dof = 3
 
@@ -340,7 +345,8 @@ class PlanarPlant(_Plant):
     @classmethod
     def env_vector(cls, vehicle: Vehicle, surface: Surface, dt: float) -> np.ndarray:
         """The packed Function's environment input: mass, J_yy, CoM offset (x, z), gravity,
-        surface point (x, z) and unit normal (x, z), dt, and M^-1 (9, row-major)."""
+        surface point (x, z) and unit normal (x, z), dt, and M^-1 (9, row-major).
+        """
         v = vehicle
         J, c = np.asarray(v.inertia, dtype=float), np.asarray(v.com_offset, dtype=float)
         params = (v.mass, J[1, 1], c[[0, 2]], v.gravity)
@@ -358,7 +364,8 @@ class PlanarPlant(_Plant):
     @classmethod
     def wheel_vector(cls, points, radius, rolling=None) -> np.ndarray:
         """Planar: the x and z components of the points (their y must be 0: the plane of
-        motion); no rolling directions (the planar wheels roll in the plane)."""
+        motion); no rolling directions (the planar wheels roll in the plane).
+        """
         points = np.asarray(points, dtype=float)
         if points.shape != (2, 3):
             raise ValueError(f"wheel points: the planar plant needs shape (2, 3), got {points.shape}")

@@ -34,12 +34,12 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..control.gains import Gains
+from ..errors import InputError
 from ..geometry import EndEffector, GeometryError, preset
+from ..plausibility import check_platform
 from .contact import ContactParams, Surface
 from .plant import Vehicle
 from .reference import PushSlideReference
-from ..errors import InputError
-from ..plausibility import check_platform
 
 __all__ = ["ScenarioError", "Scenario", "load_scenario", "scenario_from_dict", "PRESET_NAMES"]
 

@@ -7,10 +7,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import model
-from ..vocabulary import matvec
 from ..geometry import EndEffector
-from .lowlevel import (DelayLine, FirstOrderLag, Port, _count, _n_axes, _per_axis, _positive, from_planar,
-                       to_planar)
+from ..vocabulary import matvec
+from .lowlevel import DelayLine, FirstOrderLag, Port, _count, _n_axes, _per_axis, _positive, from_planar, to_planar
 from .noise import CounterNormal
 from .plant import StepInfo, Vehicle
 
@@ -22,13 +21,15 @@ class _NoiseStreamMixin:
     def noise_stream(self):
         """The block's noise: its numpy Generator (``rng``) or its counter-based stream
         (:class:`~symslide.sim.noise.CounterNormal`: key and draw counter, as the compiled loop
-        draws it)."""
+        draws it).
+        """
         return self._rng
 
 
 def _noise_stream(name: str, seed, rng, tag: str):
     """The block's noise: ``rng`` (a numpy Generator) if given, else the counter-based stream of
-    (``seed``, ``tag``), which the compiled closed loop draws identically."""
+    (``seed``, ``tag``), which the compiled closed loop draws identically.
+    """
     if rng is not None:
         if not isinstance(rng, np.random.Generator):
             raise ValueError(f"{name}.rng: must be a numpy.random.Generator, got {type(rng).__name__}")

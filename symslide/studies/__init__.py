@@ -15,6 +15,7 @@ import numpy as np
 import symslide
 from symslide.studies import design_guidelines, discrepancy, force_angle, synthesis, uncertainty
 from symslide.studies.validation import RECOVERY, ROBUSTNESS, THREE_WHEEL
+
 from ..errors import RunError
 
 __all__ = ["Study", "StudyError", "STUDIES", "jsonable", "run_all", "write_json", "script_main"]

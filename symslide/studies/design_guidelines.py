@@ -74,7 +74,7 @@ def sliding_window(log: Log, threshold: float = 1e-6) -> tuple[tuple[float, floa
 
 
 def analyse(log: Log, rules: Rules = Rules(), sliding: tuple[float, float] | None = None) -> dict:
-    """alpha (T,) per design variant and its numbers; see ``run``."""
+    """Alpha (T,) per design variant and its numbers; see ``run``."""
     t = log.t
     phase, phase_source = pushing_phase(log, rules.delta_F)
     if sliding is None:

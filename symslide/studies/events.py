@@ -122,7 +122,7 @@ def overlap_matrix(a, b, tolerance: float = 0.0) -> np.ndarray:
 
 
 def ratio(num: int, den: int) -> float | None:
-    """num / den, or None where nothing was there to score (reported as JSON null)."""
+    """Num / den, or None where nothing was there to score (reported as JSON null)."""
     return float(num) / float(den) if den else None
 
 

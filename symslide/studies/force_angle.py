@@ -101,7 +101,7 @@ def study_command(name: str, out_dir: Path, log_path: Path | None, quick: bool) 
 
 
 def alpha_series(log: Log, geometry: EndEffector | None = None, inertial: bool = False) -> np.ndarray:
-    """alpha (T,) of the log's resultant wrench on ``geometry`` (default: the log's own)."""
+    """Alpha (T,) of the log's resultant wrench on ``geometry`` (default: the log's own)."""
     geometry = log.geometry if geometry is None else geometry
     return force_angle(geometry.contact_points, *resultant_wrench(log, inertial=inertial)).alpha
 
@@ -165,7 +165,7 @@ def true_contact_losses(log: Log, delta_F: float = 1.0) -> tuple[np.ndarray, np.
 
 
 def predicted_tipovers(alpha: np.ndarray, phase: np.ndarray) -> np.ndarray:
-    """alpha < 0 inside the pushing phase: outside it there is no support polygon to tip over."""
+    """Alpha < 0 inside the pushing phase: outside it there is no support polygon to tip over."""
     return (np.asarray(alpha) < 0) & phase
 
 
@@ -298,7 +298,7 @@ def plot_measure(res: dict, path: Path, quick: bool = False) -> str:
 
 
 def plot_variants(res: dict, path: Path, quick: bool = False) -> str:
-    """alpha and its predictions for each resultant-wrench variant, against the same truth."""
+    """Alpha and its predictions for each resultant-wrench variant, against the same truth."""
     with figures.paper_style():
         fig, axes = figures.stacked_axes(len(VARIANTS), row_height=2.0)
         for ax, name in zip(axes, VARIANTS):

@@ -30,7 +30,8 @@ STIFFNESS = (1e3, 1e4, 1e5, "rigid")
 
 def stiffness_variant(sc, stiffness, zeta: float):
     """``sc`` with compliant contact of ``stiffness`` (N/m; damping at the damping ratio ``zeta``
-    for its share of the vehicle's mass per wheel), or ``"rigid"``: the rigid contact mode."""
+    for its share of the vehicle's mass per wheel), or ``"rigid"``: the rigid contact mode.
+    """
     if stiffness == "rigid":
         return sc.replace(contact={"mode": "rigid"})
     k = float(stiffness)
@@ -41,7 +42,8 @@ def stiffness_variant(sc, stiffness, zeta: float):
 
 def scale_variant(sc, s: float, stiffness=None, zeta: float = 0.5):
     """``sc`` with its uncertainty scaled by ``s`` on the lateral and torque axes (the axial error as
-    identified) and, given, its contact stiffness (:func:`stiffness_variant`)."""
+    identified) and, given, its contact stiffness (:func:`stiffness_variant`).
+    """
     sc = sc.replace(uncertainty={"scale": [s, s, 1.0, s, s, s]})
     return sc if stiffness is None else stiffness_variant(sc, stiffness, zeta)
 
@@ -49,7 +51,8 @@ def scale_variant(sc, s: float, stiffness=None, zeta: float = 0.5):
 def seed_runs(cells: dict, seeds: int, progress: bool = False) -> dict:
     """The summaries of each cell's runs over seeds 0 .. seeds - 1 (the sensor-noise realization):
     ``cells`` maps a key to (scenario, controller); returns key -> list of summaries. One batch of
-    the compiled loop."""
+    the compiled loop.
+    """
     from ..loop import simulate_batch
 
     keys = list(cells)
@@ -62,7 +65,8 @@ def seed_runs(cells: dict, seeds: int, progress: bool = False) -> dict:
 def probability(cells: dict, seeds: int) -> dict:
     """Failures per cell over ``seeds`` seeds (:func:`seed_runs`): key -> (failed, runs,
     tip-overs, unstable), failed = tipped over or unstable (a run that never reaches full contact,
-    leaves the surface or tilts past 45 deg counts as unstable)."""
+    leaves the surface or tilts past 45 deg counts as unstable).
+    """
     out = {}
     for k, rows in seed_runs(cells, seeds).items():
         tip = sum(bool(r["tipover"]) for r in rows)
@@ -83,7 +87,8 @@ def _s50(curve: list[list[float]]) -> tuple[float | None, list[float] | None]:
 
 def axial_variant(sc, s: float):
     """``sc`` with the identified axial force error (f_z of the uncertainty) times ``s``, the
-    lateral and torque axes as identified."""
+    lateral and torque axes as identified.
+    """
     return sc.replace(uncertainty={"scale": [1.0, 1.0, s, 1.0, 1.0, 1.0]})
 
 
@@ -96,7 +101,8 @@ def phase_curves(cases: dict, seeds: int, refine: int = 3, variant=scale_variant
     ``curve`` ([[s, p], ...] ascending in s), ``s50`` (the 1/2 crossing, linear in log s
     between the bracketing grid points after ``refine`` bisections; None when the grid never
     brackets it) and ``s50_ci``: from the largest grid s whose 95 % Wilson interval of P lies
-    below 1/2 to the smallest whose interval lies above (None at an open end)."""
+    below 1/2 to the smallest whose interval lies above (None at an open end).
+    """
     from ..campaign import wilson_interval
 
     points = {k: {} for k in cases}
@@ -142,7 +148,8 @@ def phase_curves(cases: dict, seeds: int, refine: int = 3, variant=scale_variant
 def stiffness_map(cases: dict, seeds: int, scales=(1.0, 2.0, 4.0, 8.0), stiffness=STIFFNESS,
                   zeta: float = 0.5) -> dict:
     """P(failure: tip-over or unstable) per case and approach on the (contact stiffness, s) grid:
-    {case: {approach: {"stiffness": [...], "s": [...], "p": [[p per s] per stiffness]}}}."""
+    {case: {approach: {"stiffness": [...], "s": [...], "p": [[p per s] per stiffness]}}}.
+    """
     cells = {(k, i, j): (scale_variant(sc, s, kk, zeta), ctrl) for k, (sc, ctrl) in cases.items()
              for i, kk in enumerate(stiffness) for j, s in enumerate(scales)}
     got = probability(cells, seeds)  # failures: tip-over or unstable
@@ -169,7 +176,8 @@ def paper_table_region(smap: dict, paper: dict) -> list[dict]:
 def phase_figure(curves: dict, path, colors: dict, labels: dict, paper: dict, axial: dict | None = None) -> str:
     """P(failure) against s per case, one curve per approach; the 1/2 line, the virtual
     experiment's point (s = 1) and each approach's s50; with ``axial``, a second row against the
-    axial error's scale (the paper-level point, axial error about the push, at 4)."""
+    axial error's scale (the paper-level point, axial error about the push, at 4).
+    """
     import matplotlib.pyplot as plt
 
     from ..output import save_figure

@@ -1,6 +1,7 @@
 """Batches of closed-loop simulations for the validation studies: the compiled closed loop for the
 symslide plant (one batch per library kind), a local process pool for the Python backend (the
-MuJoCo peer)."""
+MuJoCo peer).
+"""
 
 from __future__ import annotations
 
@@ -40,7 +41,8 @@ class RunResult:
 def paper_plane_errors(fn: np.ndarray) -> np.ndarray:
     """The paper's force difference errors: planar e_n = f1 - f2; three wheels e_n1 = f3 - f2,
     e_n2 = f1 - f3, e_n3 = f2 - f1 (plane i is the side opposite wheel i); N wheels: f_{i+1} - f_i
-    per edge starting at wheel 2."""
+    per edge starting at wheel 2.
+    """
     if fn.shape[1] == 2:
         return (fn[:, 0] - fn[:, 1])[:, None]
     edges = np.roll(fn, -1, axis=1) - fn  # edge i: wheel i -> i+1

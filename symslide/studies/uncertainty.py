@@ -46,8 +46,9 @@ _BAND = {"color": "#9ecae1", "alpha": 0.55, "label": "1–99 % bounds"}
 
 
 def _lever(torque_bias: np.ndarray, f_z: float) -> list[float] | None:
-    """r = (tau_y / F_z, -tau_x / F_z): the offset at which an axial force F_z acting at the
-    true CoM gives tau_unc = -r x (0, 0, F_z) about the nominal one."""
+    """R = (tau_y / F_z, -tau_x / F_z): the offset at which an axial force F_z acting at the
+    true CoM gives tau_unc = -r x (0, 0, F_z) about the nominal one.
+    """
     if not np.isfinite(f_z) or abs(f_z) < 1e-9:
         return None
     return [float(torque_bias[1] / f_z), float(-torque_bias[0] / f_z)]
@@ -118,7 +119,8 @@ def _variant(unc: IdentifiedUncertainty) -> dict:
 
 def _robust_limits(values: np.ndarray, extra=()) -> tuple[float, float]:
     """Limits from the 0.5-99.5 percentiles (and ``extra`` levels): a touchdown spike would
-    otherwise flatten the rest."""
+    otherwise flatten the rest.
+    """
     lo, hi = np.nanpercentile(values, [0.5, 99.5])
     lo, hi = min(lo, *extra) if extra else lo, max(hi, *extra) if extra else hi
     pad = 0.12 * max(hi - lo, 1e-9)

@@ -6,10 +6,19 @@ from pathlib import Path
 
 import numpy as np
 
-from ..sim.scenario import load_scenario
 from ..output import save_figure
-from .phase import (AXIAL_SCALES, axial_variant, paper_table_region, phase_curves, phase_figure, scale_variant,
-                    seed_runs, stiffness_map, stiffness_variant)
+from ..sim.scenario import load_scenario
+from .phase import (
+    AXIAL_SCALES,
+    axial_variant,
+    paper_table_region,
+    phase_curves,
+    phase_figure,
+    scale_variant,
+    seed_runs,
+    stiffness_map,
+    stiffness_variant,
+)
 from .simruns import Run, RunResult, quick_version, run_batch
 
 __all__ = ["ROBUSTNESS", "RECOVERY", "THREE_WHEEL", "robustness", "recovery", "three_wheel",
@@ -388,7 +397,8 @@ PARAMETER_LABELS = {"contact_stiffness": "contact stiffness k [N/m] (zeta kept)"
 
 def analysis_figure(pa: dict, path: Path) -> str:
     """Outcome matrix per parameter value: rows case/approach, columns values; colour = outcome,
-    text = max |e_n| and whether the outcome is the paper's; the agreement count under each column."""
+    text = max |e_n| and whether the outcome is the paper's; the agreement count under each column.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -470,7 +480,8 @@ def parameter_analysis(out_dir: Path, cases: dict, *, quick: bool = False, uncer
 def outcome_probabilities(scenarios: dict, seeds: int, progress: bool = False) -> dict:
     """P(tip-over), P(unstable) and |e_n| over ``seeds`` seeds (the sensor-noise realization) per
     case and approach, on the compiled closed loop: ``scenarios`` maps (case, approach) to
-    (scenario, controller)."""
+    (scenario, controller).
+    """
     from ..campaign import wilson_interval
 
     out: dict = {}
@@ -516,7 +527,8 @@ def probabilities_figure(probs: dict, path: Path) -> str:
 def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = False,
                uncertainty: dict | None = None, analysis_grid=None, workers: int | None = None) -> dict:
     """Cases (a)-(d) with impedance at r_d, impedance at 2 r_d and normal-force control at r_d,
-    and the parameter analysis (``analysis_grid``: see :func:`parameter_analysis`)."""
+    and the parameter analysis (``analysis_grid``: see :func:`parameter_analysis`).
+    """
     runs = []
     for case in CASES:
         sc = _scenario(f"paper-{case}", quick, uncertainty)

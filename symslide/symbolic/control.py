@@ -35,7 +35,7 @@ def indicator(condition) -> sp.Expr:
 
 
 def clamp(x: sp.Expr, limit: sp.Expr) -> sp.Expr:
-    """x saturated to [-limit, limit]."""
+    """X saturated to [-limit, limit]."""
     return sp.Max(-limit, sp.Min(limit, x))
 
 

@@ -50,7 +50,7 @@ def norm(v: sp.Matrix) -> sp.Expr:
 
 
 def unit(v: sp.Matrix) -> sp.Matrix:
-    """v / ||v||, the paper's hat operator (for v != 0)."""
+    """V / ||v||, the paper's hat operator (for v != 0)."""
     return v / norm(v)
 
 
@@ -60,5 +60,5 @@ def perp_projector(a_hat: sp.Matrix) -> sp.Matrix:
 
 
 def axis_projector(a_hat: sp.Matrix) -> sp.Matrix:
-    """a a^T: keeps the component along the unit vector a."""
+    """A a^T: keeps the component along the unit vector a."""
     return a_hat * a_hat.T

@@ -100,7 +100,8 @@ class MonteCarlo:
         ``gains`` (k_n, tau_max, pressure_filter), sampled, simulated as one batch and judged.
 
         Returns the rows (as :func:`symslide.campaign.run_one` makes them), the violation
-        count and rate and the seconds from sampling to verdicts."""
+        count and rate and the seconds from sampling to verdicts.
+        """
         from ..campaign import result_row
         from ..loop import simulate_batch
 

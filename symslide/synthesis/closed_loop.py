@@ -21,10 +21,10 @@ import numpy as np
 
 from .. import model
 from ..control.gains import Gains
+from ..errors import RunError
 from ..geometry import EndEffector
 from ..sim.plant import Vehicle
 from ..sim.scenario import Scenario
-from ..errors import RunError
 
 __all__ = ["THETA", "LoopParameters", "SampledLoop", "Linearization", "LinearizationError"]
 
@@ -304,7 +304,8 @@ class SampledLoop:
     @functools.cached_property
     def rk4_step(self) -> ca.Function:
         """The nonlinear map of one period (RK4 at the plant step, command held, delays inside): a cross-check
-        of the exact linearization at moderate stiffness (RK4 needs h |lambda| < 2.8 on the contact modes)."""
+        of the exact linearization at moderate stiffness (RK4 needs h |lambda| < 2.8 on the contact modes).
+        """
         p, n = self.params, self.n
         S = self._symbols()
         z, d, k_n, noise, th, ref = (S[k] for k in ("z", "d", "k_n", "v", "theta", "ref"))

@@ -40,10 +40,10 @@ from dataclasses import dataclass, field, replace
 import casadi as ca
 import numpy as np
 
+from ..errors import RunError
 from ..sim.scenario import Scenario, load_scenario
 from .closed_loop import THETA, Linearization, LoopParameters, SampledLoop
 from .sets import Samples, UncertaintySets
-from ..errors import RunError
 
 __all__ = ["RobustTuner", "SynthesisError", "scenario_bound", "LinearModels"]
 
@@ -84,7 +84,7 @@ class LinearModels:
     ar_chol: np.ndarray | None = None  # (6, 6) Cholesky factor of cov(e)
 
     def _dk(self, k):
-        """k - k0 shaped to scale (S, ., .) arrays: k a scalar or one gain per model."""
+        """K - k0 shaped to scale (S, ., .) arrays: k a scalar or one gain per model."""
         dk = np.asarray(k, float) - self.k0
         return dk if dk.ndim == 0 else dk[:, None, None]
 
@@ -326,7 +326,7 @@ def subset(L: LinearModels, rows) -> LinearModels:
 
 def solve_working_set(L: LinearModels, working: list[int], k_bounds, tau_bounds, horizon: int, delta_F: float,
                       tau_weight: float = 1e-3, k_start: float | None = None, grid: int = 41) -> dict:
-    """max t - w tau_max s.t. t <= margins, tau_max >= torque demand, over the models in ``working``.
+    """Max t - w tau_max s.t. t <= margins, tau_max >= torque demand, over the models in ``working``.
 
     Each model's wheel-force lower bounds and torque demands enter as cubic B-splines in k_n
     through exact evaluations on a grid of the admissible interval (casadi interpolants, so ipopt
@@ -491,7 +491,8 @@ class RobustTuner:
 
         ``relinearize_last=False``: after the last pass the result is evaluated on the loop
         linearized at the pass's start (first order in the gain's change; ``linearized_at`` says
-        where), for candidates that are compared before the best is refined."""
+        where), for candidates that are compared before the best is refined.
+        """
         moved = True
         if K is None:
             K = stable_gain(L)

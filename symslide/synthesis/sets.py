@@ -6,7 +6,6 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ..sim.scenario import Scenario
 from .closed_loop import THETA, LoopParameters
 
 __all__ = ["UncertaintySets", "Samples", "Disturbance", "identified_wrench"]
@@ -162,7 +161,7 @@ class UncertaintySets:
 
     # --- sampling ---------------------------------------------------------------------------
     def sample(self, n: int, base: LoopParameters, seed: int = 0) -> Samples:
-        """n independent models around ``base`` (its structure: geometry, believed vehicle, gains)."""
+        """N independent models around ``base`` (its structure: geometry, believed vehicle, gains)."""
         rng = np.random.default_rng(seed)
         u = lambda r: rng.uniform(r[0], r[1], n)  # noqa: E731
         N = base.geometry.n_wheels

@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..output import atomic_write_text, save_figure, write_json
 from .certify import MonteCarlo, sample_scenario
-from .closed_loop import THETA, LoopParameters, SampledLoop
+from .closed_loop import THETA, SampledLoop
 from .robust import RobustTuner
 from .sets import UncertaintySets
-from ..output import atomic_write_text, save_figure, write_json
 
 __all__ = ["tune", "stability_map", "loop_analysis", "write_report"]
 
@@ -42,9 +42,11 @@ def stability_map(tuner: RobustTuner, pressure_filter: float, stiffness=None, ga
 
 def loop_analysis(tuner: RobustTuner, k_n: float, pressure_filter: float) -> dict:
     """python-control view of the nominal linearized loop at k_n: closed-loop poles with their damping, and
-    the gain margin of the normal-force loop (the factor on k_n to the first instability, both ways)."""
-    import control
+    the gain margin of the normal-force loop (the factor on k_n to the first instability, both ways).
+    """
     from dataclasses import replace
+
+    import control
 
     base = replace(tuner.base(), pressure_filter=pressure_filter)
     lin = SampledLoop(base).linearize(k_n=k_n)[0]
