@@ -46,7 +46,8 @@ LAYER_NAMES = ("vocabulary", "model", "blocks", "loop", "studies/front")
 #: Module prefix -> layer (the longest matching prefix decides).
 LAYERS = {
     "symslide.vocabulary": VOCABULARY, "symslide.geometry": VOCABULARY, "symslide.errors": VOCABULARY,
-    "symslide.output": VOCABULARY, "symslide.plausibility": VOCABULARY, "symslide.data": MODEL,
+    "symslide.output": VOCABULARY, "symslide.plausibility": VOCABULARY, "symslide.progress": VOCABULARY,
+    "symslide.data": MODEL,
     "symslide.symbolic": MODEL, "symslide.model": MODEL, "symslide.stability": MODEL, "symslide.io": MODEL,
     "symslide.sim": BLOCKS, "symslide.control": BLOCKS, "symslide.codegen": BLOCKS,
     "symslide.loop": LOOP, "symslide.uncertainty": LOOP,
