@@ -57,7 +57,8 @@ def test_random_design_is_seeded():
 
 @pytest.mark.parametrize("change, message", [
     ({"parameters": {"k_q": [1]}}, r"parameters.k_q: unknown parameter"),
-    ({"parameters": {"contact.hardness": [1]}}, r"parameters.contact.hardness: no scenario key 'hardness' in \[contact\]"),
+    ({"parameters": {"contact.hardness": [1]}},
+     r"parameters.contact.hardness: no scenario key 'hardness' in \[contact\]"),
     ({"parameters": {"k_n": {"low": 0.1, "high": 0.5}}}, r"parameters.k_n: a grid needs a list of values"),
     ({"parameters": {"k_n": [0.1, -1.0]}}, r"scenario 'paper-a' with k_n = -1.0: .*controller.k_n: gains must be >= 0"),
     ({"campaign": {"scenarios": ["paper-z"]}}, r"campaign.scenarios\[0\]: paper-z: no such scenario file or preset"),
@@ -200,7 +201,8 @@ def test_cli_killed_then_resumed(serial_python, spec_file, tmp_path):
     assert done.returncode == 0, done.stderr
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["reused"] == len(kept) and s["computed"] == 4 - len(kept)
-    assert {n: m for n, m in ((p.name, p.stat().st_mtime_ns) for p in (out / "runs").glob("*.json")) if n in kept} == kept
+    mtimes = {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.json")}
+    assert {n: m for n, m in mtimes.items() if n in kept} == kept
     for key in AGGREGATES:
         assert s[key] == json.loads(json.dumps(serial.summary[key]))
 

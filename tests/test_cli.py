@@ -50,7 +50,7 @@ def test_bad_log_exits_nonzero_naming_the_file_and_column(tmp_path, capsys):
     lines = LOG.read_text().splitlines()[:5]
     header = lines[0].split(",")
     drop = header.index("quat_w")
-    bad.write_text("\n".join(",".join(c for k, c in enumerate(l.split(",")) if k != drop) for l in lines) + "\n")
+    bad.write_text("\n".join(",".join(c for k, c in enumerate(line.split(",")) if k != drop) for line in lines) + "\n")
     assert main(["stability", str(bad), "--json", str(tmp_path / "x.json")]) == 2
     err = capsys.readouterr().err
     assert "bad.csv" in err and "quat_w" in err

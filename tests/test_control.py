@@ -40,7 +40,8 @@ def test_planar_law_is_the_papers_equations_in_full_contact():
     np.testing.assert_allclose(ctrl.integral, 0.3 + 0.01 * e_f)
 
 
-@pytest.mark.parametrize("fn, beta, mode", [([0.2, 0.3], -2, 0), ([3.0, 0.5], -1, 1), ([0.5, 3.0], 1, 1), ([3, 3], 0, 2)])
+@pytest.mark.parametrize("fn, beta, mode",
+                         [([0.2, 0.3], -2, 0), ([3.0, 0.5], -1, 1), ([0.5, 3.0], 1, 1), ([3, 3], 0, 2)])
 def test_planar_contact_conditions_follow_the_table(fn, beta, mode):
     out = NormalForceController(planar_two_wheel(), V, G)(_meas(fn))
     assert out.info["beta"] == beta and out.mode == mode
@@ -106,11 +107,12 @@ def test_planar_restoring_sign_in_the_plant():
     x = plant.resting_state()
     push = V.mass * V.gravity + 10.0
     e_n = []
+    fn = plant.step(x, [0, push, 0.0], 0)[1].normal_forces
     for k in range(300):
         # Wheel 1 pressed harder (e_n > 0) by a disturbance torque, countered by k_n e_n.
-        fn = plant.step(x, [0, push, 0.0], k)[1].normal_forces if k == 0 else info.normal_forces
         tau = 0.03 * (fn[0] - fn[1]) - 0.2
         x, info = plant.step(x, [0, push, tau], k)
+        fn = info.normal_forces
         e_n.append(info.normal_forces[0] - info.normal_forces[1])
     # With the disturbance -0.2 N m alone e_n = +0.2 / r_d = 2.38 N; feedback shrinks it.
     assert 0 < e_n[-1] < 0.2 / 0.084
@@ -154,6 +156,7 @@ def test_generated_c_is_resolved_by_the_loop_not_by_control():
 
     with pytest.raises(ValueError, match="symslide.loop.make_controller"):
         make_controller("generated-c", planar_two_wheel())
-    with pytest.raises(ValueError, match=r"unknown controller 'pid'; known: \['generated-c', 'impedance', 'normal-force'\]"):
+    known = r"\['generated-c', 'impedance', 'normal-force'\]"
+    with pytest.raises(ValueError, match=rf"unknown controller 'pid'; known: {known}"):
         loop_make_controller("pid", planar_two_wheel())
     assert loop_make_controller("impedance", planar_two_wheel()).name == "impedance"

@@ -39,8 +39,8 @@ def test_pure_push_gives_equal_angles(name):
     np.testing.assert_allclose(fa.theta[0], expected, rtol=1e-13)
     assert np.ptp(fa.theta[0]) < 1e-14
     # alpha = theta ||d|| ||f*||, with ||d|| = ||l|| sin(theta) for a push along z_B.
-    l = np.hypot(ee.edge_distances()[0], ee.tip_height)
-    np.testing.assert_allclose(fa.alpha[0], expected[0] * l * np.sin(expected[0]) * 15.0, rtol=1e-12)
+    axis_length = np.hypot(ee.edge_distances()[0], ee.tip_height)
+    np.testing.assert_allclose(fa.alpha[0], expected[0] * axis_length * np.sin(expected[0]) * 15.0, rtol=1e-12)
 
 
 @pytest.mark.parametrize("name", LAYOUTS)
@@ -95,9 +95,9 @@ def test_pure_moment_about_an_edge_equals_its_equivalent_couple(m, f, layout):
         moment = m * a_hat
         out = dict(zip(["theta", "sigma", "d_norm", "f_star_norm", "measure", "theta_paper", "l", "f_star", "f_m"],
                        fn(q0, q1, np.array(f), moment)))
-        l = out["l"]
+        axis = out["l"]
         # The couple: -f_m through the foot of l on the axis, +f_m through the CoM, has moment m.
-        np.testing.assert_allclose(np.cross(-l, out["f_m"]), moment, atol=1e-12)
+        np.testing.assert_allclose(np.cross(-axis, out["f_m"]), moment, atol=1e-12)
         # Replacing the moment by the couple's member at the CoM leaves the measure unchanged.
         replaced = fn(q0, q1, np.array(f) + out["f_m"], np.zeros(3))
         np.testing.assert_allclose(replaced[4], out["measure"], rtol=1e-10, atol=1e-12)

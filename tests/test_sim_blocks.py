@@ -360,7 +360,10 @@ def test_observer_converges_to_a_constant_external_wrench_with_time_constant_one
     w_e = np.array([1.5, -2.0, 8.0, 0.3, -0.2, 0.1])
     obs = MomentumObserver(v, dt=DT, gain=30.0)
     steps = int(np.ceil(5 / 30.0 / DT)) + 1
-    command = lambda q: gravity_compensation(q, v, com_offset=v.com_offset) + [0.5, 0, 0, 0, 0.1, 0]
+
+    def command(q):
+        return gravity_compensation(q, v, com_offset=v.com_offset) + [0.5, 0, 0, 0, 0.1, 0]
+
     est = _free_body(v, lambda q: command(q) + w_e, command, steps, np.array([0.1, 0, -0.2, 0.5, -0.3, 1.0]),
                      np.array([0.95, 0.1, 0.2, -0.2]) / np.linalg.norm([0.95, 0.1, 0.2, -0.2]), obs)
     # Exactly first order with time constant 1/K_o at the samples (the body spins: Cv matters).
@@ -375,7 +378,10 @@ def test_observer_reports_the_actuation_error_when_the_believed_wrench_is_wrong(
     w_e = np.array([0.0, 0.0, -10.0, 0.0, 0.0, 0.0])
     error = np.array([0.2, 0.0, -1.0, 0.0, 0.05, 0.0])  # e.g. a thrust-model error
     obs = MomentumObserver(v, dt=DT)
-    believed = lambda q: gravity_compensation(q, v) + [0, 0, 10.0, 0, 0, 0]
+
+    def believed(q):
+        return gravity_compensation(q, v) + [0, 0, 10.0, 0, 0, 0]
+
     est = _free_body(v, lambda q: believed(q) + error + w_e, believed, 300, np.zeros(6), IDENTITY, obs)
     np.testing.assert_allclose(est[-1], w_e + error, atol=1e-3 * np.abs(w_e).max())
     # Told the truth instead, it sees the contact alone.

@@ -117,7 +117,8 @@ def test_energy_never_grows_in_unforced_contact(seed, compliant):
 
 
 def test_compliant_contact_deflects_by_force_over_stiffness():
-    plant = SpatialPlant(three_wheel(), surface=CEILING, contact=ContactParams(mode="compliant", stiffness=1e4, damping=60))
+    contact = ContactParams(mode="compliant", stiffness=1e4, damping=60)
+    plant = SpatialPlant(three_wheel(), surface=CEILING, contact=contact)
     x = plant.resting_state()
     push = np.array([0, 0, plant.vehicle.mass * plant.vehicle.gravity + 12.0, 0, 0, 0])
     for k in range(1500):
