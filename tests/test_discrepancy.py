@@ -142,20 +142,20 @@ def _sine_file(tmp_path_factory) -> str:
 
 
 def _names(d):
-    return [e["name"] for e in d.effects_]
+    return [e.name for e in d.effects_]
 
 
 def _summary(d, label):
     """Named effects with estimates and CIs, and the time (shown with ``pytest -rP``)."""
     for e in d.effects_:
-        print(label, e["name"], {p: (round(v, 6), [round(x, 6) for x in e["ci"][p]]) for p, v in e["parameters"].items()},
-              "confounded with", e["confounded_with"])
+        print(label, e.name, {p: (round(v, 6), [round(x, 6) for x in e.ci[p]]) for p, v in e.parameters.items()},
+              "confounded with", e.confounded_with)
     print(label, "unconfirmed", [(u["name"], u["values"]) for u in getattr(d, "unconfirmed_", [])],
-          "unexplained", [u["channel"] for u in d.unexplained_], f"{d.seconds_:.1f} s")
+          "unexplained", [u.channel for u in d.unexplained_], f"{d.seconds_:.1f} s")
 
 
 def _contains(effect, param, true, rel_tol):
-    lo, hi = effect["ci"][param]
+    lo, hi = effect.ci[param]
     slack = rel_tol * abs(true)
     return lo - slack <= true <= hi + slack
 
@@ -176,11 +176,11 @@ def test_pressure_gain_is_named_fast(pgain_fit, tmp_path):
     e = d.effects_[0]
     assert _contains(e, "wheel_1", 1.15, 0.02)
     assert _contains(e, "wheel_2", 1.0, 0.02)
-    assert e["units"] == {"wheel_1": "1", "wheel_2": "1"}
+    assert e.units == {"wheel_1": "1", "wheel_2": "1"}
     assert d.gap_after_["fn_1"] < 0.8 * d.gap_before_["fn_1"]
     assert d.unexplained_ == []
     # The nuisance contact parameters are estimated first, and said so.
-    nuis = {n["name"]: n["parameters"] for n in d.nuisance_}
+    nuis = {n.name: n.parameters for n in d.nuisance_}
     assert nuis["contact_stiffness"]["stiffness"] == pytest.approx(5e3, rel=0.1)
     assert nuis["friction"]["mu"] == pytest.approx(0.06, rel=0.1)
     result = json.loads(json.dumps(d.to_dict()))  # what the CLI writes
@@ -201,7 +201,7 @@ def test_pressure_gain_is_named_fast(pgain_fit, tmp_path):
     from symslide.discrepancy import load_config
 
     sc = load_config(d.config_.write(tmp_path / "augmented.toml")).scenario()
-    assert sc.sensors["pressure_gain"][0] == pytest.approx(e["parameters"]["wheel_1"])
+    assert sc.sensors["pressure_gain"][0] == pytest.approx(e.parameters["wheel_1"])
 
 
 def test_cli_rejects_bad_input(logs, tmp_path):
@@ -410,7 +410,7 @@ def test_no_hidden_effect_names_none(logs):
     assert _names(d) == []
     assert d.unexplained_ == []
     # The nuisance contact parameters are estimated first, and said so.
-    nuis = {e["name"]: e["parameters"] for e in d.nuisance_}
+    nuis = {e.name: e.parameters for e in d.nuisance_}
     assert nuis["contact_stiffness"]["stiffness"] == pytest.approx(5e3, rel=0.1)
     assert nuis["friction"]["mu"] == pytest.approx(0.06, rel=0.1)
     assert "contact.stiffness" in d.to_dict()["nuisance_note"]
@@ -424,14 +424,14 @@ def test_pressure_gain_is_named_and_recovered(logs, tmp_path):
     e = d.effects_[0]
     assert _contains(e, "wheel_1", 1.15, 0.02)
     assert _contains(e, "wheel_2", 1.0, 0.02)
-    assert e["units"]["wheel_1"] == "1"
+    assert e.units["wheel_1"] == "1"
     assert d.gap_after_["fn_1"] < 0.8 * d.gap_before_["fn_1"]
     # The augmented configuration carries the effect and is a valid scenario.
     path = d.config_.write(tmp_path / "augmented.toml")
     from symslide.discrepancy import load_config
 
     sc = load_config(path).scenario()
-    assert sc.sensors["pressure_gain"][0] == pytest.approx(e["parameters"]["wheel_1"])
+    assert sc.sensors["pressure_gain"][0] == pytest.approx(e.parameters["wheel_1"])
 
 
 @pytest.mark.slow
@@ -439,9 +439,9 @@ def test_outside_the_library_is_unexplained(logs, tmp_path_factory):
     log = logs("sine", uncertainty={"source": "series", "file": _sine_file(tmp_path_factory)})
     d = Discrepancy(candidates=FAST).fit(log)
     assert _names(d) == []
-    channels = {u["channel"] for u in d.unexplained_}
+    channels = {u.channel for u in d.unexplained_}
     assert "vel_x" in channels
-    assert all(u["regions"] for u in d.unexplained_)
+    assert all(u.regions for u in d.unexplained_)
 
 
 SLOW_CASES = [
@@ -481,7 +481,7 @@ def test_two_hidden_effects(logs):
                                sensors={"pressure_gain": [1.15, 1.0]}))
     _summary(d, "two")
     assert sorted(_names(d)) == ["com_offset", "pressure_gain"]
-    eff = {e["name"]: e for e in d.effects_}
+    eff = {e.name: e for e in d.effects_}
     assert _contains(eff["com_offset"], "x", 0.01, 0.01)
     assert _contains(eff["pressure_gain"], "wheel_1", 1.15, 0.02)
 
@@ -526,19 +526,19 @@ def test_virtual_experiment_runs_and_reports_honestly(tmp_path):
     # at the 0.5 bound, CIs [0.05, 0.95], and the x / y position gaps grew by 60-125 %).
     lib = library(False, 3)
     for e in d.effects_:
-        for p in lib[e["name"]].parameters:
-            value = e["parameters"][p.name]
-            if p.name in e["pinned_at_bound"]:
-                assert value == e["nominal"][p.name] and e["ci"][p.name] == [None, None]
+        for p in lib[e.name].parameters:
+            value = e.parameters[p.name]
+            if p.name in e.pinned_at_bound:
+                assert value == e.nominal[p.name] and e.ci[p.name] == [None, None]
             else:
-                assert p.lower < value < p.upper, (e["name"], p.name, value)
+                assert p.lower < value < p.upper, (e.name, p.name, value)
     # Nuisance parameters on a bound are reported (not pinned: the model needs a value).
     for e in d.nuisance_:
-        if e["name"] in ("contact_stiffness", "contact_damping", "friction"):  # not baked: knob = value
-            for p in lib[e["name"]].parameters:
-                value = e["parameters"][p.name]
+        if e.name in ("contact_stiffness", "contact_damping", "friction"):  # not baked: knob = value
+            for p in lib[e.name].parameters:
+                value = e.parameters[p.name]
                 on_bound = any(np.isclose(value, b, rtol=1e-4, atol=1e-9) for b in (p.lower, p.upper))
-                assert (p.name in e["at_bound"]) == on_bound, (e["name"], p.name, value, e["at_bound"])
+                assert (p.name in e.at_bound) == on_bound, (e.name, p.name, value, e.at_bound)
 
 
 # --- slow: every other effect of the library hidden at a realistic magnitude ----------------------
@@ -603,7 +603,7 @@ _CONTACT_KEY = {"contact_stiffness": "stiffness", "contact_damping": "damping", 
 
 def _within(effect, param, true, tol):
     """The true value inside the 95 % CI widened by the stated (model-form) tolerance."""
-    lo, hi = effect["ci"][param]
+    lo, hi = effect.ci[param]
     return lo - tol <= true <= hi + tol
 
 
@@ -623,19 +623,19 @@ def test_every_library_effect_is_named(logs, name, sections, meta, effect, truth
     assert _names(d) == [effect], d.candidates_
     e = d.effects_[0]
     for p, v in truth.items():
-        assert _within(e, p, v, tol[p]), (p, e["parameters"], e["ci"])
+        assert _within(e, p, v, tol[p]), (p, e.parameters, e.ci)
     assert d.unexplained_ == []
     assert d.held_out_cost_["augmented"] < d.held_out_cost_["nominal"]
     if meta and "contact" in meta:
         # A contact value the metadata states is not nuisance: its difference is the discovery.
         assert f"contact.{_CONTACT_KEY[effect]}" not in d.config_in_.estimated
-        assert effect not in {n["name"] for n in d.nuisance_}
+        assert effect not in {n.name for n in d.nuisance_}
     if effect == "inertia_error":
         # The held-out touch-down and static windows accelerate the pitch, so a CoM offset no
         # longer explains them as well as the inertia (with the plain time split, quasi-static
         # sliding only, it tied and was reported as confounded): fitted, supported by the fit
         # windows, not confirmed held out.
-        assert e["confounded_with"] == []
+        assert e.confounded_with == []
         assert "com_offset" not in _names(d)
 
 
@@ -680,7 +680,7 @@ def test_three_wheel_com_offset_and_pressure_gain(logs):
                     max_effects=2, n_full=2).fit(log)
     _summary(d, "3wheel")
     assert sorted(_names(d)) == ["com_offset", "pressure_gain"], d.candidates_
-    eff = {e["name"]: e for e in d.effects_}
+    eff = {e.name: e for e in d.effects_}
     assert _within(eff["com_offset"], "x", 0.01, 1e-3)
     assert _within(eff["com_offset"], "y", -0.008, 1e-3)
     assert _within(eff["com_offset"], "z", 0.0, 2e-3)

@@ -19,7 +19,7 @@ import numpy as np
 
 from .base import ModelConfig
 
-__all__ = ["Parameter", "Effect", "library", "EFFECT_NAMES", "apply_effects"]
+__all__ = ["Parameter", "CandidateEffect", "library", "EFFECT_NAMES", "apply_effects"]
 
 
 @dataclass(frozen=True)
@@ -46,8 +46,8 @@ class Parameter:
 
 
 @dataclass(frozen=True)
-class Effect:
-    """A candidate effect: a name, its parameters, and whether the predictor can fit it."""
+class CandidateEffect:
+    """A candidate effect of the library: a name, its parameters, and whether the predictor can fit it."""
 
     name: str
     parameters: tuple
@@ -68,7 +68,7 @@ EFFECT_NAMES = ("com_offset", "force_scale", "force_bias", "actuator_lag", "actu
 
 
 def library(planar: bool, n_wheels: int, max_pressure_delay: float = 0.02,
-            wheel_distance: float | None = None) -> dict[str, Effect]:
+            wheel_distance: float | None = None) -> dict[str, CandidateEffect]:
     """The candidate effects for a planar or spatial model with ``n_wheels`` wheels.
 
     Planar models have no y axis (CoM y, force y, tilt about x) and no lateral friction
@@ -78,46 +78,46 @@ def library(planar: bool, n_wheels: int, max_pressure_delay: float = 0.02,
     """
     wd_lower = -0.05 if wheel_distance is None else max(-0.05, -0.5 * float(wheel_distance))
     axes = "xz" if planar else "xyz"
-    P = Parameter
+    P, E = Parameter, CandidateEffect
     wheels = range(1, n_wheels + 1)
     effects = [
-        Effect("com_offset", tuple(P(a, f"com_{a}", "m", 0.01, -0.1, 0.1) for a in axes),
+        E("com_offset", tuple(P(a, f"com_{a}", "m", 0.01, -0.1, 0.1) for a in axes),
                "true centre of mass in B, relative to the nominal one"),
-        Effect("force_scale", tuple(P(a, f"fscale_{a}", "1", 0.05, 0.5, 1.5) for a in axes),
+        E("force_scale", tuple(P(a, f"fscale_{a}", "1", 0.05, 0.5, 1.5) for a in axes),
                "force produced / force commanded, per body axis"),
-        Effect("force_bias", tuple(P(a, f"fbias_{a}", "N", 0.5, -20.0, 20.0) for a in axes),
+        E("force_bias", tuple(P(a, f"fbias_{a}", "N", 0.5, -20.0, 20.0) for a in axes),
                "force produced - scale x force commanded, per body axis"),
-        Effect("actuator_lag", (P("tau", "lag_tau", "s", 0.01, 0.0, 0.2),),
+        E("actuator_lag", (P("tau", "lag_tau", "s", 0.01, 0.0, 0.2),),
                "first-order time constant of the produced wrench"),
-        Effect("actuator_delay", (P("delay", "delay", "s", 0.005, 0.0, 0.1),),
+        E("actuator_delay", (P("delay", "delay", "s", 0.005, 0.0, 0.1),),
                "transport delay of the commanded wrench"),
-        Effect("contact_stiffness", (P("stiffness", "stiffness", "N/m", 0.3, 1e2, 1e6, log=True,
+        E("contact_stiffness", (P("stiffness", "stiffness", "N/m", 0.3, 1e2, 1e6, log=True,
                                                   grid=(1e3, 2e3, 5e3, 1e4, 2e4, 5e4, 1e5)),),
                "normal stiffness per wheel (compliant contact)", nuisance_key="contact.stiffness"),
-        Effect("contact_damping", (P("damping", "damping", "N s/m", 0.3, 1.0, 1e3, log=True,
+        E("contact_damping", (P("damping", "damping", "N s/m", 0.3, 1.0, 1e3, log=True,
                                                 grid=(10.0, 30.0, 100.0, 300.0)),),
                "normal damping per wheel (compliant contact)", nuisance_key="contact.damping"),
-        Effect("friction", (P("mu", "mu", "1", 0.02, 0.0, 1.0, grid=(0.02, 0.05, 0.1, 0.2, 0.4)),),
+        E("friction", (P("mu", "mu", "1", 0.02, 0.0, 1.0, grid=(0.02, 0.05, 0.1, 0.2, 0.4)),),
                "effective Coulomb coefficient along the rolling direction", nuisance_key="contact.mu_roll"),
-        Effect("friction_anisotropy", (P("ratio", "mu_ratio", "1", 0.3, 0.0, 20.0),),
+        E("friction_anisotropy", (P("ratio", "mu_ratio", "1", 0.3, 0.0, 20.0),),
                "lateral / rolling friction coefficient",
                available=not planar, why_not="the planar model has no lateral friction"),
-        Effect("surface_tilt", tuple(P(f"about_{a}", f"tilt_{a}", "rad", 0.01, -0.3, 0.3)
+        E("surface_tilt", tuple(P(f"about_{a}", f"tilt_{a}", "rad", 0.01, -0.3, 0.3)
                                      for a in ("y",) if planar) if planar else
                tuple(P(f"about_{a}", f"tilt_{a}", "rad", 0.01, -0.3, 0.3) for a in "xy"),
                "rotation of the surface normal from the believed one (about x_W, then y_W)"),
-        Effect("pressure_gain", tuple(P(f"wheel_{i}", f"pgain_{i}", "1", 0.05, 0.3, 3.0) for i in wheels),
+        E("pressure_gain", tuple(P(f"wheel_{i}", f"pgain_{i}", "1", 0.05, 0.3, 3.0) for i in wheels),
                "pressure reading / true normal force, per wheel"),
-        Effect("pressure_bias", tuple(P(f"wheel_{i}", f"pbias_{i}", "N", 0.3, -10.0, 10.0) for i in wheels),
+        E("pressure_bias", tuple(P(f"wheel_{i}", f"pbias_{i}", "N", 0.3, -10.0, 10.0) for i in wheels),
                "pressure reading offset, per wheel"),
-        Effect("pressure_delay", (P("delay", "pdelay", "s", 0.005, 0.0, max_pressure_delay),),
+        E("pressure_delay", (P("delay", "pdelay", "s", 0.005, 0.0, max_pressure_delay),),
                "delay of the pressure readings"),
-        Effect("mass_error", (P("delta", "mass_delta", "kg", 0.1, -2.0, 2.0),),
+        E("mass_error", (P("delta", "mass_delta", "kg", 0.1, -2.0, 2.0),),
                "true mass - nominal mass"),
-        Effect("inertia_error", tuple(P(a, f"inertia_{a}", "1", 0.1, -0.8, 2.0)
+        E("inertia_error", tuple(P(a, f"inertia_{a}", "1", 0.1, -0.8, 2.0)
                                       for a in (("yy",) if planar else ("xx", "yy", "zz"))),
                "relative error of the principal inertias"),
-        Effect("wheel_distance_error", (P("delta", "wheel_delta", "m", 0.005, wd_lower, 0.05),),
+        E("wheel_distance_error", (P("delta", "wheel_delta", "m", 0.005, wd_lower, 0.05),),
                "true wheel distance r_d - nominal (same wheel angles, tip height and rim radius)"),
     ]
     return {e.name: e for e in effects}

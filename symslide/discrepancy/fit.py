@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .base import DiscrepancyError
-from .effects import Effect
+from .effects import CandidateEffect, Parameter
 from .replay import WindowPredictor
 
 __all__ = ["Objective", "FitResult", "gauss_newton", "grid_start", "robust_window_cost", "window_weights"]
@@ -105,6 +105,9 @@ class FitResult:
     history: list = field(default_factory=list)
     message: str = ""
     at_bound: dict = field(default_factory=dict)  # "effect.param" -> the bound of its range it ends on
+    #: "effect.param" -> the value its fit ran into, for parameters pinned to nominal on a bound
+    #: (set by :meth:`~symslide.discrepancy.selection.Workspace.fit_pinned`)
+    pinned_at_bound: dict = field(default_factory=dict)
 
 
 def _to_u(p, value):
@@ -115,7 +118,7 @@ def _from_u(p, u):
     return np.exp(u * p.scale) if p.log else u * p.scale
 
 
-def grid_start(objective: Objective, K0: np.ndarray, params: list[tuple[Effect, object]]) -> np.ndarray:
+def grid_start(objective: Objective, K0: np.ndarray, params: list[tuple[CandidateEffect, Parameter]]) -> np.ndarray:
     """K0 with each parameter that has a ``grid`` moved, one parameter after the other, to the
     best of its grid values and its current value (each parameter's values in one batch).
     """
@@ -132,7 +135,7 @@ def grid_start(objective: Objective, K0: np.ndarray, params: list[tuple[Effect, 
     return K
 
 
-def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[Effect, object]],
+def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[CandidateEffect, Parameter]],
                  max_iterations: int = 8, fd_step: float = 0.05, tol: float = 1e-3,
                  grid: bool = False) -> FitResult:
     """Fit the parameters ``params`` ((effect, Parameter) pairs) starting from knob vector ``K0``.
@@ -142,7 +145,7 @@ def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[Effect
     objective : Objective
     K0 : (n_knobs,) array
         Start, and the values of every knob not fitted.
-    params : list of (Effect, Parameter)
+    params : list of (CandidateEffect, Parameter)
     max_iterations, fd_step, tol
         Iteration limit, central-difference step in scaled units, and the relative cost decrease
         below which the fit stops.

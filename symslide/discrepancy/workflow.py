@@ -64,49 +64,23 @@
 from __future__ import annotations
 
 import copy
+import sys
 import time
+from typing import Sequence, TextIO
 
 import numpy as np
 
 from ..io.log import Log
 from .base import RESOLUTION, DiscrepancyError, ModelConfig, config_from_log, noise_floor, unit_of
-from .effects import apply_effects, library
-from .fit import Objective, gauss_newton, robust_window_cost, window_weights
+from .effects import CandidateEffect, apply_effects, library
+from .fit import FitResult, Objective, gauss_newton, window_weights
 from .localize import REGIMES, gap_per_channel, localize, window_regimes
 from .replay import WindowPredictor, measured_channels
+from .results import Effect, UnexplainedChannel, effect_results, summary_text
+from .selection import (CandidateFit, Confirmation, FinalModel, JointFit, NullModel, Problem, Reference, Selection,
+                        Workspace, all_pinned)
 
-__all__ = ["Discrepancy"]
-
-#: Knobs relative to a value the configuration carries (the compiled plant bakes the vehicle and
-#: the surface in; the wheel distance is the scenario's geometry, the knob its difference): after
-#: a rebase the knob is relative to the rebased value; each maps the rebased (reported) offset to
-#: the conversion knob -> reported value.
-_BAKED = {
-    "mass_delta": lambda off: (lambda k: off + k),
-    "wheel_delta": lambda off: (lambda k: off + k),
-    "tilt_x": lambda off: (lambda k: off + k),
-    "tilt_y": lambda off: (lambda k: off + k),
-    "inertia_xx": lambda off: (lambda k: (1 + off) * (1 + k) - 1),
-    "inertia_yy": lambda off: (lambda k: (1 + off) * (1 + k) - 1),
-    "inertia_zz": lambda off: (lambda k: (1 + off) * (1 + k) - 1),
-}
-
-
-#: Inverse of :data:`_BAKED`: baked offset -> (reported value -> knob).
-_BAKED_INV = {
-    "mass_delta": lambda off: (lambda r: r - off),
-    "wheel_delta": lambda off: (lambda r: r - off),
-    "tilt_x": lambda off: (lambda r: r - off),
-    "tilt_y": lambda off: (lambda r: r - off),
-    "inertia_xx": lambda off: (lambda r: (1 + r) / (1 + off) - 1),
-    "inertia_yy": lambda off: (lambda r: (1 + r) / (1 + off) - 1),
-    "inertia_zz": lambda off: (lambda r: (1 + r) / (1 + off) - 1),
-}
-
-
-def _nominal(orig: dict, p) -> float:
-    """Reported nominal value of a parameter (the original model's)."""
-    return 0.0 if p.knob in _BAKED else float(orig[p.knob])
+__all__ = ["Discrepancy", "Effect", "UnexplainedChannel"]
 
 
 class Discrepancy:
@@ -160,8 +134,10 @@ class Discrepancy:
 
     Attributes (after ``fit``)
     --------------------------
-    effects_ : list of dict
-        {name, parameters, units, ci, nominal, pinned, confounded_with, identifiability, fit}.
+    effects_ : list of Effect
+        The named effects (:class:`~symslide.discrepancy.results.Effect`: name, parameters,
+        units, ci, nominal, pinned, confounded_with, identifiability, fit; ``to_dict()`` for
+        the JSON).
     confounded_ : list of dict
         {round, selected, alternatives, held_out_cost, why}: named effects the held-out data
         cannot tell from other effects of the library.
@@ -170,12 +146,12 @@ class Discrepancy:
     unconfirmed_ : list of dict
         {name, round, values, delta_bic, relative_improvement, total_channel_drop, max_channel_drop, why}: fully fitted
         candidates that the fit windows support but the held-out windows do not confirm (not named).
-    nuisance_ : list of dict
-        The nuisance estimates, same shape.
+    nuisance_ : list of Effect
+        The nuisance estimates (``confounded_with`` None).
     gap_before_, gap_after_ : dict
         Held-out RMS gap per channel (channel units), nominal (with nuisance) and augmented.
-    unexplained_ : list of dict
-        {channel, ratio, regions}; empty when all is explained.
+    unexplained_ : list of UnexplainedChannel
+        Channel, ratio, gap, unit, regions; empty when all is explained.
     outlier_windows_ : list of dict
         {start, t, regime, cost_over_median, worst_channel}: held-out windows that the augmented
         model predicts worse than 10x its median window (their cost counts logarithmically in the
@@ -196,17 +172,19 @@ class Discrepancy:
     >>> log = ss.data.virtual_experiment().slice(6.0, 12.0)
     >>> d = ss.Discrepancy(candidates=["force_scale"], max_windows=8, max_effects=1,
     ...                    max_iterations=2, n_full=1).fit(log)
-    >>> [e["name"] for e in d.effects_]
+    >>> [e.name for e in d.effects_]
     ['force_scale']
-    >>> round(d.effects_[0]["parameters"]["z"], 2)  # the thrust along z_B is 5 % short
+    >>> round(d.effects_[0].parameters["z"], 2)  # the thrust along z_B is 5 % short
     0.95
     >>> bool(d.held_out_cost_["augmented"] < d.held_out_cost_["nominal"])
     True
+    >>> print(d.summary().splitlines()[3])  # also print(d), or d.print()
+    Named effects (1):
     """
 
-    def __init__(self, config: ModelConfig | None = None, candidates=None, horizon: int = 25, skip: int = 3,
-                 max_windows: int = 60, split: float = 0.6, split_by: str = "regime", robust_held_out: bool = True,
-                 min_improvement: float = 0.03,
+    def __init__(self, config: ModelConfig | None = None, candidates: Sequence[str] | None = None,
+                 horizon: int = 25, skip: int = 3, max_windows: int = 60, split: float = 0.6,
+                 split_by: str = "regime", robust_held_out: bool = True, min_improvement: float = 0.03,
                  min_channel_drop: float = 0.5, z_unexplained: float = 5.0, max_effects: int = 3,
                  max_iterations: int = 6, screen_iterations: int = 2, n_full: int = 3,
                  threads: int | None = None):
@@ -224,7 +202,66 @@ class Discrepancy:
         self.min_channel_drop, self.screen_iterations, self.n_full = min_channel_drop, screen_iterations, n_full
         self.warm = 20
 
-    # --- steps ----------------------------------------------------------------------------------
+    # --- the pipeline -----------------------------------------------------------------------------
+    def fit(self, log: Log) -> Discrepancy:
+        """Run the workflow on ``log``; results in the trailing-underscore attributes.
+
+        The steps (each a method, each passing a typed state on): :meth:`replay` (windows,
+        predictors, library, noise floors), :meth:`fit_nuisance` (the null model),
+        :meth:`select_effects` (propose, fit and confirm candidates on held-out windows, round
+        by round), :meth:`augment` (the named effects refitted jointly), :meth:`confirm`
+        (held-out gaps before / after, localized).
+
+        Parameters
+        ----------
+        log : symslide.io.Log
+            A log with the commanded wrench (``cmd_*``); what it measures (pose, twist,
+            pressure, FT) is compared with the model's window predictions.
+
+        Returns
+        -------
+        Discrepancy
+            ``self``, fitted (``effects_``, ``gap_before_``, ``gap_after_``, ... ; see the
+            class's Examples).
+        """
+        t0 = time.perf_counter()
+        problem = self.replay(log)
+        ws = Workspace(problem)
+        null = self.fit_nuisance(ws)
+        selection = self.select_effects(ws, null)
+        final = self.augment(ws, null, selection)
+        confirmation = self.confirm(ws, null, final)
+        self._store(problem, null, selection, final, confirmation)
+        self.seconds_ = time.perf_counter() - t0
+        return self
+
+    def replay(self, log: Log) -> Problem:
+        """Set up the problem: windows (split), window predictors, effect library, noise floors."""
+        cfg = self.config if self.config is not None else config_from_log(log)
+        for name in ("cmd_fx", "cmd_fy", "cmd_fz", "cmd_tx", "cmd_ty", "cmd_tz"):
+            log.require(name, analysis="the discrepancy workflow")
+        train_s, test_s = self.windows(log)
+        sc = cfg.scenario()
+        max_pdelay = (self.skip * int(round(1 / (float(log.meta["sample_rate_hz"]) * sc.dt))) - 1) * sc.dt
+        lib = library(cfg.planar, log.n_wheels, max_pressure_delay=max_pdelay,
+                      wheel_distance=sc.geometry.wheel_distance)
+        train = WindowPredictor(log, cfg, train_s, self.horizon, self.skip, self.warm, self.threads)
+        WindowPredictor(log, cfg, test_s, self.horizon, self.skip, self.warm, self.threads)  # checks the windows
+        measured = measured_channels(log, cfg.planar)
+        floors = {c: (RESOLUTION["att"] if c.startswith("att") else noise_floor(v, c)) for c, v in measured.items()}
+        unknown = sorted(set(self.candidates or []) - set(lib))
+        if unknown:
+            raise DiscrepancyError(f"candidates: unknown effect(s) {unknown}; known: {sorted(lib)}")
+        nuisance = [e for e in lib.values() if e.nuisance_key and e.nuisance_key in cfg.estimated]
+        names = [e for e in (self.candidates or lib) if e in lib]
+        return Problem(
+            log=log, config=cfg, train_starts=train_s, test_starts=test_s, horizon=self.horizon, skip=self.skip,
+            warm=self.warm, threads=self.threads, library=lib, nuisance=nuisance,
+            pool=[lib[e] for e in names if lib[e].available and lib[e] not in nuisance],
+            unavailable=[{"name": e.name, "why": e.why_not} for e in lib.values() if not e.available],
+            floors=floors, nominal_knobs=dict(zip(train.knobs.names, train.knobs.nominal.tolist())),
+            n_effective=len(train_s) * len(measured))
+
     def windows(self, log: Log) -> tuple[np.ndarray, np.ndarray]:
         """Window starts (fitting, held out): non-overlapping, evenly thinned to ``max_windows``,
         split by time (per contact regime with ``split_by="regime"``); regimes in ``regimes_``.
@@ -253,417 +290,336 @@ class Discrepancy:
             return starts[:n_fit], starts[n_fit:]  # too few windows per regime: the plain time split
         return starts[~held], starts[held]
 
-    def fit(self, log: Log) -> "Discrepancy":
-        """Run the workflow on ``log``; results in the trailing-underscore attributes.
+    def fit_nuisance(self, ws: Workspace) -> NullModel:
+        """Fit the nuisance alone (from the best point of a coarse grid): the null model.
 
-        Parameters
-        ----------
-        log : symslide.io.Log
-            A log with the commanded wrench (``cmd_*``); what it measures (pose, twist,
-            pressure, FT) is compared with the model's window predictions.
-
-        Returns
-        -------
-        Discrepancy
-            ``self``, fitted (``effects_``, ``gap_before_``, ``gap_after_``, ... ; see the
-            class's Examples).
+        The held-out window cost scale is set from it (the scale of ``held_out_cost_``).
         """
-        t0 = time.perf_counter()
-        cfg = self.config if self.config is not None else config_from_log(log)
-        self.config_in_ = cfg
-        planar = cfg.planar
-        n = log.n_wheels
-        for name in ("cmd_fx", "cmd_fy", "cmd_fz", "cmd_tx", "cmd_ty", "cmd_tz"):
-            log.require(name, analysis="the discrepancy workflow")
-        train_s, test_s = self.windows(log)
-        sc = cfg.scenario()
-        max_pdelay = (self.skip * int(round(1 / (float(log.meta["sample_rate_hz"]) * sc.dt))) - 1) * sc.dt
-        lib = library(planar, n, max_pressure_delay=max_pdelay, wheel_distance=sc.geometry.wheel_distance)
-        train = WindowPredictor(log, cfg, train_s, self.horizon, self.skip, self.warm, self.threads)
-        test = WindowPredictor(log, cfg, test_s, self.horizon, self.skip, self.warm, self.threads)
-        measured = measured_channels(log, planar)
-        floors = {c: (RESOLUTION["att"] if c.startswith("att") else noise_floor(v, c)) for c, v in measured.items()}
-        self.floors_ = floors
-        self.nominal_knobs_ = dict(zip(train.knobs.names, train.knobs.nominal.tolist()))
-        orig = self.nominal_knobs_
-        m_eff = len(train_s) * len(measured)
-        unknown = sorted(set(self.candidates or []) - set(lib))
-        if unknown:
-            raise DiscrepancyError(f"candidates: unknown effect(s) {unknown}; known: {sorted(lib)}")
-        nuisance = [e for e in lib.values() if e.nuisance_key and e.nuisance_key in cfg.estimated]
-        names = [e for e in (self.candidates or lib) if e in lib]
-        pool = [lib[e] for e in names if lib[e].available and lib[e] not in nuisance]
-        self.unavailable_ = [{"name": e.name, "why": e.why_not} for e in lib.values() if not e.available]
-        values: dict[str, dict[str, float]] = {}  # effect -> {param: reported value}, cumulative
-        state = {}
-        held_tau: dict = {}  # "tau": the held-out window cost scale, set from the null model
-
-        def rebase():
-            """Predictors on the configuration with ``values`` folded in (baked effects exact)."""
-            c = apply_effects(cfg, values) if values else cfg
-            tr = WindowPredictor(log, c, train_s, self.horizon, self.skip, self.warm, self.threads)
-            te = WindowPredictor(log, c, test_s, self.horizon, self.skip, self.warm, self.threads)
-            state.update(cfg=c, train=tr, test=te, o_train=Objective(tr, floors),
-                         o_test=Objective(te, floors, held_tau.get("tau")),
-                         K=tr.knobs.nominal.copy(), baked=copy.deepcopy(values))
-            return state["K"]
-
-        def offset(e, p):
-            """The reported value baked into the current predictors for a baked knob (else None)."""
-            return state["baked"].get(e.name, {}).get(p.name) if p.knob in _BAKED else None
-
-        def reported(fr, effects, K=None):
-            """FitResult knob values and CIs -> reported values (relative to the original model)."""
-            base = state["train"].knobs
-            K = state["K"] if K is None else K
-            out_v, out_ci = {}, {}
-            for e in effects:
-                out_v[e.name], out_ci[e.name] = {}, {}
-                for p in e.parameters:
-                    key = f"{e.name}.{p.name}"
-                    k = fr.values.get(key, float(K[base.index(p.knob)]))
-                    lo, hi = fr.ci.get(key, [np.nan, np.nan])
-                    off = offset(e, p)
-                    conv = (lambda x: x) if off is None else _BAKED[p.knob](off)
-                    out_v[e.name][p.name], out_ci[e.name][p.name] = conv(k), [conv(lo), conv(hi)]
-            return out_v, out_ci
-
-        def knob_for(e, p, r):
-            """The current predictors' knob value of parameter ``p`` that reports the value ``r``."""
-            off = offset(e, p)
-            return r if off is None else _BAKED_INV[p.knob](off)(r)
-
-        def fit_pinned(K, effects, iterations, grid=False):
-            """Fit the nuisance and ``effects`` jointly; pin to its nominal value every effect
-            parameter whose CI contains it or that ends on a bound of its admissible range (no
-            interior optimum: the data want a value the effect cannot take), refit the rest (warm
-            start), until none does.
-
-            Returns (fit, values, ci, pinned, K_fit); ``fit`` is None when nothing was left to fit.
-            ``pinned`` maps "effect.param" to the CI it had when it was pinned (None, None on a
-            bound); the fit's ``pinned_at_bound`` maps those pinned on a bound to the value they
-            ran into.
-            """
-            kn = state["train"].knobs
-            K0 = np.array(K, dtype=float)
-            pinned: dict[str, list] = {}
-            at_bound: dict[str, float] = {}
-            fr = None
-            for _ in range(1 + sum(len(e.parameters) for e in effects)):
-                free = nuis_params + [(e, p) for e in effects for p in e.parameters
-                                      if f"{e.name}.{p.name}" not in pinned]
-                if not free:
-                    fr = None
-                    break
-                fr = gauss_newton(state["o_train"], K0, free, iterations, grid=grid and not pinned)
-                for k, val in fr.knobs.items():
-                    K0[kn.index(k)] = val
-                v, ci = reported(fr, effects, K0)
-                new = [(e, p) for e in effects for p in e.parameters if f"{e.name}.{p.name}" not in pinned
-                       and (ci[e.name][p.name][0] <= _nominal(orig, p) <= ci[e.name][p.name][1]
-                            or f"{e.name}.{p.name}" in fr.at_bound)]
-                if not new:
-                    break
-                for e, p in new:
-                    key = f"{e.name}.{p.name}"
-                    pinned[key] = ci[e.name][p.name]
-                    if key in fr.at_bound:  # no CI: the curvature on a bound says nothing
-                        at_bound[key], pinned[key] = v[e.name][p.name], [None, None]
-                    K0[kn.index(p.knob)] = knob_for(e, p, _nominal(orig, p))
-            if fr is None:
-                return None, {}, {}, pinned, K0
-            fr.pinned_at_bound = at_bound
-            v, ci = reported(fr, nuisance + list(effects), K0)
-            for key, c in pinned.items():
-                en, pn = key.split(".")
-                ci[en][pn] = c
-            return fr, v, ci, pinned, K0
-
-        def all_pinned(e, pinned):
-            return all(f"{e.name}.{p.name}" in pinned for p in e.parameters)
-
-        K = rebase()
-        self.nuisance_ = []
-        nuis_params = [(e, p) for e in nuisance for p in e.parameters]
-        nuis_fit = None
-        if nuis_params:
+        K = ws.rebase()
+        nuisance_fit = None
+        if ws.problem.nuisance_params:
             # Started from the best of a coarse grid: the design defaults can be a factor 2 or
             # more off a real board, and the cost is not convex in the contact stiffness.
-            nuis_fit = gauss_newton(state["o_train"], K, nuis_params, self.max_iterations, grid=True)
-            v, _ = reported(nuis_fit, nuisance)
-            values.update(v)
-            K = rebase()
-        null_values = copy.deepcopy(values)  # the null model: the nuisance fitted alone
+            nuisance_fit = gauss_newton(ws.o_train, K, ws.problem.nuisance_params, self.max_iterations, grid=True)
+            v, _ = ws.reported(nuisance_fit, ws.problem.nuisance)
+            ws.values.update(v)
+            K = ws.rebase()
         # Held-out window costs compressed above the current model's median window cost (set at
         # the start of every round: the candidates of a round are compared at one scale): a window
         # the model cannot predict at all does not decide the comparisons (robust_window_cost).
-        def set_scale(K_):
-            wc = state["o_test"].window_costs(K_[None])[0]
-            held_tau["tau"] = state["o_test"].tau = float(np.median(wc)) if self.robust_held_out else None
-            return float(np.sum(robust_window_cost(wc, held_tau["tau"]))), wc
+        ws.set_scale(K, self.robust_held_out)
+        return NullModel(fit=nuisance_fit, values=copy.deepcopy(ws.values), knobs=K, tau=ws.tau,
+                         held_out_cost=ws.held_out_cost(K), training_cost=ws.training_cost(K))
 
-        set_scale(K)
-        tau0 = self.held_out_tau_ = held_tau["tau"]  # the null model's: the scale of held_out_cost_
-        base_test = float(state["o_test"].cost(K[None])[0])
-        cur_test, cur_train = base_test, float(state["o_train"].cost(K[None])[0])
-        selected, tried, dropped, confounded = [], [], [], []
-        frj = vj = cij = None
-        pinj: dict = {}
+    def select_effects(self, ws: Workspace, null: NullModel) -> Selection:
+        """Add effects greedily: each round screens, fits, scores and adds the best candidate.
+
+        Rounds stop when no candidate passes or after ``max_effects``.
+        """
+        sel = Selection(knobs=null.knobs, training_cost=null.training_cost, held_out_cost=null.held_out_cost)
         for rnd in range(self.max_effects):
+            K = sel.knobs
             if rnd > 0:
-                cur_test, _ = set_scale(K)  # this round's scale: the current model's median window
-            ms_cur = state["o_test"].window_ms(K[None])[0]
-            # The null candidate: the nuisance alone refitted from the current model, with the
-            # same iterations as a candidate's full fit. A fully fitted candidate is compared with
-            # it (nested models with the same nuisance freedom), not with the current model:
-            # otherwise what the nuisance refit alone gains (the previous joint refit, pinned
-            # parameters moved to nominal, stops short of the nuisance optimum) is credited to
-            # whichever effect is fitted with it (a 1e-4 rad surface tilt, or a mass error,
-            # "explaining" 40 % of the held-out cost left after a CoM offset and a pressure gain).
-            null_train, null_test, ms_null = cur_train, cur_test, ms_cur
-            # (Round 1 after a converged nuisance fit: the current model is the null model.)
-            if nuis_params and not (rnd == 0 and nuis_fit.message == "converged"):
-                fr0, _, _, _, K_null = fit_pinned(K, [], self.max_iterations)
-                if fr0 is not None:
-                    null_train = min(cur_train, float(fr0.cost))
-                    null_test = min(cur_test, float(state["o_test"].cost(K_null[None])[0]))
-                    mn, cn = state["o_test"].window_ms(K_null[None])[0]
-                    ms_null = ({c: np.minimum(mn[c], ms_cur[0][c]) for c in mn}, np.minimum(cn, ms_cur[1]))
-            # Screen every candidate with a short fit, then fit the most promising fully.
-            screen = []
-            for e in pool:
-                if e in selected or e.name in {d_["name"] for d_ in dropped}:
-                    continue
-                fr = gauss_newton(state["o_train"], K, [(e, p) for p in e.parameters], self.screen_iterations,
-                                  grid=rnd == 0)
-                screen.append((fr.cost, e, fr))
-            screen.sort(key=lambda item: item[0])
-            passing, fits = [], {}
-            for rank, (_, e, fr) in enumerate(screen):
-                full = rank < self.n_full
-                pinned = {}
-                if full:
-                    # Full fit jointly with the nuisance (the nuisance fitted without the effect is
-                    # biased by it), with the parameters whose CI contains the nominal pinned.
-                    fr, v, ci, pinned, Kc = fit_pinned(K, [e], self.max_iterations)
-                    if fr is None:
-                        v = {e.name: {p.name: _nominal(orig, p) for p in e.parameters}}
-                        fr_cost, n_free, dead = cur_train, 0, []
-                    else:
-                        fr_cost, n_free, dead = fr.cost, len(e.parameters) - len(pinned), fr.dead
-                else:
-                    Kc = K.copy()
-                    for k, val in fr.knobs.items():
-                        Kc[state["train"].knobs.index(k)] = val
-                    v, ci = reported(fr, [e])
-                    fr_cost, n_free, dead = fr.cost, len(e.parameters), fr.dead
-                ms = state["o_test"].window_ms(Kc[None])[0]
-                tc = float(state["o_test"].cost(Kc[None])[0])
-                # Reference: the null candidate for a full fit (nuisance refitted too), else the
-                # current model (a screening fit leaves the nuisance as it is).
-                if full:
-                    ref_train, ref_test, ms_ref = null_train, null_test, ms_null
-                else:
-                    ref_train, ref_test, ms_ref = cur_train, cur_test, ms_cur
-                bic = fr_cost + n_free * np.log(m_eff) - ref_train
-                excl = [f"{e.name}.{p.name}" for p in e.parameters if f"{e.name}.{p.name}" not in pinned
-                        and not (ci[e.name][p.name][0] <= _nominal(orig, p) <= ci[e.name][p.name][1])]
-                rel = (ref_test - tc) / max(ref_test, 1e-300)
-                drop = self._channel_drop(ms_ref, ms)
-                total_drop = float(sum(drop.values()))  # net: channels made worse count against
-                entry = {"round": rnd + 1, "name": e.name, "held_out_cost": tc, "relative_improvement": rel,
-                         "channel_drop": max(drop, key=drop.get), "max_channel_drop": max(drop.values()),
-                         "total_channel_drop": total_drop,
-                         "delta_bic": float(bic), "reference_held_out_cost": ref_test,
-                         "ci_excludes_nominal": excl, "pinned": sorted(pinned),
-                         "values": v[e.name], "dead": dead, "fully_fitted": full, "selected": False}
-                tried.append(entry)
-                ok = (full and rel >= self.min_improvement and total_drop >= self.min_channel_drop and bic < 0
-                      and excl)
-                if ok:
-                    passing.append(entry)
-                    fits[e.name] = (e, tc, fr, entry, v, ci, pinned)
+                sel.held_out_cost, _ = ws.set_scale(K, self.robust_held_out)  # this round's scale
+            current = Reference(sel.training_cost, sel.held_out_cost, ws.o_test.window_ms(K[None])[0])
+            null_ref = self._null_candidate(ws, K, current, first_round=rnd == 0, null=null)
+            fits = [self._score_candidate(ws, K, rnd, e, fr, current, null_ref, full=rank < self.n_full)
+                    for rank, (e, fr) in enumerate(self._screen(ws, K, sel, rnd))]
+            sel.tried.extend(f.entry for f in fits)
+            passing = [f for f in fits if f.passes]
             if not passing:
                 break
-            # The best held-out cost decides; among the candidates the held-out data cannot tell
-            # from it (within the significance margin), the information criterion does.
-            tc_best = min(a["held_out_cost"] for a in passing)
-            tie = [a for a in passing if a["held_out_cost"] - tc_best < self.min_improvement * a["held_out_cost"]]
-            best = fits[min(tie, key=lambda a: a["delta_bic"])["name"]]
-            e, tc, fr, entry, v, ci, pinned = best
-            entry["selected"] = True
-            if len(tie) > 1:
-                entry["selected_by"] = "delta_bic among held-out ties"
-            # Alternatives the held-out data cannot tell from the winner: they pass on their own,
-            # and choosing the winner after them would not lower the held-out cost significantly.
-            alts = [a["name"] for a in tie if a is not entry]
-            entry["confounded_with"] = alts
-            if alts:
-                confounded.append({"round": rnd + 1, "selected": e.name, "alternatives": alts,
-                                   "held_out_cost": {e.name: tc, **{a["name"]: a["held_out_cost"] for a in passing
-                                                                    if a["name"] in alts}},
-                                   "why": "held-out costs within the significance margin "
-                                          f"({self.min_improvement:g} relative): the logged channels do not "
-                                          "tell these effects apart"})
-            selected.append(e)
-            values.update(v)
-            K = rebase()
-            # Refit the nuisance and every selected effect jointly, on the model with them baked
-            # in, warm-started from the candidate's fit, pinning what the data do not support;
-            # twice the iterations, so that the next round screens against a converged model (a
-            # candidate fit stopped short leaves a misfit that a force scale or mass error
-            # "explains" on the fit windows, and the screening ranks them first).
-            frj, vj, cij, pinj, _ = fit_pinned(K, selected, 2 * self.max_iterations)
-            # An effect with every parameter pinned to nominal in the joint fit is dropped.
-            for s_ in [s_ for s_ in selected if all_pinned(s_, pinj)]:
-                selected.remove(s_)
-                values.pop(s_.name, None)
-                dropped.append({"name": s_.name, "round": rnd + 1,
-                                "why": "every parameter's CI contains its nominal value in the joint refit"})
-            if frj is not None:
-                values.update({k: vj[k] for k in vj if k in {x.name for x in nuisance + selected}})
-            K = rebase()
-            cur_test = float(state["o_test"].cost(K[None])[0])
-            cur_train = float(state["o_train"].cost(K[None])[0])
-        self.candidates_ = tried
-        self.dropped_ = dropped
-        # The final model: restarted from the null model's nuisance (fitted alone, before any
-        # effect) plus the named effects, and refitted jointly (with the same pinning), so that
-        # the augmented model does not inherit what the rounds' refits left in the nuisance; the
-        # model "before" is the null model itself (see below).
-        self.effects_ = []
-        self.final_fit_ = "null model (nothing named)"
-        if selected and frj is not None:
-            last_round = (copy.deepcopy(values), frj, vj, cij, pinj)
-            values = {**copy.deepcopy(null_values), **{s_.name: values[s_.name] for s_ in selected}}
-            K = rebase()
+            self._add_best(ws, sel, passing, rnd)
+        return sel
+
+    def _null_candidate(self, ws: Workspace, K: np.ndarray, current: Reference, first_round: bool,
+                        null: NullModel) -> Reference:
+        """Refit the nuisance alone from the current model: the reference of a full candidate fit.
+
+        A fully fitted candidate is compared with it (nested models with the same nuisance
+        freedom), not with the current model: otherwise what the nuisance refit alone gains (the
+        previous joint refit, pinned parameters moved to nominal, stops short of the nuisance
+        optimum) is credited to whichever effect is fitted with it (a 1e-4 rad surface tilt, or a
+        mass error, "explaining" 40 % of the held-out cost left after a CoM offset and a pressure
+        gain). Round 1 after a converged nuisance fit: the current model is the null model.
+        """
+        if not ws.problem.nuisance_params or (first_round and null.fit is not None
+                                              and null.fit.message == "converged"):
+            return current
+        refit = ws.fit_pinned(K, [], self.max_iterations)
+        if refit.fit is None:
+            return current
+        ms_cur = current.window_ms
+        mn, cn = ws.o_test.window_ms(refit.knobs[None])[0]
+        return Reference(min(current.training_cost, float(refit.fit.cost)),
+                         min(current.held_out_cost, ws.held_out_cost(refit.knobs)),
+                         ({c: np.minimum(mn[c], ms_cur[0][c]) for c in mn}, np.minimum(cn, ms_cur[1])))
+
+    def _screen(self, ws: Workspace, K: np.ndarray, sel: Selection,
+                rnd: int) -> list[tuple[CandidateEffect, FitResult]]:
+        """Fit every candidate not selected or dropped alone, briefly; best training cost first."""
+        screen = []
+        dropped = {d_["name"] for d_ in sel.dropped}
+        for e in ws.problem.pool:
+            if e in sel.selected or e.name in dropped:
+                continue
+            fr = gauss_newton(ws.o_train, K, [(e, p) for p in e.parameters], self.screen_iterations, grid=rnd == 0)
+            screen.append((fr.cost, e, fr))
+        screen.sort(key=lambda item: item[0])
+        return [(e, fr) for _, e, fr in screen]
+
+    def _score_candidate(self, ws: Workspace, K: np.ndarray, rnd: int, e: CandidateEffect, fr: FitResult,
+                         current: Reference, null_ref: Reference, full: bool) -> CandidateFit:
+        """Score one screened candidate on the held-out windows; fit it fully first if ``full``.
+
+        A full fit is joint with the nuisance (the nuisance fitted without the effect is biased by
+        it), pins the parameters whose CI contains the nominal, and is compared with the null
+        candidate; a screening fit leaves the nuisance as it is and is compared with the current
+        model.
+        """
+        nominal = ws.problem.nominal
+        pinned: dict = {}
+        if full:
+            joint = ws.fit_pinned(K, [e], self.max_iterations)
+            v, ci, pinned, Kc = joint.values, joint.ci, joint.pinned, joint.knobs
+            if joint.fit is None:
+                v = {e.name: {p.name: nominal(p) for p in e.parameters}}
+                fit_cost, n_free, dead = current.training_cost, 0, []
+            else:
+                fit_cost, n_free, dead = joint.fit.cost, len(e.parameters) - len(pinned), joint.fit.dead
+        else:
+            Kc = K.copy()
+            for k, val in fr.knobs.items():
+                Kc[ws.train.knobs.index(k)] = val
+            v, ci = ws.reported(fr, [e])
+            fit_cost, n_free, dead = fr.cost, len(e.parameters), fr.dead
+        ms = ws.o_test.window_ms(Kc[None])[0]
+        tc = ws.held_out_cost(Kc)
+        ref = null_ref if full else current
+        bic = fit_cost + n_free * np.log(ws.problem.n_effective) - ref.training_cost
+        excl = [f"{e.name}.{p.name}" for p in e.parameters if f"{e.name}.{p.name}" not in pinned
+                and not (ci[e.name][p.name][0] <= nominal(p) <= ci[e.name][p.name][1])]
+        rel = (ref.held_out_cost - tc) / max(ref.held_out_cost, 1e-300)
+        drop = self._channel_drop(ref.window_ms, ms)
+        total_drop = float(sum(drop.values()))  # net: channels made worse count against
+        entry = {"round": rnd + 1, "name": e.name, "held_out_cost": tc, "relative_improvement": rel,
+                 "channel_drop": max(drop, key=lambda c: drop[c]), "max_channel_drop": max(drop.values()),
+                 "total_channel_drop": total_drop,
+                 "delta_bic": float(bic), "reference_held_out_cost": ref.held_out_cost,
+                 "ci_excludes_nominal": excl, "pinned": sorted(pinned),
+                 "values": v[e.name], "dead": dead, "fully_fitted": full, "selected": False}
+        passes = bool(full and rel >= self.min_improvement and total_drop >= self.min_channel_drop and bic < 0
+                      and excl)
+        return CandidateFit(e, tc, v, entry, passes)
+
+    def _add_best(self, ws: Workspace, sel: Selection, passing: list[CandidateFit], rnd: int) -> None:
+        """Add the round's best candidate, record its confounders, and refit the model jointly.
+
+        The best held-out cost decides; among the candidates the held-out data cannot tell from
+        it (within the significance margin), the information criterion does.
+        """
+        tc_best = min(f.held_out_cost for f in passing)
+        tie = [f for f in passing if f.held_out_cost - tc_best < self.min_improvement * f.held_out_cost]
+        best = min(tie, key=lambda f: f.entry["delta_bic"])
+        best.entry["selected"] = True
+        if len(tie) > 1:
+            best.entry["selected_by"] = "delta_bic among held-out ties"
+        # Alternatives the held-out data cannot tell from the winner: they pass on their own,
+        # and choosing the winner after them would not lower the held-out cost significantly.
+        alts = [f.effect.name for f in tie if f is not best]
+        best.entry["confounded_with"] = alts
+        if alts:
+            sel.confounded.append({
+                "round": rnd + 1, "selected": best.effect.name, "alternatives": alts,
+                "held_out_cost": {best.effect.name: best.held_out_cost,
+                                  **{f.effect.name: f.held_out_cost for f in passing if f.effect.name in alts}},
+                "why": "held-out costs within the significance margin "
+                       f"({self.min_improvement:g} relative): the logged channels do not tell these effects apart"})
+        sel.selected.append(best.effect)
+        ws.values.update(best.values)
+        K = ws.rebase()
+        # Refit the nuisance and every selected effect jointly, on the model with them baked
+        # in, warm-started from the candidate's fit, pinning what the data do not support;
+        # twice the iterations, so that the next round screens against a converged model (a
+        # candidate fit stopped short leaves a misfit that a force scale or mass error
+        # "explains" on the fit windows, and the screening ranks them first).
+        sel.joint = ws.fit_pinned(K, sel.selected, 2 * self.max_iterations)
+        self._drop_all_pinned(ws, sel, sel.joint, rnd + 1, "joint refit")
+        if sel.joint.fit is not None:
+            ws.keep_fitted(sel.joint, sel.selected)
+        sel.knobs = K = ws.rebase()
+        sel.held_out_cost, sel.training_cost = ws.held_out_cost(K), ws.training_cost(K)
+
+    @staticmethod
+    def _drop_all_pinned(ws: Workspace, sel: Selection, joint: JointFit, rnd: int | str, which: str) -> None:
+        """Drop the selected effects with every parameter pinned to nominal (all of them: no fit)."""
+        for e in [e for e in sel.selected if joint.fit is None or all_pinned(e, joint.pinned)]:
+            sel.selected.remove(e)
+            ws.values.pop(e.name, None)
+            sel.dropped.append({"name": e.name, "round": rnd,
+                                "why": f"every parameter's CI contains its nominal value in the {which}"})
+
+    def augment(self, ws: Workspace, null: NullModel, sel: Selection) -> FinalModel:
+        """Refit the named effects jointly, restarted from the null model's nuisance: the final model.
+
+        The augmented model does not inherit what the rounds' refits left in the nuisance; if the
+        restart ends above the last round's joint fit (same problem), the latter is kept.
+        """
+        pr = ws.problem
+        final = FinalModel(effects=[], nuisance=[], values=ws.values, knobs=sel.knobs,
+                           how="null model (nothing named)")
+        last = sel.joint
+        if sel.selected and last is not None and last.fit is not None:
+            last_values = copy.deepcopy(ws.values)
+            ws.values = {**copy.deepcopy(null.values), **{e.name: ws.values[e.name] for e in sel.selected}}
+            ws.rebase()
             # Twice the iterations: the null nuisance is biased by the missing effects and has
             # further to go than a round's warm-started refit.
-            frj, vj, cij, pinj, K_fit = fit_pinned(K, selected, 2 * self.max_iterations, grid=True)
-            costs = {"restart": None if frj is None else float(frj.cost), "last_round": float(last_round[1].cost)}
-            if frj is None or frj.cost > last_round[1].cost * (1 + 1e-6):
+            joint = ws.fit_pinned(ws.K, sel.selected, 2 * self.max_iterations, grid=True)
+            K_fit = joint.knobs
+            restart, last_cost = None if joint.fit is None else float(joint.fit.cost), float(last.fit.cost)
+            if joint.fit is None or joint.fit.cost > last.fit.cost * (1 + 1e-6):
                 # The restart stopped short of the last round's joint fit (same model, same
                 # windows): keep that one, the better optimum of the same problem.
-                values, frj, vj, cij, pinj = last_round
-                K = rebase()
-                K_fit = K
-                self.final_fit_ = ("last round's joint fit (the restart from the null nuisance ended higher: "
-                                   f"training cost {costs['restart']:.6g} vs {costs['last_round']:.6g})")
+                ws.values, joint = last_values, last
+                K_fit = ws.rebase()
+                final.how = ("last round's joint fit (the restart from the null nuisance ended higher: "
+                             f"training cost {restart:.6g} vs {last_cost:.6g})")
             else:
-                self.final_fit_ = ("restarted from the null model's nuisance plus the named effects (training cost "
-                                   f"{costs['restart']:.6g}; last round's joint fit {costs['last_round']:.6g})")
-            for s_ in [s_ for s_ in selected if frj is None or all_pinned(s_, pinj)]:
-                selected.remove(s_)
-                values.pop(s_.name, None)
-                dropped.append({"name": s_.name, "round": "final",
-                                "why": "every parameter's CI contains its nominal value in the final joint refit"})
-            if frj is not None and selected:
-                values.update({k: vj[k] for k in vj if k in {x.name for x in nuisance + selected}})
-                self.effects_ = self._report(selected, vj, cij, frj, orig, pinj)
-                self.nuisance_ = self._report(nuisance, vj, cij, frj, orig)
-                K = K_fit
+                final.how = ("restarted from the null model's nuisance plus the named effects (training cost "
+                             f"{restart:.6g}; last round's joint fit {last_cost:.6g})")
+            self._drop_all_pinned(ws, sel, joint, "final", "final joint refit")
+            if joint.fit is not None and sel.selected:
+                ws.keep_fitted(joint, sel.selected)
+                final.effects = effect_results(sel.selected, joint.values, joint.ci, joint.fit, pr.nominal_knobs,
+                                               joint.pinned)
+                final.nuisance = effect_results(pr.nuisance, joint.values, joint.ci, joint.fit, pr.nominal_knobs)
+                final.knobs = K_fit
             else:
-                values = copy.deepcopy(null_values)
-                K = rebase()
-            cur_test = float(state["o_test"].cost(K[None])[0])
-        if not self.effects_:
+                ws.values = copy.deepcopy(null.values)
+                final.knobs = ws.rebase()
+        if not final.effects:
             # Nothing named: the null model (the nuisance fitted alone) is the final one.
-            values = copy.deepcopy(null_values)
-            K = rebase()
-            cur_test = base_test
-            if nuis_params:
-                self.nuisance_ = self._report(nuisance, values, {e.name: {p.name: nuis_fit.ci[f"{e.name}.{p.name}"]
-                                                                           for p in e.parameters} for e in nuisance},
-                                              nuis_fit, orig)
-        names_sel = {e["name"] for e in self.effects_}
-        self.confounded_ = [c for c in confounded if c["selected"] in names_sel]
-        # Candidates the fit windows support (information criterion, a CI excluding the nominal
-        # value) that the held-out windows do not confirm: typically an effect that only acts in
-        # a regime the held-out part of the log does not visit (contact damping: touch-downs).
-        last = {}
-        for c in tried:
-            if c["fully_fitted"] and c["name"] not in names_sel:
-                last[c["name"]] = c
-        def why_unconfirmed(c):
-            if c["relative_improvement"] < self.min_improvement:
-                return ("supported by the fit windows (delta BIC < 0, CI excludes the nominal value) but it does not "
-                        f"lower the held-out cost by {self.min_improvement:g} (relative "
-                        f"{c['relative_improvement']:+.3f}): the held-out windows do not excite it, or it fits noise "
-                        "or model-form error; not named")
-            return ("supported by the fit windows (delta BIC < 0, CI excludes the nominal value) and it lowers the "
-                    f"held-out cost (relative {c['relative_improvement']:+.3f}), but the held-out mean (residual / "
-                    f"noise floor)^2 summed over the channels drops by {c['total_channel_drop']:.3g} < "
-                    f"{self.min_channel_drop:g} (largest channel: {c['max_channel_drop']:.3g} in {c['channel_drop']}): "
-                    "below the noise floors; not named")
+            ws.values = copy.deepcopy(null.values)
+            final.knobs = ws.rebase()
+            if pr.nuisance_params and null.fit is not None:
+                ci = {e.name: {p.name: null.fit.ci[f"{e.name}.{p.name}"] for p in e.parameters} for e in pr.nuisance}
+                final.nuisance = effect_results(pr.nuisance, ws.values, ci, null.fit, pr.nominal_knobs)
+        final.values = ws.values
+        return final
 
-        self.unconfirmed_ = [
-            {"name": c["name"], "round": c["round"], "values": c["values"], "delta_bic": c["delta_bic"],
-             "relative_improvement": c["relative_improvement"], "total_channel_drop": c["total_channel_drop"],
-             "max_channel_drop": c["max_channel_drop"], "ci_excludes_nominal": c["ci_excludes_nominal"],
-             "why": why_unconfirmed(c)}
-            for c in last.values() if c["delta_bic"] < 0 and c["ci_excludes_nominal"]
-            and (c["relative_improvement"] < self.min_improvement or c["total_channel_drop"] < self.min_channel_drop)]
-        for e in self.effects_:
-            e["confounded_with"] = sorted({a for c in self.confounded_ if c["selected"] == e["name"]
-                                           for a in c["alternatives"]})
-        train, test = state["train"], state["test"]
-        kn = train.knobs
-        self.knobs_ = dict(zip(kn.names, K.tolist()))
-        # Gaps before / after on the held-out windows.
-        # "Before": the null model, the nominal one with the nuisance fitted alone (what the
-        # workflow would predict without any effect); "after": the augmented model.
-        cfg_before = apply_effects(cfg, null_values) if null_values else cfg
-        test_before = WindowPredictor(log, cfg_before, test_s, self.horizon, self.skip, self.warm, self.threads)
-        pb, pa = test_before.predict(test_before.knobs.nominal[None]), test.predict(K[None])
-        self.config_before_ = cfg_before
+    def confirm(self, ws: Workspace, null: NullModel, final: FinalModel) -> Confirmation:
+        """Predict the held-out windows with the null and the final model; compare and localize.
+
+        "Before" is the null model, the nominal one with the nuisance fitted alone (what the
+        workflow would predict without any effect); "after" the augmented model.
+        """
+        pr = ws.problem
+        floors, K = pr.floors, final.knobs
+        cfg_before = apply_effects(pr.config, null.values) if null.values else pr.config
+        test_before = pr.predictor(cfg_before, pr.test_starts)
+        pb, pa = test_before.predict(test_before.knobs.nominal[None]), ws.test.predict(K[None])
         res_b = {c: r[0] for c, r in pb.residuals.items()}
         res_a = {c: r[0] for c, r in pa.residuals.items()}
-        self.gap_before_, self.gap_after_ = gap_per_channel(res_b), gap_per_channel(res_a)
-        self.units_ = {c: unit_of(c) for c in res_b}
-        self.held_out_cost_ = {"nominal": float(Objective(test_before, floors, tau0).cost(
-                                   test_before.knobs.nominal[None])[0]),
-                               "nominal_first_nuisance": base_test,
-                               "augmented": float(Objective(test, floors, tau0).cost(K[None])[0]),
-                               "scale": tau0}
-        self.values_ = values
-        def window_cost(res):  # plain cost of each held-out window
-            return sum(np.sum((res[ch] / floors[ch]) ** 2, axis=1) for ch in res)
+        held_out_cost = {"nominal": float(Objective(test_before, floors, null.tau).cost(
+                             test_before.knobs.nominal[None])[0]),
+                         "nominal_first_nuisance": null.held_out_cost,
+                         "augmented": float(Objective(ws.test, floors, null.tau).cost(K[None])[0]),
+                         "scale": null.tau}
 
-        def weights(c):  # compressed / plain, at the model's own median window
+        def window_cost(res: dict[str, np.ndarray]) -> np.ndarray:  # plain cost of each held-out window
+            return sum((np.sum((res[ch] / floors[ch]) ** 2, axis=1) for ch in res), np.zeros(len(pr.test_starts)))
+
+        def weights(c: np.ndarray) -> np.ndarray:  # compressed / plain, at the model's own median window
             return window_weights(c, float(np.median(c)) if self.robust_held_out else None)
 
         cb, ca = window_cost(res_b), window_cost(res_a)
-        self.localization_before_ = localize(log, res_b, pb.samples, floors, self.z_unexplained,
-                                             window_weights=weights(cb))
-        self.localization_after_ = localize(log, res_a, pa.samples, floors, self.z_unexplained,
-                                            window_weights=weights(ca))
-        med_a = float(np.median(ca))
-        self.outlier_windows_ = [
-            {"start": int(s_), "t": [float(log.t[s_]), float(log.t[min(s_ + self.horizon, log.n_samples - 1)])],
-             "regime": self.regimes_[int(s_)], "cost_over_median": float(c_ / med_a),
-             "worst_channel": max(res_a, key=lambda ch: float(np.sum((res_a[ch][w_] / floors[ch]) ** 2)))}
-            for w_, (s_, c_) in enumerate(zip(test_s, ca)) if med_a > 0 and c_ > 10 * med_a]
-        self.residuals_before_, self.residuals_after_, self.samples_ = res_b, res_a, pb.samples
-        self.predicted_after_ = {c: v[0] for c, v in pa.predicted.items()}
-        self.unexplained_ = []
-        for c, ratio in self.localization_after_["overall"].items():
-            if ratio > self.z_unexplained:
-                where = [d["region"] for d in self.localization_after_["significant"] if d["channel"] == c][:3]
-                self.unexplained_.append({"channel": c, "ratio": ratio, "gap": self.gap_after_[c],
-                                          "unit": unit_of(c), "regions": where})
-        self.config_ = apply_effects(cfg, values) if values else cfg.copy()
-        self.windows_ = {"fit": train_s.tolist(), "held_out": test_s.tolist(), "horizon": self.horizon,
-                         "skip": self.skip, "split_by": self.split_by,
-                         "regimes": {r: {"fit": [s_ for s_ in train_s.tolist() if self.regimes_[s_] == r],
-                                         "held_out": [s_ for s_ in test_s.tolist() if self.regimes_[s_] == r]}
-                                     for r in REGIMES if r in self.regimes_.values()}}
-        self.seconds_ = time.perf_counter() - t0
-        self.log_ = log
-        return self
+        loc_b = localize(pr.log, res_b, pb.samples, floors, self.z_unexplained, window_weights=weights(cb))
+        loc_a = localize(pr.log, res_a, pa.samples, floors, self.z_unexplained, window_weights=weights(ca))
+        gap_after = gap_per_channel(res_a)
+        return Confirmation(
+            config_before=cfg_before, residuals_before=res_b, residuals_after=res_a,
+            predicted_after={c: v[0] for c, v in pa.predicted.items()}, samples=pb.samples,
+            gap_before=gap_per_channel(res_b), gap_after=gap_after, held_out_cost=held_out_cost,
+            localization_before=loc_b, localization_after=loc_a,
+            outlier_windows=self._outlier_windows(pr, res_a, ca),
+            unexplained=[UnexplainedChannel(c, ratio, gap_after[c], unit_of(c),
+                                            [d["region"] for d in loc_a["significant"] if d["channel"] == c][:3])
+                         for c, ratio in loc_a["overall"].items() if ratio > self.z_unexplained])
 
-    def _channel_drop(self, ref, cand) -> dict:
-        """Per channel: decrease of the mean (residual / floor)^2 over the held-out windows from
-        ``ref`` to ``cand`` (each ({channel: per-window means}, per-window costs)). With
+    def _outlier_windows(self, pr: Problem, res_a: dict[str, np.ndarray], costs: np.ndarray) -> list[dict]:
+        """Held-out windows the augmented model predicts worse than 10x its median window."""
+        med = float(np.median(costs))
+        log, floors = pr.log, pr.floors
+        return [{"start": int(s), "t": [float(log.t[s]), float(log.t[min(s + self.horizon, log.n_samples - 1)])],
+                 "regime": self.regimes_[int(s)], "cost_over_median": float(c / med),
+                 "worst_channel": max(res_a, key=lambda ch: float(np.sum((res_a[ch][w] / floors[ch]) ** 2)))}
+                for w, (s, c) in enumerate(zip(pr.test_starts, costs)) if med > 0 and c > 10 * med]
+
+    def _store(self, pr: Problem, null: NullModel, sel: Selection, final: FinalModel, conf: Confirmation) -> None:
+        """Set the fitted attributes (trailing underscore) from the steps' states."""
+        self.config_in_, self.floors_, self.nominal_knobs_ = pr.config, pr.floors, pr.nominal_knobs
+        self.unavailable_, self.held_out_tau_ = pr.unavailable, null.tau
+        self.candidates_, self.dropped_, self.final_fit_ = sel.tried, sel.dropped, final.how
+        self.effects_, self.nuisance_ = final.effects, final.nuisance
+        named = {e.name for e in self.effects_}
+        self.confounded_ = [c for c in sel.confounded if c["selected"] in named]
+        self.unconfirmed_ = self._unconfirmed(sel.tried, named)
+        for e in self.effects_:
+            e.confounded_with = sorted({a for c in self.confounded_ if c["selected"] == e.name
+                                        for a in c["alternatives"]})
+        self.knobs_ = dict(zip(pr.nominal_knobs, final.knobs.tolist()))
+        self.config_before_ = conf.config_before
+        self.gap_before_, self.gap_after_ = conf.gap_before, conf.gap_after
+        self.units_ = {c: unit_of(c) for c in conf.residuals_before}
+        self.held_out_cost_ = conf.held_out_cost
+        self.values_ = final.values
+        self.localization_before_, self.localization_after_ = conf.localization_before, conf.localization_after
+        self.outlier_windows_ = conf.outlier_windows
+        self.residuals_before_, self.residuals_after_ = conf.residuals_before, conf.residuals_after
+        self.samples_, self.predicted_after_ = conf.samples, conf.predicted_after
+        self.unexplained_ = conf.unexplained
+        self.config_ = apply_effects(pr.config, final.values) if final.values else pr.config.copy()
+        train_s, test_s = pr.train_starts.tolist(), pr.test_starts.tolist()
+        self.windows_ = {"fit": train_s, "held_out": test_s, "horizon": self.horizon,
+                         "skip": self.skip, "split_by": self.split_by,
+                         "regimes": {r: {"fit": [s for s in train_s if self.regimes_[s] == r],
+                                         "held_out": [s for s in test_s if self.regimes_[s] == r]}
+                                     for r in REGIMES if r in self.regimes_.values()}}
+        self.log_ = pr.log
+
+    def _unconfirmed(self, tried: list[dict], named: set[str]) -> list[dict]:
+        """Fully fitted candidates the fit windows support but the held-out windows do not confirm.
+
+        Supported: information criterion, a CI excluding the nominal value; typically an effect
+        that only acts in a regime the held-out part of the log does not visit (contact damping:
+        touch-downs). The last round's fit of each counts.
+        """
+        last = {c["name"]: c for c in tried if c["fully_fitted"] and c["name"] not in named}
+        keys = ("name", "round", "values", "delta_bic", "relative_improvement", "total_channel_drop",
+                "max_channel_drop", "ci_excludes_nominal")
+        return [{**{k: c[k] for k in keys}, "why": self._why_unconfirmed(c)}
+                for c in last.values() if c["delta_bic"] < 0 and c["ci_excludes_nominal"]
+                and (c["relative_improvement"] < self.min_improvement
+                     or c["total_channel_drop"] < self.min_channel_drop)]
+
+    def _why_unconfirmed(self, c: dict) -> str:
+        if c["relative_improvement"] < self.min_improvement:
+            return ("supported by the fit windows (delta BIC < 0, CI excludes the nominal value) but it does not "
+                    f"lower the held-out cost by {self.min_improvement:g} (relative "
+                    f"{c['relative_improvement']:+.3f}): the held-out windows do not excite it, or it fits noise "
+                    "or model-form error; not named")
+        return ("supported by the fit windows (delta BIC < 0, CI excludes the nominal value) and it lowers the "
+                f"held-out cost (relative {c['relative_improvement']:+.3f}), but the held-out mean (residual / "
+                f"noise floor)^2 summed over the channels drops by {c['total_channel_drop']:.3g} < "
+                f"{self.min_channel_drop:g} (largest channel: {c['max_channel_drop']:.3g} in {c['channel_drop']}): "
+                "below the noise floors; not named")
+
+    def _channel_drop(self, ref: tuple[dict[str, np.ndarray], np.ndarray],
+                      cand: tuple[dict[str, np.ndarray], np.ndarray]) -> dict[str, float]:
+        """Return per channel the drop of the held-out mean (residual / floor)^2 from ``ref`` to ``cand``.
+
+        Each of ``ref`` and ``cand`` is ({channel: per-window means}, per-window costs). With
         ``robust_held_out``, windows that both models predict worse than 10x their median window
         are left out: a window neither can predict (an impact a sample early) says nothing about
         the candidate, while one the candidate brings back (contact damping at a touch-down)
@@ -675,33 +631,14 @@ class Discrepancy:
             keep = ~((cr > 10 * np.median(cr)) & (cc > 10 * np.median(cc)))
         return {c: float(np.mean(mr[c][keep]) - np.mean(mc[c][keep])) for c in mc}
 
-    def _report(self, effects, values, ci, fr, orig, pinned=None) -> list[dict]:
-        out = []
-        pinned = pinned or {}
-        for e in effects:
-            keys = [f"{e.name}.{p.name}" for p in e.parameters]
-            out.append({"name": e.name, "parameters": dict(values[e.name]), "units": e.units,
-                        "ci": {p.name: list(ci.get(e.name, {}).get(p.name, [None, None])) for p in e.parameters},
-                        "nominal": {p.name: _nominal(orig, p) for p in e.parameters},
-                        "pinned": [p.name for p in e.parameters if f"{e.name}.{p.name}" in pinned],
-                        "pinned_at_bound": {p.name: v for k, v in getattr(fr, "pinned_at_bound", {}).items()
-                                            for p in e.parameters if k == f"{e.name}.{p.name}"},
-                        # free parameters that end on a bound (nuisance: reported, not pinned)
-                        "at_bound": {p.name: values[e.name][p.name] for p in e.parameters
-                                     if f"{e.name}.{p.name}" in fr.at_bound},
-                        "identifiability": {"dead": [k for k in fr.dead if k in keys],
-                                            "correlated": [c for c in fr.correlated if c[0] in keys or c[1] in keys],
-                                            "singular_values": fr.singular_values},
-                        "fit": {"cost": fr.cost, "cost_start": fr.cost_start, "iterations": fr.iterations,
-                                "message": fr.message}})
-        return out
-
+    # --- results ----------------------------------------------------------------------------------
     def to_dict(self) -> dict:
-        """The JSON of the CLI: effects, gap_before, gap_after, unexplained, and the details."""
+        """Return the JSON of the CLI: effects, gap_before, gap_after, unexplained, and the details."""
         return {
-            "effects": self.effects_, "gap_before": self.gap_before_, "gap_after": self.gap_after_,
-            "unexplained": self.unexplained_, "units": self.units_, "noise_floor": self.floors_,
-            "nuisance": self.nuisance_, "nuisance_note": (
+            "effects": [e.to_dict() for e in self.effects_], "gap_before": self.gap_before_,
+            "gap_after": self.gap_after_, "unexplained": [u.to_dict() for u in self.unexplained_],
+            "units": self.units_, "noise_floor": self.floors_,
+            "nuisance": [e.to_dict() for e in self.nuisance_], "nuisance_note": (
                 "estimated first because the log's metadata does not give them: "
                 + ", ".join(self.config_in_.estimated)) if self.config_in_.estimated else "",
             "held_out_cost": self.held_out_cost_, "candidates": self.candidates_,
@@ -721,3 +658,37 @@ class Discrepancy:
                        "command; Gauss-Newton with central finite-difference Jacobians (the contact plant is "
                        "not differentiable), casadi qrqp steps, cluster-robust CIs over windows"),
         }
+
+    @property
+    def fitted(self) -> bool:
+        """Whether :meth:`fit` has run (the trailing-underscore attributes exist)."""
+        return hasattr(self, "log_")
+
+    def summary(self) -> str:
+        """Return a readable table: named effects with CIs, gap before / after, what is unexplained.
+
+        Raises
+        ------
+        DiscrepancyError
+            If the estimator is not fitted yet.
+        """
+        if not self.fitted:
+            raise DiscrepancyError("Discrepancy.summary: not fitted yet; call fit(log) first")
+        return summary_text(self)
+
+    def print(self, file: TextIO | None = None) -> None:
+        """Print :meth:`summary` (to ``file``, default standard output), like PySINDy's ``print()``."""
+        (file or sys.stdout).write(self.summary() + "\n")
+
+    def __repr__(self) -> str:
+        defaults = Discrepancy.__init__.__defaults__ or ()
+        names = Discrepancy.__init__.__code__.co_varnames[1:1 + len(defaults)]
+        changed = [f"{k}={getattr(self, k)!r}" for k, default in zip(names, defaults)
+                   if k != "config" and getattr(self, k) != default]
+        if self.config is not None:
+            changed.insert(0, f"config=<{self.config.source}>")
+        fitted = f"; fitted: {[e.name for e in self.effects_]} named" if self.fitted else ""
+        return f"Discrepancy({', '.join(changed)}){fitted}"
+
+    def __str__(self) -> str:
+        return self.summary() if self.fitted else repr(self)
