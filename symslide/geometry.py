@@ -8,7 +8,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, finite_number
 
 __all__ = [
     "GeometryError",
@@ -27,13 +27,7 @@ class GeometryError(InputError):
 
 
 def _finite(name: str, value: float) -> float:
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        raise GeometryError(f"{name}: expected a number, got {value!r}") from None
-    if not math.isfinite(value):
-        raise GeometryError(f"{name}: must be finite, got {value!r}")
-    return value
+    return finite_number(name, value, GeometryError)
 
 
 @dataclass(frozen=True)

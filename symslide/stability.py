@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import model
-from .errors import InputError
+from .errors import InputError, finite_number
 from .geometry import EndEffector, GeometryError, support_edges
 
 __all__ = [
@@ -226,13 +226,7 @@ def static_normal_forces(geometry: EndEffector | np.ndarray, f_r, m_r) -> np.nda
 
 
 def _delta(delta_F) -> float:
-    try:
-        value = float(delta_F)
-    except (TypeError, ValueError):
-        raise InputError(f"delta_F: expected a number, got {delta_F!r}") from None
-    if not np.isfinite(value):
-        raise InputError(f"delta_F: must be finite, got {delta_F!r}")
-    return value
+    return finite_number("delta_F", delta_F)
 
 
 def contact_mask(fn, delta_F: float = 1.0) -> np.ndarray:

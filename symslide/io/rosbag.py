@@ -100,7 +100,6 @@ Float64 per wheel) that ``default_mapping(log)`` imports back.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -108,7 +107,7 @@ from typing import Mapping as TMapping
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, check_tables, read_toml
 from .log import Log, LogError, write_log
 
 __all__ = [
@@ -322,19 +321,6 @@ def _type(sec: TMapping, where: str, name: str, allowed: Sequence[str]) -> str |
     return normalize_type(t)
 
 
-def _check_sections(raw: TMapping, where: str) -> None:
-    unknown = sorted(set(raw) - set(_SECTIONS))
-    if unknown:
-        raise BagError(f"{where}: unknown section(s) {unknown}; known: {sorted(_SECTIONS)}")
-    for name, keys in _SECTIONS.items():
-        sec = raw.get(name, {})
-        if not isinstance(sec, TMapping):
-            raise _err(where, name, f"must be a table, got {type(sec).__name__}")
-        bad = sorted(set(sec) - keys)
-        if bad:
-            raise _err(where, f"{name}.{bad[0]}", f"unknown key; known in [{name}]: {sorted(keys)}")
-
-
 def _wrench_channel(raw: TMapping, name: str, where: str) -> WrenchChannel:
     sec = raw[name]
     topic = _topic(sec, where, name)
@@ -398,16 +384,10 @@ def load_mapping(mapping: str | Path | TMapping[str, Any], source: str | None = 
     """
     if isinstance(mapping, (str, Path)):
         path = Path(mapping)
-        if not path.is_file():
-            raise BagError(f"{path}: no such mapping file")
-        try:
-            raw = tomllib.loads(path.read_text(encoding="utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise BagError(f"{path}: not valid TOML: {exc}") from None
-        where = str(path)
+        raw, where = read_toml(path, "mapping file", BagError), str(path)
     else:
         raw, where = dict(mapping), source or "<mapping>"
-    _check_sections(raw, where)
+    check_tables(raw, _SECTIONS, where, BagError)
     if "pose" not in raw:
         raise _err(where, "pose", "missing: the log needs the pose (nav_msgs/Odometry or PoseStamped)")
     if "cmd" not in raw:

@@ -34,7 +34,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..control.gains import Gains
-from ..errors import InputError
+from ..errors import InputError, check_tables
 from ..geometry import EndEffector, GeometryError, preset
 from ..plausibility import check_platform
 from .contact import ContactParams, Surface
@@ -95,19 +95,6 @@ class Scenario:
         for section, values in sections.items():
             raw.setdefault(section, {}).update(values)
         return scenario_from_dict(raw, source=f"{self.source} (modified)")
-
-
-def _check_keys(raw: Mapping[str, Any], where: str) -> None:
-    unknown = sorted(set(raw) - set(SECTIONS))
-    if unknown:
-        raise ScenarioError(f"{where}: unknown section(s) {unknown}; known: {sorted(SECTIONS)}")
-    for section, keys in SECTIONS.items():
-        value = raw.get(section, {})
-        if not isinstance(value, Mapping):
-            raise ScenarioError(f"{where}: [{section}] must be a table, got {type(value).__name__}")
-        bad = sorted(set(value) - keys)
-        if bad:
-            raise ScenarioError(f"{where}: {section}.{bad[0]}: unknown key; known in [{section}]: {sorted(keys)}")
 
 
 #: Keys where +-inf is meaningful ("no limit"); NaN is refused everywhere.
@@ -271,7 +258,7 @@ def _surface(raw: Mapping[str, Any], where: str, model: str) -> Surface:
 
 def scenario_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     """Validate a scenario given as nested dicts (the parsed TOML)."""
-    _check_keys(raw, source)
+    check_tables(raw, SECTIONS, source, ScenarioError)
     _check_values(raw, source)
     sc = dict(raw.get("scenario", {}))
     model = sc.get("model", "spatial")
