@@ -793,10 +793,9 @@ def main(argv=None) -> int:
         notes = {**old.get("machine", {}), **doc["machine"]}
         doc = {"commit": doc["commit"], "machine": notes, "results": kept + doc["results"],
                "partial_runs": old.get("partial_runs", []) + [{"commit": doc["commit"], "only": sorted(args.only)}]}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(args.out.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    os.replace(tmp, args.out)
+    from symslide.output import write_json
+
+    write_json(args.out, doc)  # symslide's one JSON writer: strict, atomic
     width = max(len(r.name) for r in results) if results else 0
     for r in results:
         ratio = f"{r.ratio:,.0f}x peer" if r.ratio is not None else ""

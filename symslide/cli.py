@@ -51,11 +51,6 @@ class CliError(InputError):
     """A user-facing error: printed to stderr, exit status 2."""
 
 
-def _write_json(path: str | None, payload: dict[str, Any]) -> None:
-    # The one JSON writer (symslide.output.write_json): strict, atomic, umask mode.
-    write_json(path, payload)
-
-
 class _Parser(argparse.ArgumentParser):
     """argparse, with a bad option or value as one stderr line (not the usage block), exit 2."""
 
@@ -109,8 +104,8 @@ def _log_input_checks(log, where: str) -> None:
         t = run.get("t")
         warnings.warn(f"{where}: this log is from a simulation that diverged"
                       + (f" at t = {t:.6g} s" if isinstance(t, (int, float)) else "")
-                      + f" ({_brief(run.get('reason', 'no reason given'), 120)}); the numbers describe the part before, "
-                        "not an outcome", SymslideWarning, stacklevel=2)
+                      + f" ({_brief(run.get('reason', 'no reason given'), 120)}); the numbers describe the part "
+                        "before, not an outcome", SymslideWarning, stacklevel=2)
     for name, col in log.data.items():
         arr = np.asarray(col)
         if arr.dtype.kind not in "fiu" or arr.size == 0:
@@ -146,7 +141,7 @@ def cmd_derive(args: argparse.Namespace) -> int:
         written = module["derivation"]().write()
         report[name] = {"seconds": time.perf_counter() - t0, "artifacts": [str(p) for p in written]}
         print(f"{name}: {len(written)} artifacts in {report[name]['seconds']:.1f} s")
-    _write_json(args.json, report)
+    write_json(args.json, report)
     return 0
 
 
@@ -197,7 +192,7 @@ def cmd_stability(args: argparse.Namespace) -> int:
     if args.figure:
         _alpha_figure(log.t, fa.alpha, below, args.figure)
         payload["figure"] = str(args.figure)
-    _write_json(args.json, payload)
+    write_json(args.json, payload)
     print(
         f"{args.log}: alpha min {payload['alpha_min']:.4g} at t = {payload['alpha_min_t']:.2f} s; "
         f"below zero {100 * payload['fraction_below_zero']:.1f} % of samples in "
@@ -257,7 +252,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                       progress=not args.quiet, duration=args.duration)
     if args.out:
         write_log(result.log, Path(args.out))
-    _write_json(args.json, result.summary)
+    write_json(args.json, result.summary)
     s = result.summary
     if result.error:
         print(f"{scenario.name} with {s['controller']} ({s['plant']}): DIVERGED at t = {s.get('diverged_t', 0):.4g} s "
@@ -301,7 +296,7 @@ def cmd_codegen(args: argparse.Namespace) -> int:
                 for line in problems:
                     print(f"stale: {line}", file=sys.stderr)
                 if problems:
-                    _write_json(args.json, payload)
+                    write_json(args.json, payload)
                     raise RunError(f"{args.check} is stale; regenerate with `symslide codegen --out {args.check}`")
                 print(f"codegen: {args.check} is up to date")
             if args.out:
@@ -325,12 +320,12 @@ def cmd_codegen(args: argparse.Namespace) -> int:
               f"max abs error {d['max_abs_error']:.3g}, {d['mode_mismatches']} mode/flag mismatches; "
               f"{sum(r['same_outcome'] and r['max_abs_state_diff'] <= 1e-9 for r in result['closed_loop'])}/"
               f"{len(result['closed_loop'])} closed loops match")
-        _write_json(args.json, payload)
+        write_json(args.json, payload)
         if not result["passed"]:
             raise RunError("the verification failed: the C controller and the Python controller disagree "
                            f"(details in {args.json})" if args.json else "the verification failed")
         return 0
-    _write_json(args.json, payload)
+    write_json(args.json, payload)
     return 0
 
 
@@ -367,7 +362,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     with _study_folder(args) as folder:
         out = folder.path
         result = STUDIES[args.name].run(out, log_path=Path(args.log) if args.log else None, quick=args.quick)
-    _write_json(args.json, result)
+    write_json(args.json, result)
     print(f"{args.name}: figures and numbers in {out}")
     return 0
 
@@ -381,7 +376,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             summary = run_all(out, quick=args.quick, log_path=Path(args.log) if args.log else None)
         except StudyError as exc:
             raise RunError(f"{exc}; the page {out / 'index.html'} shows what ran and the tracebacks") from None
-    _write_json(args.json, summary)
+    write_json(args.json, summary)
     print(f"reproduce: {out / 'index.html'} and {out / 'summary.json'}")
     return 0
 
@@ -401,7 +396,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     with folder or contextlib.nullcontext():
         out = tune(args.scenario, n_scenarios=n, mc_runs=runs, report_dir=args.report, quick=args.quick,
                    workers=args.workers, scheduler=args.scheduler, progress=not args.quiet, seed=args.seed)
-    _write_json(args.json, out)
+    write_json(args.json, out)
     mc = out.get("monte_carlo")
     print(f"tune: k_n = {out['k_n']:.4f}, tau_max = {out['tau_max']:.3f} N m, filter {out['pressure_filter']:g} s, "
           f"worst-case margin {out['worst_case_margin']:.3f} N, stability margin x{out['stability_margin']:.2f}, "
@@ -429,7 +424,7 @@ def cmd_import(args: argparse.Namespace) -> int:
     payload = {"bag": str(args.bag), "mapping": str(args.map), "log": str(args.out), "n_samples": log.n_samples,
                "sample_rate_hz": log.meta["sample_rate_hz"], "duration_s": float(log.t[-1]),
                "columns": log.columns, "t0_ns": ros["t0_ns"], "topics": ros["topics"], "twist": ros["twist"]}
-    _write_json(args.json, payload)
+    write_json(args.json, payload)
     print(f"{args.bag}: {log.n_samples} samples at {log.meta['sample_rate_hz']:g} Hz "
           f"({payload['duration_s']:.2f} s) from {len(ros['topics'])} topics -> {args.out}")
     return 0
@@ -447,7 +442,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     with OutputFolder(out_dir, "--out", force=args.force):
         result = run_campaign(Path(args.spec), out_dir, scheduler=args.scheduler, workers=args.workers,
                               progress=not args.quiet, fresh=args.fresh, reuse_stale=args.reuse_stale)
-    _write_json(args.json, result.summary)
+    write_json(args.json, result.summary)
     s = result.summary
     print(f"campaign {s['name']}: {s['n_runs']} runs ({s['computed']} computed, {s['reused']} reused, "
           f"{s['stale']} stale redone, {s['failed']} failed); tip-over rate {s['overall']['tipover_rate']:.3f}; "
@@ -487,7 +482,7 @@ def cmd_discrepancy(args: argparse.Namespace) -> int:
             result["augmented_config"] = str(config_out)
         if args.report:
             result["report"] = write_report(d, Path(args.report), quick=args.quick)
-    _write_json(args.json, result)
+    write_json(args.json, result)
     named = ", ".join(e["name"] for e in result["effects"]) or "none"
     unexplained = ", ".join(u["channel"] for u in result["unexplained"]) or "none"
     print(f"discrepancy: effects {named}; unexplained {unexplained}"
@@ -496,29 +491,22 @@ def cmd_discrepancy(args: argparse.Namespace) -> int:
 
 
 # --- parser ------------------------------------------------------------------------------
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
-        prog="symslide",
-        description="Contact dynamics, tip-over analysis and normal-force control for "
-                    "push-and-slide aerial robots with non-actuated wheels.",
-    )
-    parser.add_argument("--debug", action="store_true", default=False,
-                        help="show the traceback of a failure (also SYMSLIDE_DEBUG=1)")
-    # --debug also after the command; SUPPRESS keeps a subcommand from resetting the top-level value.
-    common = _Parser(add_help=False)
-    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                        help="show the traceback of a failure (also SYMSLIDE_DEBUG=1)")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    sub.required = True
-    force_help = "write into an output folder that holds files symslide did not write (they may be overwritten)"
+FORCE_HELP = "write into an output folder that holds files symslide did not write (they may be overwritten)"
 
-    p = sub.add_parser("derive", parents=[common], help="derive the symbolic models and regenerate the library's artifacts",
+
+def _add_derive(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add the ``derive`` command to ``sub``."""
+    p = sub.add_parser("derive", parents=[common],
+                       help="derive the symbolic models and regenerate the library's artifacts",
                        description="Run the sympy derivations in derivations/ and write the serialized "
                                    "casadi Functions, generated numpy modules and derivations/out/*.md.")
     p.add_argument("--only", nargs="+", metavar="NAME", help=f"derive only these ({', '.join(DERIVATIONS)})")
     p.add_argument("--json", metavar="PATH", help="write timings and artifact paths here")
     p.set_defaults(func=cmd_derive)
 
+
+def _add_stability(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add the ``stability`` command to ``sub``."""
     p = sub.add_parser("stability", parents=[common], help="force-angle measure and contact criterion on a log",
                        description="Compute the force-angle tip-over stability measure alpha over a log "
                                    "(CSV or Parquet, symslide log format) from its commanded wrench.")
@@ -533,6 +521,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="contact margin delta_F for the normal-force criterion, N (>= 0)")
     p.set_defaults(func=cmd_stability)
 
+
+def _add_simulate(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add the ``simulate`` command to ``sub``."""
     p = sub.add_parser("simulate", parents=[common], help="simulate a scenario in closed loop and write its log",
                        description="Simulate a scenario (a TOML file or a preset) with the complementarity-"
                                    "contact plant, the low-level system, the sensors and a controller.")
@@ -551,9 +542,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_simulate)
 
+
+def _add_codegen(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add the ``codegen`` command to ``sub``."""
     from .codegen.verify import CLOSED_LOOP_DURATION, CLOSED_LOOP_SCENARIOS
 
-    p = sub.add_parser("codegen", parents=[common], help="generate the C controller, check it is current, prove it against Python",
+    p = sub.add_parser("codegen", parents=[common],
+                       help="generate the C controller, check it is current, prove it against Python",
                        description="Generate the C99 normal-force controller from the derived model (DIR/"
                                    "symslide_controller.h/.c, generated laws, Makefile, README, C tests); --verify "
                                    "runs the differential test and the closed loops against the Python controller.")
@@ -573,29 +568,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cases", type=COUNT, default=8000, help="differential cases per wheel count and parameter set")
     p.add_argument("--seed", type=NONNEGATIVE_INT, default=0, help="seed of the differential cases")
     p.add_argument("--jobs", type=COUNT, default=2, help="parallel processes for the closed loops (>= 1)")
-    p.add_argument("--force", action="store_true", help=force_help)
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_codegen)
 
-    p = sub.add_parser("study", parents=[common], help="run one study of the paper", description="Run one study; see `reproduce` for all.")
+
+def _add_study(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add the ``study`` command to ``sub``."""
+    p = sub.add_parser("study", parents=[common],
+                       help="run one study of the paper", description="Run one study; see `reproduce` for all.")
     p.add_argument("name", help="study name (force-angle, design-guidelines, ...)")
     p.add_argument("--out", default="study-out", help="output folder for figures")
     p.add_argument("--log", help="log to analyse (default: the embedded virtual experiment)")
     p.add_argument("--quick", action="store_true", help="a smaller, faster version")
     p.add_argument("--json", metavar="PATH", help="write the study's numbers here")
-    p.add_argument("--force", action="store_true", help=force_help)
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.set_defaults(func=cmd_study)
 
-    p = sub.add_parser("reproduce", parents=[common], help="run every study and write DIR/index.html and DIR/summary.json",
+
+def _add_reproduce(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add the ``reproduce`` command to ``sub``."""
+    p = sub.add_parser("reproduce", parents=[common],
+                       help="run every study and write DIR/index.html and DIR/summary.json",
                        description="Run every study on the embedded defaults and write an HTML page with "
                                    "the figures and tables, and summary.json.")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--quick", action="store_true", help="a smaller, faster version")
     p.add_argument("--log", help="log to analyse instead of the embedded virtual experiment")
     p.add_argument("--json", metavar="PATH", help="also write the summary here")
-    p.add_argument("--force", action="store_true", help=force_help)
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.set_defaults(func=cmd_reproduce)
 
+
+def _add_discrepancy(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add the ``discrepancy`` command to ``sub``."""
     p = sub.add_parser("discrepancy", parents=[common], help="find, name and fix the gap between the model and a log",
                        description="Multi-step-ahead replay of a log through the model, localization of the "
                                    "gap, fit and greedy selection of candidate effects (held-out scored), "
@@ -609,9 +615,12 @@ def build_parser() -> argparse.ArgumentParser:
                                                         "(default DIR/augmented.toml)")
     p.add_argument("--candidates", nargs="+", metavar="EFFECT", help="consider only these effects")
     p.add_argument("--quick", action="store_true", help="fewer windows, at most two effects")
-    p.add_argument("--force", action="store_true", help=force_help)
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.set_defaults(func=cmd_discrepancy)
 
+
+def _add_import(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add the ``import`` command to ``sub``."""
     p = sub.add_parser("import", parents=[common], help="convert a ROS 1 or ROS 2 bag to a log (CSV or Parquet)",
                        description="Convert a ROS bag (ROS 1 .bag file or ROS 2 bag directory) to the symslide "
                                    "log format: topics, units and frames as the mapping TOML says "
@@ -622,7 +631,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="PATH", help="write what was converted (topics, samples, span) here")
     p.set_defaults(func=cmd_import)
 
-    p = sub.add_parser("campaign", parents=[common], help="run a grid or random design of simulations and aggregate tip-over rates",
+
+def _add_campaign(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add the ``campaign`` command to ``sub``."""
+    p = sub.add_parser("campaign", parents=[common],
+                       help="run a grid or random design of simulations and aggregate tip-over rates",
                        description="Run a campaign (TOML spec: scenarios x parameters x seeds, see "
                                    "symslide.campaign) on a local process pool or a Dask cluster; resumable: "
                                    "finished runs in OUT/runs are kept. Writes OUT/results.parquet and "
@@ -630,16 +643,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("spec", help="campaign spec (TOML)")
     p.add_argument("--out", metavar="DIR", help="output folder (default: ./NAME-campaign for SPEC NAME.toml)")
     p.add_argument("--json", metavar="PATH", help="also write the summary here")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (tcp://host:8786); default: local pool")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="Dask scheduler address (tcp://host:8786); default: local pool")
     p.add_argument("--workers", type=COUNT, help="local pool size (default: all cores; >= 1); 1 runs in this process")
     p.add_argument("--fresh", action="store_true", help="discard finished runs in OUT and start over")
     p.add_argument("--reuse-stale", action="store_true",
                    help="keep finished runs computed by another version of the simulator/model (default: redo them)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--force", action="store_true", help=force_help)
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.set_defaults(func=cmd_campaign)
 
-    p = sub.add_parser("tune", parents=[common], help="robust synthesis of k_n, tau_max and the pressure filter, with a certificate",
+
+def _add_tune(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add the ``tune`` command to ``sub``."""
+    p = sub.add_parser("tune", parents=[common],
+                       help="robust synthesis of k_n, tau_max and the pressure filter, with a certificate",
                        description="Worst-case synthesis over sampled models of the identified uncertainty sets "
                                    "(sampled closed loop linearized from the model; ipopt epigraph), a Monte "
                                    "Carlo certificate in the complementarity-contact simulator against the "
@@ -656,8 +674,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the certificate")
     p.add_argument("--seed", type=NONNEGATIVE_INT, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    p.add_argument("--force", action="store_true", help=force_help)
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.set_defaults(func=cmd_tune)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="symslide",
+        description="Contact dynamics, tip-over analysis and normal-force control for "
+                    "push-and-slide aerial robots with non-actuated wheels.",
+    )
+    parser.add_argument("--debug", action="store_true", default=False,
+                        help="show the traceback of a failure (also SYMSLIDE_DEBUG=1)")
+    # --debug also after the command; SUPPRESS keeps a subcommand from resetting the top-level value.
+    common = _Parser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show the traceback of a failure (also SYMSLIDE_DEBUG=1)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for add in (_add_derive, _add_stability, _add_simulate, _add_codegen, _add_study, _add_reproduce,
+                _add_discrepancy, _add_import, _add_campaign, _add_tune):
+        add(sub, common)
     return parser
 
 

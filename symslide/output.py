@@ -32,7 +32,8 @@ import numpy as np
 from .errors import OutputError
 
 __all__ = [
-    "MANIFEST", "atomic_write", "atomic_write_text", "write_json", "strict_json", "dumps_strict",
+    "MANIFEST", "NON_FINITE_KEY", "atomic_write", "atomic_write_text", "atomic_write_bytes", "write_json",
+    "strict_json", "dumps_strict",
     "check_output_file", "check_output_dir", "OutputFolder", "save_figure", "file_mode",
 ]
 

@@ -19,6 +19,7 @@ import numpy as np
 from symslide.geometry import EndEffector, GeometryError
 
 from ..errors import InputError
+from ..output import atomic_write, atomic_write_text, dumps_strict, strict_json
 from ..plausibility import check_platform
 
 __all__ = [
@@ -246,21 +247,20 @@ def _check_run(meta: Mapping[str, Any], where: str) -> None:
         raise LogError(f"{where}: run.reason: expected a string, got {run['reason']!r}")
 
 
-def _to_json(value: Any) -> Any:
-    # Metadata built in code often carries numpy arrays or scalars.
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"{type(value).__name__} is not JSON serializable")
+def _normalize_meta(meta: Any, where: str) -> Any:
+    """A deep copy of ``meta`` made of plain JSON types (strict JSON: no NaN/inf).
 
-
-def _normalize_meta(meta: Any, where: str) -> dict[str, Any]:
-    """A deep copy of ``meta`` made of plain JSON types (strict JSON: no NaN/inf)."""
+    Metadata built in code often carries numpy arrays or scalars; they become lists and
+    numbers (:func:`symslide.output.strict_json`, the writer's own conversion).
+    """
     try:
-        return json.loads(json.dumps(meta, default=_to_json, allow_nan=False))
-    except (TypeError, ValueError) as exc:
+        plain, non_finite = strict_json(meta)
+    except TypeError as exc:
         raise LogError(f"{where}: not valid JSON metadata: {exc}") from None
+    if non_finite:
+        raise LogError(f"{where}: not valid JSON metadata: {non_finite[0]}: a non-finite number "
+                       "(JSON has no NaN or infinity)")
+    return plain  # not an object: _check_meta says so
 
 
 def _reject_constant(name: str) -> Any:
@@ -867,16 +867,6 @@ def read_log(path: str | os.PathLike) -> Log:
 # --- writing ----------------------------------------------------------------------------
 
 
-def _atomic_write(target: Path, write: Any) -> None:
-    """Write through a temporary file in the same directory, so no half-written log remains.
-
-    The file gets the umask's mode (``mkstemp`` alone would leave it 0600).
-    """
-    from ..output import atomic_write
-
-    atomic_write(target, write)
-
-
 def _write_csv(target: Path, data: Mapping[str, np.ndarray], where: str) -> None:
     for name in data:
         if any(ch in name for ch in ',"\r\n'):
@@ -889,13 +879,13 @@ def _write_csv(target: Path, data: Mapping[str, np.ndarray], where: str) -> None
     def write(tmp: Path) -> None:
         np.savetxt(tmp, values, fmt=fmt, delimiter=",", header=header, comments="", encoding="utf-8")
 
-    _atomic_write(target, write)
+    atomic_write(target, write)
 
 
 def _write_parquet(target: Path, meta: dict, data: Mapping[str, np.ndarray], where: str) -> None:
     pa, pq = _import_pyarrow(where, "writing")
     table = pa.table(dict(data)).replace_schema_metadata({_META_KEY: json.dumps(meta)})
-    _atomic_write(target, lambda tmp: pq.write_table(table, tmp))
+    atomic_write(target, lambda tmp: pq.write_table(table, tmp))
 
 
 def write_log(log: Log | tuple[Mapping[str, Any], Mapping[str, Any]], path: str | os.PathLike) -> Path:
@@ -952,5 +942,5 @@ def write_log(log: Log | tuple[Mapping[str, Any], Mapping[str, Any]], path: str 
         _write_csv(target, data, str(target))
     else:
         _write_parquet(target, meta, data, str(target))
-    _atomic_write(sidecar, lambda tmp: tmp.write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8"))
+    atomic_write_text(sidecar, dumps_strict(meta))
     return target
