@@ -1,7 +1,7 @@
 """The formats documented in ``docs/`` are the code's own (issue 19, item 4).
 
-``docs/log-format.md`` and ``docs/scenario-format.md`` carry machine-checkable tables; this
-test parses them and compares them with the code:
+The format docs carry machine-checkable tables; this test parses them and compares them with
+the code:
 
 * the log format: ``FORMAT``, ``QUATERNION_TOLERANCE``, ``WHEEL_COLUMN_PREFIXES`` and
   ``RUN_STATUSES`` (the *Constants* table), ``REQUIRED_COLUMNS`` and
@@ -13,13 +13,18 @@ test parses them and compares them with the code:
 * the scenario format: one table per section of :data:`symslide.sim.scenario.SECTIONS`
   (``key | type | default | unit | meaning``) with exactly that section's keys, each type and
   default equal to :func:`code_cells`'s rendering of the code, and the presets table equal to
-  ``PRESET_NAMES`` with each preset's own description.
+  ``PRESET_NAMES`` with each preset's own description; the complete example loads;
+* the campaign spec (``docs/campaign-format.md``): the ``[campaign]`` keys
+  (``symslide.campaign._CAMPAIGN_KEYS``) and the parameter shortcuts (``PARAMETERS``); the
+  rosbag mapping (``docs/rosbag-mapping.md``): every section and key of
+  ``symslide.io.rosbag._SECTIONS`` (key sets only: those modules keep no types or defaults).
 
 Every failure says which key and what to write. ``python tests/test_docs_format.py`` prints the
 ``type`` and ``default`` cells the code implies, one row per key, for whoever edits the docs.
 
-:func:`code_cells` reads the shapes from ``_field_shapes()`` and ``_NUMERIC_SECTIONS`` (private
-to :mod:`symslide.sim.scenario`: used here only, until they are public), the defaults from the
+The private names read here (``_field_shapes``, ``_NUMERIC_SECTIONS``, ``_CAMPAIGN_KEYS``,
+``_SECTIONS``) are used by this test only, until they are public. :func:`code_cells` reads the
+shapes from ``_field_shapes()`` and ``_NUMERIC_SECTIONS``, the defaults from the
 dataclasses (Vehicle, ContactParams, PushSlideReference, Gains) and, for the keys the loader
 and the closed loop read out of a section's table, from the literal defaults of their
 ``.get(key, default)`` / ``.pop(key, default)`` calls (parsed with :mod:`ast` from
@@ -41,20 +46,25 @@ from typing import Any, Iterator
 import numpy as np
 import pytest
 
+from symslide import campaign
 from symslide import data as embedded
 from symslide.control.gains import Gains
 from symslide.geometry import GeometryError, preset
 from symslide.io import log as logformat
+from symslide.io import rosbag
 from symslide.sim import scenario as scenario_module
 from symslide.sim.contact import ContactParams
 from symslide.sim.reference import PushSlideReference
 from symslide.vocabulary import Vehicle
 
-__all__ = ["code_cells", "markdown_tables", "log_doc_problems", "scenario_doc_problems"]
+__all__ = ["code_cells", "markdown_tables", "log_doc_problems", "scenario_doc_problems", "key_set_problems",
+           "campaign_doc_problems"]
 
 REPO = Path(__file__).resolve().parents[1]
 LOG_DOC = REPO / "docs" / "log-format.md"
 SCENARIO_DOC = REPO / "docs" / "scenario-format.md"
+CAMPAIGN_DOC = REPO / "docs" / "campaign-format.md"
+MAPPING_DOC = REPO / "docs" / "rosbag-mapping.md"
 
 #: Where the defaults of the keys without a dataclass field are: the loader and the closed
 #: loop's blocks (``build_plant_side``, the uncertainty), which read them from the tables.
@@ -308,9 +318,9 @@ def code_cells() -> dict[tuple[str, str], tuple[str | None, str]]:
 def _section_tables(text: str) -> dict[str, list[dict[str, str]]]:
     tables: dict[str, list[dict[str, str]]] = {}
     for heading, rows in markdown_tables(text):
-        match = re.search(r"`\[(\w+)\]`", heading)
-        if match and rows and "key" in rows[0]:
-            tables.setdefault(match.group(1), []).extend(rows)
+        if rows and "key" in rows[0]:
+            for section in re.findall(r"`\[(\w+)\]`", heading):  # "`[cmd]`, `[est]`": one table for both
+                tables.setdefault(section, []).extend(rows)
     return tables
 
 
@@ -378,6 +388,40 @@ def _preset_problems(text: str) -> list[str]:
 @functools.cache
 def _preset_description(name: str) -> str:
     return scenario_module.load_scenario(name).description
+
+
+# --- key sets: the campaign spec and the rosbag mapping ------------------------------------------
+
+
+def key_set_problems(doc: str, text: str, expected: dict[str, set[str]]) -> list[str]:
+    """Whether ``text`` has one ``key`` table per section of ``expected``, with exactly its keys."""
+    tables = _section_tables(text)
+    problems = [f"{doc} [{section}]: not a section of the code's: remove its table"
+                for section in sorted(set(tables) - set(expected))]
+    for section, keys in expected.items():
+        documented = [_plain(row.get("key", "")) for row in tables.get(section, [])]
+        problems.extend(f"{doc} [{section}] {key}: not documented; add the row | `{key}` | DEFAULT | MEANING |"
+                        for key in sorted(keys - set(documented)))
+        problems.extend(f"{doc} [{section}] {key}: not a key of the code's: remove the row"
+                        for key in sorted(set(documented) - keys))
+        problems.extend(f"{doc} [{section}] {key}: documented twice"
+                        for key in sorted({k for k in documented if documented.count(k) > 1}))
+    return problems
+
+
+def campaign_doc_problems(text: str) -> list[str]:
+    """The ``[campaign]`` keys (``_CAMPAIGN_KEYS``) and the shortcuts (``PARAMETERS``) of the campaign doc."""
+    problems = key_set_problems("campaign", text, {"campaign": set(campaign._CAMPAIGN_KEYS)})
+    rows = {_plain(row.get("parameter", "")): _code_spans(row.get("sets", ""))
+            for row in _table(text, "Parameter shortcuts")}
+    for name, (section, keys) in campaign.PARAMETERS.items():
+        targets = [f"{section}.{key}" for key in keys]
+        if rows.get(name) != targets:
+            problems.append(f"campaign: shortcut {name}: documented {rows.get(name)}; write "
+                            f"| `{name}` | {', '.join(f'`{t}`' for t in targets)} |")
+    problems.extend(f"campaign: shortcut {name}: not in symslide.campaign.PARAMETERS: remove the row"
+                    for name in sorted(set(rows) - set(campaign.PARAMETERS)))
+    return problems
 
 
 # --- the log format ---------------------------------------------------------------------------
@@ -530,6 +574,27 @@ def test_the_scenario_example_loads():
     assert set(raw) == set(scenario_module.SECTIONS), "the complete example should have every section"
     sc = scenario_module.scenario_from_dict(raw, source=str(SCENARIO_DOC))
     assert sc.geometry.n_wheels == 3 and sc.uncertainty["source"] == "identified"
+
+
+def test_campaign_doc_matches_the_code():
+    problems = campaign_doc_problems(CAMPAIGN_DOC.read_text(encoding="utf-8"))
+    assert not problems, "docs/campaign-format.md disagrees with symslide/campaign.py:\n" + "\n".join(problems)
+
+
+def test_rosbag_mapping_doc_matches_the_code():
+    problems = key_set_problems("rosbag-mapping", MAPPING_DOC.read_text(encoding="utf-8"), rosbag._SECTIONS)
+    assert not problems, "docs/rosbag-mapping.md disagrees with symslide/io/rosbag.py:\n" + "\n".join(problems)
+
+
+def test_key_set_checks_catch_a_missing_and_an_extra_row():
+    text = MAPPING_DOC.read_text(encoding="utf-8")
+    problems = key_set_problems("m", _without_row(text, "max_gap"), rosbag._SECTIONS)
+    assert problems == ["m [time] max_gap: not documented; add the row | `max_gap` | DEFAULT | MEANING |"]
+    extra = text.replace("| `stamps` |", "| `stomps` | | x |\n| `stamps` |")
+    assert key_set_problems("m", extra, rosbag._SECTIONS) == ["m [bag] stomps: not a key of the code's: remove the row"]
+    text = CAMPAIGN_DOC.read_text(encoding="utf-8")
+    assert any("[campaign] seeds: not documented" in p for p in campaign_doc_problems(_without_row(text, "seeds")))
+    assert any("shortcut mu" in p for p in campaign_doc_problems(text.replace("`contact.mu_lateral`", "")))
 
 
 def _without_row(text: str, key: str) -> str:
