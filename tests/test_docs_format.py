@@ -162,9 +162,9 @@ def _section_of(node: ast.expr, names: dict[str, str]) -> str | None:
     return None
 
 
-def _table_names(tree: ast.Module) -> dict[str, str]:
-    """Names bound to a section's table anywhere in a module (``a = sc.actuator``)."""
-    names: dict[str, str] = {}
+def _bind_tables(tree: ast.AST, names: dict[str, str]) -> dict[str, str]:
+    """``names`` plus the names ``tree`` binds to a section's table (``a = sc.actuator``)."""
+    names = dict(names)
     for node in ast.walk(tree):
         if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
             section = _section_of(node.value, names)
@@ -174,17 +174,12 @@ def _table_names(tree: ast.Module) -> dict[str, str]:
 
 
 def _function_names(function: ast.FunctionDef, module_names: dict[str, str]) -> dict[str, str]:
-    """As :func:`_table_names`, plus ``_surface(raw, ...)``: a ``_<section>`` function's first argument."""
+    """The module's table names, plus ``_surface(raw, ...)``: a ``_<section>`` function's first argument."""
     names = dict(module_names)
     section = function.name.removeprefix("_")
     if section in scenario_module.SECTIONS and function.args.args:
         names[function.args.args[0].arg] = section
-    for node in ast.walk(function):
-        if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
-            bound = _section_of(node.value, names)
-            if bound is not None:
-                names[node.targets[0].id] = bound
-    return names
+    return _bind_tables(function, names)
 
 
 def _default_text(node: ast.expr, source: str) -> str:
@@ -221,7 +216,7 @@ def loader_reads() -> dict[tuple[str, str], list[str | None]]:
     for path in LOADER_MODULES:
         source = path.read_text(encoding="utf-8")
         tree = ast.parse(source)
-        module_names = _table_names(tree)
+        module_names = _bind_tables(tree, {})
         for function in (n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)):
             names = _function_names(function, module_names)
             for node in ast.walk(function):
