@@ -15,6 +15,7 @@ correlations above 0.95.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -22,7 +23,7 @@ from .base import DiscrepancyError
 from .effects import CandidateEffect, Parameter
 from .replay import WindowPredictor
 
-__all__ = ["Objective", "FitResult", "gauss_newton", "grid_start", "robust_window_cost", "window_weights"]
+__all__ = ["Objective", "FitResult", "ScaledSpace", "gauss_newton", "grid_start", "robust_window_cost", "window_weights"]
 
 
 class Objective:
@@ -135,94 +136,117 @@ def grid_start(objective: Objective, K0: np.ndarray, params: list[tuple[Candidat
     return K
 
 
-def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[CandidateEffect, Parameter]],
-                 max_iterations: int = 8, fd_step: float = 0.05, tol: float = 1e-3,
-                 grid: bool = False) -> FitResult:
-    """Fit the parameters ``params`` ((effect, Parameter) pairs) starting from knob vector ``K0``.
+Params = list[tuple[CandidateEffect, Parameter]]
 
-    Parameters
-    ----------
-    objective : Objective
-    K0 : (n_knobs,) array
-        Start, and the values of every knob not fitted.
-    params : list of (CandidateEffect, Parameter)
-    max_iterations, fd_step, tol
-        Iteration limit, central-difference step in scaled units, and the relative cost decrease
-        below which the fit stops.
-    grid : bool
-        Start from :func:`grid_start` (parameters with a coarse grid: contact stiffness,
-        damping, friction), for fits that start far from the data (the first nuisance fit).
 
-    Raises
-    ------
-    DiscrepancyError
-        If the QP of a Gauss-Newton step fails (the message carries H, g and the bounds).
+@dataclass
+class ScaledSpace:
+    """The fitted parameters in the fit's scaled units, and the knob vectors they stand for.
+
+    ``u0`` is the start (``K0``'s values, clipped to the bounds ``lo`` .. ``hi``); every knob
+    that is not fitted keeps its value in ``K0``.
     """
-    import casadi as ca
 
-    kn = objective.predictor.knobs
-    if grid:
-        K0 = grid_start(objective, K0, params)
-    idx = [kn.index(p.knob) for _, p in params]
-    P = len(params)
-    lo = np.array([_to_u(p, max(p.lower, 1e-300) if p.log else p.lower) for _, p in params])
-    hi = np.array([_to_u(p, p.upper) for _, p in params])
-    u = np.clip(np.array([_to_u(p, K0[i]) for (_, p), i in zip(params, idx)]), lo, hi)
+    params: Params
+    index: list[int]  # knob index of each parameter
+    K0: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    u0: np.ndarray
 
-    def knobs_of(U):
+    @classmethod
+    def of(cls, objective: Objective, K0: np.ndarray, params: Params) -> ScaledSpace:
+        """Return the scaled space of ``params`` around the knob vector ``K0``."""
+        kn = objective.predictor.knobs
+        idx = [kn.index(p.knob) for _, p in params]
+        lo = np.array([_to_u(p, max(p.lower, 1e-300) if p.log else p.lower) for _, p in params])
+        hi = np.array([_to_u(p, p.upper) for _, p in params])
+        u = np.clip(np.array([_to_u(p, K0[i]) for (_, p), i in zip(params, idx)]), lo, hi)
+        return cls(params, idx, K0, lo, hi, u)
+
+    @property
+    def names(self) -> list[str]:
+        """Return the "effect.param" name of each parameter."""
+        return [f"{e.name}.{p.name}" for e, p in self.params]
+
+    def knobs(self, U: np.ndarray) -> np.ndarray:
+        """Return the knob vectors (len(U), n_knobs) of scaled parameter vectors ``U``."""
         U = np.atleast_2d(U)
-        K = np.tile(K0, (len(U), 1))
-        for j, ((_, p), i) in enumerate(zip(params, idx)):
+        K = np.tile(self.K0, (len(U), 1))
+        for j, ((_, p), i) in enumerate(zip(self.params, self.index)):
             K[:, i] = _from_u(p, U[:, j])
         return K
 
-    r0, _ = objective.residuals(knobs_of(u))
-    r0 = r0[0]
-    cost = cost_start = float(np.sum(r0 ** 2))
-    W = r0.shape[0]
-    history = [cost]
+
+def _jacobian(objective: Objective, space: ScaledSpace, u: np.ndarray, fd_step: float,
+              shape: tuple[int, ...]) -> np.ndarray:
+    """Central differences at ``u``, the 2P perturbed vectors in one batch: (W, m, P)."""
+    P = len(u)
+    J = np.zeros(shape + (P,))
+    U = np.vstack([u + s * fd_step * e for e in np.eye(P) for s in (1, -1)])
+    U = np.clip(U, space.lo - 10 * fd_step, space.hi + 10 * fd_step)
+    R, _ = objective.residuals(space.knobs(U))
+    for j in range(P):
+        J[..., j] = (R[2 * j] - R[2 * j + 1]) / (U[2 * j, j] - U[2 * j + 1, j])
+    return J
+
+
+def _step_solver(P: int) -> Any:
+    """Return casadi's qrqp solver of the box-constrained Gauss-Newton step in ``P`` unknowns."""
+    import casadi as ca
+
+    x = ca.SX.sym("du", P)
+    Hs, gs = ca.SX.sym("H", P, P), ca.SX.sym("g", P)
+    return ca.qpsol("gn_step", "qrqp", {"x": x, "f": 0.5 * x.T @ (Hs @ x) + gs.T @ x, "p": ca.vertcat(ca.vec(Hs), gs)},
+                    {"print_iter": False, "print_header": False, "error_on_fail": False})
+
+
+def _damped_step(qp: Any, space: ScaledSpace, H: np.ndarray, g: np.ndarray, lam: float, u: np.ndarray) -> np.ndarray:
+    """Solve the Levenberg-Marquardt-damped step within the bounds; raise if the QP fails."""
+    # Marquardt's damping, scaled per parameter by its own curvature: an isotropic damping
+    # scaled by the largest curvature (a contact stiffness's) would freeze the weakly
+    # curved directions (a pressure bias fitted jointly with the contact nuisance).
+    dH = np.diag(H)
+    Hd = H + lam * np.diag(np.maximum(dH, 1e-9 * max(float(np.max(dH)), 1e-12)))
+    sol = qp(x0=np.zeros(len(u)), p=np.concatenate([Hd.ravel(order="F"), g]), lbx=space.lo - u, ubx=space.hi - u)
+    if not qp.stats()["success"]:
+        raise DiscrepancyError(f"Gauss-Newton step: the QP failed ({qp.stats()['return_status']}) for "
+                               f"parameters {space.names} at u = {u.tolist()}: "
+                               f"H = {Hd.tolist()}, g = {g.tolist()}, bounds {(space.lo - u).tolist()} .. "
+                               f"{(space.hi - u).tolist()}")
+    return np.asarray(sol["x"]).ravel()
+
+
+@dataclass
+class _Iterate:
+    """Where the Gauss-Newton iteration stopped."""
+
+    u: np.ndarray
+    r: np.ndarray
+    iterations: int
+    history: list[float]
+    message: str
+
+
+def _iterate(objective: Objective, space: ScaledSpace, r: np.ndarray, max_iterations: int, fd_step: float,
+             tol: float) -> _Iterate:
+    """Run damped Gauss-Newton steps with a batched line search from ``space.u0`` (residuals ``r``)."""
+    u, P = space.u0, len(space.params)
+    history = [float(np.sum(r ** 2))]
     lam = 1e-3
     qp = None
     it = 0
-    J = np.zeros((W, r0.shape[1], P))
-    r = r0
     message = "converged"
-
-    def jacobian():
-        """Central differences at u, the 2P perturbed vectors in one batch (the residuals at u,
-        ``r``, are known: from the start or the accepted line-search step).
-        """
-        U = np.vstack([u + s * fd_step * e for e in np.eye(P) for s in (1, -1)])
-        U = np.clip(U, lo - 10 * fd_step, hi + 10 * fd_step)
-        R, _ = objective.residuals(knobs_of(U))
-        for j in range(P):
-            J[..., j] = (R[2 * j] - R[2 * j + 1]) / (U[2 * j, j] - U[2 * j + 1, j])
-
     for it in range(1, max_iterations + 1):
-        jacobian()
+        J = _jacobian(objective, space, u, fd_step, r.shape)
         cost = float(np.sum(r ** 2))
         Jf, rf = J.reshape(-1, P), r.reshape(-1)
-        H = Jf.T @ Jf
-        g = Jf.T @ rf
         if qp is None:
-            x = ca.SX.sym("du", P)
-            Hs, gs = ca.SX.sym("H", P, P), ca.SX.sym("g", P)
-            qp = ca.qpsol("gn_step", "qrqp", {"x": x, "f": 0.5 * x.T @ (Hs @ x) + gs.T @ x, "p": ca.vertcat(ca.vec(Hs), gs)},
-                          {"print_iter": False, "print_header": False, "error_on_fail": False})
-        # Marquardt's damping, scaled per parameter by its own curvature: an isotropic damping
-        # scaled by the largest curvature (a contact stiffness's) would freeze the weakly
-        # curved directions (a pressure bias fitted jointly with the contact nuisance).
-        dH = np.diag(H)
-        Hd = H + lam * np.diag(np.maximum(dH, 1e-9 * max(float(np.max(dH)), 1e-12)))
-        sol = qp(x0=np.zeros(P), p=np.concatenate([Hd.ravel(order="F"), g]), lbx=lo - u, ubx=hi - u)
-        if not qp.stats()["success"]:
-            raise DiscrepancyError(f"Gauss-Newton step: the QP failed ({qp.stats()['return_status']}) for "
-                                   f"parameters {[f'{e.name}.{p.name}' for e, p in params]} at u = {u.tolist()}: "
-                                   f"H = {Hd.tolist()}, g = {g.tolist()}, bounds {(lo - u).tolist()} .. {(hi - u).tolist()}")
-        du = np.asarray(sol["x"]).ravel()
+            qp = _step_solver(P)
+        du = _damped_step(qp, space, Jf.T @ Jf, Jf.T @ rf, lam, u)
         # Line search on the step, in one batch: full, half, quarter.
         trial = np.vstack([u + a * du for a in (1.0, 0.5, 0.25)])
-        R_trial, _ = objective.residuals(knobs_of(trial))
+        R_trial, _ = objective.residuals(space.knobs(trial))
         costs = np.sum(R_trial ** 2, axis=(1, 2))
         best = int(np.argmin(costs))
         if costs[best] < cost:
@@ -240,8 +264,16 @@ def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[Candid
                 break
     else:
         message = f"stopped after {max_iterations} iterations"
-    # Final Jacobian at the solution for the covariance and the diagnostics.
-    jacobian()
+    return _Iterate(u, r, it, history, message)
+
+
+def _result(objective: Objective, space: ScaledSpace, end: _Iterate, fd_step: float, cost_start: float) -> FitResult:
+    """Return the fit at ``end``: cluster-robust CIs and identifiability from the final Jacobian."""
+    from scipy.stats import t as student
+
+    u, r = end.u, end.r
+    W, P = r.shape[0], len(u)
+    J = _jacobian(objective, space, u, fd_step, r.shape)
     cost = float(np.sum(r ** 2))
     Jf = J.reshape(-1, P)
     H = Jf.T @ Jf
@@ -250,28 +282,61 @@ def gauss_newton(objective: Objective, K0: np.ndarray, params: list[tuple[Candid
     scores = np.einsum("wmp,wm->wp", J, r)  # per-window gradient contributions
     meat = scores.T @ scores
     cov = Hinv @ meat @ Hinv * (W / max(W - P, 1))
-    from scipy.stats import t as student
-
     q = float(student.ppf(0.975, max(W - P, 1)))
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     values, ci, knobs_out = {}, {}, {}
-    K = knobs_of(u)[0]
-    for j, ((e, p), i) in enumerate(zip(params, idx)):
-        key = f"{e.name}.{p.name}"
-        values[key] = float(K[i])
+    K = space.knobs(u)[0]
+    names = space.names
+    for j, ((_, p), i) in enumerate(zip(space.params, space.index)):
+        values[names[j]] = float(K[i])
         knobs_out[p.knob] = float(K[i])
-        ci[key] = [float(_from_u(p, u[j] - q * sd[j])), float(_from_u(p, u[j] + q * sd[j]))]
-    dead = [f"{e.name}.{p.name}" for j, (e, p) in enumerate(params) if float(H[j, j]) < 1.0]
+        ci[names[j]] = [float(_from_u(p, u[j] - q * sd[j])), float(_from_u(p, u[j] + q * sd[j]))]
+    dead = [names[j] for j in range(P) if float(H[j, j]) < 1.0]
     d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
     corr = cov / np.outer(d, d)
-    names = [f"{e.name}.{p.name}" for e, p in params]
     correlated = [(names[a], names[b], float(corr[a, b])) for a in range(P) for b in range(a + 1, P)
                   if abs(corr[a, b]) > 0.95]
     # A parameter that ends on a bound of its admissible range has no interior optimum there: its
     # CI (from the local curvature) means nothing, and the data want a value the effect cannot
     # physically take (the signature of another effect acting on the same channels).
-    span = hi - lo
+    span = space.hi - space.lo
     at_bound = {names[j]: values[names[j]] for j in range(P)
-                if min(u[j] - lo[j], hi[j] - u[j]) <= 1e-6 * span[j]}
-    return FitResult(knobs_out, values, ci, cost, cost_start, it, W, int(r.size), sv.tolist(), dead,
-                     correlated, history, message, at_bound)
+                if min(u[j] - space.lo[j], space.hi[j] - u[j]) <= 1e-6 * span[j]}
+    return FitResult(knobs_out, values, ci, cost, cost_start, end.iterations, W, int(r.size), sv.tolist(), dead,
+                     correlated, end.history, end.message, at_bound)
+
+
+def gauss_newton(objective: Objective, K0: np.ndarray, params: Params, max_iterations: int = 8,
+                 fd_step: float = 0.05, tol: float = 1e-3, grid: bool = False) -> FitResult:
+    """Fit the parameters ``params`` ((effect, Parameter) pairs) starting from knob vector ``K0``.
+
+    Each step is a box-constrained, Levenberg-damped linear least-squares problem in scaled
+    parameters (:class:`ScaledSpace`) with central finite-difference Jacobians, followed by a
+    batched line search (full, half, quarter step).
+
+    Parameters
+    ----------
+    objective : Objective
+        The weighted residuals to fit.
+    K0 : (n_knobs,) array
+        Start, and the values of every knob not fitted.
+    params : list of (CandidateEffect, Parameter)
+        The parameters fitted.
+    max_iterations, fd_step, tol
+        Iteration limit, central-difference step in scaled units, and the relative cost decrease
+        below which the fit stops.
+    grid : bool
+        Start from :func:`grid_start` (parameters with a coarse grid: contact stiffness,
+        damping, friction), for fits that start far from the data (the first nuisance fit).
+
+    Raises
+    ------
+    DiscrepancyError
+        If the QP of a Gauss-Newton step fails (the message carries H, g and the bounds).
+    """
+    if grid:
+        K0 = grid_start(objective, K0, params)
+    space = ScaledSpace.of(objective, K0, params)
+    r0, _ = objective.residuals(space.knobs(space.u0))
+    end = _iterate(objective, space, r0[0], max_iterations, fd_step, tol)
+    return _result(objective, space, end, fd_step, float(np.sum(r0[0] ** 2)))

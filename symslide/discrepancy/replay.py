@@ -36,6 +36,7 @@ logged references, through the simulator's own blocks (:func:`symslide.loop.pyth
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -173,6 +174,28 @@ class Prediction:
     residuals: dict
     samples: np.ndarray
     predicted: dict
+
+
+@dataclass
+class _Run:
+    """One batched run of the windows: B = V x W instances (knob vector, window).
+
+    ``applied`` is the wrench at every plant step (B, S, n_dof); ``mass_scale`` s = m / m_0 per
+    instance; ``R_tilt`` the surface tilt per instance (None: level); ``vehicle`` the (mass,
+    principal inertias, CoM) per instance when they differ from the baked vehicle;
+    ``held_rows`` the log rows whose plant steps hold one wrench (one C call; None: step by step).
+    """
+
+    applied: np.ndarray
+    batch: Any
+    X0: np.ndarray
+    mass_scale: np.ndarray
+    tilted: bool
+    R_tilt: np.ndarray | None
+    surface_point: np.ndarray
+    vehicle: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    held_rows: np.ndarray | None
+    n_vectors: int
 
 
 class WindowPredictor:
@@ -371,18 +394,28 @@ class WindowPredictor:
     # --- prediction ----------------------------------------------------------------------------
     def predict(self, K) -> Prediction:
         """Predict every window for every knob vector ``K`` (V, n_knobs); residuals per channel."""
-        from scipy.spatial.transform import Rotation
-
-        from ..sim.plant import SimulationError
-
         K = np.atleast_2d(np.asarray(K, dtype=float))
+        run = self._run_inputs(K)
+        Xs, fn_hist, ft = self._step_windows(run)
+        self.evaluations += len(K)
+        if run.tilted:
+            B, H = Xs.shape[:2]
+            Xs = self._rotate_states(Xs.reshape(B * H, -1), np.repeat(run.R_tilt, H, axis=0),
+                                     run.surface_point).reshape(B, H, -1)
+        return self._readings(K, Xs, fn_hist, ft)
+
+    def _run_inputs(self, K: np.ndarray) -> _Run:
+        """Set up the batched run of every (knob vector, window) pair: wrench, plant, start states."""
         kn = self.knobs
         V, W, H, ns = len(K), len(self.starts), self.horizon, self.n_sub
         B = V * W
         applied = self._applied(K).reshape(B, H * ns, 6)
         if self.planar:
             applied = np.stack([applied[..., 0], applied[..., 2], -applied[..., 4]], axis=-1)
-        rep = lambda a: np.repeat(np.asarray(a, float), W, axis=0)  # noqa: E731 - per instance
+
+        def per_instance(a: Any) -> np.ndarray:  # (V, ...) -> (B, ...): each vector's value for its windows
+            return np.repeat(np.asarray(a, float), W, axis=0)
+
         mu = np.maximum(K[:, kn.index("mu")], 0.0)
         mu_l = mu * np.maximum(K[:, kn.index("mu_ratio")], 0.0)
         # Mass error: the true vehicle is taken as the baked one scaled by s = m / m_0 (every
@@ -399,12 +432,11 @@ class WindowPredictor:
             # Wheel-distance error: each instance's geometry is the scenario's with r_d + delta
             # (the batched plant's per-instance wheel geometry; the contact points follow it).
             r_d = float(self.sc.geometry.wheel_distance)
-            geometry["wheel_distance"] = rep(np.maximum(r_d + r_delta, 0.05 * r_d))
-        contact = dict(stiffness=rep(np.maximum(K[:, kn.index("stiffness")], 1.0) / s_m),
-                       damping=rep(np.maximum(K[:, kn.index("damping")], 0.0) / s_m),
-                       mu_roll=rep(mu), mu_lateral=rep(mu_l), **geometry)
+            geometry["wheel_distance"] = per_instance(np.maximum(r_d + r_delta, 0.05 * r_d))
+        contact = dict(stiffness=per_instance(np.maximum(K[:, kn.index("stiffness")], 1.0) / s_m),
+                       damping=per_instance(np.maximum(K[:, kn.index("damping")], 0.0) / s_m),
+                       mu_roll=per_instance(mu), mu_lateral=per_instance(mu_l), **geometry)
         batch = self._batch(B, contact)
-        s_b = rep(s_m)  # (B,)
         X = np.tile(self.X0, (V, 1))
         # Surface tilt: work in the world rotated by R_t^T about the surface point (the true
         # surface becomes the baked one); gravity is corrected through the derived G below.
@@ -419,39 +451,45 @@ class WindowPredictor:
         v0 = self.sc.vehicle
         vehicle_on = bool(np.any(np.abs(vm - v0.mass) > 0) or np.any(vr != np.asarray(v0.com_offset))
                           or np.any(vJ != v0.inertia_entries[:3]))
+        # Where the wrench is held over a log sample for every instance and nothing depends on
+        # the state within it (no vehicle or tilt wrench) and no reading needs the plant steps
+        # inside the sample (no pressure delay), the sample's plant steps are one C call.
+        held_rows = None
+        if self.hold_runs and not (vehicle_on or tilted) and not np.any(K[:, kn.index("pdelay")] > 0):
+            blocks = applied.reshape(B, H, ns, -1)
+            held_rows = np.all(blocks == blocks[:, :, :1], axis=(0, 2, 3))  # (H,)
+        return _Run(applied=applied, batch=batch, X0=X, mass_scale=per_instance(s_m), tilted=tilted,
+                    R_tilt=np.repeat(Rt, W, axis=0) if tilted else None, surface_point=s_pt,
+                    vehicle=(per_instance(vm), per_instance(vJ), per_instance(vr)) if vehicle_on else None,
+                    held_rows=held_rows, n_vectors=V)
+
+    def _step_windows(self, run: _Run) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Step the batched plant over the windows.
+
+        Returns the states at the log rows (B, H, n_x), the normal forces at every plant step
+        (B, H n_sub, n) and the FT wrench at the log rows (B, H, 6), contact forces scaled back
+        to the true vehicle.
+        """
+        from ..sim.plant import SimulationError
+
+        H, ns = self.horizon, self.n_sub
+        B = run.applied.shape[0]
+        X = run.X0
         fn_hist = np.zeros((B, H * ns, self.n))
         Xs = np.zeros((B, H, X.shape[1]))
         ft = np.zeros((B, H, 6))
         ft_point = np.asarray(self.sc.geometry.ft_point, float)
-        if vehicle_on:
-            args = (rep(vm), rep(vJ), rep(vr))
-        if tilted:
-            RtB = np.repeat(Rt, W, axis=0)
-        # Where the wrench is held over a log sample for every instance and nothing depends on
-        # the state within it (no vehicle or tilt wrench) and no reading needs the plant steps
-        # inside the sample (no pressure delay), the sample's plant steps are one C call.
-        held = self.hold_runs and not (vehicle_on or tilted) and not np.any(K[:, kn.index("pdelay")] > 0)
-        if held:
-            blocks = applied.reshape(B, H, ns, -1)
-            held_rows = np.all(blocks == blocks[:, :, :1], axis=(0, 2, 3))  # (H,)
+        s_b = run.mass_scale  # (B,)
         s = 0
         while s < H * ns:
-            n_run = ns if held and s % ns == 0 and held_rows[s // ns] else 1
-            Wt = applied[:, s]
-            if vehicle_on or tilted:
-                Xt = self._rotate_states(X, RtB, s_pt) if tilted else X  # the true world's state
-                if vehicle_on:
-                    # The vehicle difference at the true state, applied as a wrench: b_0 +
-                    # M_0 M^-1 (w - b) is also the wrench of the scaled vehicle divided by s.
-                    Wt = self._vehicle_wrench(Xt, Wt, *args)
-                if tilted:
-                    Wt = Wt + self._gravity_wrench(X) - self._gravity_wrench(Xt)
+            n_run = ns if run.held_rows is not None and s % ns == 0 and run.held_rows[s // ns] else 1
+            Wt = self._step_wrench(run, X, s)
             try:
-                X, info = batch.run(X, Wt, n_run, s)
+                X, info = run.batch.run(X, Wt, n_run, s)
             except SimulationError as exc:
                 raise DiscrepancyError(f"window predictor: the plant failed at window-step {s} "
-                                       f"(batch of {V} parameter vectors x {W} windows starting at samples "
-                                       f"{self.starts.tolist()}): {exc}") from exc
+                                       f"(batch of {run.n_vectors} parameter vectors x {len(self.starts)} windows "
+                                       f"starting at samples {self.starts.tolist()}): {exc}") from exc
             s += n_run
             fn_hist[:, s - 1] = info.normal_forces * s_b[:, None]  # (steps inside a run: not read)
             if s % ns == 0:
@@ -461,16 +499,34 @@ class WindowPredictor:
                 r = info.contact_points - ft_point
                 ft[:, j, :3] = f.sum(axis=1)
                 ft[:, j, 3:] = np.cross(r, f).sum(axis=1)
-        self.evaluations += V
-        if tilted:
-            Xs = self._rotate_states(Xs.reshape(B * H, -1), np.repeat(RtB, H, axis=0), s_pt).reshape(B, H, -1)
+        return Xs, fn_hist, ft
+
+    def _step_wrench(self, run: _Run, X: np.ndarray, s: int) -> np.ndarray:
+        """Return the wrench on the baked plant at plant step ``s`` (vehicle and tilt differences added)."""
+        Wt = run.applied[:, s]
+        if run.vehicle is None and not run.tilted:
+            return Wt
+        Xt = self._rotate_states(X, run.R_tilt, run.surface_point) if run.tilted else X  # the true world's state
+        if run.vehicle is not None:
+            # The vehicle difference at the true state, applied as a wrench: b_0 +
+            # M_0 M^-1 (w - b) is also the wrench of the scaled vehicle divided by s.
+            Wt = self._vehicle_wrench(Xt, Wt, *run.vehicle)
+        if run.tilted:
+            Wt = Wt + self._gravity_wrench(X) - self._gravity_wrench(Xt)
+        return Wt
+
+    def _readings(self, K: np.ndarray, Xs: np.ndarray, fn_hist: np.ndarray, ft: np.ndarray) -> Prediction:
+        """Return the predicted channels of the scored log rows and their residuals."""
+        from scipy.spatial.transform import Rotation
+
+        V, W, H = len(K), len(self.starts), self.horizon
         p, R, v, w = _spatial(Xs, self.planar)
         samples = self.starts[:, None] + np.arange(1, H + 1)[None, :]  # (W, H) log rows predicted
         sc = slice(self.skip, H)
         rows = samples[:, sc]
         res, pred = {}, {}
 
-        def put(name, value):  # value (B, H)
+        def put(name: str, value: np.ndarray) -> None:  # value (B, H)
             if name not in self.measured:
                 return
             value = value.reshape(V, W, H)[:, :, sc]
@@ -488,31 +544,41 @@ class WindowPredictor:
         for i, a in enumerate("xyz"):
             if f"att_{a}" in self.measured:
                 pred[f"att_{a}"] = res[f"att_{a}"] = rv[..., i]
-        # Pressure sensors: reading = gain f_n(t - delay) + bias, >= 0; the reading logged at a
-        # row is the one of the last plant step before it.
         if "fn_1" in self.measured:
-            d = np.maximum(K[:, kn.index("pdelay")], 0.0) / self.sc.dt  # (V,)
-            base = (np.arange(1, H + 1) * ns - 1)[sc]  # plant step of each scored row
-            for i in range(self.n):
-                g = K[:, kn.index(f"pgain_{i + 1}")]
-                b = K[:, kn.index(f"pbias_{i + 1}")]
-                hist = fn_hist[..., i].reshape(V, W, H * ns)
-                q = base[None, :] - d[:, None]  # (V, h) fractional steps
-                q0 = np.clip(np.floor(q).astype(int), 0, H * ns - 1)
-                q1 = np.clip(q0 + 1, 0, H * ns - 1)
-                fr = np.clip(q - q0, 0.0, 1.0)
-                vv = np.arange(V)[:, None, None]
-                val = (1 - fr[:, None, :]) * hist[vv, np.arange(W)[None, :, None], q0[:, None, :]] + \
-                    fr[:, None, :] * hist[vv, np.arange(W)[None, :, None], q1[:, None, :]]
-                val = np.maximum(g[:, None, None] * val + b[:, None, None], 0.0)
+            for i, value in enumerate(self._pressure_readings(K, fn_hist, sc)):
                 name = f"fn_{i + 1}"
-                pred[name] = val
-                res[name] = val - self.measured[name][rows][None]
+                pred[name] = value
+                res[name] = value - self.measured[name][rows][None]
         if "ft_fx" in self.measured:
             for i, c in enumerate(("ft_fx", "ft_fy", "ft_fz", "ft_tx", "ft_ty", "ft_tz")):
                 if c in self.measured:
                     put(c, ft[..., i])
         return Prediction({k: res[k] for k in self.channels}, rows, pred)
+
+    def _pressure_readings(self, K: np.ndarray, fn_hist: np.ndarray, scored: slice) -> list[np.ndarray]:
+        """Return each wheel's pressure reading (V, W, h) at the scored rows.
+
+        Reading = gain f_n(t - delay) + bias, >= 0; the reading logged at a row is the one of
+        the last plant step before it.
+        """
+        kn = self.knobs
+        V, W, H, ns = len(K), len(self.starts), self.horizon, self.n_sub
+        d = np.maximum(K[:, kn.index("pdelay")], 0.0) / self.sc.dt  # (V,)
+        base = (np.arange(1, H + 1) * ns - 1)[scored]  # plant step of each scored row
+        out = []
+        for i in range(self.n):
+            g = K[:, kn.index(f"pgain_{i + 1}")]
+            b = K[:, kn.index(f"pbias_{i + 1}")]
+            hist = fn_hist[..., i].reshape(V, W, H * ns)
+            q = base[None, :] - d[:, None]  # (V, h) fractional steps
+            q0 = np.clip(np.floor(q).astype(int), 0, H * ns - 1)
+            q1 = np.clip(q0 + 1, 0, H * ns - 1)
+            fr = np.clip(q - q0, 0.0, 1.0)
+            vv = np.arange(V)[:, None, None]
+            val = (1 - fr[:, None, :]) * hist[vv, np.arange(W)[None, :, None], q0[:, None, :]] + \
+                fr[:, None, :] * hist[vv, np.arange(W)[None, :, None], q1[:, None, :]]
+            out.append(np.maximum(g[:, None, None] * val + b[:, None, None], 0.0))
+        return out
 
     def _batch(self, B: int, contact: dict):
         """The batched plant with these per-instance contact and geometry arrays: built once and
