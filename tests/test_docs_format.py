@@ -93,9 +93,10 @@ def _cells(line: str) -> list[str]:
 def markdown_tables(text: str) -> Iterator[tuple[str, list[dict[str, str]]]]:
     """Yield ``(heading, rows)`` for every table; each row maps the lower-cased header to its cell.
 
-    ``heading`` is the text of the nearest heading above the table (without the ``#``).
+    ``heading`` is the text of the nearest heading above the table (without the ``#``); fenced
+    code blocks are skipped (a TOML comment is no heading).
     """
-    lines = text.splitlines()
+    lines = re.sub(r"^```.*?^```", "", text, flags=re.S | re.M).splitlines()
     heading = ""
     i = 0
     while i < len(lines):
