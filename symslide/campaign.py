@@ -1,5 +1,7 @@
-"""Campaigns: many closed-loop simulations (scenarios x parameters x seeds), on a local process
-pool or a Dask cluster, resumable, aggregated into tip-over rates and margins.
+"""Campaigns: many closed-loop simulations (scenarios x parameters x seeds).
+
+They run on a local process pool or a Dask cluster, are resumable, and are aggregated into
+tip-over rates and margins.
 
 ``symslide campaign SPEC --json OUT`` runs :func:`run_campaign` on a TOML spec.
 
@@ -81,7 +83,6 @@ import json
 import math
 import os
 import time
-import tomllib
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -91,7 +92,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, check_keys, check_tables, read_toml
+from .output import write_json
 
 __all__ = [
     "CampaignError",
@@ -103,6 +105,8 @@ __all__ = [
     "expand",
     "run_one",
     "run_batch",
+    "simulate_compiled",
+    "pool_map",
     "result_row",
     "aggregate",
     "wilson_interval",
@@ -228,7 +232,7 @@ class CampaignRun:
         return hashlib.sha1(_canonical(key).encode()).hexdigest()[:16]
 
     def build(self):
-        """The validated :class:`~symslide.sim.scenario.Scenario`."""
+        """Build the validated :class:`~symslide.sim.scenario.Scenario`."""
         from .sim.scenario import scenario_from_dict
 
         return scenario_from_dict(copy.deepcopy(self.scenario_raw), source=self.source)
@@ -237,7 +241,7 @@ class CampaignRun:
     def from_scenario(cls, sc, params: Mapping[str, Any] | None = None, seed: int | None = None,
                       controller: str | None = None, plant: str = "compiled", duration: float | None = None,
                       index: int = 0) -> "CampaignRun":
-        """A run of a Scenario built in code (its ``raw`` dict); ``seed`` overrides its seed."""
+        """Make a run of a Scenario built in code (its ``raw`` dict); ``seed`` overrides its seed."""
         raw = copy.deepcopy(sc.raw)
         if seed is not None:
             raw.setdefault("scenario", {})["seed"] = int(seed)
@@ -289,13 +293,65 @@ def run_one(run: CampaignRun) -> dict[str, Any]:
     return row
 
 
-def run_batch(runs: Sequence[CampaignRun], threads: int | None = None) -> list[dict[str, Any]]:
-    """The rows of runs on the compiled closed loop, simulated as batches (one per library kind,
-    time step and duration: :func:`symslide.loop.simulate_batch`), in the order given; a run
-    whose scenario cannot be built or simulated gets a ``failed`` row, as in :func:`run_one`.
+def simulate_compiled(scenarios: Sequence[Any], durations: Sequence[float | None] | None = None,
+                      threads: int | None = None, progress: bool = False) -> list[Any]:
+    """Simulate scenarios on the compiled closed loop, one batch per duration; results in order.
+
+    The batch runner of campaigns (:func:`run_batch`) and of the validation studies
+    (:func:`symslide.studies.simruns.run_batch`): :func:`symslide.loop.simulate_batch` groups
+    the scenarios by library kind and time step, this groups them by duration (None: each
+    scenario's own).
     """
     from .loop import simulate_batch
 
+    groups: dict[float | None, list[int]] = {}
+    for j, duration in enumerate(durations if durations is not None else [None] * len(scenarios)):
+        groups.setdefault(duration, []).append(j)
+    results: list[Any] = [None] * len(scenarios)
+    for duration, idx in groups.items():
+        batch = simulate_batch([scenarios[j] for j in idx], duration=duration, threads=threads, progress=progress)
+        for j, res in zip(idx, batch):
+            results[j] = res
+    return results
+
+
+def pool_map(func: Callable[[Any], Any], items: Sequence[Any], workers: int | None = None,
+             on_result: Callable[[Any], None] | None = None) -> list[Any]:
+    """``[func(item) for item in items]`` on a local process pool of ``workers`` (default: the cores).
+
+    ``on_result`` is called in this process with each result as it finishes (completion order);
+    the list returned is in the order of ``items``. One worker (or one item) runs in this process.
+    """
+    n = min(len(items), workers or os.cpu_count() or 1)
+    results: list[Any] = [None] * len(items)
+    if n <= 1:
+        for i, item in enumerate(items):
+            results[i] = func(item)
+            if on_result is not None:
+                on_result(results[i])
+        return results
+    pool = ProcessPoolExecutor(max_workers=n)
+    try:
+        pending = {pool.submit(func, item): i for i, item in enumerate(items)}
+        waiting = set(pending)
+        while waiting:
+            finished, waiting = wait(waiting, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                results[pending[fut]] = fut.result()
+                if on_result is not None:
+                    on_result(results[pending[fut]])
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    return results
+
+
+def run_batch(runs: Sequence[CampaignRun], threads: int | None = None) -> list[dict[str, Any]]:
+    """Return the rows of runs on the compiled closed loop, simulated as batches, in the order given.
+
+    The batches are those of :func:`simulate_compiled` (one per library kind, time step and
+    duration); a run whose scenario cannot be built or simulated gets a ``failed`` row, as in
+    :func:`run_one`.
+    """
     rows: list[dict[str, Any] | None] = [None] * len(runs)
     built = []
     for i, run in enumerate(runs):
@@ -309,18 +365,12 @@ def run_batch(runs: Sequence[CampaignRun], threads: int | None = None) -> list[d
             row.update(status="failed", error=f"{type(exc).__name__}: {exc}", wall_seconds=0.0)
             rows[i] = row
     try:
-        groups: dict[Any, list[int]] = {}
-        for j, (i, _) in enumerate(built):  # None: each scenario's own duration
-            groups.setdefault(runs[i].duration, []).append(j)
-        results: list[Any] = [None] * len(built)
-        for d, idx in groups.items():
-            for j, res in zip(idx, simulate_batch([built[j][1] for j in idx], duration=d, threads=threads)):
-                results[j] = res
+        results = simulate_compiled([sc for _, sc in built], [runs[i].duration for i, _ in built], threads=threads)
     except Exception:  # noqa: BLE001 - a failing batch: each run alone, so the failure is its own row
-        return [rows[i] if rows[i] is not None else run_one(runs[i]) for i in range(len(runs))]
+        return [row if row is not None else run_one(run) for row, run in zip(rows, runs)]
     for (i, sc), res in zip(built, results):
         rows[i] = result_row(runs[i], sc, res)
-    return rows
+    return [row for row in rows if row is not None]
 
 
 def _new_row(run: CampaignRun) -> dict[str, Any]:
@@ -333,8 +383,9 @@ def _new_row(run: CampaignRun) -> dict[str, Any]:
 
 
 def result_row(run: CampaignRun, sc, res) -> dict[str, Any]:
-    """The row of ``run`` from a finished simulation ``res`` of its scenario ``sc`` (a
-    :class:`~symslide.loop.python.SimulationResult` of either closed-loop backend).
+    """Return the row of ``run`` from a finished simulation ``res`` of its scenario ``sc``.
+
+    ``res`` is a :class:`~symslide.loop.python.SimulationResult` of either closed-loop backend.
     """
     row = _new_row(run)
     _fill_row(row, sc, res)
@@ -386,9 +437,7 @@ def _levels(name: str, value: Any, design: str, where: str) -> Any:
         value = {"values": value}
     if not isinstance(value, Mapping):
         raise _err(where, key, f"expected a list of values or a table {{values = [..]}} / {{low, high}}, got {value!r}")
-    bad = sorted(set(value) - {"values", "low", "high", "log"})
-    if bad:
-        raise _err(where, f"{key}.{bad[0]}", "unknown key; known: ['high', 'log', 'low', 'values']")
+    check_keys(value, ("values", "low", "high", "log"), where, key, CampaignError)
     if "values" in value:
         if set(value) - {"values"}:
             raise _err(where, key, "give values or low/high, not both")
@@ -448,6 +497,122 @@ def _scenario_raw(entry: Any, base: Path, where: str, i: int) -> tuple[str, dict
     return sc.name, raw, sc.source if entry not in PRESET_NAMES else f"preset {entry}"
 
 
+def _read_spec(spec: str | Path | Mapping[str, Any], source: str | None) -> tuple[dict, str, Path]:
+    """Return the parsed spec, its name for messages, and the folder its scenario paths are relative to."""
+    if isinstance(spec, (str, Path)):
+        path = Path(spec)
+        return read_toml(path, "campaign spec", CampaignError), str(path), path.parent
+    return copy.deepcopy(dict(spec)), source or "<campaign spec>", Path.cwd()
+
+
+def _whole(camp: Mapping[str, Any], key: str, where: str, least: int, message: str) -> int:
+    """``camp[key]`` as a whole number >= ``least``, or an error naming ``campaign.key``."""
+    value = camp.get(key)
+    if not isinstance(value, int) or isinstance(value, bool) or value < least:
+        raise _err(where, f"campaign.{key}", f"{message}, got {value!r}")
+    return value
+
+
+def _seeds(camp: Mapping[str, Any], where: str) -> list[int]:
+    """Return the simulation seeds of every point: ``seeds = [...]`` or ``replicates = n`` (0 .. n-1)."""
+    if "seeds" in camp and "replicates" in camp:
+        raise _err(where, "campaign.seeds", "give seeds or replicates, not both")
+    if "replicates" in camp:
+        return list(range(_whole(camp, "replicates", where, 1, "a whole number >= 1")))
+    seeds = camp.get("seeds", [0])
+    if (not isinstance(seeds, list) or not seeds
+            or any(not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in seeds)):
+        raise _err(where, "campaign.seeds", f"a list of whole numbers >= 0, got {seeds!r}")
+    return seeds
+
+
+@dataclass(frozen=True)
+class _Settings:
+    """The validated ``[campaign]`` table."""
+
+    design: str
+    scenarios: list
+    seeds: list[int]
+    plant: str
+    controller: str | None
+    duration: float | None
+
+
+def _campaign_settings(camp: Mapping[str, Any], where: str) -> _Settings:
+    """Check the values of the ``[campaign]`` table (its keys are checked already)."""
+    design = camp.get("design", "grid")
+    if design not in ("grid", "random"):
+        raise _err(where, "campaign.design", f"expected 'grid' or 'random', got {design!r}")
+    scenarios = camp.get("scenarios")
+    if isinstance(scenarios, str):
+        scenarios = [scenarios]
+    if not isinstance(scenarios, list) or not scenarios:
+        raise _err(where, "campaign.scenarios", f"expected a list of presets or TOML files, got {scenarios!r}")
+    seeds = _seeds(camp, where)
+    plant = camp.get("plant", "compiled")
+    if plant not in ("compiled", "symslide", "mujoco"):
+        raise _err(where, "campaign.plant", f"expected 'compiled', 'symslide' or 'mujoco', got {plant!r}")
+    controller = camp.get("controller")
+    if controller is not None and controller not in ("normal-force", "impedance"):
+        raise _err(where, "campaign.controller", f"expected 'normal-force' or 'impedance', got {controller!r}")
+    duration = camp.get("duration")
+    if duration is not None and (not _is_num(duration) or duration <= 0):
+        raise _err(where, "campaign.duration", f"a number > 0 (s), got {duration!r}")
+    return _Settings(design, scenarios, seeds, plant, controller, None if duration is None else float(duration))
+
+
+def _points(camp: Mapping[str, Any], names: list[str], levels: Mapping[str, Any], design: str,
+            where: str) -> list[dict[str, Any]]:
+    """Return the parameter points: every combination (grid) or ``samples`` seeded draws (random)."""
+    if design == "grid":
+        return [dict(zip(names, combo)) for combo in product(*(levels[n]["values"] for n in names))]
+    samples = _whole(camp, "samples", where, 1, "design = 'random' needs samples = a whole number >= 1")
+    rng = np.random.default_rng(_whole({"seed": camp.get("seed", 0)}, "seed", where, 0, "a whole number >= 0"))
+    draws = {}
+    for n in names:  # one stream per parameter, in spec order: adding samples keeps the first ones
+        lv = levels[n]
+        if "values" in lv:
+            draws[n] = [lv["values"][int(i)] for i in rng.integers(0, len(lv["values"]), samples)]
+        elif lv["log"]:
+            draws[n] = np.exp(rng.uniform(math.log(lv["low"]), math.log(lv["high"]), samples)).tolist()
+        else:
+            draws[n] = rng.uniform(lv["low"], lv["high"], samples).tolist()
+    return [{n: draws[n][k] for n in names} for k in range(samples)]
+
+
+def _scenario_runs(entry: Any, i: int, base: Path, where: str, settings: _Settings,
+                   overrides: Mapping[str, Mapping[str, Any]], points: list[dict[str, Any]],
+                   targets: Mapping[str, tuple[str, tuple[str, ...]]], first_index: int) -> list[CampaignRun]:
+    """Return the runs of one scenario of the spec (point, then seed), each built once to check it."""
+    from .sim.scenario import ScenarioError, scenario_from_dict
+
+    sc_name, sc_raw, sc_source = _scenario_raw(entry, base, where, i)
+    try:
+        base_raw = _apply(sc_raw, overrides)
+    except (TypeError, ValueError) as exc:
+        raise _err(where, "overrides", str(exc)) from None
+    runs: list[CampaignRun] = []
+    for point in points:
+        changes: dict[str, dict[str, Any]] = {}
+        for n, value in point.items():
+            section, keys = targets[n]
+            for k in keys:
+                changes.setdefault(section, {})[k] = value
+        for s in settings.seeds:
+            run_raw = _apply(base_raw, changes)
+            run_raw.setdefault("scenario", {})["seed"] = int(s)
+            run = CampaignRun(scenario_raw=run_raw, scenario=sc_name, params=dict(point), seed=int(s),
+                              controller=settings.controller, plant=settings.plant, duration=settings.duration,
+                              source=sc_source, index=first_index + len(runs))
+            try:
+                scenario_from_dict(copy.deepcopy(run_raw), source=sc_source)
+            except (ScenarioError, ValueError, TypeError) as exc:
+                at = ", ".join(f"{k} = {v!r}" for k, v in point.items()) or "no parameters"
+                raise CampaignError(f"{where}: scenario {sc_name!r} with {at}: {exc}") from None
+            runs.append(run)
+    return runs
+
+
 def load_spec(spec: str | Path | Mapping[str, Any], source: str | None = None) -> Spec:
     """Parse and validate a campaign spec; every run's scenario is built once to check it.
 
@@ -461,129 +626,39 @@ def load_spec(spec: str | Path | Mapping[str, Any], source: str | None = None) -
     Returns
     -------
     Spec
+        The runs in design order (scenario, then point, then seed) and the spec's names.
 
     Raises
     ------
     CampaignError
         Naming the spec file and the key (and the scenario where a value does not fit it).
     """
-    if isinstance(spec, (str, Path)):
-        path = Path(spec)
-        if not path.is_file():
-            raise CampaignError(f"{path}: no such campaign spec")
-        try:
-            raw = tomllib.loads(path.read_text(encoding="utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise CampaignError(f"{path}: not valid TOML: {exc}") from None
-        where, base = str(path), path.parent
-    else:
-        raw, where, base = copy.deepcopy(dict(spec)), source or "<campaign spec>", Path.cwd()
-    unknown = sorted(set(raw) - {"campaign", "overrides", "parameters"})
-    if unknown:
-        raise CampaignError(f"{where}: unknown section(s) {unknown}; known: ['campaign', 'overrides', 'parameters']")
-    camp = raw.get("campaign")
-    if not isinstance(camp, Mapping):
+    raw, where, base = _read_spec(spec, source)
+    check_tables(raw, {"campaign": _CAMPAIGN_KEYS, "overrides": None, "parameters": None}, where, CampaignError)
+    if "campaign" not in raw:
         raise _err(where, "campaign", "missing: a [campaign] table with at least scenarios = [...]")
-    bad = sorted(set(camp) - _CAMPAIGN_KEYS)
-    if bad:
-        raise _err(where, f"campaign.{bad[0]}", f"unknown key; known: {sorted(_CAMPAIGN_KEYS)}")
-    design = camp.get("design", "grid")
-    if design not in ("grid", "random"):
-        raise _err(where, "campaign.design", f"expected 'grid' or 'random', got {design!r}")
-    scenarios = camp.get("scenarios")
-    if isinstance(scenarios, str):
-        scenarios = [scenarios]
-    if not isinstance(scenarios, list) or not scenarios:
-        raise _err(where, "campaign.scenarios", f"expected a list of presets or TOML files, got {scenarios!r}")
-    if "seeds" in camp and "replicates" in camp:
-        raise _err(where, "campaign.seeds", "give seeds or replicates, not both")
-    if "replicates" in camp:
-        r = camp["replicates"]
-        if not isinstance(r, int) or isinstance(r, bool) or r < 1:
-            raise _err(where, "campaign.replicates", f"a whole number >= 1, got {r!r}")
-        seeds = list(range(r))
-    else:
-        seeds = camp.get("seeds", [0])
-        if (not isinstance(seeds, list) or not seeds
-                or any(not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in seeds)):
-            raise _err(where, "campaign.seeds", f"a list of whole numbers >= 0, got {seeds!r}")
-    plant = camp.get("plant", "compiled")
-    if plant not in ("compiled", "symslide", "mujoco"):
-        raise _err(where, "campaign.plant", f"expected 'compiled', 'symslide' or 'mujoco', got {plant!r}")
-    controller = camp.get("controller")
-    if controller is not None and controller not in ("normal-force", "impedance"):
-        raise _err(where, "campaign.controller", f"expected 'normal-force' or 'impedance', got {controller!r}")
-    duration = camp.get("duration")
-    if duration is not None and (not _is_num(duration) or duration <= 0):
-        raise _err(where, "campaign.duration", f"a number > 0 (s), got {duration!r}")
+    camp = raw["campaign"]
+    settings = _campaign_settings(camp, where)
     overrides = raw.get("overrides", {})
-    if not isinstance(overrides, Mapping) or not all(isinstance(v, Mapping) for v in overrides.values()):
+    if not all(isinstance(v, Mapping) for v in overrides.values()):
         raise _err(where, "overrides", "expected tables by scenario section, e.g. [overrides.reference]")
     params_raw = raw.get("parameters", {})
-    if not isinstance(params_raw, Mapping):
-        raise _err(where, "parameters", "must be a table")
     names = list(params_raw)
     for name in names:
         if name in METRICS or name in _ID_COLUMNS or name == "params":
             raise _err(where, f"parameters.{name}", "clashes with a result column; use 'section.key'")
-    levels = {n: _levels(n, params_raw[n], design, where) for n in names}
+    levels = {n: _levels(n, params_raw[n], settings.design, where) for n in names}
     targets = {n: _target(n, where) for n in names}
-
-    if design == "grid":
-        points = [dict(zip(names, combo)) for combo in product(*(levels[n]["values"] for n in names))]
-    else:
-        samples = camp.get("samples")
-        if not isinstance(samples, int) or isinstance(samples, bool) or samples < 1:
-            raise _err(where, "campaign.samples", f"design = 'random' needs samples = a whole number >= 1, got {samples!r}")
-        seed = camp.get("seed", 0)
-        if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-            raise _err(where, "campaign.seed", f"a whole number >= 0, got {seed!r}")
-        rng = np.random.default_rng(seed)
-        draws = {}
-        for n in names:  # one stream per parameter, in spec order: adding samples keeps the first ones
-            lv = levels[n]
-            if "values" in lv:
-                draws[n] = [lv["values"][int(i)] for i in rng.integers(0, len(lv["values"]), samples)]
-            elif lv["log"]:
-                draws[n] = np.exp(rng.uniform(math.log(lv["low"]), math.log(lv["high"]), samples)).tolist()
-            else:
-                draws[n] = rng.uniform(lv["low"], lv["high"], samples).tolist()
-        points = [{n: draws[n][k] for n in names} for k in range(samples)]
-
+    points = _points(camp, names, levels, settings.design, where)
     runs: list[CampaignRun] = []
-    from .sim.scenario import ScenarioError, scenario_from_dict
-
-    for i, entry in enumerate(scenarios):
-        sc_name, sc_raw, sc_source = _scenario_raw(entry, base, where, i)
-        try:
-            base_raw = _apply(sc_raw, overrides)
-        except (TypeError, ValueError) as exc:
-            raise _err(where, "overrides", str(exc)) from None
-        for point in points:
-            changes: dict[str, dict[str, Any]] = {}
-            for n, value in point.items():
-                section, keys = targets[n]
-                for k in keys:
-                    changes.setdefault(section, {})[k] = value
-            for s in seeds:
-                run_raw = _apply(base_raw, changes)
-                run_raw.setdefault("scenario", {})["seed"] = int(s)
-                run = CampaignRun(scenario_raw=run_raw, scenario=sc_name, params=dict(point), seed=int(s),
-                                  controller=controller, plant=plant,
-                                  duration=None if duration is None else float(duration),
-                                  source=sc_source, index=len(runs))
-                try:
-                    scenario_from_dict(copy.deepcopy(run_raw), source=sc_source)
-                except (ScenarioError, ValueError, TypeError) as exc:
-                    at = ", ".join(f"{k} = {v!r}" for k, v in point.items()) or "no parameters"
-                    raise CampaignError(f"{where}: scenario {sc_name!r} with {at}: {exc}") from None
-                runs.append(run)
-    return Spec(name=str(camp.get("name", Path(where).stem)), source=where, runs=runs, design=design,
+    for i, entry in enumerate(settings.scenarios):
+        runs += _scenario_runs(entry, i, base, where, settings, overrides, points, targets, len(runs))
+    return Spec(name=str(camp.get("name", Path(where).stem)), source=where, runs=runs, design=settings.design,
                 parameters=names, description=str(camp.get("description", "")), raw=raw)
 
 
 def expand(spec: str | Path | Mapping[str, Any]) -> list[CampaignRun]:
-    """The runs of a spec, in design order (scenario, then point, then seed)."""
+    """Return the runs of a spec, in design order (scenario, then point, then seed)."""
     return load_spec(spec).runs
 
 
@@ -591,6 +666,7 @@ def expand(spec: str | Path | Mapping[str, Any]) -> list[CampaignRun]:
 
 
 def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> list[float] | None:
+    """Return the Wilson score interval [low, high] of a rate of k in n (95 % by default), None if n = 0."""
     if n == 0:
         return None
     p = k / n
@@ -613,7 +689,10 @@ def _group(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     done = [r for r in rows if r["status"] in ("ok", "error")]
     n = len(done)
     k = sum(bool(r["tipover"]) for r in done)
-    rate = (lambda key: sum(bool(r[key]) for r in done) / n if n else None)
+
+    def rate(key: str) -> float | None:
+        return sum(bool(r[key]) for r in done) / n if n else None
+
     return {
         "n_runs": len(rows), "n_finished": n, "n_failed": len(rows) - n,
         "n_error": sum(r["status"] == "error" for r in done),
@@ -631,7 +710,8 @@ def _level_key(value: Any) -> str:
     return json.dumps(value) if not isinstance(value, str) else value
 
 
-def aggregate(rows: Sequence[Mapping[str, Any]], parameters: Sequence[str] = (), design: str = "grid") -> dict[str, Any]:
+def aggregate(rows: Sequence[Mapping[str, Any]], parameters: Sequence[str] = (),
+              design: str = "grid") -> dict[str, Any]:
     """Tip-over rates and margins of rows: overall, per scenario, per parameter.
 
     Parameters
@@ -694,22 +774,15 @@ class CampaignResult:
     summary_path: Path
 
     def table(self):
-        """The results as a pandas DataFrame (parameters as columns)."""
+        """Return the results as a pandas DataFrame (parameters as columns)."""
         import pandas as pd
 
         return pd.read_parquet(self.table_path)
 
 
-def _atomic_json(path: Path, payload: Any) -> None:
-    # symslide's one JSON writer: strict (NaN -> null, listed), atomic, the umask's mode.
-    from .output import write_json
-
-    write_json(path, payload, indent=1)
-
-
 def _load_rows(runs_dir: Path, wanted: Mapping[str, CampaignRun], reuse_stale: bool = False
                ) -> tuple[dict[str, dict], int]:
-    """Stored rows of the wanted runs, and how many were dropped as stale (other code)."""
+    """Return stored rows of the wanted runs, and how many were dropped as stale (other code)."""
     done: dict[str, dict] = {}
     stale = 0
     if not runs_dir.is_dir():
@@ -741,8 +814,9 @@ _BATCH = 32
 
 
 def _batch_size(n: int) -> int:
-    """Runs per batch for n compiled runs: up to _BATCH, and at least eight batches, so that a
-    small campaign still writes its rows (and can be resumed) as it goes.
+    """Return the runs per batch for n compiled runs: up to _BATCH, and at least eight batches.
+
+    So a small campaign still writes its rows (and can be resumed) as it goes.
     """
     return max(1, min(_BATCH, n // 8))
 
@@ -756,7 +830,8 @@ def _execute(todo: list[CampaignRun], scheduler: Any, workers: int | None,
         try:
             from dask.distributed import Client, as_completed
         except ImportError:
-            raise CampaignError(f"scheduler {scheduler!r}: Dask needs dask[distributed]; install symslide[campaign]") from None
+            raise CampaignError(f"scheduler {scheduler!r}: Dask needs dask[distributed]; "
+                                "install symslide[campaign]") from None
         if isinstance(scheduler, Client):
             client = scheduler
         else:
@@ -793,20 +868,8 @@ def _execute(todo: list[CampaignRun], scheduler: Any, workers: int | None,
         if not todo:
             return f"compiled closed loop, batches of {size}"
     n = min(len(todo), workers or os.cpu_count() or 1)
-    if n <= 1:
-        for run in todo:
-            on_row(run_one(run))
-        return "serial"
-    pool = ProcessPoolExecutor(max_workers=n)
-    try:
-        pending = {pool.submit(run_one, run) for run in todo}
-        while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in finished:
-                on_row(fut.result())
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-    return f"local pool of {n}"
+    pool_map(run_one, todo, n, on_row)
+    return "serial" if n <= 1 else f"local pool of {n}"
 
 
 def _warm_up(runs: Iterable[CampaignRun]) -> None:
@@ -898,10 +961,10 @@ def run_campaign(spec_or_runs: str | Path | Mapping[str, Any] | Sequence[Campaig
     if fresh:
         for rid in by_id:
             (runs_dir / f"{rid}.json").unlink(missing_ok=True)
-    _atomic_json(out / "campaign.json", {
+    write_json(out / "campaign.json", {
         "name": spec.name, "source": spec.source, "design": spec.design, "parameters": spec.parameters,
         "runs": [{"run_id": r.run_id, "index": r.index, "scenario": r.scenario, "seed": r.seed, "params": r.params}
-                 for r in runs]})
+                 for r in runs]}, indent=1)
     done, stale = _load_rows(runs_dir, by_id, reuse_stale)
     todo = [r for r in runs if r.run_id not in done]
     reused = len(done)
@@ -920,7 +983,7 @@ def run_campaign(spec_or_runs: str | Path | Mapping[str, Any] | Sequence[Campaig
             counts["failed"] += 1
         else:
             counts["computed"] += 1
-            _atomic_json(runs_dir / f"{row['run_id']}.json", row)
+            write_json(runs_dir / f"{row['run_id']}.json", row, indent=1)
         if bar is not None:
             bar.update()
             bar.set_postfix(tipovers=sum(bool(r.get("tipover")) for r in rows.values()), failed=counts["failed"])
@@ -947,5 +1010,5 @@ def run_campaign(spec_or_runs: str | Path | Mapping[str, Any] | Sequence[Campaig
         summary["failures"] = failures[:20]
     table_path, summary_path = out / "results.parquet", out / "summary.json"
     _write_table(table_path, ordered, spec.parameters)
-    _atomic_json(summary_path, summary)
+    write_json(summary_path, summary, indent=1)
     return CampaignResult(ordered, summary, out, table_path, summary_path)

@@ -1,24 +1,25 @@
-"""The paper's studies: a registry, and running them all into one folder with a summary page."""
+"""The paper's studies: a registry, and running them all into one folder with a summary page.
+
+Each study runs as ``symslide study NAME --out DIR [--json PATH]`` (the registry's names);
+``symslide reproduce --out DIR`` runs them all through :func:`run_all`.
+"""
 
 from __future__ import annotations
 
-import argparse
-import math
 import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
-
-import numpy as np
+from typing import Any, Callable
 
 import symslide
 from symslide.studies import design_guidelines, discrepancy, force_angle, synthesis, uncertainty
 from symslide.studies.validation import RECOVERY, ROBUSTNESS, THREE_WHEEL
 
 from ..errors import RunError
+from ..output import NON_FINITE_KEY, strict_json, write_json
 
-__all__ = ["Study", "StudyError", "STUDIES", "jsonable", "run_all", "write_json", "script_main"]
+__all__ = ["Study", "StudyError", "STUDIES", "jsonable", "run_all"]
 
 
 @dataclass(frozen=True)
@@ -38,15 +39,9 @@ class Study:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         raw = self.func(out_dir, log_path=None if log_path is None else Path(log_path), quick=quick)
-        result = jsonable(raw)
-        try:  # strict JSON: an undefined number is null, and listed as such
-            from symslide.output import strict_json
-
-            replaced = strict_json(raw)[1]
-        except TypeError:
-            replaced = []
+        result, replaced = strict_json(raw)  # strict JSON: an undefined number is null, and listed
         if replaced and isinstance(result, dict):
-            result["non_finite"] = sorted(set(replaced))
+            result[NON_FINITE_KEY] = sorted(set(replaced))
         return result
 
 
@@ -76,27 +71,8 @@ STUDIES: dict[str, Study] = {
 
 
 def jsonable(value: Any) -> Any:
-    """``value`` with numpy types, paths and tuples made plain JSON; NaN and inf become None."""
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return jsonable(value.tolist())
-    if isinstance(value, np.generic):
-        return jsonable(value.item())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None  # strict JSON has no NaN; "undefined" is null
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
-def write_json(path: Path, payload: Any) -> Path:
-    """Write ``payload`` as strict, indented JSON (creating the folder; symslide.output's writer)."""
-    from symslide.output import write_json as _write
-
-    return _write(Path(path), jsonable(payload))
+    """Return ``value`` as plain JSON types, NaN and inf as None (:func:`symslide.output.strict_json`)."""
+    return strict_json(value)[0]
 
 
 def _run_one(study: Study, out_dir: Path, log_path: Path | None, quick: bool) -> dict:
@@ -167,30 +143,3 @@ def run_all(out_dir: Path, quick: bool = False, log_path: Path | None = None,
     if summary["errors"]:
         raise StudyError(summary["errors"], summary, out_dir)
     return summary
-
-
-def script_main(name: str, argv: Sequence[str] | None = None) -> int:
-    """Entry point of the thin scripts in ``studies/``: ``--out DIR --log PATH --quick --json PATH``."""
-    study = STUDIES[name]
-    parser = argparse.ArgumentParser(description=study.title)
-    parser.add_argument("--out", default=f"study-out/{name}", help="folder for the figures")
-    parser.add_argument("--log", help="log to analyse (default: the embedded virtual experiment)")
-    parser.add_argument("--quick", action="store_true", help="lower-resolution figures")
-    parser.add_argument("--json", metavar="PATH", help="write the study's numbers here")
-    args = parser.parse_args(argv)
-
-    def run() -> int:
-        from symslide.output import check_output_file
-
-        if args.json:
-            check_output_file(args.json, "--json", inputs=[args.log])
-        result = study.run(Path(args.out), log_path=Path(args.log) if args.log else None, quick=args.quick)
-        if args.json:
-            write_json(Path(args.json), result)
-        print(f"{name}: {', '.join(result['figures'])} in {args.out}")
-        return 0
-
-    from symslide.cli import debug_requested, guarded
-
-    # The CLI's one failure path: one line on stderr, exit 2 bad input / 1 failed / 130 interrupted.
-    return guarded(name, run, debug_requested())

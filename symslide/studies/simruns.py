@@ -1,12 +1,12 @@
-"""Batches of closed-loop simulations for the validation studies: the compiled closed loop for the
-symslide plant (one batch per library kind), a local process pool for the Python backend (the
-MuJoCo peer).
+"""Batches of closed-loop simulations for the validation studies.
+
+The compiled closed loop for the symslide plant (one batch per library kind), a local process
+pool for the Python backend (the MuJoCo peer): the campaigns' batch runner.
 """
 
 from __future__ import annotations
 
 import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -21,6 +21,8 @@ __all__ = ["Run", "RunResult", "run_batch", "quick_version", "paper_plane_errors
 
 @dataclass(frozen=True)
 class Run:
+    """One simulation of a study: a labelled scenario, its controller and its plant."""
+
     label: str
     scenario: Scenario
     controller: str
@@ -29,6 +31,8 @@ class Run:
 
 @dataclass
 class RunResult:
+    """The outcome of a :class:`Run`: its summary and the time series the studies plot."""
+
     label: str
     summary: dict
     t: np.ndarray
@@ -39,9 +43,10 @@ class RunResult:
 
 
 def paper_plane_errors(fn: np.ndarray) -> np.ndarray:
-    """The paper's force difference errors: planar e_n = f1 - f2; three wheels e_n1 = f3 - f2,
-    e_n2 = f1 - f3, e_n3 = f2 - f1 (plane i is the side opposite wheel i); N wheels: f_{i+1} - f_i
-    per edge starting at wheel 2.
+    """Return the paper's force difference errors, (T, planes).
+
+    Planar e_n = f1 - f2; three wheels e_n1 = f3 - f2, e_n2 = f1 - f3, e_n3 = f2 - f1 (plane i
+    is the side opposite wheel i); N wheels: f_{i+1} - f_i per edge starting at wheel 2.
     """
     if fn.shape[1] == 2:
         return (fn[:, 0] - fn[:, 1])[:, None]
@@ -61,39 +66,36 @@ def _result(run: Run, res) -> RunResult:
 
 
 def run_batch(runs: Sequence[Run], workers: int | None = None, progress: bool = True) -> dict[str, RunResult]:
-    """Run every simulation, in parallel when more than one core is there; keyed by label."""
-    from ..loop import simulate_batch
+    """Run every simulation, in parallel when more than one core is there; keyed by label.
+
+    The campaigns' batch runner: the symslide plant's runs on the compiled closed loop
+    (:func:`symslide.campaign.simulate_compiled`), the others (the MuJoCo peer) on a local
+    process pool (:func:`symslide.campaign.pool_map`).
+    """
+    from ..campaign import pool_map, simulate_compiled
 
     compiled = [r for r in runs if r.plant == "symslide"]
-    done = simulate_batch([r.scenario.replace(controller={"name": r.controller}) for r in compiled],
-                          progress=progress)
+    done = simulate_compiled([r.scenario.replace(controller={"name": r.controller}) for r in compiled],
+                             progress=progress)
     out = {r.label: _result(r, res) for r, res in zip(compiled, done)}
-    runs = [r for r in runs if r.plant != "symslide"]
-    if not runs:
+    others = [r for r in runs if r.plant != "symslide"]
+    if not others:
         return out
-    workers = workers or min(len(runs), os.cpu_count() or 1)
-    if workers <= 1:
-        results = [_one(r) for r in runs]
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = [pool.submit(_one, r) for r in runs]
-            results = []
-            bar = None
-            if progress:
-                from tqdm import tqdm
+    bar = None
+    if progress and min(len(others), workers or os.cpu_count() or 1) > 1:
+        from tqdm import tqdm
 
-                bar = tqdm(total=len(futures), desc="simulations", unit="run", leave=False)
-            for f in futures:
-                results.append(f.result())
-                if bar is not None:
-                    bar.update()
-            if bar is not None:
-                bar.close()
+        bar = tqdm(total=len(others), desc="simulations", unit="run", leave=False)
+    try:
+        results = pool_map(_one, others, workers, None if bar is None else (lambda _: bar.update()))
+    finally:
+        if bar is not None:
+            bar.close()
     return {**out, **{r.label: r for r in results}}
 
 
 def quick_version(sc: Scenario) -> Scenario:
-    """A shorter scenario: one sliding cycle per axis instead of the full run."""
+    """Return a shorter scenario: one sliding cycle per axis instead of the full run."""
     ref = sc.reference
     end = ref.slide_start + len(ref.slide_axes) * ref.period + 0.5
     return sc.replace(reference={"cycles": 1}, scenario={"duration": end})
