@@ -79,7 +79,7 @@ class LogError(InputError):
 
 
 def optional_columns(n_wheels: int) -> tuple[str, ...]:
-    """The optional column names for an ``n_wheels`` log, in spec order.
+    """Return the optional column names for an ``n_wheels`` log, in spec order.
 
     Parameters
     ----------
@@ -229,7 +229,7 @@ RUN_STATUSES = ("completed", "diverged")
 
 
 def _check_run(meta: Mapping[str, Any], where: str) -> None:
-    """Optional ``run``: how the simulation that wrote the log ended.
+    """Check the optional ``run``: how the simulation that wrote the log ended.
 
     ``{"status": "completed"}``, or ``{"status": "diverged", "t": ..., "reason": ...}`` when it
     ended early (non-finite state, solver failure): the rows stop there and are no outcome.
@@ -248,7 +248,7 @@ def _check_run(meta: Mapping[str, Any], where: str) -> None:
 
 
 def _normalize_meta(meta: Any, where: str) -> Any:
-    """A deep copy of ``meta`` made of plain JSON types (strict JSON: no NaN/inf).
+    """Return a deep copy of ``meta`` made of plain JSON types (strict JSON: no NaN/inf).
 
     Metadata built in code often carries numpy arrays or scalars; they become lists and
     numbers (:func:`symslide.output.strict_json`, the writer's own conversion).
@@ -317,7 +317,7 @@ def _check_wheel_family(prefix: str, names: Sequence[str], n_wheels: int, where:
 
 
 def _ordered(names: Iterable[str], n_wheels: int) -> list[str]:
-    """Required columns in spec order, then optional ones, then extras in their own order."""
+    """Return required columns in spec order, then optional ones, then extras in their own order."""
     names = list(names)
     known = REQUIRED_COLUMNS + optional_columns(n_wheels)
     present = set(names)
@@ -471,6 +471,7 @@ class Log:
 
     @property
     def n_samples(self) -> int:
+        """The number of samples."""
         return len(self.data["t"])
 
     def __len__(self) -> int:
@@ -518,18 +519,22 @@ class Log:
     # --- metadata -----------------------------------------------------------------------
     @property
     def geometry(self) -> EndEffector:
+        """The end-effector of the metadata's geometry block."""
         return self._geometry
 
     @property
     def n_wheels(self) -> int:
+        """The number of wheels."""
         return self._geometry.n_wheels
 
     @property
     def mass(self) -> float:
+        """The vehicle's mass from the metadata, kg."""
         return float(self.meta["mass"])
 
     @property
     def gravity(self) -> float:
+        """The gravity of the metadata, m/s^2."""
         return float(self.meta["gravity"])
 
     @property
@@ -601,7 +606,7 @@ class Log:
 
     # --- selection ----------------------------------------------------------------------
     def slice(self, t0: float | None = None, t1: float | None = None) -> "Log":
-        """A new Log with the samples ``t0 <= t <= t1`` (either bound may be None).
+        """Return a new Log with the samples ``t0 <= t <= t1`` (either bound may be None).
 
         The result has ``path=None``: it no longer matches a file.
         """
@@ -623,7 +628,7 @@ class Log:
 
 
 def _resolve(path: str | os.PathLike) -> tuple[Path, str]:
-    """The table file and its kind (``csv`` / ``parquet``) for a path with or without extension."""
+    """Return the table file and its kind (``csv`` / ``parquet``) for a path with or without extension."""
     p = Path(path)
     if p.name.endswith(".meta.json"):
         p = p.with_name(p.name[: -len(".meta.json")])

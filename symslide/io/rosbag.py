@@ -257,16 +257,22 @@ def _err(where: str, key: str, msg: str) -> BagError:
     return BagError(f"{where}: {key}: {msg}")
 
 
-def _number(sec: TMapping, key: str, where: str, name: str, positive: bool = False,
-            default: float | None = None) -> float | None:
+def _number(sec: TMapping, key: str, where: str, name: str, positive: bool = False) -> float | None:
+    """``sec[key]`` as a finite float (> 0 if ``positive``), None if absent; errors name ``name.key``."""
     if key not in sec:
-        return default
+        return None
     v = sec[key]
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise _err(where, f"{name}.{key}", f"expected a finite number, got {v!r}")
     if positive and v <= 0:
         raise _err(where, f"{name}.{key}", f"must be > 0, got {v!r}")
     return float(v)
+
+
+def _number_or(sec: TMapping, key: str, where: str, name: str, default: float, positive: bool = False) -> float:
+    """``sec[key]`` as :func:`_number` reads it, ``default`` if absent."""
+    value = _number(sec, key, where, name, positive)
+    return default if value is None else value
 
 
 def _choice(sec: TMapping, key: str, where: str, name: str, choices: Sequence[str], default: str) -> str:
@@ -292,7 +298,7 @@ def _vector(v: Any, where: str, key: str) -> np.ndarray:
 
 
 def _axes(v: Any, where: str, key: str) -> np.ndarray:
-    """A rotation matrix from ``{x = [...], y = [...], z = [...]}`` (its columns)."""
+    """Return a rotation matrix from ``{x = [...], y = [...], z = [...]}`` (its columns)."""
     if not isinstance(v, TMapping) or set(v) != {"x", "y", "z"}:
         raise _err(where, key, f"expected a table {{x = [..], y = [..], z = [..]}}, got {v!r}")
     R = np.column_stack([_vector(v[a], where, f"{key}.{a}") for a in "xyz"])
@@ -319,6 +325,19 @@ def _type(sec: TMapping, where: str, name: str, allowed: Sequence[str]) -> str |
     if not isinstance(t, str) or normalize_type(t) not in allowed:
         raise _err(where, f"{name}.type", f"expected one of {list(allowed)}, got {t!r}")
     return normalize_type(t)
+
+
+def _field(sec: TMapping, where: str, name: str) -> str | None:
+    """Return the optional ``field`` of a scalar topic's table: a message field path such as ``data``."""
+    f = sec.get("field")
+    if f is not None and (not isinstance(f, str) or not f):
+        raise _err(where, f"{name}.field", f"expected a field path such as 'data', got {f!r}")
+    return f
+
+
+def _scale(sec: TMapping, where: str, name: str, units: dict[str, float]) -> float:
+    """Return a scalar topic's factor to SI: its ``scale`` (default 1) times its ``unit`` (default N)."""
+    return _number_or(sec, "scale", where, name, 1.0) * _unit(sec, "unit", where, name, units, "N")
 
 
 def _wrench_channel(raw: TMapping, name: str, where: str) -> WrenchChannel:
@@ -402,7 +421,8 @@ def load_mapping(mapping: str | Path | TMapping[str, Any], source: str | None = 
         raise _err(where, "pose.twist", "'topic' needs a [twist] section")
     if "twist" in raw:
         if m.twist_mode != "topic":
-            raise _err(where, "pose.twist", f"a [twist] section is given, so pose.twist must be 'topic', got {m.twist_mode!r}")
+            raise _err(where, "pose.twist",
+                       f"a [twist] section is given, so pose.twist must be 'topic', got {m.twist_mode!r}")
         m.twist_topic = _topic(tw, where, "twist")
         m.twist_type = _type(tw, where, "twist", TWIST_TYPES)
         m.twist_topic_frame = _choice(tw, "frame", where, "twist", ("body", "world"), "body")
@@ -416,12 +436,8 @@ def load_mapping(mapping: str | Path | TMapping[str, Any], source: str | None = 
             raise _err(where, "wheels.topics", f"expected a list of topic names (wheel 1..N), got {topics!r}")
         m.wheel_topics = list(topics)
         m.wheel_type = _type(w, where, "wheels", WHEEL_TYPES)
-        f = w.get("field")
-        if f is not None and (not isinstance(f, str) or not f):
-            raise _err(where, "wheels.field", f"expected a field path such as 'data', got {f!r}")
-        m.wheel_field = f
-        m.wheel_scale = _number(w, "scale", where, "wheels", default=1.0) * _unit(
-            w, "unit", where, "wheels", _WHEEL_UNITS, "N")
+        m.wheel_field = _field(w, where, "wheels")
+        m.wheel_scale = _scale(w, where, "wheels", _WHEEL_UNITS)
         m.wheel_interpolation = _choice(w, "interpolation", where, "wheels", ("previous", "linear"), "linear")
     if "ref" in raw:
         m.ref_topic = _topic(raw["ref"], where, "ref")
@@ -431,12 +447,8 @@ def load_mapping(mapping: str | Path | TMapping[str, Any], source: str | None = 
         rf = raw["ref_force"]
         m.ref_force_topic = _topic(rf, where, "ref_force")
         m.ref_force_type = _type(rf, where, "ref_force", WHEEL_TYPES)
-        f = rf.get("field")
-        if f is not None and (not isinstance(f, str) or not f):
-            raise _err(where, "ref_force.field", f"expected a field path such as 'data', got {f!r}")
-        m.ref_force_field = f
-        m.ref_force_scale = _number(rf, "scale", where, "ref_force", default=1.0) * _unit(
-            rf, "unit", where, "ref_force", _FORCE, "N")
+        m.ref_force_field = _field(rf, where, "ref_force")
+        m.ref_force_scale = _scale(rf, where, "ref_force", _FORCE)
         m.ref_force_interpolation = _choice(rf, "interpolation", where, "ref_force", ("previous", "linear"), "previous")
     m.stamps = _choice(bag, "stamps", where, "bag", ("header", "receive"), "header")
     if "typestore" in bag:
@@ -446,10 +458,10 @@ def load_mapping(mapping: str | Path | TMapping[str, Any], source: str | None = 
         if bag["typestore"] not in names:
             raise _err(where, "bag.typestore", f"expected one of {names}, got {bag['typestore']!r}")
         m.typestore = bag["typestore"]
-    m.rate_hz = _number(tm, "rate_hz", where, "time", positive=True, default=100.0)
+    m.rate_hz = _number_or(tm, "rate_hz", where, "time", 100.0, positive=True)
     m.start = _number(tm, "start", where, "time")
     m.end = _number(tm, "end", where, "time")
-    m.max_gap = _number(tm, "max_gap", where, "time", positive=True, default=0.5)
+    m.max_gap = _number_or(tm, "max_gap", where, "time", 0.5, positive=True)
     if m.start is not None and m.end is not None and m.end <= m.start:
         raise _err(where, "time.end", f"must be after time.start = {m.start}, got {m.end}")
     if "body_axes" in fr:
@@ -491,7 +503,7 @@ def _xyz(v) -> tuple[float, float, float]:
 
 
 def _extract(kind: str, msg: Any, topic: str, msgtype: str, field_path: str | None = None) -> dict[str, Any]:
-    """The values of one message for a channel kind (``pose``, ``twist``, ``wrench``, ``wheel``)."""
+    """Return the values of one message for a channel kind (``pose``, ``twist``, ``wrench``, ``wheel``)."""
     if kind == "pose":
         if msgtype == "nav_msgs/msg/Odometry":
             p, q = msg.pose.pose.position, msg.pose.pose.orientation
@@ -676,137 +688,14 @@ def import_bag(bag: str | Path, mapping: str | Path | Mapping | TMapping[str, An
     BagError
         Naming the bag, the topic or the mapping key.
     """
-    from scipy.spatial.transform import Rotation
-
     m = mapping if isinstance(mapping, Mapping) else load_mapping(mapping)
     path = Path(bag)
     where = str(path)
-    wanted: dict[str, tuple] = {}
-
-    def want(topic: str, kind: str, allowed: Sequence[str], declared: str | None, key: str, fpath=None):
-        allowed = (declared,) if declared else tuple(allowed)
-        if topic in wanted and wanted[topic][0] != kind:
-            raise BagError(f"{m.source}: {key}: topic {topic!r} is mapped twice, as {wanted[topic][0]} and {kind}")
-        wanted[topic] = (kind, allowed, fpath, key)
-
-    want(m.pose_topic, "pose", POSE_TYPES, m.pose_type, "pose.topic")
-    if m.twist_topic:
-        want(m.twist_topic, "twist", TWIST_TYPES, m.twist_type, "twist.topic")
-    for w in m.wrenches:
-        want(w.topic, "wrench", WRENCH_TYPES, w.type, f"{w.prefix}.topic")
-    if m.ref_topic:
-        want(m.ref_topic, "pose", POSE_TYPES, m.ref_type, "ref.topic")
-    if m.ref_force_topic:
-        want(m.ref_force_topic, "wheel", WHEEL_TYPES, m.ref_force_type, "ref_force.topic", m.ref_force_field)
-    for i, t in enumerate(m.wheel_topics):
-        want(t, "wheel", WHEEL_TYPES, m.wheel_type, f"wheels.topics[{i}]", m.wheel_field)
-    data = read_topics(path, wanted, m.stamps, m.typestore)
-
-    pose = data[m.pose_topic]
-    twist_mode = m.twist_mode
-    if twist_mode == "auto":
-        twist_mode = "message" if pose.msgtype == "nav_msgs/msg/Odometry" else "differentiate"
-    if twist_mode == "message" and pose.msgtype != "nav_msgs/msg/Odometry":
-        raise BagError(f"{m.source}: pose.twist: 'message' needs nav_msgs/Odometry, topic {m.pose_topic!r} "
-                       f"is {pose.msgtype}; use 'differentiate' or a [twist] topic")
-
-    # The time base: the overlap of all topics, then the mapping's start/end.
-    first = max(int(d.stamps[0]) for d in data.values())
-    last = min(int(d.stamps[-1]) for d in data.values())
-    if last <= first:
-        spans = {t: (d.stamps[0] / 1e9, d.stamps[-1] / 1e9) for t, d in data.items()}
-        raise BagError(f"{where}: the topics do not overlap in time: {spans}")
-    t_start = first + int(round((m.start or 0.0) * 1e9))
-    t_end = last if m.end is None else min(last, first + int(round(m.end * 1e9)))
-    if t_end <= t_start:
-        raise BagError(f"{m.source}: time.start/end: no samples between {t_start} and {t_end} ns "
-                       f"(the topics overlap for {(last - first) / 1e9:.6g} s)")
-    step = 1e9 / m.rate_hz
-    n = int(math.floor((t_end - t_start) / step + 1e-9)) + 1
-    if n < 2:
-        raise BagError(f"{m.source}: time.rate_hz: {m.rate_hz} Hz gives fewer than 2 samples in "
-                       f"{(t_end - t_start) / 1e9:.6g} s")
-    t_ns = t_start + np.round(np.arange(n) * step).astype(np.int64)
-    for d in data.values():
-        _check_gaps(d, t_start, t_end, m.max_gap, where)
-
-    # Pose -> B.
-    R_WS = Rotation.from_matrix(m.R_W_src) * _slerp(pose.stamps, pose.values["quat"], t_ns, where, m.pose_topic)
-    R_WS_m = R_WS.as_matrix()
-    p_S = _resample(pose.stamps, pose.values["pos"] * m.length_scale, t_ns, "linear") @ m.R_W_src.T
-    R_WB = R_WS * Rotation.from_matrix(m.R_SB)
-    quat = R_WB.as_quat()[:, [3, 0, 1, 2]]
-    quat *= np.where(quat[:, :1] < 0, -1.0, 1.0)  # w >= 0: one of the two equal quaternions
-    c_W = R_WS_m @ m.com
-    pos = p_S + c_W
-
-    # Twist (of S) -> CoM velocity in W and omega in B.
-    if twist_mode == "differentiate":
-        ts = (t_ns - t_ns[0]) / 1e9
-        v_S = np.gradient(p_S, ts, axis=0)
-        dR = (R_WS[1:] * R_WS[:-1].inv()).as_rotvec() / np.diff(ts)[:, None]  # omega in W, mid-steps
-        w_W = np.vstack([dR[:1], 0.5 * (dR[1:] + dR[:-1]), dR[-1:]])
-        w_S = np.einsum("tji,tj->ti", R_WS_m, w_W)
-        twist_how = "finite differences of the resampled pose"
-    else:
-        if twist_mode == "message":
-            src, frame, ls, ang = pose, m.twist_frame, m.length_scale, 1.0
-            twist_how = f"{m.pose_topic} twist ({frame} frame)"
-        else:
-            src, frame = data[m.twist_topic], m.twist_topic_frame
-            ls, ang = m.twist_length_scale, m.twist_angle_scale
-            twist_how = f"{m.twist_topic} ({frame} frame)"
-        lin = _resample(src.stamps, src.values["lin"] * ls, t_ns, "linear")
-        angv = _resample(src.stamps, src.values["ang"] * ang, t_ns, "linear")
-        if frame == "body":
-            v_S = np.einsum("tij,tj->ti", R_WS_m, lin)
-            w_S = angv
-        else:
-            v_S = lin @ m.R_W_src.T
-            w_S = np.einsum("tji,tj->ti", R_WS_m, angv @ m.R_W_src.T)
-    vel = v_S + np.einsum("tij,tj->ti", R_WS_m, np.cross(w_S, m.com))
-    omega = w_S @ m.R_SB  # R_SB^T w_S, row-wise
-
-    cols: dict[str, np.ndarray] = {"t": (t_ns - t_ns[0]) / 1e9}
-    for name, arr in (("pos", pos), ("vel", vel), ("omega", omega)):
-        for j, a in enumerate("xyz"):
-            cols[f"{name}_{a}"] = arr[:, j]
-    for j, a in enumerate("wxyz"):
-        cols[f"quat_{a}"] = quat[:, j]
-
-    # Wrenches -> B, about the log's point.
-    h_ft = float(m.meta["geometry"].get("ft_offset", 0.12))
-    for w in m.wrenches:
-        d = data[w.topic]
-        f = _resample(d.stamps, d.values["force"] * w.force_scale, t_ns, w.interpolation)
-        tq = _resample(d.stamps, d.values["torque"] * w.torque_scale, t_ns, w.interpolation)
-        R_BM = m.R_SB.T if w.axes is None else w.axes
-        f_B, t_B = f @ R_BM.T, tq @ R_BM.T
-        target = np.array([0.0, 0.0, h_ft]) if w.prefix == "ft" else np.zeros(3)
-        if w.point is not None:
-            t_B = t_B + np.cross(w.point - target, f_B)
-        for j, a in enumerate(("fx", "fy", "fz")):
-            cols[f"{w.prefix}_{a}"] = f_B[:, j]
-        for j, a in enumerate(("tx", "ty", "tz")):
-            cols[f"{w.prefix}_{a}"] = t_B[:, j]
-    for i, topic in enumerate(m.wheel_topics, start=1):
-        d = data[topic]
-        cols[f"fn_{i}"] = _resample(d.stamps, d.values["value"] * m.wheel_scale, t_ns, m.wheel_interpolation)[:, 0]
-
-    if m.ref_topic:
-        # Position reference in W; velocity and acceleration by differences of the resampled
-        # position (a setpoint's own twist is often absent or in another frame).
-        d = data[m.ref_topic]
-        ref = _resample(d.stamps, d.values["pos"] * m.ref_length_scale, t_ns, "linear") @ m.R_W_src.T
-        ts = (t_ns - t_ns[0]) / 1e9
-        ref_v = np.gradient(ref, ts, axis=0)
-        ref_a = np.gradient(ref_v, ts, axis=0)
-        for j, a in enumerate("xyz"):
-            cols[f"ref_{a}"], cols[f"ref_v{a}"], cols[f"ref_a{a}"] = ref[:, j], ref_v[:, j], ref_a[:, j]
-    if m.ref_force_topic:
-        d = data[m.ref_force_topic]
-        cols["ref_fz"] = _resample(d.stamps, d.values["value"] * m.ref_force_scale, t_ns,
-                                   m.ref_force_interpolation)[:, 0]
+    data = read_topics(path, _wanted_topics(m), m.stamps, m.typestore)
+    t_ns = _time_base(m, data, where)
+    cols, twist_how = _motion_columns(m, data, t_ns, where)
+    cols.update(_wrench_columns(m, data, t_ns))
+    cols.update(_reference_columns(m, data, t_ns))
     meta = dict(m.meta)
     meta["format"] = "symslide-log/1"
     meta["sample_rate_hz"] = m.rate_hz
@@ -825,6 +714,162 @@ def import_bag(bag: str | Path, mapping: str | Path | Mapping | TMapping[str, An
     return log
 
 
+def _wanted_topics(m: Mapping) -> dict[str, tuple]:
+    """Topic -> (kind, allowed types, field path, mapping key) of every topic the mapping reads."""
+    wanted: dict[str, tuple] = {}
+
+    def want(topic: str, kind: str, allowed: Sequence[str], declared: str | None, key: str,
+             fpath: str | None = None) -> None:
+        allowed = (declared,) if declared else tuple(allowed)
+        if topic in wanted and wanted[topic][0] != kind:
+            raise BagError(f"{m.source}: {key}: topic {topic!r} is mapped twice, as {wanted[topic][0]} and {kind}")
+        wanted[topic] = (kind, allowed, fpath, key)
+
+    want(m.pose_topic, "pose", POSE_TYPES, m.pose_type, "pose.topic")
+    if m.twist_topic:
+        want(m.twist_topic, "twist", TWIST_TYPES, m.twist_type, "twist.topic")
+    for w in m.wrenches:
+        want(w.topic, "wrench", WRENCH_TYPES, w.type, f"{w.prefix}.topic")
+    if m.ref_topic:
+        want(m.ref_topic, "pose", POSE_TYPES, m.ref_type, "ref.topic")
+    if m.ref_force_topic:
+        want(m.ref_force_topic, "wheel", WHEEL_TYPES, m.ref_force_type, "ref_force.topic", m.ref_force_field)
+    for i, t in enumerate(m.wheel_topics):
+        want(t, "wheel", WHEEL_TYPES, m.wheel_type, f"wheels.topics[{i}]", m.wheel_field)
+    return wanted
+
+
+def _time_base(m: Mapping, data: dict[str, TopicData], where: str) -> np.ndarray:
+    """Return the log's sample times, ns: the overlap of all topics, then the mapping's start/end."""
+    first = max(int(d.stamps[0]) for d in data.values())
+    last = min(int(d.stamps[-1]) for d in data.values())
+    if last <= first:
+        spans = {t: (d.stamps[0] / 1e9, d.stamps[-1] / 1e9) for t, d in data.items()}
+        raise BagError(f"{where}: the topics do not overlap in time: {spans}")
+    t_start = first + int(round((m.start or 0.0) * 1e9))
+    t_end = last if m.end is None else min(last, first + int(round(m.end * 1e9)))
+    if t_end <= t_start:
+        raise BagError(f"{m.source}: time.start/end: no samples between {t_start} and {t_end} ns "
+                       f"(the topics overlap for {(last - first) / 1e9:.6g} s)")
+    step = 1e9 / m.rate_hz
+    n = int(math.floor((t_end - t_start) / step + 1e-9)) + 1
+    if n < 2:
+        raise BagError(f"{m.source}: time.rate_hz: {m.rate_hz} Hz gives fewer than 2 samples in "
+                       f"{(t_end - t_start) / 1e9:.6g} s")
+    t_ns = t_start + np.round(np.arange(n) * step).astype(np.int64)
+    for d in data.values():
+        _check_gaps(d, t_start, t_end, m.max_gap, where)
+    return t_ns
+
+
+def _twist_mode(m: Mapping, pose: TopicData) -> str:
+    """Return the mapping's ``pose.twist``, with ``auto`` resolved by the pose topic's type."""
+    twist_mode = m.twist_mode
+    if twist_mode == "auto":
+        twist_mode = "message" if pose.msgtype == "nav_msgs/msg/Odometry" else "differentiate"
+    if twist_mode == "message" and pose.msgtype != "nav_msgs/msg/Odometry":
+        raise BagError(f"{m.source}: pose.twist: 'message' needs nav_msgs/Odometry, topic {m.pose_topic!r} "
+                       f"is {pose.msgtype}; use 'differentiate' or a [twist] topic")
+    return twist_mode
+
+
+def _motion_columns(m: Mapping, data: dict[str, TopicData], t_ns: np.ndarray,
+                    where: str) -> tuple[dict[str, np.ndarray], str]:
+    """Return the columns t, pos, quat, vel and omega of B, and how the twist was obtained."""
+    from scipy.spatial.transform import Rotation
+
+    pose = data[m.pose_topic]
+    twist_mode = _twist_mode(m, pose)
+    # Pose -> B.
+    R_WS = Rotation.from_matrix(m.R_W_src) * _slerp(pose.stamps, pose.values["quat"], t_ns, where, m.pose_topic)
+    R_WS_m = R_WS.as_matrix()
+    p_S = _resample(pose.stamps, pose.values["pos"] * m.length_scale, t_ns, "linear") @ m.R_W_src.T
+    R_WB = R_WS * Rotation.from_matrix(m.R_SB)
+    quat = R_WB.as_quat()[:, [3, 0, 1, 2]]
+    quat *= np.where(quat[:, :1] < 0, -1.0, 1.0)  # w >= 0: one of the two equal quaternions
+    c_W = R_WS_m @ m.com
+    pos = p_S + c_W
+    v_S, w_S, twist_how = _source_twist(m, data, twist_mode, t_ns, R_WS, p_S)
+    vel = v_S + np.einsum("tij,tj->ti", R_WS_m, np.cross(w_S, m.com))
+    omega = w_S @ m.R_SB  # R_SB^T w_S, row-wise
+
+    cols: dict[str, np.ndarray] = {"t": (t_ns - t_ns[0]) / 1e9}
+    for name, arr in (("pos", pos), ("vel", vel), ("omega", omega)):
+        for j, a in enumerate("xyz"):
+            cols[f"{name}_{a}"] = arr[:, j]
+    for j, a in enumerate("wxyz"):
+        cols[f"quat_{a}"] = quat[:, j]
+    return cols, twist_how
+
+
+def _source_twist(m: Mapping, data: dict[str, TopicData], twist_mode: str, t_ns: np.ndarray, R_WS: Any,
+                  p_S: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
+    """Return the source frame's velocity in W and angular velocity in S, and how they were obtained."""
+    R_WS_m = R_WS.as_matrix()
+    if twist_mode == "differentiate":
+        ts = (t_ns - t_ns[0]) / 1e9
+        v_S = np.gradient(p_S, ts, axis=0)
+        dR = (R_WS[1:] * R_WS[:-1].inv()).as_rotvec() / np.diff(ts)[:, None]  # omega in W, mid-steps
+        w_W = np.vstack([dR[:1], 0.5 * (dR[1:] + dR[:-1]), dR[-1:]])
+        w_S = np.einsum("tji,tj->ti", R_WS_m, w_W)
+        return v_S, w_S, "finite differences of the resampled pose"
+    if twist_mode == "message":
+        src, frame, ls, ang = data[m.pose_topic], m.twist_frame, m.length_scale, 1.0
+        twist_how = f"{m.pose_topic} twist ({frame} frame)"
+    else:
+        src, frame = data[m.twist_topic], m.twist_topic_frame
+        ls, ang = m.twist_length_scale, m.twist_angle_scale
+        twist_how = f"{m.twist_topic} ({frame} frame)"
+    lin = _resample(src.stamps, src.values["lin"] * ls, t_ns, "linear")
+    angv = _resample(src.stamps, src.values["ang"] * ang, t_ns, "linear")
+    if frame == "body":
+        return np.einsum("tij,tj->ti", R_WS_m, lin), angv, twist_how
+    return lin @ m.R_W_src.T, np.einsum("tji,tj->ti", R_WS_m, angv @ m.R_W_src.T), twist_how
+
+
+def _wrench_columns(m: Mapping, data: dict[str, TopicData], t_ns: np.ndarray) -> dict[str, np.ndarray]:
+    """Return the wrench columns in B, about the log's point, and the wheels' normal forces."""
+    cols: dict[str, np.ndarray] = {}
+    h_ft = float(m.meta["geometry"].get("ft_offset", 0.12))
+    for w in m.wrenches:
+        d = data[w.topic]
+        f = _resample(d.stamps, d.values["force"] * w.force_scale, t_ns, w.interpolation)
+        tq = _resample(d.stamps, d.values["torque"] * w.torque_scale, t_ns, w.interpolation)
+        R_BM = m.R_SB.T if w.axes is None else w.axes
+        f_B, t_B = f @ R_BM.T, tq @ R_BM.T
+        target = np.array([0.0, 0.0, h_ft]) if w.prefix == "ft" else np.zeros(3)
+        if w.point is not None:
+            t_B = t_B + np.cross(w.point - target, f_B)
+        for j, a in enumerate(("fx", "fy", "fz")):
+            cols[f"{w.prefix}_{a}"] = f_B[:, j]
+        for j, a in enumerate(("tx", "ty", "tz")):
+            cols[f"{w.prefix}_{a}"] = t_B[:, j]
+    for i, topic in enumerate(m.wheel_topics, start=1):
+        d = data[topic]
+        cols[f"fn_{i}"] = _resample(d.stamps, d.values["value"] * m.wheel_scale, t_ns, m.wheel_interpolation)[:, 0]
+    return cols
+
+
+def _reference_columns(m: Mapping, data: dict[str, TopicData], t_ns: np.ndarray) -> dict[str, np.ndarray]:
+    """Return the reference columns: position (velocity and acceleration by differences) and push force."""
+    cols: dict[str, np.ndarray] = {}
+    if m.ref_topic:
+        # Position reference in W; velocity and acceleration by differences of the resampled
+        # position (a setpoint's own twist is often absent or in another frame).
+        d = data[m.ref_topic]
+        ref = _resample(d.stamps, d.values["pos"] * m.ref_length_scale, t_ns, "linear") @ m.R_W_src.T
+        ts = (t_ns - t_ns[0]) / 1e9
+        ref_v = np.gradient(ref, ts, axis=0)
+        ref_a = np.gradient(ref_v, ts, axis=0)
+        for j, a in enumerate("xyz"):
+            cols[f"ref_{a}"], cols[f"ref_v{a}"], cols[f"ref_a{a}"] = ref[:, j], ref_v[:, j], ref_a[:, j]
+    if m.ref_force_topic:
+        d = data[m.ref_force_topic]
+        cols["ref_fz"] = _resample(d.stamps, d.values["value"] * m.ref_force_scale, t_ns,
+                                   m.ref_force_interpolation)[:, 0]
+    return cols
+
+
 # --- writing a log as a bag -------------------------------------------------------------
 
 _EXPORT_TOPICS = {"pose": "/symslide/odometry", "cmd": "/symslide/wrench_command",
@@ -836,7 +881,7 @@ def _wheel_topic(i: int) -> str:
 
 
 def default_mapping(log: Log) -> dict[str, Any]:
-    """The mapping (as dicts) that imports a bag written by :func:`export_bag` of ``log``.
+    """Return the mapping (as dicts) that imports a bag written by :func:`export_bag` of ``log``.
 
     Parameters
     ----------
@@ -868,8 +913,10 @@ def default_mapping(log: Log) -> dict[str, Any]:
 
 
 def export_bag(log: Log, bag: str | Path, version: int = 2, start_ns: int = 1_700_000_000_000_000_000) -> Path:
-    """Write a log as a ROS bag: nav_msgs/Odometry (pose, twist in B), WrenchStamped for the
-    commanded, estimated and FT wrenches (axes of B), std_msgs/Float64 per wheel.
+    """Write a log as a ROS bag.
+
+    nav_msgs/Odometry (pose, twist in B), WrenchStamped for the commanded, estimated and FT
+    wrenches (axes of B), std_msgs/Float64 per wheel.
 
     Parameters
     ----------
@@ -897,7 +944,8 @@ def export_bag(log: Log, bag: str | Path, version: int = 2, start_ns: int = 1_70
     V3, Quat, Pt = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"], T["geometry_msgs/msg/Point"]
     Pose, PoseCov = T["geometry_msgs/msg/Pose"], T["geometry_msgs/msg/PoseWithCovariance"]
     Twist, TwistCov = T["geometry_msgs/msg/Twist"], T["geometry_msgs/msg/TwistWithCovariance"]
-    Odom, Wrench, WrenchSt = T["nav_msgs/msg/Odometry"], T["geometry_msgs/msg/Wrench"], T["geometry_msgs/msg/WrenchStamped"]
+    Odom, Wrench = T["nav_msgs/msg/Odometry"], T["geometry_msgs/msg/Wrench"]
+    WrenchSt = T["geometry_msgs/msg/WrenchStamped"]
     F64 = T["std_msgs/msg/Float64"]
 
     def header(ns: int, frame: str):
