@@ -122,10 +122,7 @@ def derivation() -> Derivation:
     return d
 
 
-def main() -> None:
-    for path in derivation().write():
-        print(path)
+if __name__ == "__main__":  # the same as `symslide derive --only planar`
+    from symslide.cli import main
 
-
-if __name__ == "__main__":
-    main()
+    raise SystemExit(main(["derive", "--only", "planar"]))

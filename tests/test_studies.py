@@ -277,13 +277,14 @@ def test_run_all_records_errors_and_raises(tmp_path, monkeypatch):
 
 
 def test_script_runs_and_rejects_bad_log(tmp_path):
-    script = REPO / "studies" / "design_guidelines.py"
-    ok = subprocess.run([sys.executable, str(script), "--out", str(tmp_path), "--quick",
+    # The study as a command (the top-level studies/ scripts were the same command behind a shim).
+    script = ["-m", "symslide.cli", "study", "design-guidelines"]
+    ok = subprocess.run([sys.executable, *script, "--out", str(tmp_path), "--quick",
                          "--json", str(tmp_path / "n.json")], capture_output=True, text=True, timeout=120)
     assert ok.returncode == 0, ok.stderr
     numbers = json.loads((tmp_path / "n.json").read_text())
     assert all(_png_ok(tmp_path / f) for f in numbers["figures"])
-    bad = subprocess.run([sys.executable, str(script), "--out", str(tmp_path), "--log",
+    bad = subprocess.run([sys.executable, *script, "--out", str(tmp_path), "--log",
                           str(tmp_path / "missing.csv")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "missing.csv" in bad.stderr
 
