@@ -314,7 +314,8 @@ def test_pressure_noise_floor_ignores_lifted_samples():
 
 def test_predictor_paths_agree(logs):
     """The predictor's shortcuts give the reference results: held runs of a log sample (one C call)
-    and a reused batched plant bit for bit as one call per plant step on a new one; the vehicle-equivalent and gravity wrenches in numpy
+    and a reused batched plant bit for bit as one call per plant step on a new one; the
+    vehicle-equivalent and gravity wrenches in numpy
     (the derived model's generated module) as the casadi Functions of the same model; a
     wheel-distance knob as the configuration with that distance written by apply_effects."""
     from symslide.discrepancy import WindowPredictor, apply_effects
@@ -349,7 +350,8 @@ def test_predictor_paths_agree(logs):
     Kd = kn.nominal.copy()
     Kd[kn.index("wheel_delta")] = 0.006
     moved = wp.predict(Kd[None]).residuals
-    wp2 = WindowPredictor(log, apply_effects(cfg, {"wheel_distance_error": {"delta": 0.006}}), [70, 245, 420], 25, 3, 20)
+    wp2 = WindowPredictor(log, apply_effects(cfg, {"wheel_distance_error": {"delta": 0.006}}), [70, 245, 420],
+                          25, 3, 20)
     assert wp2.sc.geometry.wheel_distance == pytest.approx(cfg.scenario().geometry.wheel_distance + 0.006)
     rebuilt = wp2.predict(wp2.knobs.nominal[None]).residuals
     for c in moved:

@@ -1,5 +1,6 @@
-"""Discrepancy workflow: where simulation and measurement disagree, which effect is missing, and
-how much of the gap adding it closes.
+"""Discrepancy workflow: where simulation and measurement disagree, and which effect is missing.
+
+It also says how much of the gap adding the effect closes.
 
 ``Discrepancy(config).fit(log)`` (estimator style) runs replay (multi-step-ahead window
 prediction, :mod:`.replay`), localization (:mod:`.localize`), the effect library
@@ -14,5 +15,5 @@ from .replay import WindowPredictor, closed_loop
 from .results import Effect, UnexplainedChannel
 from .workflow import Discrepancy
 
-__all__ = ["Discrepancy", "Effect", "UnexplainedChannel", "DiscrepancyError", "ModelConfig", "config_from_log", "load_config", "EFFECT_NAMES",
-           "library", "apply_effects", "WindowPredictor", "closed_loop"]
+__all__ = ["Discrepancy", "Effect", "UnexplainedChannel", "DiscrepancyError", "ModelConfig", "config_from_log",
+           "load_config", "EFFECT_NAMES", "library", "apply_effects", "WindowPredictor", "closed_loop"]

@@ -25,8 +25,9 @@ __all__ = ["DiscrepancyError", "ModelConfig", "config_from_log", "load_config", 
 
 
 class DiscrepancyError(InputError):
-    """Bad input to the discrepancy workflow, or a failed fit; the message names the input or
-    carries the problem data.
+    """Bad input to the discrepancy workflow, or a failed fit.
+
+    The message names the input or carries the problem data.
     """
 
 
@@ -107,6 +108,7 @@ class ModelConfig:
 
     @property
     def planar(self) -> bool:
+        """Whether the scenario's model is the planar one."""
         return self.raw.get("scenario", {}).get("model", "spatial") == "planar"
 
     @property
@@ -115,7 +117,7 @@ class ModelConfig:
         return self.raw.get("discrepancy", {})
 
     def scenario(self):
-        """The :class:`~symslide.sim.scenario.Scenario` of the scenario sections (validated)."""
+        """Return the :class:`~symslide.sim.scenario.Scenario` of the scenario sections (validated)."""
         from ..sim.scenario import ScenarioError, scenario_from_dict
 
         raw = {k: v for k, v in self.raw.items() if k != "discrepancy"}
@@ -125,6 +127,7 @@ class ModelConfig:
             raise DiscrepancyError(str(exc)) from None
 
     def copy(self) -> "ModelConfig":
+        """Return a deep copy."""
         return ModelConfig(copy.deepcopy(self.raw), self.source, tuple(self.estimated))
 
     def write(self, path: Path) -> Path:
@@ -172,7 +175,7 @@ def toml_dumps(raw: Mapping[str, Any]) -> str:
 
 
 def load_config(path: str | Path) -> ModelConfig:
-    """A model configuration from TOML (a scenario, optionally with ``[discrepancy]``)."""
+    """Read a model configuration from TOML (a scenario, optionally with ``[discrepancy]``)."""
     path = Path(path)
     if not path.exists():
         from ..sim.scenario import PRESET_NAMES, load_scenario
@@ -195,7 +198,7 @@ def load_config(path: str | Path) -> ModelConfig:
 
 
 def _surface_from_log(log: Log) -> tuple[list, list]:
-    """The work surface fitted to the wheel contact points of the in-contact samples."""
+    """Fit the work surface to the wheel contact points of the in-contact samples."""
     fn = log.normal_forces() if log.has(*[f"fn_{i + 1}" for i in range(log.n_wheels)]) else None
     g = log.geometry
     R = log.rotation()
@@ -209,11 +212,11 @@ def _surface_from_log(log: Log) -> tuple[list, list]:
                                "samples with every wheel loaded (fn > 1 N) to estimate it from")
     # Lowest point of each wheel along z_B (toward the surface): centre + radius z_B.
     centres = np.asarray(g.wheel_centres, dtype=float)
-    pts = []
+    per_wheel = []
     for i in range(g.n_wheels):
         local = centres[i] + np.array([0.0, 0.0, g.wheel_radius])
-        pts.append(p[contact] + np.einsum("tij,j->ti", R[contact], local))
-    pts = np.concatenate(pts)
+        per_wheel.append(p[contact] + np.einsum("tij,j->ti", R[contact], local))
+    pts = np.concatenate(per_wheel)
     c = pts.mean(axis=0)
     if g.n_wheels == 2:
         # Planar: the contact points span a line in the (x, z) plane; the normal is in that plane.
@@ -229,7 +232,7 @@ def _surface_from_log(log: Log) -> tuple[list, list]:
 
 
 def config_from_log(log: Log, planar: bool | None = None) -> ModelConfig:
-    """The nominal model configuration that a log's metadata implies.
+    """Return the nominal model configuration that a log's metadata implies.
 
     Geometry, mass, inertia, gravity, controller and surface come from the metadata (the surface
     fitted to the wheel contact points where the metadata has none); the low level is ideal (no

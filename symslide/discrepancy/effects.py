@@ -58,6 +58,7 @@ class CandidateEffect:
 
     @property
     def units(self) -> dict:
+        """Parameter name -> SI unit."""
         return {p.name: p.unit for p in self.parameters}
 
 
@@ -69,7 +70,7 @@ EFFECT_NAMES = ("com_offset", "force_scale", "force_bias", "actuator_lag", "actu
 
 def library(planar: bool, n_wheels: int, max_pressure_delay: float = 0.02,
             wheel_distance: float | None = None) -> dict[str, CandidateEffect]:
-    """The candidate effects for a planar or spatial model with ``n_wheels`` wheels.
+    """Return the candidate effects for a planar or spatial model with ``n_wheels`` wheels.
 
     Planar models have no y axis (CoM y, force y, tilt about x) and no lateral friction
     (anisotropy); those parameters are left out, and ``friction_anisotropy`` is unavailable.
@@ -124,7 +125,7 @@ def library(planar: bool, n_wheels: int, max_pressure_delay: float = 0.02,
 
 
 def apply_effects(config: ModelConfig, effects: dict[str, dict[str, float]], nominal_knobs=None) -> ModelConfig:
-    """The configuration with fitted effects folded in.
+    """Return the configuration with fitted effects folded in.
 
     ``effects`` maps effect names to {parameter: value} as reported (absolute knob values; a
     mass error as kg added). Values go to the scenario keys of the simulator where one exists

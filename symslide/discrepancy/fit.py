@@ -23,7 +23,8 @@ from .base import DiscrepancyError
 from .effects import CandidateEffect, Parameter
 from .replay import WindowPredictor
 
-__all__ = ["Objective", "FitResult", "ScaledSpace", "gauss_newton", "grid_start", "robust_window_cost", "window_weights"]
+__all__ = ["Objective", "FitResult", "ScaledSpace", "gauss_newton", "grid_start", "robust_window_cost",
+           "window_weights"]
 
 
 class Objective:
@@ -52,12 +53,14 @@ class Objective:
         return np.sum(r ** 2, axis=2)
 
     def cost(self, K) -> np.ndarray:
+        """(V,) cost of each knob vector: window costs summed (compressed above ``tau``)."""
         r, _ = self.residuals(K)
         return np.sum(robust_window_cost(np.sum(r ** 2, axis=2), self.tau), axis=1)
 
     def window_ms(self, K) -> list[tuple[dict, np.ndarray]]:
-        """Per knob vector: ({channel: (W,) mean of (residual / floor)^2 per window}, (W,) plain
-        window costs).
+        """Return per knob vector the per-window mean squares and costs.
+
+        Each is ({channel: (W,) mean of (residual / floor)^2 per window}, (W,) plain window costs).
         """
         r, raw = self.residuals(K)
         costs = np.sum(r ** 2, axis=2)
@@ -67,12 +70,14 @@ class Objective:
 
 
 def robust_window_cost(costs: np.ndarray, tau: float | None) -> np.ndarray:
-    """Window costs compressed above the scale ``tau``: c for c <= tau, tau (1 + ln(c / tau))
-    above (None: c). Above a typical window's cost a window counts by its *relative* change
-    (halving it is worth tau ln 2, whatever its size), so that a window the model cannot predict
-    at all (an impact a sample early: tens of newtons on an FT channel whose floor is 0.1 N)
-    neither decides a comparison alone nor lets an effect that nudges its timing pass, while an
-    effect that explains such a window (contact damping at a touch-down) still gains much.
+    """Compress window costs above the scale ``tau``.
+
+    c for c <= tau, tau (1 + ln(c / tau)) above (None: c). Above a typical window's cost a
+    window counts by its *relative* change (halving it is worth tau ln 2, whatever its size), so
+    that a window the model cannot predict at all (an impact a sample early: tens of newtons on
+    an FT channel whose floor is 0.1 N) neither decides a comparison alone nor lets an effect
+    that nudges its timing pass, while an effect that explains such a window (contact damping at
+    a touch-down) still gains much.
     """
     c = np.asarray(costs, float)
     if tau is None or not tau > 0:
@@ -81,8 +86,9 @@ def robust_window_cost(costs: np.ndarray, tau: float | None) -> np.ndarray:
 
 
 def window_weights(costs: np.ndarray, tau: float | None) -> np.ndarray:
-    """Compressed / plain cost of each window (1 at or below ``tau``): the weight of a window's
-    squared residuals in the held-out gap ratios.
+    """Return the compressed / plain cost of each window (1 at or below ``tau``).
+
+    It is the weight of a window's squared residuals in the held-out gap ratios.
     """
     c = np.asarray(costs, float)
     return np.where(c > 0, robust_window_cost(c, tau) / np.where(c > 0, c, 1.0), 1.0)
@@ -120,8 +126,10 @@ def _from_u(p, u):
 
 
 def grid_start(objective: Objective, K0: np.ndarray, params: list[tuple[CandidateEffect, Parameter]]) -> np.ndarray:
-    """K0 with each parameter that has a ``grid`` moved, one parameter after the other, to the
-    best of its grid values and its current value (each parameter's values in one batch).
+    """Return K0 with each parameter that has a ``grid`` moved to the best of its grid values.
+
+    One parameter after the other, each to the best of its grid values and its current value
+    (each parameter's values in one batch).
     """
     kn = objective.predictor.knobs
     K = np.array(K0, dtype=float)

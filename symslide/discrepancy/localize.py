@@ -12,6 +12,8 @@ the workflow's regime-aware time-series split.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from ..io.log import Log
@@ -41,9 +43,9 @@ def regions(log: Log, n_segments: int = 6, delta_F: float = 1.0) -> dict[str, np
     if log.has(*names):
         fn = log.normal_forces()
         loaded = fn > delta_F
-        out["free flight"] = ~loaded.any(axis=1)
-        out["partial contact"] = loaded.any(axis=1) & ~loaded.all(axis=1)
-        full = loaded.all(axis=1)
+        out["free flight"] = np.asarray(~loaded.any(axis=1))
+        out["partial contact"] = np.asarray(loaded.any(axis=1) & ~loaded.all(axis=1))
+        full = np.asarray(loaded.all(axis=1))
         out["full contact"] = full
     else:
         full = np.ones(T, bool)
@@ -63,7 +65,7 @@ REGIMES = ("touch-down / lift-off", "free flight", "partial contact", "contact, 
 
 
 def window_regimes(log: Log, starts, horizon: int, delta_F: float = 1.0, v_slide: float = SLIDE_SPEED) -> list[str]:
-    """The contact regime of each prediction window (log rows ``start .. start + horizon``).
+    """Return the contact regime of each prediction window (log rows ``start .. start + horizon``).
 
     ``touch-down / lift-off``: some wheel's pressure reading is below ``delta_F`` and above
     ``2 delta_F`` inside the window (it lands or lifts; the factor 2 keeps a reading that noise
@@ -139,8 +141,8 @@ def localize(log: Log, residuals: dict[str, np.ndarray], samples: np.ndarray, fl
         w = w / w.mean()
         overall = {c: float(np.sqrt(np.mean(w[:, None] * np.asarray(r) ** 2)) / floors[c])
                    for c, r in residuals.items()}
-    significant = sorted(({"channel": c, "region": reg, "ratio": v}
-                          for reg, row in table.items() for c, v in row.items() if v > threshold),
-                         key=lambda d: -d["ratio"])
+    found: list[dict[str, Any]] = [{"channel": c, "region": reg, "ratio": v}
+                                   for reg, row in table.items() for c, v in row.items() if v > threshold]
+    significant = sorted(found, key=lambda d: -d["ratio"])
     return {"table": table, "significant": significant, "overall": overall, "overall_unweighted": raw,
             "threshold": threshold}

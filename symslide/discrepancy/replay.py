@@ -68,6 +68,7 @@ class Knobs:
 
     @classmethod
     def of(cls, config: ModelConfig) -> "Knobs":
+        """Return the knob names and nominal values of ``config``."""
         sc = config.scenario()
         n = sc.geometry.n_wheels
         names = _knob_names(n)
@@ -105,6 +106,7 @@ class Knobs:
         return cls(names, np.array([v[k] for k in names], dtype=float))
 
     def index(self, name: str) -> int:
+        """Return the position of knob ``name`` in the vector."""
         return self.names.index(name)
 
 
@@ -146,8 +148,9 @@ def _rotvec(R: np.ndarray) -> np.ndarray:
 
 
 def measured_channels(log: Log, planar: bool) -> dict[str, np.ndarray]:
-    """The log's measured values of every residual channel the predictor produces (att: zero,
-    the attitude residual is taken relative to the measurement).
+    """Return the log's measured values of every residual channel the predictor produces.
+
+    Attitude channels are zero: the attitude residual is taken relative to the measurement.
     """
     n = log.n_wheels
     out = {}
@@ -167,8 +170,10 @@ def measured_channels(log: Log, planar: bool) -> dict[str, np.ndarray]:
 
 @dataclass
 class Prediction:
-    """Residuals of a batch: ``residuals[channel]`` (n_vectors, n_windows, n_scored) and the
-    scored sample indices (n_windows, n_scored).
+    """Residuals of a batch.
+
+    ``residuals[channel]`` and ``predicted[channel]`` are (n_vectors, n_windows, n_scored),
+    ``samples`` the scored sample indices (n_windows, n_scored).
     """
 
     residuals: dict
@@ -181,8 +186,8 @@ class _Run:
     """One batched run of the windows: B = V x W instances (knob vector, window).
 
     ``applied`` is the wrench at every plant step (B, S, n_dof); ``mass_scale`` s = m / m_0 per
-    instance; ``R_tilt`` the surface tilt per instance (None: level); ``vehicle`` the (mass,
-    principal inertias, CoM) per instance when they differ from the baked vehicle;
+    instance; ``R_tilt`` the surface tilt per instance (None: no instance tilted); ``vehicle``
+    the (mass, principal inertias, CoM) per instance when they differ from the baked vehicle;
     ``held_rows`` the log rows whose plant steps hold one wrench (one C call; None: step by step).
     """
 
@@ -190,7 +195,6 @@ class _Run:
     batch: Any
     X0: np.ndarray
     mass_scale: np.ndarray
-    tilted: bool
     R_tilt: np.ndarray | None
     surface_point: np.ndarray
     vehicle: tuple[np.ndarray, np.ndarray, np.ndarray] | None
@@ -337,9 +341,11 @@ class WindowPredictor:
         return self._vehicle_fn
 
     def _rigid_body(self, X: np.ndarray, m, J, rc):
-        """(M, C nu, G) of the derived model (its generated numpy module, vectorized over the
-        rows of X) for vehicles m (B,), J (B, 3) principal inertias, rc (B, 3) CoM offsets; the
-        products of inertia are the baked vehicle's.
+        """Return (M, C nu, G) of the derived model at the rows of X.
+
+        From its generated numpy module, vectorized over the rows of X, for vehicles m (B,),
+        J (B, 3) principal inertias, rc (B, 3) CoM offsets; the products of inertia are the
+        baked vehicle's.
         """
         v = self.sc.vehicle
         B = len(X)
@@ -355,9 +361,10 @@ class WindowPredictor:
         return rb(X[:, 7:], X[:, 3:7], m, J6, rc, g)
 
     def _vehicle_wrench(self, X: np.ndarray, W: np.ndarray, m, J, rc) -> np.ndarray:
-        """b_0 + M_0 M^-1 (w - b) (b = C nu + G) at states X (B, n_x), wrenches W (B, n_dof):
-        the wrench on the baked vehicle that gives the free acceleration of the vehicle (m, J, rc)
-        (the same expression as :meth:`_vehicle`, evaluated in numpy).
+        """Return b_0 + M_0 M^-1 (w - b) (b = C nu + G) at states X (B, n_x), wrenches W (B, n_dof).
+
+        It is the wrench on the baked vehicle that gives the free acceleration of the vehicle
+        (m, J, rc) (the same expression as :meth:`_vehicle`, evaluated in numpy).
         """
         v = self.sc.vehicle
         M0, C0, G0 = self._rigid_body(X, v.mass, np.asarray(v.inertia_entries[:3], float),
@@ -398,7 +405,7 @@ class WindowPredictor:
         run = self._run_inputs(K)
         Xs, fn_hist, ft = self._step_windows(run)
         self.evaluations += len(K)
-        if run.tilted:
+        if run.R_tilt is not None:
             B, H = Xs.shape[:2]
             Xs = self._rotate_states(Xs.reshape(B * H, -1), np.repeat(run.R_tilt, H, axis=0),
                                      run.surface_point).reshape(B, H, -1)
@@ -458,7 +465,7 @@ class WindowPredictor:
         if self.hold_runs and not (vehicle_on or tilted) and not np.any(K[:, kn.index("pdelay")] > 0):
             blocks = applied.reshape(B, H, ns, -1)
             held_rows = np.all(blocks == blocks[:, :, :1], axis=(0, 2, 3))  # (H,)
-        return _Run(applied=applied, batch=batch, X0=X, mass_scale=per_instance(s_m), tilted=tilted,
+        return _Run(applied=applied, batch=batch, X0=X, mass_scale=per_instance(s_m),
                     R_tilt=np.repeat(Rt, W, axis=0) if tilted else None, surface_point=s_pt,
                     vehicle=(per_instance(vm), per_instance(vJ), per_instance(vr)) if vehicle_on else None,
                     held_rows=held_rows, n_vectors=V)
@@ -504,14 +511,15 @@ class WindowPredictor:
     def _step_wrench(self, run: _Run, X: np.ndarray, s: int) -> np.ndarray:
         """Return the wrench on the baked plant at plant step ``s`` (vehicle and tilt differences added)."""
         Wt = run.applied[:, s]
-        if run.vehicle is None and not run.tilted:
+        if run.vehicle is None and run.R_tilt is None:
             return Wt
-        Xt = self._rotate_states(X, run.R_tilt, run.surface_point) if run.tilted else X  # the true world's state
+        # The true world's state:
+        Xt = self._rotate_states(X, run.R_tilt, run.surface_point) if run.R_tilt is not None else X
         if run.vehicle is not None:
             # The vehicle difference at the true state, applied as a wrench: b_0 +
             # M_0 M^-1 (w - b) is also the wrench of the scaled vehicle divided by s.
             Wt = self._vehicle_wrench(Xt, Wt, *run.vehicle)
-        if run.tilted:
+        if run.R_tilt is not None:
             Wt = Wt + self._gravity_wrench(X) - self._gravity_wrench(Xt)
         return Wt
 
@@ -581,8 +589,9 @@ class WindowPredictor:
         return out
 
     def _batch(self, B: int, contact: dict):
-        """The batched plant with these per-instance contact and geometry arrays: built once and
-        reused (its remembered bases reset, which makes it a fresh batch) while the arrays repeat,
+        """Return the batched plant with these per-instance contact and geometry arrays.
+
+        It is built once and reused (its remembered bases reset, which makes it a fresh batch) while the arrays repeat,
         as they do across the Gauss-Newton batches of an effect fitted alone (building the B
         instances' contact parameters costs about as much as stepping them).
         """
@@ -638,8 +647,9 @@ class WindowPredictor:
 
 
 def closed_loop(log: Log, config: ModelConfig, t_end: float | None = None, backend: str = "compiled"):
-    """Re-simulate the log in closed loop: the configured controller, driven by the logged
-    references, from the logged initial state, through the simulator's blocks.
+    """Re-simulate the log in closed loop, through the simulator's blocks.
+
+    The configured controller is driven by the logged references, from the logged initial state.
 
     The force-production scale and bias of ``config.extra`` act on the wrench the low level
     produces (the simulator has no block for them). ``backend``: ``compiled`` (the compiled
@@ -688,19 +698,21 @@ def closed_loop(log: Log, config: ModelConfig, t_end: float | None = None, backe
     cmd6, est6, reading, info = np.zeros(6), np.zeros(6), np.zeros(sc.geometry.n_wheels), None
     error = None
 
+    @dataclass
     class _Ref:  # what loop.python.record_sample reads of a reference sample
-        pass
+        position: np.ndarray
+        velocity: np.ndarray
+        acceleration: np.ndarray
+        push_force: float
 
     for k in range(n_rows * every):
         tk = k * sc.dt
         if k % every == 0:
             j = k // every
             p, q, v, w = loop.spatial_state(x)
-            ref = _Ref()
-            ref.position = refs["p"][j]
-            ref.velocity = refs["v"][j] if refs["v"] is not None else np.zeros(3)
-            ref.acceleration = refs["a"][j] if refs["a"] is not None else np.zeros(3)
-            ref.push_force = float(ref_fz[j])
+            ref = _Ref(position=refs["p"][j], velocity=refs["v"][j] if refs["v"] is not None else np.zeros(3),
+                       acceleration=refs["a"][j] if refs["a"] is not None else np.zeros(3),
+                       push_force=float(ref_fz[j]))
             meas = Measurements(t=tk, position=p, quaternion=q, velocity=v, omega=w, est_wrench=est6,
                                 pressure=reading, ref_position=ref.position, ref_velocity=ref.velocity,
                                 ref_acceleration=ref.acceleration, ref_quaternion=q_ref,
@@ -727,8 +739,10 @@ def closed_loop(log: Log, config: ModelConfig, t_end: float | None = None, backe
 
 
 def _reference_attitude(log: Log) -> np.ndarray:
-    """The attitude reference: facing the surface (its normal from the metadata, or the mean
-    attitude of the log's in-contact samples when the log has no surface).
+    """Return the attitude reference: facing the surface.
+
+    The surface normal comes from the metadata, or the mean attitude of the log's in-contact
+    samples is taken when the log has no surface.
     """
     from ..vocabulary import quaternion_from_rotation
 

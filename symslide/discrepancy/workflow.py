@@ -77,8 +77,18 @@ from .fit import FitResult, Objective, gauss_newton, window_weights
 from .localize import REGIMES, gap_per_channel, localize, window_regimes
 from .replay import WindowPredictor, measured_channels
 from .results import Effect, UnexplainedChannel, effect_results, summary_text
-from .selection import (CandidateFit, Confirmation, FinalModel, JointFit, NullModel, Problem, Reference, Selection,
-                        Workspace, all_pinned)
+from .selection import (
+    CandidateFit,
+    Confirmation,
+    FinalModel,
+    JointFit,
+    NullModel,
+    Problem,
+    Reference,
+    Selection,
+    Workspace,
+    all_pinned,
+)
 
 __all__ = ["Discrepancy", "Effect", "UnexplainedChannel"]
 
@@ -263,8 +273,10 @@ class Discrepancy:
             n_effective=len(train_s) * len(measured))
 
     def windows(self, log: Log) -> tuple[np.ndarray, np.ndarray]:
-        """Window starts (fitting, held out): non-overlapping, evenly thinned to ``max_windows``,
-        split by time (per contact regime with ``split_by="regime"``); regimes in ``regimes_``.
+        """Return the window starts (fitting, held out).
+
+        Non-overlapping, evenly thinned to ``max_windows``, split by time (per contact regime
+        with ``split_by="regime"``); the regimes go to ``regimes_``.
         """
         T = log.n_samples
         first, last = self.warm, T - self.horizon - 1

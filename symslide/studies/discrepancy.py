@@ -8,20 +8,32 @@ how much of the held-out gap that closes per channel, and what stays unexplained
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from symslide.studies.force_angle import DEFAULT_LOG, load_log, study_command
 
-__all__ = ["NAME", "TITLE", "run"]
+__all__ = ["NAME", "TITLE", "Setup", "QUICK", "FULL", "run"]
 
 NAME = "discrepancy"
 TITLE = "Model gap: where simulation and measurement disagree, and the missing effects"
 
+
+@dataclass(frozen=True)
+class Setup:
+    """A run of the study: the log up to ``t1`` (None: all of it) and the estimator's settings."""
+
+    t1: float | None
+    settings: dict[str, Any]  # keyword arguments of Discrepancy
+
+
 #: Quick mode: the push-and-slide part up to 20 s, 20 windows (12 fit: with fewer, the cluster-robust
 #: CIs of nuisance + effect have almost no degrees of freedom and nothing can be named), one effect,
 #: short fits (< 1 min).
-QUICK = {"t1": 20.0, "kw": dict(max_windows=20, max_effects=1, screen_iterations=1, n_full=1, max_iterations=3)}
-FULL = {"t1": None, "kw": dict(max_windows=60, max_effects=3)}
+QUICK = Setup(t1=20.0, settings={"max_windows": 20, "max_effects": 1, "screen_iterations": 1, "n_full": 1,
+                                  "max_iterations": 3})
+FULL = Setup(t1=None, settings={"max_windows": 60, "max_effects": 3})
 
 
 def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> dict:
@@ -40,9 +52,9 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> 
     out_dir.mkdir(parents=True, exist_ok=True)
     log = load_log(log_path)
     setup = QUICK if quick else FULL
-    if setup["t1"] is not None and log.t[-1] > setup["t1"]:
-        log = log.slice(log.t[0], setup["t1"])
-    d = Discrepancy(**setup["kw"]).fit(log)
+    if setup.t1 is not None and log.t[-1] > setup.t1:
+        log = log.slice(log.t[0], setup.t1)
+    d = Discrepancy(**setup.settings).fit(log)
     res = d.to_dict()
     report = write_report(d, out_dir, quick=quick,
                           extra_note="Quick mode: the log up to 20 s, 20 windows, one effect." if quick else "")
