@@ -1,5 +1,6 @@
-"""symslide: contact dynamics, tip-over analysis and normal-force control for push-and-slide
-aerial robots with non-actuated wheels.
+"""symslide: contact dynamics, tip-over analysis and normal-force control for aerial robots.
+
+For push-and-slide aerial robots with non-actuated wheels.
 
 The front door, ``import symslide as ss``:
 
@@ -11,6 +12,7 @@ The front door, ``import symslide as ss``:
 ``ss.write_log``
 ``ss.force_angle``          the force-angle stability measure (``ss.resultant_wrench``
                             gives its wrench from a log)
+``ss.sliding_friction``     the friction coefficient while sliding, from the FT sensor
 ``ss.Discrepancy``          the model-gap estimator: ``Discrepancy(...).fit(log)``
 ``ss.tune``                 worst-case tuning of k_n, tau_max and the pressure filter
 ``ss.codegen``              the normal-force controller as C99, written to a folder
@@ -39,6 +41,7 @@ if TYPE_CHECKING:  # what the lazy names resolve to, for type checkers and edito
     from . import codegen, data
     from .api import simulate
     from .discrepancy import Discrepancy
+    from .friction import FrictionEstimate, sliding_friction
     from .geometry import EndEffector, GeometryError, four_wheel, planar_two_wheel, preset, three_wheel
     from .io.log import Log, read_log, write_log
     from .loop.python import SimulationResult
@@ -53,6 +56,7 @@ _LAZY = {
     "read_log": (".io.log", "read_log"), "write_log": (".io.log", "write_log"), "Log": (".io.log", "Log"),
     "force_angle": (".stability", "force_angle"), "ForceAngle": (".stability", "ForceAngle"),
     "resultant_wrench": (".stability", "resultant_wrench"),
+    "sliding_friction": (".friction", "sliding_friction"), "FrictionEstimate": (".friction", "FrictionEstimate"),
     "Discrepancy": (".discrepancy", "Discrepancy"), "tune": (".synthesis.tune", "tune"),
     "codegen": (".codegen", None), "data": (".data", None),
     "EndEffector": (".geometry", "EndEffector"), "GeometryError": (".geometry", "GeometryError"),
@@ -61,7 +65,8 @@ _LAZY = {
 }
 
 __all__ = ["load_scenario", "Scenario", "simulate", "SimulationResult", "read_log", "write_log", "Log",
-           "force_angle", "ForceAngle", "resultant_wrench", "Discrepancy", "tune", "codegen", "data",
+           "force_angle", "ForceAngle", "resultant_wrench", "sliding_friction", "FrictionEstimate", "Discrepancy",
+           "tune", "codegen", "data",
            "EndEffector", "GeometryError", "planar_two_wheel", "three_wheel", "four_wheel", "preset",
            "SymslideError", "InputError", "RunError", "PlausibilityWarning"]
 __version__ = "0.1.0"

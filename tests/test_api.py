@@ -26,7 +26,8 @@ def _public_objects():
         "symslide.SimulationResult.to_pandas": ss.SimulationResult.to_pandas,
         "symslide.SimulationResult.plot": ss.SimulationResult.plot,
         "symslide.read_log": ss.read_log, "symslide.write_log": ss.write_log,
-        "symslide.force_angle": ss.force_angle, "symslide.Discrepancy": ss.Discrepancy, "symslide.tune": ss.tune,
+        "symslide.force_angle": ss.force_angle, "symslide.sliding_friction": ss.sliding_friction,
+        "symslide.Discrepancy": ss.Discrepancy, "symslide.tune": ss.tune,
         "symslide.codegen.generate": ss.codegen.generate, "symslide.data.path": ss.data.path,
         "symslide.data.virtual_experiment": ss.data.virtual_experiment,
     }

@@ -49,6 +49,7 @@ LAYERS = {
     "symslide.output": VOCABULARY, "symslide.plausibility": VOCABULARY, "symslide.progress": VOCABULARY,
     "symslide.data": MODEL,
     "symslide.symbolic": MODEL, "symslide.model": MODEL, "symslide.stability": MODEL, "symslide.io": MODEL,
+    "symslide.friction": MODEL,
     "symslide.sim": BLOCKS, "symslide.control": BLOCKS, "symslide.codegen": BLOCKS,
     "symslide.loop": LOOP, "symslide.uncertainty": LOOP,
     "symslide.studies": FRONT, "symslide.synthesis": FRONT, "symslide.discrepancy": FRONT,
