@@ -9,14 +9,13 @@ learned: the augmented configuration is the nominal one with the fitted effects 
 from __future__ import annotations
 
 import copy
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, read_toml
 from ..io.log import Log
 from ..output import atomic_write_text
 
@@ -184,14 +183,7 @@ def load_config(path: str | Path) -> ModelConfig:
             sc = load_scenario(str(path))
             return ModelConfig(copy.deepcopy(sc.raw), sc.source)
         raise DiscrepancyError(f"--model {path}: no such file or scenario preset")
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise DiscrepancyError(f"{path}: not valid TOML: {exc}") from None
-    except UnicodeDecodeError as exc:
-        raise DiscrepancyError(f"{path}: not UTF-8 text (TOML is UTF-8) at byte {exc.start}") from None
-    except IsADirectoryError:
-        raise DiscrepancyError(f"--model {path}: is a folder, expected a TOML file") from None
+    raw = read_toml(path, "model configuration TOML (--model)", DiscrepancyError)
     cfg = ModelConfig(raw, str(path))
     cfg.scenario()  # validates, naming the file and key
     return cfg
