@@ -300,6 +300,20 @@ def test_robustness_study_has_the_issue_shape(tmp_path):
             assert outcome["max_abs_en"] is None or outcome["max_abs_en"] >= 0
     for name in res["figures"]:
         assert (tmp_path / name).stat().st_size > 0
+    # Issue 17's JSON: phase (s50, s50_ci, curve, stiffness_map, theory), the region, the ordering.
+    for case in "abcd":
+        for approach in ("impedance", "impedance_2rd", "normal_force"):
+            row = res["phase"][case][approach]
+            assert {"s50", "s50_ci", "curve", "stiffness_map", "axial", "theory", "decided_by"} <= set(row)
+            assert set(row["theory"]) == {"lateral_torque", "axial", "equilibrium"}
+            assert {c["decided_by"] for c in row["decided_by"].values()} <= {"statics", "dynamics"}
+        assert set(res["ordering"][case]) == {"lateral_torque", "axial", "holds"}
+        assert res["verdicts"][case].startswith(f"Case ({case}).")
+    assert res["paper_table_region"] is None or res["paper_table_region"]
+    assert res["paper_table_blockers"]["closest_points"]
+    assert set(res["paper_level"]["cases"]) == {"a", "b", "c", "d"}
+    assert {"robustness-paper-en.png", "robustness-paper-beta.png", "robustness-paper-recovery.png"} <= set(
+        res["figures"])
 
 
 # --- robustness: the parameter analysis -------------------------------------------------

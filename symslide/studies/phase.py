@@ -14,16 +14,19 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SCALES", "AXIAL_SCALES", "STIFFNESS", "scale_variant", "stiffness_variant", "axial_variant", "seed_runs", "probability",
+__all__ = ["SCALES", "AXIAL_SCALES", "PAPER_AXIAL_SCALE", "STIFFNESS", "scale_variant", "stiffness_variant", "axial_variant", "seed_runs", "probability",
            "phase_curves",
            "stiffness_map",
-           "paper_table_region", "phase_figure"]
+           "paper_table_region", "paper_table_blockers", "THEORY_STYLE", "phase_figure"]
 
 #: The log grid of the uncertainty scale before refinement.
 SCALES = (0.5, 1.0, 2.0, 4.0, 8.0)
 #: The axial error's scales: the virtual experiment's axial error is about a quarter of the push,
 #: the paper's about all of it (x4).
 AXIAL_SCALES = (0.5, 1.0, 2.0, 4.0, 8.0)
+#: The paper-level point on the axial axis: the identified axial error (about a quarter of the
+#: push) times 4, about the whole push as the paper reports it.
+PAPER_AXIAL_SCALE = 4.0
 #: Contact stiffness of the map (N/m; "rigid": the rigid contact mode).
 STIFFNESS = (1e3, 1e4, 1e5, "rigid")
 
@@ -173,28 +176,117 @@ def paper_table_region(smap: dict, paper: dict) -> list[dict]:
     return region
 
 
-def phase_figure(curves: dict, path, colors: dict, labels: dict, paper: dict, axial: dict | None = None) -> str:
+def paper_table_blockers(smap: dict, paper: dict) -> dict:
+    """Why the paper's table holds nowhere on the map: the points with the fewest mismatched cells
+    and those cells, each with its P(failure) there and the paper's outcome.
+    """
+    first = next(iter(next(iter(smap.values())).values()))
+    points = []
+    for i, k in enumerate(first["stiffness"]):
+        for j, s in enumerate(first["s"]):
+            wrong = [{"cell": f"{c}/{a}", "p_failure": smap[c][a]["p"][i][j], "paper": "tips" if paper[a][c] else "holds"}
+                     for c in smap for a in smap[c] if (smap[c][a]["p"][i][j] > 0.5) != paper[a][c]]
+            points.append({"stiffness": k, "s": s, "mismatched": wrong})
+    fewest = min(len(p["mismatched"]) for p in points)
+    return {"fewest_mismatched": fewest, "closest_points": [p for p in points if len(p["mismatched"]) == fewest]}
+
+
+#: The tick marks of the scale axes (the drawn range 0.2-25 shows static onsets beyond the grid).
+SCALE_TICKS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
+#: How each static boundary is drawn over the measured curves: (line style, marker, label).
+THEORY_STYLE = {"quasi_static": ("--", None, "quasi-static (rolling contact, $\\delta_F$)"),
+                "support": (None, "v", "support holds $f_x$ ($f_x h$ vs. $r_d$, $\\delta_F$)"),
+                "force_angle": (None, "x", "force angle $\\alpha = 0$")}
+
+
+def phase_figure(curves: dict, path, colors: dict, labels: dict, paper: dict, axial: dict | None = None,
+                 theory: dict | None = None, stiffness_theory: dict | None = None, region=None) -> str:
     """P(failure) against s per case, one curve per approach; the 1/2 line, the virtual
     experiment's point (s = 1) and each approach's s50; with ``axial``, a second row against the
-    axial error's scale (the paper-level point, axial error about the push, at 4).
+    axial error's scale (the paper-level point, axial error about the push, at 4); with ``theory``
+    (:func:`symslide.studies.statics.theory_boundaries`) the static onsets over both; with
+    ``stiffness_theory`` a last row: each approach's measured boundary (s50) in the (contact
+    stiffness, s) plane from the curves' ``stiffness_map`` against its quasi-static onset, the
+    points where the whole paper table holds (``region``) shaded.
     """
     import matplotlib.pyplot as plt
 
     from ..output import save_figure
 
     cases = list(curves)
-    rows = [(curves, "uncertainty scale s (lateral, torque)")] + ([(axial, "axial error scale")] if axial else [])
-    fig, grid = plt.subplots(len(rows), len(cases), figsize=(3.2 * len(cases), 3.0 * len(rows)), sharey=True,
-                             squeeze=False)
-    for r, (data, xlabel) in enumerate(rows):
-        _phase_row(grid[r], data, cases, colors, labels, paper, xlabel, paper_point=4.0 if r == 1 else None)
-    grid[0][0].legend(fontsize=7, loc="upper left")
-    fig.suptitle("Failure probability against the uncertainty's scale (dashed: the virtual experiment, 1; "
-                 "dash-dot: the paper's axial level; dotted: s50)", fontsize=10)
+    rows = [(curves, "uncertainty scale s (lateral, torque)", "lateral_torque")]
+    rows += [(axial, "axial error scale", "axial")] if axial else []
+    n_rows = len(rows) + (1 if stiffness_theory else 0)
+    fig, grid = plt.subplots(n_rows, len(cases), figsize=(3.2 * len(cases), 3.0 * n_rows), squeeze=False)
+    for r, (data, xlabel, axis) in enumerate(rows):
+        _phase_row(grid[r], data, cases, colors, labels, paper, xlabel, paper_point=PAPER_AXIAL_SCALE if r == 1 else None)
+        if theory:
+            _theory_marks(grid[r], theory, cases, colors, axis)
+    if stiffness_theory:
+        _stiffness_row(grid[-1], curves, stiffness_theory, cases, colors, region or [])
+    handles, names = grid[0][0].get_legend_handles_labels()
+    if theory:
+        from matplotlib.lines import Line2D
+
+        handles += [Line2D([], [], color="0.3", ls=ls or "none", marker=marker, lw=1.6) for ls, marker, _ in
+                    THEORY_STYLE.values()]
+        names += [label for _, _, label in THEORY_STYLE.values()]
+    grid[0][0].legend(handles, names, fontsize=6, loc="upper left")
+    fig.suptitle("Failure probability against the uncertainty's scale. Dashed black: the virtual experiment (1); "
+                 "dash-dot: the paper's axial level; dotted: s50;\ncoloured dashes: quasi-static onsets; "
+                 "triangles: the support holds f_x; crosses: force angle 0; last row: boundaries over the "
+                 "contact stiffness", fontsize=9)
     fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)
     return path.name
+
+
+def _theory_marks(axes, theory: dict, cases, colors: dict, axis: str) -> None:
+    """The static onsets of each approach over one row of curves (clipped to the drawn range)."""
+    for ax, case in zip(axes, cases):
+        lo, hi = ax.get_xlim()
+        for a, entry in theory[case].items():
+            for name, (ls, marker, _) in THEORY_STYLE.items():
+                onset = entry[axis][name]
+                if onset["s"] is None or not lo <= onset["s"] <= hi:
+                    continue
+                if ls:
+                    ax.axvline(onset["s"], color=colors[a], ls=ls, lw=1.6, alpha=0.7)
+                else:
+                    ax.plot([onset["s"]], [1.04], marker=marker, color=colors[a], ms=6, ls="none", clip_on=False)
+        ax.set_xlim(lo, hi)
+
+
+def _stiffness_row(axes, curves: dict, stiffness_theory: dict, cases, colors: dict, region: list) -> None:
+    """Measured s50 (solid, from the stiffness map) and quasi-static onset (dashed) against stiffness."""
+    for ax, case in zip(axes, cases):
+        for a, row in curves[case].items():
+            smap = row["stiffness_map"]
+            x = np.arange(len(smap["stiffness"]))
+            s50 = [_s50([[s, p] for s, p in zip(smap["s"], ps)])[0] for ps in smap["p"]]
+            ax.plot(x, [np.nan if v is None else v for v in s50], "o-", color=colors[a], ms=4)
+            above = [i for i, (v, ps) in enumerate(zip(s50, smap["p"])) if v is None and ps[-1] < 0.5]
+            ax.plot(above, [smap["s"][-1]] * len(above), "^", color=colors[a], ms=7, ls="none")
+            below = [i for i, (v, ps) in enumerate(zip(s50, smap["p"])) if v is None and ps[0] >= 0.5]
+            ax.plot(below, [smap["s"][0]] * len(below), "v", color=colors[a], ms=7, ls="none")
+            static = [o["s"] for o in stiffness_theory[case][a]["onset"]]
+            ax.plot(x, [np.nan if v is None else v for v in static], "--", color=colors[a], lw=1.6, alpha=0.7)
+        names = ["rigid" if k == "rigid" else f"{k:.0e}" for k in curves[case][next(iter(curves[case]))]["stiffness_map"]
+                 ["stiffness"]]
+        stiff = list(curves[case][next(iter(curves[case]))]["stiffness_map"]["stiffness"])
+        for point in region:
+            ax.plot([stiff.index(point["stiffness"])], [point["s"]], "s", color="0.6", ms=12, alpha=0.4)
+        ax.plot([stiff.index(1e3) if 1e3 in stiff else 0], [1.0], "k*", ms=9)
+        ax.set_yscale("log")
+        ax.set_ylim(0.2, 25)
+        ax.set_yticks(SCALE_TICKS, [f"{t:g}" for t in SCALE_TICKS])
+        ax.minorticks_off()
+        ax.set_xticks(range(len(names)), names, fontsize=7)
+        ax.set_xlabel("contact stiffness [N/m]")
+        ax.set_title(f"({case}) s50 (solid; ^ v beyond the map) vs. statics (dashed)", fontsize=7)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("uncertainty scale s")
 
 
 def _phase_row(axes, curves, cases, colors, labels, paper, xlabel, paper_point=None) -> None:
@@ -207,12 +299,14 @@ def _phase_row(axes, curves, cases, colors, labels, paper, xlabel, paper_point=N
         ax.axhline(0.5, color="0.5", lw=0.8)
         ax.axvline(1.0, color="k", lw=1, ls="--")
         ax.set_xscale("log")
-        ax.set_xticks([0.5, 1, 2, 4, 8], ["0.5", "1", "2", "4", "8"])
+        ax.set_xlim(0.2, 25)
+        ax.set_xticks(SCALE_TICKS, [f"{t:g}" for t in SCALE_TICKS])
         ax.minorticks_off()
         if paper_point is not None:
             ax.axvline(paper_point, color="k", lw=1, ls="-.")
         tips = [labels[a] for a in curves[case] if paper[a][case]]
         ax.set_title(f"case ({case}); paper tips: " + (", ".join(tips) if tips else "none"), fontsize=8)
         ax.set_xlabel(xlabel)
+        ax.set_ylim(-0.05, 1.1)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("P(tip-over or unstable)")

@@ -8,9 +8,12 @@ import numpy as np
 
 from ..output import save_figure
 from ..sim.scenario import load_scenario
+from .paper_style import paper_level_runs, paper_level_summary, recovery_figure, traces_figure
 from .phase import (
     AXIAL_SCALES,
+    PAPER_AXIAL_SCALE,
     axial_variant,
+    paper_table_blockers,
     paper_table_region,
     phase_curves,
     phase_figure,
@@ -20,6 +23,8 @@ from .phase import (
     stiffness_variant,
 )
 from .simruns import Run, RunResult, quick_version, run_batch
+from .statics import stiffness_boundaries, theory_boundaries
+from .verdicts import case_verdicts, decisions, explain_blockers, ordering
 
 __all__ = ["ROBUSTNESS", "RECOVERY", "THREE_WHEEL", "robustness", "recovery", "three_wheel",
            "PAPER_OUTCOMES", "APPROACHES", "parameter_analysis", "summarize_analysis", "analysis_runs",
@@ -524,74 +529,9 @@ def probabilities_figure(probs: dict, path: Path) -> str:
     return path.name
 
 
-def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = False,
-               uncertainty: dict | None = None, analysis_grid=None, workers: int | None = None) -> dict:
-    """Cases (a)-(d) with impedance at r_d, impedance at 2 r_d and normal-force control at r_d,
-    and the parameter analysis (``analysis_grid``: see :func:`parameter_analysis`).
-    """
-    runs = []
-    for case in CASES:
-        sc = _scenario(f"paper-{case}", quick, uncertainty)
-        wide = sc.replace(geometry={"wheel_distance": 2 * sc.geometry.wheel_distance})
-        runs += [Run(f"{case}/impedance", sc, "impedance"), Run(f"{case}/impedance_2rd", wide, "impedance"),
-                 Run(f"{case}/normal_force", sc, "normal-force")]
-    # The same cases in the MuJoCo peer plant (full runs only: it doubles the work).
-    peer = not quick and _peer_available()
-    if peer:
-        runs += [Run(f"mujoco/{r.label}", r.scenario, r.controller, plant="mujoco")
-                 for r in runs if r.label[0] in CASES]
-    res = run_batch(runs, workers=workers)
-    cases = {c: {a: _outcome(res[f"{c}/{a}"]) for a in APPROACHES} for c in CASES}
-    # The same cells over seeds: a single run's verdict can be a coin flip.
-    seeds = 20 if quick else 50
-    cells = {(r.label[0], r.label[2:]): (r.scenario, r.controller)
-             for r in runs if r.label[0] in CASES and r.plant == "symslide"}
-    probs = outcome_probabilities(cells, seeds)
-    # Where the table holds and where it breaks: P(tip-over) against the uncertainty scale, and
-    # over (contact stiffness, scale) (issue 17's maps).
-    zeta = damping_ratio(load_scenario("paper-a"))
-    phase = phase_curves(cells, seeds, refine=2 if quick else 3)
-    axial = phase_curves(cells, seeds, refine=2 if quick else 3, variant=axial_variant, scales=AXIAL_SCALES)
-    smap = stiffness_map(cells, 10 if quick else 20, zeta=zeta)
-    for c in CASES:
-        for a in APPROACHES:
-            phase[c][a]["stiffness_map"] = smap[c][a]
-            phase[c][a]["axial"] = axial[c][a]
-    region = paper_table_region(smap, PAPER_OUTCOMES)
-    peer_cases = ({c: {a: _outcome(res[f"mujoco/{c}/{a}"]) for a in APPROACHES} for c in CASES}
-                  if peer else "skipped (quick run or mujoco not installed)")
-    # Which parameter decides the table: contact stiffness, friction and the uncertainty level,
-    # one at a time (the uncertainty-scale sweep of case (d) is part of it).
-    pa = parameter_analysis(out_dir, cases, quick=quick, uncertainty=uncertainty, grid=analysis_grid,
-                            workers=workers)
-    scales = pa["parameters"].get("uncertainty_scale", {"levels": {"1": {"cases": cases}}})["levels"]
-    sweep = {k: lv["cases"]["d"] for k, lv in scales.items() if "d" in lv["cases"]}
-    first_tip = {a: next((float(k) for k, row in sweep.items() if row[a]["tipover"] or row[a]["unstable"]), None)
-                 for a in APPROACHES}
-    agreement = {c: {a: cases[c][a]["tipover"] == PAPER_OUTCOMES[a][c] for a in APPROACHES} for c in CASES}
-    e_rows = [(f"case ({c})", [(LABELS[a], res[f"{c}/{a}"].t, res[f"{c}/{a}"].e_n[:, 0], COLORS[a]) for a in APPROACHES])
-              for c in CASES]
-    b_rows = [(f"case ({c})", [(LABELS[a], res[f"{c}/{a}"].t, res[f"{c}/{a}"].beta, COLORS[a]) for a in APPROACHES])
-              for c in CASES]
-    figures = [_figure(e_rows, out_dir / "robustness-en.png", "$e_n$ [N]", "Force difference error $e_n = f_{n1} - f_{n2}$"),
-               _figure(b_rows, out_dir / "robustness-beta.png", r"$\beta$", "Contact condition (true normal forces)", step=True),
-               analysis_figure(pa, out_dir / "robustness-parameters.png"),
-               probabilities_figure(probs, out_dir / "robustness-probabilities.png"),
-               phase_figure(phase, out_dir / "robustness-phase.png", COLORS, LABELS, PAPER_OUTCOMES, axial)]
-    matches = sum(v for row in agreement.values() for v in row.values())
-    if peer:
-        same = {c: {a: cases[c][a]["tipover"] == peer_cases[c][a]["tipover"] for a in APPROACHES} for c in CASES}
-    else:
-        same = None
-    return {"cases": cases, "mujoco_cases": peer_cases, "plants_agree_on_tipover": same,
-            "paper_tipover": PAPER_OUTCOMES, "agrees_with_paper": agreement,
-            "probabilities": probs, "phase": phase, "paper_table_region": region,
-            "uncertainty_scale_sweep_case_d": sweep, "first_failing_uncertainty_scale_case_d": first_tip,
-            "parameter_analysis": pa,
-            "agreement_count": f"{matches} of {len(CASES) * len(APPROACHES)}",
-            "uncertainty": uncertainty or load_scenario("paper-a").uncertainty or {"source": "none"},
-            "figures": figures, "command": _command("robustness", out_dir, quick),
-            "notes": [f"phase: per case and approach, P(failure: tip-over or unstable) over {seeds} seeds (p_tipover and "
+def _robustness_notes(seeds: int, zeta: float, quick: bool) -> list[str]:
+    """What the robustness study's keys mean (the page's notes)."""
+    return [f"phase: per case and approach, P(failure: tip-over or unstable) over {seeds} seeds (p_tipover and "
                       "p_unstable apart) against the uncertainty scale s "
                       "(lateral and torque axes; grid 0.5-8 refined by bisection in log s at P = 1/2: curve, s50, "
                       "s50_ci from the grid points' 95 % Wilson intervals) and stiffness_map over (contact stiffness "
@@ -614,7 +554,138 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
                       "rigid contact mode), friction mu (rolling and lateral) and the uncertainty scale, each "
                       "varied alone from the presets, all three approaches, through the campaign machinery "
                       "(compiled plant); matches: failed (tip-over or unstable) exactly where the paper reports "
-                      "a tip-over; figure robustness-parameters.png"]}
+                      "a tip-over; figure robustness-parameters.png"] + [
+        "theory (phase[case][approach].theory): static onsets of the derived planar model per axis "
+        "(symslide.studies.statics): quasi_static (the contact carries rolling friction, criterion "
+        "min f_n >= delta_F), support (the contact holds the whole lateral force: f_x h against the support), "
+        "force_angle (the same wrench, force-angle measure alpha = 0); the controller's torque from the "
+        "derived law (normal-force: e_n = -tau / (r_d + k_n), saturated), the axial error uncompensated; "
+        "equilibrium: the worst static |e_n| at the identified level against its bound f_z - 2 delta_F",
+        "decided_by: statics when the quasi-static onset lies within the measured s50 interval widened by "
+        "x1.5, otherwise dynamics (earlier: the loop fails before statics; later: inertia and the compliant "
+        "contact ride through the static violation)",
+        "ordering: per case and axis, whether normal-force control's measured onset lies above both impedance "
+        "variants' (above: s50 against s50; separated: the intervals do not overlap); failures name the "
+        "cell and the physics; verdicts: the same as text per case",
+        "paper_table_blockers: the map points closest to the paper's table (fewest mismatched cells), each "
+        "mismatched cell with whether statics fails there too (physics: statics when statics agrees with "
+        "the measured outcome)",
+        f"paper_level: single runs at the paper-level point (axial error x{PAPER_AXIAL_SCALE:g}): the twelve cells, "
+        "the recovery from 0/10/20 deg and the three-wheel approach; figures robustness-paper-*.png"]
+
+
+def _phase_study(cells: dict, seeds: int, quick: bool) -> dict:
+    """Issue 17's maps, the static boundaries over them, the ordering claim and the verdicts.
+
+    P(failure) against the uncertainty scale and the axial error's scale, and over (contact
+    stiffness, scale); the static onsets of :mod:`.statics` per cell and per stiffness; which
+    physics decides each cell (:mod:`.verdicts`).
+    """
+    zeta = damping_ratio(load_scenario("paper-a"))
+    phase = phase_curves(cells, seeds, refine=2 if quick else 3)
+    axial = phase_curves(cells, seeds, refine=2 if quick else 3, variant=axial_variant, scales=AXIAL_SCALES)
+    smap = stiffness_map(cells, 10 if quick else 20, zeta=zeta)
+    theory = theory_boundaries(cells)
+    stiff_theory = stiffness_boundaries(cells, zeta)
+    for c in CASES:
+        for a in APPROACHES:
+            phase[c][a]["stiffness_map"] = {**smap[c][a], "static_onset": stiff_theory[c][a]["onset"]}
+            phase[c][a]["axial"] = axial[c][a]
+            phase[c][a]["theory"] = theory[c][a]
+    cells_decided = decisions(phase, theory)
+    for c in CASES:
+        for a in APPROACHES:
+            phase[c][a]["decided_by"] = cells_decided[c][a]
+    region = paper_table_region(smap, PAPER_OUTCOMES)
+    order = ordering(phase, theory)
+    return {"phase": phase, "axial": axial, "theory": theory, "stiffness_theory": stiff_theory, "region": region,
+            "blockers": explain_blockers(paper_table_blockers(smap, PAPER_OUTCOMES), stiff_theory),
+            "ordering": order, "verdicts": case_verdicts(phase, theory, order, PAPER_OUTCOMES, region),
+            "zeta": zeta}
+
+
+def _case_runs(quick: bool, uncertainty: dict | None) -> list[Run]:
+    """The twelve cells (case, approach) of the paper's table as runs labelled ``<case>/<approach>``."""
+    runs = []
+    for case in CASES:
+        sc = _scenario(f"paper-{case}", quick, uncertainty)
+        wide = sc.replace(geometry={"wheel_distance": 2 * sc.geometry.wheel_distance})
+        runs += [Run(f"{case}/impedance", sc, "impedance"), Run(f"{case}/impedance_2rd", wide, "impedance"),
+                 Run(f"{case}/normal_force", sc, "normal-force")]
+    return runs
+
+
+def _paper_style(out_dir: Path, res: dict, cells: dict) -> tuple[dict, list[str]]:
+    """The paper-style figures (:mod:`.paper_style`) from the batch's runs, and their summary."""
+    from .statics import planar_statics
+
+    axial_error = float(np.mean(planar_statics(*cells[("a", "normal_force")]).f_z_unc))
+    summary = paper_level_summary(res, cells, axial_error)
+    figures = [traces_figure(res, res, cells, out_dir / "robustness-paper-en.png", "e_n", COLORS, LABELS),
+               traces_figure(res, res, cells, out_dir / "robustness-paper-beta.png", "beta", COLORS, LABELS),
+               recovery_figure(res, out_dir / "robustness-paper-recovery.png")]
+    return summary, figures
+
+
+def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = False,
+               uncertainty: dict | None = None, analysis_grid=None, workers: int | None = None) -> dict:
+    """Cases (a)-(d) with impedance at r_d, impedance at 2 r_d and normal-force control at r_d,
+    and the parameter analysis (``analysis_grid``: see :func:`parameter_analysis`).
+    """
+    runs = _case_runs(quick, uncertainty)
+    cells = {(r.label[0], r.label[2:]): (r.scenario, r.controller) for r in runs}
+    # The same cases in the MuJoCo peer plant (full runs only: it doubles the work).
+    peer = not quick and _peer_available()
+    if peer:
+        runs += [Run(f"mujoco/{r.label}", r.scenario, r.controller, plant="mujoco") for r in list(runs)]
+    runs += paper_level_runs(cells, lambda name: _scenario(name, quick, uncertainty))
+    res = run_batch(runs, workers=workers)
+    cases = {c: {a: _outcome(res[f"{c}/{a}"]) for a in APPROACHES} for c in CASES}
+    # The same cells over seeds: a single run's verdict can be a coin flip.
+    seeds = 20 if quick else 50
+    probs = outcome_probabilities(cells, seeds)
+    # Where the table holds and where it breaks, and which physics decides (issue 17).
+    study = _phase_study(cells, seeds, quick)
+    phase, region = study["phase"], study["region"]
+    paper_level, paper_figures = _paper_style(out_dir, res, cells)
+    peer_cases = ({c: {a: _outcome(res[f"mujoco/{c}/{a}"]) for a in APPROACHES} for c in CASES}
+                  if peer else "skipped (quick run or mujoco not installed)")
+    # Which parameter decides the table: contact stiffness, friction and the uncertainty level,
+    # one at a time (the uncertainty-scale sweep of case (d) is part of it).
+    pa = parameter_analysis(out_dir, cases, quick=quick, uncertainty=uncertainty, grid=analysis_grid,
+                            workers=workers)
+    scales = pa["parameters"].get("uncertainty_scale", {"levels": {"1": {"cases": cases}}})["levels"]
+    sweep = {k: lv["cases"]["d"] for k, lv in scales.items() if "d" in lv["cases"]}
+    first_tip = {a: next((float(k) for k, row in sweep.items() if row[a]["tipover"] or row[a]["unstable"]), None)
+                 for a in APPROACHES}
+    agreement = {c: {a: cases[c][a]["tipover"] == PAPER_OUTCOMES[a][c] for a in APPROACHES} for c in CASES}
+    e_rows = [(f"case ({c})", [(LABELS[a], res[f"{c}/{a}"].t, res[f"{c}/{a}"].e_n[:, 0], COLORS[a]) for a in APPROACHES])
+              for c in CASES]
+    b_rows = [(f"case ({c})", [(LABELS[a], res[f"{c}/{a}"].t, res[f"{c}/{a}"].beta, COLORS[a]) for a in APPROACHES])
+              for c in CASES]
+    figures = [_figure(e_rows, out_dir / "robustness-en.png", "$e_n$ [N]", "Force difference error $e_n = f_{n1} - f_{n2}$"),
+               _figure(b_rows, out_dir / "robustness-beta.png", r"$\beta$", "Contact condition (true normal forces)", step=True),
+               analysis_figure(pa, out_dir / "robustness-parameters.png"),
+               probabilities_figure(probs, out_dir / "robustness-probabilities.png"),
+               phase_figure(phase, out_dir / "robustness-phase.png", COLORS, LABELS, PAPER_OUTCOMES, study["axial"],
+                            theory=study["theory"], stiffness_theory=study["stiffness_theory"], region=region),
+               *paper_figures]
+    matches = sum(v for row in agreement.values() for v in row.values())
+    if peer:
+        same = {c: {a: cases[c][a]["tipover"] == peer_cases[c][a]["tipover"] for a in APPROACHES} for c in CASES}
+    else:
+        same = None
+    return {"cases": cases, "mujoco_cases": peer_cases, "plants_agree_on_tipover": same,
+            "paper_tipover": PAPER_OUTCOMES, "agrees_with_paper": agreement,
+            "probabilities": probs, "phase": phase, "paper_table_region": region or None,
+            "paper_table_blockers": study["blockers"], "ordering": study["ordering"], "verdicts": study["verdicts"],
+            "paper_level": paper_level,
+            "uncertainty_scale_sweep_case_d": sweep, "first_failing_uncertainty_scale_case_d": first_tip,
+            "parameter_analysis": pa,
+            "agreement_count": f"{matches} of {len(CASES) * len(APPROACHES)}",
+            "uncertainty": uncertainty or load_scenario("paper-a").uncertainty or {"source": "none"},
+            "figures": figures, "command": _command("robustness", out_dir, quick),
+            "notes": [*study["verdicts"].values(), *_robustness_notes(seeds, study["zeta"], quick)]}
 
 
 def recovery(out_dir: Path, *, log_path: Path | None = None, quick: bool = False,
