@@ -127,9 +127,10 @@ def force_angle_samples_per_s(args) -> list[Result]:
 
 # --- sim_steps_per_s_3wheel, sim_batched_steps_per_s ------------------------------------------
 def _sim_scenario():
-    """The ceiling-push-3wheel scenario's plant (3 wheels, compliant 1e3 N/m, 40 N s/m, mu 0.05,
-    dt 1e-3), resting on the ceiling, and its pushing wrench: gravity compensated plus 10 N
-    along z_B.
+    """Return the ceiling-push-3wheel plant resting on the ceiling, and its pushing wrench.
+
+    The plant: 3 wheels, compliant 1e3 N/m, 40 N s/m, mu 0.05, dt 1e-3; the wrench: gravity
+    compensated plus 10 N along z_B.
     """
     from symslide.sim.scenario import load_scenario
 
@@ -146,9 +147,11 @@ def _push_wrench(plant, x) -> np.ndarray:
 
 
 def _mujoco_raw_rate(sc, x0, wrench, n_steps, repeats, reference_z):
-    """MuJoCo's own step on the same model and time step: raw ``mujoco.mj_step`` in a loop with
-    ``xfrc_applied`` set every step. The model is symslide.sim.mujoco_peer.MujocoPlant's (contact
-    matched to the compliant law) when it is there, else a minimal one built here.
+    """Time MuJoCo's own step on the same model and time step.
+
+    Raw ``mujoco.mj_step`` in a loop with ``xfrc_applied`` set every step. The model is
+    symslide.sim.mujoco_peer.MujocoPlant's (contact matched to the compliant law) when it is
+    there, else a minimal one built here.
     """
     import mujoco
 
@@ -217,7 +220,7 @@ def _minimal_mujoco(sc, x0, wrench):
 
 @benchmark("sim_3wheel")
 def sim_steps_per_s_3wheel(args) -> list[Result]:
-    """The compiled 3-wheel plant on the ceiling-push scenario against MuJoCo on the same model."""
+    """Return the compiled 3-wheel plant on the ceiling-push scenario against MuJoCo on the same model."""
     from symslide.sim.compiled_plant import CompiledSpatialPlant
     from symslide.sim.plant import SpatialPlant
 
@@ -286,8 +289,10 @@ def _allow_cores(n: int) -> set[int]:
 
 @benchmark("sim_batched")
 def sim_batched_steps_per_s(args) -> list[Result]:
-    """A Monte Carlo batch of the 3-wheel plant (contact stiffness, damping, friction and push per
-    vehicle) stepped by BatchedPlant on 2 threads, against the single-run compiled stepper.
+    """Time a Monte Carlo batch of the 3-wheel plant stepped by BatchedPlant on 2 threads.
+
+    Contact stiffness, damping, friction and push vary per vehicle; the peer is the single-run
+    compiled stepper.
     """
     from symslide.sim.compiled_plant import BatchedPlant, CompiledSpatialPlant
 
@@ -378,10 +383,12 @@ def sim_batched_steps_per_s(args) -> list[Result]:
 
 
 def _mc_vehicles(base, B: int):
-    """The sim_batched benchmarks' Monte Carlo vehicles: per-vehicle contact fields (for
-    BatchedPlant.from_arrays), the start states (B, 13) and the wrenches (B, 6). DESIGN.md's
-    ranges: stiffness 1e3-1e5 N/m per wheel, damping ratio 0.1-1, mu 0.04-0.1; a 7-13 N push
-    and +-0.2 N lateral, below the friction limit (pushing, not sliding).
+    """Return the sim_batched benchmarks' Monte Carlo vehicles.
+
+    Per-vehicle contact fields (for BatchedPlant.from_arrays), the start states (B, 13) and the
+    wrenches (B, 6). DESIGN.md's ranges: stiffness 1e3-1e5 N/m per wheel, damping ratio 0.1-1,
+    mu 0.04-0.1; a 7-13 N push and +-0.2 N lateral, below the friction limit (pushing, not
+    sliding).
     """
     sc = _sim_scenario()
     rng = np.random.default_rng(0)
@@ -433,8 +440,9 @@ int main(int argc, char **argv) {  /* lib X W P B nx ndof np nmem nout steps avx
 
 @benchmark("sim_batched_instructions")
 def sim_batched_instructions(args) -> list[Result]:
-    """Instructions per plant step of the sim_batched benchmark's Monte Carlo batch (callgrind,
-    load-independent): the compiled library driven from C, one ss_batch call per plant step for
+    """Count instructions per plant step of the sim_batched benchmark's Monte Carlo batch.
+
+    Callgrind, load-independent: the compiled library driven from C, one ss_batch call per plant step for
     all B vehicles, one thread; counted inside ss_batch only.
     """
     import shutil
@@ -475,7 +483,8 @@ def sim_batched_instructions(args) -> list[Result]:
     for k in range(n_steps):
         X, _ = batch.step(X, W, k)
     if batch.stats["lemke"] != lemke:
-        raise RuntimeError(f"the driver's run differs from BatchedPlant.step: {lemke} vs {batch.stats['lemke']} Lemke calls")
+        raise RuntimeError(f"the driver's run differs from BatchedPlant.step: {lemke} vs "
+                           f"{batch.stats['lemke']} Lemke calls")
     per_step = instructions / (B * n_steps)
     _notes["sim_batched_instructions_steps"] = B * n_steps
     _notes["sim_batched_instructions_lemke_fraction"] = lemke / (B * n_steps)
@@ -491,8 +500,9 @@ def _closed_loop_scenario(seed: int = 0):
 
 
 def _mujoco_rollout_rate(sc, B: int, n_steps: int, threads: int, repeats: int) -> tuple[float, str]:
-    """mujoco.rollout stepping the matched 3-wheel model open loop (the pushing wrench as
-    xfrc_applied), B rollouts of n_steps on ``threads`` MjData.
+    """Time mujoco.rollout stepping the matched 3-wheel model open loop.
+
+    The pushing wrench as xfrc_applied; B rollouts of n_steps on ``threads`` MjData.
     """
     import mujoco
     from mujoco import rollout
@@ -525,9 +535,11 @@ def _mujoco_rollout_rate(sc, B: int, n_steps: int, threads: int, repeats: int) -
 
 @benchmark("closed_loop")
 def closed_loop_steps_per_s(args) -> list[Result]:
-    """The compiled closed loop (plant, low level, sensors, observer, generated C controller),
-    batched on 2 threads, on ceiling-push-3wheel with the identified uncertainty and 10 % pressure
-    noise; peers in the same run: the Python closed loop and mujoco.rollout on the same model.
+    """Time the compiled closed loop batched on 2 threads.
+
+    The loop: plant, low level, sensors, observer, generated C controller, on
+    ceiling-push-3wheel with the identified uncertainty and 10 % pressure noise; peers in the
+    same run: the Python closed loop and mujoco.rollout on the same model.
     """
     from symslide.loop import CompiledLoop
     from symslide.loop.python import simulate
@@ -559,17 +571,20 @@ def closed_loop_steps_per_s(args) -> list[Result]:
     return [
         Result("closed_loop_steps_per_s", rate, "steps/s", "the Python closed loop (loop.python.simulate)", rate_py,
                rate / rate_py, ">= 1e6 plant steps/s, 2 cores, batched"),
-        Result("closed_loop_vs_mujoco_rollout", rate / peer_rate if peer_rate else float("nan"), "x", peer, peer_rate,
-               rate / peer_rate if peer_rate else None, ">= 1 (our loop with controller and sensors vs MuJoCo's plant)"),
-        Result("closed_loop_steps_per_s_with_logs", rate_logs, "steps/s", "the Python closed loop (loop.python.simulate)",
-               rate_py, rate_logs / rate_py, None),
+        Result("closed_loop_vs_mujoco_rollout", rate / peer_rate if peer_rate else float("nan"), "x", peer,
+               peer_rate, rate / peer_rate if peer_rate else None,
+               ">= 1 (our loop with controller and sensors vs MuJoCo's plant)"),
+        Result("closed_loop_steps_per_s_with_logs", rate_logs, "steps/s",
+               "the Python closed loop (loop.python.simulate)", rate_py, rate_logs / rate_py, None),
     ]
 
 
 @benchmark("monte_carlo")
 def monte_carlo_seconds_1000(args) -> list[Result]:
-    """1000 certificate samples of 10 s each (the tune command's Monte Carlo: sampled models of the
-    identified sets, the paper's k_n = 0.5), end to end from sampling to verdicts, compiled loop.
+    """Time 1000 certificate samples of 10 s each, end to end from sampling to verdicts.
+
+    The tune command's Monte Carlo on the compiled loop: sampled models of the identified sets,
+    the paper's k_n = 0.5.
     """
     from symslide.synthesis.certify import MonteCarlo
     from symslide.synthesis.sets import UncertaintySets
@@ -593,9 +608,11 @@ def monte_carlo_seconds_1000(args) -> list[Result]:
 
 @benchmark("controller")
 def controller_cost(args) -> list[Result]:
-    """The generated C controller (symslide codegen): callgrind instructions per step, and time per
-    step against the Python reference block, on measurements recorded in the paper-3wheel closed
-    loop (approach, touchdown, push: every mode). Checked against the Python block first.
+    """Measure the generated C controller (symslide codegen) per step.
+
+    Callgrind instructions per step, and time per step against the Python reference block, on
+    measurements recorded in the paper-3wheel closed loop (approach, touchdown, push: every
+    mode). Checked against the Python block first.
     """
     from symslide.codegen import cost, layout
     from symslide.codegen.bindings import load_library
@@ -637,8 +654,10 @@ def controller_cost(args) -> list[Result]:
 # --- synthesis_seconds_3wheel -------------------------------------------------------------------
 @benchmark("synthesis")
 def synthesis_seconds(args) -> list[Result]:
-    """`symslide tune`'s synthesis (no Monte Carlo): 1000 sampled models of the identified sets, 3 wheels,
-    both pressure-filter candidates, sequential re-linearization; wall time of RobustTuner.fit.
+    """Time `symslide tune`'s synthesis (no Monte Carlo): the wall time of RobustTuner.fit.
+
+    1000 sampled models of the identified sets, 3 wheels, both pressure-filter candidates,
+    sequential re-linearization.
     """
     from symslide.synthesis import RobustTuner, UncertaintySets
 

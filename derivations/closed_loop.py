@@ -10,8 +10,9 @@ the continuous-time right-hand side of the plant with the low-level system and t
 with x = (p_W, q, v_B, omega_B) the vehicle state, w_a the applied wrench (first-order actuator
 lag of the held command u), p_f the filtered pressure readings, w_hat the momentum observer's
 estimate of the external axial force, and d the low-level uncertainty (F_unc, tau_unc). The
-controller (``normal_force_controller_N`` of ``control.py``) closes the loop at the samples. ``symslide.synthesis.closed_loop`` builds the sampled-data
-map (zero-order hold, delay) and its full-contact linearization from these functions.
+controller (``normal_force_controller_N`` of ``control.py``) closes the loop at the samples.
+``symslide.synthesis.closed_loop`` builds the sampled-data map (zero-order hold, delay) and its
+full-contact linearization from these functions.
 """
 
 import casadi as ca
@@ -85,6 +86,7 @@ def rhs_function(n: int, mask: int) -> ca.Function:
 
 
 def derivation() -> Derivation:
+    """Build the closed-loop derivation: one right-hand side per wheel count and contact mode."""
     d = Derivation("closed_loop", __file__, "Closed-loop equations per contact mode", INTRO)
     d.depends_on(*(DATA_DIR / f"{k}.casadi" for k in
                    ("rigid_body_spatial", "kinematics_spatial", "wheel_contact_spatial",

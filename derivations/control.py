@@ -51,7 +51,8 @@ def _references():
 def _compensation_spatial(P, R, v_w, omega, quat, m, J, g):
     """C nu + g of the nominal model (CoM at O_B): the paper's w_B = w_n + C_S v_S, plus gravity."""
     rb = spatial_rigid_body()
-    nu_b = P.let("nuB", sp.Matrix.vstack(R.T * v_w, omega), "Nominal-model compensation C(nu) nu + g, with the twist in B.")
+    nu_b = P.let("nuB", sp.Matrix.vstack(R.T * v_w, omega),
+                 "Nominal-model compensation C(nu) nu + g, with the twist in B.")
     sub = dict(zip(rb.nu, nu_b))
     sub.update(dict(zip(rb.attitude, quat)))
     sub.update(dict(zip(rb.params["J"], J)))
@@ -138,7 +139,7 @@ def spatial_program(n_wheels: int | None) -> Program:
 
 
 def planar_program(normal_force: bool) -> Program:
-    """The planar controllers: normal-force control (paper eqs. motion, force, torque) or impedance."""
+    """Return the planar controllers: normal-force control (paper eqs. motion, force, torque) or impedance."""
     fn = sp.Matrix(sp.symbols("f_n1 f_n2", real=True))
     x, z, th, vx, vz, w = sp.symbols("x z theta v_x v_z omega", real=True)
     xd, zd, thd, vxd, vzd, axd, azd, f_d = sp.symbols("x_d z_d theta_d vx_d vz_d ax_d az_d f_d", real=True)
@@ -186,8 +187,8 @@ def planar_program(normal_force: bool) -> Program:
     tau = contact * k_n * e_n + none * att if normal_force else att
     rb = planar_rigid_body()
     nu_b = P.let("nuB", Rp.T * sp.Matrix([vx, vz]), "Nominal-model compensation C_S nu_S + g, twist in B.")
-    sub = {**dict(zip(rb.nu, [nu_b[0], nu_b[1], w])), rb.attitude[0]: th, rb.params["m"][0]: m, rb.params["J"][0]: Jyy, rb.params["g"][0]: g,
-           **{s: 0 for s in rb.params["r_c"]}}
+    sub = {**dict(zip(rb.nu, [nu_b[0], nu_b[1], w])), rb.attitude[0]: th, rb.params["m"][0]: m,
+           rb.params["J"][0]: Jyy, rb.params["g"][0]: g, **{s: 0 for s in rb.params["r_c"]}}
     comp = P.let("comp", (rb.Cv + rb.g).xreplace(sub))
     P.output("wrench", sp.Matrix([f_x + comp[0], f_z + comp[1], clamp(tau + comp[2], tau_max)]))
     P.output("integral_next", contact * (integral + dt * e_f))
@@ -198,6 +199,7 @@ def planar_program(normal_force: bool) -> Program:
 
 
 def derivation() -> Derivation:
+    """Build the controllers' derivation: planar and spatial normal-force control, impedance."""
     d = Derivation("control", __file__, "Controllers", INTRO)
     d.add(planar_program(True))
     d.add(planar_program(False))

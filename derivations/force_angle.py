@@ -13,6 +13,7 @@ with $f_r = f_a - g^B$ and $m_r = \\tau_a$ (paper, eq. fr_mr).
 
 
 def derivation() -> Derivation:
+    """Build the force-angle derivation: the measure of one tip-over edge."""
     d = Derivation("force_angle", __file__, "Force-angle tip-over stability measure", INTRO)
     d.add(edge_measure_program())
     return d

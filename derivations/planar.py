@@ -26,6 +26,7 @@ S = PLANAR_SELECTION
 
 
 def rigid_body_program() -> Program:
+    """Build the planar two-wheel rigid body's Newton-Euler terms: M, C nu and gravity."""
     rb = planar_rigid_body()
     P = Program(
         "rigid_body_planar",
@@ -42,6 +43,7 @@ def rigid_body_program() -> Program:
 
 
 def kinematics_program() -> Program:
+    """Build the planar two-wheel kinematics: the pose's rate from the body twist."""
     theta = sp.Symbol("theta", real=True)
     nu = sp.Matrix(sp.symbols("v_x v_z omega", real=True))
     R = rot_y(-theta)
@@ -57,6 +59,7 @@ def _spatial_pose(x, z, theta):
 
 
 def wheel_contact_program() -> Program:
+    """Build one wheel's contact with the plane: gap, normal, rolling tangent, contact Jacobian."""
     x, z, theta = sp.symbols("x z theta", real=True)
     cx, cz, sx, sz, nx, nz = sp.symbols("c_x c_z s_x s_z n_x n_z", real=True)
     rho = sp.Symbol("rho", positive=True)
@@ -86,7 +89,7 @@ def wheel_contact_program() -> Program:
 
 
 def normal_force_program() -> Program:
-    """Static normal forces in planar full contact: three equations, three unknowns."""
+    """Return static normal forces in planar full contact: three equations, three unknowns."""
     x1, z1, x2, z2 = sp.symbols("x_1 z_1 x_2 z_2", real=True)
     fx, fz, tau = sp.symbols("f_x f_z tau", real=True)
     P = Program(
@@ -108,6 +111,7 @@ def normal_force_program() -> Program:
 
 
 def derivation() -> Derivation:
+    """Build the planar two-wheel derivation: rigid body, kinematics, contacts, normal forces."""
     d = Derivation("planar", __file__, "Planar two-wheel system", INTRO)
     rb = d.add(rigid_body_program())
     d.add(kinematics_program())

@@ -23,6 +23,7 @@ contact wrench $w_e = \\sum_i J_{n,i}^T f_{n,i} + J_{t,i}^T f_{t,i}$.
 
 
 def rigid_body_program() -> Program:
+    """Build the spatial N-wheel rigid body's Newton-Euler terms: M, C nu and gravity."""
     rb = spatial_rigid_body()
     P = Program(
         "rigid_body_spatial",
@@ -40,6 +41,7 @@ def rigid_body_program() -> Program:
 
 
 def kinematics_program() -> Program:
+    """Build the spatial N-wheel kinematics: the pose's rate from the body twist."""
     q = sp.Matrix(sp.symbols("quat_w quat_x quat_y quat_z", real=True))
     v, w = vec("v"), vec("omega")
     R = quat_to_rot(q)
@@ -61,6 +63,7 @@ def kinematics_program() -> Program:
 
 
 def wheel_contact_program() -> Program:
+    """Build one wheel's contact with the plane: gap, normal, rolling tangent, contact Jacobian."""
     p, q = vec("p"), sp.Matrix(sp.symbols("quat_w quat_x quat_y quat_z", real=True))
     c, r, s, n = vec("c"), vec("r"), vec("s"), vec("n")
     rho = sp.Symbol("rho", positive=True)
@@ -88,7 +91,7 @@ def wheel_contact_program() -> Program:
 
 
 def normal_force_program(n_wheels: int) -> Program:
-    """Static normal forces in full contact: the contact balances the wrench (f_r, m_r).
+    """Return static normal forces in full contact: the contact balances the wrench (f_r, m_r).
 
     In full contact the tip plane lies on the surface, so every normal is -z_B. Normal forces
     and the resultant tangential force T (acting at the contact points' centroid) must balance
@@ -134,6 +137,7 @@ def normal_force_program(n_wheels: int) -> Program:
 
 
 def derivation() -> Derivation:
+    """Build the spatial N-wheel derivation: rigid body, kinematics, contacts, normal forces."""
     d = Derivation("spatial", __file__, "Spatial vehicle with N wheel contacts", INTRO)
     rb = d.add(rigid_body_program())
     d.add(kinematics_program())

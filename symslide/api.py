@@ -1,5 +1,6 @@
-"""The front door's own functions (re-exported by :mod:`symslide`): what needs more than one
-layer below it. Heavy modules are imported on first call, so ``import symslide`` stays fast.
+"""The front door's own functions (re-exported by :mod:`symslide`).
+
+What needs more than one layer below it. Heavy modules are imported on first call, so ``import symslide`` stays fast.
 """
 
 from __future__ import annotations

@@ -60,7 +60,7 @@ class _Parser(argparse.ArgumentParser):
 
 # --- option values -------------------------------------------------------------------------
 def _number(kind: type, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False):
-    """An argparse ``type``: a finite ``kind`` in [lo, hi] (or (lo, hi] with lo_open)."""
+    """Return an argparse ``type``: a finite ``kind`` in [lo, hi] (or (lo, hi] with lo_open)."""
 
     def parse(text: str):
         try:
@@ -87,7 +87,7 @@ NONNEGATIVE_INT = _number(int, lo=0)
 
 
 def _brief(text: Any, limit: int = 200) -> str:
-    """The first line of ``text``, at most ``limit`` characters (stderr gets one line per failure)."""
+    """Return the first line of ``text``, at most ``limit`` characters (stderr gets one line per failure)."""
     lines = str(text).strip().splitlines() or [""]
     line = lines[0].rstrip()
     if len(line) > limit:
@@ -222,7 +222,7 @@ def _alpha_figure(t, alpha, below, path) -> None:
 
 
 def _check_log_out(path: str, option: str, inputs: Sequence[str | None] = ()) -> Path:
-    """A log output: .csv or .parquet, and its NAME.meta.json sidecar, both writable."""
+    """Check a log output: .csv or .parquet, and its NAME.meta.json sidecar, both writable."""
     out = check_output_file(path, option, suffixes=LOG_SUFFIXES, inputs=inputs)
     check_output_file(out.with_suffix(".meta.json"), f"{option} (its metadata file)", inputs=inputs)
     return out
@@ -343,8 +343,9 @@ def _check_log_in(path: str | None, option: str = "--log") -> None:
 
 
 def _study_folder(args: argparse.Namespace) -> OutputFolder:
-    """The output folder of ``study`` and ``reproduce`` (created), after checking the log and
-    ``--json`` before any work.
+    """Return the output folder of ``study`` and ``reproduce`` (created).
+
+    The log and ``--json`` are checked first, before any work.
     """
     _check_log_in(args.log)
     if args.json:
@@ -699,7 +700,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _failure(exc: BaseException) -> tuple[int, str]:
-    """The exit code and the one-line message of a failure."""
+    """Return the exit code and the one-line message of a failure."""
     from .sim.plant import SimulationError
 
     if isinstance(exc, SimulationError):  # a RunError: exit 1

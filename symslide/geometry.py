@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 from typing import Any, Mapping, Sequence
 
@@ -123,6 +122,7 @@ class EndEffector:
     # --- derived quantities -------------------------------------------------------------
     @property
     def n_wheels(self) -> int:
+        """The number of wheels."""
         return len(self.wheel_angles_deg)
 
     @property
@@ -132,6 +132,7 @@ class EndEffector:
 
     @property
     def wheel_angles(self) -> np.ndarray:
+        """The wheels' angles about z_B, rad."""
         return np.deg2rad(np.asarray(self.wheel_angles_deg))
 
     @property
@@ -174,7 +175,7 @@ class EndEffector:
 
     # --- transformations ----------------------------------------------------------------
     def scaled(self, wheel_distance: float = 1.0, tip_height: float = 1.0) -> "EndEffector":
-        """The same layout with r_d and h multiplied by the given factors (the design study)."""
+        """Return the same layout with r_d and h multiplied by the given factors (the design study)."""
         kr = _finite("wheel_distance factor", wheel_distance)
         kh = _finite("tip_height factor", tip_height)
         if kr <= 0 or kh <= 0:
@@ -188,7 +189,7 @@ class EndEffector:
 
     # --- log metadata -------------------------------------------------------------------
     def to_meta(self) -> dict[str, Any]:
-        """The ``geometry`` block of the log format."""
+        """Return the ``geometry`` block of the log format."""
         meta = {
             "n_wheels": self.n_wheels,
             "wheel_distance": self.wheel_distance,
@@ -261,17 +262,17 @@ def support_edges(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def planar_two_wheel(wheel_distance: float = 0.084, tip_height: float = 0.3, **kw: Any) -> EndEffector:
-    """The paper's planar system: wheel 1 at x_B = -r_d, wheel 2 at x_B = +r_d."""
+    """Return the paper's planar system: wheel 1 at x_B = -r_d, wheel 2 at x_B = +r_d."""
     return EndEffector(wheel_distance, tip_height, (180.0, 0.0), **kw)
 
 
 def three_wheel(wheel_distance: float = 0.084, tip_height: float = 0.3, **kw: Any) -> EndEffector:
-    """The paper's platform: three omniwheels at 90, 210 and 330 deg about z_B."""
+    """Return the paper's platform: three omniwheels at 90, 210 and 330 deg about z_B."""
     return EndEffector(wheel_distance, tip_height, (90.0, 210.0, 330.0), **kw)
 
 
 def four_wheel(wheel_distance: float = 0.084, tip_height: float = 0.3, **kw: Any) -> EndEffector:
-    """A square four-wheel layout at 45, 135, 225 and 315 deg about z_B."""
+    """Return a square four-wheel layout at 45, 135, 225 and 315 deg about z_B."""
     return EndEffector(wheel_distance, tip_height, (45.0, 135.0, 225.0, 315.0), **kw)
 
 
@@ -279,7 +280,7 @@ PRESETS = {"planar": planar_two_wheel, "3-wheel": three_wheel, "4-wheel": four_w
 
 
 def preset(name: str) -> EndEffector:
-    """A preset layout by name: ``planar``, ``3-wheel`` or ``4-wheel``."""
+    """Return a preset layout by name: ``planar``, ``3-wheel`` or ``4-wheel``."""
     try:
         return PRESETS[name]()
     except KeyError:

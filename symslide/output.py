@@ -49,7 +49,7 @@ _umask_lock = threading.Lock()
 
 
 def file_mode() -> int:
-    """The mode of a new regular file under the process umask (``0o666 & ~umask``).
+    """Return the mode of a new regular file under the process umask (``0o666 & ~umask``).
 
     Read each time (the umask can change); reading it means setting it, so the two calls are
     serialized against this module's other writers.
@@ -61,9 +61,10 @@ def file_mode() -> int:
 
 
 def _in_place(path: Path) -> bool:
-    """Write ``path`` directly, not through a rename: a device, a FIFO, or a stream named by
-    /dev or /proc (``--json /dev/stdout``: renaming over it would replace the link, or the file
-    the shell redirected to, behind the shell's back).
+    """Tell whether to write ``path`` directly, not through a rename.
+
+    A device, a FIFO, or a stream named by /dev or /proc (``--json /dev/stdout``: renaming over
+    it would replace the link, or the file the shell redirected to, behind the shell's back).
     """
     if str(path).startswith(("/dev/", "/proc/")) and os.path.exists(path):
         return True
@@ -119,8 +120,9 @@ _ACTIVE: list["OutputFolder"] = []
 
 
 def _journal(target: Path, content: Path | None = None) -> None:
-    """Append ``target`` (with the size, mtime and hash of ``content``, default the target
-    itself) to the journal of each active output folder holding it.
+    """Append ``target`` to the journal of each active output folder holding it.
+
+    The entry has the size, mtime and hash of ``content`` (default the target itself).
     """
     if not _ACTIVE:
         return
@@ -209,7 +211,7 @@ def dumps_strict(payload: Any, indent: int | None = 2) -> str:
 
 
 def write_json(path: str | os.PathLike | None, payload: Any, indent: int | None = 2) -> Path | None:
-    """The JSON writer of every symslide command: strict, atomic, umask mode. None: no-op."""
+    """Write ``payload`` as JSON, the writer of every symslide command: strict, atomic, umask mode; None: no-op."""
     if path is None or path == "":
         return None
     text = dumps_strict(payload, indent=indent)
@@ -304,8 +306,10 @@ def _manifest_path(folder: Path) -> Path:
 
 
 def _load_manifest(folder: Path) -> dict[str, list[dict]]:
-    """Per file, the versions symslide wrote: the manifest's entry and those of the journal of a
-    run that did not finish (any of them identifies the file as symslide's).
+    """Return, per file, the versions symslide wrote.
+
+    The manifest's entry and those of the journal of a run that did not finish (any of them
+    identifies the file as symslide's).
     """
     out: dict[str, list[dict]] = {}
     try:
@@ -434,6 +438,7 @@ class OutputFolder:
         return False
 
     def write_manifest(self) -> None:
+        """Write the folder's manifest: the files this run wrote, and earlier runs' still unchanged."""
         if not self.path.is_dir():
             return
         old = _load_manifest(self.path)

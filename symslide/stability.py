@@ -86,7 +86,7 @@ def _samples(name: str, value) -> np.ndarray:
 
 
 def force_angle(points, f_r, m_r, *, backend: str = "auto") -> ForceAngle:
-    """The paper's force-angle stability measure, vectorized over samples.
+    """Return the paper's force-angle stability measure, vectorized over samples.
 
     Parameters
     ----------
@@ -208,7 +208,7 @@ def resultant_wrench(log, inertial: bool = False) -> tuple[np.ndarray, np.ndarra
 
 
 def static_normal_forces(geometry: EndEffector | np.ndarray, f_r, m_r) -> np.ndarray:
-    """Static normal forces (T, N) in full contact balancing the resultant (f_r, m_r).
+    """Return static normal forces (T, N) in full contact balancing the resultant (f_r, m_r).
 
     Statically determinate for three wheels; least squares for two (the moment about the
     wheel line is not balanced); minimum norm for four or more, which equals the solution for
@@ -244,7 +244,7 @@ def contact_mask(fn, delta_F: float = 1.0) -> np.ndarray:
 
 
 def mask_bits(mask) -> np.ndarray:
-    """The log format's ``contact_mask``: bit i-1 set where wheel i is in contact."""
+    """Return the log format's ``contact_mask``: bit i-1 set where wheel i is in contact."""
     mask = np.atleast_2d(np.asarray(mask, dtype=bool))
     return (mask * (1 << np.arange(mask.shape[1]))).sum(axis=1).astype(np.int64)
 

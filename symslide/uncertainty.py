@@ -56,7 +56,7 @@ _GAP_FACTOR = 1.5
 
 
 def ft_transport_matrix(ft_offset: float) -> np.ndarray:
-    """The (6, 6) matrix A with ``w_CoM = A @ w_ft`` for an FT sensor at (0, 0, ``ft_offset``) in B.
+    """Return the (6, 6) matrix A with ``w_CoM = A @ w_ft`` for an FT sensor at (0, 0, ``ft_offset``) in B.
 
     The transport tau^CoM = tau_meas + F_meas x p_ft, p_ft = (0, 0, -h_ft) is linear, so A is
     assembled by applying ``symslide.sim.sensors.FTSensor.at_com`` (the one implementation of
@@ -101,7 +101,7 @@ def ft_wrench_at_com(ft_wrench, ft_offset: float) -> np.ndarray:
 
 
 def contact_samples(log: Log, delta_F: float = DELTA_F, wheels: str = "any") -> tuple[np.ndarray, str]:
-    """Samples where the vehicle is in contact, and the rule that decided it.
+    """Return samples where the vehicle is in contact, and the rule that decided it.
 
     The rule, first that applies: ground-truth normal forces ``true_fn_*`` >= delta_F; else the
     measured wheel pressures ``fn_*`` >= delta_F; else the FT sensor's compressive axial force
@@ -185,7 +185,7 @@ def autocorrelation(x, max_lag: int) -> np.ndarray:
 
 
 def _psd_sqrt(cov: np.ndarray) -> np.ndarray:
-    """A square root L of a symmetric positive semi-definite matrix (L @ L.T = cov)."""
+    """Return a square root L of a symmetric positive semi-definite matrix (L @ L.T = cov)."""
     w, v = np.linalg.eigh(0.5 * (cov + cov.T))
     return v * np.sqrt(np.clip(w, 0.0, None))
 
@@ -354,7 +354,7 @@ class AR1NoiseModel:
         return self.innovation_corr * np.outer(s, s)
 
     def at_dt(self, dt: float) -> "AR1NoiseModel":
-        """The same process seen at another sample period.
+        """Return the same process seen at another sample period.
 
         For 0 < phi < 1 the discrete AR(1) is a sampled Ornstein-Uhlenbeck process, so
         phi' = phi^(dt'/dt) and the stationary std is kept. Axes with phi <= 0 have no continuous
@@ -376,7 +376,7 @@ class AR1NoiseModel:
 
     def sample(self, n: int, dt: float | None = None, rng: np.random.Generator | int | None = None, *,
                correlated: bool = True) -> np.ndarray:
-        """A fresh realization: (n, 6) values bias + noise every ``dt`` seconds.
+        """Return a fresh realization: (n, 6) values bias + noise every ``dt`` seconds.
 
         Starts from the stationary distribution (axes with |phi| >= 1 start at the bias), so the
         whole series has the fitted statistics.
@@ -576,6 +576,7 @@ class IdentifiedUncertainty:
 
     @property
     def n_samples(self) -> int:
+        """The number of samples."""
         self._check()
         return int(self.t.size)
 
@@ -620,7 +621,7 @@ class IdentifiedUncertainty:
         return Ellipsoid(self.bias, r2 * cov, cov, c, r2)
 
     def _pairs(self) -> tuple[np.ndarray, np.ndarray]:
-        """Indices (i, i + 1) into ``t`` of consecutive samples (no gap between them)."""
+        """Return indices (i, i + 1) into ``t`` of consecutive samples (no gap between them)."""
         if self.t.size < 2:
             return np.zeros(0, dtype=int), np.zeros(0, dtype=int)
         ok = np.flatnonzero(np.diff(self.t) <= _GAP_FACTOR * self.dt)
@@ -660,7 +661,7 @@ class IdentifiedUncertainty:
         return self._noise
 
     def gridded(self) -> tuple[np.ndarray, np.ndarray]:
-        """The samples used on a regular grid of period ``dt`` from the first one, NaN in gaps.
+        """Return the samples used on a regular grid of period ``dt`` from the first one, NaN in gaps.
 
         Returns
         -------
@@ -683,8 +684,9 @@ class IdentifiedUncertainty:
                               duration: float | None = None, dt: float | None = None,
                               t0: float | None = None, interpolation: str = "linear",
                               outside: str = "hold") -> WrenchUncertainty:
-        """A ``WrenchUncertainty`` for the simulator, which subtracts its masked value from the
-        commanded wrench (the paper's f^sim = f - F_unc).
+        """Return a ``WrenchUncertainty`` for the simulator.
+
+        It subtracts its masked value from the commanded wrench (the paper's f^sim = f - F_unc).
 
         Parameters
         ----------
@@ -727,8 +729,10 @@ class IdentifiedUncertainty:
         raise ValueError(f"to_wrench_uncertainty: kind must be 'series', 'constant', 'bounded' or 'ar1', got {kind!r}")
 
     def save_csv(self, path: str | os.PathLike) -> Path:
-        """Write ``t`` and the six columns (header ``t,f_x,f_y,f_z,tau_x,tau_y,tau_z``): the
-        layout the scenario key ``uncertainty.file`` reads. Floats are written round-trip exact.
+        """Write ``t`` and the six columns (header ``t,f_x,f_y,f_z,tau_x,tau_y,tau_z``) as CSV.
+
+        The layout the scenario key ``uncertainty.file`` reads. Floats are written round-trip
+        exact.
         """
         self._check()
         path = Path(path)
@@ -738,8 +742,10 @@ class IdentifiedUncertainty:
         return path
 
     def to_dict(self, confidence: float = 0.99) -> dict:
-        """JSON-able summary: per-axis mean, std, min, max, quantiles and AR(1) parameters; the
-        min/max and 1-99 % bounds; the ellipsoid with its empirical coverage; the AR(1) model.
+        """Return a JSON-able summary of the identified uncertainty.
+
+        Per-axis mean, std, min, max, quantiles and AR(1) parameters; the min/max and 1-99 %
+        bounds; the ellipsoid with its empirical coverage; the AR(1) model.
         """
         self._check()
         v = self.values

@@ -80,21 +80,22 @@ def planar_angle(quat) -> float:
 
 
 def planar_quaternion(theta: float) -> np.ndarray:
-    """The quaternion (w, x, y, z) of the planar angle ``theta`` (a rotation about -y_B)."""
+    """Return the quaternion (w, x, y, z) of the planar angle ``theta`` (a rotation about -y_B)."""
     return np.array([np.cos(theta / 2), 0.0, -np.sin(theta / 2), 0.0])
 
 
 # --- rotations -------------------------------------------------------------------------------
 def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix, with w >= 0."""
+    """Return the unit quaternion (w, x, y, z) of a rotation matrix, with w >= 0."""
     q = shepperd_quaternion(np.asarray(R, float))
     q = q / np.linalg.norm(q)
     return q if q[0] >= 0 else -q
 
 
 def shepperd_quaternion(R: np.ndarray) -> np.ndarray:
-    """The quaternion (w, x, y, z) of a rotation matrix by Shepperd's method, as computed: neither
-    normalized nor given the sign w >= 0 (:func:`quaternion_from_rotation` does both).
+    """Return the quaternion (w, x, y, z) of a rotation matrix by Shepperd's method, as computed.
+
+    Neither normalized nor given the sign w >= 0 (:func:`quaternion_from_rotation` does both).
     """
     t = np.trace(R)
     if t > 0:
@@ -112,7 +113,8 @@ def shepperd_quaternion(R: np.ndarray) -> np.ndarray:
 
 
 def matvec(A, x) -> np.ndarray:
-    """A x summed left to right per row, as the compiled closed loop sums it (a BLAS
-    matrix-vector product may fuse or reorder the sums, which moves the last bit).
+    """Return A x summed left to right per row, as the compiled closed loop sums it.
+
+    A BLAS matrix-vector product may fuse or reorder the sums, which moves the last bit.
     """
     return (np.asarray(A, dtype=float) * np.asarray(x, dtype=float)).sum(axis=-1)

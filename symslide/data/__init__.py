@@ -18,7 +18,7 @@ VIRTUAL_EXPERIMENT = "push-and-slide-1.csv"
 
 
 def path(name: str = VIRTUAL_EXPERIMENT) -> Path:
-    """The file of an embedded data set.
+    """Return the file of an embedded data set.
 
     Parameters
     ----------
@@ -47,7 +47,7 @@ def path(name: str = VIRTUAL_EXPERIMENT) -> Path:
 
 
 def virtual_experiment():
-    """The embedded virtual push-and-slide experiment as a log.
+    """Return the embedded virtual push-and-slide experiment as a log.
 
     Returns
     -------

@@ -60,7 +60,7 @@ def paper_style() -> Iterator[None]:
 
 def stacked_axes(n_rows: int, width: float = 7.0, row_height: float = 1.9,
                  height_ratios: Sequence[float] | None = None) -> tuple[Figure, list]:
-    """A figure with ``n_rows`` panels sharing the time axis (no pyplot, hence no GUI backend)."""
+    """Return a figure with ``n_rows`` panels sharing the time axis (no pyplot, hence no GUI backend)."""
     fig = Figure(figsize=(width, row_height * n_rows), layout="constrained")
     FigureCanvasAgg(fig)  # render with Agg whatever backend pyplot may be set to elsewhere
     axes = fig.subplots(n_rows, 1, sharex=True, squeeze=False,

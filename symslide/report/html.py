@@ -35,7 +35,7 @@ figcaption { font-size: .8rem; color: #555; } ul.notes { font-size: .88rem; colo
 
 
 def format_value(value: Any) -> str:
-    """A number or short value as table text: 4 significant digits, n/a for None."""
+    """Return a number or short value as table text: 4 significant digits, n/a for None."""
     if value is None:
         return "n/a"
     if isinstance(value, bool):
@@ -121,7 +121,7 @@ def _study_section(name: str, entry: Mapping[str, Any]) -> str:
 
 
 def render_index(summary: Mapping[str, Any]) -> str:
-    """The page as a string: header, an error banner if any study failed, one section per study."""
+    """Return the page as a string: header, an error banner if any study failed, one section per study."""
     studies = summary.get("studies", {})
     errors = summary.get("errors", [])
     toc = " · ".join(f"<a href='#{html.escape(n)}'>{html.escape(n)}</a>" for n in studies)

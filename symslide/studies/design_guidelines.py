@@ -47,7 +47,7 @@ def design_variants() -> dict[str, tuple[float, float]]:
 
 
 def sliding_window(log: Log, threshold: float = 1e-6) -> tuple[tuple[float, float] | None, str]:
-    """The sliding manoeuvre's time span, from the log's references, and where it came from.
+    """Return the sliding manoeuvre's time span, from the log's references, and where it came from.
 
     Sliding is where the reference velocity or acceleration has a component across z_B (along
     the surface) larger than ``threshold``; approach and retreat move along z_B only. Without

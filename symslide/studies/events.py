@@ -27,7 +27,7 @@ def _as_intervals(intervals) -> np.ndarray:
 
 
 def intervals_from_mask(mask) -> np.ndarray:
-    """Runs of True in a boolean sequence, as half-open sample-index intervals.
+    """Return runs of True in a boolean sequence, as half-open sample-index intervals.
 
     Parameters
     ----------
@@ -45,7 +45,7 @@ def intervals_from_mask(mask) -> np.ndarray:
 
 
 def mask_from_intervals(intervals, n: int) -> np.ndarray:
-    """The boolean sequence of length ``n`` that is True inside the given intervals."""
+    """Return the boolean sequence of length ``n`` that is True inside the given intervals."""
     mask = np.zeros(n, dtype=bool)
     for start, stop in _as_intervals(intervals):
         mask[max(start, 0):min(stop, n)] = True
@@ -88,7 +88,7 @@ def drop_short(intervals, min_samples: int) -> np.ndarray:
 
 
 def events(mask, max_gap: int = 0, min_samples: int = 1) -> np.ndarray:
-    """Runs of True, merged across gaps of at most ``max_gap`` samples, then the short ones dropped.
+    """Return runs of True, merged across gaps of at most ``max_gap`` samples, then the short ones dropped.
 
     Merging comes first so that a run broken by a one-sample dropout counts as one event, and
     the length rule then applies to the merged event (whose span includes the gaps it bridged).

@@ -78,7 +78,7 @@ class Rules:
 
 
 def default_log_path() -> Path:
-    """The embedded virtual experiment (a copy of the shared one) shipped in ``symslide/data``."""
+    """Return the embedded virtual experiment (a copy of the shared one) shipped in ``symslide/data``."""
     return Path(symslide.__file__).parent / "data" / DEFAULT_LOG
 
 
@@ -88,7 +88,7 @@ def load_log(log_path: Path | None = None) -> Log:
 
 
 def study_command(name: str, out_dir: Path, log_path: Path | None, quick: bool) -> str:
-    """The CLI command that regenerates a study's figures and numbers."""
+    """Return the CLI command that regenerates a study's figures and numbers."""
     parts = ["symslide", "study", name, "--out", str(out_dir)]
     if log_path is not None:
         parts += ["--log", str(log_path)]
@@ -124,7 +124,7 @@ def body_acceleration(log: Log) -> np.ndarray:
 
 
 def pushing_phase(log: Log, delta_F: float = 1.0) -> tuple[np.ndarray, str]:
-    """Samples where a contact is established, and how that was decided.
+    """Return samples where a contact is established, and how that was decided.
 
     With ground truth: from the first sample with every wheel in contact to the last with any
     wheel in contact. Otherwise, where ``ref_fz`` > 0; otherwise the whole log.
@@ -275,7 +275,7 @@ def _alpha_panel(ax, res: dict, variant: str) -> None:
 
 
 def plot_measure(res: dict, path: Path, quick: bool = False) -> str:
-    """The paper's fig:measure: alpha with bands, attitude about x_B/y_B, acceleration in x_B/y_B."""
+    """Return the paper's fig:measure: alpha with bands, attitude about x_B/y_B, acceleration in x_B/y_B."""
     with figures.paper_style():
         fig, (ax_a, ax_r, ax_acc) = figures.stacked_axes(3, row_height=2.0)
         _alpha_panel(ax_a, res, "commanded")

@@ -46,8 +46,10 @@ _BAND = {"color": "#9ecae1", "alpha": 0.55, "label": "1–99 % bounds"}
 
 
 def _lever(torque_bias: np.ndarray, f_z: float) -> list[float] | None:
-    """R = (tau_y / F_z, -tau_x / F_z): the offset at which an axial force F_z acting at the
-    true CoM gives tau_unc = -r x (0, 0, F_z) about the nominal one.
+    """Return R = (tau_y / F_z, -tau_x / F_z), the CoM offset the torques hint at.
+
+    The offset at which an axial force F_z acting at the true CoM gives
+    tau_unc = -r x (0, 0, F_z) about the nominal one.
     """
     if not np.isfinite(f_z) or abs(f_z) < 1e-9:
         return None
@@ -55,7 +57,7 @@ def _lever(torque_bias: np.ndarray, f_z: float) -> list[float] | None:
 
 
 def hints(log: Log, unc: IdentifiedUncertainty) -> dict:
-    """What the identified numbers hint at, computed from means under stated assumptions.
+    """Return what the identified numbers hint at, computed from means under stated assumptions.
 
     These are hints, not identifications: each number is a ratio of means that a single
     mechanism would explain (a thrust-model error along z_B; a CoM offset acting through a
@@ -118,8 +120,9 @@ def _variant(unc: IdentifiedUncertainty) -> dict:
 
 
 def _robust_limits(values: np.ndarray, extra=()) -> tuple[float, float]:
-    """Limits from the 0.5-99.5 percentiles (and ``extra`` levels): a touchdown spike would
-    otherwise flatten the rest.
+    """Return axis limits from the 0.5-99.5 percentiles (and ``extra`` levels).
+
+    A touchdown spike would otherwise flatten the rest.
     """
     lo, hi = np.nanpercentile(values, [0.5, 99.5])
     lo, hi = min(lo, *extra) if extra else lo, max(hi, *extra) if extra else hi
@@ -145,7 +148,7 @@ def _clip_note(ax, lo: float, hi: float, vmin: float, vmax: float, unit: str) ->
 
 
 def plot_uncertainties(unc: IdentifiedUncertainty, path: Path, quick: bool = False) -> str:
-    """The paper's fig:dis: F_unc and tau_unc over time (used samples only), bias and bounds."""
+    """Return the paper's fig:dis: F_unc and tau_unc over time (used samples only), bias and bounds."""
     series = _used_on_log(unc)
     lower, upper = unc.bounds(0.01)
     lo_all, hi_all = unc.bounds()
@@ -174,7 +177,7 @@ def plot_uncertainties(unc: IdentifiedUncertainty, path: Path, quick: bool = Fal
 
 def plot_ar1_check(unc: IdentifiedUncertainty, path: Path, quick: bool = False,
                    seed: int = AR1_SEED, max_lag_s: float = 0.5) -> str:
-    """A fresh AR(1) realization against the data: time series (same gaps) and autocorrelation."""
+    """Return a fresh AR(1) realization against the data: time series (same gaps) and autocorrelation."""
     model = unc.noise_model()
     t_grid, grid = unc.gridded()
     sample = model.sample(len(t_grid), rng=np.random.default_rng(seed))

@@ -47,7 +47,7 @@ def violated(row: dict) -> bool:
 
 def sample_scenario(sc: Scenario, samples, i: int, k_n: float, tau_max: float, pressure_filter: float,
                     pressure_noise: float = 0.10, seed: int = 0, duration: float | None = None) -> Scenario:
-    """The simulator scenario of sampled model i with the given gains."""
+    """Return the simulator scenario of sampled model i with the given gains."""
     col = {k: j for j, k in enumerate(THETA)}
     th = samples.theta[i]
     J = np.diag([th[col["J_xx"]], th[col["J_yy"]], th[col["J_zz"]]]).tolist()
@@ -83,11 +83,12 @@ class MonteCarlo:
     backend: str = "compiled"
 
     def base(self) -> Scenario:
+        """Return the scenario the samples vary: the given one with one reference cycle."""
         sc = load_scenario(self.scenario) if isinstance(self.scenario, str) else self.scenario
         return sc.replace(reference={"cycles": 1})
 
     def scenarios(self, k_n: float, tau_max: float, pressure_filter: float, runs: int | None = None) -> list[Scenario]:
-        """The simulator scenarios of ``runs`` (default ``self.runs``) sampled models with these gains."""
+        """Return the simulator scenarios of ``runs`` (default ``self.runs``) sampled models with these gains."""
         runs = self.runs if runs is None else int(runs)
         sc = self.base()
         samples = self.sets.sample(runs, LoopParameters.from_scenario(sc), seed=self.seed)
@@ -96,8 +97,10 @@ class MonteCarlo:
                                 seed=self.seed + i, duration=self.duration) for i in range(runs)]
 
     def verdicts(self, gains: dict, runs: int | None = None) -> dict:
-        """One arm on the compiled closed loop: ``runs`` (default ``self.runs``) fresh samples with
-        ``gains`` (k_n, tau_max, pressure_filter), sampled, simulated as one batch and judged.
+        """Run one arm on the compiled closed loop: sample, simulate as one batch, judge.
+
+        ``runs`` (default ``self.runs``) fresh samples with ``gains`` (k_n, tau_max,
+        pressure_filter).
 
         Returns the rows (as :func:`symslide.campaign.run_one` makes them), the violation
         count and rate and the seconds from sampling to verdicts.
@@ -146,10 +149,12 @@ class MonteCarlo:
             edges = np.geomspace(self.sets.stiffness[0], self.sets.stiffness[1], 4)
             for lo, hi in zip(edges[:-1], edges[1:]):
                 sel = (stiffness >= lo) & (stiffness <= hi) & ~rigid
-                bins[f"{lo:.0f}-{hi:.0f} N/m"] = {"runs": int(sel.sum()), "violation_rate": float(bad[sel].mean()) if sel.any() else None,
-                                                "ci": clopper_pearson(int(bad[sel].sum()), int(sel.sum()))}
-            bins["rigid"] = {"runs": int(rigid.sum()), "violation_rate": float(bad[rigid].mean()) if rigid.any() else None,
-                             "ci": clopper_pearson(int(bad[rigid].sum()), int(rigid.sum()))}
+                bins[f"{lo:.0f}-{hi:.0f} N/m"] = {
+                    "runs": int(sel.sum()), "violation_rate": float(bad[sel].mean()) if sel.any() else None,
+                    "ci": clopper_pearson(int(bad[sel].sum()), int(sel.sum()))}
+            bins["rigid"] = {
+                "runs": int(rigid.sum()), "violation_rate": float(bad[rigid].mean()) if rigid.any() else None,
+                "ci": clopper_pearson(int(bad[rigid].sum()), int(rigid.sum()))}
             report["arms"][name] = {
                 **arms[name], "violations": int(bad.sum()), "violation_rate": float(bad.mean()),
                 "ci": clopper_pearson(int(bad.sum()), len(bad)), "by_stiffness": bins,

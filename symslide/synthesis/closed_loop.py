@@ -69,6 +69,7 @@ class LoopParameters:
 
     @classmethod
     def from_scenario(cls, sc: Scenario, **overrides) -> "LoopParameters":
+        """Return the loop's parameters of a scenario (contact values averaged over the wheels)."""
         c, a, s = sc.contact, sc.actuator, sc.sensors
         n = sc.geometry.n_wheels
         kw = dict(geometry=sc.geometry, vehicle=sc.vehicle, believed=sc.vehicle, gains=sc.gains,
@@ -86,6 +87,7 @@ class LoopParameters:
 
     @property
     def substeps(self) -> int:
+        """The plant steps per controller period (a whole number, or ValueError)."""
         n = int(round(1.0 / (self.rate_hz * self.plant_dt)))
         if n < 1 or abs(n * self.plant_dt * self.rate_hz - 1.0) > 1e-9:
             raise ValueError(f"controller.rate_hz: the period 1/{self.rate_hz} s is not a whole number of "
@@ -93,13 +95,14 @@ class LoopParameters:
         return n
 
     def theta(self) -> np.ndarray:
+        """Return the parameter vector theta of the generated map, in :data:`THETA` order."""
         v = self.vehicle
         return np.array([self.stiffness, self.damping, *self.mu, v.mass, *v.inertia_entries, *v.com_offset,
                          max(self.actuator_lag, 1e-4), self.pressure_filter if self.pressure_filter > 0 else 1.0,
                          self.pressure_gain, self.pressure_bias, self.observer_gain, self.push_force], dtype=float)
 
     def structure(self) -> tuple:
-        """What the generated map depends on besides theta (models with equal structure share one map)."""
+        """Return what the generated map depends on besides theta (models with equal structure share one map)."""
         return (self.geometry, self.believed, self.gains, self.slip_eps, self.actuator_delay_steps,
                 self.pressure_filter > 0, self.pressure_delay_steps, tuple(self.surface_normal), self.rate_hz,
                 self.plant_dt)
@@ -171,9 +174,11 @@ class Linearization:
     state_names: list[str]
 
     def at(self, k_n: float) -> np.ndarray:
+        """Return the state matrix at gain ``k_n`` (first order in the change of gain)."""
         return self.A + (k_n - self.k_n) * self.A_k
 
     def spectral_radius(self, k_n: float | None = None) -> float:
+        """Return the spectral radius of :meth:`at` (default: at the linearization's gain)."""
         return float(np.max(np.abs(np.linalg.eigvals(self.at(self.k_n if k_n is None else k_n)))))
 
 
@@ -303,8 +308,10 @@ class SampledLoop:
 
     @functools.cached_property
     def rk4_step(self) -> ca.Function:
-        """The nonlinear map of one period (RK4 at the plant step, command held, delays inside): a cross-check
-        of the exact linearization at moderate stiffness (RK4 needs h |lambda| < 2.8 on the contact modes).
+        """Return the nonlinear map of one period (RK4 at the plant step, command held, delays inside).
+
+        A cross-check of the exact linearization at moderate stiffness (RK4 needs
+        h |lambda| < 2.8 on the contact modes).
         """
         p, n = self.params, self.n
         S = self._symbols()
@@ -341,6 +348,7 @@ class SampledLoop:
                            ["z", "d", "k_n", "v", "ref", "theta"], ["z_next", "u", "f_n", "e_n"])
 
     def state_names(self) -> list[str]:
+        """Return the names of the sampled loop's state entries, in order."""
         names = ["p_x", "p_y", "p_z", "dth_x", "dth_y", "dth_z", "v_x", "v_y", "v_z", "w_x", "w_y", "w_z"]
         names += [f"w_a{i}" for i in range(6)] + [f"p_f{i + 1}" for i in range(self.n)] + ["w_hat", "integral"]
         names += [f"u_prev{i}" for i in range(6)] + [f"p_held{i + 1}" for i in range(self.n)]
@@ -359,6 +367,7 @@ class SampledLoop:
         return x, x[3:7].copy()
 
     def reference(self) -> np.ndarray:
+        """Return the position and attitude reference: the resting pose on the surface."""
         x, q0 = self._rest
         return np.concatenate([x[:3], q0])
 
@@ -443,7 +452,7 @@ class SampledLoop:
 
     # --- linearization -----------------------------------------------------------------------
     def linearize(self, thetas=None, d=None, k_n: float = 0.5, strict: bool = True) -> list[Linearization | None]:
-        """The sampled loop linearized about each model's full-contact equilibrium (with static d).
+        """Return the sampled loop linearized about each model's full-contact equilibrium (with static d).
 
         Exact zero-order-hold discretization of the continuous-time Jacobians (matrix exponentials
         over the delay and the rest of the period), so stiff contact needs no small step.
@@ -453,7 +462,7 @@ class SampledLoop:
         d = np.zeros((S, 6)) if d is None else np.broadcast_to(np.asarray(d, float), (S, 6))
         xi, fn = self.equilibria(thetas, d, k_n, strict=strict)
         _, q0 = self._rest
-        ref, n = self.reference(), self.n
+        ref = self.reference()
         zs = np.asarray(self.newton.map(S)(xi.T, q0, d.T, k_n, ref, thetas.T)[2])
         parts = self._split(np.arange(self.nz))
         u_star = zs[parts["u_prev"]]
@@ -465,7 +474,7 @@ class SampledLoop:
                 for i in range(S)]
 
     def _measured(self, zs, parts, fn, thetas):
-        """The pressure readings the controller sees at each equilibrium, (N, S)."""
+        """Return the pressure readings the controller sees at each equilibrium, (N, S)."""
         p = self.params
         if p.pressure_delay_steps > 0:
             return zs[parts["p_held"]]

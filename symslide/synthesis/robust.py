@@ -89,6 +89,7 @@ class LinearModels:
         return dk if dk.ndim == 0 else dk[:, None, None]
 
     def at(self, k):
+        """Return the state matrices at gain ``k`` (first order in the change of gain)."""
         return self.A + self._dk(k) * self.A_k
 
     def augmented(self, k):
@@ -207,8 +208,10 @@ def impulse_responses(A: np.ndarray, X: np.ndarray, C: np.ndarray, samples: int)
 
 
 def margins(L: LinearModels, k, horizon: int, delta_F: float, budget: bool = False) -> dict:
-    """Worst-case normal-force margin and peak torque demand of every model at gain k (a scalar, or
-    one gain per model: a grid of gains is evaluated in one call on repeated models).
+    """Return the worst-case normal-force margin and peak torque demand of every model at gain k.
+
+    k is a scalar, or one gain per model: a grid of gains is evaluated in one call on repeated
+    models.
 
     Lower bound of each wheel's force: equilibrium, minus the l1 gain (over ``horizon`` samples)
     times the bounded part of the disturbance, minus the worst reversal of the sliding couple
@@ -272,8 +275,9 @@ def margins(L: LinearModels, k, horizon: int, delta_F: float, budget: bool = Fal
 
 
 def stable_gain(L: LinearModels, k_hi: float = 2.0, iterations: int = 30, hint: float | None = None) -> float:
-    """Largest K with every model stable (spectral radius < 1) for k in (0, K]: a scan of all models, then
-    bisection on the models that go unstable first.
+    """Return the largest K with every model stable (spectral radius < 1) for k in (0, K].
+
+    A scan of all models, then bisection on the models that go unstable first.
 
     ``hint`` (the answer on a nearby linearization) replaces the scan by two checks of all models,
     stable at hint / 1.1 and not all stable at 1.1 hint, when both hold; otherwise the scan runs.
@@ -332,7 +336,6 @@ def solve_working_set(L: LinearModels, working: list[int], k_bounds, tau_bounds,
     through exact evaluations on a grid of the admissible interval (casadi interpolants, so ipopt
     sees smooth constraints with exact derivatives of the interpolant).
     """
-    W = subset(L, working)
     span = k_bounds[1] - k_bounds[0]
     ks = np.linspace(k_bounds[0] - 0.01 * span, k_bounds[1] + 0.01 * span, grid)  # B-splines are 0 outside
     # Every (k, model) pair at once: the models repeated once per grid point.
@@ -419,10 +422,12 @@ class RobustTuner:
             print(msg, flush=True)
 
     def base(self) -> LoopParameters:
+        """Return the loop parameters of the tuner's scenario."""
         sc = load_scenario(self.scenario) if isinstance(self.scenario, str) else self.scenario
         return LoopParameters.from_scenario(sc)
 
-    def linear_models(self, samples: Samples, pressure_filter: float, k0: float, loops: dict | None = None) -> LinearModels:
+    def linear_models(self, samples: Samples, pressure_filter: float, k0: float,
+                      loops: dict | None = None) -> LinearModels:
         """Linearize every sampled model (grouped by pressure delay) at gain k0."""
         base = self.base()
         dist = self.sets.disturbance(samples, base.geometry)
@@ -433,7 +438,8 @@ class RobustTuner:
             idx = np.flatnonzero(samples.pressure_delay_steps == delay)
             key = (pressure_filter, int(delay))
             if key not in loops:
-                loops[key] = SampledLoop(replace(base, pressure_filter=pressure_filter, pressure_delay_steps=int(delay)))
+                loops[key] = SampledLoop(replace(base, pressure_filter=pressure_filter,
+                                                 pressure_delay_steps=int(delay)))
             th = samples.theta[idx].copy()
             th[:, THETA.index("pressure_filter")] = pressure_filter if pressure_filter > 0 else 1.0
             lins = loops[key].linearize(th, d=bias[idx], k_n=k0, strict=False)
@@ -446,6 +452,7 @@ class RobustTuner:
         return concat(parts)
 
     def fit(self) -> "RobustTuner":
+        """Tune every pressure-filter candidate and keep the best; return self."""
         t0 = time.perf_counter()
         base = self.base()
         delta_F = base.gains.delta_F
@@ -478,7 +485,7 @@ class RobustTuner:
         return self
 
     def _score(self, r: dict) -> tuple:
-        """The worst case decides; where no candidate holds it, the median model's worst case."""
+        """Rank a candidate: the worst case decides; where no candidate holds it, the median model's worst case."""
         if r["worst_case_margin"] >= 0 or self.infeasible != "median":
             return (1, round(r["worst_case_margin"], 9), -r["pressure_filter"])
         return (0, round(r["median_margin"], 9), -r["pressure_filter"])
@@ -486,8 +493,9 @@ class RobustTuner:
     def _passes(self, L: LinearModels, samples: Samples, tf: float, k0: float, loops: dict, tau_recover: float,
                 delta_F: float, passes: int, K: float | None = None, infeasible_at: dict | None = None,
                 done: int = 0, relinearize_last: bool = True) -> dict:
-        """Optimize on the loop linearized at k0, re-linearize at the answer, until it stays put (or
-        ``passes`` run out); record the candidate's result in ``results_[tf]``.
+        """Optimize on the loop linearized at k0, re-linearize at the answer, until it stays put.
+
+        Or until ``passes`` run out; the candidate's result is recorded in ``results_[tf]``.
 
         ``relinearize_last=False``: after the last pass the result is evaluated on the loop
         linearized at the pass's start (first order in the gain's change; ``linearized_at`` says
@@ -531,15 +539,17 @@ class RobustTuner:
 
     def _median_design(self, L: LinearModels, k_max: float, tau_bounds, delta_F: float, worst_case: dict,
                        grid: int = 8, sample: int = 150) -> dict:
-        """The gain when no admissible gain holds every model: the one that maximizes the median model's
-        worst-case margin (on up to ``sample`` models, a fixed subset), tau_max covering every model's
-        torque demand there. The worst-case optimum is kept in the result for the report.
+        """Return the gain when no admissible gain holds every model.
+
+        The one that maximizes the median model's worst-case margin (on up to ``sample`` models,
+        a fixed subset), tau_max covering every model's torque demand there. The worst-case
+        optimum is kept in the result for the report.
 
         Where the worst case is negative it is decided by models that no gain in the range holds
         (the margin budget shows why); maximizing it then tunes for a lost cause, at a gain that
         holds contact worse under sliding (in the simulator, on the same four sampled runs, the
-        worst-case k_n = 0.009 tipped in three, k_n = 0.037 in one). The median keeps the design about the models the gains can
-        change, and the worst case is still reported as it is.
+        worst-case k_n = 0.009 tipped in three, k_n = 0.037 in one). The median keeps the design
+        about the models the gains can change, and the worst case is still reported as it is.
         """
         rng = np.random.default_rng(self.seed)
         rows = np.sort(rng.choice(len(L.A), min(sample, len(L.A)), replace=False))
@@ -617,6 +627,7 @@ class RobustTuner:
 
     # --- results ------------------------------------------------------------------------------
     def to_dict(self) -> dict:
+        """Return the tuning's result as plain data (the JSON of ``symslide tune``)."""
         b = self.best_
         return {
             "k_n": self.k_n_, "tau_max": self.tau_max_, "pressure_filter": self.pressure_filter_,
@@ -629,6 +640,7 @@ class RobustTuner:
             "margin_budget": b["budget"], "models_holding": b["budget"]["models_holding"],
             "median_margin": b["median_margin"], "objective": b["objective"],
             "worst_case_design": b.get("worst_case_design"),
-            "candidates": {f"{tf:g}": {k: v for k, v in r.items() if k not in ("linear_models", "final", "working_set", "budget")}
+            "candidates": {f"{tf:g}": {k: v for k, v in r.items()
+                                       if k not in ("linear_models", "final", "working_set", "budget")}
                            for tf, r in self.results_.items()},
         }

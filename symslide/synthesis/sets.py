@@ -39,8 +39,9 @@ class Disturbance:
 
     ``bias`` (S, 6) is static; ``half_width`` (S, 6) bounds the part treated as worst case
     (peak-to-peak, l1); ``slide`` (S, 6) is the couple of sliding, constant between reversals of
-    the reference acceleration (worst case over one reversal: the step response); ``ar_phi`` (6,) and ``ar_innovation_cov`` (6, 6) are the AR(1) model
-    d_{k+1} = phi d_k + e_k per controller period, treated at 3 sigma (None: no noise part).
+    the reference acceleration (worst case over one reversal: the step response); ``ar_phi``
+    (6,) and ``ar_innovation_cov`` (6, 6) are the AR(1) model d_{k+1} = phi d_k + e_k per
+    controller period, treated at 3 sigma (None: no noise part).
     """
 
     bias: np.ndarray
@@ -64,6 +65,7 @@ class Samples:
         return len(self.theta)
 
     def column(self, name: str) -> np.ndarray:
+        """Return one parameter of every sampled model, by its :data:`THETA` name."""
         return self.theta[:, THETA.index(name)]
 
 
@@ -114,6 +116,7 @@ class UncertaintySets:
 
     @staticmethod
     def default_sources() -> dict:
+        """Return where each set's bounds come from (paper, identification or assumption)."""
         a = "assumption (DESIGN.md: the paper's Simscape contact is unreported)"
         return {
             "stiffness": a, "damping_ratio": a, "mu": "assumption (DESIGN.md: effective omniwheel friction)",
@@ -122,7 +125,8 @@ class UncertaintySets:
             "com_offset_xy": "residual +-1 mm: the identified tau_unc bias already holds the flown vehicle's CoM "
                              "offset (the hint (2.1, -1.1) mm gives m g r_c = (0.044, 0.083) N m, the bias)",
             "com_offset_z": "assumption", "actuator_lag": "assumption around the presets' 20 ms",
-            "pressure_delay_steps": "assumption: 0-3 ms sensor latency", "pressure_gain": "assumption: +-10 % calibration",
+            "pressure_delay_steps": "assumption: 0-3 ms sensor latency",
+            "pressure_gain": "assumption: +-10 % calibration",
             "pressure_bias": "assumption: +-0.2 N offset", "pressure_noise": "paper: sigma = 10 % of the reading",
             "push_force": "paper: 10 N in the experiments to about 15 N in simulation (the 0.5x push is a "
                           "separate finding in the report)", "a_max": "paper: 1x and 5x of 0.5 m/s^2",
@@ -154,6 +158,7 @@ class UncertaintySets:
             self.sources = self.default_sources()
 
     def to_dict(self) -> dict:
+        """Return each bound as plain data with its source."""
         d = asdict(self)
         d.pop("sources")
         return {k: {"value": list(v) if isinstance(v, tuple) else v, "source": self.sources.get(k, "")}
@@ -191,7 +196,7 @@ class UncertaintySets:
                        rigid=rng.uniform(size=n) < self.rigid_fraction)
 
     def disturbance(self, samples: Samples, geometry) -> Disturbance:
-        """The disturbance wrench d at the CoM, in B, for each sampled model.
+        """Return the disturbance wrench d at the CoM, in B, for each sampled model.
 
         The identified low-level uncertainty (bias; plus its coloured noise, or its worst-case box),
         and the couple of sliding. A lateral force at the CoM (the thrust that accelerates the

@@ -1,4 +1,4 @@
-"""``symslide tune``: robust synthesis, Monte Carlo certificate, python-control analysis and the gain-synthesis report."""
+"""``symslide tune``: robust synthesis, Monte Carlo certificate, python-control analysis, report."""
 
 from __future__ import annotations
 
@@ -41,8 +41,10 @@ def stability_map(tuner: RobustTuner, pressure_filter: float, stiffness=None, ga
 
 
 def loop_analysis(tuner: RobustTuner, k_n: float, pressure_filter: float) -> dict:
-    """python-control view of the nominal linearized loop at k_n: closed-loop poles with their damping, and
-    the gain margin of the normal-force loop (the factor on k_n to the first instability, both ways).
+    """Analyse the nominal linearized loop at k_n with python-control.
+
+    Closed-loop poles with their damping, and the gain margin of the normal-force loop (the
+    factor on k_n to the first instability, both ways).
     """
     from dataclasses import replace
 
@@ -166,7 +168,8 @@ def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, re
                               "baseline_k_n": BASELINE["k_n"], "baseline_violation_rate": b["violation_rate"],
                               "baseline_ci": b["ci"], "seconds": cert["seconds"], "by_stiffness": {
                                   "tuned": a["by_stiffness"], "baseline": b["by_stiffness"]},
-                              "baseline_better_in": better, "tuned_counts": {k: a[k] for k in ("tipovers", "unstable", "errors")},
+                              "baseline_better_in": better,
+                              "tuned_counts": {k: a[k] for k in ("tipovers", "unstable", "errors")},
                               "baseline_counts": {k: b[k] for k in ("tipovers", "unstable", "errors")}}
     out["total_seconds"] = time.perf_counter() - t0
     if report_dir is not None:
@@ -340,7 +343,8 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
     parts.append(_table([(k, _fmt(v)) for k, v in trace["theta"].items()], ["parameter", "value"]))
     summ = trace["summary"]
     parts.append(f"<p>Simulated with the tuned gains (complementarity-contact plant): tip-over "
-                 f"{summ.get('tipover')}, unstable {summ.get('unstable')}, max |e_n| {_fmt(summ.get('max_abs_en'))} N.</p>")
+                 f"{summ.get('tipover')}, unstable {summ.get('unstable')}, "
+                 f"max |e_n| {_fmt(summ.get('max_abs_en'))} N.</p>")
     parts.append("<figure><img src='worst-case.png'><figcaption>e_n and beta of the worst sampled model."
                  "</figcaption></figure>")
     if "monte_carlo" in payload:
