@@ -1,5 +1,14 @@
 """The model-gap workflow as an estimator: ``Discrepancy(...).fit(log)``.
 
+``fit`` is the pipeline below, one method per step, each passing a typed state
+(:mod:`~symslide.discrepancy.selection`) on: :meth:`Discrepancy.replay` (1: windows,
+predictors, library, noise floors; a ``Problem``), :meth:`Discrepancy.fit_nuisance` (2-3: the
+null model; ``NullModel``), :meth:`Discrepancy.select_effects` (4: propose, fit and confirm on
+held-out windows, round by round; ``Selection``), :meth:`Discrepancy.augment` (5: the final
+model; ``FinalModel``) and :meth:`Discrepancy.confirm` (gaps before / after, localized;
+``Confirmation``). The results are :class:`~symslide.discrepancy.results.Effect` records;
+``print(d)`` and ``d.summary()`` show them as a table.
+
 1. Windows: non-overlapping prediction windows over the log, split into fitting and held-out
    windows by time, never at random. The default split is *regime-aware* (``split_by="regime"``):
    every window is labelled by its contact regime (a touch-down or lift-off inside it, free
@@ -380,7 +389,7 @@ class Discrepancy:
         screen.sort(key=lambda item: item[0])
         return [(e, fr) for _, e, fr in screen]
 
-    def _score_candidate(self, ws: Workspace, K: np.ndarray, rnd: int, e: CandidateEffect, fr: FitResult,
+    def _score_candidate(self, ws: Workspace, K: np.ndarray, rnd: int, e: CandidateEffect, screened: FitResult,
                          current: Reference, null_ref: Reference, full: bool) -> CandidateFit:
         """Score one screened candidate on the held-out windows; fit it fully first if ``full``.
 
@@ -393,36 +402,36 @@ class Discrepancy:
         pinned: dict = {}
         if full:
             joint = ws.fit_pinned(K, [e], self.max_iterations)
-            v, ci, pinned, Kc = joint.values, joint.ci, joint.pinned, joint.knobs
+            values, ci, pinned, K_candidate = joint.values, joint.ci, joint.pinned, joint.knobs
             if joint.fit is None:
-                v = {e.name: {p.name: nominal(p) for p in e.parameters}}
+                values = {e.name: {p.name: nominal(p) for p in e.parameters}}
                 fit_cost, n_free, dead = current.training_cost, 0, []
             else:
                 fit_cost, n_free, dead = joint.fit.cost, len(e.parameters) - len(pinned), joint.fit.dead
         else:
-            Kc = K.copy()
-            for k, val in fr.knobs.items():
-                Kc[ws.train.knobs.index(k)] = val
-            v, ci = ws.reported(fr, [e])
-            fit_cost, n_free, dead = fr.cost, len(e.parameters), fr.dead
-        ms = ws.o_test.window_ms(Kc[None])[0]
-        tc = ws.held_out_cost(Kc)
-        ref = null_ref if full else current
-        bic = fit_cost + n_free * np.log(ws.problem.n_effective) - ref.training_cost
-        excl = [f"{e.name}.{p.name}" for p in e.parameters if f"{e.name}.{p.name}" not in pinned
-                and not (ci[e.name][p.name][0] <= nominal(p) <= ci[e.name][p.name][1])]
-        rel = (ref.held_out_cost - tc) / max(ref.held_out_cost, 1e-300)
-        drop = self._channel_drop(ref.window_ms, ms)
+            K_candidate = K.copy()
+            for k, val in screened.knobs.items():
+                K_candidate[ws.train.knobs.index(k)] = val
+            values, ci = ws.reported(screened, [e])
+            fit_cost, n_free, dead = screened.cost, len(e.parameters), screened.dead
+        window_ms = ws.o_test.window_ms(K_candidate[None])[0]
+        held_out = ws.held_out_cost(K_candidate)
+        reference = null_ref if full else current
+        bic = fit_cost + n_free * np.log(ws.problem.n_effective) - reference.training_cost
+        excludes_nominal = [f"{e.name}.{p.name}" for p in e.parameters if f"{e.name}.{p.name}" not in pinned
+                            and not (ci[e.name][p.name][0] <= nominal(p) <= ci[e.name][p.name][1])]
+        relative = (reference.held_out_cost - held_out) / max(reference.held_out_cost, 1e-300)
+        drop = self._channel_drop(reference.window_ms, window_ms)
         total_drop = float(sum(drop.values()))  # net: channels made worse count against
-        entry = {"round": rnd + 1, "name": e.name, "held_out_cost": tc, "relative_improvement": rel,
+        entry = {"round": rnd + 1, "name": e.name, "held_out_cost": held_out, "relative_improvement": relative,
                  "channel_drop": max(drop, key=lambda c: drop[c]), "max_channel_drop": max(drop.values()),
                  "total_channel_drop": total_drop,
-                 "delta_bic": float(bic), "reference_held_out_cost": ref.held_out_cost,
-                 "ci_excludes_nominal": excl, "pinned": sorted(pinned),
-                 "values": v[e.name], "dead": dead, "fully_fitted": full, "selected": False}
-        passes = bool(full and rel >= self.min_improvement and total_drop >= self.min_channel_drop and bic < 0
-                      and excl)
-        return CandidateFit(e, tc, v, entry, passes)
+                 "delta_bic": float(bic), "reference_held_out_cost": reference.held_out_cost,
+                 "ci_excludes_nominal": excludes_nominal, "pinned": sorted(pinned),
+                 "values": values[e.name], "dead": dead, "fully_fitted": full, "selected": False}
+        passes = bool(full and relative >= self.min_improvement and total_drop >= self.min_channel_drop and bic < 0
+                      and excludes_nominal)
+        return CandidateFit(e, held_out, values, entry, passes)
 
     def _add_best(self, ws: Workspace, sel: Selection, passing: list[CandidateFit], rnd: int) -> None:
         """Add the round's best candidate, record its confounders, and refit the model jointly.
