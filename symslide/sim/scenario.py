@@ -90,7 +90,7 @@ class Scenario:
     raw: dict = field(default_factory=dict)
 
     def replace(self, **sections: Mapping[str, Any]) -> "Scenario":
-        """A copy with some keys of some sections changed, re-validated (e.g. for studies)."""
+        """Return a copy with some keys of some sections changed, re-validated (e.g. for studies)."""
         raw = copy.deepcopy(self.raw)
         for section, values in sections.items():
             raw.setdefault(section, {}).update(values)
@@ -234,7 +234,8 @@ def _geometry(raw: Mapping[str, Any], where: str, model: str) -> EndEffector:
     if model == "planar" and ee.n_wheels != 2:
         raise ScenarioError(f"{where}: geometry.wheel_angles_deg: the planar model needs 2 wheels, got {ee.n_wheels}")
     if model == "spatial" and ee.n_wheels < 3:
-        raise ScenarioError(f"{where}: geometry.wheel_angles_deg: the spatial model needs >= 3 wheels, got {ee.n_wheels}")
+        raise ScenarioError(f"{where}: geometry.wheel_angles_deg: the spatial model needs >= 3 wheels, "
+                            f"got {ee.n_wheels}")
     return ee
 
 
@@ -250,7 +251,8 @@ def _surface(raw: Mapping[str, Any], where: str, model: str) -> Surface:
         Ry = np.array([[np.cos(ry), 0, np.sin(ry)], [0, 1, 0], [-np.sin(ry), 0, np.cos(ry)]])
         normal = Ry @ Rx @ n
         if model == "planar" and abs(rx) > 0:
-            raise ScenarioError(f"{where}: surface.tilt_deg: the planar model tilts about y only, got {list(np.rad2deg([rx, ry]))}")
+            raise ScenarioError(f"{where}: surface.tilt_deg: the planar model tilts about y only, "
+                                f"got {list(np.rad2deg([rx, ry]))}")
         return _build(where, "surface", Surface, point=(0.0, 0.0, height), normal=tuple(normal))
     return _build(where, "surface", Surface, point=_tuple(raw.get("point", (0.0, 0.0, 2.0))),
                   normal=_tuple(raw.get("normal", (0.0, 0.0, -1.0))))
@@ -291,13 +293,15 @@ def scenario_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Scenar
         raise ScenarioError(f"{source}: controller.rate_hz: must divide the plant rate {1 / dt:g} Hz, got {rate}")
     gains = _build(source, "controller", Gains.from_dict, data=ctrl)
     if name not in ("normal-force", "impedance"):
-        raise ScenarioError(f"{source}: controller.name: unknown controller {name!r}; known: ['impedance', 'normal-force']")
+        raise ScenarioError(f"{source}: controller.name: unknown controller {name!r}; "
+                            "known: ['impedance', 'normal-force']")
     unc = dict(raw.get("uncertainty", {}))
     if unc.get("source", "none") not in ("none", "constant", "series", "bounded", "identified"):
         raise ScenarioError(f"{source}: uncertainty.source: expected none, constant, series, bounded or identified, "
                             f"got {unc['source']!r}")
     if unc.get("source") == "identified" and unc.get("kind", "series") not in ("series", "constant", "bounded", "ar1"):
-        raise ScenarioError(f"{source}: uncertainty.kind: expected series, constant, bounded or ar1, got {unc['kind']!r}")
+        raise ScenarioError(f"{source}: uncertainty.kind: expected series, constant, bounded or ar1, "
+                            f"got {unc['kind']!r}")
     scale = unc.get("scale", 1.0)
     values = scale if isinstance(scale, (list, tuple)) else [scale]
     if (len(values) not in (1, 6) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values)
@@ -308,8 +312,8 @@ def scenario_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Scenar
     seed = sc.get("seed", 0)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ScenarioError(f"{source}: scenario.seed: a whole number >= 0, got {seed!r}")
-    check_platform(source, stacklevel=3, labels=_PLAUSIBILITY_LABELS, wheel_distance=geometry.wheel_distance, tip_height=geometry.tip_height,
-                   mass=vehicle.mass, push_force=reference.push_force)
+    check_platform(source, stacklevel=3, labels=_PLAUSIBILITY_LABELS, wheel_distance=geometry.wheel_distance,
+                   tip_height=geometry.tip_height, mass=vehicle.mass, push_force=reference.push_force)
     return Scenario(
         name=str(sc.get("name", Path(source).stem)), model=model, duration=duration, dt=dt, seed=seed,
         geometry=geometry, vehicle=vehicle, surface=surface, contact=contact, reference=reference,
@@ -328,7 +332,7 @@ PRESET_NAMES = sorted(_preset_files())
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
-    """A scenario from a TOML file, or a preset by name.
+    """Load a scenario from a TOML file, or a preset by name.
 
     Parameters
     ----------
