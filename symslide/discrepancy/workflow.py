@@ -498,17 +498,18 @@ class Discrepancy:
             # further to go than a round's warm-started refit.
             joint = ws.fit_pinned(ws.K, sel.selected, 2 * self.max_iterations, grid=True)
             K_fit = joint.knobs
-            restart, last_cost = None if joint.fit is None else float(joint.fit.cost), float(last.fit.cost)
+            last_cost = float(last.fit.cost)
             if joint.fit is None or joint.fit.cost > last.fit.cost * (1 + 1e-6):
                 # The restart stopped short of the last round's joint fit (same model, same
                 # windows): keep that one, the better optimum of the same problem.
+                restart = "nothing left to fit" if joint.fit is None else f"training cost {float(joint.fit.cost):.6g}"
                 ws.values, joint = last_values, last
                 K_fit = ws.rebase()
-                final.how = ("last round's joint fit (the restart from the null nuisance ended higher: "
-                             f"training cost {restart:.6g} vs {last_cost:.6g})")
+                final.how = (f"last round's joint fit (the restart from the null nuisance ended higher: {restart} "
+                             f"vs {last_cost:.6g})")
             else:
                 final.how = ("restarted from the null model's nuisance plus the named effects (training cost "
-                             f"{restart:.6g}; last round's joint fit {last_cost:.6g})")
+                             f"{float(joint.fit.cost):.6g}; last round's joint fit {last_cost:.6g})")
             self._drop_all_pinned(ws, sel, joint, "final", "final joint refit")
             if joint.fit is not None and sel.selected:
                 ws.keep_fitted(joint, sel.selected)
