@@ -68,7 +68,7 @@ def paper_level_summary(results: dict[str, RunResult], cells: dict, axial_error:
 
 
 def _trace(r: RunResult, quantity: str) -> np.ndarray:
-    return r.e_n[:, 0] if quantity == "e_n" else r.beta
+    return r.e_n[:, 0] if quantity == "e_n" else np.asarray(r.beta, dtype=float)
 
 
 def traces_figure(identified: dict[str, RunResult], paper: dict[str, RunResult], cells: dict, path: Path,

@@ -1,10 +1,11 @@
-"""The robustness table as a phase diagram: failure probability against the uncertainty scale and
-the contact stiffness, per case and approach, on the compiled closed loop.
+"""The robustness table as a phase diagram, on the compiled closed loop.
 
-For each case (a)-(d) and approach (impedance at r_d and 2 r_d, normal-force control), P(failure)
-(a tip-over after full contact, or an unstable run: never in full contact, detached or tilted past
-45 deg; the paper's table counts both) over ``seeds`` seeds (the sensor-noise realization) on a log grid of the uncertainty scale s (the
-identified lateral and torque uncertainty times s, the axial error as identified), the grid refined
+Failure probability against the uncertainty scale and the contact stiffness, per case and
+approach. For each case (a)-(d) and approach (impedance at r_d and 2 r_d, normal-force control),
+P(failure) (a tip-over after full contact, or an unstable run: never in full contact, detached or
+tilted past 45 deg; the paper's table counts both) over ``seeds`` seeds (the sensor-noise
+realization) on a log grid of the uncertainty scale s (the identified lateral and torque
+uncertainty times s, the axial error as identified), the grid refined
 by bisection in log s where P crosses 1/2; then a map over (contact stiffness, s). The paper's
 table holds at a point when every approach the paper says tips over does so with P > 1/2 and
 every other with P < 1/2.
@@ -14,7 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SCALES", "AXIAL_SCALES", "PAPER_AXIAL_SCALE", "STIFFNESS", "scale_variant", "stiffness_variant", "axial_variant", "seed_runs", "probability",
+__all__ = ["SCALES", "AXIAL_SCALES", "PAPER_AXIAL_SCALE", "STIFFNESS", "scale_variant", "stiffness_variant",
+           "axial_variant", "seed_runs", "probability",
            "phase_curves",
            "stiffness_map",
            "paper_table_region", "paper_table_blockers", "THEORY_STYLE", "phase_figure"]
@@ -32,8 +34,9 @@ STIFFNESS = (1e3, 1e4, 1e5, "rigid")
 
 
 def stiffness_variant(sc, stiffness, zeta: float):
-    """``sc`` with compliant contact of ``stiffness`` (N/m; damping at the damping ratio ``zeta``
-    for its share of the vehicle's mass per wheel), or ``"rigid"``: the rigid contact mode.
+    """Return ``sc`` with compliant contact of ``stiffness`` (N/m), or ``"rigid"``: the rigid mode.
+
+    The damping is at the damping ratio ``zeta`` for each wheel's share of the vehicle's mass.
     """
     if stiffness == "rigid":
         return sc.replace(contact={"mode": "rigid"})
@@ -44,15 +47,17 @@ def stiffness_variant(sc, stiffness, zeta: float):
 
 
 def scale_variant(sc, s: float, stiffness=None, zeta: float = 0.5):
-    """``sc`` with its uncertainty scaled by ``s`` on the lateral and torque axes (the axial error as
-    identified) and, given, its contact stiffness (:func:`stiffness_variant`).
+    """Return ``sc`` with its uncertainty scaled by ``s`` on the lateral and torque axes.
+
+    The axial error stays as identified; given, the contact stiffness too (:func:`stiffness_variant`).
     """
     sc = sc.replace(uncertainty={"scale": [s, s, 1.0, s, s, s]})
     return sc if stiffness is None else stiffness_variant(sc, stiffness, zeta)
 
 
 def seed_runs(cells: dict, seeds: int, progress: bool = False) -> dict:
-    """The summaries of each cell's runs over seeds 0 .. seeds - 1 (the sensor-noise realization):
+    """Run each cell over seeds 0 .. seeds - 1 (the sensor-noise realization); return the summaries.
+
     ``cells`` maps a key to (scenario, controller); returns key -> list of summaries. One batch of
     the compiled loop.
     """
@@ -66,9 +71,10 @@ def seed_runs(cells: dict, seeds: int, progress: bool = False) -> dict:
 
 
 def probability(cells: dict, seeds: int) -> dict:
-    """Failures per cell over ``seeds`` seeds (:func:`seed_runs`): key -> (failed, runs,
-    tip-overs, unstable), failed = tipped over or unstable (a run that never reaches full contact,
-    leaves the surface or tilts past 45 deg counts as unstable).
+    """Count the failures per cell over ``seeds`` seeds (:func:`seed_runs`).
+
+    Returns key -> (failed, runs, tip-overs, unstable), failed = tipped over or unstable (a run that
+    never reaches full contact, leaves the surface or tilts past 45 deg counts as unstable).
     """
     out = {}
     for k, rows in seed_runs(cells, seeds).items():
@@ -80,7 +86,7 @@ def probability(cells: dict, seeds: int) -> dict:
 
 
 def _s50(curve: list[list[float]]) -> tuple[float | None, list[float] | None]:
-    """The scale where P crosses 1/2 (linear in log s between the bracketing points) and the bracket."""
+    """Return the scale where P crosses 1/2 (linear in log s between the bracket) and the bracket."""
     for (s0, p0), (s1, p1) in zip(curve, curve[1:]):
         if p0 < 0.5 <= p1:
             w = (0.5 - p0) / (p1 - p0)
@@ -89,16 +95,18 @@ def _s50(curve: list[list[float]]) -> tuple[float | None, list[float] | None]:
 
 
 def axial_variant(sc, s: float):
-    """``sc`` with the identified axial force error (f_z of the uncertainty) times ``s``, the
-    lateral and torque axes as identified.
+    """Return ``sc`` with the identified axial force error (f_z of the uncertainty) times ``s``.
+
+    The lateral and torque axes stay as identified.
     """
     return sc.replace(uncertainty={"scale": [1.0, 1.0, s, 1.0, 1.0, 1.0]})
 
 
 def phase_curves(cases: dict, seeds: int, refine: int = 3, variant=scale_variant, scales=SCALES) -> dict:
-    """P(failure: tip-over or unstable) against a scale of the uncertainty per case and approach (``variant(sc, s)``:
-    :func:`scale_variant`, the lateral and torque axes, or :func:`axial_variant`; ``scales`` the
-    grid before refinement).
+    """Compute P(failure: tip-over or unstable) against a scale of the uncertainty per case and approach.
+
+    ``variant(sc, s)``: :func:`scale_variant`, the lateral and torque axes, or
+    :func:`axial_variant`; ``scales`` the grid before refinement.
 
     ``cases`` maps (case, approach) to (scenario, controller). Returns, per case and approach,
     ``curve`` ([[s, p], ...] ascending in s), ``s50`` (the 1/2 crossing, linear in log s
@@ -108,9 +116,9 @@ def phase_curves(cases: dict, seeds: int, refine: int = 3, variant=scale_variant
     """
     from ..campaign import wilson_interval
 
-    points = {k: {} for k in cases}
-    counts = {k: {} for k in cases}
-    parts = {k: {} for k in cases}
+    points: dict = {k: {} for k in cases}
+    counts: dict = {k: {} for k in cases}
+    parts: dict = {k: {} for k in cases}
     todo = {(k, s): variant(sc, s) for k, (sc, _) in cases.items() for s in scales}
     for _ in range(refine + 1):
         got = probability({key: (sc, cases[key[0]][1]) for key, sc in todo.items()}, seeds)
@@ -120,8 +128,8 @@ def phase_curves(cases: dict, seeds: int, refine: int = 3, variant=scale_variant
             parts[k][s] = (tip / n, unstable / n)
         todo = {}
         for k, pts in points.items():
-            curve = sorted(pts.items())
-            for (s0, p0), (s1, p1) in zip(curve, curve[1:]):
+            ordered = sorted(pts.items())
+            for (s0, p0), (s1, p1) in zip(ordered, ordered[1:]):
                 if (p0 < 0.5) != (p1 < 0.5):  # the first crossing, refined once more
                     mid = float(np.sqrt(s0 * s1))
                     if mid not in pts:
@@ -150,8 +158,9 @@ def phase_curves(cases: dict, seeds: int, refine: int = 3, variant=scale_variant
 
 def stiffness_map(cases: dict, seeds: int, scales=(1.0, 2.0, 4.0, 8.0), stiffness=STIFFNESS,
                   zeta: float = 0.5) -> dict:
-    """P(failure: tip-over or unstable) per case and approach on the (contact stiffness, s) grid:
-    {case: {approach: {"stiffness": [...], "s": [...], "p": [[p per s] per stiffness]}}}.
+    """Compute P(failure: tip-over or unstable) per case and approach on the (contact stiffness, s) grid.
+
+    Returns {case: {approach: {"stiffness": [...], "s": [...], "p": [[p per s] per stiffness]}}}.
     """
     cells = {(k, i, j): (scale_variant(sc, s, kk, zeta), ctrl) for k, (sc, ctrl) in cases.items()
              for i, kk in enumerate(stiffness) for j, s in enumerate(scales)}
@@ -165,7 +174,7 @@ def stiffness_map(cases: dict, seeds: int, scales=(1.0, 2.0, 4.0, 8.0), stiffnes
 
 
 def paper_table_region(smap: dict, paper: dict) -> list[dict]:
-    """The (stiffness, s) points of the map where every cell of the paper's table holds."""
+    """Return the (stiffness, s) points of the map where every cell of the paper's table holds."""
     first = next(iter(next(iter(smap.values())).values()))
     region = []
     for i, k in enumerate(first["stiffness"]):
@@ -177,14 +186,17 @@ def paper_table_region(smap: dict, paper: dict) -> list[dict]:
 
 
 def paper_table_blockers(smap: dict, paper: dict) -> dict:
-    """Why the paper's table holds nowhere on the map: the points with the fewest mismatched cells
-    and those cells, each with its P(failure) there and the paper's outcome.
+    """Explain why the paper's table holds nowhere on the map.
+
+    Returns the points with the fewest mismatched cells and those cells, each with its P(failure)
+    there and the paper's outcome.
     """
     first = next(iter(next(iter(smap.values())).values()))
     points = []
     for i, k in enumerate(first["stiffness"]):
         for j, s in enumerate(first["s"]):
-            wrong = [{"cell": f"{c}/{a}", "p_failure": smap[c][a]["p"][i][j], "paper": "tips" if paper[a][c] else "holds"}
+            wrong = [{"cell": f"{c}/{a}", "p_failure": smap[c][a]["p"][i][j],
+                      "paper": "tips" if paper[a][c] else "holds"}
                      for c in smap for a in smap[c] if (smap[c][a]["p"][i][j] > 0.5) != paper[a][c]]
             points.append({"stiffness": k, "s": s, "mismatched": wrong})
     fewest = min(len(p["mismatched"]) for p in points)
@@ -201,10 +213,12 @@ THEORY_STYLE = {"quasi_static": ("--", None, "quasi-static (rolling contact, $\\
 
 def phase_figure(curves: dict, path, colors: dict, labels: dict, paper: dict, axial: dict | None = None,
                  theory: dict | None = None, stiffness_theory: dict | None = None, region=None) -> str:
-    """P(failure) against s per case, one curve per approach; the 1/2 line, the virtual
-    experiment's point (s = 1) and each approach's s50; with ``axial``, a second row against the
-    axial error's scale (the paper-level point, axial error about the push, at 4); with ``theory``
-    (:func:`symslide.studies.statics.theory_boundaries`) the static onsets over both; with
+    """Draw P(failure) against s per case, one curve per approach.
+
+    The 1/2 line, the virtual experiment's point (s = 1) and each approach's s50; with ``axial``,
+    a second row against the axial error's scale (the paper-level point, axial error about the
+    push, at 4); with ``theory`` (:func:`symslide.studies.statics.theory_boundaries`) the static
+    onsets over both; with
     ``stiffness_theory`` a last row: each approach's measured boundary (s50) in the (contact
     stiffness, s) plane from the curves' ``stiffness_map`` against its quasi-static onset, the
     points where the whole paper table holds (``region``) shaded.
@@ -219,7 +233,8 @@ def phase_figure(curves: dict, path, colors: dict, labels: dict, paper: dict, ax
     n_rows = len(rows) + (1 if stiffness_theory else 0)
     fig, grid = plt.subplots(n_rows, len(cases), figsize=(3.2 * len(cases), 3.0 * n_rows), squeeze=False)
     for r, (data, xlabel, axis) in enumerate(rows):
-        _phase_row(grid[r], data, cases, colors, labels, paper, xlabel, paper_point=PAPER_AXIAL_SCALE if r == 1 else None)
+        _phase_row(grid[r], data, cases, colors, labels, paper, xlabel,
+                   paper_point=PAPER_AXIAL_SCALE if r == 1 else None)
         if theory:
             _theory_marks(grid[r], theory, cases, colors, axis)
     if stiffness_theory:
@@ -243,7 +258,7 @@ def phase_figure(curves: dict, path, colors: dict, labels: dict, paper: dict, ax
 
 
 def _theory_marks(axes, theory: dict, cases, colors: dict, axis: str) -> None:
-    """The static onsets of each approach over one row of curves (clipped to the drawn range)."""
+    """Draw the static onsets of each approach over one row of curves (clipped to the drawn range)."""
     for ax, case in zip(axes, cases):
         lo, hi = ax.get_xlim()
         for a, entry in theory[case].items():
@@ -261,20 +276,19 @@ def _theory_marks(axes, theory: dict, cases, colors: dict, axis: str) -> None:
 def _stiffness_row(axes, curves: dict, stiffness_theory: dict, cases, colors: dict, region: list) -> None:
     """Measured s50 (solid, from the stiffness map) and quasi-static onset (dashed) against stiffness."""
     for ax, case in zip(axes, cases):
-        for a, row in curves[case].items():
+        for j, (a, row) in enumerate(curves[case].items()):
             smap = row["stiffness_map"]
-            x = np.arange(len(smap["stiffness"]))
+            x = np.arange(len(smap["stiffness"])) + 0.08 * (j - 1)  # side by side where they coincide
             s50 = [_s50([[s, p] for s, p in zip(smap["s"], ps)])[0] for ps in smap["p"]]
             ax.plot(x, [np.nan if v is None else v for v in s50], "o-", color=colors[a], ms=4)
             above = [i for i, (v, ps) in enumerate(zip(s50, smap["p"])) if v is None and ps[-1] < 0.5]
-            ax.plot(above, [smap["s"][-1]] * len(above), "^", color=colors[a], ms=7, ls="none")
+            ax.plot(x[above], [smap["s"][-1]] * len(above), "^", color=colors[a], ms=7, ls="none")
             below = [i for i, (v, ps) in enumerate(zip(s50, smap["p"])) if v is None and ps[0] >= 0.5]
-            ax.plot(below, [smap["s"][0]] * len(below), "v", color=colors[a], ms=7, ls="none")
+            ax.plot(x[below], [smap["s"][0]] * len(below), "v", color=colors[a], ms=7, ls="none")
             static = [o["s"] for o in stiffness_theory[case][a]["onset"]]
             ax.plot(x, [np.nan if v is None else v for v in static], "--", color=colors[a], lw=1.6, alpha=0.7)
-        names = ["rigid" if k == "rigid" else f"{k:.0e}" for k in curves[case][next(iter(curves[case]))]["stiffness_map"]
-                 ["stiffness"]]
         stiff = list(curves[case][next(iter(curves[case]))]["stiffness_map"]["stiffness"])
+        names = ["rigid" if k == "rigid" else f"{k:.0e}" for k in stiff]
         for point in region:
             ax.plot([stiff.index(point["stiffness"])], [point["s"]], "s", color="0.6", ms=12, alpha=0.4)
         ax.plot([stiff.index(1e3) if 1e3 in stiff else 0], [1.0], "k*", ms=9)

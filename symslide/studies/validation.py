@@ -115,7 +115,7 @@ ANALYSIS_QUICK = (
 
 
 def damping_ratio(sc) -> float:
-    """The contact's damping ratio, each wheel carrying its share of the mass: c / (2 sqrt(k m / n))."""
+    """Return the contact's damping ratio, each wheel carrying its share of the mass: c / (2 sqrt(k m / n))."""
     n = sc.geometry.n_wheels
     k = float(sc.contact.per_wheel("stiffness", n).mean())
     c = float(sc.contact.per_wheel("damping", n).mean())
@@ -138,7 +138,7 @@ def _variant(sc, parameter: str, value, zeta: float):
 
 
 def _approach_runs(sc, params: dict):
-    """The three approaches on one scenario, as campaign runs."""
+    """Build the three approaches on one scenario as campaign runs."""
     from ..campaign import CampaignRun
 
     wide = sc.replace(geometry={"wheel_distance": 2 * sc.geometry.wheel_distance})
@@ -148,7 +148,7 @@ def _approach_runs(sc, params: dict):
 
 
 def analysis_runs(quick: bool = False, uncertainty: dict | None = None, grid=None, baseline: bool | None = None):
-    """The campaign runs of the parameter analysis (labels in ``params``), and the damping ratio.
+    """Build the campaign runs of the parameter analysis (labels in ``params``); also the damping ratio.
 
     ``grid``: (parameter, values, cases) triples, default :data:`ANALYSIS_QUICK` or
     :data:`ANALYSIS_FULL`; ``baseline``: also run the presets through the compiled plant (default:
@@ -259,7 +259,7 @@ def _cell(outcome: dict | None) -> str:
 
 def summarize_analysis(rows, baseline_cases: dict, zeta: float, margins: dict | None = None,
                        baseline_source: str = "the study's cases") -> dict:
-    """The parameter analysis from campaign rows (``params``: parameter, value, case, approach).
+    """Summarize the parameter analysis from campaign rows (``params``: parameter, value, case, approach).
 
     ``baseline_cases`` (case -> approach -> outcome) is every parameter's preset level; rows with
     parameter "baseline" (the presets through the campaign's plant) are compared with it.
@@ -296,8 +296,8 @@ def summarize_analysis(rows, baseline_cases: dict, zeta: float, margins: dict | 
                         flips.append({"value": key, "case": c, "approach": a, "from": before, "to": after,
                                       "paper": "tipover" if PAPER_OUTCOMES[a][c] else "holds",
                                       "towards_paper": (after != "holds") == PAPER_OUTCOMES[a][c]})
-        entry = {"values": keys, "baseline_value": base_key, "cases_run": cases_run, "levels": out_levels,
-                 "flips": flips}
+        entry: dict = {"values": keys, "baseline_value": base_key, "cases_run": cases_run, "levels": out_levels,
+                       "flips": flips}
         if parameter == "contact_stiffness":
             entry["damping_ratio"] = zeta
             entry["damping"] = {k: (None if k == "rigid" else _damping(float(k), zeta)) for k in keys}
@@ -324,7 +324,7 @@ def _damping(k: float, zeta: float) -> float:
 
 
 def friction_thresholds() -> dict:
-    """Static friction coefficient at which the sliding couple mu F h unloads a wheel, per case.
+    """Compute the static friction coefficient at which the sliding couple mu F h unloads a wheel, per case.
 
     Both wheels pressed, f1 + f2 = F and (f1 - f2) r = mu F h; a wheel drops below delta_F when
     mu = (r / h) (1 - 2 delta_F / F). No controller torque, no dynamics: an order of magnitude.
@@ -345,7 +345,7 @@ def _flip_text(flips) -> str:
 
 
 def _finding(pa: dict) -> list[str]:
-    """The textual finding, written from the numbers (nothing here is fixed in advance)."""
+    """Write the textual finding from the numbers (nothing here is fixed in advance)."""
     lines = []
     b = pa["baseline"]["agreement"]
     lines.append(f"baseline (k = 1e3 N/m, c = 40 N s/m, zeta = {pa['baseline']['damping_ratio']:.3f}, mu = 0.05, "
@@ -401,8 +401,10 @@ PARAMETER_LABELS = {"contact_stiffness": "contact stiffness k [N/m] (zeta kept)"
 
 
 def analysis_figure(pa: dict, path: Path) -> str:
-    """Outcome matrix per parameter value: rows case/approach, columns values; colour = outcome,
-    text = max |e_n| and whether the outcome is the paper's; the agreement count under each column.
+    """Draw the outcome matrix per parameter value.
+
+    Rows case/approach, columns values; colour = outcome, text = max |e_n| and whether the outcome
+    is the paper's; the agreement count under each column.
     """
     import matplotlib
 
@@ -477,15 +479,17 @@ def parameter_analysis(out_dir: Path, cases: dict, *, quick: bool = False, uncer
     pa = summarize_analysis(res.rows, cases, zeta, loop_margins(stiff, zeta),
                             baseline_source="the study's cases (plant 'symslide')")
     pa["runs"] = {"n": len(runs), "computed": res.summary["computed"], "reused": res.summary["reused"],
-                  "failed": res.summary["failed"], "stale": res.summary.get("stale"), "plant": "compiled", "campaign_dir": str(res.out_dir),
+                  "failed": res.summary["failed"], "stale": res.summary.get("stale"), "plant": "compiled",
+                  "campaign_dir": str(res.out_dir),
                   "wall_seconds": time.perf_counter() - t0, "quick": quick}
     return pa
 
 
 def outcome_probabilities(scenarios: dict, seeds: int, progress: bool = False) -> dict:
-    """P(tip-over), P(unstable) and |e_n| over ``seeds`` seeds (the sensor-noise realization) per
-    case and approach, on the compiled closed loop: ``scenarios`` maps (case, approach) to
-    (scenario, controller).
+    """Estimate P(tip-over), P(unstable) and |e_n| over ``seeds`` seeds per case and approach.
+
+    The seed is the sensor-noise realization; on the compiled closed loop: ``scenarios`` maps
+    (case, approach) to (scenario, controller).
     """
     from ..campaign import wilson_interval
 
@@ -530,7 +534,7 @@ def probabilities_figure(probs: dict, path: Path) -> str:
 
 
 def _robustness_notes(seeds: int, zeta: float, quick: bool) -> list[str]:
-    """What the robustness study's keys mean (the page's notes)."""
+    """Explain the robustness study's keys (the page's notes)."""
     return [f"phase: per case and approach, P(failure: tip-over or unstable) over {seeds} seeds (p_tipover and "
                       "p_unstable apart) against the uncertainty scale s "
                       "(lateral and torque axes; grid 0.5-8 refined by bisection in log s at P = 1/2: curve, s50, "
@@ -548,8 +552,8 @@ def _robustness_notes(seeds: int, zeta: float, quick: bool) -> list[str]:
                       "unstable: solver failure, non-finite state, tilt beyond 45 deg or detached at the end",
                       "uncertainty_scale_sweep_case_d: case (d) with the identified lateral and torque "
                       "uncertainty multiplied by the scale (axial error as identified; scales > 1 from the "
-                      "parameter analysis, compiled plant); first_failing_uncertainty_scale_case_d: the smallest scale with a "
-                      "tip-over or instability (null: none in the sweep)",
+                      "parameter analysis, compiled plant); first_failing_uncertainty_scale_case_d: the smallest "
+                      "scale with a tip-over or instability (null: none in the sweep)",
                       "parameter_analysis: contact stiffness (damping at the presets' damping ratio; 'rigid' the "
                       "rigid contact mode), friction mu (rolling and lateral) and the uncertainty scale, each "
                       "varied alone from the presets, all three approaches, through the campaign machinery "
@@ -604,8 +608,20 @@ def _phase_study(cells: dict, seeds: int, quick: bool) -> dict:
             "zeta": zeta}
 
 
+def _single_run_figures(res: dict, out_dir: Path) -> list[str]:
+    """Draw e_n and beta of the single runs per case (the scenarios' own seeds)."""
+    def rows(trace):
+        return [(f"case ({c})", [(LABELS[a], res[f"{c}/{a}"].t, trace(res[f"{c}/{a}"]), COLORS[a]) for a in APPROACHES])
+                for c in CASES]
+
+    return [_figure(rows(lambda r: r.e_n[:, 0]), out_dir / "robustness-en.png", "$e_n$ [N]",
+                    "Force difference error $e_n = f_{n1} - f_{n2}$"),
+            _figure(rows(lambda r: r.beta), out_dir / "robustness-beta.png", r"$\beta$",
+                    "Contact condition (true normal forces)", step=True)]
+
+
 def _case_runs(quick: bool, uncertainty: dict | None) -> list[Run]:
-    """The twelve cells (case, approach) of the paper's table as runs labelled ``<case>/<approach>``."""
+    """Build the twelve cells (case, approach) of the paper's table as runs labelled ``<case>/<approach>``."""
     runs = []
     for case in CASES:
         sc = _scenario(f"paper-{case}", quick, uncertainty)
@@ -616,7 +632,7 @@ def _case_runs(quick: bool, uncertainty: dict | None) -> list[Run]:
 
 
 def _paper_style(out_dir: Path, res: dict, cells: dict) -> tuple[dict, list[str]]:
-    """The paper-style figures (:mod:`.paper_style`) from the batch's runs, and their summary."""
+    """Draw the paper-style figures (:mod:`.paper_style`) from the batch's runs; return their summary too."""
     from .statics import planar_statics
 
     axial_error = float(np.mean(planar_statics(*cells[("a", "normal_force")]).f_z_unc))
@@ -629,8 +645,10 @@ def _paper_style(out_dir: Path, res: dict, cells: dict) -> tuple[dict, list[str]
 
 def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = False,
                uncertainty: dict | None = None, analysis_grid=None, workers: int | None = None) -> dict:
-    """Cases (a)-(d) with impedance at r_d, impedance at 2 r_d and normal-force control at r_d,
-    and the parameter analysis (``analysis_grid``: see :func:`parameter_analysis`).
+    """Run cases (a)-(d) with impedance at r_d and 2 r_d and normal-force control at r_d.
+
+    With the outcome probabilities, the phase diagram and its theory, the paper-style figures and
+    the parameter analysis (``analysis_grid``: see :func:`parameter_analysis`).
     """
     runs = _case_runs(quick, uncertainty)
     cells = {(r.label[0], r.label[2:]): (r.scenario, r.controller) for r in runs}
@@ -648,8 +666,8 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
     study = _phase_study(cells, seeds, quick)
     phase, region = study["phase"], study["region"]
     paper_level, paper_figures = _paper_style(out_dir, res, cells)
-    peer_cases = ({c: {a: _outcome(res[f"mujoco/{c}/{a}"]) for a in APPROACHES} for c in CASES}
-                  if peer else "skipped (quick run or mujoco not installed)")
+    peer_cases: dict | str = ({c: {a: _outcome(res[f"mujoco/{c}/{a}"]) for a in APPROACHES} for c in CASES}
+                              if peer else "skipped (quick run or mujoco not installed)")
     # Which parameter decides the table: contact stiffness, friction and the uncertainty level,
     # one at a time (the uncertainty-scale sweep of case (d) is part of it).
     pa = parameter_analysis(out_dir, cases, quick=quick, uncertainty=uncertainty, grid=analysis_grid,
@@ -659,22 +677,15 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
     first_tip = {a: next((float(k) for k, row in sweep.items() if row[a]["tipover"] or row[a]["unstable"]), None)
                  for a in APPROACHES}
     agreement = {c: {a: cases[c][a]["tipover"] == PAPER_OUTCOMES[a][c] for a in APPROACHES} for c in CASES}
-    e_rows = [(f"case ({c})", [(LABELS[a], res[f"{c}/{a}"].t, res[f"{c}/{a}"].e_n[:, 0], COLORS[a]) for a in APPROACHES])
-              for c in CASES]
-    b_rows = [(f"case ({c})", [(LABELS[a], res[f"{c}/{a}"].t, res[f"{c}/{a}"].beta, COLORS[a]) for a in APPROACHES])
-              for c in CASES]
-    figures = [_figure(e_rows, out_dir / "robustness-en.png", "$e_n$ [N]", "Force difference error $e_n = f_{n1} - f_{n2}$"),
-               _figure(b_rows, out_dir / "robustness-beta.png", r"$\beta$", "Contact condition (true normal forces)", step=True),
-               analysis_figure(pa, out_dir / "robustness-parameters.png"),
+    figures = [*_single_run_figures(res, out_dir), analysis_figure(pa, out_dir / "robustness-parameters.png"),
                probabilities_figure(probs, out_dir / "robustness-probabilities.png"),
                phase_figure(phase, out_dir / "robustness-phase.png", COLORS, LABELS, PAPER_OUTCOMES, study["axial"],
                             theory=study["theory"], stiffness_theory=study["stiffness_theory"], region=region),
                *paper_figures]
     matches = sum(v for row in agreement.values() for v in row.values())
-    if peer:
+    same = None
+    if isinstance(peer_cases, dict):
         same = {c: {a: cases[c][a]["tipover"] == peer_cases[c][a]["tipover"] for a in APPROACHES} for c in CASES}
-    else:
-        same = None
     return {"cases": cases, "mujoco_cases": peer_cases, "plants_agree_on_tipover": same,
             "paper_tipover": PAPER_OUTCOMES, "agrees_with_paper": agreement,
             "probabilities": probs, "phase": phase, "paper_table_region": region or None,
@@ -721,7 +732,7 @@ def recovery(out_dir: Path, *, log_path: Path | None = None, quick: bool = False
 
 def three_wheel(out_dir: Path, *, log_path: Path | None = None, quick: bool = False,
                 uncertainty: dict | None = None) -> dict:
-    """The three-wheel system approaching at 15 deg about x_B and -5 deg about y_B."""
+    """Run the three-wheel system approaching at 15 deg about x_B and -5 deg about y_B."""
     sc = _scenario("paper-3wheel", quick, uncertainty)
     runs = [Run("symslide", sc, "normal-force")]
     if _peer_available():
