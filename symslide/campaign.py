@@ -447,7 +447,8 @@ def _levels(name: str, value: Any, design: str, where: str) -> Any:
         return {"values": vals}
     if design == "grid":
         raise _err(where, key, "a grid needs a list of values; low/high ranges are for design = 'random'")
-    lo, hi = value.get("low"), value.get("high")
+    lo: Any = value.get("low")  # parsed TOML: checked below
+    hi: Any = value.get("high")
     if not (_is_num(lo) and _is_num(hi)) or not hi > lo:
         raise _err(where, key, f"low and high must be numbers with high > low, got low={lo!r}, high={hi!r}")
     log = value.get("log", False)

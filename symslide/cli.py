@@ -19,7 +19,7 @@ import time
 import traceback
 import warnings
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator, NoReturn, Sequence
 
 import numpy as np
 
@@ -54,7 +54,8 @@ class CliError(InputError):
 class _Parser(argparse.ArgumentParser):
     """argparse, with a bad option or value as one stderr line (not the usage block), exit 2."""
 
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
+        """Exit 2 with ``message`` on one stderr line."""
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
 
 
@@ -163,7 +164,8 @@ def cmd_stability(args: argparse.Namespace) -> int:
     fa = stability.force_angle(geometry.contact_points, f_r, m_r)
     below = fa.alpha < 0
     dt = np.diff(log.t, append=log.t[-1])
-    run = log.meta.get("run") if isinstance(log.meta.get("run"), dict) else {}
+    run_meta = log.meta.get("run")
+    run: dict[str, Any] = run_meta if isinstance(run_meta, dict) else {}
     payload: dict[str, Any] = {
         "log": str(args.log),
         "run_status": run.get("status", "unknown"),

@@ -431,11 +431,10 @@ class OutputFolder:
         _ACTIVE.append(self)
         return self
 
-    def __exit__(self, *exc: Any) -> bool:
+    def __exit__(self, *exc: Any) -> None:
         if self in _ACTIVE:
             _ACTIVE.remove(self)
-        self.write_manifest()
-        return False
+        self.write_manifest()  # the exception, if any, propagates
 
     def write_manifest(self) -> None:
         """Write the folder's manifest: the files this run wrote, and earlier runs' still unchanged."""

@@ -241,7 +241,7 @@ class Ellipsoid:
     covariance: np.ndarray
     confidence: float
     radius2: float
-    _inverse: np.ndarray = field(repr=False, compare=False, default=None)
+    _inverse: np.ndarray = field(init=False, repr=False, compare=False)  # set in __post_init__
 
     def __post_init__(self):
         # A degenerate axis (zero variance) gets a tiny floor, so leaving it still counts as out.
@@ -567,7 +567,7 @@ class IdentifiedUncertainty:
         self.values = self.values_log[self.mask]
         self.contact_rule, self.source, self.ft_offset = rule, source, ft_offset
         self.dt = float(np.median(np.diff(self.t))) if self.t.size > 1 else float("nan")
-        self._noise = None
+        self._noise: AR1NoiseModel | None = None
         self._fitted = True
 
     def _check(self) -> None:

@@ -931,6 +931,8 @@ def write_log(log: Log | tuple[Mapping[str, Any], Mapping[str, Any]], path: str 
     kind = target.suffix.lower()
     if kind not in (".csv", ".parquet"):
         raise LogError(f"{target}: cannot write, extension must be .csv or .parquet")
+    meta: Any
+    data: Mapping[str, Any]
     if isinstance(log, Log):
         meta, data = log.meta, log.data
     elif isinstance(log, tuple) and len(log) == 2:

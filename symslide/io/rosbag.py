@@ -816,7 +816,8 @@ def _source_twist(m: Mapping, data: dict[str, TopicData], twist_mode: str, t_ns:
     if twist_mode == "message":
         src, frame, ls, ang = data[m.pose_topic], m.twist_frame, m.length_scale, 1.0
         twist_how = f"{m.pose_topic} twist ({frame} frame)"
-    else:
+    else:  # "topic": load_mapping required a [twist] table
+        assert m.twist_topic is not None
         src, frame = data[m.twist_topic], m.twist_topic_frame
         ls, ang = m.twist_length_scale, m.twist_angle_scale
         twist_how = f"{m.twist_topic} ({frame} frame)"
@@ -959,14 +960,15 @@ def export_bag(log: Log, bag: str | Path, version: int = 2, start_ns: int = 1_70
     cov = np.zeros(36)
     serialize = ts.serialize_ros1 if version == 1 else ts.serialize_cdr
 
+    writer: Any
     if version == 1:
-        from rosbags.rosbag1 import Writer
+        from rosbags.rosbag1 import Writer as Ros1Writer
 
-        writer = Writer(path)
+        writer = Ros1Writer(path)
     else:
-        from rosbags.rosbag2 import Writer
+        from rosbags.rosbag2 import Writer as Ros2Writer
 
-        writer = Writer(path, version=Writer.VERSION_LATEST)
+        writer = Ros2Writer(path, version=Ros2Writer.VERSION_LATEST)
     with writer:
         conn = {"pose": writer.add_connection(_EXPORT_TOPICS["pose"], Odom.__msgtype__, typestore=ts)}
         wrenches = {"cmd": np.column_stack([log.cmd_force(), log.cmd_torque()])}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Iterator, Sequence, TypedDict
 
 import numpy as np
 from matplotlib import rc_context
@@ -14,7 +14,11 @@ from matplotlib.patches import Patch
 
 from ..output import save_figure as atomic_save_figure
 
+if TYPE_CHECKING:
+    from matplotlib.typing import RcKeyType
+
 __all__ = [
+    "Band",
     "PAPER_RC",
     "PREDICTED_BAND",
     "TRUE_BAND",
@@ -28,7 +32,7 @@ __all__ = [
 ]
 
 # Close to the paper's figures: serif text, thin lines, light grid, a column-wide layout.
-PAPER_RC = {
+PAPER_RC: dict[RcKeyType, Any] = {
     "font.family": "serif",
     "font.serif": ["DejaVu Serif"],
     "mathtext.fontset": "dejavuserif",
@@ -47,8 +51,16 @@ PAPER_RC = {
 }
 
 # The paper's fig:measure: predicted tip-overs as yellow rectangles, observed ones shaded grey.
-PREDICTED_BAND = {"color": "#f2d024", "alpha": 0.45, "label": "predicted tip-over (α < 0)"}
-TRUE_BAND = {"color": "0.35", "alpha": 0.25, "label": "true contact loss"}
+class Band(TypedDict):
+    """The style of an interval band: its colour, opacity and legend label."""
+
+    color: str
+    alpha: float
+    label: str
+
+
+PREDICTED_BAND: Band = {"color": "#f2d024", "alpha": 0.45, "label": "predicted tip-over (α < 0)"}
+TRUE_BAND: Band = {"color": "0.35", "alpha": 0.25, "label": "true contact loss"}
 
 
 @contextmanager
@@ -90,7 +102,7 @@ def plot_series(ax, t, ys, labels: Sequence[str], ylabel: str,
     ax.set_ylabel(ylabel)
 
 
-def band_legend_handles(*bands: dict) -> list[Patch]:
+def band_legend_handles(*bands: Band) -> list[Patch]:
     """Legend entries for band styles such as ``PREDICTED_BAND`` (bands may be absent in a view)."""
     return [Patch(facecolor=b["color"], alpha=b["alpha"], label=b["label"]) for b in bands]
 

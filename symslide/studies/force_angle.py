@@ -5,6 +5,7 @@ from __future__ import annotations
 import shlex
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -160,7 +161,7 @@ def true_contact_losses(log: Log, delta_F: float = 1.0) -> tuple[np.ndarray, np.
     after = np.zeros(log.n_samples, dtype=bool)
     if len(full):
         after[full[0]:] = True
-    some = mask.any(axis=1)
+    some = np.asarray(mask.any(axis=1))
     return after & some & ~mask.all(axis=1), some
 
 
@@ -222,7 +223,7 @@ def analyse(log: Log, rules: Rules = Rules()) -> dict:
     # No wheel in contact is neither a loss nor a stable contact: not scored sample-wise.
     scored = phase & some if some is not None else phase
     gap = rules.gap_samples(t)
-    res = {"t": t, "phase": phase, "phase_source": phase_source, "truth": truth,
+    res: dict[str, Any] = {"t": t, "phase": phase, "phase_source": phase_source, "truth": truth,
            "some_contact": some, "alpha": {}, "predicted": {}, "metrics": {},
            "predicted_spans": {}, "attitude_deg": attitude_deg(log), "acc_body": body_acceleration(log)}
     res["true_spans"] = (events.interval_times(events.events(truth, gap, rules.min_samples), t)
@@ -234,7 +235,7 @@ def analyse(log: Log, rules: Rules = Rules()) -> dict:
         res["predicted_spans"][name] = events.interval_times(events.events(pred, gap, rules.min_samples), t)
         res["metrics"][name] = {**_alpha_numbers(t, alpha, phase),
                                 **evaluate(t, pred, truth, scored, rules)}
-    if truth is not None:
+    if truth is not None and some is not None:  # both or neither
         res["n_true_loss_raw"] = int(len(events.intervals_from_mask(truth)))
         res["n_true_loss"] = int(len(res["true_spans"]))
         res["n_unscored_no_contact"] = int((phase & ~some).sum())

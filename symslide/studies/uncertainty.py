@@ -39,7 +39,7 @@ SETTLE_S = 0.1
 
 _LABELS = {"f_x": r"$F_{unc,x}$ [N]", "f_y": r"$F_{unc,y}$ [N]", "f_z": r"$F_{unc,z}$ [N]",
            "tau_x": r"$\tau_{unc,x}$ [N·m]", "tau_y": r"$\tau_{unc,y}$ [N·m]", "tau_z": r"$\tau_{unc,z}$ [N·m]"}
-_BAND = {"color": "#9ecae1", "alpha": 0.55, "label": "1–99 % bounds"}
+_BAND: figures.Band = {"color": "#9ecae1", "alpha": 0.55, "label": "1–99 % bounds"}
 
 
 # --- numbers -----------------------------------------------------------------------------

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -122,7 +123,8 @@ class MonteCarlo:
         t0 = time.perf_counter()
         arms = {"tuned": tuned, "baseline": baseline}
         if self.backend == "compiled":
-            rows, labels = [], []
+            rows: list[dict[str, Any]] = []
+            labels: list[str] = []
             for name, g in arms.items():
                 arm = self.verdicts(g)["rows"]
                 for r in arm:
@@ -141,7 +143,7 @@ class MonteCarlo:
             rows = sorted(result.rows, key=lambda r: r["index"])
         stiffness = self.samples_.theta[:, THETA.index("stiffness")]
         rigid = self.samples_.rigid
-        report = {"runs": self.runs, "seconds": time.perf_counter() - t0, "arms": {}}
+        report: dict[str, Any] = {"runs": self.runs, "seconds": time.perf_counter() - t0, "arms": {}}
         for name in arms:
             mine = [r for r, lab in zip(rows, labels) if lab == name]
             bad = np.array([violated(r) for r in mine])

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
+from typing import Any, Literal, overload
 
 import casadi as ca
 import numpy as np
@@ -72,6 +73,7 @@ class LoopParameters:
         """Return the loop's parameters of a scenario (contact values averaged over the wheels)."""
         c, a, s = sc.contact, sc.actuator, sc.sensors
         n = sc.geometry.n_wheels
+        kw: dict[str, Any]
         kw = dict(geometry=sc.geometry, vehicle=sc.vehicle, believed=sc.vehicle, gains=sc.gains,
                   stiffness=float(c.per_wheel("stiffness", n).mean()), damping=float(c.per_wheel("damping", n).mean()),
                   mu=(float(c.per_wheel("mu_roll", n).mean()), float(c.per_wheel("mu_lateral", n).mean())),
@@ -451,11 +453,21 @@ class SampledLoop:
         return xi, fn
 
     # --- linearization -----------------------------------------------------------------------
-    def linearize(self, thetas=None, d=None, k_n: float = 0.5, strict: bool = True) -> list[Linearization | None]:
+    @overload
+    def linearize(self, thetas: Any = None, d: Any = None, k_n: float = 0.5,
+                  strict: Literal[True] = True) -> list[Linearization]: ...
+
+    @overload
+    def linearize(self, thetas: Any = None, d: Any = None, k_n: float = 0.5, *,
+                  strict: bool) -> list[Linearization | None]: ...
+
+    def linearize(self, thetas: Any = None, d: Any = None, k_n: float = 0.5,
+                  strict: bool = True) -> list[Linearization] | list[Linearization | None]:
         """Return the sampled loop linearized about each model's full-contact equilibrium (with static d).
 
         Exact zero-order-hold discretization of the continuous-time Jacobians (matrix exponentials
-        over the delay and the rest of the period), so stiff contact needs no small step.
+        over the delay and the rest of the period), so stiff contact needs no small step. With
+        ``strict`` an equilibrium that is not found raises; otherwise its model's entry is None.
         """
         thetas = np.atleast_2d(self.params.theta() if thetas is None else np.asarray(thetas, float))
         S = len(thetas)

@@ -36,6 +36,7 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -458,7 +459,9 @@ class RobustTuner:
         delta_F = base.gains.delta_F
         samples = self.sets.sample(self.n_scenarios, base, seed=self.seed)
         tau_recover = self._recovery_torque(samples, base)
-        self.samples_, self.results_, loops = samples, {}, {}
+        self.samples_ = samples
+        self.results_: dict[float, dict[str, Any]] = {}
+        loops: dict[tuple[float, int], SampledLoop] = {}
         # One pass for every filter candidate, then the sequential passes for the best one only: a
         # candidate behind after its first pass is reported as it stands (``passes``: 1).
         state = {}
