@@ -157,3 +157,13 @@ def test_blockers_name_the_closest_points_and_their_physics():
     assert at[(1e3, 1.0)]["cell"] == "a/imp" and at[(1e3, 1.0)]["physics"] == "statics"  # statics holds too
     assert at[(1e3, 2.0)]["physics"] == "dynamics"  # statics fails at 2 > 1.5, the loop holds
     assert at[("rigid", 1.0)]["cell"] == "a/nf" and at[("rigid", 1.0)]["physics"] == "dynamics"
+
+
+def test_stiffness_decisions_read_each_map_row_against_its_static_onset():
+    row = {"stiffness_map": {"stiffness": [1e3, "rigid"], "s": [1.0, 2.0, 4.0, 8.0],
+                             "p": [[0.0, 0.0, 1.0, 1.0], [1.0, 1.0, 1.0, 1.0]],
+                             "static_onset": [{"s": 2.5, "open": None}, {"s": 11.0, "open": None}]}}
+    soft, rigid = V.stiffness_decisions(row)
+    assert soft["stiffness"] == 1e3 and soft["interval"] == [2.0, 4.0] and soft["decided_by"] == "statics"
+    assert rigid["open"] == "below" and (rigid["decided_by"], rigid["direction"]) == ("dynamics", "earlier")
+    assert "normal-force at rigid" in V._stiffness_text({"normal_force": row})

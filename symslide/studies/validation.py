@@ -24,7 +24,7 @@ from .phase import (
 )
 from .simruns import Run, RunResult, quick_version, run_batch
 from .statics import stiffness_boundaries, theory_boundaries
-from .verdicts import case_verdicts, decisions, explain_blockers, ordering
+from .verdicts import case_verdicts, decisions, explain_blockers, ordering, stiffness_decisions
 
 __all__ = ["ROBUSTNESS", "RECOVERY", "THREE_WHEEL", "robustness", "recovery", "three_wheel",
            "PAPER_OUTCOMES", "APPROACHES", "parameter_analysis", "summarize_analysis", "analysis_runs",
@@ -565,9 +565,10 @@ def _robustness_notes(seeds: int, zeta: float, quick: bool) -> list[str]:
         "force_angle (the same wrench, force-angle measure alpha = 0); the controller's torque from the "
         "derived law (normal-force: e_n = -tau / (r_d + k_n), saturated), the axial error uncompensated; "
         "equilibrium: the worst static |e_n| at the identified level against its bound f_z - 2 delta_F",
-        "decided_by: statics when the quasi-static onset lies within the measured s50 interval widened by "
-        "x1.5, otherwise dynamics (earlier: the loop fails before statics; later: inertia and the compliant "
-        "contact ride through the static violation)",
+        "decided_by (per axis, and per stiffness in stiffness_map.decided_by): statics when the "
+        "quasi-static onset lies within the measured s50 interval widened by x1.5, otherwise dynamics "
+        "(earlier: the loop fails before statics; later: inertia and the compliant contact ride through "
+        "the static violation)",
         "ordering: per case and axis, whether normal-force control's measured onset lies above both impedance "
         "variants' (above: s50 against s50; separated: the intervals do not overlap); failures name the "
         "cell and the physics; verdicts: the same as text per case",
@@ -600,6 +601,9 @@ def _phase_study(cells: dict, seeds: int, quick: bool) -> dict:
     for c in CASES:
         for a in APPROACHES:
             phase[c][a]["decided_by"] = cells_decided[c][a]
+            phase[c][a]["stiffness_map"]["decided_by"] = [
+                {"stiffness": d["stiffness"], "decided_by": d["decided_by"], "direction": d["direction"]}
+                for d in stiffness_decisions(phase[c][a])]
     region = paper_table_region(smap, PAPER_OUTCOMES)
     order = ordering(phase, theory)
     return {"phase": phase, "axial": axial, "theory": theory, "stiffness_theory": stiff_theory, "region": region,

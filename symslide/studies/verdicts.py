@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 
 __all__ = ["TOLERANCE", "AXES", "measured_onset", "static_value", "decided_by", "decisions", "compare_onsets",
-           "ordering", "case_verdicts", "explain_blockers"]
+           "ordering", "case_verdicts", "explain_blockers", "stiffness_decisions"]
 
 #: Factor between a measured and a static onset still read as "statics decides".
 TOLERANCE = 1.5
@@ -181,6 +181,38 @@ def _axis_text(case: str, axis: str, cells: dict, order: dict) -> str:
             f"decided by {', '.join(by)}. Normal-force control above both impedance variants: {claim}.")
 
 
+def stiffness_decisions(row: dict) -> list[dict]:
+    """Decide statics or dynamics at each contact stiffness of one cell's map.
+
+    ``row["stiffness_map"]`` carries ``p`` per (stiffness, s) and ``static_onset`` per stiffness;
+    the measured boundary at a stiffness is the 1/2 crossing of its row (an open end beyond the map).
+    """
+    from .phase import _s50
+
+    smap = row["stiffness_map"]
+    out = []
+    for k, ps, static in zip(smap["stiffness"], smap["p"], smap["static_onset"]):
+        curve = [[s, p] for s, p in zip(smap["s"], ps)]
+        s50, bracket = _s50(curve)
+        measured = measured_onset({"curve": curve, "s50": s50, "s50_ci": bracket})
+        out.append({"stiffness": k, **measured, **decided_by(measured, static)})
+    return out
+
+
+def _stiffness_text(rows: dict) -> str:
+    """Where on the stiffness map each approach fails earlier than statics (the loop's dynamics)."""
+    parts = []
+    for a, row in rows.items():
+        early = [d["stiffness"] for d in stiffness_decisions(row) if d["direction"] == "earlier"]
+        if early:
+            where = ", ".join(k if k == "rigid" else f"{k:g} N/m" for k in early)
+            parts.append(f"{APPROACH_NAMES[a]} at {where}")
+    if not parts:
+        return "Over the contact stiffness no approach fails before statics predicts."
+    return ("Over the contact stiffness the closed loop fails before any sample violates the static balance "
+            f"(dynamics: sampling, lag, contact stiffness) for {'; '.join(parts)}.")
+
+
 def case_verdicts(phase: dict, theory: dict, order: dict, paper: dict, region: list) -> dict:
     """Write one short paragraph per case from the numbers.
 
@@ -198,6 +230,7 @@ def case_verdicts(phase: dict, theory: dict, order: dict, paper: dict, region: l
         text = [f"Case ({case}). At the identified level P(failure) over {next(iter(phase[case].values()))['seeds']} "
                 f"seeds: {', '.join(at_one)}."]
         text += [_axis_text(case, axis, cells, order[case]) for axis in AXES]
+        text += [_stiffness_text(phase[case])] if all("stiffness_map" in r for r in phase[case].values()) else []
         text.append("The whole paper table holds " + (f"at {len(region)} point(s) of the stiffness map." if region
                                                       else "nowhere on the stiffness map."))
         out[case] = " ".join(text)
