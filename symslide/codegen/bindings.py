@@ -4,10 +4,6 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
 import threading
 from pathlib import Path
 
@@ -16,7 +12,7 @@ import numpy as np
 from ..control.base import Controller, ControlOutput, Measurements
 from ..control.gains import Gains
 from ..geometry import EndEffector
-from ..model.compiled import CompilerNotFoundError, cache_dir, compiler_command
+from ..model.compiled import build_library
 from ..vocabulary import Vehicle
 from . import generator, layout
 from .layout import MEASUREMENTS, OUTPUTS, PARAMS
@@ -30,19 +26,23 @@ _LOCK = threading.RLock()
 _LIBS: dict[str, "ControllerLibrary"] = {}
 
 
-def c_unpack(fields, var: str, src: str, to_int: str = "symslide_bind_int") -> str:
-    """C statements filling the struct ``*var`` from the flat double array ``src`` in the order
-    of ``fields`` (``layout.PARAMS`` or ``MEASUREMENTS``); an ``int`` field goes through
-    ``to_int``; the loops use an ``int i`` the caller declares.
+def c_unpack(fields, var: str, src: str, to_int: str = "symslide_bind_int", access: str = "->") -> str:
+    """Return C statements that fill the struct ``*var`` from a flat double array.
+
+    The fields are read from ``src`` in the order of ``fields`` (``layout.PARAMS`` or
+    ``MEASUREMENTS``); an ``int`` field goes through ``to_int``; the loops use an ``int i`` the
+    caller declares. ``access`` joins ``var`` and a member: ``"->"`` for a pointer, ``"."``
+    for a struct.
     """
     lines, k = [], 0
     for f in fields:
+        member = f"{var}{access}{f.name}"
         if f.ctype == "int":
-            lines.append(f"  {var}->{f.name} = {to_int}({src}[{k}]);")
+            lines.append(f"  {member} = {to_int}({src}[{k}]);")
         elif f.size == 1:
-            lines.append(f"  {var}->{f.name} = {src}[{k}];")
+            lines.append(f"  {member} = {src}[{k}];")
         else:
-            lines.append(f"  for (i = 0; i < {f.size}; ++i) {var}->{f.name}[i] = {src}[{k} + i];")
+            lines.append(f"  for (i = 0; i < {f.size}; ++i) {member}[i] = {src}[{k} + i];")
         k += f.size
     return "\n".join(lines)
 
@@ -143,10 +143,12 @@ const char* symslide_bind_error_string(int code) {{ return symslide_error_string
 
 
 def build_shared(sources: dict[str, str], stem: str = "controller") -> Path:
-    """Compile generated controller sources (relative path -> text) plus the glue into a cached .so.
+    """Compile generated controller sources plus the ctypes glue into a cached shared library.
 
-    The library is keyed by a hash of the sources, the compiler and the flags, built in a
-    private temporary folder and renamed into place (concurrent builds are safe).
+    ``sources`` maps a relative path to its text (``generator.render``); its ``.c`` and ``.h``
+    files outside ``tests/`` are built with :data:`BIND_CFLAGS` by
+    :func:`symslide.model.compiled.build_library` (keyed by a hash of the sources, the compiler
+    and the flags; built in a private temporary folder and renamed into place).
 
     Raises
     ------
@@ -157,30 +159,8 @@ def build_shared(sources: dict[str, str], stem: str = "controller") -> Path:
     """
     files = {k: v for k, v in sources.items() if k.endswith((".c", ".h")) and not k.startswith("tests/")}
     files["symslide_bind.c"] = _glue()
-    cc = compiler_command()
-    key = hashlib.sha256("\0".join([*(f"{k}\0{v}" for k, v in sorted(files.items())), " ".join(cc),
-                                    " ".join(BIND_CFLAGS)]).encode()).hexdigest()[:20]
-    directory = cache_dir()
-    target = directory / f"{stem}-{key}.so"
-    if target.exists():
-        return target
-    exe = shutil.which(cc[0])
-    if exe is None:
-        raise CompilerNotFoundError(f"no C compiler: {cc[0]!r} is not on PATH; set $CC or install gcc/clang to build "
-                                    "the generated controller")
-    directory.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=directory, prefix=f".{stem}-") as tmp:
-        for rel, text in files.items():
-            (Path(tmp) / rel).write_text(text)
-        so = Path(tmp) / "lib.so"
-        cmd = [exe, *cc[1:], *BIND_CFLAGS, "-o", str(so), *sorted(str(Path(tmp) / k) for k in files if k.endswith(".c")),
-               "-lm"]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0 or not so.exists():
-            raise RuntimeError(f"compiling the generated controller failed (exit {proc.returncode}):\n"
-                               f"{proc.stderr[-4000:]}")
-        os.replace(so, target)
-    return target
+    return build_library(stem, files, flags=BIND_CFLAGS, libraries=("-lm",), what="the generated controller",
+                         remedy="set $CC or install gcc/clang")
 
 
 class ControllerLibrary:
@@ -215,6 +195,13 @@ class ControllerLibrary:
         return np.zeros(-(-self.sizeof // 8) + 1)
 
     def default_params(self, n_wheels: int) -> dict[str, np.ndarray]:
+        """Return the C default parameters for ``n_wheels`` (field name -> array).
+
+        Raises
+        ------
+        ValueError
+            When the C controller does not serve ``n_wheels``.
+        """
         flat = np.zeros(layout.flat_size(PARAMS))
         rc = self.lib.symslide_bind_default(flat.ctypes.data, n_wheels)
         if rc:
@@ -222,17 +209,32 @@ class ControllerLibrary:
         return layout.unpack_params(flat)
 
     def error(self, code: int) -> str:
+        """Return the C message of an error code."""
         return self.lib.symslide_bind_error_string(code).decode()
 
     def init(self, state: np.ndarray, params: dict) -> None:
-        flat = np.ascontiguousarray(layout.pack_params(params))
-        rc = self.lib.symslide_bind_init(state.ctypes.data, flat.ctypes.data)
-        if rc:
-            raise ValueError(f"generated controller: {self.error(rc)}")
+        """Initialize the controller memory ``state`` with ``params`` (field name -> array).
+
+        Raises
+        ------
+        ValueError
+            When the C shell rejects the parameters (its message).
+        """
+        self._with_params(self.lib.symslide_bind_init, state, params)
 
     def set_params(self, state: np.ndarray, params: dict) -> None:
+        """Change the parameters of an initialized controller, keeping its state.
+
+        Raises
+        ------
+        ValueError
+            When the C shell rejects the parameters (its message).
+        """
+        self._with_params(self.lib.symslide_bind_set_params, state, params)
+
+    def _with_params(self, c_function, state: np.ndarray, params: dict) -> None:
         flat = np.ascontiguousarray(layout.pack_params(params))
-        rc = self.lib.symslide_bind_set_params(state.ctypes.data, flat.ctypes.data)
+        rc = c_function(state.ctypes.data, flat.ctypes.data)
         if rc:
             raise ValueError(f"generated controller: {self.error(rc)}")
 
@@ -249,7 +251,7 @@ class ControllerLibrary:
 
 
 def load_library(directory: str | Path | None = None, wheels=layout.SUPPORTED_WHEELS) -> ControllerLibrary:
-    """The generated controller as a loaded library, built once per source (cached).
+    """Return the generated controller as a loaded library, built once per source (cached).
 
     Parameters
     ----------
@@ -307,9 +309,15 @@ class GeneratedController(Controller):
 
     @property
     def integral(self) -> float:
+        """The C controller's integral state."""
         return float(self.library.lib.symslide_bind_get_integral(self._state.ctypes.data))
 
+    @integral.setter
+    def integral(self, value: float) -> None:
+        self.library.lib.symslide_bind_set_integral(self._state.ctypes.data, float(value))
+
     def reset(self) -> None:
+        """Reset the C controller's state (integral, filters, mode)."""
         if hasattr(self, "_state"):
             self.library.lib.symslide_bind_reset(self._state.ctypes.data)
 
@@ -324,6 +332,7 @@ class GeneratedController(Controller):
         self.params = params
 
     def __call__(self, meas: Measurements) -> ControlOutput:
+        """Run one C control step on the raw measurements ``meas``."""
         layout.pack_measurements(meas, self._meas)
         rc = self.library.lib.symslide_bind_step(self._state.ctypes.data, self._meas.ctypes.data,
                                                  self._out.ctypes.data)

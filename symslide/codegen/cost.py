@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from . import generator, layout
+from .bindings import c_unpack
 from .layout import MEASUREMENTS
 
 __all__ = ["MAKE_CFLAGS", "recorded_measurements", "instructions_per_step", "seconds_per_step"]
@@ -33,7 +34,7 @@ int main(void) {
   symslide_measurements_t m[@K@];
   symslide_output_t o;
   double acc = 0.0;
-  int k, r;
+  int k, r, i;
   if (symslide_params_default(&p, @N@) != SYMSLIDE_OK || symslide_controller_init(&c, &p) != SYMSLIDE_OK) return 2;
   for (k = 0; k < @K@; ++k) {
 @UNPACK@
@@ -61,27 +62,15 @@ def recorded_measurements(scenario: str = "paper-3wheel", duration: float = 4.0,
     inner = make_controller(controller, sc.geometry, sc.vehicle, sc.gains, sc.controller_rate_hz)
     original = type(inner).__call__
 
-    class Recording(type(inner)):
-        def __call__(self, meas):
-            seen.append(layout.pack_measurements(meas))
-            return original(self, meas)
+    def record(self, meas):
+        seen.append(layout.pack_measurements(meas))
+        return original(self, meas)
 
-    inner.__class__ = Recording
+    inner.__class__ = type("Recording", (type(inner),), {"__call__": record})
     simulate(sc, inner, duration=duration)
     rows = np.array(seen)
     idx = np.linspace(0, len(rows) - 1, min(count, len(rows))).round().astype(int)
     return rows[idx]
-
-
-def _unpack_lines() -> str:
-    lines, k = [], 0
-    for f in MEASUREMENTS:
-        if f.size == 1:
-            lines.append(f"    m[k].{f.name} = data[k][{k}];")
-        else:
-            lines.append(f"    {{ int i; for (i = 0; i < {f.size}; ++i) m[k].{f.name}[i] = data[k][{k} + i]; }}")
-        k += f.size
-    return "\n".join(lines)
 
 
 def instructions_per_step(meas: np.ndarray, n_wheels: int = 3, repeats: int = 20) -> dict:
@@ -104,7 +93,7 @@ def instructions_per_step(meas: np.ndarray, n_wheels: int = 3, repeats: int = 20
     data = ",\n".join("  {" + ", ".join(repr(float(x)) for x in row) + "}" for row in meas)
     main = (_BENCH_MAIN.replace("@K@", str(K)).replace("@NM@", str(layout.flat_size(MEASUREMENTS)))
             .replace("@DATA@", data).replace("@N@", str(n_wheels)).replace("@REPEATS@", str(repeats))
-            .replace("@UNPACK@", _unpack_lines()))
+            .replace("@UNPACK@", c_unpack(MEASUREMENTS, "m[k]", "data[k]", access=".")))
     with tempfile.TemporaryDirectory(prefix="symslide-cost-") as tmp:
         d = Path(tmp)
         for rel in ("symslide_controller.h", "symslide_controller.c", "symslide_controller_gen.c"):

@@ -13,6 +13,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import casadi as ca
@@ -24,6 +25,7 @@ __all__ = [
     "AUTO_MIN_SAMPLES",
     "CFLAGS",
     "CompilerNotFoundError",
+    "build_library",
     "FORCE_ANGLE_OUTPUTS",
     "BatchedFunction",
     "ForceAngleKernel",
@@ -56,6 +58,7 @@ _BLOCK = 256  # samples per block: the block's outputs stay in cache for the min
 _LOCK = threading.RLock()
 _LOADED: dict[Path, ctypes.CDLL] = {}
 _COMPILES = 0
+_NUMPY_REMEDY = "install gcc or clang, or use the numpy backend (force_angle(..., backend='numpy'))"
 
 
 class CompilerNotFoundError(RunError):
@@ -70,12 +73,12 @@ def cache_dir() -> Path:
 
 
 def compiler_command() -> list[str]:
-    """The C compiler command: ``$CC`` split like a shell would, else ``cc``."""
+    """Return the C compiler command: ``$CC`` split like a shell would, else ``cc``."""
     return shlex.split(os.environ.get("CC") or "") or ["cc"]
 
 
 def compiler_available() -> bool:
-    """True when the compiler of :func:`compiler_command` is on ``PATH``."""
+    """Return True when the compiler of :func:`compiler_command` is on ``PATH``."""
     return shutil.which(compiler_command()[0]) is not None
 
 
@@ -84,20 +87,51 @@ def compile_count() -> int:
     return _COMPILES
 
 
-def _build(stem: str, source: str, extra: dict[str, str] | None = None) -> Path:
-    """The shared library built from ``source``: from the cache, or compiled into it.
+def build_library(stem: str, files: Mapping[str, str], *, flags: Sequence[str] = CFLAGS,
+                  libraries: Sequence[str] = ("-lm", "-lpthread"), keep_source: str | None = None,
+                  what: str | None = None, remedy: str = _NUMPY_REMEDY) -> Path:
+    """Build the shared library of the C ``files`` once per machine, into :func:`cache_dir`.
 
-    The file name carries a hash of the source, the compiler command, the flags and the
-    platform, so each distinct build happens once per machine. The library is compiled in a
-    private temporary directory next to its final place and renamed into place atomically, so
-    concurrent processes never see a partial file (the last rename wins; all are identical).
+    The file name is ``stem``-HASH.so, the hash covering the files (name -> text), the compiler
+    command, the flags, the libraries and the platform, so each distinct build happens once per
+    machine. The library is compiled in a private temporary directory next to its final place
+    and renamed into place atomically, so concurrent processes never see a partial file (the
+    last rename wins; all are identical).
+
+    Parameters
+    ----------
+    stem : str
+        Prefix of the library's file name.
+    files : mapping of str to str
+        Relative file name -> text; every ``.c`` file is compiled, the rest are headers found
+        through ``-I`` the build folder.
+    flags, libraries : sequence of str
+        Compiler flags and link libraries.
+    keep_source : str, optional
+        One of ``files`` to keep next to the library (``.c`` suffix), for inspection.
+    what : str, optional
+        What is built, for error messages; default ``kernel 'stem'``.
+    remedy : str
+        What to do without a compiler, for the error message.
+
+    Returns
+    -------
+    Path
+        The shared library.
+
+    Raises
+    ------
+    CompilerNotFoundError
+        When the library is not in the cache and the compiler is not on ``PATH``.
+    RuntimeError
+        When the cache is not writable or the compiler fails (its output is in the message).
     """
     global _COMPILES
+    what = what or f"kernel {stem!r}"
     cc = compiler_command()
-    extra = dict(extra or {})
     key = hashlib.sha256("\0".join(
-        [source, *(f"{k}\0{v}" for k, v in sorted(extra.items())), " ".join(cc), " ".join(CFLAGS),
-         platform.system(), platform.machine()]
+        [*(f"{k}\0{v}" for k, v in sorted(files.items())), " ".join(cc), " ".join(flags),
+         " ".join(libraries), platform.system(), platform.machine()]
     ).encode()).hexdigest()[:20]
     directory = cache_dir()
     target = directory / f"{stem}-{key}.so"
@@ -107,9 +141,7 @@ def _build(stem: str, source: str, extra: dict[str, str] | None = None) -> Path:
     if exe is None:
         origin = "from $CC" if os.environ.get("CC") else "the default; set $CC to choose another"
         raise CompilerNotFoundError(
-            f"no C compiler: {cc[0]!r} ({origin}) is not on PATH, so the compiled kernel "
-            f"{stem!r} cannot be built; install gcc or clang, or use the numpy backend "
-            "(force_angle(..., backend='numpy'))"
+            f"no C compiler: {cc[0]!r} ({origin}) is not on PATH, so {what} cannot be built; {remedy}"
         )
     try:
         directory.mkdir(parents=True, exist_ok=True)
@@ -118,31 +150,37 @@ def _build(stem: str, source: str, extra: dict[str, str] | None = None) -> Path:
         raise RuntimeError(f"cannot write the kernel cache {directory} ({exc}); "
                            "set $SYMSLIDE_CACHE to a writable directory") from exc
     with tmpdir as tmp:
-        c_file, so_file = Path(tmp) / f"{stem}.c", Path(tmp) / f"{stem}.so"
-        c_file.write_text(source)
-        for name, text in extra.items():  # further files of the library (headers, sources)
+        for name, text in files.items():
             (Path(tmp) / name).write_text(text)
-        others = [str(Path(tmp) / name) for name in sorted(extra) if name.endswith(".c")]
-        cmd = [exe, *cc[1:], *CFLAGS, f"-I{tmp}", "-o", str(so_file), str(c_file), *others, "-lm", "-lpthread"]
+        so_file = Path(tmp) / f"{stem}.so"
+        sources = [str(Path(tmp) / name) for name in sorted(files) if name.endswith(".c")]
+        cmd = [exe, *cc[1:], *flags, f"-I{tmp}", "-o", str(so_file), *sources, *libraries]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0 or not so_file.exists():
             raise RuntimeError(
-                f"compiling kernel {stem!r} failed (exit {proc.returncode}): {shlex.join(cmd)}\n"
+                f"compiling {what} failed (exit {proc.returncode}): {shlex.join(cmd)}\n"
                 f"{proc.stderr[-4000:]}"
             )
-        os.replace(c_file, target.with_suffix(".c"))  # kept for inspection
+        if keep_source is not None:
+            os.replace(Path(tmp) / keep_source, target.with_suffix(".c"))
         os.replace(so_file, target)
     _COMPILES += 1
     return target
 
 
 def load_kernel(stem: str, source: str, extra: dict[str, str] | None = None) -> tuple[ctypes.CDLL, Path]:
-    """The shared library of the C ``source`` (file ``stem``.c, with the further files ``extra``:
-    name -> text), built once per machine into :func:`cache_dir` (keyed by the sources, the
-    compiler and its flags) and loaded once per process: (the loaded library, its path).
+    """Load the shared library of the C ``source``, built once per machine.
+
+    The source is the file ``stem``.c, with the further files ``extra`` (name -> text); the
+    library is built by :func:`build_library` (kept with its source) and loaded once per process.
+
+    Returns
+    -------
+    tuple of (ctypes.CDLL, Path)
+        The loaded library and its path.
     """
     with _LOCK:
-        path = _build(stem, source, extra)
+        path = build_library(stem, {**(extra or {}), f"{stem}.c": source}, keep_source=f"{stem}.c")
         lib = _LOADED.get(path)
         if lib is None:
             lib = _LOADED[path] = ctypes.CDLL(str(path))
@@ -255,9 +293,13 @@ def _casadi_source(fn: ca.Function) -> str:
 def restricted_function(fn: ca.Function, outputs, name: str) -> ca.Function:
     """``fn`` with only the named outputs (dead code of the others eliminated for SX)."""
     idx = [fn.index_out(o) for o in outputs]
-    sym = fn.sx_in() if fn.is_a("SXFunction") else fn.mx_in()
-    out = fn.call(sym)
-    return ca.Function(name, sym, [out[i] for i in idx], fn.name_in(), list(outputs))
+    if fn.is_a("SXFunction"):
+        sx = fn.sx_in()
+        sx_out = fn.call(sx)
+        return ca.Function(name, sx, [sx_out[i] for i in idx], fn.name_in(), list(outputs))
+    mx = fn.mx_in()
+    mx_out = fn.call(mx)
+    return ca.Function(name, mx, [mx_out[i] for i in idx], fn.name_in(), list(outputs))
 
 
 def _sizes(fn: ca.Function) -> str:
@@ -406,7 +448,7 @@ class ForceAngleKernel:
         if len(fr) != len(mr) and 1 not in (len(fr), len(mr)):
             raise ValueError(f"f_r has {len(fr)} samples but m_r has {len(mr)}")
         T, E = (max(len(fr), len(mr)) if len(fr) and len(mr) else 0), len(q0)
-        out = {name: np.empty((T, E)) for name in FORCE_ANGLE_OUTPUTS}
+        out: dict[str, np.ndarray] = {name: np.empty((T, E)) for name in FORCE_ANGLE_OUTPUTS}
         out["alpha"], out["critical_edge"] = np.empty(T), np.empty(T, dtype=np.int64)
         if T:
             self._fn(T, E, _pointer(q0), _pointer(q1),
@@ -416,7 +458,7 @@ class ForceAngleKernel:
         return out
 
     def atan2(self, y, x) -> np.ndarray:
-        """The kernel's portable ``atan2`` elementwise (for testing it against the libm one)."""
+        """Return the kernel's portable ``atan2`` elementwise (for testing it against the libm one)."""
         y, x = np.broadcast_arrays(np.asarray(y, dtype=np.float64), np.asarray(x, dtype=np.float64))
         shape = y.shape
         y, x = np.ascontiguousarray(y.ravel()), np.ascontiguousarray(x.ravel())
@@ -426,7 +468,7 @@ class ForceAngleKernel:
 
 
 def compiled_force_angle(isa: str = "auto") -> ForceAngleKernel:
-    """The force-angle kernel compiled from the derived ``edge_measure`` Function.
+    """Return the force-angle kernel compiled from the derived ``edge_measure`` Function.
 
     casadi's CodeGenerator writes the body (``edge_measure`` restricted to theta, sigma, d_norm,
     f_star_norm and measure); a generated loop runs it over blocks of samples and every edge and
@@ -512,7 +554,7 @@ def _from_nz(buf: np.ndarray, sp: ca.Sparsity, core: tuple[int, ...]) -> np.ndar
     """(T, nnz) nonzeros -> dense (T, *core) values."""
     T = len(buf)
     rows, cols = (np.asarray(v, dtype=np.intp) for v in sp.get_triplet())
-    dense = np.zeros((T, *core))
+    dense: np.ndarray = np.zeros((T, *core))
     if len(core) == 0:
         if sp.nnz():
             dense[:] = buf[:, 0]
