@@ -20,6 +20,8 @@ import casadi as ca
 from symslide import model
 from symslide.symbolic.export import DATA_DIR, Derivation
 
+__all__ = ["derivation", "rhs_function"]
+
 INTRO = """
 Per contact mode (a bit mask: bit i-1 set when wheel i is pressed) the compliant contact law of
 the simulator, $f_{n,i} = k_i\\,\\delta_i + c_i\\,\\dot\\delta_i$ with the penetration

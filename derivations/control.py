@@ -29,6 +29,8 @@ from symslide.symbolic.frames import quat_to_rot, rot_y, vec
 from symslide.symbolic.program import Program
 from symslide.symbolic.rigid_body import planar_rigid_body, spatial_rigid_body
 
+__all__ = ["derivation", "spatial_program", "planar_program"]
+
 INTRO = """
 Tracking errors are formed in the body frame (the surface orientation is unknown, so a world-
 frame formulation is impractical): $e_p = R^T (p - p^d)$, $e_d = R^T (v - v^d)$,

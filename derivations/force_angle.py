@@ -3,6 +3,8 @@
 from symslide.symbolic.export import Derivation
 from symslide.symbolic.force_angle import edge_measure_program
 
+__all__ = ["derivation"]
+
 INTRO = """
 All vectors are in the body frame B (origin at the nominal CoM, z_B toward the surface).
 Tip-over axis i joins contact point i to contact point i+1 (the last back to the first); for

@@ -14,6 +14,8 @@ from symslide.symbolic.frames import norm, rot_y
 from symslide.symbolic.program import Program
 from symslide.symbolic.rigid_body import PLANAR_SELECTION, planar_rigid_body
 
+__all__ = ["derivation", "rigid_body_program", "kinematics_program", "wheel_contact_program", "normal_force_program"]
+
 INTRO = """
 Planar twist $\\nu_S = (v_x, v_z, \\omega)$ of O_B in B, with $\\omega$ about $-y_B$; the
 world plane is (x, z) of W, gravity along $-z$; the body angle $\\theta$ is about $-y$. Wheel 1

@@ -14,6 +14,8 @@ from symslide.symbolic.frames import norm, quat_to_rot, vec
 from symslide.symbolic.program import Program
 from symslide.symbolic.rigid_body import spatial_rigid_body
 
+__all__ = ["derivation", "rigid_body_program", "kinematics_program", "wheel_contact_program", "normal_force_program"]
+
 INTRO = """
 Body frame B at the nominal CoM, z_B toward the work surface; world frame W with z up and
 gravity (0, 0, -g). The twist $\\nu = (v, \\omega)$ is that of O_B, in B. The true CoM sits at
