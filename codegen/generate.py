@@ -1,4 +1,7 @@
-"""Generator entry point: `python codegen/generate.py [DIR]` writes the C controller (default codegen/generated), then runs `make all check`."""
+"""Generator entry point: ``python codegen/generate.py [DIR]`` writes the C controller, then runs ``make all check``.
+
+DIR defaults to codegen/generated.
+"""
 
 from __future__ import annotations
 
@@ -16,8 +19,10 @@ __all__ = ["main"]
 
 
 def main(argv=None) -> int:
+    """Write the generated controller and build and test it; return make's exit status."""
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("out", nargs="?", default=str(HERE / "generated"), help="output folder (default codegen/generated)")
+    parser.add_argument("out", nargs="?", default=str(HERE / "generated"),
+                        help="output folder (default codegen/generated)")
     parser.add_argument("--wheels", type=int, nargs="+", default=list(generator.SUPPORTED_WHEELS))
     parser.add_argument("--no-build", action="store_true", help="only write the sources")
     args = parser.parse_args(argv)

@@ -89,7 +89,8 @@ def generate(out, wheels=None, *, force: bool = False) -> list[Path]:
     for n in wheels:  # a bad count is found before the folder is looked at
         function_for(n)
     with OutputFolder(out, "out", force=force, ignore=BUILD_PRODUCTS):
-        return write(out, wheels)
+        written = write(out, wheels)
+    return written
 
 
 class _CallablePackage(types.ModuleType):

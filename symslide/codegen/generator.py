@@ -7,6 +7,7 @@ import hashlib
 import json
 import re
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 
@@ -23,8 +24,8 @@ GEN_PREFIX = "symslide_gen_"
 #: Files ``symslide codegen --out DIR`` writes, relative to DIR.
 FILES = ("symslide_controller.h", "symslide_controller.c", "symslide_controller_gen.c", "Makefile", "README.md",
          "tests/test_controller.c", "symslide_controller.json")
-_CASADI_OPTIONS = {"with_header": False, "casadi_int": "int", "casadi_real": "double", "with_export": False,
-                   "with_mem": False}
+_CASADI_OPTIONS: dict[str, Any] = {"with_header": False, "casadi_int": "int", "casadi_real": "double",
+                                   "with_export": False, "with_mem": False}
 
 
 class CodegenError(RunError):
@@ -40,7 +41,7 @@ def function_for(n_wheels: int) -> str:
 
 @functools.lru_cache(maxsize=None)
 def generated_function(n_wheels: int) -> ca.Function:
-    """The derived Function for ``n_wheels``, renamed with :data:`GEN_PREFIX` (same algorithm).
+    """Return the derived Function for ``n_wheels``, renamed with :data:`GEN_PREFIX` (same algorithm).
 
     Raises
     ------
@@ -81,11 +82,12 @@ def _sources(wheels) -> dict[str, str]:
         except ValueError:
             key = p.name
         out[key] = hashlib.sha256(p.read_bytes()).hexdigest()
-    out["casadi"] = ca.__version__
+    out["casadi"] = ca.CasadiMeta.version()  # casadi.__version__, which its stubs lack
     return out
 
 
 def source_hash(sources: dict[str, str]) -> str:
+    """Return the hash of the generated sources (path -> text) as a hex digest."""
     return hashlib.sha256(json.dumps(sources, sort_keys=True).encode()).hexdigest()
 
 
@@ -259,22 +261,26 @@ def _defaults(wheels) -> str:
     return "".join(out)
 
 
+def _measurement_refs(access: str):
+    """Yield (field, C pointer, C count) per measurement field, reached through ``access``.
+
+    ``access`` is ``"m."`` or ``"meas->"``; the pressure counts the wheels in use, ``n``.
+    """
+    for f in MEASUREMENTS:
+        ptr = f"{access}{f.name}" if f.size > 1 else f"&{access}{f.name}"
+        yield f, ptr, "n" if f.name == "pressure" else str(f.size)
+
+
 def _sanitize() -> str:
     lines = []
-    for f in MEASUREMENTS:
-        ptr = f"m.{f.name}" if f.size > 1 else f"&m.{f.name}"
-        count = "n" if f.name == "pressure" else str(f.size)
+    for f, ptr, count in _measurement_refs("m."):
         quat = 1 if "quaternion" in f.name else 0
         lines.append(f"    symslide_sanitize({ptr}, {count}, p->{f.limit}, {quat}, &fault);")
     return "\n".join(lines)
 
 
 def _in_range() -> str:
-    terms = []
-    for f in MEASUREMENTS:
-        ptr = f"meas->{f.name}" if f.size > 1 else f"&meas->{f.name}"
-        count = "n" if f.name == "pressure" else str(f.size)
-        terms.append(f"symslide_in_range({ptr}, {count}, p->{f.limit})")
+    terms = [f"symslide_in_range({ptr}, {count}, p->{f.limit})" for f, ptr, count in _measurement_refs("meas->")]
     return " &\n        ".join(terms)
 
 
@@ -369,7 +375,7 @@ def write(out: str | Path, wheels=SUPPORTED_WHEELS) -> list[Path]:
 
 
 def stale(directory: str | Path) -> list[str]:
-    """What in a generated folder differs from a fresh generation (empty: up to date).
+    """Return what in a generated folder differs from a fresh generation (empty: up to date).
 
     Compares the recorded source hashes first (naming the changed source), then every file
     byte for byte against :func:`render` with the folder's wheel counts.

@@ -1,4 +1,7 @@
-"""The C controller's data layout: one list of parameter, measurement and output fields for the header, bindings and twin."""
+"""The C controller's data layout.
+
+One list of parameter, measurement and output fields serves the header, the bindings and the twin.
+"""
 
 from __future__ import annotations
 
@@ -118,6 +121,7 @@ MODES = {"FREE_FLIGHT": 0, "TIPOVER": 1, "FULL_CONTACT": 2}
 
 
 def flat_size(fields) -> int:
+    """Return the number of doubles in the flat packing of ``fields``."""
     return sum(f.size for f in fields)
 
 
@@ -147,7 +151,7 @@ def _default_geometry(n_wheels: int):
 
 
 def params_from(geometry, vehicle=None, gains=None, rate_hz: float = 100.0, **limits) -> dict[str, np.ndarray]:
-    """The parameter struct's values for a geometry, vehicle, gains and rate (the Python blocks').
+    """Return the parameter struct's values for a geometry, vehicle, gains and rate (the Python blocks').
 
     Parameters
     ----------
@@ -201,6 +205,7 @@ def pack_params(values: dict) -> np.ndarray:
 
 
 def unpack_params(flat: np.ndarray) -> dict[str, np.ndarray]:
+    """Return the parameter fields (name -> array) of a flat parameter vector."""
     return {name: np.asarray(flat[s], dtype=float) for name, s in offsets(PARAMS).items()}
 
 

@@ -11,6 +11,7 @@ become 0, the force saturates at ``force_max``, and the modes follow ``symslide.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -26,7 +27,7 @@ _NONFINITE_OUT = FAULTS["NONFINITE_OUTPUT"][0]
 
 
 def sanitize(params: dict, meas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The C shell's input rules on (K, flat measurements): (sanitized copy, fault bits (K,))."""
+    """Return the C shell's input rules on (K, flat measurements): (sanitized copy, fault bits (K,))."""
     n = int(params["n_wheels"][0])
     m = np.array(meas, dtype=float, copy=True, ndmin=2)
     fault = np.zeros(len(m), dtype=np.int64)
@@ -96,7 +97,7 @@ def _arguments(fn: ca.Function, params: dict, m: np.ndarray, integral: np.ndarra
 
 
 def reference_step_many(params: dict, meas: np.ndarray, integral: np.ndarray) -> np.ndarray:
-    """The reference outputs (K, flat outputs, as ``layout.OUTPUTS``) of one step per case.
+    """Return the reference outputs (K, flat outputs, as ``layout.OUTPUTS``) of one step per case.
 
     Parameters
     ----------
@@ -157,18 +158,18 @@ def reference_step_many(params: dict, meas: np.ndarray, integral: np.ndarray) ->
 
 
 def measurements_from_flat(flat: np.ndarray, n_wheels: int):
-    """A :class:`symslide.control.Measurements` from one flat row (pressure cut to n_wheels)."""
+    """Return a :class:`symslide.control.Measurements` from one flat row (pressure cut to n_wheels)."""
     from ..control import Measurements
 
     sl = layout.offsets(MEASUREMENTS)
-    kw = {f.name: np.array(flat[sl[f.name]], dtype=float) for f in MEASUREMENTS}
+    kw: dict[str, Any] = {f.name: np.array(flat[sl[f.name]], dtype=float) for f in MEASUREMENTS}
     kw["pressure"] = kw["pressure"][:n_wheels]
     kw["ref_force"] = float(kw["ref_force"][0])
     return Measurements(t=0.0, **kw)
 
 
 def python_controller_step(controller, params: dict, meas: np.ndarray, integral: np.ndarray) -> np.ndarray:
-    """The closed loop's Python block (``NormalForceController``) on each case, inside the shell's range rules.
+    """Return the closed loop's Python block (``NormalForceController``) on each case, inside the shell's range rules.
 
     Each case is first clamped to the plausibility limits (the one rule the Python block does
     not have; non-finite values pass through to its own sanitizing), then stepped from

@@ -222,9 +222,10 @@ def closed_loop(scenario: str, plant: str, duration: float | None = CLOSED_LOOP_
             "python_error": py.error, "c_error": c.error}
 
 
-def verify(scenarios=CLOSED_LOOP_SCENARIOS, plants=("symslide", "mujoco"), duration: float | None = CLOSED_LOOP_DURATION,
-           cases_per_set: int = 8000, seed: int = 0, directory=None, progress=None, jobs: int = 1) -> dict:
-    """The issue's verification: differential plus closed loops; ``passed`` when all hold.
+def verify(scenarios=CLOSED_LOOP_SCENARIOS, plants=("symslide", "mujoco"),
+           duration: float | None = CLOSED_LOOP_DURATION, cases_per_set: int = 8000, seed: int = 0,
+           directory=None, progress=None, jobs: int = 1) -> dict:
+    """Return the issue's verification: differential plus closed loops; ``passed`` when all hold.
 
     Parameters
     ----------
