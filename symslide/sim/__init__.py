@@ -1,0 +1,1 @@
+"""The simulator: complementarity contact, plants, low-level system, sensors, scenarios, MuJoCo peers."""

@@ -32,11 +32,11 @@ the state, the wrench and the failing problem's data (its ``__cause__`` is the
 :class:`~symslide.sim.lcp.LCPError` carrying ``M`` and ``q``), as the Python plant does.
 
 The library is built once per machine per model (the plant's packed Function: plant kind and
-number of wheels; vehicle, surface, dt and the wheel geometry are its inputs) and number of friction directions (the plants' own,
-its loops unrolled; a batch whose instances differ in it gets a library for any number) with
-:mod:`symslide.model.compiled`'s cache and compiler (about 15 s for the 3-wheel plant with gcc
--O3); building needs a C compiler (:class:`~symslide.model.compiled.CompilerNotFoundError`
-otherwise).
+number of wheels; vehicle, surface, dt and the wheel geometry are its inputs) and number of
+friction directions (the plants' own, its loops unrolled; a batch whose instances differ in it
+gets a library for any number) with :mod:`symslide.model.compiled`'s cache and compiler (about
+15 s for the 3-wheel plant with gcc -O3); building needs a C compiler
+(:class:`~symslide.model.compiled.CompilerNotFoundError` otherwise).
 """
 
 from __future__ import annotations
@@ -51,13 +51,14 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any, cast
 
 import casadi as ca
 import numpy as np
 
 from ..model import compiled as _compiled
 from . import lcp as _lcp
-from .contact import ContactParams, ContactProblem, Surface
+from .contact import ContactParams, Surface, friction_polygon
 from .lcp import LCPError
 from .plant import PlanarPlant, SimulationError, SpatialPlant, StepInfo, _Packed
 
@@ -91,7 +92,8 @@ _ATTEMPT_MESSAGES = {1: "lemke: ray termination (no solution reachable from this
                      2: "lemke: iteration limit reached", 3: "lemke: non-finite problem data"}
 
 
-def _base(plant) -> type:
+def _base(plant) -> type[SpatialPlant] | type[PlanarPlant]:
+    """Return the Python plant class of ``plant`` (compiled or not)."""
     for cls in (SpatialPlant, PlanarPlant):
         if isinstance(plant, cls):
             return cls
@@ -109,20 +111,17 @@ class _FixedPacked:
 
 
 def _terms_of_flat(plant, flat: np.ndarray):
-    """The plant's own ``_terms`` applied to a given packed vector (no casadi evaluation)."""
+    """Return the plant's own ``_terms`` applied to a given packed vector (no casadi evaluation)."""
     proxy = SimpleNamespace(_packed=_FixedPacked(plant._packed, flat), geometry=plant.geometry,
                             wheels=plant.wheels, env=plant.env)
-    return _base(plant)._terms(proxy, None)
-
-
-def _directions(contact: ContactParams, n_wheels: int, n_t: int, n_dof: int) -> np.ndarray:
-    """ContactProblem's friction polygon (N, K, T), mu absorbed, exactly as it computes it."""
-    return ContactProblem(None, None, np.zeros(n_wheels), None, np.zeros((n_wheels, n_t, n_dof)),
-                          1.0, contact).directions
+    # the proxy duck-types the few plant attributes ``_terms`` reads
+    return _base(plant)._terms(cast(Any, proxy), None)
 
 
 def _constant_block(fn: ca.Function, index: np.ndarray) -> bool:
-    """Whether the entries ``index`` of the packed Function's output depend neither on the state
+    """Tell whether entries of the packed Function's output depend on the vehicle alone.
+
+    Whether the entries ``index`` of the packed Function's output depend neither on the state
     nor on the wheels (the body-frame mass matrix: a function of the instance's vehicle, the
     environment input, alone).
     """
@@ -140,7 +139,9 @@ def _c_double(x: float) -> str:
 
 # --- the generated library -------------------------------------------------------------------
 class _Model:
-    """The compiled step of one model (plant kind, number of wheels) for
+    """The compiled step of one model for a fixed number of friction directions.
+
+    The compiled step of one model (plant kind, number of wheels) for
     ``k_fixed`` friction directions per wheel (0: any, read from each instance's parameters).
     """
 
@@ -208,7 +209,9 @@ class _Model:
     stem = "plant"
 
     def extra_functions(self, plant) -> list:
-        """Casadi Functions generated into the step's translation unit besides the model terms
+        """Return the further casadi Functions generated into the step's translation unit.
+
+        Casadi Functions generated into the step's translation unit besides the model terms
         and the kinematics (an extension's; none here).
         """
         return []
@@ -314,7 +317,9 @@ class _Model:
     # --- parameters ----------------------------------------------------------------------------
     def params(self, contact: ContactParams, dt: float, wheels: np.ndarray, env: np.ndarray,
                warm_start: bool = True, max_iterations: int = 0) -> np.ndarray:
-        """The instance parameter vector of ``contact``, ``dt``, the wheel vector ``wheels``
+        """Return the instance parameter vector of a contact, time step, wheel and environment vector.
+
+        Return the instance parameter vector of ``contact``, ``dt``, the wheel vector ``wheels``
         (the plant's :meth:`~symslide.sim.plant.SpatialPlant.wheel_vector`) and the environment
         vector ``env`` (:meth:`~symslide.sim.plant.SpatialPlant.env_vector`: vehicle, surface,
         dt; validated by their owners).
@@ -328,7 +333,7 @@ class _Model:
             raise ValueError(f"env: expected {self.n_env} values, got shape {env.shape}")
         if env[-self.n_dof ** 2 - 1] != dt:
             raise ValueError(f"env: its dt {env[-self.n_dof ** 2 - 1]!r} differs from dt {dt!r}")
-        dirs = _directions(contact, n, self.n_t, self.n_dof)
+        dirs = friction_polygon(contact, n, self.n_t)
         K = dirs.shape[1]
         if K > MAX_DIRECTIONS:
             raise ValueError(f"contact.friction_directions: the compiled plant supports up to "
@@ -352,7 +357,7 @@ class _Model:
 
     # --- results -----------------------------------------------------------------------------
     def info(self, out: np.ndarray) -> StepInfo:
-        """The StepInfo of a step's output vector (copied; fields are views made on access)."""
+        """Return the StepInfo of a step's output vector (copied; fields are views made on access)."""
         return _CompiledStepInfo(out.copy(), self)
 
     def _attempts(self, att: np.ndarray) -> str:
@@ -366,7 +371,7 @@ class _Model:
         return "; ".join(out)
 
     def lcp_error(self, err: np.ndarray) -> LCPError:
-        """The LCPError the Python ContactProblem raises for the failure recorded in ``err``."""
+        """Return the LCPError the Python ContactProblem raises for the failure recorded in ``err``."""
         E = self.E
         stage, n_full, n_sub = int(err[E["STAGE"]]), int(err[E["NFULL"]]), int(err[E["NSUB"]])
         M = err[E["MFULL"]:E["MFULL"] + n_full * n_full].reshape(n_full, n_full)
@@ -393,6 +398,8 @@ class _Model:
         if code == 2:
             return SimulationError(f"{where}step {k} (t = {k * dt:.6g} s): singular mass matrix at state "
                                    f"{x!r} with wrench {wrench!r}")
+        if err is None:
+            raise TypeError(f"failure code {code}: the LCP failure needs its recorded problem data (err)")
         exc = self.lcp_error(err)
         error = SimulationError(f"{where}step {k} (t = {k * dt:.6g} s): contact LCP failed at state "
                                 f"{x!r} with wrench {wrench!r}: {exc}")
@@ -421,35 +428,68 @@ class _Model:
 PlantKernel = _Model
 
 
-class _CompiledStepInfo(StepInfo):
-    """A StepInfo whose fields are views into the step's output vector, made on first access
-    (most callers read a few fields, and building all of them costs more than the C step).
+class _WheelView:
+    """A per-wheel field of a step's output: a view into it made on first access, then kept.
+
+    Shaped (..., N) without ``width``, else (..., N, width) (``"tangents"``: the model's number
+    of tangents); ``cast`` converts the view (the mode's integers). Assignable, as the dataclass
+    field it stands for.
+    """
+
+    def __init__(self, key: str, width: str | int | None = None, cast=None):
+        self.key, self.width, self.cast = key, width, cast
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj, objtype=None):
+        if obj is None:
+            return self
+        value = obj.__dict__.get(self.name)
+        if value is None:
+            m = obj._m
+            n, a = m.n_wheels, m.O[self.key]
+            if self.width is None:
+                value = obj._o[..., a:a + n]
+            else:
+                width = m.n_t if self.width == "tangents" else int(self.width)
+                value = obj._o[..., a:a + n * width].reshape(obj._lead + (n, width))
+            if self.cast is not None:
+                value = self.cast(value)
+            obj.__dict__[self.name] = value
+        return value
+
+    def __set__(self, obj, value) -> None:
+        obj.__dict__[self.name] = value
+
+
+class _OutputViews:
+    """The per-wheel fields of a step's output, as views made on first access.
+
+    Shared by one step (``_o`` the output vector, ``_lead`` ()) and a batch (``_o`` one row per
+    instance, ``_lead`` (B,)).
+    """
+
+    _o: np.ndarray
+    _m: _Model
+    _lead: tuple[int, ...]
+
+    normal_forces = _WheelView("LAM")
+    friction_forces = _WheelView("FRIC", "tangents")
+    gaps = _WheelView("GAP")
+    mode = _WheelView("MODE", cast=lambda v: v.astype(np.int64))
+    contact_points = _WheelView("POINTS", 3)
+    contact_forces = _WheelView("FORCES", 3)
+
+
+class _CompiledStepInfo(_OutputViews, StepInfo):
+    """A StepInfo whose fields are views into the step's output vector, made on first access.
+
+    Most callers read a few fields, and building all of them costs more than the C step.
     """
 
     def __init__(self, out: np.ndarray, model: _Model):  # noqa: D107 - no dataclass __init__
-        self._o, self._m = out, model
-
-    def _block(self, key, size, shape=None):
-        a = self._m.O[key]
-        block = self._o[a:a + size]
-        return block if shape is None else block.reshape(shape)
-
-    @functools.cached_property
-    def normal_forces(self):
-        return self._block("LAM", self._m.n_wheels)
-
-    @functools.cached_property
-    def friction_forces(self):
-        n, T = self._m.n_wheels, self._m.n_t
-        return self._block("FRIC", n * T, (n, T))
-
-    @functools.cached_property
-    def gaps(self):
-        return self._block("GAP", self._m.n_wheels)
-
-    @functools.cached_property
-    def mode(self):
-        return self._block("MODE", self._m.n_wheels).astype(np.int64)
+        self._o, self._m, self._lead = out, model, ()
 
     @functools.cached_property
     def residual(self):
@@ -459,14 +499,6 @@ class _CompiledStepInfo(StepInfo):
     def lcp_iterations(self):
         return int(self._o[self._m.O["ITER"]])
 
-    @functools.cached_property
-    def contact_points(self):
-        return self._block("POINTS", 3 * self._m.n_wheels, (self._m.n_wheels, 3))
-
-    @functools.cached_property
-    def contact_forces(self):
-        return self._block("FORCES", 3 * self._m.n_wheels, (self._m.n_wheels, 3))
-
     @property
     def warm_started(self) -> bool:
         """Whether the previous basis solved this step (no Lemke pivots)."""
@@ -474,7 +506,9 @@ class _CompiledStepInfo(StepInfo):
 
 
 def _model_key(plant) -> str:
-    """What the compiled model depends on: the plant's packed Function itself (the plant kind
+    """Return the key of what the compiled model depends on.
+
+    What the compiled model depends on: the plant's packed Function itself (the plant kind
     and number of wheels; the wheel geometry, vehicle, surface and dt are its inputs).
     """
     return _base(plant).__name__ + ":" + plant._packed.fn.serialize()
@@ -483,11 +517,13 @@ def _model_key(plant) -> str:
 def _friction_k(plant, contact: ContactParams) -> int:
     """Friction directions per wheel of ``contact`` in ``plant`` (2 in the plane)."""
     n_t = 2 if _base(plant) is SpatialPlant else 1
-    return _directions(contact, plant.geometry.n_wheels, n_t, plant.n_dof).shape[1]
+    return friction_polygon(contact, plant.geometry.n_wheels, n_t).shape[1]
 
 
 def _model(plant, contacts=None) -> _Model:
-    """The compiled model of ``plant`` for ``contacts`` (default: the plant's own), built (or
+    """Return the compiled model of ``plant`` for ``contacts``, built once per process.
+
+    Return the compiled model of ``plant`` for ``contacts`` (default: the plant's own), built (or
     loaded from the cache) once per process: for their number of friction directions when they
     share it, else for any.
     """
@@ -506,7 +542,22 @@ def _stats_dict(stats: np.ndarray) -> dict:
 
 
 # --- single plants -----------------------------------------------------------------------------
-class _Compiled:
+class _SolverCounters:
+    """The solver counters of a compiled plant or batch: ``_stats``, in ``_STATS`` order."""
+
+    _stats: np.ndarray
+
+    @property
+    def stats(self) -> dict:
+        """The counters since construction or :meth:`reset_stats` (see :class:`CompiledSpatialPlant`)."""
+        return _stats_dict(self._stats)
+
+    def reset_stats(self) -> None:
+        """Zero the solver counters."""
+        self._stats[:] = 0
+
+
+class _Compiled(_SolverCounters):
     """The compiled step, mixed into SpatialPlant / PlanarPlant.
 
     Attributes
@@ -518,6 +569,12 @@ class _Compiled:
         an active wheel), ``warm_tried``, ``warm_accepted``, ``lemke`` (full problems solved by
         Lemke), ``reduced`` (fallbacks), ``pivots``.
     """
+
+    # the Python plant's attributes (SpatialPlant / PlanarPlant, the other base)
+    contact: ContactParams
+    dt: float
+    wheels: np.ndarray
+    env: np.ndarray
 
     def _setup_compiled(self, warm_start: bool, isa: str = "auto") -> None:
         self._model = _model(self)
@@ -571,15 +628,10 @@ class _Compiled:
     def lemke_max_iterations(self, value: int) -> None:
         self._par[self._model.P["MAXIT"]] = max(0, int(value))
 
-    @property
-    def stats(self) -> dict:
-        return _stats_dict(self._stats)
-
-    def reset_stats(self) -> None:
-        self._stats[:] = 0
-
     def reset_warm_start(self) -> None:
-        """Forget the remembered basis (the next step starts from 'all wheels separated') and
+        """Forget the remembered basis and the cached mass-matrix inverse.
+
+        Forget the remembered basis (the next step starts from 'all wheels separated') and
         the cached mass-matrix inverse.
         """
         self._mem[:] = 0.0
@@ -630,8 +682,9 @@ class _Compiled:
         return self._run(x, wrench, n_steps, k)
 
     def python_step(self, x, wrench, k: int = 0):
-        """The Python plant's step (the reference the compiled one is tested against)."""
-        return _base(self).step(self, x, wrench, k)
+        """Return the Python plant's step (the reference the compiled one is tested against)."""
+        # the mixin's instances are SpatialPlant / PlanarPlant: their Python step, not the override
+        return _base(self).step(cast(Any, self), x, wrench, k)
 
 
 class CompiledSpatialPlant(_Compiled, SpatialPlant):
@@ -655,7 +708,7 @@ class CompiledPlanarPlant(_Compiled, PlanarPlant):
 
 
 def compiled_plant(plant, warm_start: bool = True):
-    """The compiled counterpart of a Python plant (same geometry, vehicle, surface, contact, dt)."""
+    """Return the compiled counterpart of a Python plant (same geometry, vehicle, surface, contact, dt)."""
     cls = CompiledSpatialPlant if _base(plant) is SpatialPlant else CompiledPlanarPlant
     return cls(plant.geometry, plant.vehicle, plant.surface, plant.contact, plant.dt, warm_start=warm_start)
 
@@ -676,35 +729,14 @@ class BatchStepInfo:
     contact_forces: np.ndarray  # (B, N, 3) force of the surface on each wheel, in B
 
 
-class _BatchInfo(BatchStepInfo):
-    """A BatchStepInfo whose fields are views into the step's output array, made on first
-    access (building all of them costs more per call than most callers read).
+class _BatchInfo(_OutputViews, BatchStepInfo):
+    """A BatchStepInfo whose fields are views into the step's output array, made on first access.
+
+    Building all of them costs more per call than most callers read.
     """
 
     def __init__(self, out: np.ndarray, model: "_Model", B: int):  # noqa: D107 - no dataclass __init__
-        self._o, self._m, self._B = out, model, B
-
-    def _block(self, key, size, shape=None):
-        a = self._m.O[key]
-        block = self._o[:, a:a + size]
-        return block if shape is None else block.reshape(shape)
-
-    @functools.cached_property
-    def normal_forces(self):
-        return self._block("LAM", self._m.n_wheels)
-
-    @functools.cached_property
-    def friction_forces(self):
-        n, T = self._m.n_wheels, self._m.n_t
-        return self._block("FRIC", n * T, (self._B, n, T))
-
-    @functools.cached_property
-    def gaps(self):
-        return self._block("GAP", self._m.n_wheels)
-
-    @functools.cached_property
-    def mode(self):
-        return self._block("MODE", self._m.n_wheels).astype(np.int64)
+        self._o, self._m, self._lead = out, model, (B,)
 
     @functools.cached_property
     def residual(self):
@@ -718,23 +750,16 @@ class _BatchInfo(BatchStepInfo):
     def warm_started(self):
         return self._o[:, self._m.O["WARM"]] != 0
 
-    @functools.cached_property
-    def contact_points(self):
-        return self._block("POINTS", 3 * self._m.n_wheels, (self._B, self._m.n_wheels, 3))
-
-    @functools.cached_property
-    def contact_forces(self):
-        return self._block("FORCES", 3 * self._m.n_wheels, (self._B, self._m.n_wheels, 3))
-
 
 def _resting_state(plant, *args, **kwargs) -> np.ndarray:
-    """The plant class's ``resting_state`` for the surface of the plant's environment vector."""
+    """Return the plant class's ``resting_state`` for the surface of the plant's environment vector."""
     e = plant.env
     if _base(plant) is SpatialPlant:
         point, normal = e[11:14], e[14:17]
     else:
         point, normal = (e[5], 0.0, e[6]), (e[7], 0.0, e[8])
-    plant.surface = Surface(tuple(float(v) for v in point), tuple(float(v) for v in normal))
+    plant.surface = Surface((float(point[0]), float(point[1]), float(point[2])),
+                            (float(normal[0]), float(normal[1]), float(normal[2])))
     return _base(plant).resting_state(plant, *args, **kwargs)
 
 
@@ -825,7 +850,7 @@ class _WheelGeometry:
         return cls(points, radius, rolling, np.stack(vectors))
 
 
-class BatchedPlant:
+class BatchedPlant(_SolverCounters):
     """B independent vehicles stepped together in C, optionally on several threads.
 
     Parameters
@@ -858,6 +883,20 @@ class BatchedPlant:
         Each instance's rolling directions in B (spatial; None for the planar plant).
     """
 
+    # set by _make, the one constructor both __init__ and from_arrays go through
+    _model: _Model
+    _template: SpatialPlant | PlanarPlant
+    isa: str
+    n: int
+    dt: float
+    threads: int
+    contact: list[ContactParams]
+    _geometry: _WheelGeometry
+    _env: np.ndarray
+    _params: np.ndarray
+    _mem: np.ndarray
+    _stats: np.ndarray
+
     def __init__(self, plants, threads: int | None = None, warm_start: bool = True, isa: str = "auto"):
         plants = list(plants)
         if not plants:
@@ -886,7 +925,7 @@ class BatchedPlant:
                     warm_start: bool = True, isa: str = "auto", wheel_distance=None, wheel_points=None,
                     rolling_directions=None, wheel_radius=None, vehicles=None, surfaces=None,
                     **contact) -> "BatchedPlant":
-        """A batch of ``plant`` with per-instance ContactParams fields and wheel geometry.
+        """Return a batch of ``plant`` with per-instance ContactParams fields and wheel geometry.
 
         Each contact keyword (``stiffness``, ``damping``, ``mu_roll``, ``mu_lateral``, ``mode``,
         ``stabilization``, ``activation_margin``, ``friction_directions``) is an array of B
@@ -934,7 +973,7 @@ class BatchedPlant:
             raise ValueError(f"from_arrays: expected {B} values per field, got {bad}")
         contacts = []
         for b in range(B):
-            fields = {}
+            fields: dict[str, object] = {}
             for k, v in arrays.items():
                 val = v[b]
                 if np.ndim(val):
@@ -975,33 +1014,32 @@ class BatchedPlant:
 
     @property
     def wheel_points(self) -> np.ndarray:
+        """Return each instance's wheel contact points (B, N, 3) in B, m (a copy)."""
         return self._geometry.points.copy()
 
     @property
     def wheel_radius(self) -> np.ndarray:
+        """Return each instance's rim radii (B, N), m (a copy)."""
         return self._geometry.radius.copy()
 
     @property
     def rolling_directions(self) -> np.ndarray | None:
+        """Return each instance's rolling directions (B, N, 3) in B; None for the planar plant."""
         r = self._geometry.rolling
         return None if r is None else r.copy()
 
     @property
     def n_x(self) -> int:
+        """Return the size of one instance's state."""
         return self._model.n_x
 
-    @property
-    def stats(self) -> dict:
-        return _stats_dict(self._stats)
-
-    def reset_stats(self) -> None:
-        self._stats[:] = 0
-
     def reset_warm_start(self) -> None:
+        """Forget every instance's previous basis (the next step starts cold)."""
         self._mem[:] = 0.0
 
     @property
     def warm_start(self) -> np.ndarray:
+        """Return per instance whether it tries its previous basis first (B,) bool."""
         return self._params[:, self._model.P["WARM"]] != 0
 
     @warm_start.setter
@@ -1009,7 +1047,9 @@ class BatchedPlant:
         self._params[:, self._model.P["WARM"]] = np.broadcast_to(np.asarray(value, dtype=bool), (self.n,))
 
     def resting_state(self, *args, **kwargs) -> np.ndarray:
-        """(B, n_x): the template plant's ``resting_state(*args, **kwargs)`` for each
+        """Return the template plant's resting state for each instance, (B, n_x).
+
+        (B, n_x): the template plant's ``resting_state(*args, **kwargs)`` for each
         instance's wheel geometry, vehicle and surface.
         """
         nw = self._geometry.vectors.shape[1]
@@ -1056,7 +1096,9 @@ class BatchedPlant:
         return X_next, _BatchInfo(buf.out.copy(), m, self.n)
 
     def _buffers(self) -> SimpleNamespace:
-        """Fixed input and output buffers of the C call and their addresses (made again if the
+        """Return the fixed buffers of the C call and their addresses.
+
+        Fixed input and output buffers of the C call and their addresses (made again if the
         parameter, memory or statistics arrays were replaced).
         """
         buf = self.__dict__.get("_buf")

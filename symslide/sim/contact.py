@@ -24,7 +24,7 @@ import numpy as np
 
 from .lcp import LCPError, LCPResult, complementarity_residual, solve_lcp
 
-__all__ = ["Surface", "ContactParams", "ContactProblem", "ContactSolution", "MODES"]
+__all__ = ["Surface", "ContactParams", "ContactProblem", "ContactSolution", "MODES", "friction_polygon"]
 
 MODES = ("separated", "sticking", "sliding")
 
@@ -46,6 +46,7 @@ class Surface:
 
     @property
     def unit_normal(self) -> np.ndarray:
+        """Return the outward normal scaled to unit length."""
         n = np.asarray(self.normal, dtype=float)
         return n / np.linalg.norm(n)
 
@@ -94,6 +95,13 @@ class ContactParams:
             raise ValueError(f"contact.stabilization: in (0, 1], got {self.stabilization}")
 
     def per_wheel(self, key: str, n: int) -> np.ndarray:
+        """Return the field ``key`` as one value per wheel (n,): one number broadcast, or n values.
+
+        Raises
+        ------
+        ValueError
+            When the field has another number of values.
+        """
         v = np.atleast_1d(np.asarray(getattr(self, key), dtype=float))
         if v.size == 1:
             return np.full(n, float(v[0]))
@@ -114,6 +122,22 @@ class ContactSolution:
     residual: float
 
 
+def friction_polygon(params: ContactParams, n_wheels: int, n_tangents: int) -> np.ndarray:
+    """Return the friction directions (N, K, T) of every wheel, the coefficients absorbed.
+
+    Spatial contact (T = 2 tangents) uses ``params.friction_directions`` directions evenly
+    spaced on the anisotropic Coulomb ellipse (mu_roll along t1, mu_lateral along t2); planar
+    contact (T = 1) uses the two directions +-t1.
+    """
+    if n_tangents == 1:
+        phi = np.array([0.0, np.pi])
+    else:
+        phi = np.arange(params.friction_directions) * 2 * np.pi / params.friction_directions
+    mu = np.stack([params.per_wheel("mu_roll", n_wheels), params.per_wheel("mu_lateral", n_wheels)], axis=1)
+    unit = np.stack([np.cos(phi), np.sin(phi)], axis=1)[:, :n_tangents]  # (K, T)
+    return mu[:, None, :n_tangents] * unit[None, :, :]
+
+
 @dataclass
 class ContactProblem:
     """One step's contact complementarity problem for the wheels whose gap is small.
@@ -131,18 +155,17 @@ class ContactProblem:
     directions: np.ndarray = field(init=False)  # (N, K, T) friction polygon, mu absorbed
 
     def __post_init__(self):
-        n = len(self.gaps)
-        n_t = self.J_t.shape[1]
-        if n_t == 1:
-            phi = np.array([0.0, np.pi])
-        else:
-            phi = np.arange(self.params.friction_directions) * 2 * np.pi / self.params.friction_directions
-        mu = np.stack([self.params.per_wheel("mu_roll", n), self.params.per_wheel("mu_lateral", n)], axis=1)
-        unit = np.stack([np.cos(phi), np.sin(phi)], axis=1)[:, :n_t]  # (K, T)
-        self.directions = mu[:, None, :n_t] * unit[None, :, :]
+        self.directions = friction_polygon(self.params, len(self.gaps), self.J_t.shape[1])
 
     def solve(self) -> ContactSolution:
-        h, p = self.h, self.params
+        """Solve the step's LCP over the active wheels: impulses, next velocity and contact modes.
+
+        Raises
+        ------
+        LCPError
+            When neither the full nor the reduced problem has a verified solution.
+        """
+        p = self.params
         n_all = len(self.gaps)
         active = np.flatnonzero(self.gaps < p.activation_margin)
         lam = np.zeros(n_all)
@@ -170,7 +193,7 @@ class ContactProblem:
         return ContactSolution(lam, fric, nu_next, mode, res, res.residual)
 
     def _lcp(self, active: np.ndarray, Minv: np.ndarray):
-        """The LCP matrix and vector over the wheels ``active``, and the rows acting on nu+."""
+        """Return the LCP matrix and vector over the wheels ``active``, and the rows acting on nu+."""
         h, p = self.h, self.params
         k, K = len(active), self.directions.shape[1]
         Jn = self.J_n[active]  # (k, dof)

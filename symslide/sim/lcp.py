@@ -156,7 +156,9 @@ TIE_TOLERANCES = (1e-13, 1e-11, 1e-15, 1e-9)
 
 
 def solve_lcp(M, q, tolerance: float = 1e-9) -> LCPResult:
-    """Lemke's method with verification: retried with other tie tolerances until the solution
+    """Solve the LCP by Lemke's method, verified, retried with other tie tolerances.
+
+    Lemke's method with verification: retried with other tie tolerances until the solution
     satisfies the LCP to ``tolerance`` (relative to the data's scale).
 
     Raises LCPError with the problem data and every attempt's outcome when none verifies.

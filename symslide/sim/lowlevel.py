@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Protocol
 
 import numpy as np
 
@@ -13,6 +13,7 @@ from ..vocabulary import PLANAR_AXES, SPATIAL_AXES, Vehicle, from_planar, to_pla
 
 __all__ = [
     "Port",
+    "UncertaintySource",
     "SPATIAL_AXES",
     "PLANAR_AXES",
     "planar_axes",
@@ -85,7 +86,9 @@ def _n_axes(name: str, value) -> int:
 
 
 def _generator(name: str, seed, rng, tag: str) -> np.random.Generator:
-    """The block's random stream: ``rng`` if given, else one seeded from ``seed`` and the block's
+    """Return the block's random stream.
+
+    Return the block's random stream: ``rng`` if given, else one seeded from ``seed`` and the block's
     ``tag``, so that two block types given the same seed still draw independent noise.
     """
     if rng is not None:
@@ -116,6 +119,16 @@ def planar_axes() -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------
 # Uncertainty sources: each maps a time (or array of times) to (6,) or (T, 6) raw values.
+
+
+class UncertaintySource(Protocol):
+    """What :class:`WrenchUncertainty` samples: raw six-axis values over time, restartable."""
+
+    def __call__(self, t) -> np.ndarray:
+        """Return the raw values (6,) at a time, or (T, 6) at an array of times."""
+
+    def reset(self) -> None:
+        """Restart the source (a seeded random one redraws the same realization)."""
 
 
 class _Scaled:
@@ -237,7 +250,7 @@ class WrenchUncertainty:
 
     output_ports = (Port("uncertainty", 6, "masked (F_unc, tau_unc) in B, N and N m"),)
 
-    def __init__(self, source: Callable, mask=None, kind: str = "custom"):
+    def __init__(self, source: UncertaintySource, mask=None, kind: str = "custom"):
         m = all_axes() if mask is None else np.asarray(mask)
         if m.shape != (6,) or m.dtype.kind not in "bi" or not np.all(np.isin(m, (0, 1))):
             raise ValueError("WrenchUncertainty.mask: expected 6 booleans (see planar_axes(), all_axes()), "
@@ -246,7 +259,7 @@ class WrenchUncertainty:
 
     @classmethod
     def constant(cls, bias, mask=None) -> "WrenchUncertainty":
-        """A constant bias (6,) on the six axes."""
+        """Return a constant bias (6,) on the six axes."""
         return cls(_Constant(bias), mask, "constant")
 
     @classmethod
@@ -257,7 +270,7 @@ class WrenchUncertainty:
     @classmethod
     def series(cls, t, values, interpolation: str = "linear", outside: str = "hold",
                mask=None) -> "WrenchUncertainty":
-        """A measured time series: ``t`` (T,) strictly increasing, ``values`` (T, 6).
+        """Return a measured time series: ``t`` (T,) strictly increasing, ``values`` (T, 6).
 
         Resampled onto any query time by linear interpolation or zero-order hold (the sample at
         or before the query). Outside [t_0, t_end] the end values are held (``outside="hold"``)
@@ -269,7 +282,7 @@ class WrenchUncertainty:
     def bounded(cls, lower, upper, seed: int = 0, kind: str = "uniform-constant", *, walk_std=None,
                 walk_dt: float = 0.01, rng: np.random.Generator | None = None,
                 mask=None) -> "WrenchUncertainty":
-        """A member of the box [lower, upper] (6 each), drawn reproducibly from ``seed`` (or ``rng``).
+        """Return a member of the box [lower, upper] (6 each), drawn reproducibly from ``seed`` (or ``rng``).
 
         ``kind="uniform-constant"``: one uniform draw, held for the run. ``kind="random-walk"``:
         starts at a uniform draw and walks with increments N(0, walk_std^2 walk_dt) every
@@ -280,10 +293,13 @@ class WrenchUncertainty:
         return cls(_Bounded(lower, upper, seed, rng, kind, walk_std, walk_dt), mask, "bounded")
 
     def reset(self) -> None:
+        """Restart the source (a seeded random one redraws the same realization)."""
         self._source.reset()
 
     def scaled(self, factor) -> "WrenchUncertainty":
-        """The same uncertainty multiplied by ``factor``, one number or one per axis (a
+        """Return the same uncertainty multiplied by ``factor``.
+
+        Return the same uncertainty multiplied by ``factor``, one number or one per axis (a
         sensitivity study's knob).
         """
         f = _per_axis("WrenchUncertainty.scaled: factor", factor, 6, minimum=0.0)
@@ -291,7 +307,7 @@ class WrenchUncertainty:
         return WrenchUncertainty(_Scaled(self._source, f), mask=self.mask, kind=f"{self.kind} x {label}")
 
     def as_table(self, duration: float) -> dict:
-        """The uncertainty as data, for the compiled closed loop, over [0, duration]:
+        """Return the uncertainty as data over [0, duration], for the compiled closed loop.
 
         ``kind`` 0 (constant: ``values`` (6,)), 1 (series, linear interpolation), 3 (series,
         zero-order hold) with ``times`` (T,) and ``values`` (T, 6) and ``outside`` (0 hold, 1
@@ -337,8 +353,24 @@ class WrenchUncertainty:
 # Elementary blocks.
 
 
+class _SignalPorts:
+    """The ports of a signal block: one input ``u`` and one output ``y`` of ``size`` entries."""
+
+    size: int
+
+    @property
+    def input_ports(self):
+        """The block's input: ``u`` (size)."""
+        return (Port("u", self.size),)
+
+    @property
+    def output_ports(self):
+        """The block's output: ``y`` (size)."""
+        return (Port("y", self.size),)
+
+
 @dataclass(eq=False)
-class FirstOrderLag:
+class FirstOrderLag(_SignalPorts):
     """y' = (u - y) / T per axis, discretized exactly for an input held over each step.
 
     ``step(u)`` advances one ``dt`` and returns y at the end of the step:
@@ -351,10 +383,10 @@ class FirstOrderLag:
 
     size: int
     dt: float = 1e-3
-    time_constant: float | tuple = 0.0
-    lower: float | tuple = -np.inf
-    upper: float | tuple = np.inf
-    initial: float | tuple = 0.0
+    time_constant: float | tuple | np.ndarray = 0.0
+    lower: float | tuple | np.ndarray = -np.inf
+    upper: float | tuple | np.ndarray = np.inf
+    initial: float | tuple | np.ndarray = 0.0
     _a: np.ndarray = field(init=False, repr=False)
     state: np.ndarray = field(init=False, repr=False)
 
@@ -376,27 +408,23 @@ class FirstOrderLag:
         """A = exp(-dt / T) per axis (0 where T = 0): y+ = a y + (1 - a) u."""
         return self._a.copy()
 
-    @property
-    def input_ports(self):
-        return (Port("u", self.size),)
-
-    @property
-    def output_ports(self):
-        return (Port("y", self.size),)
-
     def reset(self, initial=None) -> None:
+        """Set the state to ``initial`` (default the ``initial`` field), clamped to the limits."""
         y0 = self.initial if initial is None else _per_axis("FirstOrderLag.reset: initial", initial, self.size)
         self.state = np.clip(y0, self.lower, self.upper)
 
     def step(self, u) -> np.ndarray:
+        """Advance one ``dt`` with the input ``u`` held; return y at the end of the step."""
         u = np.asarray(u, dtype=float)
         self.state = np.clip(self._a * self.state + (1.0 - self._a) * u, self.lower, self.upper)
         return self.state.copy()
 
 
 @dataclass(eq=False)
-class DelayLine:
-    """Pure delay of ``steps`` samples: the output at call k is the input of call k - steps
+class DelayLine(_SignalPorts):
+    """Pure delay of ``steps`` samples.
+
+    Pure delay of ``steps`` samples: the output at call k is the input of call k - steps
     (``initial`` before that). ``steps = 0`` passes the input through.
 
     Inputs: ``u`` (size). Outputs: ``y`` (size). State: the last ``steps`` inputs.
@@ -404,7 +432,7 @@ class DelayLine:
 
     size: int
     steps: int = 0
-    initial: float | tuple = 0.0
+    initial: float | tuple | np.ndarray = 0.0
     _buffer: np.ndarray = field(init=False, repr=False)
     _head: int = field(init=False, repr=False)
 
@@ -414,19 +442,13 @@ class DelayLine:
         self.initial = _per_axis("DelayLine.initial", self.initial, self.size)
         self.reset()
 
-    @property
-    def input_ports(self):
-        return (Port("u", self.size),)
-
-    @property
-    def output_ports(self):
-        return (Port("y", self.size),)
-
     def reset(self) -> None:
+        """Fill the line with ``initial``."""
         self._buffer = np.tile(self.initial, (self.steps, 1))
         self._head = 0
 
     def step(self, u) -> np.ndarray:
+        """Push the input ``u``; return the input of ``steps`` calls ago."""
         u = np.array(u, dtype=float)
         if self.steps == 0:
             return u
@@ -437,8 +459,10 @@ class DelayLine:
 
 
 @dataclass(eq=False)
-class ZeroOrderHold:
-    """Holds a slower block's output for ``period_steps`` plant steps (controller at 100 Hz on a
+class ZeroOrderHold(_SignalPorts):
+    """Holds a slower block's output for ``period_steps`` plant steps.
+
+    Holds a slower block's output for ``period_steps`` plant steps (controller at 100 Hz on a
     1 kHz plant: 10). ``due`` says whether the next ``step`` latches a new value; the caller
     evaluates the controller only then.
 
@@ -447,7 +471,7 @@ class ZeroOrderHold:
 
     size: int
     period_steps: int = 10
-    initial: float | tuple = 0.0
+    initial: float | tuple | np.ndarray = 0.0
     held: np.ndarray = field(init=False, repr=False)
     _k: int = field(init=False, repr=False)
 
@@ -461,28 +485,29 @@ class ZeroOrderHold:
 
     @classmethod
     def from_rates(cls, size: int, plant_dt: float, control_dt: float, **kw) -> "ZeroOrderHold":
-        """The hold for a controller period ``control_dt`` that must be a whole number of plant steps."""
+        """Return the hold for a controller period ``control_dt`` that must be a whole number of plant steps."""
         ratio = _positive("ZeroOrderHold.control_dt", control_dt) / _positive("ZeroOrderHold.plant_dt", plant_dt)
         if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
             raise ValueError(f"ZeroOrderHold.control_dt: {control_dt} is not a whole multiple of plant_dt {plant_dt}")
         return cls(size, int(round(ratio)), **kw)
 
     @property
-    def input_ports(self):
-        return (Port("u", self.size),)
-
-    @property
-    def output_ports(self):
-        return (Port("y", self.size),)
-
-    @property
     def due(self) -> bool:
+        """Tell whether the next :meth:`step` latches a new input."""
         return self._k % self.period_steps == 0
 
     def reset(self) -> None:
-        self.held, self._k = self.initial.copy(), 0
+        """Hold ``initial`` and restart the counter (the next step is due)."""
+        self.held, self._k = np.array(self.initial, dtype=float), 0  # a copy
 
     def step(self, u=None) -> np.ndarray:
+        """Advance one plant step, latching ``u`` when due; return the held value.
+
+        Raises
+        ------
+        ValueError
+            When a new input is due and ``u`` is None.
+        """
         if self.due:
             if u is None:
                 raise ValueError(f"ZeroOrderHold.step: a new input is due at step {self._k}")
@@ -497,7 +522,9 @@ class ZeroOrderHold:
 
 @dataclass(eq=False)
 class ActuatorModel:
-    """What the propulsion system produces for a commanded wrench: delay, first-order lag,
+    """What the propulsion system produces for a commanded wrench.
+
+    What the propulsion system produces for a commanded wrench: delay, first-order lag,
     saturation, per axis, at the plant rate.
 
     Parameters
@@ -519,10 +546,10 @@ class ActuatorModel:
 
     n_axes: int = 6
     dt: float = 1e-3
-    time_constant: float | tuple = 0.0
+    time_constant: float | tuple | np.ndarray = 0.0
     delay_steps: int = 0
-    lower: float | tuple = -np.inf
-    upper: float | tuple = np.inf
+    lower: float | tuple | np.ndarray = -np.inf
+    upper: float | tuple | np.ndarray = np.inf
     _delay: DelayLine = field(init=False, repr=False)
     _lag: FirstOrderLag = field(init=False, repr=False)
 
@@ -548,14 +575,17 @@ class ActuatorModel:
 
     @property
     def input_ports(self):
+        """The block's input: the commanded wrench."""
         return (Port("command", self.n_axes, "commanded wrench in B, gravity compensation included"),)
 
     @property
     def output_ports(self):
+        """The block's output: the produced wrench."""
         return (Port("produced", self.n_axes, "wrench produced by the propulsion, in B"),)
 
     @property
     def produced(self) -> np.ndarray:
+        """The wrench the propulsion produces now (the lag's state, a copy)."""
         return self._lag.state.copy()
 
     @property
@@ -564,7 +594,9 @@ class ActuatorModel:
         return self._lag.coefficient
 
     def reset(self, initial=None) -> None:
-        """Empty the delay line; start the lag at ``initial`` (default zero, e.g. set it to the
+        """Empty the delay line; start the lag at ``initial``.
+
+        Empty the delay line; start the lag at ``initial`` (default zero, e.g. set it to the
         hover wrench to start a run in trimmed flight).
         """
         self._delay.initial = np.zeros(self.n_axes) if initial is None else \
@@ -573,7 +605,9 @@ class ActuatorModel:
         self._lag.reset(self._delay.initial)
 
     def step(self, command) -> np.ndarray:
-        """Advance one plant step with ``command`` held; return the wrench produced over it (the
+        """Advance one plant step with ``command`` held; return the wrench produced over it.
+
+        Advance one plant step with ``command`` held; return the wrench produced over it (the
         lag's value at the end of the step, as the plant's semi-implicit step uses end-of-step
         velocities).
         """
@@ -583,7 +617,9 @@ class ActuatorModel:
 
 @dataclass(eq=False)
 class LowLevelSystem:
-    """The real low-level system as the high-level controller sees it: its commanded wrench in,
+    """The real low-level system as the high-level controller sees it.
+
+    The real low-level system as the high-level controller sees it: its commanded wrench in,
     the wrench acting on the plant out.
 
         applied(t_k) = saturate(lag(delay(command)))_k - mask * unc(t_k)
@@ -619,24 +655,29 @@ class LowLevelSystem:
 
     @property
     def n_axes(self) -> int:
+        """The number of wrench axes (6 spatial, 3 planar)."""
         return self.actuator.n_axes
 
     @property
     def dt(self) -> float:
+        """The plant time step, s."""
         return self.actuator.dt
 
     @property
     def input_ports(self):
+        """The system's input: the actuator's commanded wrench."""
         return self.actuator.input_ports
 
     @property
     def output_ports(self):
+        """The system's outputs: applied, produced and injected wrenches."""
         n = self.n_axes
         return (Port("applied", n, "wrench acting on the plant, in B"),
                 Port("produced", n, "actuator output before the uncertainty"),
                 Port("injected", n, "mask * uncertainty subtracted this step"))
 
     def reset(self, initial=None) -> None:
+        """Restart the actuator (its lag at ``initial``, default zero) and the uncertainty."""
         self.actuator.reset(initial)
         self.uncertainty.reset()
         self.k = 0
@@ -645,7 +686,9 @@ class LowLevelSystem:
         self.applied = self.produced - self.injected
 
     def step(self, command, t: float | None = None) -> np.ndarray:
-        """One plant step: ``command`` (n_axes) held over it; ``t`` defaults to t0 + k dt, the
+        """Advance one plant step with ``command`` (n_axes) held; return the applied wrench.
+
+        One plant step: ``command`` (n_axes) held over it; ``t`` defaults to t0 + k dt, the
         start of the step, where the uncertainty is sampled.
         """
         t = self.t0 + self.k * self.dt if t is None else float(t)
@@ -658,7 +701,7 @@ class LowLevelSystem:
 
 
 def gravity_compensation(attitude, vehicle: Vehicle = Vehicle(), com_offset=None) -> np.ndarray:
-    """The wrench that cancels the model's gravity term G: add it to the commanded wrench.
+    """Return the wrench that cancels the model's gravity term G: add it to the commanded wrench.
 
     ``attitude`` is a quaternion B -> W (w, x, y, z) for the spatial model (returns (6,)) or the
     planar body angle theta about -y (returns (3,)). G comes from ``rigid_body_spatial`` /

@@ -131,7 +131,7 @@ class MujocoStepInfo(StepInfo):
     positions (midway through the penetration, or the gap).
     """
 
-    mujoco_contact_pos: np.ndarray = field(default=None)
+    mujoco_contact_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 def _fmt(values) -> str:
@@ -140,7 +140,9 @@ def _fmt(values) -> str:
 
 def build_mjcf(geometry: EndEffector, vehicle: Vehicle, surface: Surface, dt: float,
                friction: np.ndarray | None = None, impratio: float = 1.0) -> str:
-    """The MJCF text of the scenario. Contact solver parameters are placeholders here;
+    """Return the MJCF text of the scenario.
+
+    Return the MJCF text of the scenario. Contact solver parameters are placeholders here;
     :class:`MujocoPlant` writes the matched ones into the compiled model.
     """
     n = geometry.n_wheels
@@ -173,7 +175,171 @@ def build_mjcf(geometry: EndEffector, vehicle: Vehicle, surface: Surface, dt: fl
 """
 
 
-class MujocoPlant:
+class _MujocoPeer:
+    """What the spatial and the planar MuJoCo peers share.
+
+    What the spatial and the planar MuJoCo peers share: model lookups, contact matching,
+    the checked step and the StepInfo extraction.
+
+    A subclass sets the attributes below, builds ``model`` and ``data`` and defines ``_load``
+    (MuJoCo's state and applied forces for a symslide state and wrench, returning R B -> W).
+    """
+
+    geometry: EndEffector
+    contact: ContactParams
+    dt: float
+    implicitness: float
+    mu: np.ndarray
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    _centres: np.ndarray  # wheel centres in B
+    _rolling: np.ndarray  # per wheel the rolling direction (tangent seed) in B
+    _n: np.ndarray  # outward surface normal in W
+
+    def _load(self, x, wrench) -> np.ndarray:
+        """Load the state ``x`` and the actuation ``wrench`` into MuJoCo's data; return R B -> W."""
+        raise NotImplementedError
+
+    def _index_model(self) -> None:
+        """Look up the vehicle body and the wheel geoms in the model."""
+        m = self.model
+        self._body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "vehicle")
+        self._wheel_lookup = np.full(m.ngeom, -1, dtype=np.int64)  # geom id -> wheel index
+        for i in range(self.geometry.n_wheels):
+            self._wheel_lookup[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"wheel{i}")] = i
+        self._f6 = np.zeros(6)
+
+    # --- contact matching -------------------------------------------------------------
+    def _set_contact_parameters(self) -> None:
+        m, h, n = self.model, self.dt, self.geometry.n_wheels
+        # Ahat of a contact row between the free body and the (static) world: the translational
+        # invweight0 of both bodies (the world's is zero); 1/m for the free body.
+        self.diag_approx = float(m.body_invweight0[self._body, 0] + m.body_invweight0[0, 0])
+        if self.contact.mode == "compliant":
+            k = self.contact.per_wheel("stiffness", n)
+            c = self.contact.per_wheel("damping", n)
+            beta = self.implicitness * h * self.diag_approx * (k * h + c)
+            imp = np.maximum(beta / (1 + beta), _MIN_COMPLIANT_IMPEDANCE)
+            solref = np.column_stack([-k, -(k * h + c)]) * ((1 - imp) * self.diag_approx)[:, None]
+            solreffriction = np.column_stack([-np.ones(n), -imp / h])  # B = 1/h
+        else:
+            # MuJoCo's stiffest contact that refsafe admits: time constant 2 dt, critical damping
+            # (positive solref format), impedance RIGID_IMPEDANCE; friction rows the same.
+            imp = np.full(n, RIGID_IMPEDANCE)
+            solref = np.tile([2 * h, 1.0], (n, 1))
+            solreffriction = np.zeros((n, 2))  # "use solref"
+        bad = np.flatnonzero((imp < _MINIMP) | (imp > _MAXIMP))
+        if bad.size:
+            raise ValueError(f"contact: the matched MuJoCo impedance {imp[bad]} of wheel(s) {bad + 1} "
+                             f"is outside MuJoCo's [{_MINIMP}, {_MAXIMP}]; change stiffness, damping or dt")
+        # Friction rows at least as hard as a RIGID_IMPEDANCE row: R_t = R_n / impratio.
+        odds = (1 - imp) / imp
+        m.opt.impratio = max(1.0, float(odds.max()) / ((1 - RIGID_IMPEDANCE) / RIGID_IMPEDANCE))
+        for i in range(n):
+            m.pair_solref[i] = solref[i]
+            m.pair_solimp[i] = (imp[i], imp[i], 0.001, 0.5, 2.0)
+            m.pair_solreffriction[i] = solreffriction[i]
+        self._imp = imp
+
+    def contact_parameters(self) -> dict:
+        """Return the MuJoCo contact parameters written for each wheel and what they amount to.
+
+        In compliant mode, ``stiffness`` and ``damping_end``/``damping_start`` are the
+        coefficients of the normal force per wheel, ``f = -stiffness r - damping_start v -
+        damping_end v+`` (r, v the gap and its rate at the start of the step, v+ at its end),
+        from ``R f = a_ref - a_c``: k, lambda (k dt + c) and (1 - lambda) (k dt + c) for
+        ContactParams' k and c and the ``implicitness`` lambda.
+        """
+        n, A, h = self.geometry.n_wheels, self.diag_approx, self.dt
+        imp = self._imp
+        solref = np.array(self.model.pair_solref[:n])
+        out = {
+            "mode": self.contact.mode,
+            "impedance": imp.copy(),
+            "solref": solref,
+            "solimp": np.array(self.model.pair_solimp[:n]),
+            "solreffriction": np.array(self.model.pair_solreffriction[:n]),
+            "impratio": float(self.model.opt.impratio),
+            "friction": self.mu.copy(),
+            "diag_approx": A,
+        }
+        if self.contact.mode == "compliant":
+            out["stiffness"] = -solref[:, 0] / ((1 - imp) * A)
+            out["damping_end"] = imp / (h * (1 - imp) * A)
+            out["damping_start"] = (-solref[:, 1] - imp / h) / ((1 - imp) * A)
+            out["implicitness"] = out["damping_end"] / (out["damping_end"] + out["damping_start"])
+        return out
+
+    def _advance(self, x: np.ndarray, wrench: np.ndarray, k: int) -> np.ndarray:
+        """Take one MuJoCo step from ``x`` under ``wrench``; return R B -> W at the start state.
+
+        Raises
+        ------
+        SimulationError
+            When MuJoCo reports a bad acceleration or a non-finite position.
+        """
+        d = self.data
+        R = self._load(x, wrench)
+        mujoco.mj_step(self.model, d)
+        bad = d.warning[mujoco.mjtWarning.mjWARN_BADQACC]
+        if bad.number or not np.all(np.isfinite(d.qpos)):
+            bad.number = 0
+            raise SimulationError(f"step {k} (t = {k * self.dt:.6g} s): MuJoCo diverged at state {x!r} "
+                                  f"with wrench {wrench!r}")
+        return R
+
+    def _info(self, x, R) -> MujocoStepInfo:
+        """Return the StepInfo of MuJoCo's contacts of the step.
+
+        StepInfo from MuJoCo's contacts of the step (every wheel has one: the pairs' detection
+        buffer keeps separated wheels in ``mjData.contact`` as inactive contacts).
+        """
+        m, d, n = self.model, self.data, self.geometry.n_wheels
+        gaps = np.full(n, np.inf)
+        pos = np.full((n, 3), np.nan)
+        forces_w = np.zeros((n, 3))
+        active = np.zeros(n, dtype=bool)
+        ncon = d.ncon
+        if ncon:
+            con = d.contact
+            geom = con.geom[:ncon]
+            # The normal points from geom[0] to geom[1]: the force on the wheel is + if it is geom[1].
+            w1 = self._wheel_lookup[geom[:, 1]]
+            w0 = self._wheel_lookup[geom[:, 0]]
+            wheel = np.where(w1 >= 0, w1, w0)
+            sign = np.where(w1 >= 0, 1.0, -1.0)
+            ok = wheel >= 0
+            gaps[wheel[ok]] = con.dist[:ncon][ok]
+            pos[wheel[ok]] = (con.pos[:ncon][ok] - x[:3]) @ R
+            frames = con.frame[:ncon]
+            f6 = self._f6
+            for i in np.flatnonzero(ok & (con.efc_address[:ncon] >= 0)):
+                mujoco.mj_contactForce(m, d, int(i), f6)
+                if f6[0] > 0:
+                    forces_w[wheel[i]] = sign[i] * (frames[i].reshape(3, 3).T @ f6[:3])
+                    active[wheel[i]] = True
+        forces = forces_w @ R  # rows R^T f_w: in B
+        nx, ny, nz = normal = self._n @ R  # outward surface normal, in B
+        points = self._centres - self.geometry.wheel_radius * normal  # rim points nearest the plane
+        # Tangents as SpatialPlant's: the rolling direction projected on the plane, and n x t1.
+        t1 = self._rolling - np.outer(self._rolling @ normal, normal)
+        t1 /= np.sqrt((t1 * t1).sum(axis=1))[:, None]
+        t2 = np.empty_like(t1)
+        t2[:, 0] = ny * t1[:, 2] - nz * t1[:, 1]
+        t2[:, 1] = nz * t1[:, 0] - nx * t1[:, 2]
+        t2[:, 2] = nx * t1[:, 1] - ny * t1[:, 0]
+        fn = forces @ normal
+        ft = np.empty((n, 2))
+        ft[:, 0] = (forces * t1).sum(axis=1)
+        ft[:, 1] = (forces * t2).sum(axis=1)
+        sliding = np.hypot(ft[:, 0], ft[:, 1]) >= _SLIDING_RATIO * self.mu * fn
+        mode = np.where(active, np.where(sliding, 2, 1), 0)
+        niter = int(d.solver_niter[0]) if d.nefc else 0
+        residual = float(d.solver[niter - 1].gradient) if niter else 0.0
+        return MujocoStepInfo(fn, ft, gaps, mode, residual, niter, points, forces, pos)
+
+
+class MujocoPlant(_MujocoPeer):
     """6-DoF vehicle with N wheels simulated by MuJoCo; the interface of SpatialPlant.
 
     State x = (p_W (3), quat B->W (w, x, y, z), v (3, B), omega (3, B)); ``step`` takes the
@@ -220,74 +386,9 @@ class MujocoPlant:
         self.xml = build_mjcf(geometry, vehicle, surface, dt, self.mu)
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.data = mujoco.MjData(self.model)
-        self._body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "vehicle")
-        self._wheel_lookup = np.full(self.model.ngeom, -1, dtype=np.int64)  # geom id -> wheel index
-        for i in range(n):
-            self._wheel_lookup[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"wheel{i}")] = i
-        self._f6 = np.zeros(6)
+        self._index_model()
         self._r_c = np.asarray(vehicle.com_offset, dtype=float)
         self._set_contact_parameters()
-
-    # --- contact matching -------------------------------------------------------------
-    def _set_contact_parameters(self) -> None:
-        m, h, n = self.model, self.dt, self.geometry.n_wheels
-        # Ahat of a contact row between the free body and the (static) world: the translational
-        # invweight0 of both bodies (the world's is zero); 1/m for the free body.
-        self.diag_approx = float(m.body_invweight0[self._body, 0] + m.body_invweight0[0, 0])
-        if self.contact.mode == "compliant":
-            k = self.contact.per_wheel("stiffness", n)
-            c = self.contact.per_wheel("damping", n)
-            beta = self.implicitness * h * self.diag_approx * (k * h + c)
-            imp = np.maximum(beta / (1 + beta), _MIN_COMPLIANT_IMPEDANCE)
-            solref = np.column_stack([-k, -(k * h + c)]) * ((1 - imp) * self.diag_approx)[:, None]
-            solreffriction = np.column_stack([-np.ones(n), -imp / h])  # B = 1/h
-        else:
-            # MuJoCo's stiffest contact that refsafe admits: time constant 2 dt, critical damping
-            # (positive solref format), impedance RIGID_IMPEDANCE; friction rows the same.
-            imp = np.full(n, RIGID_IMPEDANCE)
-            solref = np.tile([2 * h, 1.0], (n, 1))
-            solreffriction = np.zeros((n, 2))  # "use solref"
-        bad = np.flatnonzero((imp < _MINIMP) | (imp > _MAXIMP))
-        if bad.size:
-            raise ValueError(f"contact: the matched MuJoCo impedance {imp[bad]} of wheel(s) {bad + 1} "
-                             f"is outside MuJoCo's [{_MINIMP}, {_MAXIMP}]; change stiffness, damping or dt")
-        # Friction rows at least as hard as a RIGID_IMPEDANCE row: R_t = R_n / impratio.
-        odds = (1 - imp) / imp
-        m.opt.impratio = max(1.0, float(odds.max()) / ((1 - RIGID_IMPEDANCE) / RIGID_IMPEDANCE))
-        for i in range(n):
-            m.pair_solref[i] = solref[i]
-            m.pair_solimp[i] = (imp[i], imp[i], 0.001, 0.5, 2.0)
-            m.pair_solreffriction[i] = solreffriction[i]
-        self._imp = imp
-
-    def contact_parameters(self) -> dict:
-        """The MuJoCo contact parameters written for each wheel and what they amount to.
-
-        In compliant mode, ``stiffness`` and ``damping_end``/``damping_start`` are the
-        coefficients of the normal force per wheel, ``f = -stiffness r - damping_start v -
-        damping_end v+`` (r, v the gap and its rate at the start of the step, v+ at its end),
-        from ``R f = a_ref - a_c``: k, lambda (k dt + c) and (1 - lambda) (k dt + c) for
-        ContactParams' k and c and the ``implicitness`` lambda.
-        """
-        n, A, h = self.geometry.n_wheels, self.diag_approx, self.dt
-        imp = self._imp
-        solref = np.array(self.model.pair_solref[:n])
-        out = {
-            "mode": self.contact.mode,
-            "impedance": imp.copy(),
-            "solref": solref,
-            "solimp": np.array(self.model.pair_solimp[:n]),
-            "solreffriction": np.array(self.model.pair_solreffriction[:n]),
-            "impratio": float(self.model.opt.impratio),
-            "friction": self.mu.copy(),
-            "diag_approx": A,
-        }
-        if self.contact.mode == "compliant":
-            out["stiffness"] = -solref[:, 0] / ((1 - imp) * A)
-            out["damping_end"] = imp / (h * (1 - imp) * A)
-            out["damping_start"] = (-solref[:, 1] - imp / h) / ((1 - imp) * A)
-            out["implicitness"] = out["damping_end"] / (out["damping_end"] + out["damping_start"])
-        return out
 
     # --- state conversion -------------------------------------------------------------
     @staticmethod
@@ -306,12 +407,14 @@ class MujocoPlant:
         return x[:7].copy(), np.concatenate([self._rot(x[3:7]) @ x[7:10], x[10:13]])
 
     def from_mujoco(self, qpos, qvel) -> np.ndarray:
-        """The symslide state of MuJoCo's (qpos, qvel)."""
+        """Return the symslide state of MuJoCo's (qpos, qvel)."""
         qpos, qvel = np.asarray(qpos, dtype=float), np.asarray(qvel, dtype=float)
         return np.concatenate([qpos[:7], self._rot(qpos[3:7]).T @ qvel[:3], qvel[3:6]])
 
     def resting_state(self, tilt: tuple[float, float] = (0.0, 0.0), standoff: float = 0.0) -> np.ndarray:
-        """As SpatialPlant.resting_state (it is delegated to it): the tip plane facing the surface
+        """Return a resting state, as SpatialPlant.resting_state (delegated to it).
+
+        As SpatialPlant.resting_state (it is delegated to it): the tip plane facing the surface
         at ``standoff`` (m), tilted by (about x_B, about y_B) in rad, at rest.
         """
         return self._reference.resting_state(tilt=tilt, standoff=standoff)
@@ -330,7 +433,9 @@ class MujocoPlant:
         return R
 
     def acceleration(self, x, wrench) -> np.ndarray:
-        """MuJoCo's twist rate nu' = (v', omega') of O_B in B at state x under ``wrench``
+        """Return MuJoCo's twist rate of O_B in B at state x under ``wrench``.
+
+        MuJoCo's twist rate nu' = (v', omega') of O_B in B at state x under ``wrench``
         (contacts included), from ``mj_forward``: v' = R^T a_W - omega x v.
         """
         x, wrench = np.asarray(x, dtype=float), np.asarray(wrench, dtype=float)
@@ -352,61 +457,7 @@ class MujocoPlant:
             raise SimulationError(f"step {k}: expected a finite state of shape (13,), got {x!r}")
         if not np.all(np.isfinite(wrench)):
             raise SimulationError(f"step {k}: non-finite actuation wrench {wrench!r}")
-        m, d = self.model, self.data
-        R = self._load(x, wrench)
-        mujoco.mj_step(m, d)
-        bad = d.warning[mujoco.mjtWarning.mjWARN_BADQACC]
-        if bad.number or not np.all(np.isfinite(d.qpos)):
-            bad.number = 0
-            raise SimulationError(f"step {k} (t = {k * self.dt:.6g} s): MuJoCo diverged at state {x!r} "
-                                  f"with wrench {wrench!r}")
+        R = self._advance(x, wrench, k)
+        d = self.data
         x_next = np.concatenate([d.qpos, self._rot(d.qpos[3:7]).T @ d.qvel[:3], d.qvel[3:6]])
         return x_next, self._info(x, R)
-
-    def _info(self, x, R) -> MujocoStepInfo:
-        """StepInfo from MuJoCo's contacts of the step (every wheel has one: the pairs' detection
-        buffer keeps separated wheels in ``mjData.contact`` as inactive contacts).
-        """
-        m, d, n = self.model, self.data, self.geometry.n_wheels
-        gaps = np.full(n, np.inf)
-        pos = np.full((n, 3), np.nan)
-        forces_w = np.zeros((n, 3))
-        active = np.zeros(n, dtype=bool)
-        ncon = d.ncon
-        if ncon:
-            con = d.contact
-            geom = con.geom[:ncon]
-            # The normal points from geom[0] to geom[1]: the force on the wheel is + if it is geom[1].
-            w1 = self._wheel_lookup[geom[:, 1]]
-            w0 = self._wheel_lookup[geom[:, 0]]
-            wheel = np.where(w1 >= 0, w1, w0)
-            sign = np.where(w1 >= 0, 1.0, -1.0)
-            ok = wheel >= 0
-            gaps[wheel[ok]] = con.dist[:ncon][ok]
-            pos[wheel[ok]] = (con.pos[:ncon][ok] - x[:3]) @ R
-            frames = con.frame[:ncon]
-            f6 = self._f6
-            for i in np.flatnonzero(ok & (con.efc_address[:ncon] >= 0)):
-                mujoco.mj_contactForce(m, d, int(i), f6)
-                if f6[0] > 0:
-                    forces_w[wheel[i]] = sign[i] * (frames[i].reshape(3, 3).T @ f6[:3])
-                    active[wheel[i]] = True
-        forces = forces_w @ R  # rows R^T f_w: in B
-        nx, ny, nz = normal = self._n @ R  # outward surface normal, in B
-        points = self._centres - self.geometry.wheel_radius * normal  # rim points nearest the plane
-        # Tangents as SpatialPlant's: the rolling direction projected on the plane, and n x t1.
-        t1 = self._rolling - np.outer(self._rolling @ normal, normal)
-        t1 /= np.sqrt((t1 * t1).sum(axis=1))[:, None]
-        t2 = np.empty_like(t1)
-        t2[:, 0] = ny * t1[:, 2] - nz * t1[:, 1]
-        t2[:, 1] = nz * t1[:, 0] - nx * t1[:, 2]
-        t2[:, 2] = nx * t1[:, 1] - ny * t1[:, 0]
-        fn = forces @ normal
-        ft = np.empty((n, 2))
-        ft[:, 0] = (forces * t1).sum(axis=1)
-        ft[:, 1] = (forces * t2).sum(axis=1)
-        sliding = np.hypot(ft[:, 0], ft[:, 1]) >= _SLIDING_RATIO * self.mu * fn
-        mode = np.where(active, np.where(sliding, 2, 1), 0)
-        niter = int(d.solver_niter[0]) if d.nefc else 0
-        residual = float(d.solver[niter - 1].gradient) if niter else 0.0
-        return MujocoStepInfo(fn, ft, gaps, mode, residual, niter, points, forces, pos)

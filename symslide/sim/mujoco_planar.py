@@ -77,7 +77,9 @@ _PLANAR_JOINTS = ('<joint name="x" type="slide" axis="1 0 0"/>\n'
 
 def build_planar_mjcf(geometry: EndEffector, vehicle: Vehicle, surface: Surface, dt: float,
                       friction: np.ndarray | None = None, impratio: float = 1.0) -> str:
-    """The MJCF text of a planar scenario: the spatial peer's model with the free joint replaced by
+    """Return the MJCF text of a planar scenario.
+
+    Return the MJCF text of a planar scenario: the spatial peer's model with the free joint replaced by
     slide x, slide z and a hinge about -y (in that order). Contact solver parameters are
     placeholders; :class:`MujocoPlanarPlant` writes the matched ones into the compiled model.
     """
@@ -88,7 +90,7 @@ def build_planar_mjcf(geometry: EndEffector, vehicle: Vehicle, surface: Surface,
     return xml.replace(_FREE_JOINT, _PLANAR_JOINTS).replace('model="symslide_peer"', 'model="symslide_planar_peer"')
 
 
-class MujocoPlanarPlant:
+class MujocoPlanarPlant(_peer._MujocoPeer):
     """The planar two-wheel vehicle simulated by MuJoCo; the interface of PlanarPlant.
 
     State x = (x, z, theta, v_x, v_z, omega): the position of O_B in the world (x, z) plane, the
@@ -124,7 +126,7 @@ class MujocoPlanarPlant:
         self.geometry, self.vehicle, self.surface, self.contact, self.dt = geometry, vehicle, surface, contact, dt
         n = geometry.n_wheels
         self.mu = contact.per_wheel("mu_roll", n)  # the planar model's only friction direction
-        # Attributes MujocoPlant._info reads: wheel centres and tangent seeds (x_B: the planar
+        # Attributes _MujocoPeer._info reads: wheel centres and tangent seeds (x_B: the planar
         # tangent is x_B projected on the line) in the plane y = 0, the outward normal.
         self._centres = geometry.wheel_centres.copy()
         self._centres[:, 1] = 0.0
@@ -135,21 +137,14 @@ class MujocoPlanarPlant:
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.data = mujoco.MjData(self.model)
         m = self.model
-        self._body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "vehicle")
         joints = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name) for name in ("x", "z", "theta")]
         in_order = list(m.jnt_qposadr[joints]) == list(m.jnt_dofadr[joints]) == [0, 1, 2]
         if m.nq != 3 or m.nv != 3 or not in_order:
             raise RuntimeError(f"unexpected planar MuJoCo model: nq = {m.nq}, nv = {m.nv}")
-        self._wheel_lookup = np.full(m.ngeom, -1, dtype=np.int64)  # geom id -> wheel index
-        for i in range(n):
-            self._wheel_lookup[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"wheel{i}")] = i
-        self._f6 = np.zeros(6)
+        # The contact matching is the spatial peer's: it reads efc_diagA's approximation
+        # (body_invweight0) of this model, writes pair solref/solimp/solreffriction and impratio.
+        self._index_model()
         self._set_contact_parameters()
-
-    # The contact matching is the spatial peer's, verbatim: it reads efc_diagA's approximation
-    # (body_invweight0) of this model, writes pair solref/solimp/solreffriction and impratio.
-    _set_contact_parameters = _peer.MujocoPlant._set_contact_parameters
-    contact_parameters = _peer.MujocoPlant.contact_parameters
 
     # --- state conversion -------------------------------------------------------------
     @staticmethod
@@ -168,13 +163,15 @@ class MujocoPlanarPlant:
         return x[:3].copy(), np.array([c * x[3] - s * x[4], s * x[3] + c * x[4], x[5]])
 
     def from_mujoco(self, qpos, qvel) -> np.ndarray:
-        """The symslide planar state of MuJoCo's (qpos, qvel)."""
+        """Return the symslide planar state of MuJoCo's (qpos, qvel)."""
         qpos, qvel = np.asarray(qpos, dtype=float), np.asarray(qvel, dtype=float)
         c, s = self._plane_rotation(qpos[2])
         return np.array([qpos[0], qpos[1], qpos[2], c * qvel[0] + s * qvel[1], -s * qvel[0] + c * qvel[1], qvel[2]])
 
     def resting_state(self, theta: float = 0.0, standoff: float = 0.0) -> np.ndarray:
-        """As PlanarPlant.resting_state (delegated to it): facing the surface at body angle
+        """Return a resting state, as PlanarPlant.resting_state (delegated to it).
+
+        As PlanarPlant.resting_state (delegated to it): facing the surface at body angle
         ``theta`` and ``standoff`` (m), at rest.
         """
         return self._reference.resting_state(theta=theta, standoff=standoff)
@@ -192,7 +189,9 @@ class MujocoPlanarPlant:
         return self.rotation(x)
 
     def acceleration(self, x, wrench) -> np.ndarray:
-        """MuJoCo's planar twist rate (v_x', v_z', omega') in B at state x under ``wrench``
+        """Return MuJoCo's planar twist rate (v_x', v_z', omega') in B at state x under ``wrench``.
+
+        MuJoCo's planar twist rate (v_x', v_z', omega') in B at state x under ``wrench``
         (contacts included), from ``mj_forward``: v_B' = R^T a_W - omega_B x v_B, with
         omega_B = (0, -omega, 0).
         """
@@ -217,21 +216,16 @@ class MujocoPlanarPlant:
             raise SimulationError(f"step {k}: expected a finite planar state of shape (6,), got {x!r}")
         if wrench.shape != (3,) or not np.all(np.isfinite(wrench)):
             raise SimulationError(f"step {k}: non-finite or non-planar actuation wrench {wrench!r}")
-        m, d = self.model, self.data
-        R = self._load(x, wrench)
-        mujoco.mj_step(m, d)
-        bad = d.warning[mujoco.mjtWarning.mjWARN_BADQACC]
-        if bad.number or not np.all(np.isfinite(d.qpos)):
-            bad.number = 0
-            raise SimulationError(f"step {k} (t = {k * self.dt:.6g} s): MuJoCo diverged at state {x!r} "
-                                  f"with wrench {wrench!r}")
-        return self.from_mujoco(d.qpos, d.qvel), self._info(x, R)
+        R = self._advance(x, wrench, k)
+        return self.from_mujoco(self.data.qpos, self.data.qvel), self._info(x, R)
 
     def _info(self, x, R) -> MujocoStepInfo:
-        """The spatial peer's StepInfo extraction at the embedded pose (x, 0, z), reduced to
+        """Return the spatial peer's StepInfo reduced to PlanarPlant's layout.
+
+        Return the spatial peer's StepInfo extraction at the embedded pose (x, 0, z), reduced to
         PlanarPlant's layout: one tangent (along the line), y = 0 in points and forces.
         """
-        info = _peer.MujocoPlant._info(self, np.array([x[0], 0.0, x[1]]), R)
+        info = super()._info(np.array([x[0], 0.0, x[1]]), R)
         info.friction_forces = info.friction_forces[:, :1].copy()
         for a in (info.contact_points, info.contact_forces, info.mujoco_contact_pos):
             a[:, 1] = 0.0

@@ -34,7 +34,7 @@ def _mix(z: int) -> int:
 
 
 def stream_key(seed: int, tag: str) -> int:
-    """The 64-bit key of the stream of block ``tag`` under ``seed`` (an integer >= 0)."""
+    """Return the 64-bit key of the stream of block ``tag`` under ``seed`` (an integer >= 0)."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
     return _mix(_mix(int(seed) & _MASK) ^ zlib.crc32(tag.encode()))
@@ -53,7 +53,9 @@ def normal_at(key: int, k: int) -> float:
 
 
 class CounterNormal:
-    """A standard normal stream with a draw counter: ``standard_normal(n)`` returns draws
+    """A standard normal stream with a draw counter.
+
+    A standard normal stream with a draw counter: ``standard_normal(n)`` returns draws
     counter .. counter + n - 1 and advances the counter; ``reset()`` starts it again.
 
     Parameters
@@ -70,9 +72,11 @@ class CounterNormal:
         self.counter = 0
 
     def reset(self) -> None:
+        """Start the stream again from draw 0."""
         self.counter = 0
 
     def standard_normal(self, n: int) -> np.ndarray:
+        """Return the next ``n`` draws and advance the counter."""
         start = self.counter
         self.counter += int(n)
         return np.array([normal_at(self.key, start + i) for i in range(int(n))])

@@ -8,6 +8,7 @@ Both plants use only the derived model (``symslide.model``): no equation is writ
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,6 +18,9 @@ from ..geometry import EndEffector
 from ..vocabulary import Vehicle, quaternion_from_rotation, shepperd_quaternion
 from .contact import MODES, ContactParams, ContactProblem, Surface
 from .lcp import LCPError
+
+if TYPE_CHECKING:
+    import casadi as ca
 
 # Vehicle and quaternion_from_rotation live in symslide.vocabulary; re-exported here.
 __all__ = ["Vehicle", "StepInfo", "SpatialPlant", "PlanarPlant", "SimulationError", "rotation",
@@ -29,7 +33,9 @@ def rotation(quat) -> np.ndarray:
 
 
 class SimulationError(RunError):
-    """A step failed; the message names the step, the state and the solver's problem data (a
+    """A step failed; the message names the step, the state and the solver's problem data.
+
+    A step failed; the message names the step, the state and the solver's problem data (a
     :class:`~symslide.errors.RunError`, so also a RuntimeError).
     """
 
@@ -61,6 +67,7 @@ class StepInfo:
 
     @property
     def mode_names(self) -> list[str]:
+        """Each wheel's contact mode by name (``separated``, ``sticking``, ``sliding``)."""
         return [MODES[i] for i in self.mode]
 
 
@@ -86,7 +93,7 @@ class _Packed:
     evaluates all of a step's model terms in one call and slices the blocks out.
     """
 
-    def __init__(self, name: str, inputs: list, blocks: list[tuple[str, object]]):
+    def __init__(self, name: str, inputs: list, blocks: list[tuple[str, ca.SX]]):
         import casadi as ca
 
         self.layout = []
@@ -157,17 +164,27 @@ class _Plant:
 
     @classmethod
     def geometry_wheels(cls, geometry: EndEffector) -> np.ndarray:
-        """The wheel vector of an end-effector geometry."""
+        """Return the wheel vector of an end-effector geometry."""
         raise NotImplementedError
 
     @classmethod
     def wheel_vector(cls, points, radius, rolling=None) -> np.ndarray:
-        """The packed Function's wheel input for contact points ``points`` (N, 3) in B (where
+        """Return the packed Function's wheel input for contact points, rim radii and rolling directions.
+
+        Return the packed Function's wheel input for contact points ``points`` (N, 3) in B (where
         each wheel touches the tip plane, as ``EndEffector.contact_points``; its centre is
         ``radius`` behind it along z_B, as ``EndEffector.wheel_centres``), rim radius
         ``radius`` (scalar or (N,), m) and rolling directions ``rolling`` (N, 3) in B (any
         length; spatial only).
         """
+        raise NotImplementedError
+
+    def _terms(self, x) -> tuple:
+        """Return the model terms at ``x``: M, bias, gaps, J_n, J_t and the contact frames."""
+        raise NotImplementedError
+
+    def _integrate(self, x, nu_next) -> np.ndarray:
+        """Return the state after one step that ends with the velocity ``nu_next``."""
         raise NotImplementedError
 
     def step(self, x: np.ndarray, wrench: np.ndarray, k: int = 0) -> tuple[np.ndarray, StepInfo]:
@@ -229,7 +246,9 @@ class SpatialPlant(_Plant):
 
     @classmethod
     def env_vector(cls, vehicle: Vehicle, surface: Surface, dt: float) -> np.ndarray:
-        """The packed Function's environment input: mass, inertia entries (6), CoM offset (3),
+        """Return the packed Function's environment input of a vehicle, surface and time step.
+
+        Return the packed Function's environment input: mass, inertia entries (6), CoM offset (3),
         gravity, surface point (3) and unit normal (3), dt, and M^-1 (36, row-major; M is
         constant in B, so its inverse is computed once here).
         """
@@ -244,10 +263,18 @@ class SpatialPlant(_Plant):
 
     @classmethod
     def geometry_wheels(cls, geometry: EndEffector) -> np.ndarray:
+        """Return the wheel vector of an end-effector geometry (contact points, rim radii, rolling directions)."""
         return cls.wheel_vector(geometry.contact_points, geometry.wheel_radius, geometry.rolling_directions)
 
     @classmethod
     def wheel_vector(cls, points, radius, rolling=None) -> np.ndarray:
+        """Return the wheel vector: per wheel its centre in B, rim radius and rolling direction.
+
+        Raises
+        ------
+        ValueError
+            When the rolling directions have no component in the tip plane.
+        """
         points, rolling = np.asarray(points, dtype=float), np.asarray(rolling, dtype=float)
         if points.ndim != 2 or points.shape[1] != 3 or rolling.shape != points.shape:
             raise ValueError(f"wheel points and rolling directions: expected two (N, 3) arrays, got "
@@ -288,7 +315,9 @@ class SpatialPlant(_Plant):
         return np.asarray(self._kin(x[3:7], np.zeros(6))[2])
 
     def resting_state(self, tilt: tuple[float, float] = (0.0, 0.0), standoff: float = 0.0) -> np.ndarray:
-        """A state with the tip plane facing the surface at ``standoff`` (m), tilted by
+        """Return a resting state with the tip plane facing the surface, tilted.
+
+        A state with the tip plane facing the surface at ``standoff`` (m), tilted by
         (about x_B, about y_B) in rad, at rest.
         """
         n = self.surface.unit_normal
@@ -308,7 +337,9 @@ class SpatialPlant(_Plant):
 
 
 class PlanarPlant(_Plant):
-    """The paper's planar two-wheel system. State x = (x, z, theta, v_x, v_z, omega), theta and
+    """The paper's planar two-wheel system.
+
+    The paper's planar two-wheel system. State x = (x, z, theta, v_x, v_z, omega), theta and
     omega about -y; the surface is a line in the world (x, z) plane.
     """
 
@@ -344,7 +375,9 @@ class PlanarPlant(_Plant):
 
     @classmethod
     def env_vector(cls, vehicle: Vehicle, surface: Surface, dt: float) -> np.ndarray:
-        """The packed Function's environment input: mass, J_yy, CoM offset (x, z), gravity,
+        """Return the packed Function's environment input of a vehicle, surface and time step.
+
+        Return the packed Function's environment input: mass, J_yy, CoM offset (x, z), gravity,
         surface point (x, z) and unit normal (x, z), dt, and M^-1 (9, row-major).
         """
         v = vehicle
@@ -359,11 +392,14 @@ class PlanarPlant(_Plant):
 
     @classmethod
     def geometry_wheels(cls, geometry: EndEffector) -> np.ndarray:
+        """Return the wheel vector of a planar end-effector geometry (contact points, rim radii)."""
         return cls.wheel_vector(geometry.contact_points, geometry.wheel_radius)
 
     @classmethod
     def wheel_vector(cls, points, radius, rolling=None) -> np.ndarray:
-        """Planar: the x and z components of the points (their y must be 0: the plane of
+        """Return the planar wheel vector for contact points and rim radii.
+
+        Planar: the x and z components of the points (their y must be 0: the plane of
         motion); no rolling directions (the planar wheels roll in the plane).
         """
         points = np.asarray(points, dtype=float)

@@ -28,6 +28,8 @@ def _smoothstep(s: float) -> tuple[float, float, float]:
 
 @dataclass(frozen=True)
 class ReferenceSample:
+    """The reference at one time: CoM position, velocity and acceleration, push force, attitude."""
+
     position: np.ndarray  # (3,) W, nominal CoM
     velocity: np.ndarray  # (3,) W
     acceleration: np.ndarray  # (3,) W
@@ -81,6 +83,7 @@ class PushSlideReference:
 
     @property
     def slide_end(self) -> float:
+        """The time the sliding ends, s."""
         return self.slide_start + len(self.slide_axes) * self.cycles * self.period
 
     def contact_position(self) -> np.ndarray:
@@ -90,6 +93,7 @@ class PushSlideReference:
         return np.asarray(self.surface_point, float) + n * self.tip_height
 
     def attitude(self) -> np.ndarray:
+        """Return the rotation B -> W that the vehicle believes faces the surface (with the attitude error)."""
         ax, ay = np.deg2rad(self.attitude_error_deg)
         cx, sx, cy, sy = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay)
         Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
@@ -97,6 +101,7 @@ class PushSlideReference:
         return self._frame @ Rx @ Ry
 
     def __call__(self, t: float) -> ReferenceSample:
+        """Return the reference at time ``t`` (s): approach, press, then slide."""
         z_b = self._frame[:, 2]
         start = self.contact_position() - z_b * self.standoff
         travel = self.standoff + self.press_depth

@@ -19,7 +19,9 @@ __all__ = ["PressureSensors", "FTSensor", "MomentumObserver"]
 class _NoiseStreamMixin:
     @property
     def noise_stream(self):
-        """The block's noise: its numpy Generator (``rng``) or its counter-based stream
+        """The block's noise source.
+
+        Its numpy Generator (``rng``) or its counter-based stream
         (:class:`~symslide.sim.noise.CounterNormal`: key and draw counter, as the compiled loop
         draws it).
         """
@@ -27,7 +29,9 @@ class _NoiseStreamMixin:
 
 
 def _noise_stream(name: str, seed, rng, tag: str):
-    """The block's noise: ``rng`` (a numpy Generator) if given, else the counter-based stream of
+    """Return the block's noise source.
+
+    ``rng`` (a numpy Generator) if given, else the counter-based stream of
     (``seed``, ``tag``), which the compiled closed loop draws identically.
     """
     if rng is not None:
@@ -79,11 +83,11 @@ class PressureSensors(_NoiseStreamMixin):
 
     n_wheels: int
     dt: float = 1e-3
-    gain: float | tuple = 1.0
-    bias: float | tuple = 0.0
-    noise_fraction: float | tuple = 0.10
-    noise_floor: float | tuple = 0.0
-    time_constant: float | tuple = 0.0
+    gain: float | tuple | np.ndarray = 1.0
+    bias: float | tuple | np.ndarray = 0.0
+    noise_fraction: float | tuple | np.ndarray = 0.10
+    noise_floor: float | tuple | np.ndarray = 0.0
+    time_constant: float | tuple | np.ndarray = 0.0
     delay_steps: int = 0
     seed: int = 0
     rng: np.random.Generator | None = None
@@ -108,17 +112,21 @@ class PressureSensors(_NoiseStreamMixin):
 
     @classmethod
     def for_geometry(cls, geometry: EndEffector, **kw) -> "PressureSensors":
+        """Build the sensors of a geometry's wheels (``kw``: the other fields)."""
         return cls(geometry.n_wheels, **kw)
 
     @property
     def input_ports(self):
+        """The block's input: the wheels' true normal forces."""
         return (Port("normal_forces", self.n_wheels, "true normal force per wheel, N"),)
 
     @property
     def output_ports(self):
+        """The block's output: the pressure readings."""
         return (Port("pressure", self.n_wheels, "measured normal force per wheel, N, >= 0"),)
 
     def reset(self) -> None:
+        """Restart the noise, empty the filter and the delay line."""
         self._rng = _noise_stream("PressureSensors", self.seed, self.rng, "PressureSensors")
         self._filter.reset()
         self._delay.reset()
@@ -137,7 +145,7 @@ class PressureSensors(_NoiseStreamMixin):
         f = _normal_forces(normal_forces)
         if f.shape != (self.n_wheels,):
             raise ValueError(f"PressureSensors.measure: expected {self.n_wheels} normal forces, got shape {f.shape}")
-        reading = self.gain * f + self.bias
+        reading = np.asarray(self.gain) * f + self.bias  # (arrays since __post_init__)
         noisy = np.maximum(reading + self.sigma(reading) * self._rng.standard_normal(self.n_wheels), 0.0)
         return self._delay.step(self._filter.step(noisy))
 
@@ -156,8 +164,8 @@ class FTSensor(_NoiseStreamMixin):
 
     ft_offset: float = 0.12
     n_axes: int = 6
-    bias: float | tuple = 0.0
-    noise_std: float | tuple = 0.0
+    bias: float | tuple | np.ndarray = 0.0
+    noise_std: float | tuple | np.ndarray = 0.0
     seed: int = 0
     rng: np.random.Generator | None = None
     _rng: np.random.Generator = field(init=False, repr=False)
@@ -176,31 +184,37 @@ class FTSensor(_NoiseStreamMixin):
 
     @classmethod
     def for_geometry(cls, geometry: EndEffector, **kw) -> "FTSensor":
+        """Build the sensor of a geometry, mounted at its ``h_ft`` (``kw``: the other fields)."""
         kw.setdefault("n_axes", 3 if geometry.is_planar else 6)
         return cls(float(geometry.ft_point[2]), **kw)
 
     @property
     def point(self) -> np.ndarray:
+        """The mounting point in B, (0, 0, -h_ft)."""
         return np.array([0.0, 0.0, self.ft_offset])
 
     @property
     def input_ports(self):
+        """The block's input: the plant's step info (contact forces and points)."""
         return (Port("contact", 1, "the plant step's StepInfo"),)
 
     @property
     def output_ports(self):
+        """The block's output: the measured wrench at the CoM."""
         return (Port("wrench", self.n_axes, "contact wrench about the mounting point, B axes"),)
 
     def reset(self) -> None:
+        """Restart the noise."""
         self._rng = _noise_stream("FTSensor", self.seed, self.rng, "FTSensor")
 
     def measure(self, info: StepInfo) -> np.ndarray:
+        """Return the measured contact wrench (6,) at the CoM for a plant step's ``info``."""
         w = info.wrench_at(self.point)
         w = w if self.n_axes == 6 else to_planar(w)
         return w + self.bias + self.noise_std * self._rng.standard_normal(self.n_axes)
 
     def at_com(self, measurement) -> np.ndarray:
-        """The paper's transport to O_B: tau^CoM = tau_meas + F_meas x p_ft, p_ft = (0, 0, -h_ft)."""
+        """Return the paper's transport to O_B: tau^CoM = tau_meas + F_meas x p_ft, p_ft = (0, 0, -h_ft)."""
         m = np.asarray(measurement, dtype=float)
         w = m if self.n_axes == 6 else from_planar(m)
         out = np.concatenate([w[:3], w[3:] + np.cross(w[:3], -self.point)])
@@ -236,8 +250,8 @@ class MomentumObserver(_NoiseStreamMixin):
     n_axes: int = 6
     dt: float = 1e-3
     gain: float = 30.0
-    bias: float | tuple = 0.0
-    noise_std: float | tuple = 0.0
+    bias: float | tuple | np.ndarray = 0.0
+    noise_std: float | tuple | np.ndarray = 0.0
     seed: int = 0
     rng: np.random.Generator | None = None
     residual: np.ndarray = field(init=False, repr=False)
@@ -263,11 +277,13 @@ class MomentumObserver(_NoiseStreamMixin):
 
     @property
     def input_ports(self):
+        """The block's inputs: the state and the applied wrench."""
         return (Port("state", 13 if self.n_axes == 6 else 6, "plant state"),
                 Port("commanded_wrench", self.n_axes, "believed actuation wrench w_a in B"))
 
     @property
     def output_ports(self):
+        """The block's output: the estimated external wrench."""
         return (Port("external_wrench", self.n_axes, "estimated w_e at O_B, in B"),)
 
     def reset(self, x0=None) -> None:

@@ -52,16 +52,6 @@ static int ss_lu(int n, double *a, int *piv) {
   return 1;
 }
 
-static void ss_lu_solve(int n, const double *lu, const int *piv, double *bx) {
-  for (int c = 0; c < n; ++c) { int p = piv[c]; if (p != c) { double t = bx[c]; bx[c] = bx[p]; bx[p] = t; } }
-  for (int r = 1; r < n; ++r) { double s = bx[r]; for (int j = 0; j < r; ++j) s -= lu[r * n + j] * bx[j]; bx[r] = s; }
-  for (int r = n - 1; r >= 0; --r) {
-    double s = bx[r];
-    for (int j = r + 1; j < n; ++j) s -= lu[r * n + j] * bx[j];
-    bx[r] = s / lu[r * n + r];
-  }
-}
-
 /* The LU of small bases (m <= SS_MP), rows padded to SS_MP columns (zero beyond m) so that the
  * row updates are vector operations. Element by element the same pivots and the same
  * operations as ss_lu (and ss_lu_solve), L packed below the diagonal the same way: row r's
@@ -149,6 +139,9 @@ SS_INLINE void ss_back_padw(int m, const double *restrict a, double *restrict y,
     y[r] = s / a[r * LD + r];
   }
 }
+
+/* Solve with ss_lu's factors (leading dimension n): the same operations as ss_lu_padw_solve. */
+static void ss_lu_solve(int n, const double *lu, const int *piv, double *bx) { ss_lu_padw_solve(n, lu, piv, bx, n); }
 
 SS_INLINE int ss_lu_pad(int m, double *restrict a, int *restrict piv) { return ss_lu_padw(m, a, piv, SS_MP); }
 SS_INLINE void ss_lu_pad_solve(int m, const double *restrict lu, const int *restrict piv, double *restrict bx) {

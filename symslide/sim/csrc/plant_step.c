@@ -43,32 +43,32 @@
 #include "lcp.h"
 
 /* ---- the packed model terms and the kinematics -------------------------------------------- */
+/* One call of a generated casadi Function with up to three inputs (0: none) and one output;
+ * its work arrays are sized for every Function of the unit. */
+#define SS_CALL(fn, in0, in1, in2, out)                       \
+  do {                                                        \
+    const casadi_real *arg_[SS_SZ_ARG];                       \
+    casadi_real *res_[SS_SZ_RES];                             \
+    casadi_int iw_[SS_SZ_IW];                                 \
+    casadi_real w_[SS_SZ_W];                                  \
+    for (int i_ = 0; i_ < SS_SZ_ARG; ++i_) arg_[i_] = 0;     \
+    for (int i_ = 0; i_ < SS_SZ_RES; ++i_) res_[i_] = 0;     \
+    arg_[0] = (in0);                                          \
+    arg_[1] = (in1);                                          \
+    arg_[2] = (in2); /* SS_SZ_ARG >= 3: the terms' inputs */  \
+    res_[0] = (out);                                          \
+    fn(arg_, res_, iw_, w_, 0);                               \
+  } while (0)
+
 static void ss_terms(const double *x, const double *wheels, const double *env, double *terms) {
-  const casadi_real *arg[SS_SZ_ARG];
-  casadi_real *res[SS_SZ_RES];
-  casadi_int iw[SS_SZ_IW];
-  casadi_real w[SS_SZ_W];
-  for (int i = 0; i < SS_SZ_ARG; ++i) arg[i] = 0;
-  for (int i = 0; i < SS_SZ_RES; ++i) res[i] = 0;
-  arg[0] = x;
-  arg[1] = wheels;  /* the instance's wheel vector (centres, rims, rolling directions) */
-  arg[2] = env;     /* its environment: vehicle, surface, dt, M^-1 */
-  res[0] = terms;
-  SS_TERMS(arg, res, iw, w, 0);
+  /* the state, the instance's wheel vector (centres, rims, rolling directions) and its
+   * environment (vehicle, surface, dt, M^-1) */
+  SS_CALL(SS_TERMS, x, wheels, env, terms);
 }
 
 /* Position (spatial: p_dot) or pose (planar: pose_dot) rate at the new velocity. */
 static void ss_rate(const double *x, const double *nu, double *rate) {
-  const casadi_real *arg[SS_SZ_ARG];
-  casadi_real *res[SS_SZ_RES];
-  casadi_int iw[SS_SZ_IW];
-  casadi_real w[SS_SZ_W];
-  for (int i = 0; i < SS_SZ_ARG; ++i) arg[i] = 0;
-  for (int i = 0; i < SS_SZ_RES; ++i) res[i] = 0;
-  arg[0] = x + SS_KIN_POSE_OFFSET; /* spatial: the quaternion; planar: theta */
-  arg[1] = nu;
-  res[0] = rate;
-  SS_KIN(arg, res, iw, w, 0);
+  SS_CALL(SS_KIN, x + SS_KIN_POSE_OFFSET, nu, 0, rate); /* spatial: the quaternion; planar: theta */
 }
 
 /* ---- small dense linear algebra ------------------------------------------------------------- */
