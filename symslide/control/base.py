@@ -53,9 +53,11 @@ class Controller:
     rate_hz = 100.0
 
     def reset(self) -> None:
+        """Zero the integral state."""
         self.integral = 0.0
 
     def __call__(self, meas: Measurements) -> ControlOutput:
+        """Run one control step: sanitize ``meas`` (faults flagged), then the control law."""
         fields = ("position", "quaternion", "velocity", "omega", "est_wrench", "pressure",
                   "ref_position", "ref_velocity", "ref_acceleration", "ref_quaternion")
         fault = False

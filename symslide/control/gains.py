@@ -42,6 +42,13 @@ class Gains:
             raise ValueError(f"controller.tau_max: must be > 0, got {self.tau_max!r}")
 
     def per_plane(self, n_planes: int) -> np.ndarray:
+        """Return k_n for each of ``n_planes`` planes (one gain broadcast, or one per plane).
+
+        Raises
+        ------
+        ValueError
+            When k_n has another number of gains.
+        """
         k = np.atleast_1d(np.asarray(self.k_n, dtype=float))
         if k.size == 1:
             return np.full(n_planes, k[0])
@@ -50,15 +57,25 @@ class Gains:
         return k
 
     def torque_limit(self) -> np.ndarray:
+        """Return the torque saturation (3,) per body axis, N m."""
         return np.broadcast_to(np.asarray(self.tau_max, dtype=float), (3,)).copy()
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], where: str = "controller") -> "Gains":
+        """Build gains from a mapping (a scenario's ``[controller]`` table; lists become tuples).
+
+        Raises
+        ------
+        ValueError
+            On an unknown key (``where`` names the table).
+        """
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+        values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        return cls(**values)
 
     def to_dict(self) -> dict:
+        """Return the gains as a plain mapping (tuples as lists), the inverse of :meth:`from_dict`."""
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}

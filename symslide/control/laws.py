@@ -22,6 +22,8 @@ __all__ = ["NormalForceController", "ImpedanceController", "CONTROLLERS", "make_
 
 
 class _Derived(Controller):
+    """A controller evaluated through its derived casadi Function (the subclass names it)."""
+
     def __init__(self, geometry: EndEffector, vehicle: Vehicle = Vehicle(), gains: Gains = Gains(),
                  rate_hz: float = 100.0):
         if not rate_hz > 0:
@@ -37,6 +39,10 @@ class _Derived(Controller):
                              "(the impedance controller serves any count)")
         self.fn = model.function(name)
         self.reset()
+
+    def _function_name(self) -> str:
+        """Return the name of the derived Function this controller evaluates."""
+        raise NotImplementedError
 
     def _common(self, m: Measurements) -> dict:
         g, v = self.gains, self.vehicle
@@ -71,7 +77,7 @@ class _Derived(Controller):
             w = np.array([w[0], 0.0, w[1], 0.0, -w[2], 0.0])
             beta = int(round(float(out["beta"])))
             mode = {-2: 0, 0: 2}.get(beta, 1)
-            info = {"beta": beta}
+            info: dict[str, object] = {"beta": beta}
         else:
             mode = int(round(float(out["mode"])))
             info = {}
@@ -128,7 +134,7 @@ CONTROLLERS = {"normal-force": NormalForceController, "impedance": ImpedanceCont
 
 def make_controller(name: str, geometry: EndEffector, vehicle: Vehicle = Vehicle(), gains: Gains = Gains(),
                     rate_hz: float = 100.0) -> Controller:
-    """The controller block ``name`` (a key of :data:`CONTROLLERS`).
+    """Return the controller block ``name`` (a key of :data:`CONTROLLERS`).
 
     The generated C controller (``generated-c``) is not built here: it lives in
     :mod:`symslide.codegen`, a layer this one does not import; the closed loop resolves it

@@ -1,4 +1,6 @@
-"""The closed loop compiled: every block of :func:`symslide.loop.python.simulate` in C, a batch of
+"""The closed loop compiled to C, a batch of independent scenarios stepped across threads.
+
+The closed loop compiled: every block of :func:`symslide.loop.python.simulate` in C, a batch of
 independent scenarios stepped across threads.
 
 One library per (model kind, number of wheels, friction directions), built once per machine and
@@ -64,7 +66,7 @@ def _offsets(fields) -> tuple[dict[str, int], int]:
 
 
 def _record(n_wheels: int) -> list[tuple[str, int]]:
-    """The columns of a log row the C loop records at each controller tick (CL_R_*)."""
+    """Return the columns of a log row the C loop records at each controller tick (CL_R_*)."""
     n = n_wheels
     return [("T", 1), ("POS", 3), ("QUAT", 4), ("VEL", 3), ("OMEGA", 3), ("CMD", 6), ("EST", 6), ("FT", 6),
             ("FN", n), ("TRUEFN", n), ("GAP", n), ("REF", 9), ("FZ", 1), ("MASK", 1), ("MODE", 1)]
@@ -131,7 +133,8 @@ class _LoopKernel(PlantKernel):
                           *(f"#define CL_R_{k} {v}" for k, v in r.items()), f"#define CL_NREC {n_rec}",
                           "#define SS_KINFULL kinematics_spatial",
                           f"#define SS_RB rigid_body_{kind}", f"#define SS_IMP impedance_controller_{kind}"])
-        source = (CSRC / "closed_loop.c").read_text().replace("#define CL_MAXD 64", f"#define CL_MAXD {MAX_DELAY_STEPS}")
+        source = (CSRC / "closed_loop.c").read_text().replace("#define CL_MAXD 64",
+                                                              f"#define CL_MAXD {MAX_DELAY_STEPS}")
         return ("\n/* ---- the closed loop (symslide/loop/csrc/closed_loop.c) ---- */\n" + defs + "\n"
                 + source + "\n" + _c_unpack_params())
 
@@ -146,7 +149,7 @@ def _template(sc: Scenario):
 
 
 def kernel_key(sc: Scenario) -> tuple:
-    """The compiled library a scenario runs on: (model kind, wheels, friction directions)."""
+    """Return the compiled library a scenario runs on: (model kind, wheels, friction directions)."""
     k = 2 if sc.model == "planar" else int(sc.contact.friction_directions)
     return sc.model, sc.geometry.n_wheels, k
 
@@ -182,7 +185,9 @@ class _Instance:
 
 @dataclass
 class Replay:
-    """An instance driven by a logged reference instead of its scenario's (the discrepancy
+    """An instance driven by a logged reference instead of its scenario's.
+
+    An instance driven by a logged reference instead of its scenario's (the discrepancy
     workflow's closed-loop replay).
 
     Parameters
@@ -209,6 +214,13 @@ class Replay:
     wrench_bias: np.ndarray | None = None
 
     def apply(self, inst: "_Instance", kern: "_LoopKernel") -> None:
+        """Write the replay into the instance's parameter vector (reference table, start state, scaling).
+
+        Raises
+        ------
+        ValueError
+            When the reference table or the start state is malformed.
+        """
         Q, q = kern.Q, inst.q
         ref = np.ascontiguousarray(self.reference, dtype=float)
         if ref.ndim != 2 or ref.shape[1] != 10 or len(ref) == 0 or not np.all(np.isfinite(ref)):
@@ -227,7 +239,7 @@ class Replay:
 
 
 def _instance(sc: Scenario, kern: _LoopKernel, duration: float) -> _Instance:
-    """A scenario as its instance's parameter vector (validated by the Python blocks it builds)."""
+    """Return a scenario as its instance's parameter vector (validated by the Python blocks it builds)."""
     where = sc.source or sc.name
     if sc.controller not in CONTROLLER_KINDS:
         raise ScenarioError(f"{where}: controller.name: the compiled loop runs {sorted(CONTROLLER_KINDS)}, "
@@ -306,7 +318,7 @@ def _instance(sc: Scenario, kern: _LoopKernel, duration: float) -> _Instance:
 
 
 def _tables(instances: list[_Instance], kern: _LoopKernel, Qs: np.ndarray) -> np.ndarray:
-    """The uncertainty series of a batch in one buffer (times then row-major values per table)."""
+    """Return the uncertainty series of a batch in one buffer (times then row-major values per table)."""
     parts, off = [np.zeros(1)], 1
     for b, inst in enumerate(instances):
         if inst.reference is not None:
@@ -436,7 +448,7 @@ class CompiledLoop:
                 for b in range(B)]
 
     def _result(self, b, rec, status, x, w, q, mem, maxima, wall) -> SimulationResult:
-        inst, kern = self.instances[b], self.kernel
+        inst = self.instances[b]
         sc = inst.scenario
         failed, code = int(status[1]), int(status[2])
         last = failed - 1 if failed else inst.n_steps - 1
@@ -510,11 +522,11 @@ def simulate_batch(scenarios, duration: float | None = None, threads: int | None
     for i, sc in enumerate(scenarios):
         d = sc.duration if duration is None else float(duration)
         groups.setdefault((kernel_key(sc), sc.dt, d), []).append(i)
-    results: list[SimulationResult | None] = [None] * len(scenarios)
+    results: dict[int, SimulationResult] = {}
     for (_, _, d), idx in groups.items():
         for start in range(0, len(idx), batch_size):
             part = idx[start:start + batch_size]
             loop = CompiledLoop([scenarios[i] for i in part], duration=d, threads=threads)
             for i, res in zip(part, loop.run(progress=progress)):
                 results[i] = res
-    return results
+    return [results[i] for i in range(len(scenarios))]

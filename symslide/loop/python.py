@@ -1,6 +1,7 @@
-"""The closed loop's Python backend: plant at the plant rate, controller at its own rate with
-zero-order hold, logged (the reference the compiled backend, :mod:`symslide.loop.compiled`, is
-tested against).
+"""The closed loop's Python backend, the reference the compiled backend is tested against.
+
+Plant at the plant rate, controller at its own rate with zero-order hold, logged (the reference
+the compiled backend, :mod:`symslide.loop.compiled`, is tested against).
 
 It sits in the loop layer, above the plant, blocks, controllers and codegen it wires: the
 scenario's identified uncertainty (``source = "identified"``, :mod:`symslide.uncertainty`) and
@@ -20,6 +21,7 @@ import csv
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -28,7 +30,7 @@ from ..control import CONTROLLERS, Controller, Gains, Measurements
 from ..geometry import EndEffector
 from ..io.log import Log
 from ..sim.lowlevel import ActuatorModel, LowLevelSystem, WrenchUncertainty, all_axes, planar_axes
-from ..sim.plant import PlanarPlant, SimulationError, SpatialPlant, rotation
+from ..sim.plant import PlanarPlant, SimulationError, SpatialPlant, StepInfo, rotation
 from ..sim.scenario import Scenario, ScenarioError
 from ..sim.sensors import FTSensor, MomentumObserver, PressureSensors
 from ..stability import flag_intervals
@@ -42,8 +44,9 @@ from ..vocabulary import (
     to_planar,
 )
 
-__all__ = ["ClosedLoop", "Blocks", "SimulationResult", "simulate", "build_loop", "build_blocks", "build_plant_side",
-           "initial_state", "make_controller", "record_sample", "make_log", "log_rows", "tipover_summary"]
+__all__ = ["ClosedLoop", "Plant", "Blocks", "SimulationResult", "simulate", "build_loop", "build_blocks",
+           "build_plant_side", "initial_state", "make_controller", "record_sample", "make_log", "log_rows",
+           "tipover_summary"]
 
 
 @dataclass(repr=False)
@@ -94,7 +97,7 @@ class SimulationResult:
         return self.log.t
 
     def to_pandas(self):
-        """The log's columns as a table.
+        """Return the log's columns as a table.
 
         Returns
         -------
@@ -181,12 +184,21 @@ class SimulationResult:
         return fig
 
 
+class Plant(Protocol):
+    """What the loop steps: SpatialPlant, PlanarPlant, their compiled versions or a MuJoCo peer."""
+
+    dt: float
+
+    def step(self, x: np.ndarray, wrench: np.ndarray, k: int = 0) -> tuple[np.ndarray, StepInfo]:
+        """Advance the state ``x`` by one time step under the actuation ``wrench`` (in B)."""
+
+
 @dataclass
 class ClosedLoop:
     """The wired blocks of one scenario."""
 
     scenario: Scenario
-    plant: object
+    plant: Plant
     controller: Controller
     lowlevel: LowLevelSystem
     pressure: PressureSensors
@@ -210,11 +222,12 @@ class ClosedLoop:
         return x[:3].copy(), x[3:7].copy(), matvec(R, x[7:10]), x[10:13].copy()
 
     def initial_state(self) -> np.ndarray:
+        """Return the plant state the run starts from (see :func:`initial_state`)."""
         return initial_state(self.scenario)
 
 
 def initial_state(sc: Scenario) -> np.ndarray:
-    """The plant state a run starts from: at rest at the reference's start pose."""
+    """Return the plant state a run starts from: at rest at the reference's start pose."""
     ref = sc.reference(0.0)
     if sc.model == "planar":
         th = planar_angle(quaternion_from_rotation(ref.attitude))
@@ -263,7 +276,9 @@ def _uncertainty_source(sc: Scenario, u: dict, mask) -> WrenchUncertainty:
 
 
 def _identified(sc: Scenario, u: dict, mask) -> WrenchUncertainty:
-    """The paper's identified F_unc, tau_unc (FT sensor vs estimator) from a log, replayed from
+    """Return the identified wrench uncertainty of a log, as a series, a set or a noise model.
+
+    The paper's identified F_unc, tau_unc (FT sensor vs estimator) from a log, replayed from
     the scenario's push start (series), or as a set or noise model drawn with the seed.
     """
     from ..io import read_log
@@ -286,7 +301,9 @@ _IDENTIFIED: dict = {}
 
 
 def _identification(path: Path, settle: float, identify, read_log):
-    """The identification of a log, once per (file, modification time, settle) per process: a
+    """Return the identification of a log, cached per process.
+
+    Return the identification of a log, once per (file, modification time, settle) per process: a
     Monte Carlo builds thousands of scenarios on the same log.
     """
     key = (str(path.resolve()), path.stat().st_mtime_ns if path.exists() else None, settle)
@@ -296,7 +313,7 @@ def _identification(path: Path, settle: float, identify, read_log):
 
 
 def _read_series(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """A CSV with a header: t and six wrench columns (F_unc, tau_unc in B)."""
+    """Return a CSV with a header: t and six wrench columns (F_unc, tau_unc in B)."""
     if not path.exists():
         raise ScenarioError(f"uncertainty.file: {path} does not exist")
     with path.open() as fh:
@@ -313,6 +330,7 @@ def _read_series(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def build_loop(sc: Scenario, controller: Controller | str | None = None, plant: str = "symslide") -> ClosedLoop:
     """Wire the blocks of a scenario; ``controller`` defaults to the scenario's."""
+    p: Plant
     if plant == "symslide":
         cls = PlanarPlant if sc.model == "planar" else SpatialPlant
         p = cls(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
@@ -324,11 +342,13 @@ def build_loop(sc: Scenario, controller: Controller | str | None = None, plant: 
         p = cls(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
     elif plant == "mujoco":
         if sc.model == "planar":
-            from ..sim.mujoco_planar import MujocoPlanarPlant as cls
-        else:
-            from ..sim.mujoco_peer import MujocoPlant as cls
+            from ..sim.mujoco_planar import MujocoPlanarPlant
 
-        p = cls(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
+            p = MujocoPlanarPlant(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
+        else:
+            from ..sim.mujoco_peer import MujocoPlant
+
+            p = MujocoPlant(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
     else:
         raise ScenarioError(f"plant: expected 'symslide', 'compiled' or 'mujoco', got {plant!r}")
     b = build_blocks(sc, controller)
@@ -337,7 +357,9 @@ def build_loop(sc: Scenario, controller: Controller | str | None = None, plant: 
 
 def make_controller(name: str, geometry: EndEffector, vehicle: Vehicle = Vehicle(), gains: Gains = Gains(),
                     rate_hz: float = 100.0) -> Controller:
-    """The controller block ``name``: a block of :mod:`symslide.control` (``normal-force``,
+    """Return the controller block ``name``.
+
+    Return the controller block ``name``: a block of :mod:`symslide.control` (``normal-force``,
     ``impedance``) or the generated C controller of :mod:`symslide.codegen` (``generated-c``,
     built on first use).
 
@@ -356,7 +378,9 @@ def make_controller(name: str, geometry: EndEffector, vehicle: Vehicle = Vehicle
 
 
 def build_blocks(sc: Scenario, controller: Controller | str | None = None) -> Blocks:
-    """The controller, low-level system and sensors of a scenario (``controller`` defaults to
+    """Return the controller, low-level system and sensors of a scenario.
+
+    Return the controller, low-level system and sensors of a scenario (``controller`` defaults to
     the scenario's).
     """
     if controller is None or isinstance(controller, str):
@@ -366,7 +390,9 @@ def build_blocks(sc: Scenario, controller: Controller | str | None = None) -> Bl
 
 
 def build_plant_side(sc: Scenario) -> tuple[LowLevelSystem, PressureSensors, FTSensor, MomentumObserver]:
-    """The low-level system and the sensors of a scenario (every block but the controller and
+    """Return the low-level system and the sensors of a scenario.
+
+    Return the low-level system and the sensors of a scenario (every block but the controller and
     the plant).
     """
     a = sc.actuator
@@ -421,8 +447,8 @@ def simulate(sc: Scenario, controller: Controller | str | None = None, plant: st
             ref = sc.reference(t)
             meas = Measurements(t=t, position=p, quaternion=q, velocity=v, omega=w, est_wrench=est6,
                                 pressure=reading, ref_position=ref.position, ref_velocity=ref.velocity,
-                                ref_acceleration=ref.acceleration, ref_quaternion=quaternion_from_rotation(ref.attitude),
-                                ref_force=ref.push_force)
+                                ref_acceleration=ref.acceleration,
+                                ref_quaternion=quaternion_from_rotation(ref.attitude), ref_force=ref.push_force)
             out = loop.controller(meas)
             fault_ticks += bool(out.fault)
             cmd6 = np.asarray(out.wrench, dtype=float)
@@ -456,7 +482,7 @@ def simulate(sc: Scenario, controller: Controller | str | None = None, plant: st
 def make_result(rows: dict, sc: Scenario, controller: str, rate_hz: float, *, plant: str, duration: float,
                 steps: int, wall_seconds: float, residual_max: float, penetration_max: float,
                 error: str | None, error_t: float, error_step: int, **extra) -> SimulationResult:
-    """The log and summary of a run from its recorded rows (both closed-loop backends)."""
+    """Return the log and summary of a run from its recorded rows (both closed-loop backends)."""
     log = make_log(rows, sc, controller, rate_hz)
     # A run that ends early (non-finite state, solver failure) is a failure, not an outcome: the log
     # says so in its metadata, and the summary's status, so no reader takes its tail for a result.
@@ -520,7 +546,7 @@ LOG_GROUPS = (("pos", ("x", "y", "z")), ("quat", ("w", "x", "y", "z")), ("vel", 
 
 
 def log_rows(n_wheels: int) -> list[str]:
-    """The recorded row names of a run, in order (before the log's renames)."""
+    """Return the recorded row names of a run, in order (before the log's renames)."""
     names = ["t"] + [f"{key}_{c}" for key, comps in LOG_GROUPS for c in comps]
     for i in range(n_wheels):
         names += [f"fn_{i + 1}", f"true_fn_{i + 1}", f"true_gap_{i + 1}"]
@@ -529,7 +555,7 @@ def log_rows(n_wheels: int) -> list[str]:
 
 
 def make_log(rows: dict, sc: Scenario, controller: str, rate_hz: float) -> Log:
-    """The log (the log format) of recorded rows: name -> values per controller tick."""
+    """Return the log (the log format) of recorded rows: name -> values per controller tick."""
     rename = {f"{g}_{c}": f"{g[:-2]}_{g[-1]}{c}" for g in ("est_f", "est_t", "ft_f", "ft_t", "cmd_f", "cmd_t")
               for c in "xyz"}
     data = {rename.get(k, k): np.asarray(v) for k, v in rows.items()}
@@ -558,7 +584,9 @@ def tipover_summary(log: Log, delta_F: float = 1.0, settle: float = 0.1) -> dict
     the part before and is no result.
     """
     summary = _tipover_outcome(log, delta_F, settle)
-    run = log.meta.get("run") if isinstance(log.meta.get("run"), dict) else {}
+    run = log.meta.get("run")
+    if not isinstance(run, dict):
+        run = {}
     if run.get("status") == "diverged":
         summary.update(status="diverged", diverged_t=run.get("t"), reason=run.get("reason"), unstable=True)
     else:
@@ -570,8 +598,7 @@ def _tipover_outcome(log: Log, delta_F: float, settle: float) -> dict:
     fn = log.normal_forces(true=True)
     t = log.t
     in_contact = fn >= delta_F
-    full = in_contact.all(axis=1)
-    some = in_contact.any(axis=1)
+    full, some = np.asarray(in_contact.all(axis=1)), np.asarray(in_contact.any(axis=1))
     need = max(1, int(round(settle * log.meta["sample_rate_hz"])))
     held = np.convolve(full.astype(int), np.ones(need, int), mode="full")[:len(full)] >= need
     settled = np.flatnonzero(held)

@@ -18,12 +18,13 @@ DATA_DIR = Path(__file__).resolve().parent / "data"
 
 
 def available_functions() -> list[str]:
+    """Return the names of the derived casadi Functions shipped with the package."""
     return sorted(p.stem for p in DATA_DIR.glob("*.casadi"))
 
 
 @functools.lru_cache(maxsize=None)
 def function(name: str) -> ca.Function:
-    """The derived casadi Function ``name`` (e.g. ``wheel_contact_spatial``)."""
+    """Return the derived casadi Function ``name`` (e.g. ``wheel_contact_spatial``)."""
     path = DATA_DIR / f"{name}.casadi"
     if not path.exists():
         raise KeyError(
@@ -35,5 +36,5 @@ def function(name: str) -> ca.Function:
 
 @functools.lru_cache(maxsize=None)
 def numpy_module(name: str):
-    """The generated numpy module ``name`` (``force_angle``, ``planar``, ``spatial``)."""
+    """Return the generated numpy module ``name`` (``force_angle``, ``planar``, ``spatial``)."""
     return importlib.import_module(f"symslide.model.generated.{name}")

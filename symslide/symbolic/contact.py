@@ -58,7 +58,8 @@ def wheel_contact(p_w: sp.Matrix, R: sp.Matrix, centre: sp.Matrix, rho: sp.Expr,
     n_b = let("nB", R.T * n_w, "Outward normal in B, gap, and the contact point (rim point nearest the plane).")
     gap = let("gap", n_w.dot(p_w + R * centre - s_w) - rho)
     point = let("x", centre - rho * n_b)
-    t1 = let("u", rolling - n_b * n_b.dot(rolling), "Rolling tangent: the rolling direction projected on the plane; lateral tangent t2 = n x t1.")
+    t1 = let("u", rolling - n_b * n_b.dot(rolling), "Rolling tangent: the rolling direction projected on the plane; "
+                                                    "lateral tangent t2 = n x t1.")
     t1 = let("t1", t1 / norm(t1))
     t2 = let("t2", n_b.cross(t1))
     Jp = point_jacobian(point)

@@ -56,7 +56,7 @@ def edge_errors(fn: sp.Matrix) -> sp.Matrix:
 
 
 def torque_directions(points: list[sp.Matrix]) -> list[sp.Matrix]:
-    """Unit torque direction of each plane, in the (x_B, y_B) plane (paper's n_i)."""
+    """Return the unit torque direction of each plane, in the (x_B, y_B) plane (paper's n_i)."""
     z = sp.Matrix([0, 0, 1])
     n = len(points)
     # N = 2: the plane's error is f_1 - f_2, so the direction is z x (p1 - p2); else f_{i+1} - f_i.
@@ -78,7 +78,7 @@ def normal_force_torque(errors: sp.Matrix, gains: sp.Matrix, directions: list[sp
 
 
 def vee(S: sp.Matrix) -> sp.Matrix:
-    """The vector of a skew-symmetric matrix."""
+    """Return the vector of a skew-symmetric matrix."""
     return sp.Matrix([S[2, 1], S[0, 2], S[1, 0]])
 
 

@@ -31,11 +31,12 @@ MANIFEST = DATA_DIR / "manifest.json"
 
 
 def sha256(path: Path) -> str:
+    """Return the SHA-256 hex digest of a file's bytes."""
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def symbolic_sources() -> list[Path]:
-    """The building blocks every derivation depends on."""
+    """Return the building blocks every derivation depends on."""
     return sorted((PACKAGE / "symbolic").glob("*.py"))
 
 
@@ -85,6 +86,7 @@ class Derivation:
         self.sections.append(f"## `{fn.name()}`\n\n{doc.strip()}\n\nInputs: {ins}\n\nOutputs: {outs}\n")
 
     def add_text(self, markdown: str) -> None:
+        """Append a Markdown section to the document."""
         self.sections.append(markdown.strip() + "\n")
 
     # --- writing -----------------------------------------------------------------------
@@ -110,6 +112,7 @@ class Derivation:
         return files
 
     def sources(self) -> list[Path]:
+        """Return the files the derivation depends on: its script, the symbolic blocks, its dependencies."""
         return [self.script.resolve(), *symbolic_sources(), *(p.resolve() for p in self.dependencies)]
 
     def write(self) -> list[Path]:

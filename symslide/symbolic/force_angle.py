@@ -41,26 +41,38 @@ def edge_measure_program() -> Program:
     )
     a = P.let("a", q1 - q0, "Tip-over axis $a_i = p_{i+1} - p_i$ and its unit vector.")
     a_hat = P.let("ahat", a / norm(a), latex="a")
-    l = P.let("l", q1 - a_hat * a_hat.dot(q1), "Normal from the CoM to the axis, $l_i = (I - \\hat a_i \\hat a_i^T) p_{i+1}$.")
-    l_norm = P.let("lnorm", norm(l), latex="l")
-    l_hat = P.let("lhat", l / l_norm, latex="l")
-    f = P.let("f", f_r - a_hat * a_hat.dot(f_r), "Force and moment components that act about the axis: $f_i = (I - \\hat a \\hat a^T) f_r$, $m_i = \\hat a \\hat a^T m_r$.")
+    l_vec = P.let("l", q1 - a_hat * a_hat.dot(q1), "Normal from the CoM to the axis, "
+                                                   "$l_i = (I - \\hat a_i \\hat a_i^T) p_{i+1}$.")
+    l_norm = P.let("lnorm", norm(l_vec), latex="l")
+    l_hat = P.let("lhat", l_vec / l_norm, latex="l")
+    f = P.let("f", f_r - a_hat * a_hat.dot(f_r), "Force and moment components that act about the axis: $f_i = (I - "
+                                                 "\\hat a \\hat a^T) f_r$, $m_i = \\hat a \\hat a^T m_r$.")
     m = P.let("m", a_hat * a_hat.dot(m_r), latex="f")
-    f_m = P.let("fm", l_hat.cross(m) / l_norm, "Member at the CoM of the couple equivalent to $m_i$: $f_{mi} = \\hat l_i \\times m_i / \\lVert l_i \\rVert$.")
+    f_m = P.let("fm", l_hat.cross(m) / l_norm, "Member at the CoM of the couple equivalent to $m_i$: $f_{mi} = \\hat "
+                                               "l_i \\times m_i / \\lVert l_i \\rVert$.")
     f_star = P.let("fstar", f + f_m, "Resultant about the axis, $f_i^* = f_i + f_{mi}$.")
     f_star_norm = P.let("fstarnorm", norm(f_star), latex="fstar")
     f_hat = P.let("fhat", f_star / sp.Max(f_star_norm, TINY), latex="fstar")
-    side = P.let("side", f_hat.cross(l_hat).dot(a_hat), "Sign: $\\sigma_i = +1$ where $(\\hat f_i^* \\times \\hat l_i) \\cdot \\hat a_i > 0$ (inside the support pattern), $-1$ otherwise.")
+    side = P.let("side", f_hat.cross(l_hat).dot(a_hat), "Sign: $\\sigma_i = +1$ where $(\\hat f_i^* \\times \\hat "
+                                                        "l_i) \\cdot \\hat a_i > 0$ (inside the support pattern), "
+                                                        "$-1$ otherwise.")
     sigma = P.let("sigma", sp.Piecewise((1, side > 0), (-1, True)), latex="side")
-    cos_angle = P.let("cosang", f_hat.dot(l_hat), "The paper's candidate angle $\\theta_i = \\sigma_i \\cos^{-1}(\\hat f_i^* \\cdot \\hat l_i)$; since $f_i^*$ and $l_i$ are both normal to $a_i$, the same angle is $\\operatorname{atan2}((f_i^* \\times l_i) \\cdot \\hat a_i,\\ f_i^* \\cdot l_i)$, which keeps full precision next to the critical angle 0.")
+    cos_angle = P.let("cosang", f_hat.dot(l_hat), "The paper's candidate angle $\\theta_i = \\sigma_i "
+                                                  "\\cos^{-1}(\\hat f_i^* \\cdot \\hat l_i)$; since $f_i^*$ and "
+                                                  "$l_i$ are both normal to $a_i$, the same angle is "
+                                                  "$\\operatorname{atan2}((f_i^* \\times l_i) \\cdot \\hat a_i,\\ "
+                                                  "f_i^* \\cdot l_i)$, which keeps full precision next to the "
+                                                  "critical angle 0.")
     theta_paper = P.let("thetapaper", sigma * sp.acos(sp.Max(-1, sp.Min(1, cos_angle))), latex="cosang")
-    theta = P.let("theta", sp.atan2(f_star.cross(l).dot(a_hat), f_star.dot(l)), latex="cosang")
-    d = P.let("d", -l + f_hat * l.dot(f_hat), "Shortest vector from the axis to the line of $f_i^*$, $d_i = -l_i + (l_i^T \\hat f_i^*) \\hat f_i^*$, and the axis' measure $\\theta_i \\lVert d_i \\rVert \\lVert f_i^* \\rVert$; $\\alpha = \\min_i$ of it.")
+    theta = P.let("theta", sp.atan2(f_star.cross(l_vec).dot(a_hat), f_star.dot(l_vec)), latex="cosang")
+    d = P.let("d", -l_vec + f_hat * l_vec.dot(f_hat),
+              "Shortest vector from the axis to the line of $f_i^*$, $d_i = -l_i + (l_i^T \\hat f_i^*) \\hat f_i^*$, "
+              "and the axis' measure $\\theta_i \\lVert d_i \\rVert \\lVert f_i^* \\rVert$; $\\alpha = \\min_i$ of it.")
     d_norm = P.let("dnorm", norm(d), latex="d")
     measure = P.let("measure", theta * d_norm * f_star_norm, latex="d")
     for name, value in [
         ("theta", theta), ("sigma", sigma), ("d_norm", d_norm), ("f_star_norm", f_star_norm),
-        ("measure", measure), ("theta_paper", theta_paper), ("l", l), ("f_star", f_star),
+        ("measure", measure), ("theta_paper", theta_paper), ("l", l_vec), ("f_star", f_star),
         ("f_m", f_m),
     ]:
         P.output(name, value)

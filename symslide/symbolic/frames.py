@@ -17,7 +17,7 @@ __all__ = [
 
 
 def vec(name: str, n: int = 3, **assumptions) -> sp.Matrix:
-    """A column of n real symbols ``name_0 .. name_{n-1}`` (``x, y, z`` suffixes for n = 3)."""
+    """Return a column of n real symbols ``name_0 .. name_{n-1}`` (``x, y, z`` suffixes for n = 3)."""
     suffix = ("x", "y", "z") if n == 3 else tuple(str(i) for i in range(n))
     return sp.Matrix([sp.Symbol(f"{name}_{s}", real=True, **assumptions) for s in suffix])
 
@@ -46,6 +46,7 @@ def rot_y(angle: sp.Expr) -> sp.Matrix:
 
 
 def norm(v: sp.Matrix) -> sp.Expr:
+    """Return the Euclidean norm of a column vector."""
     return sp.sqrt(sum(x**2 for x in v))
 
 
@@ -60,5 +61,5 @@ def perp_projector(a_hat: sp.Matrix) -> sp.Matrix:
 
 
 def axis_projector(a_hat: sp.Matrix) -> sp.Matrix:
-    """A a^T: keeps the component along the unit vector a."""
+    """Return the projector a a^T, which keeps the component along the unit vector a."""
     return a_hat * a_hat.T

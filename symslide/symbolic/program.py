@@ -84,6 +84,7 @@ class Program:
 
     # --- faces -------------------------------------------------------------------------
     def input_symbols(self) -> list[sp.Symbol]:
+        """Return every input symbol, in input order."""
         return [s for _, m in self.inputs for s in m]
 
     def expand(self, expr):
@@ -104,7 +105,7 @@ class Program:
         return {name: mat.xreplace(env).evalf(precision) for name, mat in self.outputs}
 
     def casadi(self) -> ca.Function:
-        """The program as a named ``ca.Function`` (inputs and outputs keep names and shapes)."""
+        """Return the program as a named ``ca.Function`` (inputs and outputs keep names and shapes)."""
         sx_in, mapping = [], {}
         for in_name, syms in self.inputs:
             sx = ca.SX.sym(in_name, len(syms))
@@ -157,7 +158,7 @@ class Program:
         return "\n".join(lines)
 
     def markdown(self) -> str:
-        """The program as a Markdown section with one LaTeX equation per quantity."""
+        """Return the program as a Markdown section with one LaTeX equation per quantity."""
         out = [f"## `{self.name}`", "", self.doc.strip(), ""]
         ins = ", ".join(
             f"${sp.latex(sp.Symbol(n))}$ = $({', '.join(sp.latex(s) for s in m)})$" for n, m in self.inputs

@@ -62,7 +62,7 @@ def _newton_euler(v, w, m, J, r_c, R, gravity):
 
 
 def spatial_rigid_body() -> RigidBody:
-    """The 6-DoF vehicle: twist (v, omega) in B, attitude as a unit quaternion B -> W."""
+    """Return the 6-DoF vehicle: twist (v, omega) in B, attitude as a unit quaternion B -> W."""
     v, w = vec("v"), vec("omega")
     m, gravity = sp.symbols("m g", positive=True)
     J, J_entries = _inertia_symbols()
@@ -83,7 +83,7 @@ PLANAR_SELECTION = sp.Matrix(
 
 
 def planar_rigid_body() -> RigidBody:
-    """The paper's planar 3-DoF system, the spatial model restricted to the (x_B, z_B) plane.
+    """Return the paper's planar 3-DoF system, the spatial model restricted to the (x_B, z_B) plane.
 
     The attitude is the planar angle ``theta`` of B in the world plane (x_W, z_W), positive
     about -y_W; the CoM offset lies in the plane, ``r_c = (r_c_x, 0, r_c_z)``.

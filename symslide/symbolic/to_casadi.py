@@ -29,10 +29,13 @@ _UNARY = {
 
 
 class Translator:
+    """Translate sympy expressions to casadi SX, memoized per subexpression."""
+
     def __init__(self, symbols: Mapping[sp.Symbol, ca.SX]):
         self.memo: dict[sp.Basic, ca.SX] = dict(symbols)
 
     def __call__(self, expr: sp.Basic) -> ca.SX:
+        """Return the casadi counterpart of ``expr``."""
         hit = self.memo.get(expr)
         if hit is not None:
             return hit
@@ -51,7 +54,9 @@ class Translator:
             return ca.SX(float(sp.E))
         if e in (sp.true, sp.false):
             return ca.SX(1.0 if e is sp.true else 0.0)
-        args = [self(a) for a in e.args] if not isinstance(e, sp.Piecewise) else None
+        if isinstance(e, sp.Piecewise):
+            return self._piecewise(e)
+        args = [self(a) for a in e.args]
         if isinstance(e, sp.Add):
             return _sum(args)
         if isinstance(e, sp.Mul):
@@ -74,8 +79,6 @@ class Translator:
             return _fold(ca.fmax, args)
         if isinstance(e, (sp.Min,)):
             return _fold(ca.fmin, args)
-        if isinstance(e, sp.Piecewise):
-            return self._piecewise(e)
         if isinstance(e, sp.StrictGreaterThan):
             return args[0] > args[1]
         if isinstance(e, sp.GreaterThan):
@@ -97,7 +100,7 @@ class Translator:
 
     def _piecewise(self, e: sp.Piecewise) -> ca.SX:
         # Build from the last branch backwards: the first true condition wins, as in sympy.
-        out = None
+        out: ca.SX | None = None
         for value, cond in reversed(e.args):
             v = self(value)
             if cond is sp.true:
@@ -106,6 +109,8 @@ class Translator:
             if out is None:
                 raise ValueError(f"to_casadi: Piecewise without a default branch: {e}")
             out = ca.if_else(self(cond), v, out)
+        if out is None:
+            raise ValueError(f"to_casadi: Piecewise without branches: {e}")
         return out
 
 
@@ -141,7 +146,7 @@ def casadi_function(
     inputs: Sequence[tuple[str, sp.Matrix | Sequence[sp.Symbol]]],
     outputs: Sequence[tuple[str, sp.Matrix]],
 ) -> ca.Function:
-    """A named ``ca.Function`` from sympy inputs (symbol vectors) and matrix outputs.
+    """Return a named ``ca.Function`` from sympy inputs (symbol vectors) and matrix outputs.
 
     Inputs and outputs keep their names and shapes (column vectors stay vectors, matrices stay
     matrices), so that the generated function reads like the derivation.
