@@ -1,6 +1,6 @@
 """The closed loop compiled to C, a batch of independent scenarios stepped across threads.
 
-The closed loop compiled: every block of :func:`symslide.loop.python.simulate` in C, a batch of
+Every block of :func:`symslide.loop.python.simulate` in C, a batch of
 independent scenarios stepped across threads.
 
 One library per (model kind, number of wheels, friction directions), built once per machine and
@@ -187,8 +187,7 @@ class _Instance:
 class Replay:
     """An instance driven by a logged reference instead of its scenario's.
 
-    An instance driven by a logged reference instead of its scenario's (the discrepancy
-    workflow's closed-loop replay).
+    The discrepancy workflow's closed-loop replay.
 
     Parameters
     ----------

@@ -303,8 +303,8 @@ _IDENTIFIED: dict = {}
 def _identification(path: Path, settle: float, identify, read_log):
     """Return the identification of a log, cached per process.
 
-    Return the identification of a log, once per (file, modification time, settle) per process: a
-    Monte Carlo builds thousands of scenarios on the same log.
+    It is computed once per (file, modification time, settle) per process: a Monte Carlo builds
+    thousands of scenarios on the same log.
     """
     key = (str(path.resolve()), path.stat().st_mtime_ns if path.exists() else None, settle)
     if key not in _IDENTIFIED:
@@ -359,7 +359,7 @@ def make_controller(name: str, geometry: EndEffector, vehicle: Vehicle = Vehicle
                     rate_hz: float = 100.0) -> Controller:
     """Return the controller block ``name``.
 
-    Return the controller block ``name``: a block of :mod:`symslide.control` (``normal-force``,
+    A block of :mod:`symslide.control` (``normal-force``,
     ``impedance``) or the generated C controller of :mod:`symslide.codegen` (``generated-c``,
     built on first use).
 
@@ -380,8 +380,7 @@ def make_controller(name: str, geometry: EndEffector, vehicle: Vehicle = Vehicle
 def build_blocks(sc: Scenario, controller: Controller | str | None = None) -> Blocks:
     """Return the controller, low-level system and sensors of a scenario.
 
-    Return the controller, low-level system and sensors of a scenario (``controller`` defaults to
-    the scenario's).
+    ``controller`` defaults to the scenario's.
     """
     if controller is None or isinstance(controller, str):
         controller = make_controller(controller or sc.controller, sc.geometry, sc.vehicle, sc.gains,
@@ -392,8 +391,7 @@ def build_blocks(sc: Scenario, controller: Controller | str | None = None) -> Bl
 def build_plant_side(sc: Scenario) -> tuple[LowLevelSystem, PressureSensors, FTSensor, MomentumObserver]:
     """Return the low-level system and the sensors of a scenario.
 
-    Return the low-level system and the sensors of a scenario (every block but the controller and
-    the plant).
+    Every block but the controller and the plant.
     """
     a = sc.actuator
     inf = np.inf

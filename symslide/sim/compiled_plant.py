@@ -141,8 +141,8 @@ def _c_double(x: float) -> str:
 class _Model:
     """The compiled step of one model for a fixed number of friction directions.
 
-    The compiled step of one model (plant kind, number of wheels) for
-    ``k_fixed`` friction directions per wheel (0: any, read from each instance's parameters).
+    The model is the plant kind and number of wheels; ``k_fixed`` is the number of friction
+    directions per wheel (0: any, read from each instance's parameters).
     """
 
     def __init__(self, plant, k_fixed: int):
@@ -319,10 +319,10 @@ class _Model:
                warm_start: bool = True, max_iterations: int = 0) -> np.ndarray:
         """Return the instance parameter vector of a contact, time step, wheel and environment vector.
 
-        Return the instance parameter vector of ``contact``, ``dt``, the wheel vector ``wheels``
-        (the plant's :meth:`~symslide.sim.plant.SpatialPlant.wheel_vector`) and the environment
-        vector ``env`` (:meth:`~symslide.sim.plant.SpatialPlant.env_vector`: vehicle, surface,
-        dt; validated by their owners).
+        The vector of ``contact``, ``dt``, the wheel vector ``wheels`` (the plant's
+        :meth:`~symslide.sim.plant.SpatialPlant.wheel_vector`) and the environment vector ``env``
+        (:meth:`~symslide.sim.plant.SpatialPlant.env_vector`: vehicle, surface, dt; validated by
+        their owners).
         """
         n = self.n_wheels
         wheels = np.asarray(wheels, dtype=float)
@@ -523,8 +523,8 @@ def _friction_k(plant, contact: ContactParams) -> int:
 def _model(plant, contacts=None) -> _Model:
     """Return the compiled model of ``plant`` for ``contacts``, built once per process.
 
-    Return the compiled model of ``plant`` for ``contacts`` (default: the plant's own), built (or
-    loaded from the cache) once per process: for their number of friction directions when they
+    ``contacts`` defaults to the plant's own; the model is built (or loaded from the cache) once
+    per process: for their number of friction directions when they
     share it, else for any.
     """
     ks = {_friction_k(plant, c) for c in (contacts or [plant.contact])}
@@ -631,8 +631,7 @@ class _Compiled(_SolverCounters):
     def reset_warm_start(self) -> None:
         """Forget the remembered basis and the cached mass-matrix inverse.
 
-        Forget the remembered basis (the next step starts from 'all wheels separated') and
-        the cached mass-matrix inverse.
+        The next step starts from 'all wheels separated'.
         """
         self._mem[:] = 0.0
 

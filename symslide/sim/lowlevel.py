@@ -88,8 +88,8 @@ def _n_axes(name: str, value) -> int:
 def _generator(name: str, seed, rng, tag: str) -> np.random.Generator:
     """Return the block's random stream.
 
-    Return the block's random stream: ``rng`` if given, else one seeded from ``seed`` and the block's
-    ``tag``, so that two block types given the same seed still draw independent noise.
+    It is ``rng`` if given, else one seeded from ``seed`` and the block's ``tag``, so that two block
+    types given the same seed still draw independent noise.
     """
     if rng is not None:
         if not isinstance(rng, np.random.Generator):
@@ -299,8 +299,7 @@ class WrenchUncertainty:
     def scaled(self, factor) -> "WrenchUncertainty":
         """Return the same uncertainty multiplied by ``factor``.
 
-        Return the same uncertainty multiplied by ``factor``, one number or one per axis (a
-        sensitivity study's knob).
+        ``factor`` is one number or one per axis (a sensitivity study's knob).
         """
         f = _per_axis("WrenchUncertainty.scaled: factor", factor, 6, minimum=0.0)
         label = f"{f[0]:g}" if np.all(f == f[0]) else "(" + ", ".join(f"{v:g}" for v in f) + ")"
@@ -424,8 +423,8 @@ class FirstOrderLag(_SignalPorts):
 class DelayLine(_SignalPorts):
     """Pure delay of ``steps`` samples.
 
-    Pure delay of ``steps`` samples: the output at call k is the input of call k - steps
-    (``initial`` before that). ``steps = 0`` passes the input through.
+    The output at call k is the input of call k - steps (``initial`` before that). ``steps = 0``
+    passes the input through.
 
     Inputs: ``u`` (size). Outputs: ``y`` (size). State: the last ``steps`` inputs.
     """
@@ -462,9 +461,8 @@ class DelayLine(_SignalPorts):
 class ZeroOrderHold(_SignalPorts):
     """Holds a slower block's output for ``period_steps`` plant steps.
 
-    Holds a slower block's output for ``period_steps`` plant steps (controller at 100 Hz on a
-    1 kHz plant: 10). ``due`` says whether the next ``step`` latches a new value; the caller
-    evaluates the controller only then.
+    A controller at 100 Hz on a 1 kHz plant is held for 10. ``due`` says whether the next
+    ``step`` latches a new value; the caller evaluates the controller only then.
 
     Inputs: ``u`` (size, read only when due). Outputs: ``y`` (size). State: held value, counter.
     """
@@ -524,7 +522,7 @@ class ZeroOrderHold(_SignalPorts):
 class ActuatorModel:
     """What the propulsion system produces for a commanded wrench.
 
-    What the propulsion system produces for a commanded wrench: delay, first-order lag,
+    Delay, first-order lag,
     saturation, per axis, at the plant rate.
 
     Parameters
@@ -596,8 +594,8 @@ class ActuatorModel:
     def reset(self, initial=None) -> None:
         """Empty the delay line; start the lag at ``initial``.
 
-        Empty the delay line; start the lag at ``initial`` (default zero, e.g. set it to the
-        hover wrench to start a run in trimmed flight).
+        ``initial`` defaults to zero; set it to the hover wrench to start a run in trimmed
+        flight.
         """
         self._delay.initial = np.zeros(self.n_axes) if initial is None else \
             _per_axis("ActuatorModel.reset: initial", initial, self.n_axes)
@@ -607,9 +605,8 @@ class ActuatorModel:
     def step(self, command) -> np.ndarray:
         """Advance one plant step with ``command`` held; return the wrench produced over it.
 
-        Advance one plant step with ``command`` held; return the wrench produced over it (the
-        lag's value at the end of the step, as the plant's semi-implicit step uses end-of-step
-        velocities).
+        That is the lag's value at the end of the step, as the plant's semi-implicit step uses
+        end-of-step velocities.
         """
         command = _per_axis("ActuatorModel.step: command", command, self.n_axes)
         return self._lag.step(self._delay.step(command))
@@ -619,7 +616,7 @@ class ActuatorModel:
 class LowLevelSystem:
     """The real low-level system as the high-level controller sees it.
 
-    The real low-level system as the high-level controller sees it: its commanded wrench in,
+    Its commanded wrench in,
     the wrench acting on the plant out.
 
         applied(t_k) = saturate(lag(delay(command)))_k - mask * unc(t_k)

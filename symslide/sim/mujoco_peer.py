@@ -142,7 +142,7 @@ def build_mjcf(geometry: EndEffector, vehicle: Vehicle, surface: Surface, dt: fl
                friction: np.ndarray | None = None, impratio: float = 1.0) -> str:
     """Return the MJCF text of the scenario.
 
-    Return the MJCF text of the scenario. Contact solver parameters are placeholders here;
+    Contact solver parameters are placeholders here;
     :class:`MujocoPlant` writes the matched ones into the compiled model.
     """
     n = geometry.n_wheels
@@ -178,7 +178,7 @@ def build_mjcf(geometry: EndEffector, vehicle: Vehicle, surface: Surface, dt: fl
 class _MujocoPeer:
     """What the spatial and the planar MuJoCo peers share.
 
-    What the spatial and the planar MuJoCo peers share: model lookups, contact matching,
+    Model lookups, contact matching,
     the checked step and the StepInfo extraction.
 
     A subclass sets the attributes below, builds ``model`` and ``data`` and defines ``_load``

@@ -79,7 +79,7 @@ def build_planar_mjcf(geometry: EndEffector, vehicle: Vehicle, surface: Surface,
                       friction: np.ndarray | None = None, impratio: float = 1.0) -> str:
     """Return the MJCF text of a planar scenario.
 
-    Return the MJCF text of a planar scenario: the spatial peer's model with the free joint replaced by
+    The spatial peer's model with the free joint replaced by
     slide x, slide z and a hinge about -y (in that order). Contact solver parameters are
     placeholders; :class:`MujocoPlanarPlant` writes the matched ones into the compiled model.
     """
@@ -222,8 +222,8 @@ class MujocoPlanarPlant(_peer._MujocoPeer):
     def _info(self, x, R) -> MujocoStepInfo:
         """Return the spatial peer's StepInfo reduced to PlanarPlant's layout.
 
-        Return the spatial peer's StepInfo extraction at the embedded pose (x, 0, z), reduced to
-        PlanarPlant's layout: one tangent (along the line), y = 0 in points and forces.
+        The extraction runs at the embedded pose (x, 0, z); PlanarPlant's layout has one tangent
+        (along the line), y = 0 in points and forces.
         """
         info = super()._info(np.array([x[0], 0.0, x[1]]), R)
         info.friction_forces = info.friction_forces[:, :1].copy()

@@ -55,7 +55,7 @@ def normal_at(key: int, k: int) -> float:
 class CounterNormal:
     """A standard normal stream with a draw counter.
 
-    A standard normal stream with a draw counter: ``standard_normal(n)`` returns draws
+    ``standard_normal(n)`` returns draws
     counter .. counter + n - 1 and advances the counter; ``reset()`` starts it again.
 
     Parameters

@@ -35,8 +35,7 @@ def rotation(quat) -> np.ndarray:
 class SimulationError(RunError):
     """A step failed; the message names the step, the state and the solver's problem data.
 
-    A step failed; the message names the step, the state and the solver's problem data (a
-    :class:`~symslide.errors.RunError`, so also a RuntimeError).
+    It is a :class:`~symslide.errors.RunError`, so also a RuntimeError.
     """
 
 
@@ -171,11 +170,10 @@ class _Plant:
     def wheel_vector(cls, points, radius, rolling=None) -> np.ndarray:
         """Return the packed Function's wheel input for contact points, rim radii and rolling directions.
 
-        Return the packed Function's wheel input for contact points ``points`` (N, 3) in B (where
-        each wheel touches the tip plane, as ``EndEffector.contact_points``; its centre is
-        ``radius`` behind it along z_B, as ``EndEffector.wheel_centres``), rim radius
-        ``radius`` (scalar or (N,), m) and rolling directions ``rolling`` (N, 3) in B (any
-        length; spatial only).
+        ``points`` (N, 3) are the contact points in B (where each wheel touches the tip plane, as
+        ``EndEffector.contact_points``; its centre is ``radius`` behind it along z_B, as
+        ``EndEffector.wheel_centres``), ``radius`` the rim radii (scalar or (N,), m) and
+        ``rolling`` (N, 3) the rolling directions in B (any length; spatial only).
         """
         raise NotImplementedError
 
@@ -248,9 +246,9 @@ class SpatialPlant(_Plant):
     def env_vector(cls, vehicle: Vehicle, surface: Surface, dt: float) -> np.ndarray:
         """Return the packed Function's environment input of a vehicle, surface and time step.
 
-        Return the packed Function's environment input: mass, inertia entries (6), CoM offset (3),
-        gravity, surface point (3) and unit normal (3), dt, and M^-1 (36, row-major; M is
-        constant in B, so its inverse is computed once here).
+        Its entries: mass, inertia entries (6), CoM offset (3), gravity, surface point (3) and unit
+        normal (3), dt, and M^-1 (36, row-major; M is constant in B, so its inverse is computed once
+        here).
         """
         v = vehicle
         params = (v.mass, v.inertia_entries, np.asarray(v.com_offset, dtype=float), v.gravity)
@@ -339,7 +337,7 @@ class SpatialPlant(_Plant):
 class PlanarPlant(_Plant):
     """The paper's planar two-wheel system.
 
-    The paper's planar two-wheel system. State x = (x, z, theta, v_x, v_z, omega), theta and
+    State x = (x, z, theta, v_x, v_z, omega), theta and
     omega about -y; the surface is a line in the world (x, z) plane.
     """
 
@@ -377,8 +375,8 @@ class PlanarPlant(_Plant):
     def env_vector(cls, vehicle: Vehicle, surface: Surface, dt: float) -> np.ndarray:
         """Return the packed Function's environment input of a vehicle, surface and time step.
 
-        Return the packed Function's environment input: mass, J_yy, CoM offset (x, z), gravity,
-        surface point (x, z) and unit normal (x, z), dt, and M^-1 (9, row-major).
+        Its entries: mass, J_yy, CoM offset (x, z), gravity, surface point (x, z) and unit normal
+        (x, z), dt, and M^-1 (9, row-major).
         """
         v = vehicle
         J, c = np.asarray(v.inertia, dtype=float), np.asarray(v.com_offset, dtype=float)
