@@ -7,7 +7,9 @@ CoM: tau and the lateral force's moment f_x h against the support r_d). The cont
 enters through the derived control law itself (``normal_force_controller_planar`` /
 ``impedance_controller_planar`` evaluated at rest): normal-force control answers e_n with
 tau_1 = k_n e_n (saturated at tau_max), so its equilibrium is e_n = -tau_ext / (r_d + k_n); the
-impedance law does not see e_n (e_n = -tau_ext / r_d, or / 2 r_d with the wide tip). A wheel
+impedance law does not see e_n, but on a compliant contact the body tilts by e_n / (2 k r_d)
+(:func:`tilt_per_e_n`) and its attitude stiffness K answers, e_n = -tau_ext / (r_d + K / (2 k r_d))
+(-tau_ext / r_d on the rigid contact; 2 r_d for the wide tip). A wheel
 unloads when min f_ni < delta_F, i.e. |e_n| > f_z - 2 delta_F (|e_n| / 2 against f_z / 2 -
 delta_F); the force-angle measure (:func:`symslide.stability.force_angle`) crosses 0 at the same
 moment balance with delta_F = 0.
