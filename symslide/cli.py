@@ -756,8 +756,8 @@ def _one_line_warnings(prog: str, debug: bool) -> Iterator[None]:
 def guarded(prog: str, call, debug: bool = False) -> int:
     """Run ``call()`` and turn what it raises into one stderr line and an exit code.
 
-    The one place expected failures become exit codes (``main`` and the thin study scripts of
-    ``studies/`` use it): 0 (or what ``call`` returns), 1 run failed, 2 bad input, 130 interrupted.
+    The one place expected failures become exit codes (``main`` runs every command through it):
+    0 (or what ``call`` returns), 1 run failed, 2 bad input, 130 interrupted.
     """
     with _one_line_warnings(prog, debug):
         try:
