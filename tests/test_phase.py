@@ -167,3 +167,14 @@ def test_stiffness_decisions_read_each_map_row_against_its_static_onset():
     assert soft["stiffness"] == 1e3 and soft["interval"] == [2.0, 4.0] and soft["decided_by"] == "statics"
     assert rigid["open"] == "below" and (rigid["decided_by"], rigid["direction"]) == ("dynamics", "earlier")
     assert "normal-force at rigid" in V._stiffness_text({"normal_force": row})
+
+
+def test_probabilities_figure_takes_wilson_bounds_at_zero_and_one(tmp_path):
+    """wilson_interval(0, 50) has a lower bound a rounding error above 0: no negative error bar."""
+    from symslide.campaign import wilson_interval
+    from symslide.studies import validation as VAL
+
+    probs = {c: {a: {"p_tipover": float(k == 50), "p_tipover_ci95": wilson_interval(k, 50), "runs": 50}
+                 for a, k in zip(VAL.APPROACHES, (0, 50, 0))} for c in VAL.CASES}
+    name = VAL.probabilities_figure(probs, tmp_path / "p.png")
+    assert (tmp_path / name).stat().st_size > 0

@@ -517,8 +517,9 @@ def probabilities_figure(probs: dict, path: Path) -> str:
         p = np.array([probs[c][a]["p_tipover"] for c in CASES])
         ci = np.array([probs[c][a]["p_tipover_ci95"] for c in CASES])
         # Wilson bounds can sit a rounding error inside p at p = 0 or 1: no negative bar lengths.
-        ax.errorbar(x, p, yerr=np.clip([p - ci[:, 0], ci[:, 1] - p], 0.0, None), fmt="o", color=COLORS[a], ecolor=COLORS[a],
-                    capsize=4, lw=1.2, ms=7, label=LABELS[a])
+        bars = np.clip([p - ci[:, 0], ci[:, 1] - p], 0.0, None)
+        ax.errorbar(x, p, yerr=bars, fmt="o", color=COLORS[a], ecolor=COLORS[a], capsize=4, lw=1.2, ms=7,
+                    label=LABELS[a])
         paper = [1.0 if PAPER_OUTCOMES[a][c] else 0.0 for c in CASES]
         ax.scatter(x, paper, marker="_", s=300, color="k", zorder=3, label="paper" if j == 0 else None)
     n = probs[CASES[0]][APPROACHES[0]]["runs"]
