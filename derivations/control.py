@@ -18,8 +18,8 @@ import sympy as sp
 from symslide.symbolic.control import (
     attitude_error,
     clamp,
-    contact_flags,
     edge_errors,
+    hysteresis_flags,
     indicator,
     normal_force_torque,
     torque_directions,
@@ -63,6 +63,50 @@ def _compensation_spatial(P, R, v_w, omega, quat, m, J, g):
     return P.let("comp", (rb.Cv + rb.g).xreplace(sub))
 
 
+def _extension_inputs(n_wheels: int) -> dict[str, sp.Matrix]:
+    """Return the inputs of the extended law (states, gains); all zero but k_n_rec is the paper's law."""
+    return {"integral_n": sp.Matrix(sp.symbols(f"I_n1:{n_wheels + 1}", real=True)),
+            "contact_prev": sp.Matrix(sp.symbols(f"cp1:{n_wheels + 1}", real=True)),
+            "k_n_rec": sp.Matrix(sp.symbols(f"k_nr1:{n_wheels + 1}", real=True)),
+            "k_rate": sp.Matrix([sp.Symbol("k_rate", real=True)]),
+            "k_In": sp.Matrix([sp.Symbol("k_In", real=True)]),
+            "mu_hat": sp.Matrix([sp.Symbol("mu_hat", real=True)]),
+            "slide_eps": sp.Matrix([sp.Symbol("epsilon_v", real=True)]),
+            "hysteresis": sp.Matrix([sp.Symbol("H", real=True)])}
+
+
+def _extension_torque(P, ext, v_b, omega, f_d, points, directions, full, contact) -> list:
+    """Torque terms beyond the paper's (x, y): friction-couple feedforward, tilt-rate damping, e_n integral.
+
+    The Coulomb force -mu F v_hat at the tip (0, 0, h) has the moment -h mu F (e_z x v_hat) about
+    O_B; the feedforward adds h mu_hat f_d (e_z x v_hat) with the smoothed unit sliding direction
+    v_hat = v_t / sqrt(|v_t|^2 + eps^2) of the measured tangential velocity v_t in B.
+    """
+    h = P.let("htip", sum(c[2] for c in points) / len(points),
+              "Extended law: friction-couple feedforward (tip height h from the contact points), "
+              "tilt-rate damping in full contact, integral of e_n per plane.")
+    speed = sp.sqrt(v_b[0] ** 2 + v_b[1] ** 2 + ext["slide_eps"][0] ** 2)
+    v_hat = P.let("vhat", sp.Matrix([v_b[0] / speed, v_b[1] / speed]))
+    gain = h * ext["mu_hat"][0] * f_d
+    tau_ff = P.let("tauff", sp.Matrix([-gain * v_hat[1], gain * v_hat[0]]))
+    tau_i = P.let("tauI", normal_force_torque(ext["integral_n"], ext["k_In"][0] * sp.ones(len(points), 1),
+                                              directions)[:2, :])
+    return [contact * (tau_ff[i] + tau_i[i]) - full * ext["k_rate"][0] * omega[i] for i in range(2)]
+
+
+def _integral_growth(e_n, directions, commanded, tau_max) -> list:
+    """Anti-windup: 1 where plane i's integral may grow, 0 where its growth pushes a saturated axis further."""
+    grow = []
+    for e, d in zip(e_n, directions):
+        keep = sp.Integer(1)
+        for j in range(2):
+            push = e * d[j]
+            keep *= (1 - indicator(commanded[j] >= tau_max[j]) * indicator(push > 0))
+            keep *= (1 - indicator(commanded[j] <= -tau_max[j]) * indicator(push < 0))
+        grow.append(keep)
+    return grow
+
+
 def spatial_program(n_wheels: int | None) -> Program:
     """Normal-force controller for N wheels, or (``n_wheels=None``) the impedance baseline."""
     normal_force = n_wheels is not None
@@ -82,6 +126,8 @@ def spatial_program(n_wheels: int | None) -> Program:
         k_n = sp.Matrix(sp.symbols(f"k_n1:{n_wheels + 1}", real=True))
         points = [vec(f"c{i + 1}") for i in range(n_wheels)]
         inputs += [("k_n", k_n), ("points", sp.Matrix.vstack(*points))]
+        ext = _extension_inputs(n_wheels)
+        inputs += list(ext.items())
     name = f"normal_force_controller_{n_wheels}" if normal_force else "impedance_controller_spatial"
     P = Program(name, inputs, doc=(
         f"Normal-force controller for {n_wheels} wheels" if normal_force else
@@ -101,18 +147,24 @@ def spatial_program(n_wheels: int | None) -> Program:
     f_d = refs["ref_fz"][0]
     e_f = P.let("ef", push - f_d)
     if normal_force:
-        flags, full, none = contact_flags(fn, delta_F)
-        full = P.let("full", full, "Contact sensing: the normal-force criterion with margin delta_F.")
-        none = P.let("free", none)
+        flags = P.let("cf", hysteresis_flags(fn, delta_F, ext["hysteresis"][0], ext["contact_prev"]),
+                      "Contact sensing: the normal-force criterion with margin delta_F and a hysteresis band "
+                      "(a wheel loads at delta_F + H, unloads below delta_F - H; H = 0 is the paper's test).")
+        full = P.let("full", sp.Mul(*flags))
+        none = P.let("free", sp.Mul(*[1 - c for c in flags]))
         bits = P.let("mask", sum(c * 2**i for i, c in enumerate(flags)))
+        tip = P.let("tip", (1 - full) * (1 - none))
+        k_mode = P.let("knm", sp.Matrix([(1 - tip) * k_n[i] + tip * ext["k_n_rec"][i] for i in range(n_wheels)]),
+                       "Normal-force gain scheduled by mode: k_n,rec in tip-over (recovery), else k_n.")
         e_n = P.let("en", edge_errors(fn), "Normal-force errors per plane and the normal-force torque.")
-        tau_n = P.let("taun", normal_force_torque(e_n, k_n, torque_directions(points)))
+        directions = torque_directions(points)
+        tau_n = P.let("taun", normal_force_torque(e_n, k_mode, directions))
     else:
         # No contact sensing: the axial force loop follows the push schedule (ref_fz > 0).
         full = P.let("full", indicator(f_d > 0), "Axial force control while a push is commanded.")
         none = P.let("free", 1 - full)
         bits = P.let("mask", 0 * full)
-    tip = P.let("tip", (1 - full) * (1 - none))
+        tip = P.let("tip", (1 - full) * (1 - none))
     contact = 1 - none
     pd = [m * a_d[i] - k_p[i] * e_p[i] - k_d[i] * e_d[i] for i in range(3)]
     hold = [-k_d[i] * e_d[i] for i in range(2)]  # recovery: sliding references set to zero
@@ -122,7 +174,8 @@ def spatial_program(n_wheels: int | None) -> Program:
     f = P.let("fn_", sp.Matrix([*f_lat, contact * axial + none * pd[2]]),
               "Hybrid motion/force law per mode (full contact, tip-over, free flight).")
     if normal_force:
-        tau = sp.Matrix([contact * tau_n[i] + none * att[i] for i in range(2)] + [att[2]])
+        tau_x = _extension_torque(P, ext, R.T * v_w, omega, f_d, points, directions, full, contact)
+        tau = sp.Matrix([contact * tau_n[i] + tau_x[i] + none * att[i] for i in range(2)] + [att[2]])
     else:
         tau = sp.Matrix(att)
     tau = P.let("taw", tau)
@@ -137,6 +190,11 @@ def spatial_program(n_wheels: int | None) -> Program:
     if normal_force:
         P.output("e_n", e_n)
         P.output("tau_n", tau_n)
+        commanded = [tau[i] + comp[3 + i] for i in range(2)]
+        grow = _integral_growth(e_n, directions, commanded, tau_max)
+        P.output("integral_n_next", sp.Matrix([contact * (ext["integral_n"][i] + full * grow[i] * dt * e_n[i])
+                                               for i in range(n_wheels)]))
+        P.output("contact_next", sp.Matrix(flags))
     return P
 
 

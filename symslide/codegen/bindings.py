@@ -61,7 +61,7 @@ def _glue() -> str:
             k += f.size
         return "\n".join(lines)
 
-    nm, no = layout.flat_size(MEASUREMENTS), layout.flat_size(OUTPUTS)
+    nm, no, ns = layout.flat_size(MEASUREMENTS), layout.flat_size(OUTPUTS), layout.flat_size(layout.STATE)
     return f"""/* symslide ctypes glue (symslide.codegen.bindings): flat double arrays <-> the structs. */
 #include "symslide_controller.h"
 
@@ -114,13 +114,19 @@ int symslide_bind_step(symslide_controller_t* c, const double* meas, double* out
   symslide_bind_out(&o, out);
   return rc;
 }}
-/* One step per case from the given integral state (the differential test). */
-int symslide_bind_step_many(symslide_controller_t* c, long n, const double* meas, const double* integral,
+/* One step per case from the given state (the differential test): a row of layout.STATE per case. */
+int symslide_bind_step_many(symslide_controller_t* c, long n, const double* meas, const double* state,
                             double* out) {{
   long k;
+  int i;
   for (k = 0; k < n; ++k) {{
     int rc;
-    c->integral = integral[k];
+    const double* s = state + k * {ns};
+    c->integral = s[0];
+    for (i = 0; i < SYMSLIDE_MAX_WHEELS; ++i) {{
+      c->integral_n[i] = s[1 + i];
+      c->contact_prev[i] = s[1 + SYMSLIDE_MAX_WHEELS + i];
+    }}
     rc = symslide_bind_step(c, meas + k * {nm}, out + k * {no});
     if (rc != SYMSLIDE_OK) return rc;
   }}
@@ -239,9 +245,13 @@ class ControllerLibrary:
             raise ValueError(f"generated controller: {self.error(rc)}")
 
     def step_many(self, state: np.ndarray, meas: np.ndarray, integral: np.ndarray) -> np.ndarray:
-        """One step per row of ``meas`` (K, flat measurements), each from ``integral[k]``; (K, flat outputs)."""
+        """One step per row of ``meas`` (K, flat measurements); (K, flat outputs).
+
+        ``integral`` is each case's controller state before the step: (K, flat ``layout.STATE``),
+        or (K,) force integrals (the extended law's states zero).
+        """
         meas = np.ascontiguousarray(meas, dtype=float)
-        integral = np.ascontiguousarray(np.broadcast_to(integral, (len(meas),)), dtype=float)
+        integral = layout.state_rows(integral, len(meas))
         out = np.zeros((len(meas), layout.flat_size(OUTPUTS)))
         rc = self.lib.symslide_bind_step_many(state.ctypes.data, len(meas), meas.ctypes.data, integral.ctypes.data,
                                               out.ctypes.data)

@@ -98,7 +98,8 @@ def _c_double(x: float) -> str:
 
 
 _PER_WHEEL = {"k_n": "SYMSLIDE_MAX_WHEELS", "pressure": "SYMSLIDE_MAX_WHEELS", "e_n": "SYMSLIDE_MAX_WHEELS",
-              "points": "3 * SYMSLIDE_MAX_WHEELS"}
+              "points": "3 * SYMSLIDE_MAX_WHEELS", "k_n_recovery": "SYMSLIDE_MAX_WHEELS",
+              "integral_n": "SYMSLIDE_MAX_WHEELS"}
 
 
 def _member(f: layout.Field) -> str:
@@ -128,14 +129,17 @@ def _arg_expr(name: str, planar: bool) -> str:
         "fn": "m->pressure", "p": "m->position", "quat": "m->quaternion", "v": "m->velocity", "omega": "m->omega",
         "est_fz": "&m->est_wrench[2]", "ref_p": "m->ref_position", "ref_v": "m->ref_velocity",
         "ref_a": "m->ref_acceleration", "ref_quat": "m->ref_quaternion", "ref_fz": "&m->ref_force",
-        "integral": "&integral", "k_p": "p->k_p", "k_d": "p->k_d", "k_R": "p->k_R", "k_w": "p->k_w",
+        "integral": "&s->integral", "k_p": "p->k_p", "k_d": "p->k_d", "k_R": "p->k_R", "k_w": "p->k_w",
         "k_force": "k_force", "tau_max": "p->tau_max", "delta_F": "&p->delta_F", "dt": "&p->dt", "m": "&p->mass",
         "J": "p->inertia", "g": "&p->gravity", "k_n": "p->k_n", "points": "p->points",
+        "integral_n": "s->integral_n", "contact_prev": "s->contact_prev", "k_n_rec": "p->k_n_recovery",
+        "k_rate": "&p->k_rate", "k_In": "&p->k_In", "mu_hat": "&p->mu_hat", "slide_eps": "&p->slide_speed_eps",
+        "hysteresis": "&p->hysteresis",
     }
     planar_map = {
         "fn": "m->pressure", "pose": "pose", "velocity": "velocity", "est_fz": "&m->est_wrench[2]",
         "ref_pose": "ref_pose", "ref_v": "ref_v", "ref_a": "ref_a", "ref_fz": "&m->ref_force",
-        "integral": "&integral", "gains": "gains", "k_n": "&p->k_n[0]", "tau_max": "&p->tau_max[1]",
+        "integral": "&s->integral", "gains": "gains", "k_n": "&p->k_n[0]", "tau_max": "&p->tau_max[1]",
         "delta_F": "&p->delta_F", "dt": "&p->dt", "m": "&p->mass", "J": "&p->inertia[1]", "g": "&p->gravity",
     }
     table = planar_map if planar else spatial
@@ -166,7 +170,7 @@ def _law(n: int, fn: ca.Function) -> str:
     lines = [f"/* {fn.name()}: {n} wheels{' (planar model)' if planar else ''}; "
              f"{fn.n_instructions()} casadi instructions */",
              f"static int symslide_law_{tag}(const symslide_params_t* p, const symslide_measurements_t* m, "
-             "double integral, symslide_law_out_t* r) {",
+             "const symslide_controller_t* s, symslide_law_out_t* r) {",
              f"  const double* arg[{max(1, fn.sz_arg())}];",
              f"  double* res[{max(1, fn.sz_res())}];",
              f"  int iw[{max(1, fn.sz_iw())}];",
@@ -211,6 +215,12 @@ def _law(n: int, fn: ca.Function) -> str:
         lines.append("  r->mask = o_mask[0];")
     lines.append("  r->integral_next = o_integral_next[0];")
     lines.append(f"  for (i = 0; i < {planes}; ++i) r->e_n[i] = o_e_n[i];")
+    if "integral_n_next" in outs:  # the extended law's states (the spatial model)
+        for key in ("integral_n_next", "contact_next"):
+            if outs[key] != planes:
+                raise CodegenError(f"{fn.name()}: expected output {key!r} of {planes} values, got {outs[key]}")
+        lines.append(f"  for (i = 0; i < {planes}; ++i) r->integral_n_next[i] = o_integral_n_next[i];")
+        lines.append(f"  for (i = 0; i < {planes}; ++i) r->contact_next[i] = o_contact_next[i];")
     lines.append("  return 0;")
     lines.append("}")
     return "\n".join(lines) + "\n"
@@ -330,7 +340,7 @@ def render(wheels=SUPPORTED_WHEELS) -> dict[str, str]:
     checks, strings = _checks()
     protos = "".join(f"int {fn.name()}(const double** arg, double** res, int* iw, double* w, int mem);\n"
                      for fn in fns)
-    dispatch = "".join(f"    case {n}: rc = symslide_law_{'planar' if n == 2 else n}(p, use, ctrl->integral, &r); "
+    dispatch = "".join(f"    case {n}: rc = symslide_law_{'planar' if n == 2 else n}(p, use, ctrl, &r); "
                        "break;\n" for n in wheels)
     header = _fill("symslide_controller.h.in", {
         "STAMP": stamp, "SOURCE_HASH": digest, "MAX_WHEELS": str(MAX_WHEELS),

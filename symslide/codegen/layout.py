@@ -9,9 +9,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MAX_WHEELS", "SUPPORTED_WHEELS", "Field", "PARAMS", "MEASUREMENTS", "OUTPUTS", "FAULTS",
+__all__ = ["MAX_WHEELS", "SUPPORTED_WHEELS", "Field", "PARAMS", "MEASUREMENTS", "OUTPUTS", "STATE", "FAULTS",
            "MODES", "flat_size", "offsets", "default_params", "params_from", "pack_params",
-           "pack_measurements", "unpack_params"]
+           "pack_measurements", "unpack_params", "state_rows"]
 
 #: Largest wheel count the derived model covers (``derivations/control.py``: 3 to 6 wheels).
 MAX_WHEELS = 6
@@ -79,6 +79,15 @@ PARAMS: tuple[Field, ...] = (
     Field("wrench_max", 1, "N, N m", "plausible |est_wrench| per component", rule="positive"),
     Field("pressure_max", 1, "N", "plausible |pressure| per wheel", rule="positive"),
     Field("force_ref_max", 1, "N", "plausible |ref_force|", rule="positive"),
+    # The extended law (issue 16); zero (k_n_recovery = k_n) is the paper's law.
+    Field("k_n_recovery", MAX_WHEELS, "N m/N", "normal-force gain per plane in tip-over (recovery) mode",
+          rule="planes"),
+    Field("k_rate", 1, "N m s/rad", "tilt-rate damping in full contact: tau_xy -= k_rate omega_xy", rule="nonneg"),
+    Field("k_In", 1, "N m/(N s)", "integral gain on e_n per plane (anti-windup at tau_max)", rule="nonneg"),
+    Field("mu_hat", 1, "-", "friction of the feedforward h mu_hat f_d (e_z x v_hat); 0: none", rule="nonneg"),
+    Field("slide_speed_eps", 1, "m/s", "smoothing of v_hat = v_t / sqrt(|v_t|^2 + eps^2)", rule="positive"),
+    Field("hysteresis", 1, "N", "band around delta_F: load at delta_F + band, unload below delta_F - band",
+          rule="nonneg"),
 )
 
 MEASUREMENTS: tuple[Field, ...] = (
@@ -108,6 +117,14 @@ OUTPUTS: tuple[Field, ...] = (
           "int"),
     Field("e_n", MAX_WHEELS, "N", "normal-force error per plane (planar: [0] = f_n1 - f_n2)"),
     Field("integral", 1, "N s", "the force integral after this step (reset in free flight)"),
+    Field("integral_n", MAX_WHEELS, "N s", "the e_n integral per plane after this step (spatial model only)"),
+)
+
+#: The controller's state, flat, as the differential test sets it per case.
+STATE: tuple[Field, ...] = (
+    Field("integral", 1, "N s", "the axial force integral"),
+    Field("integral_n", MAX_WHEELS, "N s", "the integral of e_n per plane (spatial model)"),
+    Field("contact_prev", MAX_WHEELS, "-", "the previous step's contact flags (1 loaded), for the hysteresis"),
 )
 
 #: Fault bits of ``symslide_output_t.fault``.
@@ -184,7 +201,11 @@ def params_from(geometry, vehicle=None, gains=None, rate_hz: float = 100.0, **li
     k_n[:planes] = gains.per_plane(planes)
     points = np.zeros(3 * MAX_WHEELS)
     points[:3 * n] = np.asarray(geometry.contact_points, dtype=float).ravel()
-    values = dict(n_wheels=float(n), k_p=gains.k_p, k_d=gains.k_d, k_R=gains.k_R, k_w=gains.k_w, k_f=gains.k_f,
+    k_rec = np.zeros(MAX_WHEELS)
+    k_rec[:planes] = gains.recovery_per_plane(planes)
+    values = dict(n_wheels=float(n), k_n_recovery=k_rec, k_rate=gains.k_rate, k_In=gains.k_In, mu_hat=gains.mu_hat,
+                  slide_speed_eps=gains.slide_speed_eps, hysteresis=gains.hysteresis, k_p=gains.k_p,
+                  k_d=gains.k_d, k_R=gains.k_R, k_w=gains.k_w, k_f=gains.k_f,
                   k_I=gains.k_I, k_n=k_n, tau_max=gains.torque_limit(), delta_F=gains.delta_F, dt=1.0 / rate_hz,
                   mass=vehicle.mass, gravity=vehicle.gravity, inertia=vehicle.inertia_entries, points=points,
                   **{**_LIMITS, **limits})
@@ -221,3 +242,14 @@ def pack_measurements(meas, out: np.ndarray | None = None) -> np.ndarray:
         flat[k + value.size:k + f.size] = 0.0
         k += f.size
     return flat
+
+
+def state_rows(state, count: int) -> np.ndarray:
+    """Return (count, flat STATE) controller states: rows as given, or a force integral per case (the rest zero)."""
+    state = np.asarray(state, dtype=float)
+    size = flat_size(STATE)
+    if state.ndim == 2 and state.shape[1] == size:
+        return np.ascontiguousarray(np.broadcast_to(state, (count, size)))
+    out = np.zeros((count, size))
+    out[:, 0] = np.broadcast_to(state.reshape(-1), (count,))
+    return out

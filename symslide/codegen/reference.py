@@ -56,8 +56,8 @@ def _atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.array([math.atan2(a, b) for a, b in zip(y.tolist(), x.tolist())])
 
 
-def _arguments(fn: ca.Function, params: dict, m: np.ndarray, integral: np.ndarray, n: int) -> list[np.ndarray]:
-    sl = layout.offsets(MEASUREMENTS)
+def _arguments(fn: ca.Function, params: dict, m: np.ndarray, state: np.ndarray, n: int) -> list[np.ndarray]:
+    sl, st = layout.offsets(MEASUREMENTS), layout.offsets(layout.STATE)
     g = {k: np.asarray(v, dtype=float) for k, v in params.items()}
     K = len(m)
 
@@ -85,8 +85,11 @@ def _arguments(fn: ca.Function, params: dict, m: np.ndarray, integral: np.ndarra
             "ref_a": col("ref_acceleration"), "ref_quat": col("ref_quaternion"), "k_p": g["k_p"], "k_d": g["k_d"],
             "k_R": g["k_R"], "k_w": g["k_w"], "k_force": [g["k_f"][0], g["k_I"][0]], "tau_max": g["tau_max"],
             "J": g["inertia"], "k_n": g["k_n"][:n], "points": g["points"][:3 * n],
+            "integral_n": state[:, st["integral_n"]][:, :n], "contact_prev": state[:, st["contact_prev"]][:, :n],
+            "k_n_rec": g["k_n_recovery"][:n], "k_rate": g["k_rate"], "k_In": g["k_In"], "mu_hat": g["mu_hat"],
+            "slide_eps": g["slide_speed_eps"], "hysteresis": g["hysteresis"],
         }
-    table.update({"est_fz": col("est_wrench")[:, 2:3], "ref_fz": col("ref_force"), "integral": integral[:, None],
+    table.update({"est_fz": col("est_wrench")[:, 2:3], "ref_fz": col("ref_force"), "integral": state[:, :1],
                   "delta_F": g["delta_F"], "dt": g["dt"], "m": g["mass"], "g": g["gravity"]})
     args = []
     for i in range(fn.n_in()):
@@ -105,15 +108,15 @@ def reference_step_many(params: dict, meas: np.ndarray, integral: np.ndarray) ->
         Parameter fields (:func:`symslide.codegen.layout.params_from`).
     meas : (K, flat measurements) ndarray
         Raw measurements, possibly non-finite or huge.
-    integral : (K,) ndarray
-        The force integral before each case's step.
+    integral : (K,) or (K, flat layout.STATE) ndarray
+        The controller state before each case's step (a force integral alone: the rest zero).
     """
     n = int(params["n_wheels"][0])
     fn = generator.generated_function(n)
     m, fault = sanitize(params, meas)
     K = len(m)
-    integral = np.ascontiguousarray(np.broadcast_to(np.asarray(integral, dtype=float), (K,)))
-    res = fn.map(K).call([ca.DM(a) for a in _arguments(fn, params, m, integral, n)])
+    state = layout.state_rows(integral, K)
+    res = fn.map(K).call([ca.DM(a) for a in _arguments(fn, params, m, state, n)])
     outs = {fn.name_out(i): np.asarray(res[i]).T.reshape(K, -1) for i in range(fn.n_out())}
     planar = n == 2
     w = outs["wrench"]
@@ -138,6 +141,12 @@ def reference_step_many(params: dict, meas: np.ndarray, integral: np.ndarray) ->
     bad = ~np.isfinite(nxt)
     nxt[bad] = 0.0
     fault[bad] |= _NONFINITE_OUT
+    integral_n = np.zeros((K, MAX_WHEELS))
+    if "integral_n_next" in outs:
+        integral_n[:, :planes] = outs["integral_n_next"][:, :planes]
+        bad = ~np.isfinite(integral_n)
+        integral_n[bad] = 0.0
+        fault[bad.any(axis=1)] |= _NONFINITE_OUT
 
     def to_int(x, lo, hi):
         ok = (x >= lo) & (x <= hi)
@@ -153,7 +162,7 @@ def reference_step_many(params: dict, meas: np.ndarray, integral: np.ndarray) ->
         mode = to_int(outs["mode"][:, 0], 0, 2)
         mask = to_int(outs["mask"][:, 0], 0, 2 ** n - 1)
     values = {"wrench": w, "mode": mode, "contact_mask": mask, "fault": fault, "beta": beta, "e_n": e_n,
-              "integral": nxt}
+              "integral": nxt, "integral_n": integral_n}
     return np.column_stack([np.asarray(values[f.name], dtype=float).reshape(K, f.size) for f in OUTPUTS])
 
 
@@ -173,26 +182,36 @@ def python_controller_step(controller, params: dict, meas: np.ndarray, integral:
 
     Each case is first clamped to the plausibility limits (the one rule the Python block does
     not have; non-finite values pass through to its own sanitizing), then stepped from
-    ``integral[k]``; the force is saturated at ``force_max``. Returns (K, flat outputs).
+    ``integral[k]`` (a force integral, or a row of ``layout.STATE``); the force is saturated at
+    ``force_max``. Returns (K, flat outputs).
     """
     n = int(params["n_wheels"][0])
     rows = []
     sl = layout.offsets(MEASUREMENTS)
     fmax = float(params["force_max"][0])
-    for k, row in enumerate(np.atleast_2d(meas)):
+    meas = np.atleast_2d(meas)
+    state, st = layout.state_rows(integral, len(meas)), layout.offsets(layout.STATE)
+    for k, row in enumerate(meas):
         row = np.array(row, dtype=float)
         finite = np.isfinite(row)
         clamped, range_fault = sanitize(params, np.where(finite, row, 0.0))
         clamped = np.where(finite, clamped[0], row)
         clamped[sl["pressure"].start + n:sl["pressure"].stop] = 0.0
-        controller.integral = float(integral[k])
+        controller.integral = float(state[k, 0])
+        if n > 2:
+            controller.integral_n = state[k, st["integral_n"]][:n].copy()
+            controller.contact_prev = state[k, st["contact_prev"]][:n].copy()
         out = controller(measurements_from_flat(clamped, n))
         w = np.asarray(out.wrench, dtype=float).copy()
         w[:3] = np.where(w[:3] > fmax, fmax, np.where(w[:3] < -fmax, -fmax, w[:3]))
         e_n = np.zeros(MAX_WHEELS)
         e_n[:len(out.info["e_n"])] = out.info["e_n"]
         fault = (_NONFINITE_IN if out.fault else 0) | int(range_fault[0] & _RANGE_IN)
+        integral_n = np.zeros(MAX_WHEELS)
+        if n > 2:
+            integral_n[:n] = controller.integral_n
         values = {"wrench": w, "mode": out.mode, "contact_mask": out.contact_mask, "fault": fault,
-                  "beta": out.info.get("beta", 0), "e_n": e_n, "integral": controller.integral}
+                  "beta": out.info.get("beta", 0), "e_n": e_n, "integral": controller.integral,
+                  "integral_n": integral_n}
         rows.append(np.concatenate([np.asarray(values[f.name], dtype=float).reshape(f.size) for f in OUTPUTS]))
     return np.array(rows)

@@ -27,13 +27,22 @@ _STATE_COLUMNS = ("pos_x", "pos_y", "pos_z", "quat_w", "quat_x", "quat_y", "quat
 
 
 def param_sets(n_wheels: int, rng: np.random.Generator) -> list[tuple[str, dict]]:
-    """Parameter sets of the differential test: defaults, random gains and margins, tight saturation."""
+    """Parameter sets of the differential test: defaults, random gains and margins, tight saturation.
+
+    The random set (3 wheels and more) also turns on every term of the extended law with random gains.
+    """
     base = layout.default_params(n_wheels)
     rand = {k: v.copy() for k, v in base.items()}
     for key in ("k_p", "k_d", "k_R", "k_w"):
         rand[key] = rng.uniform(0.0, 40.0, 3)
     rand["k_f"], rand["k_I"] = rng.uniform(0, 2, 1), rng.uniform(0, 5, 1)
     rand["k_n"] = rng.uniform(0.0, 3.0, layout.MAX_WHEELS)
+    if n_wheels > 2:  # the extended law (issue 16), every new term on; the planar law has none yet
+        rand.update(k_n_recovery=rng.uniform(0.0, 3.0, layout.MAX_WHEELS), k_rate=rng.uniform(0.1, 3.0, 1),
+                    k_In=rng.uniform(0.1, 5.0, 1), mu_hat=rng.uniform(0.02, 0.3, 1),
+                    slide_speed_eps=rng.uniform(0.005, 0.1, 1), hysteresis=rng.uniform(0.1, 1.0, 1))
+    else:
+        rand["k_n_recovery"] = rand["k_n"].copy()
     rand["tau_max"] = rng.uniform(0.2, 10.0, 3)
     rand["delta_F"] = rng.uniform(0.0, 3.0, 1)
     rand["dt"] = 1.0 / rng.uniform(20.0, 1000.0, 1)  # as the Python block computes it from its rate
@@ -44,7 +53,9 @@ def param_sets(n_wheels: int, rng: np.random.Generator) -> list[tuple[str, dict]
 
 
 def adversarial_cases(params: dict, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """(measurements (count, flat), integral (count,)): random and adversarial families, mixed.
+    """(measurements (count, flat), state (count, flat ``layout.STATE``)): random and adversarial families, mixed.
+
+    The state: a random force integral and e_n integrals, random previous contact flags.
 
     Families: nominal flight and contact; pressures on the contact margin (delta_F and its
     neighbouring doubles, 0); large pressure differences that drive the torque into
@@ -75,7 +86,11 @@ def adversarial_cases(params: dict, count: int, rng: np.random.Generator) -> tup
     M[:, sl["ref_velocity"]] = rng.normal(size=(count, 3)) * 0.5
     M[:, sl["ref_acceleration"]] = rng.normal(size=(count, 3)) * 0.5
     M[:, sl["ref_force"]] = np.where(rng.random((count, 1)) < 0.2, 0.0, rng.uniform(0.0, 20.0, (count, 1)))
-    integral = rng.normal(size=count) * 3.0
+    integral = np.zeros((count, layout.flat_size(layout.STATE)))
+    st = layout.offsets(layout.STATE)
+    integral[:, 0] = rng.normal(size=count) * 3.0
+    integral[:, st["integral_n"]] = rng.normal(size=(count, layout.MAX_WHEELS)) * 0.5
+    integral[:, st["contact_prev"]] = rng.integers(0, 2, (count, layout.MAX_WHEELS))
 
     family = rng.integers(0, 6, count)
     pstart = sl["pressure"].start
@@ -118,7 +133,7 @@ def adversarial_cases(params: dict, count: int, rng: np.random.Generator) -> tup
 def compare_outputs(a: np.ndarray, b: np.ndarray) -> dict:
     """Max abs difference of the real outputs where both are finite, and discrete mismatches."""
     sl = layout.offsets(OUTPUTS)
-    real = [sl["wrench"], sl["e_n"], sl["integral"]]
+    real = [sl["wrench"], sl["e_n"], sl["integral"], sl["integral_n"]]
     x, y = np.concatenate([a[:, s] for s in real], axis=1), np.concatenate([b[:, s] for s in real], axis=1)
     both = np.isfinite(x) & np.isfinite(y)
     err = float(np.max(np.abs(x[both] - y[both]), initial=0.0))
@@ -162,10 +177,13 @@ def differential(cases_per_set: int = 8000, python_cases_per_set: int = 300, see
             # The closed loop's own Python block, on a subset (it steps one case at a time).
             geometry = layout._default_geometry(n)
             g = params
+            planes = 1 if n == 2 else n
             gains = Gains(k_p=tuple(g["k_p"]), k_d=tuple(g["k_d"]), k_R=tuple(g["k_R"]), k_w=tuple(g["k_w"]),
                           k_f=float(g["k_f"][0]), k_I=float(g["k_I"][0]),
-                          k_n=tuple(g["k_n"][:1 if n == 2 else n]), tau_max=tuple(g["tau_max"]),
-                          delta_F=float(g["delta_F"][0]))
+                          k_n=tuple(g["k_n"][:planes]), tau_max=tuple(g["tau_max"]),
+                          delta_F=float(g["delta_F"][0]), k_n_recovery=tuple(g["k_n_recovery"][:planes]),
+                          k_rate=float(g["k_rate"][0]), k_In=float(g["k_In"][0]), mu_hat=float(g["mu_hat"][0]),
+                          slide_speed_eps=float(g["slide_speed_eps"][0]), hysteresis=float(g["hysteresis"][0]))
             py = NormalForceController(geometry, gains=gains, rate_hz=1.0 / float(g["dt"][0]))
             k = min(python_cases_per_set, cases_per_set)
             py_out = python_controller_step(py, params, meas[:k], integral[:k])

@@ -16,7 +16,11 @@ class Gains:
 
     Motion, force and attitude gains follow the baseline impedance controller of the paper's
     platform (the virtual experiment's metadata); k_n = 0.5, tau_max = 5 N m and delta_F = 1 N
-    are the paper's.
+    are the paper's. The extended law's terms (issue 16) default to the paper's law:
+    ``k_n_recovery`` (k_n in tip-over; None: k_n), ``k_rate`` (tilt-rate damping in full contact,
+    N m s/rad), ``k_In`` (integral of e_n per plane, anti-windup at tau_max, 1/s), ``mu_hat``
+    (friction-couple feedforward h mu_hat f_d (e_z x v_hat)), ``slide_speed_eps`` (m/s, the smoothing
+    of v_hat = v_t / sqrt(|v_t|^2 + eps^2)) and ``hysteresis`` (N, the band around delta_F).
     """
 
     k_p: tuple = (20.0, 20.0, 30.0)
@@ -28,9 +32,17 @@ class Gains:
     k_n: float | tuple = 0.5
     tau_max: float | tuple = 5.0
     delta_F: float = 1.0
+    k_n_recovery: float | tuple | None = None
+    k_rate: float = 0.0
+    k_In: float = 0.0
+    mu_hat: float = 0.0
+    slide_speed_eps: float = 0.02
+    hysteresis: float = 0.0
 
     def __post_init__(self):
         for f in fields(self):
+            if getattr(self, f.name) is None:  # k_n_recovery: the same as k_n
+                continue
             v = np.atleast_1d(np.asarray(getattr(self, f.name), dtype=float))
             if not np.all(np.isfinite(v)):
                 raise ValueError(f"controller.{f.name}: must be finite, got {getattr(self, f.name)!r}")
@@ -40,6 +52,8 @@ class Gains:
                 raise ValueError(f"controller.{f.name}: three values (x, y, z), got {getattr(self, f.name)!r}")
         if np.any(np.atleast_1d(self.tau_max) <= 0):
             raise ValueError(f"controller.tau_max: must be > 0, got {self.tau_max!r}")
+        if not self.slide_speed_eps > 0:
+            raise ValueError(f"controller.slide_speed_eps: must be > 0 (m/s), got {self.slide_speed_eps!r}")
 
     def per_plane(self, n_planes: int) -> np.ndarray:
         """Return k_n for each of ``n_planes`` planes (one gain broadcast, or one per plane).
@@ -49,12 +63,25 @@ class Gains:
         ValueError
             When k_n has another number of gains.
         """
-        k = np.atleast_1d(np.asarray(self.k_n, dtype=float))
-        if k.size == 1:
-            return np.full(n_planes, k[0])
-        if k.size != n_planes:
-            raise ValueError(f"controller.k_n: {k.size} gains for {n_planes} planes")
-        return k
+        return _broadcast("k_n", self.k_n, n_planes)
+
+    def extended(self) -> bool:
+        """Return True when some term of the extended law (issue 16) differs from the paper's law."""
+        rec = self.k_n_recovery is not None and not np.array_equal(np.atleast_1d(self.k_n_recovery),
+                                                                   np.atleast_1d(self.k_n))
+        return rec or any(getattr(self, k) != 0.0 for k in ("k_rate", "k_In", "mu_hat", "hysteresis"))
+
+    def recovery_per_plane(self, n_planes: int) -> np.ndarray:
+        """Return the tip-over (recovery) k_n per plane: ``k_n_recovery``, or k_n where it is None.
+
+        Raises
+        ------
+        ValueError
+            When k_n_recovery has another number of gains.
+        """
+        if self.k_n_recovery is None:
+            return self.per_plane(n_planes)
+        return _broadcast("k_n_recovery", self.k_n_recovery, n_planes)
 
     def torque_limit(self) -> np.ndarray:
         """Return the torque saturation (3,) per body axis, N m."""
@@ -78,4 +105,13 @@ class Gains:
 
     def to_dict(self) -> dict:
         """Return the gains as a plain mapping (tuples as lists), the inverse of :meth:`from_dict`."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items() if v is not None}
+
+
+def _broadcast(name: str, value, n_planes: int) -> np.ndarray:
+    k = np.atleast_1d(np.asarray(value, dtype=float))
+    if k.size == 1:
+        return np.full(n_planes, k[0])
+    if k.size != n_planes:
+        raise ValueError(f"controller.{name}: {k.size} gains for {n_planes} planes")
+    return k

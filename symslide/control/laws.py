@@ -40,6 +40,13 @@ class _Derived(Controller):
         self.fn = model.function(name)
         self.reset()
 
+    def reset(self) -> None:
+        """Zero the integrals (force, and e_n per plane) and the previous contact flags."""
+        super().reset()
+        n = self.geometry.n_wheels
+        self.integral_n = np.zeros(n)
+        self.contact_prev = np.zeros(n)
+
     def _function_name(self) -> str:
         """Return the name of the derived Function this controller evaluates."""
         raise NotImplementedError
@@ -72,6 +79,9 @@ class _Derived(Controller):
 
     def _finish(self, out: dict, fault: bool) -> ControlOutput:
         self.integral = float(out["integral_next"])
+        if "integral_n_next" in out:
+            self.integral_n = np.asarray(out["integral_n_next"], dtype=float).ravel()
+            self.contact_prev = np.asarray(out["contact_next"], dtype=float).ravel()
         w = np.asarray(out["wrench"], dtype=float).ravel()
         if self.planar:
             w = np.array([w[0], 0.0, w[1], 0.0, -w[2], 0.0])
@@ -103,12 +113,18 @@ class NormalForceController(_Derived):
     def _law(self, m: Measurements, fault: bool) -> ControlOutput:
         g = self.gains
         if self.planar:
+            if g.extended():
+                raise InputError("controller: the extended law's terms (k_n_recovery, k_rate, k_In, mu_hat, "
+                                 "hysteresis) are derived for the spatial model (3 to 6 wheels), not the planar one")
             args = self._planar_args(m)
             args.update(fn=m.pressure, k_n=g.per_plane(1)[0])
         else:
             args = self._spatial_args(m)
-            args.update(fn=m.pressure, k_n=g.per_plane(self.geometry.n_wheels),
-                        points=self.geometry.contact_points.ravel())
+            n = self.geometry.n_wheels
+            args.update(fn=m.pressure, k_n=g.per_plane(n), points=self.geometry.contact_points.ravel(),
+                        integral_n=self.integral_n, contact_prev=self.contact_prev,
+                        k_n_rec=g.recovery_per_plane(n), k_rate=g.k_rate, k_In=g.k_In, mu_hat=g.mu_hat,
+                        slide_eps=g.slide_speed_eps, hysteresis=g.hysteresis)
         return self._finish(self.fn(**args), fault)
 
 

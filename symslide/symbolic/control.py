@@ -20,6 +20,7 @@ from .frames import norm
 __all__ = [
     "indicator",
     "contact_flags",
+    "hysteresis_flags",
     "edge_errors",
     "torque_directions",
     "normal_force_torque",
@@ -45,6 +46,16 @@ def contact_flags(fn: sp.Matrix, delta_F: sp.Expr) -> tuple[list[sp.Expr], sp.Ex
     full = sp.Mul(*flags)
     none = sp.Mul(*[1 - c for c in flags])
     return flags, full, none
+
+
+def hysteresis_flags(fn: sp.Matrix, delta_F: sp.Expr, band: sp.Expr, previous: sp.Matrix) -> list[sp.Expr]:
+    """Per-wheel contact flags with hysteresis around delta_F.
+
+    A wheel that was unloaded (``previous`` 0) loads at f >= delta_F + band; one that was loaded
+    unloads at f < delta_F - band. With band = 0 this is the paper's test f >= delta_F.
+    """
+    return [p * indicator(f >= delta_F - band) + (1 - p) * indicator(f >= delta_F + band)
+            for f, p in zip(fn, previous)]
 
 
 def edge_errors(fn: sp.Matrix) -> sp.Matrix:

@@ -154,7 +154,7 @@ def impedance_controller_planar(pose, velocity, est_fz, ref_pose, ref_v, ref_a, 
     return wrench, integral_next, beta
 
 
-def normal_force_controller_3(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points):
+def normal_force_controller_3(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points, integral_n, contact_prev, k_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis):
     """Normal-force controller for 3 wheels: wrench (f, tau) in B about O_B for the low-level system, integral state update, mode (0 free flight, 1 tip-over, 2 full contact)."""
     fn = numpy.asarray(fn, dtype=float)
     p = numpy.asarray(p, dtype=float)
@@ -181,7 +181,15 @@ def normal_force_controller_3(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     g = numpy.asarray(g, dtype=float)
     k_n = numpy.asarray(k_n, dtype=float)
     points = numpy.asarray(points, dtype=float)
-    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1])
+    integral_n = numpy.asarray(integral_n, dtype=float)
+    contact_prev = numpy.asarray(contact_prev, dtype=float)
+    k_n_rec = numpy.asarray(k_n_rec, dtype=float)
+    k_rate = numpy.asarray(k_rate, dtype=float)
+    k_In = numpy.asarray(k_In, dtype=float)
+    mu_hat = numpy.asarray(mu_hat, dtype=float)
+    slide_eps = numpy.asarray(slide_eps, dtype=float)
+    hysteresis = numpy.asarray(hysteresis, dtype=float)
+    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], k_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1])
     f_n1 = fn[..., 0]
     f_n2 = fn[..., 1]
     f_n3 = fn[..., 2]
@@ -253,6 +261,20 @@ def normal_force_controller_3(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     c3_x = points[..., 6]
     c3_y = points[..., 7]
     c3_z = points[..., 8]
+    I_n1 = integral_n[..., 0]
+    I_n2 = integral_n[..., 1]
+    I_n3 = integral_n[..., 2]
+    cp1 = contact_prev[..., 0]
+    cp2 = contact_prev[..., 1]
+    cp3 = contact_prev[..., 2]
+    k_nr1 = k_n_rec[..., 0]
+    k_nr2 = k_n_rec[..., 1]
+    k_nr3 = k_n_rec[..., 2]
+    k_rate = k_rate[..., 0]
+    k_In = k_In[..., 0]
+    mu_hat = mu_hat[..., 0]
+    epsilon_v = slide_eps[..., 0]
+    H = hysteresis[..., 0]
     R_00 = -2*q_y**2 - 2*q_z**2 + 1
     R_01 = -2*q_w*q_z + 2*q_x*q_y
     R_02 = 2*q_w*q_y + 2*q_x*q_z
@@ -285,21 +307,34 @@ def normal_force_controller_3(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     eR_z = (1/2)*R_00*Rd_01 - 1/2*R_01*Rd_00 + (1/2)*R_10*Rd_11 - 1/2*R_11*Rd_10 + (1/2)*R_20*Rd_21 - 1/2*R_21*Rd_20
     fest = -w_ez
     ef = -f_d + fest
-    full = numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n3),True], [1,0], default=numpy.nan)
-    free = (1 - numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n3),True], [1,0], default=numpy.nan))
-    mask = numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan) + 2*numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan) + 4*numpy.select([numpy.less_equal(delta_F, f_n3),True], [1,0], default=numpy.nan)
+    cf_x = cp1*numpy.select([numpy.greater_equal(f_n1, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp1)*numpy.select([numpy.greater_equal(f_n1, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_y = cp2*numpy.select([numpy.greater_equal(f_n2, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp2)*numpy.select([numpy.greater_equal(f_n2, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_z = cp3*numpy.select([numpy.greater_equal(f_n3, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp3)*numpy.select([numpy.greater_equal(f_n3, H + delta_F),True], [1,0], default=numpy.nan)
+    full = cf_x*cf_y*cf_z
+    free = (1 - cf_x)*(1 - cf_y)*(1 - cf_z)
+    mask = cf_x + 2*cf_y + 4*cf_z
+    tip = (1 - free)*(1 - full)
+    knm_x = k_n1*(1 - tip) + k_nr1*tip
+    knm_y = k_n2*(1 - tip) + k_nr2*tip
+    knm_z = k_n3*(1 - tip) + k_nr3*tip
     en_x = -f_n1 + f_n2
     en_y = -f_n2 + f_n3
     en_z = f_n1 - f_n3
-    taun_x = en_x*k_n1*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_y*k_n2*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_z*k_n3*(-c1_y + c3_y)/numpy.sqrt((c1_x - c3_x)**2 + (c1_y - c3_y)**2)
-    taun_y = en_x*k_n1*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_y*k_n2*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_z*k_n3*(c1_x - c3_x)/numpy.sqrt((c1_x - c3_x)**2 + (c1_y - c3_y)**2)
+    taun_x = en_x*knm_x*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_y*knm_y*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_z*knm_z*(-c1_y + c3_y)/numpy.sqrt((c1_x - c3_x)**2 + (c1_y - c3_y)**2)
+    taun_y = en_x*knm_x*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_y*knm_y*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_z*knm_z*(c1_x - c3_x)/numpy.sqrt((c1_x - c3_x)**2 + (c1_y - c3_y)**2)
     taun_z = 0
-    tip = (1 - free)*(1 - full)
     fn__x = -ed_x*k_d_x*tip + free*(adB_x*m - ed_x*k_d_x - ep_x*k_p_x) + full*(adB_x*m - ed_x*k_d_x - ep_x*k_p_x)
     fn__y = -ed_y*k_d_y*tip + free*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y) + full*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y)
     fn__z = free*(adB_z*m - ed_z*k_d_z - ep_z*k_p_z) + (1 - free)*(-I_f*k_I - ef*k_f + f_d)
-    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) + taun_x*(1 - free)
-    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) + taun_y*(1 - free)
+    htip = (1/3)*c1_z + (1/3)*c2_z + (1/3)*c3_z
+    vhat_0 = (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
+    vhat_1 = (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
+    tauff_0 = -f_d*htip*mu_hat*vhat_1
+    tauff_1 = f_d*htip*mu_hat*vhat_0
+    tauI_0 = I_n1*k_In*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + I_n2*k_In*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + I_n3*k_In*(-c1_y + c3_y)/numpy.sqrt((c1_x - c3_x)**2 + (c1_y - c3_y)**2)
+    tauI_1 = I_n1*k_In*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + I_n2*k_In*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + I_n3*k_In*(c1_x - c3_x)/numpy.sqrt((c1_x - c3_x)**2 + (c1_y - c3_y)**2)
+    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) - full*k_rate*w_x + taun_x*(1 - free) + (1 - free)*(tauI_0 + tauff_0)
+    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) - full*k_rate*w_y + taun_y*(1 - free) + (1 - free)*(tauI_1 + tauff_1)
     taw_z = -eR_z*k_R_z - k_w_z*w_z
     nuB_0 = R_00*v_w_x + R_10*v_w_y + R_20*v_w_z
     nuB_1 = R_01*v_w_x + R_11*v_w_y + R_21*v_w_z
@@ -325,10 +360,12 @@ def normal_force_controller_3(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     mask = numpy.array(numpy.broadcast_to(mask, _shape), dtype=float)
     e_n = numpy.stack([numpy.broadcast_to(en_x, _shape), numpy.broadcast_to(en_y, _shape), numpy.broadcast_to(en_z, _shape)], axis=-1)
     tau_n = numpy.stack([numpy.broadcast_to(taun_x, _shape), numpy.broadcast_to(taun_y, _shape), numpy.broadcast_to(taun_z, _shape)], axis=-1)
-    return wrench, integral_next, mode, mask, e_n, tau_n
+    integral_n_next = numpy.stack([numpy.broadcast_to((1 - free)*(I_n1 + dt*en_x*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_x*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_x*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_x*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_x*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape), numpy.broadcast_to((1 - free)*(I_n2 + dt*en_y*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_y*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_y*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_y*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_y*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape), numpy.broadcast_to((1 - free)*(I_n3 + dt*en_z*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_z*(-c1_y + c3_y)/numpy.sqrt((c1_x - c3_x)**2 + (c1_y - c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_z*(-c1_y + c3_y)/numpy.sqrt((c1_x - c3_x)**2 + (c1_y - c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_z*(c1_x - c3_x)/numpy.sqrt((c1_x - c3_x)**2 + (c1_y - c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_z*(c1_x - c3_x)/numpy.sqrt((c1_x - c3_x)**2 + (c1_y - c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape)], axis=-1)
+    contact_next = numpy.stack([numpy.broadcast_to(cf_x, _shape), numpy.broadcast_to(cf_y, _shape), numpy.broadcast_to(cf_z, _shape)], axis=-1)
+    return wrench, integral_next, mode, mask, e_n, tau_n, integral_n_next, contact_next
 
 
-def normal_force_controller_4(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points):
+def normal_force_controller_4(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points, integral_n, contact_prev, k_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis):
     """Normal-force controller for 4 wheels: wrench (f, tau) in B about O_B for the low-level system, integral state update, mode (0 free flight, 1 tip-over, 2 full contact)."""
     fn = numpy.asarray(fn, dtype=float)
     p = numpy.asarray(p, dtype=float)
@@ -355,7 +392,15 @@ def normal_force_controller_4(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     g = numpy.asarray(g, dtype=float)
     k_n = numpy.asarray(k_n, dtype=float)
     points = numpy.asarray(points, dtype=float)
-    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1])
+    integral_n = numpy.asarray(integral_n, dtype=float)
+    contact_prev = numpy.asarray(contact_prev, dtype=float)
+    k_n_rec = numpy.asarray(k_n_rec, dtype=float)
+    k_rate = numpy.asarray(k_rate, dtype=float)
+    k_In = numpy.asarray(k_In, dtype=float)
+    mu_hat = numpy.asarray(mu_hat, dtype=float)
+    slide_eps = numpy.asarray(slide_eps, dtype=float)
+    hysteresis = numpy.asarray(hysteresis, dtype=float)
+    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], k_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1])
     f_n1 = fn[..., 0]
     f_n2 = fn[..., 1]
     f_n3 = fn[..., 2]
@@ -432,6 +477,23 @@ def normal_force_controller_4(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     c4_x = points[..., 9]
     c4_y = points[..., 10]
     c4_z = points[..., 11]
+    I_n1 = integral_n[..., 0]
+    I_n2 = integral_n[..., 1]
+    I_n3 = integral_n[..., 2]
+    I_n4 = integral_n[..., 3]
+    cp1 = contact_prev[..., 0]
+    cp2 = contact_prev[..., 1]
+    cp3 = contact_prev[..., 2]
+    cp4 = contact_prev[..., 3]
+    k_nr1 = k_n_rec[..., 0]
+    k_nr2 = k_n_rec[..., 1]
+    k_nr3 = k_n_rec[..., 2]
+    k_nr4 = k_n_rec[..., 3]
+    k_rate = k_rate[..., 0]
+    k_In = k_In[..., 0]
+    mu_hat = mu_hat[..., 0]
+    epsilon_v = slide_eps[..., 0]
+    H = hysteresis[..., 0]
     R_00 = -2*q_y**2 - 2*q_z**2 + 1
     R_01 = -2*q_w*q_z + 2*q_x*q_y
     R_02 = 2*q_w*q_y + 2*q_x*q_z
@@ -464,22 +526,37 @@ def normal_force_controller_4(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     eR_z = (1/2)*R_00*Rd_01 - 1/2*R_01*Rd_00 + (1/2)*R_10*Rd_11 - 1/2*R_11*Rd_10 + (1/2)*R_20*Rd_21 - 1/2*R_21*Rd_20
     fest = -w_ez
     ef = -f_d + fest
-    full = numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n3),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n4),True], [1,0], default=numpy.nan)
-    free = (1 - numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n3),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n4),True], [1,0], default=numpy.nan))
-    mask = numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan) + 2*numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan) + 4*numpy.select([numpy.less_equal(delta_F, f_n3),True], [1,0], default=numpy.nan) + 8*numpy.select([numpy.less_equal(delta_F, f_n4),True], [1,0], default=numpy.nan)
+    cf_0 = cp1*numpy.select([numpy.greater_equal(f_n1, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp1)*numpy.select([numpy.greater_equal(f_n1, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_1 = cp2*numpy.select([numpy.greater_equal(f_n2, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp2)*numpy.select([numpy.greater_equal(f_n2, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_2 = cp3*numpy.select([numpy.greater_equal(f_n3, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp3)*numpy.select([numpy.greater_equal(f_n3, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_3 = cp4*numpy.select([numpy.greater_equal(f_n4, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp4)*numpy.select([numpy.greater_equal(f_n4, H + delta_F),True], [1,0], default=numpy.nan)
+    full = cf_0*cf_1*cf_2*cf_3
+    free = (1 - cf_0)*(1 - cf_1)*(1 - cf_2)*(1 - cf_3)
+    mask = cf_0 + 2*cf_1 + 4*cf_2 + 8*cf_3
+    tip = (1 - free)*(1 - full)
+    knm_0 = k_n1*(1 - tip) + k_nr1*tip
+    knm_1 = k_n2*(1 - tip) + k_nr2*tip
+    knm_2 = k_n3*(1 - tip) + k_nr3*tip
+    knm_3 = k_n4*(1 - tip) + k_nr4*tip
     en_0 = -f_n1 + f_n2
     en_1 = -f_n2 + f_n3
     en_2 = -f_n3 + f_n4
     en_3 = f_n1 - f_n4
-    taun_x = en_0*k_n1*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_1*k_n2*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_2*k_n3*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + en_3*k_n4*(-c1_y + c4_y)/numpy.sqrt((c1_x - c4_x)**2 + (c1_y - c4_y)**2)
-    taun_y = en_0*k_n1*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_1*k_n2*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_2*k_n3*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + en_3*k_n4*(c1_x - c4_x)/numpy.sqrt((c1_x - c4_x)**2 + (c1_y - c4_y)**2)
+    taun_x = en_0*knm_0*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_1*knm_1*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_2*knm_2*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + en_3*knm_3*(-c1_y + c4_y)/numpy.sqrt((c1_x - c4_x)**2 + (c1_y - c4_y)**2)
+    taun_y = en_0*knm_0*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_1*knm_1*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_2*knm_2*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + en_3*knm_3*(c1_x - c4_x)/numpy.sqrt((c1_x - c4_x)**2 + (c1_y - c4_y)**2)
     taun_z = 0
-    tip = (1 - free)*(1 - full)
     fn__x = -ed_x*k_d_x*tip + free*(adB_x*m - ed_x*k_d_x - ep_x*k_p_x) + full*(adB_x*m - ed_x*k_d_x - ep_x*k_p_x)
     fn__y = -ed_y*k_d_y*tip + free*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y) + full*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y)
     fn__z = free*(adB_z*m - ed_z*k_d_z - ep_z*k_p_z) + (1 - free)*(-I_f*k_I - ef*k_f + f_d)
-    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) + taun_x*(1 - free)
-    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) + taun_y*(1 - free)
+    htip = (1/4)*c1_z + (1/4)*c2_z + (1/4)*c3_z + (1/4)*c4_z
+    vhat_0 = (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
+    vhat_1 = (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
+    tauff_0 = -f_d*htip*mu_hat*vhat_1
+    tauff_1 = f_d*htip*mu_hat*vhat_0
+    tauI_0 = I_n1*k_In*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + I_n2*k_In*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + I_n3*k_In*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + I_n4*k_In*(-c1_y + c4_y)/numpy.sqrt((c1_x - c4_x)**2 + (c1_y - c4_y)**2)
+    tauI_1 = I_n1*k_In*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + I_n2*k_In*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + I_n3*k_In*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + I_n4*k_In*(c1_x - c4_x)/numpy.sqrt((c1_x - c4_x)**2 + (c1_y - c4_y)**2)
+    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) - full*k_rate*w_x + taun_x*(1 - free) + (1 - free)*(tauI_0 + tauff_0)
+    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) - full*k_rate*w_y + taun_y*(1 - free) + (1 - free)*(tauI_1 + tauff_1)
     taw_z = -eR_z*k_R_z - k_w_z*w_z
     nuB_0 = R_00*v_w_x + R_10*v_w_y + R_20*v_w_z
     nuB_1 = R_01*v_w_x + R_11*v_w_y + R_21*v_w_z
@@ -505,10 +582,12 @@ def normal_force_controller_4(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     mask = numpy.array(numpy.broadcast_to(mask, _shape), dtype=float)
     e_n = numpy.stack([numpy.broadcast_to(en_0, _shape), numpy.broadcast_to(en_1, _shape), numpy.broadcast_to(en_2, _shape), numpy.broadcast_to(en_3, _shape)], axis=-1)
     tau_n = numpy.stack([numpy.broadcast_to(taun_x, _shape), numpy.broadcast_to(taun_y, _shape), numpy.broadcast_to(taun_z, _shape)], axis=-1)
-    return wrench, integral_next, mode, mask, e_n, tau_n
+    integral_n_next = numpy.stack([numpy.broadcast_to((1 - free)*(I_n1 + dt*en_0*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_0*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_0*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_0*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_0*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape), numpy.broadcast_to((1 - free)*(I_n2 + dt*en_1*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_1*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_1*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_1*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_1*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape), numpy.broadcast_to((1 - free)*(I_n3 + dt*en_2*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_2*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_2*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_2*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_2*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape), numpy.broadcast_to((1 - free)*(I_n4 + dt*en_3*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_3*(-c1_y + c4_y)/numpy.sqrt((c1_x - c4_x)**2 + (c1_y - c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_3*(-c1_y + c4_y)/numpy.sqrt((c1_x - c4_x)**2 + (c1_y - c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_3*(c1_x - c4_x)/numpy.sqrt((c1_x - c4_x)**2 + (c1_y - c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_3*(c1_x - c4_x)/numpy.sqrt((c1_x - c4_x)**2 + (c1_y - c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape)], axis=-1)
+    contact_next = numpy.stack([numpy.broadcast_to(cf_0, _shape), numpy.broadcast_to(cf_1, _shape), numpy.broadcast_to(cf_2, _shape), numpy.broadcast_to(cf_3, _shape)], axis=-1)
+    return wrench, integral_next, mode, mask, e_n, tau_n, integral_n_next, contact_next
 
 
-def normal_force_controller_5(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points):
+def normal_force_controller_5(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points, integral_n, contact_prev, k_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis):
     """Normal-force controller for 5 wheels: wrench (f, tau) in B about O_B for the low-level system, integral state update, mode (0 free flight, 1 tip-over, 2 full contact)."""
     fn = numpy.asarray(fn, dtype=float)
     p = numpy.asarray(p, dtype=float)
@@ -535,7 +614,15 @@ def normal_force_controller_5(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     g = numpy.asarray(g, dtype=float)
     k_n = numpy.asarray(k_n, dtype=float)
     points = numpy.asarray(points, dtype=float)
-    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1])
+    integral_n = numpy.asarray(integral_n, dtype=float)
+    contact_prev = numpy.asarray(contact_prev, dtype=float)
+    k_n_rec = numpy.asarray(k_n_rec, dtype=float)
+    k_rate = numpy.asarray(k_rate, dtype=float)
+    k_In = numpy.asarray(k_In, dtype=float)
+    mu_hat = numpy.asarray(mu_hat, dtype=float)
+    slide_eps = numpy.asarray(slide_eps, dtype=float)
+    hysteresis = numpy.asarray(hysteresis, dtype=float)
+    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], k_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1])
     f_n1 = fn[..., 0]
     f_n2 = fn[..., 1]
     f_n3 = fn[..., 2]
@@ -617,6 +704,26 @@ def normal_force_controller_5(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     c5_x = points[..., 12]
     c5_y = points[..., 13]
     c5_z = points[..., 14]
+    I_n1 = integral_n[..., 0]
+    I_n2 = integral_n[..., 1]
+    I_n3 = integral_n[..., 2]
+    I_n4 = integral_n[..., 3]
+    I_n5 = integral_n[..., 4]
+    cp1 = contact_prev[..., 0]
+    cp2 = contact_prev[..., 1]
+    cp3 = contact_prev[..., 2]
+    cp4 = contact_prev[..., 3]
+    cp5 = contact_prev[..., 4]
+    k_nr1 = k_n_rec[..., 0]
+    k_nr2 = k_n_rec[..., 1]
+    k_nr3 = k_n_rec[..., 2]
+    k_nr4 = k_n_rec[..., 3]
+    k_nr5 = k_n_rec[..., 4]
+    k_rate = k_rate[..., 0]
+    k_In = k_In[..., 0]
+    mu_hat = mu_hat[..., 0]
+    epsilon_v = slide_eps[..., 0]
+    H = hysteresis[..., 0]
     R_00 = -2*q_y**2 - 2*q_z**2 + 1
     R_01 = -2*q_w*q_z + 2*q_x*q_y
     R_02 = 2*q_w*q_y + 2*q_x*q_z
@@ -649,23 +756,40 @@ def normal_force_controller_5(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     eR_z = (1/2)*R_00*Rd_01 - 1/2*R_01*Rd_00 + (1/2)*R_10*Rd_11 - 1/2*R_11*Rd_10 + (1/2)*R_20*Rd_21 - 1/2*R_21*Rd_20
     fest = -w_ez
     ef = -f_d + fest
-    full = numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n3),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n4),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n5),True], [1,0], default=numpy.nan)
-    free = (1 - numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n3),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n4),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n5),True], [1,0], default=numpy.nan))
-    mask = numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan) + 2*numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan) + 4*numpy.select([numpy.less_equal(delta_F, f_n3),True], [1,0], default=numpy.nan) + 8*numpy.select([numpy.less_equal(delta_F, f_n4),True], [1,0], default=numpy.nan) + 16*numpy.select([numpy.less_equal(delta_F, f_n5),True], [1,0], default=numpy.nan)
+    cf_0 = cp1*numpy.select([numpy.greater_equal(f_n1, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp1)*numpy.select([numpy.greater_equal(f_n1, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_1 = cp2*numpy.select([numpy.greater_equal(f_n2, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp2)*numpy.select([numpy.greater_equal(f_n2, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_2 = cp3*numpy.select([numpy.greater_equal(f_n3, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp3)*numpy.select([numpy.greater_equal(f_n3, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_3 = cp4*numpy.select([numpy.greater_equal(f_n4, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp4)*numpy.select([numpy.greater_equal(f_n4, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_4 = cp5*numpy.select([numpy.greater_equal(f_n5, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp5)*numpy.select([numpy.greater_equal(f_n5, H + delta_F),True], [1,0], default=numpy.nan)
+    full = cf_0*cf_1*cf_2*cf_3*cf_4
+    free = (1 - cf_0)*(1 - cf_1)*(1 - cf_2)*(1 - cf_3)*(1 - cf_4)
+    mask = cf_0 + 2*cf_1 + 4*cf_2 + 8*cf_3 + 16*cf_4
+    tip = (1 - free)*(1 - full)
+    knm_0 = k_n1*(1 - tip) + k_nr1*tip
+    knm_1 = k_n2*(1 - tip) + k_nr2*tip
+    knm_2 = k_n3*(1 - tip) + k_nr3*tip
+    knm_3 = k_n4*(1 - tip) + k_nr4*tip
+    knm_4 = k_n5*(1 - tip) + k_nr5*tip
     en_0 = -f_n1 + f_n2
     en_1 = -f_n2 + f_n3
     en_2 = -f_n3 + f_n4
     en_3 = -f_n4 + f_n5
     en_4 = f_n1 - f_n5
-    taun_x = en_0*k_n1*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_1*k_n2*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_2*k_n3*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + en_3*k_n4*(c4_y - c5_y)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2) + en_4*k_n5*(-c1_y + c5_y)/numpy.sqrt((c1_x - c5_x)**2 + (c1_y - c5_y)**2)
-    taun_y = en_0*k_n1*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_1*k_n2*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_2*k_n3*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + en_3*k_n4*(-c4_x + c5_x)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2) + en_4*k_n5*(c1_x - c5_x)/numpy.sqrt((c1_x - c5_x)**2 + (c1_y - c5_y)**2)
+    taun_x = en_0*knm_0*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_1*knm_1*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_2*knm_2*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + en_3*knm_3*(c4_y - c5_y)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2) + en_4*knm_4*(-c1_y + c5_y)/numpy.sqrt((c1_x - c5_x)**2 + (c1_y - c5_y)**2)
+    taun_y = en_0*knm_0*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_1*knm_1*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_2*knm_2*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + en_3*knm_3*(-c4_x + c5_x)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2) + en_4*knm_4*(c1_x - c5_x)/numpy.sqrt((c1_x - c5_x)**2 + (c1_y - c5_y)**2)
     taun_z = 0
-    tip = (1 - free)*(1 - full)
     fn__x = -ed_x*k_d_x*tip + free*(adB_x*m - ed_x*k_d_x - ep_x*k_p_x) + full*(adB_x*m - ed_x*k_d_x - ep_x*k_p_x)
     fn__y = -ed_y*k_d_y*tip + free*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y) + full*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y)
     fn__z = free*(adB_z*m - ed_z*k_d_z - ep_z*k_p_z) + (1 - free)*(-I_f*k_I - ef*k_f + f_d)
-    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) + taun_x*(1 - free)
-    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) + taun_y*(1 - free)
+    htip = (1/5)*c1_z + (1/5)*c2_z + (1/5)*c3_z + (1/5)*c4_z + (1/5)*c5_z
+    vhat_0 = (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
+    vhat_1 = (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
+    tauff_0 = -f_d*htip*mu_hat*vhat_1
+    tauff_1 = f_d*htip*mu_hat*vhat_0
+    tauI_0 = I_n1*k_In*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + I_n2*k_In*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + I_n3*k_In*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + I_n4*k_In*(c4_y - c5_y)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2) + I_n5*k_In*(-c1_y + c5_y)/numpy.sqrt((c1_x - c5_x)**2 + (c1_y - c5_y)**2)
+    tauI_1 = I_n1*k_In*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + I_n2*k_In*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + I_n3*k_In*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + I_n4*k_In*(-c4_x + c5_x)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2) + I_n5*k_In*(c1_x - c5_x)/numpy.sqrt((c1_x - c5_x)**2 + (c1_y - c5_y)**2)
+    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) - full*k_rate*w_x + taun_x*(1 - free) + (1 - free)*(tauI_0 + tauff_0)
+    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) - full*k_rate*w_y + taun_y*(1 - free) + (1 - free)*(tauI_1 + tauff_1)
     taw_z = -eR_z*k_R_z - k_w_z*w_z
     nuB_0 = R_00*v_w_x + R_10*v_w_y + R_20*v_w_z
     nuB_1 = R_01*v_w_x + R_11*v_w_y + R_21*v_w_z
@@ -691,10 +815,12 @@ def normal_force_controller_5(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     mask = numpy.array(numpy.broadcast_to(mask, _shape), dtype=float)
     e_n = numpy.stack([numpy.broadcast_to(en_0, _shape), numpy.broadcast_to(en_1, _shape), numpy.broadcast_to(en_2, _shape), numpy.broadcast_to(en_3, _shape), numpy.broadcast_to(en_4, _shape)], axis=-1)
     tau_n = numpy.stack([numpy.broadcast_to(taun_x, _shape), numpy.broadcast_to(taun_y, _shape), numpy.broadcast_to(taun_z, _shape)], axis=-1)
-    return wrench, integral_next, mode, mask, e_n, tau_n
+    integral_n_next = numpy.stack([numpy.broadcast_to((1 - free)*(I_n1 + dt*en_0*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_0*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_0*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_0*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_0*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape), numpy.broadcast_to((1 - free)*(I_n2 + dt*en_1*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_1*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_1*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_1*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_1*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape), numpy.broadcast_to((1 - free)*(I_n3 + dt*en_2*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_2*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_2*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_2*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_2*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape), numpy.broadcast_to((1 - free)*(I_n4 + dt*en_3*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_3*(c4_y - c5_y)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_3*(c4_y - c5_y)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_3*(-c4_x + c5_x)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_3*(-c4_x + c5_x)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape), numpy.broadcast_to((1 - free)*(I_n5 + dt*en_4*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_4*(-c1_y + c5_y)/numpy.sqrt((c1_x - c5_x)**2 + (c1_y - c5_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_4*(-c1_y + c5_y)/numpy.sqrt((c1_x - c5_x)**2 + (c1_y - c5_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_4*(c1_x - c5_x)/numpy.sqrt((c1_x - c5_x)**2 + (c1_y - c5_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_4*(c1_x - c5_x)/numpy.sqrt((c1_x - c5_x)**2 + (c1_y - c5_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape)], axis=-1)
+    contact_next = numpy.stack([numpy.broadcast_to(cf_0, _shape), numpy.broadcast_to(cf_1, _shape), numpy.broadcast_to(cf_2, _shape), numpy.broadcast_to(cf_3, _shape), numpy.broadcast_to(cf_4, _shape)], axis=-1)
+    return wrench, integral_next, mode, mask, e_n, tau_n, integral_n_next, contact_next
 
 
-def normal_force_controller_6(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points):
+def normal_force_controller_6(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points, integral_n, contact_prev, k_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis):
     """Normal-force controller for 6 wheels: wrench (f, tau) in B about O_B for the low-level system, integral state update, mode (0 free flight, 1 tip-over, 2 full contact)."""
     fn = numpy.asarray(fn, dtype=float)
     p = numpy.asarray(p, dtype=float)
@@ -721,7 +847,15 @@ def normal_force_controller_6(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     g = numpy.asarray(g, dtype=float)
     k_n = numpy.asarray(k_n, dtype=float)
     points = numpy.asarray(points, dtype=float)
-    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1])
+    integral_n = numpy.asarray(integral_n, dtype=float)
+    contact_prev = numpy.asarray(contact_prev, dtype=float)
+    k_n_rec = numpy.asarray(k_n_rec, dtype=float)
+    k_rate = numpy.asarray(k_rate, dtype=float)
+    k_In = numpy.asarray(k_In, dtype=float)
+    mu_hat = numpy.asarray(mu_hat, dtype=float)
+    slide_eps = numpy.asarray(slide_eps, dtype=float)
+    hysteresis = numpy.asarray(hysteresis, dtype=float)
+    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], k_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1])
     f_n1 = fn[..., 0]
     f_n2 = fn[..., 1]
     f_n3 = fn[..., 2]
@@ -808,6 +942,29 @@ def normal_force_controller_6(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     c6_x = points[..., 15]
     c6_y = points[..., 16]
     c6_z = points[..., 17]
+    I_n1 = integral_n[..., 0]
+    I_n2 = integral_n[..., 1]
+    I_n3 = integral_n[..., 2]
+    I_n4 = integral_n[..., 3]
+    I_n5 = integral_n[..., 4]
+    I_n6 = integral_n[..., 5]
+    cp1 = contact_prev[..., 0]
+    cp2 = contact_prev[..., 1]
+    cp3 = contact_prev[..., 2]
+    cp4 = contact_prev[..., 3]
+    cp5 = contact_prev[..., 4]
+    cp6 = contact_prev[..., 5]
+    k_nr1 = k_n_rec[..., 0]
+    k_nr2 = k_n_rec[..., 1]
+    k_nr3 = k_n_rec[..., 2]
+    k_nr4 = k_n_rec[..., 3]
+    k_nr5 = k_n_rec[..., 4]
+    k_nr6 = k_n_rec[..., 5]
+    k_rate = k_rate[..., 0]
+    k_In = k_In[..., 0]
+    mu_hat = mu_hat[..., 0]
+    epsilon_v = slide_eps[..., 0]
+    H = hysteresis[..., 0]
     R_00 = -2*q_y**2 - 2*q_z**2 + 1
     R_01 = -2*q_w*q_z + 2*q_x*q_y
     R_02 = 2*q_w*q_y + 2*q_x*q_z
@@ -840,24 +997,43 @@ def normal_force_controller_6(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     eR_z = (1/2)*R_00*Rd_01 - 1/2*R_01*Rd_00 + (1/2)*R_10*Rd_11 - 1/2*R_11*Rd_10 + (1/2)*R_20*Rd_21 - 1/2*R_21*Rd_20
     fest = -w_ez
     ef = -f_d + fest
-    full = numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n3),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n4),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n5),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n6),True], [1,0], default=numpy.nan)
-    free = (1 - numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n3),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n4),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n5),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n6),True], [1,0], default=numpy.nan))
-    mask = numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan) + 2*numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan) + 4*numpy.select([numpy.less_equal(delta_F, f_n3),True], [1,0], default=numpy.nan) + 8*numpy.select([numpy.less_equal(delta_F, f_n4),True], [1,0], default=numpy.nan) + 16*numpy.select([numpy.less_equal(delta_F, f_n5),True], [1,0], default=numpy.nan) + 32*numpy.select([numpy.less_equal(delta_F, f_n6),True], [1,0], default=numpy.nan)
+    cf_0 = cp1*numpy.select([numpy.greater_equal(f_n1, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp1)*numpy.select([numpy.greater_equal(f_n1, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_1 = cp2*numpy.select([numpy.greater_equal(f_n2, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp2)*numpy.select([numpy.greater_equal(f_n2, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_2 = cp3*numpy.select([numpy.greater_equal(f_n3, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp3)*numpy.select([numpy.greater_equal(f_n3, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_3 = cp4*numpy.select([numpy.greater_equal(f_n4, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp4)*numpy.select([numpy.greater_equal(f_n4, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_4 = cp5*numpy.select([numpy.greater_equal(f_n5, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp5)*numpy.select([numpy.greater_equal(f_n5, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_5 = cp6*numpy.select([numpy.greater_equal(f_n6, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp6)*numpy.select([numpy.greater_equal(f_n6, H + delta_F),True], [1,0], default=numpy.nan)
+    full = cf_0*cf_1*cf_2*cf_3*cf_4*cf_5
+    free = (1 - cf_0)*(1 - cf_1)*(1 - cf_2)*(1 - cf_3)*(1 - cf_4)*(1 - cf_5)
+    mask = cf_0 + 2*cf_1 + 4*cf_2 + 8*cf_3 + 16*cf_4 + 32*cf_5
+    tip = (1 - free)*(1 - full)
+    knm_0 = k_n1*(1 - tip) + k_nr1*tip
+    knm_1 = k_n2*(1 - tip) + k_nr2*tip
+    knm_2 = k_n3*(1 - tip) + k_nr3*tip
+    knm_3 = k_n4*(1 - tip) + k_nr4*tip
+    knm_4 = k_n5*(1 - tip) + k_nr5*tip
+    knm_5 = k_n6*(1 - tip) + k_nr6*tip
     en_0 = -f_n1 + f_n2
     en_1 = -f_n2 + f_n3
     en_2 = -f_n3 + f_n4
     en_3 = -f_n4 + f_n5
     en_4 = -f_n5 + f_n6
     en_5 = f_n1 - f_n6
-    taun_x = en_0*k_n1*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_1*k_n2*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_2*k_n3*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + en_3*k_n4*(c4_y - c5_y)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2) + en_4*k_n5*(c5_y - c6_y)/numpy.sqrt((-c5_x + c6_x)**2 + (-c5_y + c6_y)**2) + en_5*k_n6*(-c1_y + c6_y)/numpy.sqrt((c1_x - c6_x)**2 + (c1_y - c6_y)**2)
-    taun_y = en_0*k_n1*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_1*k_n2*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_2*k_n3*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + en_3*k_n4*(-c4_x + c5_x)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2) + en_4*k_n5*(-c5_x + c6_x)/numpy.sqrt((-c5_x + c6_x)**2 + (-c5_y + c6_y)**2) + en_5*k_n6*(c1_x - c6_x)/numpy.sqrt((c1_x - c6_x)**2 + (c1_y - c6_y)**2)
+    taun_x = en_0*knm_0*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_1*knm_1*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_2*knm_2*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + en_3*knm_3*(c4_y - c5_y)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2) + en_4*knm_4*(c5_y - c6_y)/numpy.sqrt((-c5_x + c6_x)**2 + (-c5_y + c6_y)**2) + en_5*knm_5*(-c1_y + c6_y)/numpy.sqrt((c1_x - c6_x)**2 + (c1_y - c6_y)**2)
+    taun_y = en_0*knm_0*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + en_1*knm_1*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + en_2*knm_2*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + en_3*knm_3*(-c4_x + c5_x)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2) + en_4*knm_4*(-c5_x + c6_x)/numpy.sqrt((-c5_x + c6_x)**2 + (-c5_y + c6_y)**2) + en_5*knm_5*(c1_x - c6_x)/numpy.sqrt((c1_x - c6_x)**2 + (c1_y - c6_y)**2)
     taun_z = 0
-    tip = (1 - free)*(1 - full)
     fn__x = -ed_x*k_d_x*tip + free*(adB_x*m - ed_x*k_d_x - ep_x*k_p_x) + full*(adB_x*m - ed_x*k_d_x - ep_x*k_p_x)
     fn__y = -ed_y*k_d_y*tip + free*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y) + full*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y)
     fn__z = free*(adB_z*m - ed_z*k_d_z - ep_z*k_p_z) + (1 - free)*(-I_f*k_I - ef*k_f + f_d)
-    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) + taun_x*(1 - free)
-    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) + taun_y*(1 - free)
+    htip = (1/6)*c1_z + (1/6)*c2_z + (1/6)*c3_z + (1/6)*c4_z + (1/6)*c5_z + (1/6)*c6_z
+    vhat_0 = (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
+    vhat_1 = (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
+    tauff_0 = -f_d*htip*mu_hat*vhat_1
+    tauff_1 = f_d*htip*mu_hat*vhat_0
+    tauI_0 = I_n1*k_In*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + I_n2*k_In*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + I_n3*k_In*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + I_n4*k_In*(c4_y - c5_y)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2) + I_n5*k_In*(c5_y - c6_y)/numpy.sqrt((-c5_x + c6_x)**2 + (-c5_y + c6_y)**2) + I_n6*k_In*(-c1_y + c6_y)/numpy.sqrt((c1_x - c6_x)**2 + (c1_y - c6_y)**2)
+    tauI_1 = I_n1*k_In*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + I_n2*k_In*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + I_n3*k_In*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + I_n4*k_In*(-c4_x + c5_x)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2) + I_n5*k_In*(-c5_x + c6_x)/numpy.sqrt((-c5_x + c6_x)**2 + (-c5_y + c6_y)**2) + I_n6*k_In*(c1_x - c6_x)/numpy.sqrt((c1_x - c6_x)**2 + (c1_y - c6_y)**2)
+    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) - full*k_rate*w_x + taun_x*(1 - free) + (1 - free)*(tauI_0 + tauff_0)
+    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) - full*k_rate*w_y + taun_y*(1 - free) + (1 - free)*(tauI_1 + tauff_1)
     taw_z = -eR_z*k_R_z - k_w_z*w_z
     nuB_0 = R_00*v_w_x + R_10*v_w_y + R_20*v_w_z
     nuB_1 = R_01*v_w_x + R_11*v_w_y + R_21*v_w_z
@@ -883,7 +1059,9 @@ def normal_force_controller_6(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     mask = numpy.array(numpy.broadcast_to(mask, _shape), dtype=float)
     e_n = numpy.stack([numpy.broadcast_to(en_0, _shape), numpy.broadcast_to(en_1, _shape), numpy.broadcast_to(en_2, _shape), numpy.broadcast_to(en_3, _shape), numpy.broadcast_to(en_4, _shape), numpy.broadcast_to(en_5, _shape)], axis=-1)
     tau_n = numpy.stack([numpy.broadcast_to(taun_x, _shape), numpy.broadcast_to(taun_y, _shape), numpy.broadcast_to(taun_z, _shape)], axis=-1)
-    return wrench, integral_next, mode, mask, e_n, tau_n
+    integral_n_next = numpy.stack([numpy.broadcast_to((1 - free)*(I_n1 + dt*en_0*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_0*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_0*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_0*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_0*(-c1_x + c2_x)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape), numpy.broadcast_to((1 - free)*(I_n2 + dt*en_1*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_1*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_1*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_1*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_1*(-c2_x + c3_x)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape), numpy.broadcast_to((1 - free)*(I_n3 + dt*en_2*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_2*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_2*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_2*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_2*(-c3_x + c4_x)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape), numpy.broadcast_to((1 - free)*(I_n4 + dt*en_3*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_3*(c4_y - c5_y)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_3*(c4_y - c5_y)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_3*(-c4_x + c5_x)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_3*(-c4_x + c5_x)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape), numpy.broadcast_to((1 - free)*(I_n5 + dt*en_4*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_4*(c5_y - c6_y)/numpy.sqrt((-c5_x + c6_x)**2 + (-c5_y + c6_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_4*(c5_y - c6_y)/numpy.sqrt((-c5_x + c6_x)**2 + (-c5_y + c6_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_4*(-c5_x + c6_x)/numpy.sqrt((-c5_x + c6_x)**2 + (-c5_y + c6_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_4*(-c5_x + c6_x)/numpy.sqrt((-c5_x + c6_x)**2 + (-c5_y + c6_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape), numpy.broadcast_to((1 - free)*(I_n6 + dt*en_5*full*(-numpy.select([numpy.less_equal(tau_max_x, -comp_3 - taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_5*(-c1_y + c6_y)/numpy.sqrt((c1_x - c6_x)**2 + (c1_y - c6_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_x, comp_3 + taw_x),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_5*(-c1_y + c6_y)/numpy.sqrt((c1_x - c6_x)**2 + (c1_y - c6_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, -comp_4 - taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en_5*(c1_x - c6_x)/numpy.sqrt((c1_x - c6_x)**2 + (c1_y - c6_y)**2), 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max_y, comp_4 + taw_y),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en_5*(c1_x - c6_x)/numpy.sqrt((c1_x - c6_x)**2 + (c1_y - c6_y)**2), 0),True], [1,0], default=numpy.nan) + 1)), _shape)], axis=-1)
+    contact_next = numpy.stack([numpy.broadcast_to(cf_0, _shape), numpy.broadcast_to(cf_1, _shape), numpy.broadcast_to(cf_2, _shape), numpy.broadcast_to(cf_3, _shape), numpy.broadcast_to(cf_4, _shape), numpy.broadcast_to(cf_5, _shape)], axis=-1)
+    return wrench, integral_next, mode, mask, e_n, tau_n, integral_n_next, contact_next
 
 
 def impedance_controller_spatial(p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g):
