@@ -245,7 +245,18 @@ class SampledLoop:
             ref_fz=th[THETA.index("push_force")], integral=integral, k_p=gains.k_p, k_d=gains.k_d, k_R=gains.k_R,
             k_w=gains.k_w, k_force=[gains.k_f, gains.k_I], tau_max=gains.torque_limit(), delta_F=gains.delta_F,
             dt=1.0 / p.rate_hz, m=b.mass, J=b.inertia_entries, g=b.gravity, k_n=ca.repmat(k_n, self.n, 1),
-            points=p.geometry.contact_points.ravel())
+            points=p.geometry.contact_points.ravel(), **self._extension(k_n))
+
+    def _extension(self, k_n) -> dict:
+        """Return the extended law's inputs (issue 16) for the held mode: its flags are the previous ones."""
+        g, n = self.params.gains, self.n
+        if g.k_In != 0.0:
+            raise ValueError("controller.k_In: the sampled loop does not carry the e_n integral state yet; "
+                             "linearize with k_In = 0")
+        k_rec = ca.repmat(k_n, n, 1) if g.k_n_recovery is None else g.recovery_per_plane(n)
+        flags = [float(self.mode >> i & 1) for i in range(n)]
+        return dict(integral_n=np.zeros(n), contact_prev=flags, k_n_rec=k_rec, k_rate=g.k_rate, k_In=g.k_In,
+                    mu_hat=g.mu_hat, slide_eps=g.slide_speed_eps, hysteresis=g.hysteresis)
 
     def _reading(self, parts, pressure):
         p = self.params
