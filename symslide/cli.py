@@ -395,17 +395,24 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise CliError(f"--scenarios must be >= 10, got {n}")
     if args.json:
         check_output_file(args.json, "--json")
+    log = None
+    if args.log:
+        from .io import read_log
+
+        if not Path(args.log).is_file():
+            raise CliError(f"--log: {args.log}: no such file")
+        log = read_log(args.log)
     folder = OutputFolder(args.report, "--report", force=args.force) if args.report else None
     with folder or contextlib.nullcontext():
         out = tune(args.scenario, n_scenarios=n, mc_runs=runs, report_dir=args.report, quick=args.quick,
-                   workers=args.workers, scheduler=args.scheduler, progress=not args.quiet, seed=args.seed)
+                   workers=args.workers, scheduler=args.scheduler, progress=not args.quiet, seed=args.seed, log=log)
     write_json(args.json, out)
     mc = out.get("monte_carlo")
     print(f"tune: k_n = {out['k_n']:.4f}, tau_max = {out['tau_max']:.3f} N m, filter {out['pressure_filter']:g} s, "
           f"worst-case margin {out['worst_case_margin']:.3f} N, stability margin x{out['stability_margin']:.2f}, "
           f"{out['scenarios']} models in {out['seconds']:.1f} s"
-          + (f"; Monte Carlo violations {mc['violation_rate']:.3f} (k_n = 0.5: {mc['baseline_violation_rate']:.3f})"
-             if mc else ""))
+          + (f"; Monte Carlo violations {mc['violation_rate']:.3f} (k_n = 0.5: {mc['baseline_violation_rate']:.3f}, "
+             f"certificate {mc['total_seconds']:.0f} s)" if mc else ""))
     return 0
 
 
@@ -670,6 +677,7 @@ def _add_tune(sub: Any, common: argparse.ArgumentParser) -> None:
                    help="sampled models (>= 10; default 1000)")
     p.add_argument("--monte-carlo", type=NONNEGATIVE_INT, default=60, metavar="N",
                    help="certificate runs per arm (0: none; default 60)")
+    p.add_argument("--log", metavar="PATH", help="identify the sets from this log (default: the virtual experiment)")
     p.add_argument("--report", metavar="DIR", help="write DIR/index.html and its figures")
     p.add_argument("--json", metavar="OUT", help="write the numbers here")
     p.add_argument("--quick", action="store_true", help="200 models, 10 certificate runs, one pass")

@@ -24,7 +24,12 @@ from ..sim.scenario import Scenario, load_scenario
 from .closed_loop import THETA, LoopParameters
 from .sets import UncertaintySets
 
-__all__ = ["MonteCarlo", "clopper_pearson", "violated", "sample_scenario"]
+__all__ = ["MonteCarlo", "clopper_pearson", "violated", "cause", "CAUSES", "sample_scenario", "tally"]
+
+#: Why a run violates, in the order a run is assigned to one (the first that applies).
+CAUSES = ("error", "unstable", "no_full_contact", "tipover_sliding")
+#: The gains an arm sets besides k_n, tau_max and the pressure filter (the extended law's).
+LAW_KEYS = ("k_n_recovery", "k_rate", "k_In", "mu_hat", "slide_speed_eps", "hysteresis")
 
 
 def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> list[float]:
@@ -46,9 +51,38 @@ def violated(row: dict) -> bool:
     return bool(row.get("tipover") or row.get("unstable") or not row.get("full_contact_reached"))
 
 
+def cause(row: dict) -> str | None:
+    """Return the cause of a violation (one of :data:`CAUSES`), or None for a run that holds.
+
+    error: the run ended in an error; unstable: the simulator flagged instability; no_full_contact:
+    full contact was never reached; tipover_sliding: a tip-over after full contact was first
+    reached (while pushing and sliding).
+    """
+    if row.get("status") != "ok":
+        return "error"
+    if row.get("unstable"):
+        return "unstable"
+    if not row.get("full_contact_reached"):
+        return "no_full_contact"
+    if row.get("tipover"):
+        return "tipover_sliding"
+    return None
+
+
+def tally(bad: np.ndarray, confidence: float = 0.95) -> dict:
+    """Count runs, violations, rate and the Clopper-Pearson interval of a boolean array of violations."""
+    n, k = int(bad.size), int(np.sum(bad))
+    return {"runs": n, "violations": k, "violation_rate": k / n if n else None,
+            "ci": clopper_pearson(k, n, confidence)}
+
+
 def sample_scenario(sc: Scenario, samples, i: int, k_n: float, tau_max: float, pressure_filter: float,
-                    pressure_noise: float = 0.10, seed: int = 0, duration: float | None = None) -> Scenario:
-    """Return the simulator scenario of sampled model i with the given gains."""
+                    pressure_noise: float = 0.10, seed: int = 0, duration: float | None = None,
+                    law: dict | None = None) -> Scenario:
+    """Return the simulator scenario of sampled model i with the given gains.
+
+    ``law``: further ``[controller]`` entries (the extended law's gains, :data:`LAW_KEYS`).
+    """
     col = {k: j for j, k in enumerate(THETA)}
     th = samples.theta[i]
     J = np.diag([th[col["J_xx"]], th[col["J_yy"]], th[col["J_zz"]]]).tolist()
@@ -65,7 +99,7 @@ def sample_scenario(sc: Scenario, samples, i: int, k_n: float, tau_max: float, p
                  "pressure_time_constant": float(pressure_filter), "pressure_noise": float(pressure_noise)},
         reference={"push_force": float(th[col["push_force"]]), "a_max": float(samples.a_max[i]),
                    "attitude_error_deg": [float(a) for a in samples.contact_angle_deg[i]]},
-        controller={"k_n": float(k_n), "tau_max": float(tau_max)})
+        controller={"k_n": float(k_n), "tau_max": float(tau_max), **(law or {})})
 
 
 @dataclass
@@ -88,14 +122,15 @@ class MonteCarlo:
         sc = load_scenario(self.scenario) if isinstance(self.scenario, str) else self.scenario
         return sc.replace(reference={"cycles": 1})
 
-    def scenarios(self, k_n: float, tau_max: float, pressure_filter: float, runs: int | None = None) -> list[Scenario]:
+    def scenarios(self, k_n: float, tau_max: float, pressure_filter: float, runs: int | None = None,
+                  law: dict | None = None) -> list[Scenario]:
         """Return the simulator scenarios of ``runs`` (default ``self.runs``) sampled models with these gains."""
         runs = self.runs if runs is None else int(runs)
         sc = self.base()
         samples = self.sets.sample(runs, LoopParameters.from_scenario(sc), seed=self.seed)
         self.samples_ = samples
         return [sample_scenario(sc, samples, i, k_n, tau_max, pressure_filter, self.sets.pressure_noise,
-                                seed=self.seed + i, duration=self.duration) for i in range(runs)]
+                                seed=self.seed + i, duration=self.duration, law=law) for i in range(runs)]
 
     def verdicts(self, gains: dict, runs: int | None = None) -> dict:
         """Run one arm on the compiled closed loop: sample, simulate as one batch, judge.
@@ -110,7 +145,8 @@ class MonteCarlo:
         from ..loop import simulate_batch
 
         t0 = time.perf_counter()
-        scenarios = self.scenarios(gains["k_n"], gains["tau_max"], gains.get("pressure_filter", 0.0), runs)
+        law = {k: gains[k] for k in LAW_KEYS if k in gains}
+        scenarios = self.scenarios(gains["k_n"], gains["tau_max"], gains.get("pressure_filter", 0.0), runs, law)
         results = simulate_batch(scenarios, duration=self.duration, progress=self.progress)
         rows = [result_row(CampaignRun.from_scenario(sc, params={"sample": i}, plant="compiled", index=i), sc, res)
                 for i, (sc, res) in enumerate(zip(scenarios, results))]
@@ -118,51 +154,57 @@ class MonteCarlo:
         return {"rows": rows, "violations": int(sum(bad)), "violation_rate": float(np.mean(bad)),
                 "seconds": time.perf_counter() - t0}
 
-    def certify(self, tuned: dict, baseline: dict, out_dir) -> dict:
-        """Run both arms; ``tuned``/``baseline``: dicts with k_n, tau_max, pressure_filter."""
+    def certify(self, arms: dict[str, dict], out_dir=None) -> dict:
+        """Run every arm on the same fresh samples and judge each: rate, cause, stiffness bin.
+
+        ``arms``: name -> gains (k_n, tau_max, pressure_filter and any of :data:`LAW_KEYS`).
+        Each arm's violations with their Clopper-Pearson intervals, split by cause
+        (:data:`CAUSES`) and by contact-stiffness bin (three log-spaced compliant bins, rigid).
+        """
         t0 = time.perf_counter()
-        arms = {"tuned": tuned, "baseline": baseline}
+        rows: list[dict[str, Any]] = []
+        labels: list[str] = []
         if self.backend == "compiled":
-            rows: list[dict[str, Any]] = []
-            labels: list[str] = []
             for name, g in arms.items():
-                arm = self.verdicts(g)["rows"]
-                for r in arm:
+                for r in self.verdicts(g)["rows"]:
                     r["params"]["arm"] = name
                     r["index"] = len(rows)
                     rows.append(r)
                     labels.append(name)
         else:
-            runs, labels = [], []
+            runs = []
             for name, g in arms.items():
-                for i, sc in enumerate(self.scenarios(g["k_n"], g["tau_max"], g.get("pressure_filter", 0.0))):
+                law = {k: g[k] for k in LAW_KEYS if k in g}
+                for i, sc in enumerate(self.scenarios(g["k_n"], g["tau_max"], g.get("pressure_filter", 0.0),
+                                                      law=law)):
                     runs.append(CampaignRun.from_scenario(sc, params={"arm": name, "sample": i}, plant=self.plant))
                     labels.append(name)
             result = run_campaign(runs, out_dir, scheduler=self.scheduler, workers=self.workers,
                                   progress=self.progress, name="monte-carlo")
             rows = sorted(result.rows, key=lambda r: r["index"])
-        stiffness = self.samples_.theta[:, THETA.index("stiffness")]
-        rigid = self.samples_.rigid
         report: dict[str, Any] = {"runs": self.runs, "seconds": time.perf_counter() - t0, "arms": {}}
         for name in arms:
             mine = [r for r, lab in zip(rows, labels) if lab == name]
-            bad = np.array([violated(r) for r in mine])
-            bins = {}
-            edges = np.geomspace(self.sets.stiffness[0], self.sets.stiffness[1], 4)
-            for lo, hi in zip(edges[:-1], edges[1:]):
-                sel = (stiffness >= lo) & (stiffness <= hi) & ~rigid
-                bins[f"{lo:.0f}-{hi:.0f} N/m"] = {
-                    "runs": int(sel.sum()), "violation_rate": float(bad[sel].mean()) if sel.any() else None,
-                    "ci": clopper_pearson(int(bad[sel].sum()), int(sel.sum()))}
-            bins["rigid"] = {
-                "runs": int(rigid.sum()), "violation_rate": float(bad[rigid].mean()) if rigid.any() else None,
-                "ci": clopper_pearson(int(bad[rigid].sum()), int(rigid.sum()))}
-            report["arms"][name] = {
-                **arms[name], "violations": int(bad.sum()), "violation_rate": float(bad.mean()),
-                "ci": clopper_pearson(int(bad.sum()), len(bad)), "by_stiffness": bins,
-                "tipovers": int(sum(bool(r.get("tipover")) for r in mine)),
-                "unstable": int(sum(bool(r.get("unstable")) for r in mine)),
-                "errors": int(sum(r.get("status") != "ok" for r in mine)),
-                "min_fn_margin": [r.get("min_fn_margin") for r in mine]}
+            report["arms"][name] = {**arms[name], **self.judge(mine)}
         report["rows"] = rows
         return report
+
+    def judge(self, rows: list[dict]) -> dict:
+        """Violations of one arm's rows (in sample order): overall, per cause, per stiffness bin."""
+        stiffness = self.samples_.theta[:, THETA.index("stiffness")]
+        rigid = self.samples_.rigid
+        causes = np.array([cause(r) or "" for r in rows])
+        bad = causes != ""
+        bins = {}
+        edges = np.geomspace(self.sets.stiffness[0], self.sets.stiffness[1], 4)
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            sel = (stiffness >= lo) & (stiffness <= hi) & ~rigid
+            bins[f"{lo:.0f}-{hi:.0f} N/m"] = tally(bad[sel])
+        bins["rigid"] = tally(bad[rigid])
+        per_cause = {c: tally(causes == c) for c in CAUSES}
+        return {**tally(bad), "per_cause": per_cause, "per_stiffness_bin": bins,
+                "by_stiffness": bins,  # the earlier name, kept for the JSON's shape
+                "tipovers": int(sum(bool(r.get("tipover")) for r in rows)),
+                "unstable": int(sum(bool(r.get("unstable")) for r in rows)),
+                "errors": int(sum(r.get("status") != "ok" for r in rows)),
+                "min_fn_margin": [r.get("min_fn_margin") for r in rows]}

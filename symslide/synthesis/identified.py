@@ -30,7 +30,7 @@ from ..friction import sliding_friction
 from ..io.log import Log
 from ..uncertainty import identify
 
-__all__ = ["IdentifiedRange", "IdentifiedSets", "identify_sets", "STRESS", "widen"]
+__all__ = ["IdentifiedRange", "IdentifiedSets", "identify_sets", "STRESS", "STRESS_SOURCE", "widen"]
 
 #: The assumed ranges of DESIGN.md (the paper's contact is unreported), run beside the identified ones.
 STRESS: dict[str, tuple[float, float]] = {

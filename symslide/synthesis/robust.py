@@ -46,7 +46,8 @@ from ..sim.scenario import Scenario, load_scenario
 from .closed_loop import THETA, Linearization, LoopParameters, SampledLoop
 from .sets import Samples, UncertaintySets
 
-__all__ = ["RobustTuner", "SynthesisError", "scenario_bound", "LinearModels"]
+__all__ = ["RobustTuner", "SynthesisError", "scenario_bound", "discarding_bound", "discarding_epsilon",
+           "LinearModels"]
 
 
 class SynthesisError(RunError):
@@ -58,6 +59,38 @@ def scenario_bound(n_scenarios: int, epsilon: float, n_decision: int) -> float:
     from scipy.stats import binom
 
     return float(binom.cdf(n_decision - 1, n_scenarios, epsilon))
+
+
+def discarding_bound(n_scenarios: int, discarded: int, epsilon: float, n_decision: int) -> float:
+    """Campi-Garatti (2011) sampling-and-discarding confidence: beta for N scenarios, k of them removed.
+
+    beta = C(k + d - 1, k) sum_{i=0}^{k+d-1} C(N, i) eps^i (1 - eps)^(N - i): with probability at
+    least 1 - beta, the solution that satisfies all but k of N sampled constraints (removed by any
+    rule that leaves the solution violating them) violates a fresh one with probability at most
+    eps. k = 0 is :func:`scenario_bound`.
+
+    Examples
+    --------
+    >>> round(discarding_bound(1000, 0, 0.02, 3), 12) == round(scenario_bound(1000, 0.02, 3), 12)
+    True
+    """
+    from scipy.special import comb
+    from scipy.stats import binom
+
+    k, d = int(discarded), int(n_decision)
+    return float(min(1.0, comb(k + d - 1, k, exact=True) * binom.cdf(k + d - 1, n_scenarios, epsilon)))
+
+
+def discarding_epsilon(n_scenarios: int, discarded: int, beta: float, n_decision: int) -> float:
+    """Return the smallest violation level eps with :func:`discarding_bound` <= beta (1.0 if none)."""
+    from scipy.optimize import brentq
+
+    def excess(eps: float) -> float:
+        return discarding_bound(n_scenarios, discarded, eps, n_decision) - beta
+
+    if excess(1.0 - 1e-12) > 0:
+        return 1.0
+    return float(brentq(excess, 1e-12, 1.0 - 1e-12, xtol=1e-12))
 
 
 @dataclass
@@ -398,6 +431,11 @@ class RobustTuner:
     infeasible : {"median", "worst"}
         When no admissible gain holds every sampled model (worst-case margin < 0): maximize the
         median model's worst-case margin ("median", default) or keep the worst case ("worst").
+    mu_hat : float
+        The law's friction-couple feedforward (0: the paper's law); the couple in the margins is
+        what it leaves (:meth:`UncertaintySets.disturbance`).
+    confidence_beta : float
+        The confidence parameter of the sampling-and-discarding statement in :meth:`to_dict`.
 
     Attributes (after ``fit``)
     --------------------------
@@ -417,6 +455,8 @@ class RobustTuner:
     max_cuts: int = 12
     infeasible: str = "median"  # what decides when no gain holds every model: "median" model or "worst" case
     progress: bool = False
+    mu_hat: float = 0.0
+    confidence_beta: float = 1e-3
 
     def _log(self, msg):
         if self.progress:
@@ -431,7 +471,7 @@ class RobustTuner:
                       loops: dict | None = None) -> LinearModels:
         """Linearize every sampled model (grouped by pressure delay) at gain k0."""
         base = self.base()
-        dist = self.sets.disturbance(samples, base.geometry)
+        dist = self.sets.disturbance(samples, base.geometry, mu_hat=self.mu_hat)
         bias, w = dist.bias, dist.half_width
         loops = {} if loops is None else loops
         parts = []
@@ -601,7 +641,7 @@ class RobustTuner:
 
     def _recovery_torque(self, samples: Samples, base: LoopParameters) -> float:
         """tau_max must beat the worst static tip-over moment, so that recovery can restore contact."""
-        dist = self.sets.disturbance(samples, base.geometry)
+        dist = self.sets.disturbance(samples, base.geometry, mu_hat=self.mu_hat)
         moment = np.abs(dist.bias[:, 3:5]) + dist.half_width[:, 3:5]
         return float(min(1.5 * moment.max(), self.tau_physical))
 
@@ -629,6 +669,23 @@ class RobustTuner:
         raise SynthesisError(f"cutting planes did not close in {self.max_cuts} rounds (working set {working})")
 
     # --- results ------------------------------------------------------------------------------
+    def discarded(self) -> dict:
+        """Return the scenario statement with the models that do not hold discarded (Campi-Garatti 2011).
+
+        k = the sampled models whose worst-case margin is negative at the chosen gains (plus those
+        without a full-contact equilibrium); eps at confidence 1 - ``confidence_beta`` and the
+        beta of the tuner's ``epsilon``, d = 3 decision variables (k_n, tau_max, t). Indicative:
+        the program is convex in (t, tau_max), not in k_n.
+        """
+        b = self.best_
+        k = int(np.sum(b["final"]["margin"] < 0.0)) + int(b["linear_models"].failed.size)
+        N, d = self.n_scenarios, 3
+        return {"k": k, "N": N, "decision_variables": d, "beta": self.confidence_beta,
+                "epsilon": discarding_epsilon(N, k, self.confidence_beta, d),
+                "beta_at_epsilon": {"epsilon": self.epsilon, "beta": discarding_bound(N, k, self.epsilon, d)},
+                "bound": "Campi & Garatti 2011, sampling and discarding: beta = C(k+d-1, k) "
+                         "sum_{i<k+d} C(N, i) eps^i (1 - eps)^(N - i)"}
+
     def to_dict(self) -> dict:
         """Return the tuning's result as plain data (the JSON of ``symslide tune``)."""
         b = self.best_
@@ -642,6 +699,9 @@ class RobustTuner:
             "tau_demand": b["tau_demand"], "working_set": [int(i) for i in b["working_set"]],
             "margin_budget": b["budget"], "models_holding": b["budget"]["models_holding"],
             "median_margin": b["median_margin"], "objective": b["objective"],
+            "law": {"mu_hat": self.mu_hat, "name": "extended (couple feedforward)" if self.mu_hat > 0 else "paper"},
+            "models_holding_count": int(np.sum(b["final"]["margin"] >= 0.0)),
+            "discarded": self.discarded(),
             "worst_case_design": b.get("worst_case_design"),
             "candidates": {f"{tf:g}": {k: v for k, v in r.items()
                                        if k not in ("linear_models", "final", "working_set", "budget")}

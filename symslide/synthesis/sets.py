@@ -60,6 +60,7 @@ class Samples:
     a_max: np.ndarray  # (S,) m/s^2
     contact_angle_deg: np.ndarray  # (S, 2) initial contact angles about x_B, y_B
     rigid: np.ndarray  # (S,) bool: rigid contact in the certificate (the linear model is compliant)
+    push_shortfall: np.ndarray | None = None  # (S,) N: the surface receives f_d - this (None: the wrench bias)
 
     def __len__(self) -> int:
         return len(self.theta)
@@ -99,6 +100,7 @@ class UncertaintySets:
     wrench_ar_cov: tuple | None = None  # innovation covariance, 6 x 6 (row-major)
     wrench_model: str = "ar1"  # "ar1": bias + coloured noise at 3 sigma; "bounded": bias + worst-case box
     noise_axes: str = "correlated"  # "correlated": axes with phi > 0 (the rest is FT-sensor noise); "all"
+    push_shortfall: tuple | None = None  # N: identified F_unc,z bias range; None: wrench_bias[2] for every model
     sources: dict = field(default_factory=dict)
 
     @classmethod
@@ -119,7 +121,9 @@ class UncertaintySets:
         """Return where each set's bounds come from (paper, identification or assumption)."""
         a = "assumption (DESIGN.md: the paper's Simscape contact is unreported)"
         return {
-            "stiffness": a, "damping_ratio": a, "mu": "assumption (DESIGN.md: effective omniwheel friction)",
+            "stiffness": a, "damping_ratio": a,
+            "mu": "assumption (DESIGN.md: effective omniwheel friction); sampled isotropic, "
+                  "mu_roll = mu_lateral = mu (the 120 deg layout slides on their mean)",
             "mass_scale": "assumption: +-10 % on the OMAV model's 4.04 kg",
             "inertia_scale": "assumption: +-20 % on the OMAV model's inertia",
             "com_offset_xy": "residual +-1 mm: the identified tau_unc bias already holds the flown vehicle's CoM "
@@ -134,6 +138,7 @@ class UncertaintySets:
             "wrench_bias": "none (use UncertaintySets.identified())", "wrench_half_width": "none",
             "wrench_ar_phi": "none", "wrench_ar_cov": "none",
             "wrench_model": "choice: coloured noise at 3 sigma (ar1) or worst-case box (bounded)",
+            "push_shortfall": "the wrench bias's f_z (none sampled: use identify_sets)",
             "noise_axes": "assumption: axes whose identified error is uncorrelated one period apart (phi <= 0) "
                           "are FT-sensor noise, not a wrench on the vehicle",
         }
@@ -150,6 +155,8 @@ class UncertaintySets:
         for key in ("wrench_bias", "wrench_half_width"):
             if len(getattr(self, key)) != 6:
                 raise ValueError(f"sets.{key}: six values (f_x, f_y, f_z, tau_x, tau_y, tau_z)")
+        if self.push_shortfall is not None and not self.push_shortfall[0] <= self.push_shortfall[1]:
+            raise ValueError(f"sets.push_shortfall: expected (low, high) with low <= high, got {self.push_shortfall!r}")
         if self.noise_axes not in ("correlated", "all"):
             raise ValueError(f"sets.noise_axes: 'correlated' or 'all', got {self.noise_axes!r}")
         if self.wrench_model not in ("ar1", "bounded"):
@@ -176,8 +183,9 @@ class UncertaintySets:
         mass = base.vehicle.mass * u(self.mass_scale)
         theta[:, col["stiffness"]] = k
         theta[:, col["damping"]] = 2 * u(self.damping_ratio) * np.sqrt(k * mass / N)
-        theta[:, col["mu_roll"]] = u(self.mu)
-        theta[:, col["mu_lateral"]] = u(self.mu)
+        # The set is the measured effective sliding friction; the 120 deg layout slides on
+        # (mu_roll + mu_lateral) / 2, so an isotropic law with mu_roll = mu_lateral = mu reproduces it.
+        theta[:, col["mu_roll"]] = theta[:, col["mu_lateral"]] = u(self.mu)
         theta[:, col["mass"]] = mass
         inertia = np.asarray(base.vehicle.inertia_entries, float)
         for j, key in enumerate(("J_xx", "J_yy", "J_zz")):
@@ -192,10 +200,13 @@ class UncertaintySets:
         lo, hi = self.pressure_delay_steps
         delays = rng.integers(int(lo), int(hi) + 1, n)
         angles = np.column_stack([u(self.contact_angle_deg), u(self.contact_angle_deg) / 3])
+        rigid = rng.uniform(size=n) < self.rigid_fraction
+        # Drawn last so that the other columns stay those of the same seed without a shortfall range.
+        short = None if self.push_shortfall is None else u(self.push_shortfall)
         return Samples(theta=theta, pressure_delay_steps=delays, a_max=u(self.a_max), contact_angle_deg=angles,
-                       rigid=rng.uniform(size=n) < self.rigid_fraction)
+                       rigid=rigid, push_shortfall=short)
 
-    def disturbance(self, samples: Samples, geometry) -> Disturbance:
+    def disturbance(self, samples: Samples, geometry, mu_hat: float = 0.0) -> Disturbance:
         """Return the disturbance wrench d at the CoM, in B, for each sampled model.
 
         The identified low-level uncertainty (bias; plus its coloured noise, or its worst-case box),
@@ -209,9 +220,20 @@ class UncertaintySets:
         taken in ``margins`` as a step), and not again as noise or box. Counting them twice (as a
         couple and as noise through the regularized friction of the linear model) would exceed
         the friction bound.
+
+        The push: the identified F_unc,z bias (``push_shortfall`` per model, else the wrench bias)
+        is the shortfall of the thrust along z_B, so the surface receives f_d - bias; it enters the
+        equilibrium as the static f_z of d, and the friction bound as mu (f_d - bias).
+
+        ``mu_hat`` > 0: the extended law's friction-couple feedforward h mu_hat f_d (e_z x v_hat)
+        (it knows the reference f_d, not the true push) cancels that much of the couple; what is
+        left reverses with the slide: h |F_fric - mu_hat f_d|. Quasi-static: the feedforward's own
+        lag through v_hat's smoothing and the actuator is not in this amplitude.
         """
         S = len(samples)
         bias = np.tile(np.asarray(self.wrench_bias, float), (S, 1))
+        if samples.push_shortfall is not None:
+            bias[:, 2] = samples.push_shortfall
         half = np.zeros((S, 6))
         lateral_var = np.zeros(S)  # the lateral load's uncertain part, before the friction cap
         if self.wrench_model == "bounded":
@@ -235,7 +257,10 @@ class UncertaintySets:
             cov = cov * np.outer(lateral, lateral)
             phi = np.where(lateral, phi, 0.0)
         load = samples.column("mass") * samples.a_max + np.abs(bias[:, :2]).max(axis=1) + lateral_var
-        reacted = np.minimum(load, samples.column("mu_lateral") * samples.column("push_force"))
+        push = samples.column("push_force")
+        true_push = np.maximum(push - bias[:, 2], 0.0)
+        mu = 0.5 * (samples.column("mu_roll") + samples.column("mu_lateral"))  # the effective sliding friction
+        reacted = np.minimum(load, mu * true_push)
         slide = np.zeros((S, 6))
-        slide[:, 3:5] = geometry.tip_height * reacted[:, None]
+        slide[:, 3:5] = geometry.tip_height * np.abs(reacted - mu_hat * push)[:, None]
         return Disturbance(bias, half, slide, phi, cov)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import html
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -14,7 +15,8 @@ from .closed_loop import THETA, SampledLoop
 from .robust import RobustTuner
 from .sets import UncertaintySets
 
-__all__ = ["tune", "stability_map", "loop_analysis", "write_report"]
+__all__ = ["tune", "stability_map", "loop_analysis", "write_report", "identified_sets", "uncertainty_sets",
+           "static_requirement", "budget_terms", "extended_gains", "certificate"]
 
 BASELINE = {"k_n": 0.5, "tau_max": 5.0, "pressure_filter": 0.0}
 
@@ -72,14 +74,15 @@ def loop_analysis(tuner: RobustTuner, k_n: float, pressure_filter: float) -> dic
                     "(None: none up to 10x)"}
 
 
-def _worst_trace(tuner: RobustTuner, k_n: float, tau_max: float, pressure_filter: float, duration: float) -> dict:
-    """Simulate the synthesis's worst model with the tuned gains: e_n and tilt over time."""
+def _worst_trace(tuner: RobustTuner, k_n: float, tau_max: float, pressure_filter: float, duration: float,
+                 law: dict | None = None) -> dict:
+    """Simulate the synthesis's worst model with the tuned gains (and ``law``'s): e_n and tilt over time."""
     from ..loop.python import simulate
 
     i = tuner.best_["worst_model"]
     sc = MonteCarlo(tuner.sets, tuner.scenario).base()
     sc = sample_scenario(sc, tuner.samples_, i, k_n, tau_max, pressure_filter, tuner.sets.pressure_noise,
-                         seed=0, duration=duration)
+                         seed=0, duration=duration, law=law)
     res = simulate(sc, plant="compiled")
     log = res.log
     fn = log.normal_forces(true=True)
@@ -91,14 +94,144 @@ def _worst_trace(tuner: RobustTuner, k_n: float, tau_max: float, pressure_filter
             "error": res.error, "theta": dict(zip(THETA, tuner.samples_.theta[i].tolist()))}
 
 
+_IDENTIFIED_CACHE: dict[str, Any] = {}
+
+
+def identified_sets(log=None):
+    """``identify_sets`` of ``log`` (default: the embedded virtual experiment), cached per content hash."""
+    import hashlib
+
+    from .. import data
+    from .identified import identify_sets
+
+    log = data.virtual_experiment() if log is None else log
+    h = hashlib.sha256()
+    for name in sorted(log.data):
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(log.data[name]).tobytes())
+    key = h.hexdigest()
+    if key not in _IDENTIFIED_CACHE:
+        _IDENTIFIED_CACHE[key] = identify_sets(log)
+    return _IDENTIFIED_CACHE[key]
+
+
+def uncertainty_sets(ident, which: str) -> UncertaintySets:
+    """Return the ``identified`` or ``stress`` :class:`UncertaintySets` of identified ranges ``ident``.
+
+    Both take the wrench and the push shortfall from the log; ``stress`` replaces friction and
+    contact by DESIGN.md's assumed ranges (:data:`~symslide.synthesis.identified.STRESS`).
+    """
+    from .identified import STRESS, STRESS_SOURCE
+
+    short = ident.ranges["push_shortfall"]
+    ranges = ident.overrides() if which == "identified" else dict(STRESS)
+    sets = UncertaintySets.identified(push_shortfall=(short.lo, short.hi), **ranges)
+    sets.sources["push_shortfall"] = short.source
+    for name in ranges:
+        sets.sources[name] = ident.ranges[name].source if which == "identified" else STRESS_SOURCE
+    if "mu" in ranges:
+        sets.sources["mu"] += "; sampled isotropic (mu_roll = mu_lateral: the 120 deg layout slides on their mean)"
+    return sets
+
+
+def static_requirement(base, sets: UncertaintySets) -> dict:
+    """Evaluate the friction couple's static bound, mu < 0.5 (r_d / h) (1 - 3 delta_F / F), on the true push F.
+
+    Each sliding state sits M / (1.5 r_d) from the even share F / 3 (M = h mu F); holding delta_F
+    over a reversal needs 2 M / (1.5 r_d) < F / 3 - delta_F. With the set's largest friction and
+    smallest true push: the largest mu it allows, and the r_d / h or the push that would make the
+    set's mu feasible.
+    """
+    r_d = float(np.linalg.norm(base.geometry.contact_points[0, :2]))
+    h = float(base.geometry.tip_height)
+    dF = float(base.gains.delta_F)
+    short = sets.push_shortfall[1] if sets.push_shortfall is not None else sets.wrench_bias[2]
+    F = sets.push_force[0] - short
+    mu = sets.mu[1]
+    need = 1 - 2 * mu * h / r_d
+    return {"r_d": r_d, "h": h, "delta_F": dF, "true_push": F, "reference_push": sets.push_force[0],
+            "mu_set_max": mu, "mu_allowed": 0.5 * r_d / h * (1 - 3 * dF / F),
+            "mu_allowed_at_reference": 0.5 * r_d / h * (1 - 3 * dF / sets.push_force[0]),
+            "r_d_over_h_needed": 2 * mu / (1 - 3 * dF / F), "r_d_over_h": r_d / h,
+            "true_push_needed": 3 * dF / need if need > 0 else None,
+            "feasible": bool(mu < 0.5 * r_d / h * (1 - 3 * dF / F))}
+
+
+def budget_terms(synth: dict) -> dict:
+    """Return the worst model's margin term by term, named for the JSON (N)."""
+    b = synth["margin_budget"]
+    at = b["at_k_n"]
+    return {"model": b["model"], "wheel": at["wheel"], "k_n": at["k_n"], "equilibrium": at["f_star"],
+            "reversal": at["slide_reversal"], "noise_3sigma": at["noise"], "of_it_pressure": at["noise_pressure"],
+            "box": at["box"], "delta_F": at["delta_F"], "margin": at["margin"]}
+
+
+def _fit(sets: UncertaintySets, mu_hat: float, **kw) -> tuple[RobustTuner, dict]:
+    tuner = RobustTuner(sets=sets, mu_hat=mu_hat, **kw).fit()
+    return tuner, tuner.to_dict()
+
+
+def _summary(synth: dict) -> dict:
+    keys = ("k_n", "tau_max", "pressure_filter", "worst_case_margin", "median_margin", "models_holding",
+            "models_holding_count", "stable_gain", "objective", "discarded", "law", "seconds")
+    return {**{k: synth[k] for k in keys}, "budget": budget_terms(synth)}
+
+
+def extended_gains(sets: UncertaintySets, scenario, tuned: dict, mu_hat: float, runs: int, seed: int,
+                   progress: bool) -> dict:
+    """Choose the extended law's k_rate and hysteresis on a Monte Carlo pre-run (its own seeds).
+
+    The linearization does not hold the rate gain or the hysteresis yet, so a grid of them
+    (k_rate in {0, 0.3, 1} N m s/rad, hysteresis in {0, 0.5} N) is scored by the violation count
+    of ``runs`` samples drawn with ``seed`` (never the certificate's); ties go to the smaller
+    gains. mu_hat, k_n, tau_max: as tuned (mu_hat = the identified friction's estimate).
+    """
+    mc = MonteCarlo(sets, scenario, runs=runs, seed=seed, progress=progress)
+    grid = []
+    for k_rate in (0.0, 0.3, 1.0):
+        for band in (0.0, 0.5):
+            g = {**tuned, "mu_hat": mu_hat, "k_rate": k_rate, "hysteresis": band}
+            v = mc.verdicts(g)
+            grid.append({"k_rate": k_rate, "hysteresis": band, "violations": v["violations"], "runs": runs})
+    best = min(grid, key=lambda r: (r["violations"], r["k_rate"], r["hysteresis"]))
+    return {"gains": {**tuned, "mu_hat": mu_hat, "k_rate": best["k_rate"], "hysteresis": best["hysteresis"]},
+            "grid": grid, "seed": seed,
+            "rule": "mu_hat = identified mu estimate; k_rate, hysteresis: fewest violations on a pre-run of "
+                    f"{runs} samples (seed {seed}, not the certificate's), ties to the smaller gains"}
+
+
+def certificate(sets: UncertaintySets, scenario, arms: dict, runs: int, seed: int, work: Path, **kw) -> dict:
+    """Run the certificate per arm on fresh samples, in the JSON's shape (the earlier keys kept)."""
+    mc = MonteCarlo(sets, scenario, runs=runs, seed=1000 + seed, **kw)
+    cert = mc.certify(arms, work)
+    keep = ("runs", "violations", "violation_rate", "ci", "per_cause", "per_stiffness_bin")
+    out_arms = {name: {**{k: a[k] for k in keep}, "gains": {k: v for k, v in arms[name].items()}}
+                for name, a in cert["arms"].items()}
+    ext, base = cert["arms"]["extended_tuned"], cert["arms"]["paper_k_n_0.5"]
+    better = [name for name, v in base["per_stiffness_bin"].items()
+              if v["violation_rate"] is not None and ext["per_stiffness_bin"][name]["violation_rate"] is not None
+              and v["violation_rate"] < ext["per_stiffness_bin"][name]["violation_rate"]]
+    return {"runs": cert["runs"], "violation_rate": ext["violation_rate"], "ci": ext["ci"],
+            "baseline_k_n": BASELINE["k_n"], "baseline_violation_rate": base["violation_rate"],
+            "baseline_ci": base["ci"], "seconds": cert["seconds"],
+            "by_stiffness": {"tuned": ext["per_stiffness_bin"], "baseline": base["per_stiffness_bin"]},
+            "baseline_better_in": better, "arms": out_arms,
+            "tuned_counts": {k: ext[k] for k in ("tipovers", "unstable", "errors")},
+            "baseline_counts": {k: base[k] for k in ("tipovers", "unstable", "errors")}}
+
+
 def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, report_dir=None, quick: bool = False,
-         workers=None, scheduler=None, progress: bool = True, seed: int = 0, filters=(0.0, 0.02)) -> dict:
+         workers=None, scheduler=None, progress: bool = True, seed: int = 0, filters=(0.0, 0.02),
+         log=None) -> dict:
     """Worst-case tuning of k_n, tau_max and the pressure filter, with a Monte Carlo certificate.
 
-    What ``symslide tune`` runs: the worst case over ``n_scenarios`` sampled models of the
-    identified uncertainty sets (the sampled closed loop linearized per contact mode; casadi/ipopt
-    epigraph), then a certificate in the complementarity simulator against the paper's
-    k_n = 0.5, the python-control loop analysis and, optionally, the HTML report.
+    What ``symslide tune`` runs: the uncertainty sets identified from ``log``
+    (:func:`identified_sets`), the worst case over ``n_scenarios`` sampled models of them (the
+    sampled closed loop linearized per contact mode; casadi/ipopt epigraph) for the extended law
+    (couple feedforward, mu_hat = the identified friction) and for the paper's law, the same for
+    the ``stress`` set (DESIGN.md's assumed ranges), then a certificate in the compiled closed
+    loop per arm (paper law at k_n = 0.5, paper law tuned, extended law tuned), the python-control
+    loop analysis and, optionally, the HTML report.
 
     Parameters
     ----------
@@ -107,12 +240,12 @@ def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, re
     n_scenarios : int
         Sampled models of the uncertainty sets (>= 10).
     mc_runs : int
-        Certificate runs per arm (tuned and paper gains); 0: no certificate.
+        Certificate runs per arm; 0: no certificate.
     report_dir : str or path-like, optional
         Write ``index.html`` and its figures here; the certificate's runs go to
         ``report_dir/monte-carlo`` (default ``.symslide-tune/monte-carlo``).
     quick : bool
-        Two sequential passes instead of four, a lighter report.
+        Two sequential passes instead of four, a lighter report and pre-run.
     workers : int, optional
         Local pool size for the certificate.
     scheduler : str, optional
@@ -123,54 +256,68 @@ def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, re
         Seed of the sampled models and the certificate.
     filters : sequence of float
         Pressure-filter time constants (s) tried.
+    log : Log, optional
+        The log the sets are identified from (default: the embedded virtual experiment).
 
     Returns
     -------
     dict
         The JSON of ``symslide tune --json``: ``k_n``, ``tau_max``, ``pressure_filter``,
-        ``worst_case_margin`` (N), ``stability_margin``, ``scenarios``, ``models_holding``,
-        ``synthesis``, ``uncertainty_sets``, ``loop_analysis``, ``total_seconds`` and, with
-        ``mc_runs > 0``, ``monte_carlo`` (violation rates and Clopper-Pearson intervals).
+        ``worst_case_margin`` (N), ``stability_margin``, ``scenarios``, ``models_holding``, ``law``,
+        ``sets``, ``budget``, ``discarded``, ``laws`` (every set and law), ``static_requirement``,
+        ``synthesis``, ``uncertainty_sets``, ``loop_analysis``, ``seconds`` and, with
+        ``mc_runs > 0``, ``monte_carlo`` (per arm, cause and stiffness bin, Clopper-Pearson).
 
     Examples
     --------
     >>> import symslide as ss
     >>> out = ss.tune("paper-3wheel", n_scenarios=10, mc_runs=0, quick=True, progress=False)
-    >>> out["scenarios"], bool(0 < out["k_n"] < 1), "monte_carlo" in out
-    (10, True, False)
+    >>> out["scenarios"], bool(0 < out["k_n"] < 1), "monte_carlo" in out, out["law"]["name"]
+    (10, True, False, 'extended (couple feedforward)')
     """
     t0 = time.perf_counter()
-    sets = UncertaintySets.identified()
-    tuner = RobustTuner(sets=sets, scenario=scenario, n_scenarios=n_scenarios, seed=seed, progress=progress,
-                        filters=filters, sequential_passes=2 if quick else 4)
-    tuner.fit()
-    synth = tuner.to_dict()
+    ident = identified_sets(log)
+    mu_hat = float(ident.ranges["mu"].estimate)
+    sets = uncertainty_sets(ident, "identified")
+    stress = uncertainty_sets(ident, "stress")
+    common = dict(scenario=scenario, n_scenarios=n_scenarios, seed=seed, progress=progress)
+    tuner, synth = _fit(sets, mu_hat, filters=filters, sequential_passes=2 if quick else 4, **common)
+    # The comparisons: one filter (the winner's), two passes.
+    side = dict(filters=(tuner.pressure_filter_,), sequential_passes=2, **common)
+    paper, paper_synth = _fit(sets, 0.0, **side)
+    _, stress_synth = _fit(stress, mu_hat, **side)
     out = {k: synth[k] for k in ("k_n", "tau_max", "worst_case_margin", "stability_margin", "scenarios", "epsilon",
-                                 "beta", "seconds")}
+                                 "beta", "models_holding", "models_holding_count", "law", "discarded")}
     out["pressure_filter"] = synth["pressure_filter"]
-    out["models_holding"] = synth["models_holding"]  # share of sampled models whose worst case holds
+    out["budget"] = budget_terms(synth)
+    out["sets"] = {**ident.sets()["identified"]}
+    out["stress_sets"] = ident.sets()["stress"]
+    out["laws"] = {"identified/extended": _summary(synth), "identified/paper": _summary(paper_synth),
+                   "stress/extended": _summary(stress_synth)}
+    out["static_requirement"] = {"identified": static_requirement(tuner.base(), sets),
+                                 "stress": static_requirement(tuner.base(), stress)}
+    out["friction_mapping"] = ("measured effective sliding friction mu -> isotropic mu_roll = mu_lateral = mu "
+                               "(the 120 deg layout slides on (mu_roll + mu_lateral) / 2)")
     out["synthesis"] = synth
     out["uncertainty_sets"] = sets.to_dict()
-    tuned = {"k_n": tuner.k_n_, "tau_max": tuner.tau_max_, "pressure_filter": tuner.pressure_filter_}
+    out["log"] = ident.log
     out["loop_analysis"] = {"tuned": loop_analysis(tuner, tuner.k_n_, tuner.pressure_filter_),
                             "paper": loop_analysis(tuner, BASELINE["k_n"], 0.0)}
-    mc = None
+    out["seconds"] = time.perf_counter() - t0  # everything but the certificate
     if mc_runs > 0:
+        t1 = time.perf_counter()
+        tuned = {"k_n": tuner.k_n_, "tau_max": tuner.tau_max_, "pressure_filter": tuner.pressure_filter_}
+        ext = extended_gains(sets, scenario, tuned, mu_hat, 10 if quick else 60, 50000 + seed, progress)
+        arms = {"paper_k_n_0.5": dict(BASELINE),
+                "paper_tuned": {"k_n": paper.k_n_, "tau_max": paper.tau_max_,
+                                "pressure_filter": paper.pressure_filter_},
+                "extended_tuned": ext["gains"]}
         work = Path(report_dir or ".symslide-tune") / "monte-carlo"
-        mc = MonteCarlo(sets, scenario, runs=mc_runs, workers=workers, scheduler=scheduler, progress=progress,
-                        backend="campaign" if scheduler is not None else "compiled")
-        cert = mc.certify(tuned, BASELINE, work)
-        a, b = cert["arms"]["tuned"], cert["arms"]["baseline"]
-        better = [name for name, v in b["by_stiffness"].items()
-                  if v["violation_rate"] is not None and a["by_stiffness"][name]["violation_rate"] is not None
-                  and v["violation_rate"] < a["by_stiffness"][name]["violation_rate"]]
-        out["monte_carlo"] = {"runs": cert["runs"], "violation_rate": a["violation_rate"], "ci": a["ci"],
-                              "baseline_k_n": BASELINE["k_n"], "baseline_violation_rate": b["violation_rate"],
-                              "baseline_ci": b["ci"], "seconds": cert["seconds"], "by_stiffness": {
-                                  "tuned": a["by_stiffness"], "baseline": b["by_stiffness"]},
-                              "baseline_better_in": better,
-                              "tuned_counts": {k: a[k] for k in ("tipovers", "unstable", "errors")},
-                              "baseline_counts": {k: b[k] for k in ("tipovers", "unstable", "errors")}}
+        out["monte_carlo"] = certificate(sets, scenario, arms, mc_runs, seed, work, workers=workers,
+                                         scheduler=scheduler, progress=progress,
+                                         backend="campaign" if scheduler is not None else "compiled")
+        out["monte_carlo"]["extended_choice"] = ext
+        out["monte_carlo"]["total_seconds"] = time.perf_counter() - t1
     out["total_seconds"] = time.perf_counter() - t0
     if report_dir is not None:
         write_report(Path(report_dir), out, tuner, quick=quick)
@@ -178,7 +325,8 @@ def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, re
 
 
 # --- the report --------------------------------------------------------------------------------
-def _fig_stability(path: Path, smap: dict, k_tuned: float, rigid_bound: float) -> None:
+def _fig_stability(path: Path, smap: dict, k_tuned: float, rigid_bound: float, paper_point=None,
+                   identified=(None, None)) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -195,6 +343,11 @@ def _fig_stability(path: Path, smap: dict, k_tuned: float, rigid_bound: float) -
         ax.axhline(0.5, color="tab:red", ls="--", lw=1.2, label="paper k_n = 0.5")
         ax.axhline(k_tuned, color="tab:orange", lw=1.5, label=f"tuned k_n = {k_tuned:.3f}")
         ax.axhline(rigid_bound, color="w", ls=":", lw=1.0, label="rigid limit r_d/sqrt(3)")
+        if paper_point is not None:
+            ax.plot(*paper_point, marker="*", ms=12, color="tab:red", mec="w", ls="none",
+                    label="paper's point (scenario stiffness, k_n = 0.5)")
+        if identified[0] is not None:
+            ax.axvspan(identified[0], identified[1], color="w", alpha=0.15, label="identified stiffness set")
         ax.set_xscale("log")
         ax.set_xlabel("contact stiffness per wheel (N/m)")
         ax.set_title(f"damping ratio {z}", fontsize=9)
@@ -260,6 +413,79 @@ def _fmt(v):
     return str(v)
 
 
+def _law_sections(payload: dict) -> list[str]:
+    """Render the margin two ways for every set and law, the worst model's budget, the static requirement."""
+    rows = []
+    for name, v in payload.get("laws", {}).items():
+        d, b = v["discarded"], v["budget"]
+        rows.append((name, _fmt(v["k_n"]), _fmt(v["tau_max"]), _fmt(v["worst_case_margin"]),
+                     f"{v['models_holding_count']} / {d['N']}", f"k = {d['k']}: eps {d['epsilon']:.4f}",
+                     _fmt(b["equilibrium"]), _fmt(b["reversal"]), _fmt(b["noise_3sigma"]), _fmt(b["delta_F"]),
+                     _fmt(b["margin"])))
+    parts = ["<h2>The margin two ways, per set and law</h2>",
+             "<p>Worst case over the sampled models (lowest wheel-force bound minus delta_F), and the "
+             "scenario statement with the k models that do not hold discarded (Campi &amp; Garatti 2011, "
+             "sampling and discarding, beta = C(k+d-1, k) sum_{i&lt;k+d} C(N, i) eps^i (1-eps)^(N-i), "
+             f"d = 3, beta = {payload['discarded']['beta']:g}: with confidence 1 - beta a fresh model violates "
+             "with probability at most eps; indicative, the program is not convex in k_n). The worst model's "
+             "budget term by term, in N. The extended law's couple is what the feedforward h mu_hat f_d leaves "
+             "(quasi-static: its lag and the rate gain, integral and hysteresis are not in the linearization "
+             "yet).</p>",
+             _table(rows, ["set / law", "k_n", "tau_max", "worst-case margin (N)", "models holding",
+                           "discarded: eps", "equilibrium", "reversal", "noise 3 sigma", "delta_F", "margin"])]
+    srows = [(name, _fmt(r["true_push"]), _fmt(r["mu_set_max"]), _fmt(r["mu_allowed"]), _fmt(r["r_d_over_h"]),
+              _fmt(r["r_d_over_h_needed"]), _fmt(r["true_push_needed"]), "yes" if r["feasible"] else "no")
+             for name, r in payload.get("static_requirement", {}).items()]
+    parts += ["<h3>Static requirement of the paper's law</h3><p>mu &lt; 0.5 (r_d / h) (1 - 3 delta_F / F) on "
+              "the true push F = f_d - shortfall (the set's smallest), and what would make the set's largest mu "
+              "feasible.</p>",
+              _table(srows, ["set", "true push F (N)", "set's mu max", "mu allowed", "r_d / h", "r_d / h needed",
+                             "true push needed (N)", "feasible"])]
+    return parts
+
+
+def _set_sections(payload: dict) -> list[str]:
+    """Render the identified ranges (estimate, interval, set, source, checks) and the stress ranges."""
+    rows = [(name, _fmt(r.get("estimate")), _fmt(r.get("ci")), f"[{_fmt(r['lo'])}, {_fmt(r['hi'])}]",
+             r["source"] + "".join(f" CHECK: {c}" for c in r.get("checks", [])))
+            for name, r in payload.get("sets", {}).items()]
+    stress = [(name, f"[{_fmt(r['lo'])}, {_fmt(r['hi'])}]", r["source"])
+              for name, r in payload.get("stress_sets", {}).items()]
+    return [f"<h3>Identified from {html.escape(str(payload.get('log', '')))}</h3>",
+            _table(rows, ["range", "estimate", "95 % interval", "set", "source"]),
+            f"<p>{html.escape(payload.get('friction_mapping', ''))}.</p>",
+            "<h3>Stress set (assumed ranges, run beside)</h3>", _table(stress, ["range", "set", "source"])]
+
+
+def _certificate_sections(m: dict | None) -> list[str]:
+    """Render the certificate per arm, per cause and per contact-stiffness bin, with Clopper-Pearson intervals."""
+    if not m:
+        return []
+    arms = m["arms"]
+
+    def cell(t):
+        return f"{t['violations']}/{t['runs']} [{_fmt(t['ci'][0])}, {_fmt(t['ci'][1])}]"
+
+    causes = list(next(iter(arms.values()))["per_cause"])
+    bins = list(next(iter(arms.values()))["per_stiffness_bin"])
+    parts = ["<h2>Monte Carlo certificate (compiled closed loop)</h2>",
+             f"<p>{m['runs']} fresh samples per arm (the same samples in every arm), {m['seconds']:.0f} s; the "
+             f"extended arm's choice: {html.escape(m.get('extended_choice', {}).get('rule', ''))}. Each cell: "
+             "violations / runs [95 % Clopper-Pearson interval].</p>",
+             _table([(name, _fmt(a["gains"]), cell(a), *(cell(a["per_cause"][c]) for c in causes))
+                     for name, a in arms.items()], ["arm", "gains", "all", *causes]),
+             _table([(b, *(cell(a["per_stiffness_bin"][b]) for a in arms.values())) for b in bins],
+                    ["contact", *arms])]
+    grid = m.get("extended_choice", {}).get("grid", [])
+    if grid:
+        parts.append(_table([(g["k_rate"], g["hysteresis"], f"{g['violations']}/{g['runs']}") for g in grid],
+                            ["k_rate", "hysteresis", "pre-run violations"]))
+    if m["baseline_better_in"]:
+        parts.append(f"<p class='failed'>k_n = 0.5 has the lower violation rate than the extended law in: "
+                     f"{', '.join(m['baseline_better_in'])}.</p>")
+    return parts
+
+
 def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = False) -> Path:
     """DIR/index.html with the sets, gains, margins, stability region, worst case, Monte Carlo, loop analysis."""
     from ..report.html import CSS
@@ -269,9 +495,14 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
                          gains=np.linspace(0, 0.6, 31 if quick else 61))
     pts = tuner.base().geometry.contact_points
     rigid = float(np.linalg.norm(pts[0, :2]) / np.sqrt(3))
-    _fig_stability(out / "stability-region.png", smap, tuner.k_n_, rigid)
+    stiff = payload.get("sets", {}).get("stiffness", {})
+    _fig_stability(out / "stability-region.png", smap, tuner.k_n_, rigid,
+                   paper_point=(float(tuner.base().theta()[THETA.index("stiffness")]), BASELINE["k_n"]),
+                   identified=(stiff.get("lo"), stiff.get("hi")))
     _fig_margins(out / "margins.png", tuner)
-    trace = _worst_trace(tuner, tuner.k_n_, tuner.tau_max_, tuner.pressure_filter_, duration=9.0)
+    ext = payload.get("monte_carlo", {}).get("extended_choice", {}).get("gains", {})
+    law = {k: ext[k] for k in ("mu_hat", "k_rate", "hysteresis") if k in ext} or {"mu_hat": tuner.mu_hat}
+    trace = _worst_trace(tuner, tuner.k_n_, tuner.tau_max_, tuner.pressure_filter_, duration=9.0, law=law)
     _fig_worst(out / "worst-case.png", trace)
     payload["worst_case_run"] = {"sample": trace["sample"], "summary": trace["summary"], "error": trace["error"],
                                  "theta": trace["theta"]}
@@ -287,6 +518,7 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
              "<h1>Gain synthesis: k_n, torque limit, pressure filter</h1>",
              f"<p class='meta'>{s['scenarios']} sampled models, synthesis {s['seconds']:.1f} s; "
              "regenerate with <code>symslide tune --report DIR --json OUT</code></p>",
+             *_law_sections(payload),
              "<h2>Chosen gains and margins</h2>",
              _table([("k_n", _fmt(payload["k_n"]), "shared by the three planes"),
                      ("tau_max", _fmt(payload["tau_max"]), "N m; platform limit 5 N m"),
@@ -347,20 +579,7 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
                  f"max |e_n| {_fmt(summ.get('max_abs_en'))} N.</p>")
     parts.append("<figure><img src='worst-case.png'><figcaption>e_n and beta of the worst sampled model."
                  "</figcaption></figure>")
-    if "monte_carlo" in payload:
-        m = payload["monte_carlo"]
-        parts.append("<h2>Monte Carlo certificate</h2>")
-        parts.append(f"<p>{m['runs']} fresh samples per arm, {m['seconds']:.0f} s.</p>")
-        rows = [("tuned", _fmt(m["violation_rate"]), _fmt(m["ci"])),
-                ("paper k_n = 0.5, tau_max = 5", _fmt(m["baseline_violation_rate"]), _fmt(m["baseline_ci"]))]
-        parts.append(_table(rows, ["gains", "violation rate", "95 % interval (Clopper-Pearson)"]))
-        bins = m["by_stiffness"]
-        parts.append(_table([(b, bins["tuned"][b]["runs"], _fmt(bins["tuned"][b]["violation_rate"]),
-                              _fmt(bins["baseline"][b]["violation_rate"])) for b in bins["tuned"]],
-                            ["contact", "runs", "tuned", "k_n = 0.5"]))
-        if m["baseline_better_in"]:
-            parts.append(f"<p class='failed'>k_n = 0.5 has the lower violation rate in: "
-                         f"{', '.join(m['baseline_better_in'])}.</p>")
+    parts += _certificate_sections(payload.get("monte_carlo"))
     la = payload["loop_analysis"]
     parts.append("<h2>Linearized loop (python-control)</h2>")
     parts.append(_table([(name, _fmt(v["poles_abs_max"]), _fmt(v["least_damped"]["zeta"]),
@@ -368,6 +587,8 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
                         ["gains", "max |pole|", "least damping ratio", "its frequency (rad/s)",
                          "gain margin (factor on k_n)"]))
     parts.append("<h2>Uncertainty sets</h2>")
+    parts += _set_sections(payload)
+    parts.append("<h3>Every range the sampled models use</h3>")
     parts.append(_table(rows_sets, ["set", "value", "source"]))
     parts.append("</body></html>")
     path = out / "index.html"
