@@ -196,6 +196,13 @@ def test_pressure_gain_is_named_fast(pgain_fit, tmp_path):
     for c, gap in d.gap_after_.items():
         assert float(np.sqrt(np.mean(res[c][0] ** 2))) == pytest.approx(gap, rel=1e-6, abs=1e-12)
     assert set(result["effects"][0]) >= {"name", "parameters", "units", "ci", "pinned", "confounded_with"}
+    assert result["effects"] == json.loads(json.dumps([e.to_dict() for e in d.effects_]))
+    assert "confounded_with" not in result["nuisance"][0]  # nuisance records carry no such key
+    # The readable summary (print(d), d.summary()) names the effect and every channel's gap.
+    text = d.summary()
+    assert str(d) == text and "Named effects (1):" in text and "pressure_gain" in text
+    assert all(c in text for c in d.gap_before_)
+    assert repr(d).startswith("Discrepancy(candidates=['pressure_gain', 'pressure_bias', 'force_bias']")
     assert set(result["gap_before"]) == set(result["gap_after"])
     # The augmented configuration carries the effect and is a valid scenario.
     from symslide.discrepancy import load_config
