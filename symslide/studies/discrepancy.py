@@ -8,6 +8,7 @@ how much of the held-out gap that closes per channel, and what stays unexplained
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -56,11 +57,17 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> 
         log = log.slice(log.t[0], setup.t1)
     d = Discrepancy(**setup.settings).fit(log)
     res = d.to_dict()
-    report = write_report(d, out_dir, quick=quick,
+    # The report is a page of its own (discrepancy/index.html): the study's folder is shared with the
+    # other studies of `symslide reproduce`, whose index.html would otherwise replace it.
+    report_dir = out_dir / "discrepancy"
+    report = write_report(d, report_dir, quick=quick,
                           extra_note="Quick mode: the log up to 20 s, 20 windows, one effect." if quick else "")
+    for name in report["figures"]:
+        shutil.copy(report_dir / name, out_dir / name)
     d.config_.write(out_dir / "discrepancy-augmented.toml")
     shrink = {c: 1 - res["gap_after"][c] / res["gap_before"][c] for c in res["gap_before"] if res["gap_before"][c] > 0}
     notes = [
+        "Full report: discrepancy/index.html.",
         "Gap: RMS of the multi-step-ahead prediction error (0.25 s windows from measured states, logged "
         "command) on the held-out windows (the latest 40 % of the windows of each contact regime: touch-down "
         "/ lift-off, static contact, sliding; whole windows, never random); ratios are gap / noise floor "
