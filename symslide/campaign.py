@@ -920,7 +920,7 @@ def run_campaign(spec_or_runs: str | Path | Mapping[str, Any] | Sequence[Campaig
     workers : int, optional
         Local pool size (default: all cores); 1 runs in this process.
     progress : bool
-        Show a progress bar (tqdm).
+        Show progress (a bar on a terminal, whole lines in a log).
     fresh : bool
         Discard the stored rows of this campaign's runs first.
     name : str, optional
@@ -972,9 +972,9 @@ def run_campaign(spec_or_runs: str | Path | Mapping[str, Any] | Sequence[Campaig
     rows: dict[str, dict] = {rid: {**row, "index": by_id[rid].index} for rid, row in done.items()}
     bar = None
     if progress:
-        from tqdm import tqdm
+        from .progress import progress_bar
 
-        bar = tqdm(total=len(runs), initial=reused, desc=f"campaign {spec.name}", unit="run")
+        bar = progress_bar(total=len(runs), initial=reused, desc=f"campaign {spec.name}", unit="run")
     counts = {"computed": 0, "failed": 0}
 
     def on_row(row: dict) -> None:

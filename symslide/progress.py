@@ -80,6 +80,10 @@ class LineProgress:
         """Show `text` after the counts on the following lines."""
         self.postfix = text
 
+    def set_postfix(self, refresh: bool = True, **values: Any) -> None:
+        """Show ``key=value`` pairs after the counts on the following lines."""
+        self.postfix = ", ".join(f"{k}={v}" for k, v in values.items())
+
     def close(self) -> None:
         """Print the final line (once)."""
         if not self.closed:

@@ -19,14 +19,14 @@ def test_lines_are_whole_and_monotone():
     bar = LineProgress(1000, desc="closed loop x4", unit="step", step=0.25, stream=out)
     for _ in range(1000):
         bar.update(1)
-    bar.set_postfix_str("2 failed")
+    bar.set_postfix(tipovers=0, failed=2)
     bar.close()
     bar.close()  # closing twice prints the end once
     lines = out.getvalue().splitlines()
     shares = [int(line.split(":")[1].split("%")[0]) for line in lines]
     assert "\r" not in out.getvalue()
     assert shares == [0, 25, 50, 75, 100]
-    assert lines[-1].endswith("2 failed") and "(1000/1000 step)" in lines[-1]
+    assert lines[-1].endswith("tipovers=0, failed=2") and "(1000/1000 step)" in lines[-1]
 
 
 def test_large_updates_print_one_line_per_jump():

@@ -104,7 +104,7 @@ def run_all(out_dir: Path, quick: bool = False, log_path: Path | None = None,
     log_path : Path, optional
         Log for the studies; the embedded virtual experiment by default.
     progress : bool
-        Show a tqdm progress bar on stderr.
+        Show progress on stderr (a bar on a terminal, whole lines in a log).
 
     Returns
     -------
@@ -117,8 +117,7 @@ def run_all(out_dir: Path, quick: bool = False, log_path: Path | None = None,
     StudyError
         If any study raised; the summary and the page are written first and show the errors.
     """
-    from tqdm.auto import tqdm
-
+    from symslide.progress import progress_bar
     from symslide.report.html import write_index
 
     out_dir = Path(out_dir)
@@ -130,13 +129,15 @@ def run_all(out_dir: Path, quick: bool = False, log_path: Path | None = None,
         "studies": {},
         "errors": [],
     }
-    bar = tqdm(list(STUDIES.values()), desc="studies", unit="study", disable=not progress)
-    for study in bar:
+    bar = progress_bar(total=len(STUDIES), desc="studies", unit="study", disable=not progress)
+    for study in STUDIES.values():
         bar.set_postfix_str(study.name)
         entry = _run_one(study, out_dir, log_path, quick)
+        bar.update()
         summary["studies"][study.name] = entry
         if entry["status"] != "ok":
             summary["errors"].append(study.name)
+    bar.close()
     summary = jsonable(summary)
     write_json(out_dir / "summary.json", summary)
     write_index(out_dir, summary)

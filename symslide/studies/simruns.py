@@ -83,9 +83,9 @@ def run_batch(runs: Sequence[Run], workers: int | None = None, progress: bool = 
         return out
     bar = None
     if progress and min(len(others), workers or os.cpu_count() or 1) > 1:
-        from tqdm import tqdm
+        from symslide.progress import progress_bar
 
-        bar = tqdm(total=len(others), desc="simulations", unit="run", leave=False)
+        bar = progress_bar(total=len(others), desc="simulations", unit="run", leave=False)
     try:
         results = pool_map(_one, others, workers, None if bar is None else (lambda _: bar.update()))
     finally:
