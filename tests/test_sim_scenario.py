@@ -39,6 +39,10 @@ def test_paper_cases_follow_the_table():
     ({"reference": {"slide_axes": ["z"]}}, "reference.slide_axes"),
     ({"sensor": {}}, "unknown section"),
     ({"uncertainty": {"source": "constant", "axes": "some"}}, "uncertainty.axes"),
+    ({"vehicle": {"gravity": 0.0}}, "vehicle.gravity: must be > 0"),
+    ({"actuator": {"torque_limit": [5.0, 5.0, 5.0]}}, "actuator.torque_limit: expected a number"),
+    ({"actuator": {"force_limit": [50.0]}}, "actuator.force_limit: expected a number"),
+    ({"sensors": {"observer_gain": [30.0, 30.0]}}, "sensors.observer_gain: expected a number"),
 ])
 def test_bad_scenarios_name_the_key(raw, message):
     with pytest.raises(ScenarioError, match=message):

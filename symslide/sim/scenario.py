@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import copy
 import math
-import tomllib
 from dataclasses import MISSING, dataclass, field, fields
 from importlib import resources
 from pathlib import Path
@@ -34,7 +33,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..control.gains import Gains
-from ..errors import InputError, check_tables
+from ..errors import InputError, check_tables, read_toml
 from ..geometry import EndEffector, GeometryError, preset
 from ..plausibility import check_platform
 from .contact import ContactParams, Surface
@@ -54,7 +53,8 @@ SECTIONS = {
     "uncertainty": {"source", "axes", "bias", "file", "lower", "upper", "kind", "log", "quantile", "scale", "settle"},
     "sensors": {"pressure_noise", "pressure_gain", "pressure_bias", "pressure_time_constant",
                 "pressure_delay_steps", "observer_gain", "ft_noise"},
-    "reference": {f.name for f in fields(PushSlideReference) if not f.name.startswith("_")} - {"tip_height", "surface_point", "surface_normal", "wheel_radius"},
+    "reference": ({f.name for f in fields(PushSlideReference) if not f.name.startswith("_")}
+                  - {"tip_height", "surface_point", "surface_normal", "wheel_radius"}),
     "controller": {"name", "rate_hz"} | {f.name for f in fields(Gains)},
 }
 
@@ -125,6 +125,8 @@ _SHAPES: dict[tuple[str, str], Any] = {
     ("geometry", "rolling_angles_deg"): "list", ("geometry", "preset"): "str", ("vehicle", "com_offset"): 3,
     ("vehicle", "inertia"): "3x3", ("geometry", "wheel_distance"): "scalar", ("geometry", "tip_height"): "scalar",
     ("geometry", "ft_offset"): "scalar", ("geometry", "wheel_radius"): "scalar",
+    ("actuator", "torque_limit"): "scalar", ("actuator", "force_limit"): "scalar",
+    ("sensors", "observer_gain"): "scalar",
 }
 
 
@@ -273,6 +275,8 @@ def scenario_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Scenar
         raise ScenarioError(f"{source}: scenario.dt: the plant runs at >= 1 kHz: need 0 < dt <= 0.001, got {dt}")
     geometry = _geometry(raw.get("geometry", {}), source, model)
     vehicle = _build(source, "vehicle", Vehicle, **{k: _tuple(v) for k, v in raw.get("vehicle", {}).items()})
+    if not vehicle.gravity > 0:  # the log format (and the force-angle measure) need gravity along -z_W
+        raise ScenarioError(f"{source}: vehicle.gravity: must be > 0, got {vehicle.gravity}")
     surface = _surface(raw.get("surface", {}), source, model)
     contact = _build(source, "contact", ContactParams, **{k: _tuple(v) for k, v in raw.get("contact", {}).items()})
     try:
@@ -368,12 +372,4 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         path = presets[str(name_or_path)]
     if not path.exists():
         raise ScenarioError(f"{name_or_path}: no such scenario file or preset; presets: {sorted(presets)}")
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
-    except UnicodeDecodeError as exc:
-        raise ScenarioError(f"{path}: not UTF-8 text (TOML is UTF-8) at byte {exc.start}") from None
-    except IsADirectoryError:
-        raise ScenarioError(f"{path}: is a folder, expected a scenario TOML file") from None
-    return scenario_from_dict(raw, source=str(path))
+    return scenario_from_dict(read_toml(path, "scenario TOML file", ScenarioError), source=str(path))
