@@ -12,6 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from symslide import data
 from symslide.geometry import four_wheel, planar_two_wheel, three_wheel
 from symslide.io import (
     OPTIONAL_COLUMN_PATTERNS,
@@ -23,7 +24,7 @@ from symslide.io import (
     write_log,
 )
 
-EXAMPLE = Path("/work/shared/data/virtual-experiment/push-and-slide-1.csv")
+EXAMPLE = data.path()  # the embedded copy of the virtual experiment
 LAYOUTS = {2: planar_two_wheel, 3: three_wheel, 4: four_wheel}
 
 
@@ -86,7 +87,7 @@ def csv_backend(request, monkeypatch):
     return request.param
 
 
-# --- the shared example -----------------------------------------------------------------
+# --- the embedded example ---------------------------------------------------------------
 
 
 def test_example_log_reads_with_all_channels():

@@ -31,7 +31,7 @@ mapping file and ``section.key``. Lengths in ``[frames]`` and ``point`` keys are
     com = [0.0, 0.0, 0.0]     # nominal CoM (origin of B) in S coordinates, m
     world = "enu"             # source world frame: "enu" (ROS REP 103, z up) or "ned" (PX4)
 
-    [meta]                    # log metadata (spec/log-format.md): source, description, mass,
+    [meta]                    # log metadata (docs/log-format.md): source, description, mass,
     source = "experiment"     # inertia, gravity, controller, surface; defaults: experiment,
     mass = 4.04               # the DESIGN.md vehicle, g = 9.81, no surface
     [meta.geometry]
