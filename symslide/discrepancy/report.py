@@ -152,6 +152,9 @@ def write_report(d, out_dir: Path, quick: bool = False, extra_note: str = "") ->
     nuis_rows = [[e["name"], p, _fmt(v), e["units"][p], f"[{_fmt(e['ci'][p][0])}, {_fmt(e['ci'][p][1])}]",
                   "on a bound of its admissible range: the CI means nothing" if p in e.get("at_bound", {}) else ""]
                  for e in res["nuisance"] for p, v in e["parameters"].items()]
+    check_rows = [[c["effect"], c["parameter"], c["status"], _fmt(c["fitted"]), _fmt(c["direct"]),
+                   "-" if c["direct_ci"] is None else f"[{_fmt(c['direct_ci'][0])}, {_fmt(c['direct_ci'][1])}]",
+                   c["note"]] for c in res.get("nuisance_checks", [])]
     gap_rows = [[c, d.units_[c], _fmt(res["gap_before"][c]), _fmt(res["gap_after"][c]),
                  _fmt(res["gap_ratio_before"][c]), _fmt(res["gap_ratio_after"][c]),
                  f"{100 * (1 - res['gap_after'][c] / max(res['gap_before'][c], 1e-300)):.0f} %"]
@@ -173,7 +176,9 @@ def write_report(d, out_dir: Path, quick: bool = False, extra_note: str = "") ->
         f"gap is below {d.z_unexplained:g} x its noise floor.</p>",
         "<h2>Nuisance parameters</h2>",
         f"<p>{html.escape(res['nuisance_note'])}</p>" + (_table(nuis_rows, ["effect", "parameter", "value", "unit",
-                                                                            "95 % CI", "note"]) if nuis_rows else ""),
+                                                                            "95 % CI", "note"]) if nuis_rows else "")
+        + (_table(check_rows, ["effect", "parameter", "check", "fitted", "direct", "direct 95 % CI", "why"])
+           if check_rows else ""),
         "<h2>Held-out gap per channel</h2>",
         _table(gap_rows, ["channel", "unit", "RMS before", "RMS after", "/floor before", "/floor after", "shrink"]),
     ]

@@ -176,6 +176,14 @@ def summary_text(d: Discrepancy) -> str:
     if d.nuisance_:
         lines += ["", "Nuisance (estimated first: " + ", ".join(d.config_in_.estimated) + "):"]
         lines += _columns(_effect_rows(d.nuisance_))
+    if d.nuisance_checks_:
+        lines += ["", "Nuisance checked against direct estimates from the log:"]
+        lines += _columns([["effect", "parameter", "status", "fitted", "direct", "direct 95 % CI"]]
+                          + [[c.effect, c.parameter, c.status.upper() if not c.ok else c.status, _number(c.fitted),
+                              _number(c.direct), "-" if c.direct_ci is None else
+                              f"[{_number(c.direct_ci[0])}, {_number(c.direct_ci[1])}]"]
+                             for c in d.nuisance_checks_])
+        lines += [f"  {c.effect}.{c.parameter}: {c.note}" for c in d.nuisance_checks_ if not c.ok]
     lines += ["", "Held-out gap per channel (before: null model; after: augmented):"]
     lines += _columns(_gap_rows(d))
     lines += ["", f"Unexplained (gap/floor above {d.z_unexplained:g}):"]

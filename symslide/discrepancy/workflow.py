@@ -33,7 +33,11 @@ model; ``FinalModel``) and :meth:`Discrepancy.confirm` (gaps before / after, loc
 2. Nuisance: configuration values the log's metadata does not give (contact stiffness, damping,
    friction of an unknown board) are fitted first (from the best point of a coarse grid) and
    reported as nuisance, not as discoveries; values the metadata states (its ``contact`` block)
-   are believed, and a difference in them is an effect.
+   are believed, and a difference in them is an effect. The final nuisance is checked against
+   direct estimates from the log (:mod:`~symslide.discrepancy.checks`: friction from the FT
+   ratio while sliding, stiffness from the static penetration; ``nuisance_checks_``): a nuisance
+   fitted on a model that misses an effect takes up what it can of it (a 20 ms actuator lag
+   fitted away as a 35 % softer board and a 50 % higher friction, with tight intervals).
 3. Gap before: per-channel held-out gap of the null model (nominal plus the nuisance fitted
    alone), localized.
 4. Greedy selection: every available effect of the library is screened (short fit, alone); the
@@ -75,12 +79,14 @@ from __future__ import annotations
 import copy
 import sys
 import time
+import warnings
 from typing import Sequence, TextIO
 
 import numpy as np
 
 from ..io.log import Log
 from .base import RESOLUTION, DiscrepancyError, ModelConfig, config_from_log, noise_floor, unit_of
+from .checks import NuisanceWarning, check_nuisance, direct_estimates
 from .effects import CandidateEffect, apply_effects, library
 from .fit import FitResult, Objective, gauss_newton, window_weights
 from .localize import REGIMES, gap_per_channel, localize, window_regimes
@@ -167,6 +173,12 @@ class Discrepancy:
         candidates that the fit windows support but the held-out windows do not confirm (not named).
     nuisance_ : list of Effect
         The nuisance estimates (``confounded_with`` None).
+    nuisance_checks_ : list of NuisanceCheck
+        Each nuisance parameter against its direct estimate from the log (friction: the FT ratio
+        while sliding; stiffness: the static penetration where the metadata gives the surface)
+        and its range's bounds (:mod:`~symslide.discrepancy.checks`); a check that is not ``ok``
+        (``disagrees``, ``at_bound``) also raises a ``NuisanceWarning``: such a fit is not to be
+        handed on.
     gap_before_, gap_after_ : dict
         Held-out RMS gap per channel (channel units), nominal (with nuisance) and augmented.
     unexplained_ : list of UnexplainedChannel
@@ -584,6 +596,7 @@ class Discrepancy:
         self.unavailable_, self.held_out_tau_ = pr.unavailable, null.tau
         self.candidates_, self.dropped_, self.final_fit_ = sel.tried, sel.dropped, final.how
         self.effects_, self.nuisance_ = final.effects, final.nuisance
+        self.nuisance_checks_ = self._check_nuisance(pr, final.nuisance)
         named = {e.name for e in self.effects_}
         self.confounded_ = [c for c in sel.confounded if c["selected"] in named]
         self.unconfirmed_ = self._unconfirmed(sel.tried, named)
@@ -609,6 +622,19 @@ class Discrepancy:
                                          "held_out": [s for s in test_s if self.regimes_[s] == r]}
                                      for r in REGIMES if r in self.regimes_.values()}}
         self.log_ = pr.log
+
+    @staticmethod
+    def _check_nuisance(pr: Problem, nuisance: list[Effect]) -> list:
+        """Check the nuisance against its direct estimates; warn of every check that is not ok."""
+        if not nuisance:
+            return []
+        surface = None if "surface" in pr.config.estimated else pr.config.raw["surface"]
+        checks = check_nuisance(nuisance, direct_estimates(pr.log, surface))
+        for c in checks:
+            if not c.ok:
+                warnings.warn(f"nuisance {c.effect}.{c.parameter} {c.status}: {c.note}", NuisanceWarning,
+                              stacklevel=3)
+        return checks
 
     def _unconfirmed(self, tried: list[dict], named: set[str]) -> list[dict]:
         """Fully fitted candidates the fit windows support but the held-out windows do not confirm.
@@ -660,7 +686,8 @@ class Discrepancy:
             "effects": [e.to_dict() for e in self.effects_], "gap_before": self.gap_before_,
             "gap_after": self.gap_after_, "unexplained": [u.to_dict() for u in self.unexplained_],
             "units": self.units_, "noise_floor": self.floors_,
-            "nuisance": [e.to_dict() for e in self.nuisance_], "nuisance_note": (
+            "nuisance": [e.to_dict() for e in self.nuisance_],
+            "nuisance_checks": [c.to_dict() for c in self.nuisance_checks_], "nuisance_note": (
                 "estimated first because the log's metadata does not give them: "
                 + ", ".join(self.config_in_.estimated)) if self.config_in_.estimated else "",
             "held_out_cost": self.held_out_cost_, "candidates": self.candidates_,
