@@ -88,3 +88,20 @@ def test_doctests_run():
 
     failed, attempted = doctest.testmod(identified)
     assert attempted > 0 and failed == 0
+
+
+@pytest.mark.slow
+def test_anisotropic_friction_is_identified_as_the_mean_on_the_120_degree_layout():
+    """The set is the measured effective friction, sampled isotropic: check that the simulator's
+    anisotropic law on three wheels at 120 deg slides on (mu_roll + mu_lateral) / 2, which is what an
+    isotropic mu = measured reproduces (and not on mu_lateral alone)."""
+    from symslide.friction import sliding_friction
+    from symslide.loop import simulate_batch
+
+    base = ss.load_scenario("ceiling-push-3wheel")
+    cases = [(0.02, 0.06), (0.06, 0.02)]
+    scenarios = [base.replace(contact={"mu_roll": r, "mu_lateral": lat}, scenario={"duration": 10.0},
+                              uncertainty={"source": "constant", "bias": [0.0] * 6}) for r, lat in cases]
+    for (r, lat), res in zip(cases, simulate_batch(scenarios)):
+        mu = sliding_friction(res.log).mu
+        assert mu == pytest.approx(0.5 * (r + lat), rel=0.1), (r, lat, mu)

@@ -433,7 +433,11 @@ class RobustTuner:
         median model's worst-case margin ("median", default) or keep the worst case ("worst").
     mu_hat : float
         The law's friction-couple feedforward (0: the paper's law); the couple in the margins is
-        what it leaves (:meth:`UncertaintySets.disturbance`).
+        what it leaves (:meth:`UncertaintySets.disturbance`), and the sampled loop linearizes the
+        law with it (about v = 0, where v_hat is linear: a damping of h mu_hat f_d / eps on v).
+    law : dict
+        Further :class:`~symslide.control.gains.Gains` of the extended law in the sampled loop
+        (``k_rate``, ``hysteresis``, ``k_n_recovery``, ``slide_speed_eps``; empty: the paper's).
     confidence_beta : float
         The confidence parameter of the sampling-and-discarding statement in :meth:`to_dict`.
 
@@ -456,6 +460,7 @@ class RobustTuner:
     infeasible: str = "median"  # what decides when no gain holds every model: "median" model or "worst" case
     progress: bool = False
     mu_hat: float = 0.0
+    law: dict = field(default_factory=dict)
     confidence_beta: float = 1e-3
 
     def _log(self, msg):
@@ -465,7 +470,10 @@ class RobustTuner:
     def base(self) -> LoopParameters:
         """Return the loop parameters of the tuner's scenario."""
         sc = load_scenario(self.scenario) if isinstance(self.scenario, str) else self.scenario
-        return LoopParameters.from_scenario(sc)
+        base = LoopParameters.from_scenario(sc)
+        if self.mu_hat == 0.0 and not self.law:
+            return base
+        return replace(base, gains=replace(base.gains, mu_hat=self.mu_hat, **self.law))
 
     def linear_models(self, samples: Samples, pressure_filter: float, k0: float,
                       loops: dict | None = None) -> LinearModels:
@@ -699,7 +707,8 @@ class RobustTuner:
             "tau_demand": b["tau_demand"], "working_set": [int(i) for i in b["working_set"]],
             "margin_budget": b["budget"], "models_holding": b["budget"]["models_holding"],
             "median_margin": b["median_margin"], "objective": b["objective"],
-            "law": {"mu_hat": self.mu_hat, "name": "extended (couple feedforward)" if self.mu_hat > 0 else "paper"},
+            "law": {"mu_hat": self.mu_hat, **self.law,
+                    "name": "extended" if self.mu_hat > 0 or any(self.law.values()) else "paper"},
             "models_holding_count": int(np.sum(b["final"]["margin"] >= 0.0)),
             "discarded": self.discarded(),
             "worst_case_design": b.get("worst_case_design"),

@@ -16,7 +16,7 @@ from .robust import RobustTuner
 from .sets import UncertaintySets
 
 __all__ = ["tune", "stability_map", "loop_analysis", "write_report", "identified_sets", "uncertainty_sets",
-           "static_requirement", "budget_terms", "extended_gains", "certificate"]
+           "static_requirement", "budget_terms", "extended_gains", "choose_rate_gain", "certificate"]
 
 BASELINE = {"k_n": 0.5, "tau_max": 5.0, "pressure_filter": 0.0}
 
@@ -98,20 +98,40 @@ _IDENTIFIED_CACHE: dict[str, Any] = {}
 
 
 def identified_sets(log=None):
-    """``identify_sets`` of ``log`` (default: the embedded virtual experiment), cached per content hash."""
-    import hashlib
+    """``identify_sets`` of ``log`` (default: the embedded virtual experiment), cached per content hash.
 
-    from .. import data
-    from .identified import identify_sets
+    In memory and on disk (``identified/<hash>.json`` beside the kernel cache): the key is the
+    log's columns and the source of the identification (so a changed estimator is not served a
+    stale answer); the contact fit is most of tune's fixed cost.
+    """
+    import hashlib
+    import json
+    from dataclasses import asdict
+
+    from .. import data, friction
+    from ..model.compiled import cache_dir
+    from . import identified
+    from .identified import IdentifiedRange, IdentifiedSets, identify_sets
 
     log = data.virtual_experiment() if log is None else log
     h = hashlib.sha256()
+    for module in (identified, friction):
+        h.update(Path(str(module.__file__)).read_bytes())
     for name in sorted(log.data):
         h.update(name.encode())
         h.update(np.ascontiguousarray(log.data[name]).tobytes())
     key = h.hexdigest()
+    path = cache_dir().parent / "identified" / f"{key[:32]}.json"
+    if key not in _IDENTIFIED_CACHE and path.is_file():
+        d = json.loads(path.read_text())
+        ranges = {k: IdentifiedRange(**{**r, "ci": tuple(r["ci"])}) for k, r in d.pop("ranges").items()}
+        _IDENTIFIED_CACHE[key] = IdentifiedSets(ranges=ranges, **d)
     if key not in _IDENTIFIED_CACHE:
-        _IDENTIFIED_CACHE[key] = identify_sets(log)
+        ident = identify_sets(log)
+        ident.log = str(log.path) if log.path is not None else ident.log
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, json.dumps(asdict(ident), default=float))
+        _IDENTIFIED_CACHE[key] = ident
     return _IDENTIFIED_CACHE[key]
 
 
@@ -171,33 +191,65 @@ def _fit(sets: UncertaintySets, mu_hat: float, **kw) -> tuple[RobustTuner, dict]
     return tuner, tuner.to_dict()
 
 
+RATE_GRID = (0.0, 0.3, 1.0)  # N m s/rad: the extended law's tilt-rate gains tried
+
+
+def choose_rate_gain(sets: UncertaintySets, mu_hat: float, scenario, n_scenarios: int, seed: int,
+                     progress: bool) -> dict:
+    """Choose the extended law's k_rate by the worst-case margin, on models of their own seed.
+
+    The sampled loop linearizes the rate term, so each k_rate of :data:`RATE_GRID` gets one pass
+    of the synthesis on ``n_scenarios`` models drawn with ``seed`` (not the synthesis's, not the
+    certificate's); the largest worst-case margin wins (to 1 mN), ties to the smaller gain.
+    """
+    grid = []
+    for k_rate in RATE_GRID:
+        _, syn = _fit(sets, mu_hat, law={"k_rate": k_rate}, scenario=scenario, n_scenarios=n_scenarios, seed=seed,
+                      filters=(0.0,), sequential_passes=1, progress=progress)
+        grid.append({"k_rate": k_rate, "worst_case_margin": syn["worst_case_margin"],
+                     "median_margin": syn["median_margin"], "k_n": syn["k_n"], "models": n_scenarios})
+    best = max(grid, key=lambda r: (round(r["worst_case_margin"], 3), -r["k_rate"]))
+    return {"k_rate": best["k_rate"], "grid": grid, "seed": seed,
+            "rule": f"k_rate in {list(RATE_GRID)} N m s/rad: the largest worst-case margin of one synthesis pass on "
+                    f"{n_scenarios} models (seed {seed}), ties to the smaller gain"}
+
+
 def _summary(synth: dict) -> dict:
     keys = ("k_n", "tau_max", "pressure_filter", "worst_case_margin", "median_margin", "models_holding",
             "models_holding_count", "stable_gain", "objective", "discarded", "law", "seconds")
     return {**{k: synth[k] for k in keys}, "budget": budget_terms(synth)}
 
 
-def extended_gains(sets: UncertaintySets, scenario, tuned: dict, mu_hat: float, runs: int, seed: int,
-                   progress: bool) -> dict:
-    """Choose the extended law's k_rate and hysteresis on a Monte Carlo pre-run (its own seeds).
+HYSTERESIS_GRID = (0.0, 0.25, 0.5)  # N: the bands around delta_F tried
 
-    The linearization does not hold the rate gain or the hysteresis yet, so a grid of them
-    (k_rate in {0, 0.3, 1} N m s/rad, hysteresis in {0, 0.5} N) is scored by the violation count
-    of ``runs`` samples drawn with ``seed`` (never the certificate's); ties go to the smaller
-    gains. mu_hat, k_n, tau_max: as tuned (mu_hat = the identified friction's estimate).
+
+def extended_gains(sets: UncertaintySets, scenario, tuned: dict, runs: int, seed: int, progress: bool) -> dict:
+    """Choose the extended law's hysteresis on a Monte Carlo pre-run (its own seed).
+
+    The band only changes when the mode flips, which the linearization (one contact mode) cannot
+    see, so each band of :data:`HYSTERESIS_GRID` is scored by the violation count of ``runs``
+    samples drawn with ``seed`` (never the certificate's); ties go to the smaller band. The rest
+    (k_n, tau_max, filter, mu_hat, k_rate) as tuned.
     """
     mc = MonteCarlo(sets, scenario, runs=runs, seed=seed, progress=progress)
     grid = []
-    for k_rate in (0.0, 0.3, 1.0):
-        for band in (0.0, 0.5):
-            g = {**tuned, "mu_hat": mu_hat, "k_rate": k_rate, "hysteresis": band}
-            v = mc.verdicts(g)
-            grid.append({"k_rate": k_rate, "hysteresis": band, "violations": v["violations"], "runs": runs})
-    best = min(grid, key=lambda r: (r["violations"], r["k_rate"], r["hysteresis"]))
-    return {"gains": {**tuned, "mu_hat": mu_hat, "k_rate": best["k_rate"], "hysteresis": best["hysteresis"]},
-            "grid": grid, "seed": seed,
-            "rule": "mu_hat = identified mu estimate; k_rate, hysteresis: fewest violations on a pre-run of "
-                    f"{runs} samples (seed {seed}, not the certificate's), ties to the smaller gains"}
+    for band in HYSTERESIS_GRID:
+        v = mc.verdicts({**tuned, "hysteresis": band})
+        grid.append({"hysteresis": band, "violations": v["violations"], "runs": runs})
+    best = min(grid, key=lambda r: (r["violations"], r["hysteresis"]))
+    return {"gains": {**tuned, "hysteresis": best["hysteresis"]}, "grid": grid, "seed": seed,
+            "rule": f"hysteresis in {list(HYSTERESIS_GRID)} N: fewest violations on a pre-run of {runs} samples "
+                    f"(seed {seed}, not the certificate's), ties to the smaller band"}
+
+
+def _compliant(bins: dict) -> dict:
+    """Pool the compliant bins (the identified stiffness set; rigid contact lies outside it)."""
+    from .certify import clopper_pearson
+
+    runs = sum(v["runs"] for b, v in bins.items() if b != "rigid")
+    bad = sum(v["violations"] for b, v in bins.items() if b != "rigid")
+    return {"runs": runs, "violations": bad, "violation_rate": bad / runs if runs else None,
+            "ci": clopper_pearson(bad, runs)}
 
 
 def certificate(sets: UncertaintySets, scenario, arms: dict, runs: int, seed: int, work: Path, **kw) -> dict:
@@ -205,9 +257,14 @@ def certificate(sets: UncertaintySets, scenario, arms: dict, runs: int, seed: in
     mc = MonteCarlo(sets, scenario, runs=runs, seed=1000 + seed, **kw)
     cert = mc.certify(arms, work)
     keep = ("runs", "violations", "violation_rate", "ci", "per_cause", "per_stiffness_bin")
-    out_arms = {name: {**{k: a[k] for k in keep}, "gains": {k: v for k, v in arms[name].items()}}
+    out_arms = {name: {**{k: a[k] for k in keep}, "gains": {k: v for k, v in arms[name].items()},
+                       "compliant": _compliant(a["per_stiffness_bin"])}
                 for name, a in cert["arms"].items()}
     ext, base = cert["arms"]["extended_tuned"], cert["arms"]["paper_k_n_0.5"]
+    # The must-show's comparison: bins where either arm has violations and the extended law is not below.
+    not_below = [name for name, v in base["per_stiffness_bin"].items()
+                 if (v["violations"] or ext["per_stiffness_bin"][name]["violations"])
+                 and ext["per_stiffness_bin"][name]["violations"] >= v["violations"]]
     better = [name for name, v in base["per_stiffness_bin"].items()
               if v["violation_rate"] is not None and ext["per_stiffness_bin"][name]["violation_rate"] is not None
               and v["violation_rate"] < ext["per_stiffness_bin"][name]["violation_rate"]]
@@ -215,7 +272,7 @@ def certificate(sets: UncertaintySets, scenario, arms: dict, runs: int, seed: in
             "baseline_k_n": BASELINE["k_n"], "baseline_violation_rate": base["violation_rate"],
             "baseline_ci": base["ci"], "seconds": cert["seconds"],
             "by_stiffness": {"tuned": ext["per_stiffness_bin"], "baseline": base["per_stiffness_bin"]},
-            "baseline_better_in": better, "arms": out_arms,
+            "baseline_better_in": better, "extended_not_below_baseline_in": not_below, "arms": out_arms,
             "tuned_counts": {k: ext[k] for k in ("tipovers", "unstable", "errors")},
             "baseline_counts": {k: base[k] for k in ("tipovers", "unstable", "errors")}}
 
@@ -273,7 +330,7 @@ def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, re
     >>> import symslide as ss
     >>> out = ss.tune("paper-3wheel", n_scenarios=10, mc_runs=0, quick=True, progress=False)
     >>> out["scenarios"], bool(0 < out["k_n"] < 1), "monte_carlo" in out, out["law"]["name"]
-    (10, True, False, 'extended (couple feedforward)')
+    (10, True, False, 'extended')
     """
     t0 = time.perf_counter()
     ident = identified_sets(log)
@@ -281,14 +338,18 @@ def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, re
     sets = uncertainty_sets(ident, "identified")
     stress = uncertainty_sets(ident, "stress")
     common = dict(scenario=scenario, n_scenarios=n_scenarios, seed=seed, progress=progress)
-    tuner, synth = _fit(sets, mu_hat, filters=filters, sequential_passes=2 if quick else 4, **common)
-    # The comparisons: one filter (the winner's), two passes.
-    side = dict(filters=(tuner.pressure_filter_,), sequential_passes=2, **common)
+    rate = choose_rate_gain(sets, mu_hat, scenario, max(10, n_scenarios // 10), 30000 + seed, progress)
+    law = {"k_rate": rate["k_rate"]}
+    tuner, synth = _fit(sets, mu_hat, law=law, filters=filters, sequential_passes=2 if quick else 4, **common)
+    # The comparisons: one filter (the winner's), one pass (optimized on the loop linearized at
+    # k_n = 0.02, its margins on the loop linearized at its answer).
+    side = dict(filters=(tuner.pressure_filter_,), sequential_passes=1, **common)
     paper, paper_synth = _fit(sets, 0.0, **side)
-    _, stress_synth = _fit(stress, mu_hat, **side)
+    _, stress_synth = _fit(stress, mu_hat, law=law, **side)
     out = {k: synth[k] for k in ("k_n", "tau_max", "worst_case_margin", "stability_margin", "scenarios", "epsilon",
                                  "beta", "models_holding", "models_holding_count", "law", "discarded")}
     out["pressure_filter"] = synth["pressure_filter"]
+    out["rate_gain_choice"] = rate
     out["budget"] = budget_terms(synth)
     out["sets"] = {**ident.sets()["identified"]}
     out["stress_sets"] = ident.sets()["stress"]
@@ -302,12 +363,13 @@ def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, re
     out["uncertainty_sets"] = sets.to_dict()
     out["log"] = ident.log
     out["loop_analysis"] = {"tuned": loop_analysis(tuner, tuner.k_n_, tuner.pressure_filter_),
-                            "paper": loop_analysis(tuner, BASELINE["k_n"], 0.0)}
+                            "paper": loop_analysis(paper, BASELINE["k_n"], 0.0)}
     out["seconds"] = time.perf_counter() - t0  # everything but the certificate
     if mc_runs > 0:
         t1 = time.perf_counter()
-        tuned = {"k_n": tuner.k_n_, "tau_max": tuner.tau_max_, "pressure_filter": tuner.pressure_filter_}
-        ext = extended_gains(sets, scenario, tuned, mu_hat, 10 if quick else 60, 50000 + seed, progress)
+        tuned = {"k_n": tuner.k_n_, "tau_max": tuner.tau_max_, "pressure_filter": tuner.pressure_filter_,
+                 "mu_hat": mu_hat, **law}
+        ext = extended_gains(sets, scenario, tuned, 10 if quick else 100, 50000 + seed, progress)
         arms = {"paper_k_n_0.5": dict(BASELINE),
                 "paper_tuned": {"k_n": paper.k_n_, "tau_max": paper.tau_max_,
                                 "pressure_filter": paper.pressure_filter_},
@@ -428,11 +490,18 @@ def _law_sections(payload: dict) -> list[str]:
              "sampling and discarding, beta = C(k+d-1, k) sum_{i&lt;k+d} C(N, i) eps^i (1-eps)^(N-i), "
              f"d = 3, beta = {payload['discarded']['beta']:g}: with confidence 1 - beta a fresh model violates "
              "with probability at most eps; indicative, the program is not convex in k_n). The worst model's "
-             "budget term by term, in N. The extended law's couple is what the feedforward h mu_hat f_d leaves "
-             "(quasi-static: its lag and the rate gain, integral and hysteresis are not in the linearization "
-             "yet).</p>",
+             "budget term by term, in N. The extended law's reversal is what the feedforward h mu_hat f_d leaves of "
+             "the couple (amplitude h |mu (f_d - shortfall) - mu_hat f_d|); the sampled loop linearizes the "
+             "feedforward about v = 0 and the rate gain; the hysteresis (mode flips) and the integral on e_n "
+             "are not in the linearization.</p>",
              _table(rows, ["set / law", "k_n", "tau_max", "worst-case margin (N)", "models holding",
                            "discarded: eps", "equilibrium", "reversal", "noise 3 sigma", "delta_F", "margin"])]
+    rate = payload.get("rate_gain_choice")
+    if rate:
+        parts.append(f"<p>Rate gain: {html.escape(rate['rule'])}; chosen k_rate = {_fmt(rate['k_rate'])}.</p>")
+        parts.append(_table([(_fmt(g["k_rate"]), _fmt(g["k_n"]), _fmt(g["worst_case_margin"]),
+                              _fmt(g["median_margin"])) for g in rate["grid"]],
+                            ["k_rate", "k_n", "worst-case margin (N)", "median model's margin (N)"]))
     srows = [(name, _fmt(r["true_push"]), _fmt(r["mu_set_max"]), _fmt(r["mu_allowed"]), _fmt(r["r_d_over_h"]),
               _fmt(r["r_d_over_h_needed"]), _fmt(r["true_push_needed"]), "yes" if r["feasible"] else "no")
              for name, r in payload.get("static_requirement", {}).items()]
@@ -472,17 +541,25 @@ def _certificate_sections(m: dict | None) -> list[str]:
              f"<p>{m['runs']} fresh samples per arm (the same samples in every arm), {m['seconds']:.0f} s; the "
              f"extended arm's choice: {html.escape(m.get('extended_choice', {}).get('rule', ''))}. Each cell: "
              "violations / runs [95 % Clopper-Pearson interval].</p>",
-             _table([(name, _fmt(a["gains"]), cell(a), *(cell(a["per_cause"][c]) for c in causes))
-                     for name, a in arms.items()], ["arm", "gains", "all", *causes]),
+             _table([(name, _fmt(a["gains"]), cell(a), cell(a["compliant"]),
+                      *(cell(a["per_cause"][c]) for c in causes))
+                     for name, a in arms.items()], ["arm", "gains", "all", "compliant only", *causes]),
              _table([(b, *(cell(a["per_stiffness_bin"][b]) for a in arms.values())) for b in bins],
                     ["contact", *arms])]
     grid = m.get("extended_choice", {}).get("grid", [])
     if grid:
-        parts.append(_table([(g["k_rate"], g["hysteresis"], f"{g['violations']}/{g['runs']}") for g in grid],
-                            ["k_rate", "hysteresis", "pre-run violations"]))
+        parts.append(_table([(g["hysteresis"], f"{g['violations']}/{g['runs']}") for g in grid],
+                            ["hysteresis (N)", "pre-run violations"]))
     if m["baseline_better_in"]:
         parts.append(f"<p class='failed'>k_n = 0.5 has the lower violation rate than the extended law in: "
                      f"{', '.join(m['baseline_better_in'])}.</p>")
+    if m.get("extended_not_below_baseline_in"):
+        parts.append(f"<p class='failed'>The extended law is not below k_n = 0.5 in: "
+                     f"{', '.join(m['extended_not_below_baseline_in'])}.</p>")
+    upper, soft = arms["extended_tuned"]["ci"][1], arms["extended_tuned"]["compliant"]["ci"][1]
+    parts.append(f"<p class='{'meta' if upper <= 0.05 else 'failed'}'>Extended law: upper 95 % bound "
+                 f"{upper:.3f} (target 0.05); compliant contact only {soft:.3f}; "
+                 "rigid contact (25 % of the samples, outside the identified stiffness set) is its own bin.</p>")
     return parts
 
 
@@ -501,7 +578,8 @@ def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = Fal
                    identified=(stiff.get("lo"), stiff.get("hi")))
     _fig_margins(out / "margins.png", tuner)
     ext = payload.get("monte_carlo", {}).get("extended_choice", {}).get("gains", {})
-    law = {k: ext[k] for k in ("mu_hat", "k_rate", "hysteresis") if k in ext} or {"mu_hat": tuner.mu_hat}
+    law = {k: ext[k] for k in ("mu_hat", "k_rate", "hysteresis") if k in ext} or {"mu_hat": tuner.mu_hat,
+                                                                                    **tuner.law}
     trace = _worst_trace(tuner, tuner.k_n_, tuner.tau_max_, tuner.pressure_filter_, duration=9.0, law=law)
     _fig_worst(out / "worst-case.png", trace)
     payload["worst_case_run"] = {"sample": trace["sample"], "summary": trace["summary"], "error": trace["error"],
