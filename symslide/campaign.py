@@ -674,7 +674,10 @@ def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> list[float]
     d = 1 + z * z / n
     c = (p + z * z / (2 * n)) / d
     h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return [max(0.0, c - h), min(1.0, c + h)]
+    # At k = 0 (k = n) the bound is 0 (1) exactly; rounding would leave it a hair inside.
+    low = 0.0 if k == 0 else max(0.0, c - h)
+    high = 1.0 if k == n else min(1.0, c + h)
+    return [low, high]
 
 
 def _stats(values: Sequence[float | None]) -> dict[str, float | None]:

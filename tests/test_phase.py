@@ -178,3 +178,12 @@ def test_probabilities_figure_takes_wilson_bounds_at_zero_and_one(tmp_path):
                  for a, k in zip(VAL.APPROACHES, (0, 50, 0))} for c in VAL.CASES}
     name = VAL.probabilities_figure(probs, tmp_path / "p.png")
     assert (tmp_path / name).stat().st_size > 0
+
+
+def test_wilson_interval_is_exact_at_the_ends():
+    from symslide.campaign import wilson_interval
+
+    assert wilson_interval(0, 50)[0] == 0.0 and wilson_interval(50, 50)[1] == 1.0
+    lo, hi = wilson_interval(5, 50)
+    assert 0.0 < lo < 0.1 < hi < 0.25  # the textbook value: [0.043, 0.214]
+    assert wilson_interval(5, 50) == pytest.approx([0.0435, 0.2136], abs=5e-4)

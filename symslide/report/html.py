@@ -11,7 +11,7 @@ from ..output import atomic_write_text
 __all__ = ["write_index", "render_index", "format_value", "CSS"]
 
 # Keys a study result renders in their own way rather than in the number tables.
-_SPECIAL = ("figures", "command", "notes")
+_SPECIAL = ("figures", "command", "notes", "verdicts")
 
 #: The style sheet of every symslide HTML report (the studies index, the gain-synthesis report).
 CSS = """
@@ -31,6 +31,7 @@ code, pre { font-family: 'DejaVu Sans Mono', monospace; font-size: .82rem; }
 .ok { color: #2e7d32; } .failed { color: #c62828; font-weight: bold; }
 figure { margin: 1rem 0; } figure img { max-width: 100%; border: 1px solid #eee; }
 figcaption { font-size: .8rem; color: #555; } ul.notes { font-size: .88rem; color: #333; }
+.verdicts { border-left: 3px solid #2a6; padding: .2rem .8rem; background: #f6fbf7; }
 """
 
 
@@ -113,6 +114,10 @@ def _study_section(name: str, entry: Mapping[str, Any]) -> str:
     for fig in result.get("figures", []):
         src = html.escape(str(fig), quote=True)
         parts.append(f"<figure><img src=\"{src}\" alt=\"{src}\"><figcaption>{src}</figcaption></figure>")
+    if isinstance(result.get("verdicts"), Mapping) and result["verdicts"]:
+        parts.append("<div class=verdicts><h3>Verdict per case</h3>" + "".join(
+            f"<p><strong>{html.escape(str(case))}</strong>: {html.escape(str(text))}</p>"
+            for case, text in result["verdicts"].items()) + "</div>")
     if result.get("notes"):
         parts.append("<ul class=notes>" + "".join(f"<li>{html.escape(str(n))}</li>" for n in result["notes"])
                      + "</ul>")

@@ -702,7 +702,7 @@ def robustness(out_dir: Path, *, log_path: Path | None = None, quick: bool = Fal
             "agreement_count": f"{matches} of {len(CASES) * len(APPROACHES)}",
             "uncertainty": uncertainty or load_scenario("paper-a").uncertainty or {"source": "none"},
             "figures": figures, "command": _command("robustness", out_dir, quick),
-            "notes": [*study["verdicts"].values(), *_robustness_notes(seeds, study["zeta"], quick)]}
+            "notes": _robustness_notes(seeds, study["zeta"], quick)}
 
 
 def recovery(out_dir: Path, *, log_path: Path | None = None, quick: bool = False,
