@@ -63,11 +63,11 @@ def _compensation_spatial(P, R, v_w, omega, quat, m, J, g):
     return P.let("comp", (rb.Cv + rb.g).xreplace(sub))
 
 
-def _extension_inputs(n_wheels: int) -> dict[str, sp.Matrix]:
+def _extension_inputs(n_wheels: int, planes: int) -> dict[str, sp.Matrix]:
     """Return the inputs of the extended law (states, gains); all zero but k_n_rec is the paper's law."""
-    return {"integral_n": sp.Matrix(sp.symbols(f"I_n1:{n_wheels + 1}", real=True)),
+    return {"integral_n": sp.Matrix(sp.symbols(f"I_n1:{planes + 1}", real=True)),
             "contact_prev": sp.Matrix(sp.symbols(f"cp1:{n_wheels + 1}", real=True)),
-            "k_n_rec": sp.Matrix(sp.symbols(f"k_nr1:{n_wheels + 1}", real=True)),
+            "k_n_rec": sp.Matrix(sp.symbols(f"k_nr1:{planes + 1}", real=True)),
             "k_rate": sp.Matrix([sp.Symbol("k_rate", real=True)]),
             "k_In": sp.Matrix([sp.Symbol("k_In", real=True)]),
             "mu_hat": sp.Matrix([sp.Symbol("mu_hat", real=True)]),
@@ -99,7 +99,7 @@ def _integral_growth(e_n, directions, commanded, tau_max) -> list:
     grow = []
     for e, d in zip(e_n, directions):
         keep = sp.Integer(1)
-        for j in range(2):
+        for j in range(len(commanded)):
             push = e * d[j]
             keep *= (1 - indicator(commanded[j] >= tau_max[j]) * indicator(push > 0))
             keep *= (1 - indicator(commanded[j] <= -tau_max[j]) * indicator(push < 0))
@@ -126,7 +126,7 @@ def spatial_program(n_wheels: int | None) -> Program:
         k_n = sp.Matrix(sp.symbols(f"k_n1:{n_wheels + 1}", real=True))
         points = [vec(f"c{i + 1}") for i in range(n_wheels)]
         inputs += [("k_n", k_n), ("points", sp.Matrix.vstack(*points))]
-        ext = _extension_inputs(n_wheels)
+        ext = _extension_inputs(n_wheels, n_wheels)
         inputs += list(ext.items())
     name = f"normal_force_controller_{n_wheels}" if normal_force else "impedance_controller_spatial"
     P = Program(name, inputs, doc=(
@@ -214,7 +214,11 @@ def planar_program(normal_force: bool) -> Program:
         ("gains", sp.Matrix([kpx, kpz, kdx, kdz, k_R, k_w, k_f, k_I])),
         ("k_n", sp.Matrix([k_n])), ("tau_max", sp.Matrix([tau_max])), ("delta_F", sp.Matrix([delta_F])),
         ("dt", sp.Matrix([dt])), ("m", sp.Matrix([m])), ("J", sp.Matrix([Jyy])), ("g", sp.Matrix([g]))]
-    if not normal_force:
+    ext = _extension_inputs(2, 1)
+    points = [vec(f"c{i + 1}") for i in range(2)]
+    if normal_force:
+        inputs += [*ext.items(), ("points", sp.Matrix.vstack(*points))]
+    else:
         inputs = [i for i in inputs if i[0] != "k_n"]
     P = Program("normal_force_controller_planar" if normal_force else "impedance_controller_planar", inputs, doc=(
         "Planar " + ("normal-force controller (paper eqs. motion, force, torque)" if normal_force else
@@ -229,8 +233,9 @@ def planar_program(normal_force: bool) -> Program:
     e_th = P.let("eth", th - thd)
     e_f = P.let("ef", -est_fz - f_d, "Axial force error.")
     if normal_force:
-        c1, c2 = indicator(fn[0] >= delta_F), indicator(fn[1] >= delta_F)
-        full = P.let("full", c1 * c2, "Contact sensing (paper Table Contact Conditions).")
+        c1, c2 = P.let("cf", hysteresis_flags(fn, delta_F, ext["hysteresis"][0], ext["contact_prev"]),
+                       "Contact sensing (paper Table Contact Conditions), with a hysteresis band H around delta_F.")
+        full = P.let("full", c1 * c2)
         none = P.let("free", (1 - c1) * (1 - c2))
         beta = -2 * none - c1 * (1 - c2) + c2 * (1 - c1)
         e_n = P.let("en", fn[0] - fn[1], "Force difference error (eq. force_error).")
@@ -244,9 +249,18 @@ def planar_program(normal_force: bool) -> Program:
     f_x = full * pd[0] + tip * (-kdx * e_d[0]) + none * pd[0] if normal_force else pd[0]
     f_z = contact * (f_d - k_f * e_f - k_I * integral) + none * pd[1]
     att = -k_R * e_th - k_w * w
-    tau = contact * k_n * e_n + none * att if normal_force else att
     rb = planar_rigid_body()
     nu_b = P.let("nuB", Rp.T * sp.Matrix([vx, vz]), "Nominal-model compensation C_S nu_S + g, twist in B.")
+    if normal_force:
+        k_mode = P.let("knm", (1 - tip) * k_n + tip * ext["k_n_rec"][0],
+                       "Extended law: k_n scheduled by mode; about -y_B the feedforward is -h mu_hat f_d v_hat_x, "
+                       "the rate damping -k_rate omega, the integral k_In I_n.")
+        h = P.let("htip", (points[0][2] + points[1][2]) / 2)
+        v_hat = P.let("vhat", nu_b[0] / sp.sqrt(nu_b[0] ** 2 + ext["slide_eps"][0] ** 2))
+        tau_x = contact * (-h * ext["mu_hat"][0] * f_d * v_hat + ext["k_In"][0] * ext["integral_n"][0])
+        tau = contact * k_mode * e_n + (tau_x - full * ext["k_rate"][0] * w) + none * att
+    else:
+        tau = att
     sub = {**dict(zip(rb.nu, [nu_b[0], nu_b[1], w])), rb.attitude[0]: th, rb.params["m"][0]: m,
            rb.params["J"][0]: Jyy, rb.params["g"][0]: g, **{s: 0 for s in rb.params["r_c"]}}
     comp = P.let("comp", (rb.Cv + rb.g).xreplace(sub))
@@ -255,6 +269,9 @@ def planar_program(normal_force: bool) -> Program:
     P.output("beta", beta)
     if normal_force:
         P.output("e_n", e_n)
+        grow = _integral_growth([e_n], [sp.Matrix([1])], [tau + comp[2]], [tau_max])[0]
+        P.output("integral_n_next", sp.Matrix([contact * (ext["integral_n"][0] + full * grow * dt * e_n)]))
+        P.output("contact_next", sp.Matrix([c1, c2]))
     return P
 
 

@@ -122,13 +122,27 @@ def test_defaults_are_the_paper_law_whatever_the_new_states():
         assert a.mode == b.mode and a.contact_mask == b.contact_mask
 
 
-def test_planar_law_refuses_the_extension():
-    from symslide.errors import InputError
+def test_planar_law_has_the_feedforward_rate_damping_and_integral_about_minus_y():
     from symslide.geometry import planar_two_wheel
 
-    c = NormalForceController(planar_two_wheel(), gains=Gains(mu_hat=0.05))
-    with pytest.raises(InputError, match="spatial model"):
-        c(_meas((4.0, 4.0)))
+    geometry = planar_two_wheel()
+    h = float(geometry.contact_points[:, 2].mean())
+    v, eps, mu, f_d, k_rate, k_In, I0 = 0.04, 0.03, 0.06, 10.0, 0.7, 1.5, 0.2
+    w_y = -0.25  # the planar rate about -y_B is +0.25
+    m = _meas((4.0, 5.0), velocity=(v, 0.0, 0.0), omega=(0.0, w_y, 0.0), ref_force=f_d)
+
+    def run(gains):
+        c = NormalForceController(geometry, gains=gains)
+        c.integral_n = np.array([I0])
+        return c(m), c
+
+    (base, _), (ext, c) = run(Gains()), run(Gains(mu_hat=mu, slide_speed_eps=eps, k_rate=k_rate, k_In=k_In))
+    assert ext.mode == 2
+    # The planar torque is about -y_B (wrench[4] = -tau): the couple's cancellation is +h mu f_d v_hat about y_B.
+    v_hat = v / np.sqrt(v ** 2 + eps ** 2)  # 0.8
+    expected_y = h * mu * f_d * v_hat - k_rate * w_y - k_In * I0
+    assert ext.wrench[4] - base.wrench[4] == pytest.approx(expected_y, abs=1e-13)
+    assert c.integral_n[0] == pytest.approx(I0 + DT * (4.0 - 5.0), abs=1e-15)
 
 
 @pytest.mark.skipif(not compiler_available(), reason="no C compiler")

@@ -132,16 +132,19 @@ def _arg_expr(name: str, planar: bool) -> str:
         "integral": "&s->integral", "k_p": "p->k_p", "k_d": "p->k_d", "k_R": "p->k_R", "k_w": "p->k_w",
         "k_force": "k_force", "tau_max": "p->tau_max", "delta_F": "&p->delta_F", "dt": "&p->dt", "m": "&p->mass",
         "J": "p->inertia", "g": "&p->gravity", "k_n": "p->k_n", "points": "p->points",
-        "integral_n": "s->integral_n", "contact_prev": "s->contact_prev", "k_n_rec": "p->k_n_recovery",
-        "k_rate": "&p->k_rate", "k_In": "&p->k_In", "mu_hat": "&p->mu_hat", "slide_eps": "&p->slide_speed_eps",
-        "hysteresis": "&p->hysteresis",
     }
     planar_map = {
         "fn": "m->pressure", "pose": "pose", "velocity": "velocity", "est_fz": "&m->est_wrench[2]",
         "ref_pose": "ref_pose", "ref_v": "ref_v", "ref_a": "ref_a", "ref_fz": "&m->ref_force",
         "integral": "&s->integral", "gains": "gains", "k_n": "&p->k_n[0]", "tau_max": "&p->tau_max[1]",
         "delta_F": "&p->delta_F", "dt": "&p->dt", "m": "&p->mass", "J": "&p->inertia[1]", "g": "&p->gravity",
+        "points": "p->points",
     }
+    extension = {"integral_n": "s->integral_n", "contact_prev": "s->contact_prev", "k_n_rec": "p->k_n_recovery",
+                 "k_rate": "&p->k_rate", "k_In": "&p->k_In", "mu_hat": "&p->mu_hat", "slide_eps": "&p->slide_speed_eps",
+                 "hysteresis": "&p->hysteresis"}
+    spatial.update(extension)
+    planar_map.update(extension)
     table = planar_map if planar else spatial
     if name not in table:
         raise CodegenError(f"input {name!r} of the derived controller has no measurement or parameter in the shell "
@@ -216,11 +219,11 @@ def _law(n: int, fn: ca.Function) -> str:
     lines.append("  r->integral_next = o_integral_next[0];")
     lines.append(f"  for (i = 0; i < {planes}; ++i) r->e_n[i] = o_e_n[i];")
     if "integral_n_next" in outs:  # the extended law's states (the spatial model)
-        for key in ("integral_n_next", "contact_next"):
-            if outs[key] != planes:
-                raise CodegenError(f"{fn.name()}: expected output {key!r} of {planes} values, got {outs[key]}")
+        for key, size in (("integral_n_next", planes), ("contact_next", n)):
+            if outs[key] != size:
+                raise CodegenError(f"{fn.name()}: expected output {key!r} of {size} values, got {outs[key]}")
         lines.append(f"  for (i = 0; i < {planes}; ++i) r->integral_n_next[i] = o_integral_n_next[i];")
-        lines.append(f"  for (i = 0; i < {planes}; ++i) r->contact_next[i] = o_contact_next[i];")
+        lines.append(f"  for (i = 0; i < {n}; ++i) r->contact_next[i] = o_contact_next[i];")
     lines.append("  return 0;")
     lines.append("}")
     return "\n".join(lines) + "\n"

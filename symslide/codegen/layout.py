@@ -117,13 +117,13 @@ OUTPUTS: tuple[Field, ...] = (
           "int"),
     Field("e_n", MAX_WHEELS, "N", "normal-force error per plane (planar: [0] = f_n1 - f_n2)"),
     Field("integral", 1, "N s", "the force integral after this step (reset in free flight)"),
-    Field("integral_n", MAX_WHEELS, "N s", "the e_n integral per plane after this step (spatial model only)"),
+    Field("integral_n", MAX_WHEELS, "N s", "the e_n integral per plane after this step (planar: [0])"),
 )
 
 #: The controller's state, flat, as the differential test sets it per case.
 STATE: tuple[Field, ...] = (
     Field("integral", 1, "N s", "the axial force integral"),
-    Field("integral_n", MAX_WHEELS, "N s", "the integral of e_n per plane (spatial model)"),
+    Field("integral_n", MAX_WHEELS, "N s", "the integral of e_n per plane (planar: [0])"),
     Field("contact_prev", MAX_WHEELS, "-", "the previous step's contact flags (1 loaded), for the hysteresis"),
 )
 

@@ -84,11 +84,13 @@ def _arguments(fn: ca.Function, params: dict, m: np.ndarray, state: np.ndarray, 
             "omega": col("omega"), "ref_p": col("ref_position"), "ref_v": col("ref_velocity"),
             "ref_a": col("ref_acceleration"), "ref_quat": col("ref_quaternion"), "k_p": g["k_p"], "k_d": g["k_d"],
             "k_R": g["k_R"], "k_w": g["k_w"], "k_force": [g["k_f"][0], g["k_I"][0]], "tau_max": g["tau_max"],
-            "J": g["inertia"], "k_n": g["k_n"][:n], "points": g["points"][:3 * n],
-            "integral_n": state[:, st["integral_n"]][:, :n], "contact_prev": state[:, st["contact_prev"]][:, :n],
-            "k_n_rec": g["k_n_recovery"][:n], "k_rate": g["k_rate"], "k_In": g["k_In"], "mu_hat": g["mu_hat"],
-            "slide_eps": g["slide_speed_eps"], "hysteresis": g["hysteresis"],
+            "J": g["inertia"], "k_n": g["k_n"][:n],
         }
+    planes = 1 if planar else n
+    table.update({"points": g["points"][:3 * n], "integral_n": state[:, st["integral_n"]][:, :planes],
+                  "contact_prev": state[:, st["contact_prev"]][:, :n], "k_n_rec": g["k_n_recovery"][:planes],
+                  "k_rate": g["k_rate"], "k_In": g["k_In"], "mu_hat": g["mu_hat"], "slide_eps": g["slide_speed_eps"],
+                  "hysteresis": g["hysteresis"]})
     table.update({"est_fz": col("est_wrench")[:, 2:3], "ref_fz": col("ref_force"), "integral": state[:, :1],
                   "delta_F": g["delta_F"], "dt": g["dt"], "m": g["mass"], "g": g["gravity"]})
     args = []
@@ -198,9 +200,8 @@ def python_controller_step(controller, params: dict, meas: np.ndarray, integral:
         clamped = np.where(finite, clamped[0], row)
         clamped[sl["pressure"].start + n:sl["pressure"].stop] = 0.0
         controller.integral = float(state[k, 0])
-        if n > 2:
-            controller.integral_n = state[k, st["integral_n"]][:n].copy()
-            controller.contact_prev = state[k, st["contact_prev"]][:n].copy()
+        controller.integral_n = state[k, st["integral_n"]][:1 if n == 2 else n].copy()
+        controller.contact_prev = state[k, st["contact_prev"]][:n].copy()
         out = controller(measurements_from_flat(clamped, n))
         w = np.asarray(out.wrench, dtype=float).copy()
         w[:3] = np.where(w[:3] > fmax, fmax, np.where(w[:3] < -fmax, -fmax, w[:3]))
@@ -208,8 +209,7 @@ def python_controller_step(controller, params: dict, meas: np.ndarray, integral:
         e_n[:len(out.info["e_n"])] = out.info["e_n"]
         fault = (_NONFINITE_IN if out.fault else 0) | int(range_fault[0] & _RANGE_IN)
         integral_n = np.zeros(MAX_WHEELS)
-        if n > 2:
-            integral_n[:n] = controller.integral_n
+        integral_n[:len(controller.integral_n)] = controller.integral_n
         values = {"wrench": w, "mode": out.mode, "contact_mask": out.contact_mask, "fault": fault,
                   "beta": out.info.get("beta", 0), "e_n": e_n, "integral": controller.integral,
                   "integral_n": integral_n}

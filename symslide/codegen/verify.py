@@ -29,7 +29,7 @@ _STATE_COLUMNS = ("pos_x", "pos_y", "pos_z", "quat_w", "quat_x", "quat_y", "quat
 def param_sets(n_wheels: int, rng: np.random.Generator) -> list[tuple[str, dict]]:
     """Parameter sets of the differential test: defaults, random gains and margins, tight saturation.
 
-    The random set (3 wheels and more) also turns on every term of the extended law with random gains.
+    The random set also turns on every term of the extended law with random gains.
     """
     base = layout.default_params(n_wheels)
     rand = {k: v.copy() for k, v in base.items()}
@@ -37,12 +37,10 @@ def param_sets(n_wheels: int, rng: np.random.Generator) -> list[tuple[str, dict]
         rand[key] = rng.uniform(0.0, 40.0, 3)
     rand["k_f"], rand["k_I"] = rng.uniform(0, 2, 1), rng.uniform(0, 5, 1)
     rand["k_n"] = rng.uniform(0.0, 3.0, layout.MAX_WHEELS)
-    if n_wheels > 2:  # the extended law (issue 16), every new term on; the planar law has none yet
-        rand.update(k_n_recovery=rng.uniform(0.0, 3.0, layout.MAX_WHEELS), k_rate=rng.uniform(0.1, 3.0, 1),
-                    k_In=rng.uniform(0.1, 5.0, 1), mu_hat=rng.uniform(0.02, 0.3, 1),
-                    slide_speed_eps=rng.uniform(0.005, 0.1, 1), hysteresis=rng.uniform(0.1, 1.0, 1))
-    else:
-        rand["k_n_recovery"] = rand["k_n"].copy()
+    # The extended law (issue 16): every new term on.
+    rand.update(k_n_recovery=rng.uniform(0.0, 3.0, layout.MAX_WHEELS), k_rate=rng.uniform(0.1, 3.0, 1),
+                k_In=rng.uniform(0.1, 5.0, 1), mu_hat=rng.uniform(0.02, 0.3, 1),
+                slide_speed_eps=rng.uniform(0.005, 0.1, 1), hysteresis=rng.uniform(0.1, 1.0, 1))
     rand["tau_max"] = rng.uniform(0.2, 10.0, 3)
     rand["delta_F"] = rng.uniform(0.0, 3.0, 1)
     rand["dt"] = 1.0 / rng.uniform(20.0, 1000.0, 1)  # as the Python block computes it from its rate

@@ -65,12 +65,6 @@ class Gains:
         """
         return _broadcast("k_n", self.k_n, n_planes)
 
-    def extended(self) -> bool:
-        """Return True when some term of the extended law (issue 16) differs from the paper's law."""
-        rec = self.k_n_recovery is not None and not np.array_equal(np.atleast_1d(self.k_n_recovery),
-                                                                   np.atleast_1d(self.k_n))
-        return rec or any(getattr(self, k) != 0.0 for k in ("k_rate", "k_In", "mu_hat", "hysteresis"))
-
     def recovery_per_plane(self, n_planes: int) -> np.ndarray:
         """Return the tip-over (recovery) k_n per plane: ``k_n_recovery``, or k_n where it is None.
 

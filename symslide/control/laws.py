@@ -44,7 +44,7 @@ class _Derived(Controller):
         """Zero the integrals (force, and e_n per plane) and the previous contact flags."""
         super().reset()
         n = self.geometry.n_wheels
-        self.integral_n = np.zeros(n)
+        self.integral_n = np.zeros(1 if self.planar else n)  # one per plane
         self.contact_prev = np.zeros(n)
 
     def _function_name(self) -> str:
@@ -112,19 +112,12 @@ class NormalForceController(_Derived):
 
     def _law(self, m: Measurements, fault: bool) -> ControlOutput:
         g = self.gains
-        if self.planar:
-            if g.extended():
-                raise InputError("controller: the extended law's terms (k_n_recovery, k_rate, k_In, mu_hat, "
-                                 "hysteresis) are derived for the spatial model (3 to 6 wheels), not the planar one")
-            args = self._planar_args(m)
-            args.update(fn=m.pressure, k_n=g.per_plane(1)[0])
-        else:
-            args = self._spatial_args(m)
-            n = self.geometry.n_wheels
-            args.update(fn=m.pressure, k_n=g.per_plane(n), points=self.geometry.contact_points.ravel(),
-                        integral_n=self.integral_n, contact_prev=self.contact_prev,
-                        k_n_rec=g.recovery_per_plane(n), k_rate=g.k_rate, k_In=g.k_In, mu_hat=g.mu_hat,
-                        slide_eps=g.slide_speed_eps, hysteresis=g.hysteresis)
+        planes = 1 if self.planar else self.geometry.n_wheels
+        args = self._planar_args(m) if self.planar else self._spatial_args(m)
+        args.update(fn=m.pressure, k_n=g.per_plane(planes), points=self.geometry.contact_points.ravel(),
+                    integral_n=self.integral_n, contact_prev=self.contact_prev,
+                    k_n_rec=g.recovery_per_plane(planes), k_rate=g.k_rate, k_In=g.k_In, mu_hat=g.mu_hat,
+                    slide_eps=g.slide_speed_eps, hysteresis=g.hysteresis)
         return self._finish(self.fn(**args), fault)
 
 

@@ -7,7 +7,7 @@ import numpy
 __all__ = ['normal_force_controller_planar', 'impedance_controller_planar', 'normal_force_controller_3', 'normal_force_controller_4', 'normal_force_controller_5', 'normal_force_controller_6', 'impedance_controller_spatial']
 
 
-def normal_force_controller_planar(fn, pose, velocity, est_fz, ref_pose, ref_v, ref_a, ref_fz, integral, gains, k_n, tau_max, delta_F, dt, m, J, g):
+def normal_force_controller_planar(fn, pose, velocity, est_fz, ref_pose, ref_v, ref_a, ref_fz, integral, gains, k_n, tau_max, delta_F, dt, m, J, g, integral_n, contact_prev, k_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis, points):
     """Planar normal-force controller (paper eqs. motion, force, torque): wrench (f_x, f_z, tau) in B (tau about -y_B), integral state update, discretized beta (-2 free flight, -1 only wheel 1, +1 only wheel 2, 0 full contact)."""
     fn = numpy.asarray(fn, dtype=float)
     pose = numpy.asarray(pose, dtype=float)
@@ -26,7 +26,16 @@ def normal_force_controller_planar(fn, pose, velocity, est_fz, ref_pose, ref_v, 
     m = numpy.asarray(m, dtype=float)
     J = numpy.asarray(J, dtype=float)
     g = numpy.asarray(g, dtype=float)
-    _shape = numpy.broadcast_shapes(fn.shape[:-1], pose.shape[:-1], velocity.shape[:-1], est_fz.shape[:-1], ref_pose.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], gains.shape[:-1], k_n.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1])
+    integral_n = numpy.asarray(integral_n, dtype=float)
+    contact_prev = numpy.asarray(contact_prev, dtype=float)
+    k_n_rec = numpy.asarray(k_n_rec, dtype=float)
+    k_rate = numpy.asarray(k_rate, dtype=float)
+    k_In = numpy.asarray(k_In, dtype=float)
+    mu_hat = numpy.asarray(mu_hat, dtype=float)
+    slide_eps = numpy.asarray(slide_eps, dtype=float)
+    hysteresis = numpy.asarray(hysteresis, dtype=float)
+    points = numpy.asarray(points, dtype=float)
+    _shape = numpy.broadcast_shapes(fn.shape[:-1], pose.shape[:-1], velocity.shape[:-1], est_fz.shape[:-1], ref_pose.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], gains.shape[:-1], k_n.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], k_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1], points.shape[:-1])
     f_n1 = fn[..., 0]
     f_n2 = fn[..., 1]
     x = pose[..., 0]
@@ -60,6 +69,21 @@ def normal_force_controller_planar(fn, pose, velocity, est_fz, ref_pose, ref_v, 
     m = m[..., 0]
     J_yy = J[..., 0]
     g = g[..., 0]
+    I_n1 = integral_n[..., 0]
+    cp1 = contact_prev[..., 0]
+    cp2 = contact_prev[..., 1]
+    k_nr1 = k_n_rec[..., 0]
+    k_rate = k_rate[..., 0]
+    k_In = k_In[..., 0]
+    mu_hat = mu_hat[..., 0]
+    epsilon_v = slide_eps[..., 0]
+    H = hysteresis[..., 0]
+    c1_x = points[..., 0]
+    c1_y = points[..., 1]
+    c1_z = points[..., 2]
+    c2_x = points[..., 3]
+    c2_y = points[..., 4]
+    c2_z = points[..., 5]
     ep_0 = (x - x_d)*numpy.cos(theta) + (z - z_d)*numpy.sin(theta)
     ep_1 = -(x - x_d)*numpy.sin(theta) + (z - z_d)*numpy.cos(theta)
     ed_0 = (v_x - vx_d)*numpy.cos(theta) + (v_z - vz_d)*numpy.sin(theta)
@@ -68,20 +92,27 @@ def normal_force_controller_planar(fn, pose, velocity, est_fz, ref_pose, ref_v, 
     adB_1 = -ax_d*numpy.sin(theta) + az_d*numpy.cos(theta)
     eth = theta - theta_d
     ef = -f_d - w_ez
-    full = numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan)*numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan)
-    free = (1 - numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan))*(1 - numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan))
+    cf_0 = cp1*numpy.select([numpy.greater_equal(f_n1, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp1)*numpy.select([numpy.greater_equal(f_n1, H + delta_F),True], [1,0], default=numpy.nan)
+    cf_1 = cp2*numpy.select([numpy.greater_equal(f_n2, -H + delta_F),True], [1,0], default=numpy.nan) + (1 - cp2)*numpy.select([numpy.greater_equal(f_n2, H + delta_F),True], [1,0], default=numpy.nan)
+    full = cf_0*cf_1
+    free = (1 - cf_0)*(1 - cf_1)
     en = f_n1 - f_n2
     tip = (1 - free)*(1 - full)
     nuB_0 = v_x*numpy.cos(theta) + v_z*numpy.sin(theta)
     nuB_1 = -v_x*numpy.sin(theta) + v_z*numpy.cos(theta)
+    knm = k_n*(1 - tip) + k_nr1*tip
+    htip = (1/2)*c1_z + (1/2)*c2_z
+    vhat = nuB_0/numpy.sqrt(epsilon_v**2 + nuB_0**2)
     comp_x = g*m*numpy.sin(theta) - m*nuB_1*omega
     comp_y = g*m*numpy.cos(theta) + m*nuB_0*omega
     comp_z = 0
-    wrench = numpy.stack([numpy.broadcast_to(comp_x - ed_0*k_dx*tip + free*(adB_0*m - ed_0*k_dx - ep_0*k_px) + full*(adB_0*m - ed_0*k_dx - ep_0*k_px), _shape), numpy.broadcast_to(comp_y + free*(adB_1*m - ed_1*k_dz - ep_1*k_pz) + (1 - free)*(-I_f*k_I - ef*k_f + f_d), _shape), numpy.broadcast_to(numpy.maximum(-tau_max, numpy.minimum(tau_max, comp_z + en*k_n*(1 - free) + free*(-eth*k_R - k_w*omega))), _shape)], axis=-1)
+    wrench = numpy.stack([numpy.broadcast_to(comp_x - ed_0*k_dx*tip + free*(adB_0*m - ed_0*k_dx - ep_0*k_px) + full*(adB_0*m - ed_0*k_dx - ep_0*k_px), _shape), numpy.broadcast_to(comp_y + free*(adB_1*m - ed_1*k_dz - ep_1*k_pz) + (1 - free)*(-I_f*k_I - ef*k_f + f_d), _shape), numpy.broadcast_to(numpy.maximum(-tau_max, numpy.minimum(tau_max, comp_z + en*knm*(1 - free) + free*(-eth*k_R - k_w*omega) - full*k_rate*omega + (1 - free)*(I_n1*k_In - f_d*htip*mu_hat*vhat))), _shape)], axis=-1)
     integral_next = numpy.array(numpy.broadcast_to((1 - free)*(I_f + dt*ef), _shape), dtype=float)
-    beta = numpy.array(numpy.broadcast_to(-2*free + (1 - numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan))*numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan) - (1 - numpy.select([numpy.less_equal(delta_F, f_n2),True], [1,0], default=numpy.nan))*numpy.select([numpy.less_equal(delta_F, f_n1),True], [1,0], default=numpy.nan), _shape), dtype=float)
+    beta = numpy.array(numpy.broadcast_to(-cf_0*(1 - cf_1) + cf_1*(1 - cf_0) - 2*free, _shape), dtype=float)
     e_n = numpy.array(numpy.broadcast_to(en, _shape), dtype=float)
-    return wrench, integral_next, beta, e_n
+    integral_n_next = numpy.array(numpy.broadcast_to((1 - free)*(I_n1 + dt*en*full*(-numpy.select([numpy.less_equal(tau_max, -comp_z - en*knm*(1 - free) - free*(-eth*k_R - k_w*omega) + full*k_rate*omega - (1 - free)*(I_n1*k_In - f_d*htip*mu_hat*vhat)),True], [1,0], default=numpy.nan)*numpy.select([numpy.less(en, 0),True], [1,0], default=numpy.nan) + 1)*(-numpy.select([numpy.less_equal(tau_max, comp_z + en*knm*(1 - free) + free*(-eth*k_R - k_w*omega) - full*k_rate*omega + (1 - free)*(I_n1*k_In - f_d*htip*mu_hat*vhat)),True], [1,0], default=numpy.nan)*numpy.select([numpy.greater(en, 0),True], [1,0], default=numpy.nan) + 1)), _shape), dtype=float)
+    contact_next = numpy.stack([numpy.broadcast_to(cf_0, _shape), numpy.broadcast_to(cf_1, _shape)], axis=-1)
+    return wrench, integral_next, beta, e_n, integral_n_next, contact_next
 
 
 def impedance_controller_planar(pose, velocity, est_fz, ref_pose, ref_v, ref_a, ref_fz, integral, gains, tau_max, delta_F, dt, m, J, g):
