@@ -11,8 +11,9 @@ import numpy as np
 from . import generator, layout
 from .layout import MEASUREMENTS, OUTPUTS, SUPPORTED_WHEELS
 
-__all__ = ["CLOSED_LOOP_SCENARIOS", "CLOSED_LOOP_DURATION", "STATE_TOLERANCE", "DIFF_TOLERANCE", "adversarial_cases",
-           "param_sets", "compare_outputs", "differential", "closed_loop", "verify"]
+__all__ = ["CLOSED_LOOP_SCENARIOS", "CLOSED_LOOP_DURATION", "EXTENDED_SCENARIOS", "EXTENDED_GAINS", "STATE_TOLERANCE",
+           "DIFF_TOLERANCE", "adversarial_cases", "param_sets", "compare_outputs", "differential", "closed_loop",
+           "verify"]
 
 #: The paper's scenarios (Table "Testing Scenarios", the recovery tests, the 3-wheel test).
 CLOSED_LOOP_SCENARIOS = ("paper-a", "paper-b", "paper-c", "paper-d", "paper-recovery-0", "paper-recovery-10",
@@ -20,6 +21,9 @@ CLOSED_LOOP_SCENARIOS = ("paper-a", "paper-b", "paper-c", "paper-d", "paper-reco
 #: Simulated seconds per closed-loop run in ``--verify`` (the presets run 14-22 s; ``--full`` runs them whole):
 #: approach, touchdown, push and the first slide segments, where modes switch.
 CLOSED_LOOP_DURATION = 8.0
+#: The extended law's closed loops (issue 16): these scenarios again with every new term on.
+EXTENDED_SCENARIOS = ("paper-3wheel",)
+EXTENDED_GAINS = {"mu_hat": 0.05, "k_rate": 1.0, "k_In": 0.5, "hysteresis": 0.5, "k_n_recovery": 0.8}
 STATE_TOLERANCE = 1e-9
 DIFF_TOLERANCE = 1e-12
 _STATE_COLUMNS = ("pos_x", "pos_y", "pos_z", "quat_w", "quat_x", "quat_y", "quat_z", "vel_x", "vel_y", "vel_z",
@@ -206,17 +210,21 @@ def _outcome(summary: dict) -> tuple:
 
 
 def closed_loop(scenario: str, plant: str, duration: float | None = CLOSED_LOOP_DURATION, library=None,
-                directory=None) -> dict:
+                directory=None, gains: dict | None = None) -> dict:
     """One scenario with the Python controller and with the C controller (same seed, same plant).
 
     ``library`` (a loaded :class:`~symslide.codegen.bindings.ControllerLibrary`) or ``directory``
     (a generated folder) selects the C; default: generated in memory from the current model.
+    ``gains`` overrides keys of the scenario's ``[controller]`` table (the run is labelled so).
     """
     from ..loop.python import simulate
     from ..sim.scenario import load_scenario
     from .bindings import GeneratedController, load_library
 
     sc = load_scenario(scenario)
+    if gains:
+        sc = sc.replace(controller=gains)
+        scenario = f"{scenario} (extended law)"
     if duration is not None:
         duration = min(duration, sc.duration)
     py = simulate(sc, "normal-force", plant=plant, duration=duration)
@@ -240,7 +248,7 @@ def closed_loop(scenario: str, plant: str, duration: float | None = CLOSED_LOOP_
 
 def verify(scenarios=CLOSED_LOOP_SCENARIOS, plants=("symslide", "mujoco"),
            duration: float | None = CLOSED_LOOP_DURATION, cases_per_set: int = 8000, seed: int = 0,
-           directory=None, progress=None, jobs: int = 1) -> dict:
+           directory=None, progress=None, jobs: int = 1, extended=EXTENDED_SCENARIOS) -> dict:
     """Return the issue's verification: differential plus closed loops; ``passed`` when all hold.
 
     Parameters
@@ -259,6 +267,8 @@ def verify(scenarios=CLOSED_LOOP_SCENARIOS, plants=("symslide", "mujoco"),
         Called with a short message after each part.
     jobs : int
         Closed-loop runs in parallel processes (each pair of runs stays in one process).
+    extended : sequence of str
+        Scenarios run once more per plant with the extended law on (:data:`EXTENDED_GAINS`).
     """
     say = progress or (lambda msg: None)
     t0 = time.perf_counter()
@@ -268,20 +278,21 @@ def verify(scenarios=CLOSED_LOOP_SCENARIOS, plants=("symslide", "mujoco"),
         generator.write(scratch)
         directory = scratch
     try:
-        return _verify(scenarios, plants, duration, cases_per_set, seed, directory, say, jobs, t0)
+        runs: list[tuple[str, str, dict | None]] = [(name, plant, None) for plant in plants for name in scenarios]
+        runs += [(name, plant, EXTENDED_GAINS) for plant in plants for name in extended]
+        return _verify(runs, duration, cases_per_set, seed, directory, say, jobs, t0)
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
 
 
-def _verify(scenarios, plants, duration, cases_per_set, seed, directory, say, jobs, t0) -> dict:
+def _verify(runs, duration, cases_per_set, seed, directory, say, jobs, t0) -> dict:
     from .bindings import load_library
 
     lib = load_library(directory)
     diff = differential(cases_per_set=cases_per_set, seed=seed, library=lib)
     say(f"differential: {diff['cases']} cases, max abs error {diff['max_abs_error']:.3g}, "
         f"{diff['mode_mismatches']} mismatches ({time.perf_counter() - t0:.0f} s)")
-    runs = [(name, plant) for plant in plants for name in scenarios]
     loops = []
 
     def report(r):
@@ -293,12 +304,13 @@ def _verify(scenarios, plants, duration, cases_per_set, seed, directory, say, jo
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = [pool.submit(closed_loop, name, plant, duration, None, directory) for name, plant in runs]
+            futures = [pool.submit(closed_loop, name, plant, duration, None, directory, gains)
+                       for name, plant, gains in runs]
             for f in futures:
                 report(f.result())
     else:
-        for name, plant in runs:
-            report(closed_loop(name, plant, duration, library=lib))
+        for name, plant, gains in runs:
+            report(closed_loop(name, plant, duration, library=lib, gains=gains))
     passed = (diff["cases"] >= 100_000 and diff["max_abs_error"] <= DIFF_TOLERANCE and diff["mode_mismatches"] == 0
               and all(r["max_abs_state_diff"] <= STATE_TOLERANCE and r["same_outcome"] for r in loops))
     return {
