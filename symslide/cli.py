@@ -668,10 +668,12 @@ def _add_tune(sub: Any, common: argparse.ArgumentParser) -> None:
     """Add the ``tune`` command to ``sub``."""
     p = sub.add_parser("tune", parents=[common],
                        help="robust synthesis of k_n, tau_max and the pressure filter, with a certificate",
-                       description="Worst-case synthesis over sampled models of the identified uncertainty sets "
-                                   "(sampled closed loop linearized from the model; ipopt epigraph), a Monte "
-                                   "Carlo certificate in the complementarity-contact simulator against the "
-                                   "paper's k_n = 0.5, python-control analysis, and the HTML report.")
+                       description="Worst-case synthesis over sampled models of the uncertainty sets identified "
+                                   "from a log (sampled closed loop linearized from the model; ipopt epigraph) for "
+                                   "the extended law and the paper's, the stress set beside them, the scenario "
+                                   "statement with discarded models, a Monte Carlo certificate per arm in the "
+                                   "compiled closed loop (k_n = 0.5, paper tuned, extended tuned), python-control "
+                                   "analysis, and the HTML report.")
     p.add_argument("--scenario", default="paper-3wheel", help="scenario giving the loop's structure (preset or TOML)")
     p.add_argument("--scenarios", type=_number(int, lo=10), default=1000, metavar="N",
                    help="sampled models (>= 10; default 1000)")

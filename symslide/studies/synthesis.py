@@ -29,11 +29,19 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> 
              "means no admissible gain keeps every model's worst case above delta_F."]
     if mc.get("baseline_better_in"):
         notes.append(f"k_n = 0.5 has the lower violation rate in: {', '.join(mc['baseline_better_in'])}.")
+    for name, arm in mc.get("arms", {}).items():
+        notes.append(f"{name}: {arm['violations']}/{arm['runs']} violations, 95 % CI [{arm['ci'][0]:.3f}, "
+                     f"{arm['ci'][1]:.3f}] (compliant contact only {arm['compliant']['violations']}/"
+                     f"{arm['compliant']['runs']}).")
+    for name, law in result.get("laws", {}).items():
+        notes.append(f"{name}: worst-case margin {law['worst_case_margin']:.3f} N, "
+                     f"{law['models_holding_count']} of {result['scenarios']} models hold.")
     return {"k_n": result["k_n"], "tau_max": result["tau_max"], "pressure_filter": result["pressure_filter"],
             "worst_case_margin": result["worst_case_margin"], "stability_margin": result["stability_margin"],
             "scenarios": result["scenarios"], "epsilon": result["epsilon"], "beta": result["beta"],
             "seconds": result["seconds"], "monte_carlo": {k: mc[k] for k in ("runs", "violation_rate", "ci",
                                                                             "baseline_k_n", "baseline_violation_rate")
                                                           if k in mc},
+            "law": result.get("law"), "budget": result.get("budget"), "discarded": result.get("discarded"),
             "figures": figures, "notes": notes,
             "command": f"symslide tune --report DIR --json OUT{' --quick' if quick else ''}"}

@@ -414,7 +414,8 @@ def _fig_stability(path: Path, smap: dict, k_tuned: float, rigid_bound: float, p
         ax.set_xlabel("contact stiffness per wheel (N/m)")
         ax.set_title(f"damping ratio {z}", fontsize=9)
     np.atleast_1d(axes)[0].set_ylabel("k_n")
-    np.atleast_1d(axes)[0].legend(fontsize=7, loc="upper right")
+    handles, labels = np.atleast_1d(axes)[0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=7, loc="upper center", ncol=3, bbox_to_anchor=(0.45, -0.04))
     fig.colorbar(im, ax=axes, label="spectral radius (white: 1)")
     save_figure(fig, path, dpi=110, bbox_inches="tight")
     plt.close(fig)
@@ -541,7 +542,7 @@ def _certificate_sections(m: dict | None) -> list[str]:
              f"<p>{m['runs']} fresh samples per arm (the same samples in every arm), {m['seconds']:.0f} s; the "
              f"extended arm's choice: {html.escape(m.get('extended_choice', {}).get('rule', ''))}. Each cell: "
              "violations / runs [95 % Clopper-Pearson interval].</p>",
-             _table([(name, _fmt(a["gains"]), cell(a), cell(a["compliant"]),
+             _table([(name, ", ".join(f"{k} {_fmt(v)}" for k, v in a["gains"].items()), cell(a), cell(a["compliant"]),
                       *(cell(a["per_cause"][c]) for c in causes))
                      for name, a in arms.items()], ["arm", "gains", "all", "compliant only", *causes]),
              _table([(b, *(cell(a["per_stiffness_bin"][b]) for a in arms.values())) for b in bins],
