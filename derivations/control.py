@@ -40,6 +40,9 @@ $f_z = f^d - k_f e_f - k_I \\int e_f$, $\\tau_1 = k_n e_n$; three wheels and mor
 $\\tau_2 = \\sum_i k_{ni} e_{ni} n_i$. The integral is reset in free flight.
 """
 
+#: m/s: v_hat's denominator never falls below it (only reached with eps = 0, an omitted input).
+SPEED_FLOOR = sp.Float(1e-12)
+
 SPATIAL_STATE = [("p", vec("p")), ("quat", sp.Matrix(sp.symbols("q_w q_x q_y q_z", real=True))),
                  ("v", vec("v_w")), ("omega", vec("w"))]
 
@@ -64,10 +67,15 @@ def _compensation_spatial(P, R, v_w, omega, quat, m, J, g):
 
 
 def _extension_inputs(n_wheels: int, planes: int) -> dict[str, sp.Matrix]:
-    """Return the inputs of the extended law (states, gains); all zero but k_n_rec is the paper's law."""
+    """Return the inputs of the extended law (states, gains): every one at zero is the paper's law.
+
+    So a caller that does not know the extension (casadi fills an omitted input with zeros) gets
+    the paper's law: the recovery gain enters as its difference from k_n, and v_hat is guarded at
+    v = eps = 0.
+    """
     return {"integral_n": sp.Matrix(sp.symbols(f"I_n1:{planes + 1}", real=True)),
             "contact_prev": sp.Matrix(sp.symbols(f"cp1:{n_wheels + 1}", real=True)),
-            "k_n_rec": sp.Matrix(sp.symbols(f"k_nr1:{planes + 1}", real=True)),
+            "dk_n_rec": sp.Matrix(sp.symbols(f"dk_nr1:{planes + 1}", real=True)),
             "k_rate": sp.Matrix([sp.Symbol("k_rate", real=True)]),
             "k_In": sp.Matrix([sp.Symbol("k_In", real=True)]),
             "mu_hat": sp.Matrix([sp.Symbol("mu_hat", real=True)]),
@@ -85,7 +93,7 @@ def _extension_torque(P, ext, v_b, omega, f_d, points, directions, full, contact
     h = P.let("htip", sum(c[2] for c in points) / len(points),
               "Extended law: friction-couple feedforward (tip height h from the contact points), "
               "tilt-rate damping in full contact, integral of e_n per plane.")
-    speed = sp.sqrt(v_b[0] ** 2 + v_b[1] ** 2 + ext["slide_eps"][0] ** 2)
+    speed = sp.Max(sp.sqrt(v_b[0] ** 2 + v_b[1] ** 2 + ext["slide_eps"][0] ** 2), SPEED_FLOOR)
     v_hat = P.let("vhat", sp.Matrix([v_b[0] / speed, v_b[1] / speed]))
     gain = h * ext["mu_hat"][0] * f_d
     tau_ff = P.let("tauff", sp.Matrix([-gain * v_hat[1], gain * v_hat[0]]))
@@ -154,8 +162,9 @@ def spatial_program(n_wheels: int | None) -> Program:
         none = P.let("free", sp.Mul(*[1 - c for c in flags]))
         bits = P.let("mask", sum(c * 2**i for i, c in enumerate(flags)))
         tip = P.let("tip", (1 - full) * (1 - none))
-        k_mode = P.let("knm", sp.Matrix([(1 - tip) * k_n[i] + tip * ext["k_n_rec"][i] for i in range(n_wheels)]),
-                       "Normal-force gain scheduled by mode: k_n,rec in tip-over (recovery), else k_n.")
+        k_mode = P.let("knm", sp.Matrix([k_n[i] + tip * ext["dk_n_rec"][i] for i in range(n_wheels)]),
+                       "Normal-force gain scheduled by mode: k_n,rec = k_n + dk_n,rec in tip-over (recovery), "
+                       "else k_n.")
         e_n = P.let("en", edge_errors(fn), "Normal-force errors per plane and the normal-force torque.")
         directions = torque_directions(points)
         tau_n = P.let("taun", normal_force_torque(e_n, k_mode, directions))
@@ -252,11 +261,11 @@ def planar_program(normal_force: bool) -> Program:
     rb = planar_rigid_body()
     nu_b = P.let("nuB", Rp.T * sp.Matrix([vx, vz]), "Nominal-model compensation C_S nu_S + g, twist in B.")
     if normal_force:
-        k_mode = P.let("knm", (1 - tip) * k_n + tip * ext["k_n_rec"][0],
+        k_mode = P.let("knm", k_n + tip * ext["dk_n_rec"][0],
                        "Extended law: k_n scheduled by mode; about -y_B the feedforward is -h mu_hat f_d v_hat_x, "
                        "the rate damping -k_rate omega, the integral k_In I_n.")
         h = P.let("htip", (points[0][2] + points[1][2]) / 2)
-        v_hat = P.let("vhat", nu_b[0] / sp.sqrt(nu_b[0] ** 2 + ext["slide_eps"][0] ** 2))
+        v_hat = P.let("vhat", nu_b[0] / sp.Max(sp.sqrt(nu_b[0] ** 2 + ext["slide_eps"][0] ** 2), SPEED_FLOOR))
         tau_x = contact * (-h * ext["mu_hat"][0] * f_d * v_hat + ext["k_In"][0] * ext["integral_n"][0])
         tau = contact * k_mode * e_n + (tau_x - full * ext["k_rate"][0] * w) + none * att
     else:

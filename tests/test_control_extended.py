@@ -162,3 +162,26 @@ def test_compiled_loop_is_the_python_loop_with_every_term_on():
     ref = simulate(sc.replace(controller={"mu_hat": 0.0, "k_rate": 0.0, "k_In": 0.0, "hysteresis": 0.0,
                                           "k_n_recovery": 0.5}), backend="compiled", duration=d)
     assert np.max(np.abs(ref.log.data["cmd_tx"] - b.log.data["cmd_tx"])) > 1e-3  # the terms did act
+
+
+@pytest.mark.parametrize("name", ["normal_force_controller_planar", "normal_force_controller_3"])
+def test_omitted_extension_inputs_are_the_paper_law(name):
+    """A caller that does not know the extension (casadi zero-fills it) gets the same numbers as the defaults."""
+    from symslide import model
+
+    fn = model.function(name)
+    extension = {"integral_n", "contact_prev", "dk_n_rec", "k_rate", "k_In", "mu_hat", "slide_eps", "hysteresis"}
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        args = {fn.name_in(i): rng.normal(size=fn.nnz_in(i)) for i in range(fn.n_in())}
+        args.update(fn=rng.choice([0.0, 0.5, 1.0, 3.0], size=fn.nnz_in(0)), delta_F=1.0, tau_max=np.full(
+            fn.nnz_in(fn.index_in("tau_max")), 5.0), m=4.0, J=np.abs(args["J"]) + 0.1, v=np.zeros(3),
+            velocity=np.zeros(3))
+        args.pop("v" if name.endswith("planar") else "velocity")
+        known = {k: v for k, v in args.items() if k not in extension}
+        defaults = dict(known, integral_n=0.0, contact_prev=rng.integers(0, 2, fn.nnz_in(fn.index_in("contact_prev"))),
+                        dk_n_rec=0.0, k_rate=0.0, k_In=0.0, mu_hat=0.0, slide_eps=0.02, hysteresis=0.0)
+        a, b = fn(**known), fn(**defaults)
+        for key in a:
+            assert np.isfinite(np.asarray(a[key])).all(), key  # zero velocity and eps: v_hat stays finite
+            np.testing.assert_array_equal(np.asarray(a[key]), np.asarray(b[key]), err_msg=key)

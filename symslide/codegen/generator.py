@@ -140,7 +140,7 @@ def _arg_expr(name: str, planar: bool) -> str:
         "delta_F": "&p->delta_F", "dt": "&p->dt", "m": "&p->mass", "J": "&p->inertia[1]", "g": "&p->gravity",
         "points": "p->points",
     }
-    extension = {"integral_n": "s->integral_n", "contact_prev": "s->contact_prev", "k_n_rec": "p->k_n_recovery",
+    extension = {"integral_n": "s->integral_n", "contact_prev": "s->contact_prev", "dk_n_rec": "dk_n_rec",
                  "k_rate": "&p->k_rate", "k_In": "&p->k_In", "mu_hat": "&p->mu_hat", "slide_eps": "&p->slide_speed_eps",
                  "hysteresis": "&p->hysteresis"}
     spatial.update(extension)
@@ -182,7 +182,9 @@ def _law(n: int, fn: ca.Function) -> str:
         lines.append(f"  double o_{fn.name_out(i)}[{max(1, fn.nnz_out(i))}];")
     if not planar:
         lines.append("  double k_force[2];")
+    lines.append("  double dk_n_rec[SYMSLIDE_MAX_WHEELS];  /* the recovery gain as its difference from k_n */")
     lines.append("  int i;")
+    lines.append("  for (i = 0; i < SYMSLIDE_MAX_WHEELS; ++i) dk_n_rec[i] = p->k_n_recovery[i] - p->k_n[i];")
     if planar:
         lines.append(_PLANAR_LOCALS.rstrip("\n"))
     else:

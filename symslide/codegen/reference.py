@@ -88,7 +88,8 @@ def _arguments(fn: ca.Function, params: dict, m: np.ndarray, state: np.ndarray, 
         }
     planes = 1 if planar else n
     table.update({"points": g["points"][:3 * n], "integral_n": state[:, st["integral_n"]][:, :planes],
-                  "contact_prev": state[:, st["contact_prev"]][:, :n], "k_n_rec": g["k_n_recovery"][:planes],
+                  "contact_prev": state[:, st["contact_prev"]][:, :n],
+                  "dk_n_rec": g["k_n_recovery"][:planes] - g["k_n"][:planes],
                   "k_rate": g["k_rate"], "k_In": g["k_In"], "mu_hat": g["mu_hat"], "slide_eps": g["slide_speed_eps"],
                   "hysteresis": g["hysteresis"]})
     table.update({"est_fz": col("est_wrench")[:, 2:3], "ref_fz": col("ref_force"), "integral": state[:, :1],

@@ -114,9 +114,11 @@ class NormalForceController(_Derived):
         g = self.gains
         planes = 1 if self.planar else self.geometry.n_wheels
         args = self._planar_args(m) if self.planar else self._spatial_args(m)
-        args.update(fn=m.pressure, k_n=g.per_plane(planes), points=self.geometry.contact_points.ravel(),
+        k_n = g.per_plane(planes)
+        # The recovery gain enters as its difference from k_n: zero, an omitted input, is the paper's law.
+        args.update(fn=m.pressure, k_n=k_n, points=self.geometry.contact_points.ravel(),
                     integral_n=self.integral_n, contact_prev=self.contact_prev,
-                    k_n_rec=g.recovery_per_plane(planes), k_rate=g.k_rate, k_In=g.k_In, mu_hat=g.mu_hat,
+                    dk_n_rec=g.recovery_per_plane(planes) - k_n, k_rate=g.k_rate, k_In=g.k_In, mu_hat=g.mu_hat,
                     slide_eps=g.slide_speed_eps, hysteresis=g.hysteresis)
         return self._finish(self.fn(**args), fault)
 

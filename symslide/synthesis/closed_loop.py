@@ -253,9 +253,9 @@ class SampledLoop:
         if g.k_In != 0.0:
             raise ValueError("controller.k_In: the sampled loop does not carry the e_n integral state yet; "
                              "linearize with k_In = 0")
-        k_rec = ca.repmat(k_n, n, 1) if g.k_n_recovery is None else g.recovery_per_plane(n)
+        dk_rec = 0.0 if g.k_n_recovery is None else ca.DM(g.recovery_per_plane(n)) - ca.repmat(k_n, n, 1)
         flags = [float(self.mode >> i & 1) for i in range(n)]
-        return dict(integral_n=np.zeros(n), contact_prev=flags, k_n_rec=k_rec, k_rate=g.k_rate, k_In=g.k_In,
+        return dict(integral_n=np.zeros(n), contact_prev=flags, dk_n_rec=dk_rec, k_rate=g.k_rate, k_In=g.k_In,
                     mu_hat=g.mu_hat, slide_eps=g.slide_speed_eps, hysteresis=g.hysteresis)
 
     def _reading(self, parts, pressure):

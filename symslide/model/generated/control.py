@@ -7,7 +7,7 @@ import numpy
 __all__ = ['normal_force_controller_planar', 'impedance_controller_planar', 'normal_force_controller_3', 'normal_force_controller_4', 'normal_force_controller_5', 'normal_force_controller_6', 'impedance_controller_spatial']
 
 
-def normal_force_controller_planar(fn, pose, velocity, est_fz, ref_pose, ref_v, ref_a, ref_fz, integral, gains, k_n, tau_max, delta_F, dt, m, J, g, integral_n, contact_prev, k_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis, points):
+def normal_force_controller_planar(fn, pose, velocity, est_fz, ref_pose, ref_v, ref_a, ref_fz, integral, gains, k_n, tau_max, delta_F, dt, m, J, g, integral_n, contact_prev, dk_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis, points):
     """Planar normal-force controller (paper eqs. motion, force, torque): wrench (f_x, f_z, tau) in B (tau about -y_B), integral state update, discretized beta (-2 free flight, -1 only wheel 1, +1 only wheel 2, 0 full contact)."""
     fn = numpy.asarray(fn, dtype=float)
     pose = numpy.asarray(pose, dtype=float)
@@ -28,14 +28,14 @@ def normal_force_controller_planar(fn, pose, velocity, est_fz, ref_pose, ref_v, 
     g = numpy.asarray(g, dtype=float)
     integral_n = numpy.asarray(integral_n, dtype=float)
     contact_prev = numpy.asarray(contact_prev, dtype=float)
-    k_n_rec = numpy.asarray(k_n_rec, dtype=float)
+    dk_n_rec = numpy.asarray(dk_n_rec, dtype=float)
     k_rate = numpy.asarray(k_rate, dtype=float)
     k_In = numpy.asarray(k_In, dtype=float)
     mu_hat = numpy.asarray(mu_hat, dtype=float)
     slide_eps = numpy.asarray(slide_eps, dtype=float)
     hysteresis = numpy.asarray(hysteresis, dtype=float)
     points = numpy.asarray(points, dtype=float)
-    _shape = numpy.broadcast_shapes(fn.shape[:-1], pose.shape[:-1], velocity.shape[:-1], est_fz.shape[:-1], ref_pose.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], gains.shape[:-1], k_n.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], k_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1], points.shape[:-1])
+    _shape = numpy.broadcast_shapes(fn.shape[:-1], pose.shape[:-1], velocity.shape[:-1], est_fz.shape[:-1], ref_pose.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], gains.shape[:-1], k_n.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], dk_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1], points.shape[:-1])
     f_n1 = fn[..., 0]
     f_n2 = fn[..., 1]
     x = pose[..., 0]
@@ -72,7 +72,7 @@ def normal_force_controller_planar(fn, pose, velocity, est_fz, ref_pose, ref_v, 
     I_n1 = integral_n[..., 0]
     cp1 = contact_prev[..., 0]
     cp2 = contact_prev[..., 1]
-    k_nr1 = k_n_rec[..., 0]
+    dk_nr1 = dk_n_rec[..., 0]
     k_rate = k_rate[..., 0]
     k_In = k_In[..., 0]
     mu_hat = mu_hat[..., 0]
@@ -100,9 +100,9 @@ def normal_force_controller_planar(fn, pose, velocity, est_fz, ref_pose, ref_v, 
     tip = (1 - free)*(1 - full)
     nuB_0 = v_x*numpy.cos(theta) + v_z*numpy.sin(theta)
     nuB_1 = -v_x*numpy.sin(theta) + v_z*numpy.cos(theta)
-    knm = k_n*(1 - tip) + k_nr1*tip
+    knm = dk_nr1*tip + k_n
     htip = (1/2)*c1_z + (1/2)*c2_z
-    vhat = nuB_0/numpy.sqrt(epsilon_v**2 + nuB_0**2)
+    vhat = nuB_0/numpy.maximum(1.0e-12, numpy.sqrt(epsilon_v**2 + nuB_0**2))
     comp_x = g*m*numpy.sin(theta) - m*nuB_1*omega
     comp_y = g*m*numpy.cos(theta) + m*nuB_0*omega
     comp_z = 0
@@ -185,7 +185,7 @@ def impedance_controller_planar(pose, velocity, est_fz, ref_pose, ref_v, ref_a, 
     return wrench, integral_next, beta
 
 
-def normal_force_controller_3(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points, integral_n, contact_prev, k_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis):
+def normal_force_controller_3(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points, integral_n, contact_prev, dk_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis):
     """Normal-force controller for 3 wheels: wrench (f, tau) in B about O_B for the low-level system, integral state update, mode (0 free flight, 1 tip-over, 2 full contact)."""
     fn = numpy.asarray(fn, dtype=float)
     p = numpy.asarray(p, dtype=float)
@@ -214,13 +214,13 @@ def normal_force_controller_3(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     points = numpy.asarray(points, dtype=float)
     integral_n = numpy.asarray(integral_n, dtype=float)
     contact_prev = numpy.asarray(contact_prev, dtype=float)
-    k_n_rec = numpy.asarray(k_n_rec, dtype=float)
+    dk_n_rec = numpy.asarray(dk_n_rec, dtype=float)
     k_rate = numpy.asarray(k_rate, dtype=float)
     k_In = numpy.asarray(k_In, dtype=float)
     mu_hat = numpy.asarray(mu_hat, dtype=float)
     slide_eps = numpy.asarray(slide_eps, dtype=float)
     hysteresis = numpy.asarray(hysteresis, dtype=float)
-    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], k_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1])
+    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], dk_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1])
     f_n1 = fn[..., 0]
     f_n2 = fn[..., 1]
     f_n3 = fn[..., 2]
@@ -298,9 +298,9 @@ def normal_force_controller_3(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     cp1 = contact_prev[..., 0]
     cp2 = contact_prev[..., 1]
     cp3 = contact_prev[..., 2]
-    k_nr1 = k_n_rec[..., 0]
-    k_nr2 = k_n_rec[..., 1]
-    k_nr3 = k_n_rec[..., 2]
+    dk_nr1 = dk_n_rec[..., 0]
+    dk_nr2 = dk_n_rec[..., 1]
+    dk_nr3 = dk_n_rec[..., 2]
     k_rate = k_rate[..., 0]
     k_In = k_In[..., 0]
     mu_hat = mu_hat[..., 0]
@@ -345,9 +345,9 @@ def normal_force_controller_3(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     free = (1 - cf_x)*(1 - cf_y)*(1 - cf_z)
     mask = cf_x + 2*cf_y + 4*cf_z
     tip = (1 - free)*(1 - full)
-    knm_x = k_n1*(1 - tip) + k_nr1*tip
-    knm_y = k_n2*(1 - tip) + k_nr2*tip
-    knm_z = k_n3*(1 - tip) + k_nr3*tip
+    knm_x = dk_nr1*tip + k_n1
+    knm_y = dk_nr2*tip + k_n2
+    knm_z = dk_nr3*tip + k_n3
     en_x = -f_n1 + f_n2
     en_y = -f_n2 + f_n3
     en_z = f_n1 - f_n3
@@ -358,8 +358,8 @@ def normal_force_controller_3(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     fn__y = -ed_y*k_d_y*tip + free*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y) + full*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y)
     fn__z = free*(adB_z*m - ed_z*k_d_z - ep_z*k_p_z) + (1 - free)*(-I_f*k_I - ef*k_f + f_d)
     htip = (1/3)*c1_z + (1/3)*c2_z + (1/3)*c3_z
-    vhat_0 = (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
-    vhat_1 = (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
+    vhat_0 = (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)/numpy.maximum(1.0e-12, numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2))
+    vhat_1 = (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)/numpy.maximum(1.0e-12, numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2))
     tauff_0 = -f_d*htip*mu_hat*vhat_1
     tauff_1 = f_d*htip*mu_hat*vhat_0
     tauI_0 = I_n1*k_In*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + I_n2*k_In*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + I_n3*k_In*(-c1_y + c3_y)/numpy.sqrt((c1_x - c3_x)**2 + (c1_y - c3_y)**2)
@@ -396,7 +396,7 @@ def normal_force_controller_3(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     return wrench, integral_next, mode, mask, e_n, tau_n, integral_n_next, contact_next
 
 
-def normal_force_controller_4(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points, integral_n, contact_prev, k_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis):
+def normal_force_controller_4(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points, integral_n, contact_prev, dk_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis):
     """Normal-force controller for 4 wheels: wrench (f, tau) in B about O_B for the low-level system, integral state update, mode (0 free flight, 1 tip-over, 2 full contact)."""
     fn = numpy.asarray(fn, dtype=float)
     p = numpy.asarray(p, dtype=float)
@@ -425,13 +425,13 @@ def normal_force_controller_4(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     points = numpy.asarray(points, dtype=float)
     integral_n = numpy.asarray(integral_n, dtype=float)
     contact_prev = numpy.asarray(contact_prev, dtype=float)
-    k_n_rec = numpy.asarray(k_n_rec, dtype=float)
+    dk_n_rec = numpy.asarray(dk_n_rec, dtype=float)
     k_rate = numpy.asarray(k_rate, dtype=float)
     k_In = numpy.asarray(k_In, dtype=float)
     mu_hat = numpy.asarray(mu_hat, dtype=float)
     slide_eps = numpy.asarray(slide_eps, dtype=float)
     hysteresis = numpy.asarray(hysteresis, dtype=float)
-    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], k_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1])
+    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], dk_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1])
     f_n1 = fn[..., 0]
     f_n2 = fn[..., 1]
     f_n3 = fn[..., 2]
@@ -516,10 +516,10 @@ def normal_force_controller_4(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     cp2 = contact_prev[..., 1]
     cp3 = contact_prev[..., 2]
     cp4 = contact_prev[..., 3]
-    k_nr1 = k_n_rec[..., 0]
-    k_nr2 = k_n_rec[..., 1]
-    k_nr3 = k_n_rec[..., 2]
-    k_nr4 = k_n_rec[..., 3]
+    dk_nr1 = dk_n_rec[..., 0]
+    dk_nr2 = dk_n_rec[..., 1]
+    dk_nr3 = dk_n_rec[..., 2]
+    dk_nr4 = dk_n_rec[..., 3]
     k_rate = k_rate[..., 0]
     k_In = k_In[..., 0]
     mu_hat = mu_hat[..., 0]
@@ -565,10 +565,10 @@ def normal_force_controller_4(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     free = (1 - cf_0)*(1 - cf_1)*(1 - cf_2)*(1 - cf_3)
     mask = cf_0 + 2*cf_1 + 4*cf_2 + 8*cf_3
     tip = (1 - free)*(1 - full)
-    knm_0 = k_n1*(1 - tip) + k_nr1*tip
-    knm_1 = k_n2*(1 - tip) + k_nr2*tip
-    knm_2 = k_n3*(1 - tip) + k_nr3*tip
-    knm_3 = k_n4*(1 - tip) + k_nr4*tip
+    knm_0 = dk_nr1*tip + k_n1
+    knm_1 = dk_nr2*tip + k_n2
+    knm_2 = dk_nr3*tip + k_n3
+    knm_3 = dk_nr4*tip + k_n4
     en_0 = -f_n1 + f_n2
     en_1 = -f_n2 + f_n3
     en_2 = -f_n3 + f_n4
@@ -580,8 +580,8 @@ def normal_force_controller_4(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     fn__y = -ed_y*k_d_y*tip + free*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y) + full*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y)
     fn__z = free*(adB_z*m - ed_z*k_d_z - ep_z*k_p_z) + (1 - free)*(-I_f*k_I - ef*k_f + f_d)
     htip = (1/4)*c1_z + (1/4)*c2_z + (1/4)*c3_z + (1/4)*c4_z
-    vhat_0 = (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
-    vhat_1 = (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
+    vhat_0 = (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)/numpy.maximum(1.0e-12, numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2))
+    vhat_1 = (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)/numpy.maximum(1.0e-12, numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2))
     tauff_0 = -f_d*htip*mu_hat*vhat_1
     tauff_1 = f_d*htip*mu_hat*vhat_0
     tauI_0 = I_n1*k_In*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + I_n2*k_In*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + I_n3*k_In*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + I_n4*k_In*(-c1_y + c4_y)/numpy.sqrt((c1_x - c4_x)**2 + (c1_y - c4_y)**2)
@@ -618,7 +618,7 @@ def normal_force_controller_4(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     return wrench, integral_next, mode, mask, e_n, tau_n, integral_n_next, contact_next
 
 
-def normal_force_controller_5(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points, integral_n, contact_prev, k_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis):
+def normal_force_controller_5(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points, integral_n, contact_prev, dk_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis):
     """Normal-force controller for 5 wheels: wrench (f, tau) in B about O_B for the low-level system, integral state update, mode (0 free flight, 1 tip-over, 2 full contact)."""
     fn = numpy.asarray(fn, dtype=float)
     p = numpy.asarray(p, dtype=float)
@@ -647,13 +647,13 @@ def normal_force_controller_5(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     points = numpy.asarray(points, dtype=float)
     integral_n = numpy.asarray(integral_n, dtype=float)
     contact_prev = numpy.asarray(contact_prev, dtype=float)
-    k_n_rec = numpy.asarray(k_n_rec, dtype=float)
+    dk_n_rec = numpy.asarray(dk_n_rec, dtype=float)
     k_rate = numpy.asarray(k_rate, dtype=float)
     k_In = numpy.asarray(k_In, dtype=float)
     mu_hat = numpy.asarray(mu_hat, dtype=float)
     slide_eps = numpy.asarray(slide_eps, dtype=float)
     hysteresis = numpy.asarray(hysteresis, dtype=float)
-    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], k_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1])
+    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], dk_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1])
     f_n1 = fn[..., 0]
     f_n2 = fn[..., 1]
     f_n3 = fn[..., 2]
@@ -745,11 +745,11 @@ def normal_force_controller_5(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     cp3 = contact_prev[..., 2]
     cp4 = contact_prev[..., 3]
     cp5 = contact_prev[..., 4]
-    k_nr1 = k_n_rec[..., 0]
-    k_nr2 = k_n_rec[..., 1]
-    k_nr3 = k_n_rec[..., 2]
-    k_nr4 = k_n_rec[..., 3]
-    k_nr5 = k_n_rec[..., 4]
+    dk_nr1 = dk_n_rec[..., 0]
+    dk_nr2 = dk_n_rec[..., 1]
+    dk_nr3 = dk_n_rec[..., 2]
+    dk_nr4 = dk_n_rec[..., 3]
+    dk_nr5 = dk_n_rec[..., 4]
     k_rate = k_rate[..., 0]
     k_In = k_In[..., 0]
     mu_hat = mu_hat[..., 0]
@@ -796,11 +796,11 @@ def normal_force_controller_5(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     free = (1 - cf_0)*(1 - cf_1)*(1 - cf_2)*(1 - cf_3)*(1 - cf_4)
     mask = cf_0 + 2*cf_1 + 4*cf_2 + 8*cf_3 + 16*cf_4
     tip = (1 - free)*(1 - full)
-    knm_0 = k_n1*(1 - tip) + k_nr1*tip
-    knm_1 = k_n2*(1 - tip) + k_nr2*tip
-    knm_2 = k_n3*(1 - tip) + k_nr3*tip
-    knm_3 = k_n4*(1 - tip) + k_nr4*tip
-    knm_4 = k_n5*(1 - tip) + k_nr5*tip
+    knm_0 = dk_nr1*tip + k_n1
+    knm_1 = dk_nr2*tip + k_n2
+    knm_2 = dk_nr3*tip + k_n3
+    knm_3 = dk_nr4*tip + k_n4
+    knm_4 = dk_nr5*tip + k_n5
     en_0 = -f_n1 + f_n2
     en_1 = -f_n2 + f_n3
     en_2 = -f_n3 + f_n4
@@ -813,8 +813,8 @@ def normal_force_controller_5(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     fn__y = -ed_y*k_d_y*tip + free*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y) + full*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y)
     fn__z = free*(adB_z*m - ed_z*k_d_z - ep_z*k_p_z) + (1 - free)*(-I_f*k_I - ef*k_f + f_d)
     htip = (1/5)*c1_z + (1/5)*c2_z + (1/5)*c3_z + (1/5)*c4_z + (1/5)*c5_z
-    vhat_0 = (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
-    vhat_1 = (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
+    vhat_0 = (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)/numpy.maximum(1.0e-12, numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2))
+    vhat_1 = (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)/numpy.maximum(1.0e-12, numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2))
     tauff_0 = -f_d*htip*mu_hat*vhat_1
     tauff_1 = f_d*htip*mu_hat*vhat_0
     tauI_0 = I_n1*k_In*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + I_n2*k_In*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + I_n3*k_In*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + I_n4*k_In*(c4_y - c5_y)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2) + I_n5*k_In*(-c1_y + c5_y)/numpy.sqrt((c1_x - c5_x)**2 + (c1_y - c5_y)**2)
@@ -851,7 +851,7 @@ def normal_force_controller_5(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     return wrench, integral_next, mode, mask, e_n, tau_n, integral_n_next, contact_next
 
 
-def normal_force_controller_6(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points, integral_n, contact_prev, k_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis):
+def normal_force_controller_6(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a, ref_quat, ref_fz, integral, k_p, k_d, k_R, k_w, k_force, tau_max, delta_F, dt, m, J, g, k_n, points, integral_n, contact_prev, dk_n_rec, k_rate, k_In, mu_hat, slide_eps, hysteresis):
     """Normal-force controller for 6 wheels: wrench (f, tau) in B about O_B for the low-level system, integral state update, mode (0 free flight, 1 tip-over, 2 full contact)."""
     fn = numpy.asarray(fn, dtype=float)
     p = numpy.asarray(p, dtype=float)
@@ -880,13 +880,13 @@ def normal_force_controller_6(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     points = numpy.asarray(points, dtype=float)
     integral_n = numpy.asarray(integral_n, dtype=float)
     contact_prev = numpy.asarray(contact_prev, dtype=float)
-    k_n_rec = numpy.asarray(k_n_rec, dtype=float)
+    dk_n_rec = numpy.asarray(dk_n_rec, dtype=float)
     k_rate = numpy.asarray(k_rate, dtype=float)
     k_In = numpy.asarray(k_In, dtype=float)
     mu_hat = numpy.asarray(mu_hat, dtype=float)
     slide_eps = numpy.asarray(slide_eps, dtype=float)
     hysteresis = numpy.asarray(hysteresis, dtype=float)
-    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], k_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1])
+    _shape = numpy.broadcast_shapes(fn.shape[:-1], p.shape[:-1], quat.shape[:-1], v.shape[:-1], omega.shape[:-1], est_fz.shape[:-1], ref_p.shape[:-1], ref_v.shape[:-1], ref_a.shape[:-1], ref_quat.shape[:-1], ref_fz.shape[:-1], integral.shape[:-1], k_p.shape[:-1], k_d.shape[:-1], k_R.shape[:-1], k_w.shape[:-1], k_force.shape[:-1], tau_max.shape[:-1], delta_F.shape[:-1], dt.shape[:-1], m.shape[:-1], J.shape[:-1], g.shape[:-1], k_n.shape[:-1], points.shape[:-1], integral_n.shape[:-1], contact_prev.shape[:-1], dk_n_rec.shape[:-1], k_rate.shape[:-1], k_In.shape[:-1], mu_hat.shape[:-1], slide_eps.shape[:-1], hysteresis.shape[:-1])
     f_n1 = fn[..., 0]
     f_n2 = fn[..., 1]
     f_n3 = fn[..., 2]
@@ -985,12 +985,12 @@ def normal_force_controller_6(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     cp4 = contact_prev[..., 3]
     cp5 = contact_prev[..., 4]
     cp6 = contact_prev[..., 5]
-    k_nr1 = k_n_rec[..., 0]
-    k_nr2 = k_n_rec[..., 1]
-    k_nr3 = k_n_rec[..., 2]
-    k_nr4 = k_n_rec[..., 3]
-    k_nr5 = k_n_rec[..., 4]
-    k_nr6 = k_n_rec[..., 5]
+    dk_nr1 = dk_n_rec[..., 0]
+    dk_nr2 = dk_n_rec[..., 1]
+    dk_nr3 = dk_n_rec[..., 2]
+    dk_nr4 = dk_n_rec[..., 3]
+    dk_nr5 = dk_n_rec[..., 4]
+    dk_nr6 = dk_n_rec[..., 5]
     k_rate = k_rate[..., 0]
     k_In = k_In[..., 0]
     mu_hat = mu_hat[..., 0]
@@ -1038,12 +1038,12 @@ def normal_force_controller_6(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     free = (1 - cf_0)*(1 - cf_1)*(1 - cf_2)*(1 - cf_3)*(1 - cf_4)*(1 - cf_5)
     mask = cf_0 + 2*cf_1 + 4*cf_2 + 8*cf_3 + 16*cf_4 + 32*cf_5
     tip = (1 - free)*(1 - full)
-    knm_0 = k_n1*(1 - tip) + k_nr1*tip
-    knm_1 = k_n2*(1 - tip) + k_nr2*tip
-    knm_2 = k_n3*(1 - tip) + k_nr3*tip
-    knm_3 = k_n4*(1 - tip) + k_nr4*tip
-    knm_4 = k_n5*(1 - tip) + k_nr5*tip
-    knm_5 = k_n6*(1 - tip) + k_nr6*tip
+    knm_0 = dk_nr1*tip + k_n1
+    knm_1 = dk_nr2*tip + k_n2
+    knm_2 = dk_nr3*tip + k_n3
+    knm_3 = dk_nr4*tip + k_n4
+    knm_4 = dk_nr5*tip + k_n5
+    knm_5 = dk_nr6*tip + k_n6
     en_0 = -f_n1 + f_n2
     en_1 = -f_n2 + f_n3
     en_2 = -f_n3 + f_n4
@@ -1057,8 +1057,8 @@ def normal_force_controller_6(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     fn__y = -ed_y*k_d_y*tip + free*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y) + full*(adB_y*m - ed_y*k_d_y - ep_y*k_p_y)
     fn__z = free*(adB_z*m - ed_z*k_d_z - ep_z*k_p_z) + (1 - free)*(-I_f*k_I - ef*k_f + f_d)
     htip = (1/6)*c1_z + (1/6)*c2_z + (1/6)*c3_z + (1/6)*c4_z + (1/6)*c5_z + (1/6)*c6_z
-    vhat_0 = (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
-    vhat_1 = (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)/numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2)
+    vhat_0 = (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)/numpy.maximum(1.0e-12, numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2))
+    vhat_1 = (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)/numpy.maximum(1.0e-12, numpy.sqrt(epsilon_v**2 + (R_00*v_w_x + R_10*v_w_y + R_20*v_w_z)**2 + (R_01*v_w_x + R_11*v_w_y + R_21*v_w_z)**2))
     tauff_0 = -f_d*htip*mu_hat*vhat_1
     tauff_1 = f_d*htip*mu_hat*vhat_0
     tauI_0 = I_n1*k_In*(c1_y - c2_y)/numpy.sqrt((-c1_x + c2_x)**2 + (-c1_y + c2_y)**2) + I_n2*k_In*(c2_y - c3_y)/numpy.sqrt((-c2_x + c3_x)**2 + (-c2_y + c3_y)**2) + I_n3*k_In*(c3_y - c4_y)/numpy.sqrt((-c3_x + c4_x)**2 + (-c3_y + c4_y)**2) + I_n4*k_In*(c4_y - c5_y)/numpy.sqrt((-c4_x + c5_x)**2 + (-c4_y + c5_y)**2) + I_n5*k_In*(c5_y - c6_y)/numpy.sqrt((-c5_x + c6_x)**2 + (-c5_y + c6_y)**2) + I_n6*k_In*(-c1_y + c6_y)/numpy.sqrt((c1_x - c6_x)**2 + (c1_y - c6_y)**2)
