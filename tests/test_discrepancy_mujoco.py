@@ -1,9 +1,9 @@
 """The discrepancy workflow on logs from another engine: the MuJoCo corpus (issue 20, item 1).
 
-The logs are generated here (not shipped): MuJoCo soft contact (:mod:`symslide.sim.mujoco_peer`),
-the impedance baseline in closed loop, three wheels pushing on a ceiling board and sliding along
-x (10 s), 10 % pressure noise, and the board's stiffness, damping and friction left out of the
-metadata (nuisance). No wrench disturbance: the scenario's coloured one (a bounded random walk)
+The logs are generated here (not shipped; :func:`symslide.sim.mujoco_peer.corpus_scenario`):
+MuJoCo soft contact, the impedance baseline in closed loop, three wheels pushing on a ceiling
+board and sliding along x (10 s), 10 % pressure noise, and the board's stiffness, damping and
+friction left out of the metadata (nuisance). No wrench disturbance: the scenario's coloured one (a bounded random walk)
 starts at a uniform draw in its set, so that each seed carries a bias, which the workflow rightly
 names (``force_bias`` -0.26 N on a +-0.3 N walk, measured), not noise.
 Each case hides one effect in the low level (or none). The fits use reduced candidate sets, the
@@ -15,13 +15,13 @@ Cases (truth -> what is asserted):
 
 - actuator lag 30 ms -> ``actuator_lag`` named, tau within 30 %, nuisance checks pass;
 - noise only -> no dynamics effect named (lag, delay, pressure delay);
-- surface tilted 4 deg about x that the metadata does not state -> see the test.
+- surface tilted 4 deg about x that the metadata does not state -> ``surface_tilt`` named within
+  1 deg, the board recovered.
 """
 
 from __future__ import annotations
 
-import copy
-
+import numpy as np
 import pytest
 
 from symslide.discrepancy import Discrepancy
@@ -30,18 +30,6 @@ from symslide.io.log import Log
 
 pytest.importorskip("mujoco")
 
-BOARD = {"mode": "compliant", "stiffness": 1500.0, "damping": 30.0, "mu_roll": 0.06, "mu_lateral": 0.06}
-CEILING = {
-    "scenario": {"name": "mujoco-corpus", "model": "spatial", "duration": 10.0, "dt": 1e-3, "seed": 1},
-    "geometry": {"preset": "3-wheel"},
-    "contact": BOARD,
-    "actuator": {"time_constant": 0.0, "torque_limit": 5.0},
-    "sensors": {"pressure_noise": 0.1},
-    "reference": {"standoff": 0.05, "press_depth": 0.15, "approach_time": 2.0, "push_start": 2.0,
-                  "push_force": 10.0, "slide_start": 4.0, "slide_axes": ["x"], "a_max": 0.5, "period": 4.0,
-                  "cycles": 1},
-    "controller": {"name": "impedance", "rate_hz": 100.0},
-}
 DYNAMICS = ["actuator_lag", "actuator_delay", "pressure_delay"]
 
 
@@ -49,13 +37,10 @@ def _mujoco_log(tmp_path_factory, name: str, seed: int = 1, **sections) -> Log:
     """Run the closed loop in MuJoCo with ``sections`` changed; the metadata keeps the level
     ceiling and drops the board (what the experimenter knows)."""
     from symslide.loop.python import simulate
+    from symslide.sim.mujoco_peer import corpus_scenario
     from symslide.sim.scenario import scenario_from_dict
 
-    raw = copy.deepcopy(CEILING)
-    raw["scenario"]["seed"] = seed
-    for key, values in sections.items():
-        raw.setdefault(key, {}).update(values)
-    result = simulate(scenario_from_dict(raw), plant="mujoco")
+    result = simulate(scenario_from_dict(corpus_scenario(seed, **sections)), plant="mujoco")
     assert result.error is None
     result.log.meta.pop("contact", None)
     result.log.meta["surface"] = {"point": [0.0, 0.0, 2.0], "normal": [0.0, 0.0, -1.0]}
@@ -95,3 +80,19 @@ def test_mujoco_noise_only_names_no_dynamics(corpus):
     d = Discrepancy(candidates=DYNAMICS, max_effects=1, max_windows=40).fit(corpus("noise"))
     print(d.summary())
     assert d.effects_ == [], [(e.name, e.parameters) for e in d.effects_]
+
+
+@pytest.mark.slow
+def test_mujoco_unknown_surface_tilt_is_named(corpus):
+    """The board is tilted 4 deg about x and the metadata says level: ``surface_tilt`` named within
+    1 deg and the board recovered. (Before the full fit started from the screened values, the
+    nuisance took the tilt up as a 790 N/m, 131 N s/m board, and the tilt was fitted at exactly 0.)"""
+    log = corpus("tilt4", seed=2, surface={"height": 2.0, "tilt_deg": [4.0, 0.0]})
+    d = Discrepancy(candidates=["surface_tilt", "com_offset"], max_effects=1, max_windows=40).fit(log)
+    print(d.summary())
+    assert [e.name for e in d.effects_] == ["surface_tilt"], d.candidates_
+    assert np.degrees(d.effects_[0].parameters["about_x"]) == pytest.approx(4.0, abs=1.0)
+    assert abs(np.degrees(d.effects_[0].parameters["about_y"])) < 1.0
+    board = {e.name: e.parameters for e in d.nuisance_}
+    assert board["contact_stiffness"]["stiffness"] == pytest.approx(1500.0, rel=0.2)
+    assert d.held_out_cost_["augmented"] < 0.1 * d.held_out_cost_["nominal"]

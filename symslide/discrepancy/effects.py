@@ -62,6 +62,10 @@ class CandidateEffect:
         return {p.name: p.unit for p in self.parameters}
 
 
+#: Coarse start values of a surface tilt (rad, about 3 and 6 deg): a tilt of a few degrees that the
+#: nuisance absorbs from zero (a softer, more damped board) is found from one of them.
+TILT_GRID = (-0.1, -0.05, 0.05, 0.1)
+
 EFFECT_NAMES = ("com_offset", "force_scale", "force_bias", "actuator_lag", "actuator_delay",
                 "contact_stiffness", "contact_damping", "friction", "friction_anisotropy", "surface_tilt",
                 "pressure_gain", "pressure_bias", "pressure_delay", "mass_error", "inertia_error",
@@ -88,9 +92,9 @@ def library(planar: bool, n_wheels: int, max_pressure_delay: float = 0.02,
                "force produced / force commanded, per body axis"),
         E("force_bias", tuple(P(a, f"fbias_{a}", "N", 0.5, -20.0, 20.0) for a in axes),
                "force produced - scale x force commanded, per body axis"),
-        E("actuator_lag", (P("tau", "lag_tau", "s", 0.01, 0.0, 0.2),),
+        E("actuator_lag", (P("tau", "lag_tau", "s", 0.01, 0.0, 0.2, grid=(0.01, 0.03, 0.1)),),
                "first-order time constant of the produced wrench"),
-        E("actuator_delay", (P("delay", "delay", "s", 0.005, 0.0, 0.1),),
+        E("actuator_delay", (P("delay", "delay", "s", 0.005, 0.0, 0.1, grid=(0.01, 0.03)),),
                "transport delay of the commanded wrench"),
         E("contact_stiffness", (P("stiffness", "stiffness", "N/m", 0.3, 1e2, 1e6, log=True,
                                                   grid=(1e3, 2e3, 5e3, 1e4, 2e4, 5e4, 1e5)),),
@@ -103,9 +107,9 @@ def library(planar: bool, n_wheels: int, max_pressure_delay: float = 0.02,
         E("friction_anisotropy", (P("ratio", "mu_ratio", "1", 0.3, 0.0, 20.0),),
                "lateral / rolling friction coefficient",
                available=not planar, why_not="the planar model has no lateral friction"),
-        E("surface_tilt", tuple(P(f"about_{a}", f"tilt_{a}", "rad", 0.01, -0.3, 0.3)
+        E("surface_tilt", tuple(P(f"about_{a}", f"tilt_{a}", "rad", 0.01, -0.3, 0.3, grid=TILT_GRID)
                                      for a in ("y",) if planar) if planar else
-               tuple(P(f"about_{a}", f"tilt_{a}", "rad", 0.01, -0.3, 0.3) for a in "xy"),
+               tuple(P(f"about_{a}", f"tilt_{a}", "rad", 0.01, -0.3, 0.3, grid=TILT_GRID) for a in "xy"),
                "rotation of the surface normal from the believed one (about x_W, then y_W)"),
         E("pressure_gain", tuple(P(f"wheel_{i}", f"pgain_{i}", "1", 0.05, 0.3, 3.0) for i in wheels),
                "pressure reading / true normal force, per wheel"),

@@ -413,7 +413,15 @@ class Discrepancy:
         nominal = ws.problem.nominal
         pinned: dict = {}
         if full:
-            joint = ws.fit_pinned(K, [e], self.max_iterations)
+            # Started from the screened values when the screen lowered the cost: from the nominal
+            # value the nuisance has already taken up what it can of the effect (a 4 deg surface
+            # tilt absorbed as a softer, more damped board), the joint fit sits in that local
+            # minimum, the CI contains the nominal value and the effect is pinned at exactly zero.
+            K_start = K.copy()
+            if screened.cost < current.training_cost:
+                for k, val in screened.knobs.items():
+                    K_start[ws.train.knobs.index(k)] = val
+            joint = ws.fit_pinned(K_start, [e], self.max_iterations)
             values, ci, pinned, K_candidate = joint.values, joint.ci, joint.pinned, joint.knobs
             if joint.fit is None:
                 values = {e.name: {p.name: nominal(p) for p in e.parameters}}

@@ -112,7 +112,8 @@ from ..geometry import EndEffector
 from .contact import ContactParams, Surface
 from .plant import SimulationError, SpatialPlant, StepInfo, Vehicle
 
-__all__ = ["MujocoPlant", "MujocoStepInfo", "build_mjcf", "RIGID_IMPEDANCE", "DEFAULT_IMPLICITNESS"]
+__all__ = ["MujocoPlant", "MujocoStepInfo", "build_mjcf", "RIGID_IMPEDANCE", "DEFAULT_IMPLICITNESS",
+           "CORPUS_BOARD", "corpus_scenario"]
 
 RIGID_IMPEDANCE = 0.99
 DEFAULT_IMPLICITNESS = 0.03  # fraction of the contact damping on the end-of-step velocity
@@ -120,6 +121,35 @@ _MINIMP, _MAXIMP = 1e-4, 0.9999  # MuJoCo's mjMINIMP, mjMAXIMP
 _MIN_COMPLIANT_IMPEDANCE = 2 * _MINIMP
 _SLIDING_RATIO = 1 - 1e-3  # |f_t| >= this * mu f_n counts as sliding
 _DETECTION_BUFFER = 1e6  # m: pair gap, so that separated wheels stay in mjData.contact (inactive)
+
+
+#: The board of :func:`corpus_scenario` (left out of its logs' metadata: nuisance).
+CORPUS_BOARD = {"mode": "compliant", "stiffness": 1500.0, "damping": 30.0, "mu_roll": 0.06, "mu_lateral": 0.06}
+
+
+def corpus_scenario(seed: int = 1, **sections: dict) -> dict:
+    """Return the raw scenario of the discrepancy workflow's MuJoCo corpus, ``sections`` changed.
+
+    Three wheels push on a level ceiling (10 N) with the impedance baseline and slide along x
+    (10 s, 1 kHz plant, 100 Hz controller), board :data:`CORPUS_BOARD`, 10 % pressure noise, an
+    ideal low level; each corpus case hides one effect through ``sections`` (``actuator``:
+    ``time_constant``; ``surface``: ``height`` and ``tilt_deg``; ...). Run it with
+    ``simulate(scenario_from_dict(raw), plant="mujoco")`` (``symslide.loop.python``).
+    """
+    raw: dict = {
+        "scenario": {"name": "mujoco-corpus", "model": "spatial", "duration": 10.0, "dt": 1e-3, "seed": int(seed)},
+        "geometry": {"preset": "3-wheel"},
+        "contact": dict(CORPUS_BOARD),
+        "actuator": {"time_constant": 0.0, "torque_limit": 5.0},
+        "sensors": {"pressure_noise": 0.1},
+        "reference": {"standoff": 0.05, "press_depth": 0.15, "approach_time": 2.0, "push_start": 2.0,
+                      "push_force": 10.0, "slide_start": 4.0, "slide_axes": ["x"], "a_max": 0.5, "period": 4.0,
+                      "cycles": 1},
+        "controller": {"name": "impedance", "rate_hz": 100.0},
+    }
+    for key, values in sections.items():
+        raw.setdefault(key, {}).update(values)
+    return raw
 
 
 @dataclass
