@@ -495,7 +495,11 @@ def cmd_discrepancy(args: argparse.Namespace) -> int:
     write_json(args.json, result)
     named = ", ".join(e["name"] for e in result["effects"]) or "none"
     unexplained = ", ".join(u["channel"] for u in result["unexplained"]) or "none"
+    # A nuisance fit its direct estimate contradicts is said here, not only in the JSON.
+    suspect = ", ".join(f"{c['effect']}.{c['parameter']} {c['status']}"
+                        for c in result["nuisance_checks"] if not c["ok"])
     print(f"discrepancy: effects {named}; unexplained {unexplained}"
+          + (f"; nuisance checks failed: {suspect}" if suspect else "")
           + (f"; report {Path(args.report) / 'index.html'}" if args.report else ""))
     return 0
 

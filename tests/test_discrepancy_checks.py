@@ -10,6 +10,7 @@ board. Without the lag the nuisance-only fit recovers the board at 1500 and 3000
 
 from __future__ import annotations
 
+import functools
 import tomllib
 import warnings
 
@@ -55,15 +56,12 @@ def _ceiling_log(tmp_path_factory, stiffness: float, time_constant: float) -> Lo
 
 @pytest.fixture(scope="module")
 def ceiling(tmp_path_factory):
-    cache: dict[tuple[float, float], Log] = {}
+    """The ceiling logs by (stiffness, actuator time constant), each simulated once per module."""
+    @functools.cache
+    def log_of(stiffness: float, time_constant: float = 0.0) -> Log:
+        return _ceiling_log(tmp_path_factory, stiffness, time_constant)
 
-    def get(stiffness: float, time_constant: float = 0.0) -> Log:
-        key = (stiffness, time_constant)
-        if key not in cache:
-            cache[key] = _ceiling_log(tmp_path_factory, stiffness, time_constant)
-        return cache[key]
-
-    return get
+    return log_of
 
 
 def _effect(name: str, param: str, value: float, ci: list, at_bound: bool = False) -> Effect:

@@ -21,6 +21,8 @@ Cases (truth -> what is asserted):
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -49,22 +51,29 @@ def _mujoco_log(tmp_path_factory, name: str, seed: int = 1, **sections) -> Log:
     return read_log(path)
 
 
+#: Corpus cases: name -> (seed, the scenario sections that hide the effect).
+CASES: dict[str, tuple[int, dict]] = {
+    "lag30": (1, {"actuator": {"time_constant": 0.03}}),
+    "noise": (1, {}),
+    "tilt4": (2, {"surface": {"height": 2.0, "tilt_deg": [4.0, 0.0]}}),
+}
+
+
 @pytest.fixture(scope="module")
 def corpus(tmp_path_factory):
-    cache: dict[str, Log] = {}
+    """The corpus logs by case name, each simulated once per module."""
+    @functools.cache
+    def log_of(name: str) -> Log:
+        seed, sections = CASES[name]
+        return _mujoco_log(tmp_path_factory, name, seed, **sections)
 
-    def get(name: str, seed: int = 1, **sections) -> Log:
-        if name not in cache:
-            cache[name] = _mujoco_log(tmp_path_factory, name, seed, **sections)
-        return cache[name]
-
-    return get
+    return log_of
 
 
 @pytest.mark.slow
 def test_mujoco_actuator_lag_is_named(corpus):
     """A 30 ms first-order lag hidden in MuJoCo's low level, nothing else: named, within 30 %."""
-    log = corpus("lag30", actuator={"time_constant": 0.03})
+    log = corpus("lag30")
     d = Discrepancy(candidates=DYNAMICS, max_effects=1, max_windows=40).fit(log)
     print(d.summary())
     assert [e.name for e in d.effects_] == ["actuator_lag"], d.candidates_
@@ -87,7 +96,7 @@ def test_mujoco_unknown_surface_tilt_is_named(corpus):
     """The board is tilted 4 deg about x and the metadata says level: ``surface_tilt`` named within
     1 deg and the board recovered. (Before the full fit started from the screened values, the
     nuisance took the tilt up as a 790 N/m, 131 N s/m board, and the tilt was fitted at exactly 0.)"""
-    log = corpus("tilt4", seed=2, surface={"height": 2.0, "tilt_deg": [4.0, 0.0]})
+    log = corpus("tilt4")
     d = Discrepancy(candidates=["surface_tilt", "com_offset"], max_effects=1, max_windows=40).fit(log)
     print(d.summary())
     assert [e.name for e in d.effects_] == ["surface_tilt"], d.candidates_
