@@ -97,22 +97,20 @@ def _extension_torque(P, ext, v_b, omega, f_d, points, directions, full, contact
     v_hat = P.let("vhat", sp.Matrix([v_b[0] / speed, v_b[1] / speed]))
     gain = h * ext["mu_hat"][0] * f_d
     tau_ff = P.let("tauff", sp.Matrix([-gain * v_hat[1], gain * v_hat[0]]))
-    tau_i = P.let("tauI", normal_force_torque(ext["integral_n"], ext["k_In"][0] * sp.ones(len(points), 1),
-                                              directions)[:2, :])
+    tau_i = P.let("tauI", ext["k_In"][0] * sum((i_n * d for i_n, d in zip(ext["integral_n"], directions)),
+                                               sp.zeros(2, 1)))
     return [contact * (tau_ff[i] + tau_i[i]) - full * ext["k_rate"][0] * omega[i] for i in range(2)]
 
 
-def _integral_growth(e_n, directions, commanded, tau_max) -> list:
-    """Anti-windup: 1 where plane i's integral may grow, 0 where its growth pushes a saturated axis further."""
-    grow = []
-    for e, d in zip(e_n, directions):
-        keep = sp.Integer(1)
-        for j in range(len(commanded)):
-            push = e * d[j]
-            keep *= (1 - indicator(commanded[j] >= tau_max[j]) * indicator(push > 0))
-            keep *= (1 - indicator(commanded[j] <= -tau_max[j]) * indicator(push < 0))
-        grow.append(keep)
-    return grow
+def _integral_growth(P, e_n, directions, commanded, tau_max) -> list:
+    """Anti-windup: 1 where plane i's integral may grow, 0 where its growth pushes a saturated axis further.
+
+    With s_j = +1 (-1) where axis j's command is at or above tau_max (at or below -tau_max), else 0,
+    plane i's growth dt e_i moves axis j by k_In dt e_i n_ij: it is held when s_j e_i n_ij > 0 on some axis.
+    """
+    sat = P.let("sat", sp.Matrix([indicator(c >= t) - indicator(c <= -t) for c, t in zip(commanded, tau_max)]),
+                "Anti-windup of the e_n integral: the sign of each saturated torque axis.")
+    return [sp.Mul(*[indicator(s * e * d[j] <= 0) for j, s in enumerate(sat)]) for e, d in zip(e_n, directions)]
 
 
 def spatial_program(n_wheels: int | None) -> Program:
@@ -166,8 +164,10 @@ def spatial_program(n_wheels: int | None) -> Program:
                        "Normal-force gain scheduled by mode: k_n,rec = k_n + dk_n,rec in tip-over (recovery), "
                        "else k_n.")
         e_n = P.let("en", edge_errors(fn), "Normal-force errors per plane and the normal-force torque.")
-        directions = torque_directions(points)
-        tau_n = P.let("taun", normal_force_torque(e_n, k_mode, directions))
+        tau_n = P.let("taun", normal_force_torque(e_n, k_mode, torque_directions(points)))
+        # The extension's terms share one evaluation of the plane directions (tau_n keeps the paper's
+        # expression, so its rounding stays the paper law's bit for bit).
+        directions = [P.let(f"nd{i + 1}", d[:2, :]) for i, d in enumerate(torque_directions(points))]
     else:
         # No contact sensing: the axial force loop follows the push schedule (ref_fz > 0).
         full = P.let("full", indicator(f_d > 0), "Axial force control while a push is commanded.")
@@ -200,7 +200,7 @@ def spatial_program(n_wheels: int | None) -> Program:
         P.output("e_n", e_n)
         P.output("tau_n", tau_n)
         commanded = [tau[i] + comp[3 + i] for i in range(2)]
-        grow = _integral_growth(e_n, directions, commanded, tau_max)
+        grow = _integral_growth(P, e_n, directions, commanded, tau_max)
         P.output("integral_n_next", sp.Matrix([contact * (ext["integral_n"][i] + full * grow[i] * dt * e_n[i])
                                                for i in range(n_wheels)]))
         P.output("contact_next", sp.Matrix(flags))
@@ -278,7 +278,7 @@ def planar_program(normal_force: bool) -> Program:
     P.output("beta", beta)
     if normal_force:
         P.output("e_n", e_n)
-        grow = _integral_growth([e_n], [sp.Matrix([1])], [tau + comp[2]], [tau_max])[0]
+        grow = _integral_growth(P, [e_n], [sp.Matrix([1])], [tau + comp[2]], [tau_max])[0]
         P.output("integral_n_next", sp.Matrix([contact * (ext["integral_n"][0] + full * grow * dt * e_n)]))
         P.output("contact_next", sp.Matrix([c1, c2]))
     return P

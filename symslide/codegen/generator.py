@@ -184,7 +184,7 @@ def _law(n: int, fn: ca.Function) -> str:
         lines.append("  double k_force[2];")
     lines.append("  double dk_n_rec[SYMSLIDE_MAX_WHEELS];  /* the recovery gain as its difference from k_n */")
     lines.append("  int i;")
-    lines.append("  for (i = 0; i < SYMSLIDE_MAX_WHEELS; ++i) dk_n_rec[i] = p->k_n_recovery[i] - p->k_n[i];")
+    lines.append(f"  for (i = 0; i < {1 if planar else n}; ++i) dk_n_rec[i] = p->k_n_recovery[i] - p->k_n[i];")
     if planar:
         lines.append(_PLANAR_LOCALS.rstrip("\n"))
     else:
