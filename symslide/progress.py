@@ -42,10 +42,13 @@ class LineProgress:
         Fraction of `total` between two lines.
     stream : file-like, optional
         Where the lines go (standard error by default).
+    min_interval : float
+        Seconds between two lines at the least; with more than 0, work shorter than that prints
+        nothing (a loop that runs a thousand short batches does not print a thousand lines).
     """
 
     def __init__(self, total: float | None, desc: str = "", unit: str = "it", initial: float = 0,
-                 step: float = 0.1, stream: IO[str] | None = None) -> None:
+                 step: float = 0.1, stream: IO[str] | None = None, min_interval: float = 0.0) -> None:
         self.total = total
         self.desc = desc
         self.unit = unit
@@ -56,7 +59,10 @@ class LineProgress:
         self.started = time.perf_counter()
         self.next_fraction = step
         self.closed = False
-        self.write_line()
+        self.min_interval = min_interval
+        self.printed_at: float | None = None
+        if min_interval <= 0:
+            self.write_line()
 
     def write_line(self) -> None:
         """Print the state now, as one line."""
@@ -65,6 +71,12 @@ class LineProgress:
         share = "" if not self.total else f" {100.0 * self.n / self.total:.0f}%"
         extra = f" {self.postfix}" if self.postfix else ""
         print(f"{self.desc}:{share} ({done} {self.unit}) {elapsed:.1f} s{extra}", file=self.stream, flush=True)
+        self.printed_at = time.perf_counter()
+
+    def due(self) -> bool:
+        """Return whether `min_interval` has passed since the last line (or the start)."""
+        last = self.started if self.printed_at is None else self.printed_at
+        return time.perf_counter() - last >= self.min_interval
 
     def update(self, n: float = 1) -> None:
         """Add `n` to the work done; print a line each time another `step` of the total is done."""
@@ -72,7 +84,8 @@ class LineProgress:
         if not self.total:
             return
         if self.n / self.total >= self.next_fraction and self.n < self.total:
-            self.write_line()
+            if self.due():
+                self.write_line()
             while self.next_fraction <= self.n / self.total:
                 self.next_fraction += self.step
 
@@ -88,7 +101,8 @@ class LineProgress:
         """Print the final line (once)."""
         if not self.closed:
             self.closed = True
-            self.write_line()
+            if self.printed_at is not None or self.due():
+                self.write_line()
 
     def __enter__(self) -> "LineProgress":
         return self
@@ -98,7 +112,8 @@ class LineProgress:
 
 
 def progress_bar(total: float | None = None, desc: str = "", unit: str = "it", *, initial: float = 0,
-                 leave: bool = True, unit_scale: bool = False, disable: bool = False) -> Any:
+                 leave: bool = True, unit_scale: bool = False, disable: bool = False,
+                 min_interval: float = 0.0) -> Any:
     """Return a tqdm bar on a terminal, a `LineProgress` elsewhere, or a silent one if `disable`.
 
     Parameters
@@ -115,6 +130,8 @@ def progress_bar(total: float | None = None, desc: str = "", unit: str = "it", *
         Let tqdm write large counts with SI prefixes.
     disable : bool
         Show nothing (the object still accepts every call).
+    min_interval : float
+        Off a terminal: seconds between two lines at the least (see `LineProgress`).
 
     Returns
     -------
@@ -136,4 +153,4 @@ def progress_bar(total: float | None = None, desc: str = "", unit: str = "it", *
     if disable or is_terminal():
         return tqdm(total=total, desc=desc, unit=unit, initial=initial, leave=leave, unit_scale=unit_scale,
                     disable=disable)
-    return LineProgress(total, desc=desc, unit=unit, initial=initial)
+    return LineProgress(total, desc=desc, unit=unit, initial=initial, min_interval=min_interval)

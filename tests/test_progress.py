@@ -65,3 +65,24 @@ def test_disable_is_silent(monkeypatch, capsys, terminal):
 
 def test_is_terminal_on_files():
     assert not is_terminal(io.StringIO())
+
+
+def test_short_work_with_a_minimum_interval_prints_nothing():
+    out = io.StringIO()
+    bar = LineProgress(100, desc="closed loop x8", stream=out, min_interval=60.0)
+    for _ in range(100):
+        bar.update()
+    bar.close()
+    assert out.getvalue() == ""
+
+
+def test_a_minimum_interval_spaces_the_lines(monkeypatch):
+    clock = iter(range(0, 10_000, 4))  # every call to the clock: 4 s later
+    monkeypatch.setattr(progress.time, "perf_counter", lambda: float(next(clock)))
+    out = io.StringIO()
+    bar = LineProgress(10, desc="runs", stream=out, min_interval=10.0)
+    for _ in range(10):
+        bar.update()
+    bar.close()
+    lines = out.getvalue().splitlines()
+    assert 1 <= len(lines) <= 5 and lines[-1].startswith("runs: 100%")

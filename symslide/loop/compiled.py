@@ -416,9 +416,10 @@ class CompiledLoop:
         rec = np.zeros((B, n_ticks, kern.n_rec))
         bar = None
         if progress:
-            from tqdm import tqdm
+            from ..progress import progress_bar
 
-            bar = tqdm(total=B * n_steps, desc=f"closed loop x{B}", unit="step", unit_scale=True, leave=False)
+            bar = progress_bar(total=B * n_steps, desc=f"closed loop x{B}", unit="step", unit_scale=True,
+                               leave=False, min_interval=10.0)
         t0 = time.perf_counter()
         avx2 = kern.isa("auto") == "avx2"
         k = 0

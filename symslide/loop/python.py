@@ -495,9 +495,9 @@ def make_result(rows: dict, sc: Scenario, controller: str, rate_hz: float, *, pl
 
 
 def _progress(total: int, name: str):
-    from tqdm import tqdm
+    from ..progress import progress_bar
 
-    return tqdm(total=total, desc=name, unit="step", unit_scale=True, leave=False)
+    return progress_bar(total=total, desc=name, unit="step", unit_scale=True, leave=False, min_interval=10.0)
 
 
 def record_sample(rows: dict, loop: ClosedLoop, t: float, x, cmd6, est6, reading, ref, out, info, n: int) -> None:
