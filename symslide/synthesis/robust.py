@@ -342,6 +342,26 @@ def stable_gain(L: LinearModels, k_hi: float = 2.0, iterations: int = 30, hint: 
     return _bisect_stable(subset(L, np.flatnonzero(first == j)), grid[j - 1], grid[j], iterations, rho)
 
 
+def stabilizable(L: LinearModels, k_min: float = 1e-3) -> tuple[LinearModels, np.ndarray]:
+    """Split off the models that no gain from `k_min` on makes stable (spectral radius >= 1 there).
+
+    Returns the rest, with those models' sample indices added to ``failed`` (no margin at all, like
+    a model without a full-contact equilibrium), and the indices themselves. Stiff contact in the
+    stress set has such models: the sampled loop is unstable at every k_n (its tilt mode, not the
+    normal-force gain, decides), and without this split the admissible gain range would be empty.
+    """
+    rho = np.max(np.abs(np.linalg.eigvals(L.at(k_min))), axis=1)
+    bad = rho >= 1.0
+    if not bad.any():
+        return L, np.zeros(0, int)
+    if bad.all():
+        raise SynthesisError(f"no sampled model is stable at k_n = {k_min:g}: spectral radii "
+                             f"{np.round(np.sort(rho)[:5], 4).tolist()} ... (models {L.index[:5].tolist()} ...)")
+    kept = subset(L, np.flatnonzero(~bad))
+    lost = L.index[bad]
+    return replace(kept, failed=np.concatenate([np.asarray(L.failed, int), lost])), lost
+
+
 def _bisect_stable(M: LinearModels, lo: float, hi: float, iterations: int, rho) -> float:
     for _ in range(iterations):
         mid = np.sqrt(lo * hi)
@@ -524,6 +544,7 @@ class RobustTuner:
         st = state[best_tf]
         if self.sequential_passes > 1 and st["moved"]:
             L = st["L"] if len(self.filters) == 1 else self.linear_models(samples, best_tf, st["k0"], loops)
+            L, _ = stabilizable(L)
             self._passes(L, samples, best_tf, st["k0"], loops, tau_recover, delta_F,
                          passes=self.sequential_passes - 1, K=stable_gain(L, hint=st["K"]),
                          infeasible_at=st["infeasible_at"], done=1)
@@ -553,6 +574,7 @@ class RobustTuner:
         where), for candidates that are compared before the best is refined.
         """
         moved = True
+        L, _ = stabilizable(L)
         if K is None:
             K = stable_gain(L)
         for p in range(passes):
@@ -568,7 +590,7 @@ class RobustTuner:
             if not moved:
                 break
             if p < passes - 1 or relinearize_last:  # the final margins at the answer's own linearization
-                L = self.linear_models(samples, tf, k0, loops)
+                L, _ = stabilizable(self.linear_models(samples, tf, k0, loops))
                 K = stable_gain(L, hint=K)
         final = margins(L, k0, self.horizon, delta_F, budget=True)
         worst = int(np.argmin(final["margin"]))
