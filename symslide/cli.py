@@ -480,7 +480,7 @@ def cmd_discrepancy(args: argparse.Namespace) -> int:
     log = read_log(args.log)
     _log_input_checks(log, str(args.log))
     config = load_config(args.model) if args.model else None
-    kw = {"max_windows": 40, "max_effects": 2} if args.quick else {}
+    kw: dict[str, Any] = {"max_windows": 40, "max_effects": 2} if args.quick else {}
     with folder or contextlib.nullcontext():
         try:
             d = Discrepancy(config, candidates=args.candidates, **kw).fit(log)
