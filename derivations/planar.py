@@ -12,7 +12,7 @@ from symslide.symbolic.contact import unit_wrench, wheel_contact
 from symslide.symbolic.export import Derivation
 from symslide.symbolic.frames import norm, rot_y
 from symslide.symbolic.program import Program
-from symslide.symbolic.rigid_body import PLANAR_SELECTION, planar_rigid_body
+from symslide.symbolic.rigid_body import PLANAR_SELECTION, newton_euler_program, planar_rigid_body
 
 __all__ = ["derivation", "rigid_body_program", "kinematics_program", "wheel_contact_program", "normal_force_program"]
 
@@ -29,19 +29,11 @@ S = PLANAR_SELECTION
 
 def rigid_body_program() -> Program:
     """Build the planar two-wheel rigid body's Newton-Euler terms: M, C nu and gravity."""
-    rb = planar_rigid_body()
-    P = Program(
-        "rigid_body_planar",
-        [("nu", rb.nu), ("theta", rb.attitude), ("m", rb.params["m"]), ("J", rb.params["J"]),
-         ("r_c", rb.params["r_c"]), ("g", rb.params["g"])],
+    return newton_euler_program(
+        planar_rigid_body(), "rigid_body_planar", "theta",
         doc="Planar M_S, C_S nu_S and gravity term for the twist (v_x, v_z, omega) in B, body "
             "angle theta (about -y), mass, inertia J_yy about the CoM, CoM offset (r_c_x, r_c_z) "
-            "in B and gravity g.",
-    )
-    P.output("M", rb.M)
-    P.output("Cv", rb.Cv)
-    P.output("G", rb.g)
-    return P
+            "in B and gravity g.")
 
 
 def kinematics_program() -> Program:

@@ -12,7 +12,7 @@ from symslide.symbolic.contact import unit_wrench, wheel_contact
 from symslide.symbolic.export import Derivation
 from symslide.symbolic.frames import norm, quat_to_rot, vec
 from symslide.symbolic.program import Program
-from symslide.symbolic.rigid_body import spatial_rigid_body
+from symslide.symbolic.rigid_body import newton_euler_program, spatial_rigid_body
 
 __all__ = ["derivation", "rigid_body_program", "kinematics_program", "wheel_contact_program", "normal_force_program"]
 
@@ -26,20 +26,12 @@ contact wrench $w_e = \\sum_i J_{n,i}^T f_{n,i} + J_{t,i}^T f_{t,i}$.
 
 def rigid_body_program() -> Program:
     """Build the spatial N-wheel rigid body's Newton-Euler terms: M, C nu and gravity."""
-    rb = spatial_rigid_body()
-    P = Program(
-        "rigid_body_spatial",
-        [("nu", rb.nu), ("quat", rb.attitude), ("m", rb.params["m"]), ("J", rb.params["J"]),
-         ("r_c", rb.params["r_c"]), ("g", rb.params["g"])],
+    return newton_euler_program(
+        spatial_rigid_body(), "rigid_body_spatial", "quat",
         doc="Mass matrix M, Coriolis term C(nu) nu and gravity term g of the body-frame "
             "Newton-Euler equations M nu' + C nu + g = w, for the twist nu = (v, omega) of O_B "
             "in B, the attitude quaternion (w, x, y, z) B -> W, mass, inertia about the CoM "
-            "(J_xx, J_yy, J_zz, J_xy, J_xz, J_yz), CoM offset r_c in B, and gravity g.",
-    )
-    P.output("M", rb.M)
-    P.output("Cv", rb.Cv)
-    P.output("G", rb.g)
-    return P
+            "(J_xx, J_yy, J_zz, J_xy, J_xz, J_yz), CoM offset r_c in B, and gravity g.")
 
 
 def kinematics_program() -> Program:

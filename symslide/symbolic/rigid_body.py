@@ -23,8 +23,9 @@ from dataclasses import dataclass
 import sympy as sp
 
 from .frames import quat_to_rot, rot_y, vec
+from .program import Program
 
-__all__ = ["RigidBody", "spatial_rigid_body", "planar_rigid_body", "PLANAR_SELECTION"]
+__all__ = ["RigidBody", "spatial_rigid_body", "planar_rigid_body", "PLANAR_SELECTION", "newton_euler_program"]
 
 
 @dataclass
@@ -109,3 +110,17 @@ def planar_rigid_body() -> RigidBody:
     params = {"m": sp.Matrix([m]), "J": sp.Matrix([Jyy]), "r_c": sp.Matrix([r_cx, r_cz]),
               "g": sp.Matrix([gravity])}
     return RigidBody(nu=nu3, M=M, Cv=Cv, g=g, params=params, attitude=sp.Matrix([theta]), R=R)
+
+
+def newton_euler_program(rb: RigidBody, name: str, attitude: str, doc: str) -> Program:
+    """Return the Program of a rigid body's Newton-Euler terms: outputs M, Cv (C(nu) nu) and G.
+
+    Inputs: the twist ``nu``, the attitude (named ``attitude``: ``quat`` or ``theta``), mass,
+    inertia, CoM offset and gravity. The planar and the spatial derivations share it.
+    """
+    P = Program(name, [("nu", rb.nu), (attitude, rb.attitude), ("m", rb.params["m"]), ("J", rb.params["J"]),
+                       ("r_c", rb.params["r_c"]), ("g", rb.params["g"])], doc=doc)
+    P.output("M", rb.M)
+    P.output("Cv", rb.Cv)
+    P.output("G", rb.g)
+    return P
