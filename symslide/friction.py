@@ -26,7 +26,7 @@ import numpy as np
 
 from .io.log import Log, LogError
 
-__all__ = ["FrictionEstimate", "sliding_friction", "sliding_samples", "DIRECTIONS"]
+__all__ = ["FrictionEstimate", "sliding_friction", "sliding_samples", "full_contact", "tip_velocity_body", "DIRECTIONS"]
 
 #: Sliding directions in the body frame, by the dominant axis of the tip's tangential velocity.
 DIRECTIONS = ("+x", "-x", "+y", "-y")
@@ -108,11 +108,23 @@ def sliding_samples(log: Log, min_speed: float = 0.02, min_push: float | None = 
         pushing = push[push > 0.5]
         min_push = 0.5 * float(np.median(pushing)) if pushing.size else np.inf
     speed = np.hypot(*tip_velocity_body(log)[:, :2].T)
-    mask = (push >= min_push) & (speed >= min_speed)
-    if "contact_mask" in log.columns:
-        full = (1 << log.geometry.n_wheels) - 1
-        mask &= np.asarray(log["contact_mask"]).astype(int) == full
-    return mask
+    return (push >= min_push) & (speed >= min_speed) & full_contact(log)
+
+
+def full_contact(log: Log, delta_F: float = 1.0) -> np.ndarray:
+    """Return the mask of samples with every wheel loaded, by the best evidence the log has.
+
+    The controller's ``contact_mask`` where it ever reports contact (a controller without
+    contact sensing, such as the impedance baseline, logs 0 throughout); else the pressure
+    sensors ``fn_i`` above `delta_F`; else every sample.
+    """
+    n = log.geometry.n_wheels
+    if "contact_mask" in log.columns and np.any(log["contact_mask"]):
+        return np.asarray(log["contact_mask"]).astype(int) == (1 << n) - 1
+    pressure = [f"fn_{i}" for i in range(1, n + 1)]
+    if log.has(*pressure):
+        return np.all(np.stack([log[c] for c in pressure]) > delta_F, axis=0)
+    return np.ones(len(log), dtype=bool)
 
 
 def _blocks(mask: np.ndarray, t: np.ndarray, block_s: float) -> list[np.ndarray]:

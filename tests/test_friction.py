@@ -98,3 +98,16 @@ def test_closed_loop_friction_is_recovered():
         assert res.summary["status"] == "completed"
         est = sliding_friction(res.log)
         assert abs(est.mu - mu) <= 0.1 * mu, (mu, est.mu)
+
+
+def test_full_contact_without_contact_sensing_uses_the_pressure_sensors(experiment):
+    from symslide.friction import full_contact
+
+    data = dict(experiment.data)
+    data["contact_mask"] = np.zeros(len(experiment))  # a controller without contact sensing
+    blind = Log(meta=experiment.meta, data=data)
+    loaded = np.all(np.stack([experiment[f"fn_{i}"] for i in (1, 2, 3)]) > 1.0, axis=0)
+    assert np.array_equal(full_contact(blind), loaded)
+    assert sliding_friction(blind).mu == pytest.approx(sliding_friction(experiment).mu, rel=0.05)
+    no_sensors = Log(meta=experiment.meta, data={k: v for k, v in data.items() if not k.startswith("fn_")})
+    assert full_contact(no_sensors).all()
