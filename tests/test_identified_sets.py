@@ -78,7 +78,12 @@ def test_known_friction_and_shortfall_are_inside_the_identified_sets():
         # ... and the surface receives the reference minus it.
         axial = np.median(-res.log["ft_fz"][res.log.t > 5.0])
         assert axial == pytest.approx(10.0 - r_short.estimate, abs=0.2)
-        assert {"stiffness", "damping", "damping_ratio"} <= set(sets.ranges)
+        # The preset's 20 ms actuator lag is not in the nuisance-only model, whose stiffness fit then
+        # disagrees with the static penetration: the direct estimate is used, the damping dropped.
+        k = sets.ranges["stiffness"]
+        assert k.lo <= 1000.0 <= k.hi, k
+        if "damping" not in sets.ranges:
+            assert "static penetration" in k.source and "disagreed" in k.source
 
 
 def test_doctests_run():

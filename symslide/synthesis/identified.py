@@ -141,11 +141,13 @@ def _nuisance(log: Log, max_windows: int) -> dict[str, dict[str, Any]]:
     from ..discrepancy import Discrepancy
 
     fit = Discrepancy(candidates=[], max_effects=0, max_windows=max_windows).fit(log)
+    checks = {c.parameter: c for c in getattr(fit, "nuisance_checks_", [])}
     out = {}
     for effect in fit.nuisance_:
         for key, value in effect.parameters.items():
             lo, hi = effect.ci[key]
-            out[key] = {"estimate": float(value), "ci": (float(lo), float(hi)), "effect": effect.name}
+            out[key] = {"estimate": float(value), "ci": (float(lo), float(hi)), "effect": effect.name,
+                        "check": checks.get(key)}
     return out
 
 
@@ -153,14 +155,25 @@ def _contact(log: Log, nuisance: dict[str, dict[str, Any]], factor: float, min_r
              max_windows: int) -> dict[str, IdentifiedRange]:
     out: dict[str, IdentifiedRange] = {}
     src = f"discrepancy workflow's nuisance fit (up to {max_windows} windows of the log), cluster-robust 95 % CI"
+    stiffness_check = nuisance.get("stiffness", {}).get("check")
     for key, unit in (("stiffness", "N/m"), ("damping", "N s/m")):
         if key not in nuisance:
             continue
         n = nuisance[key]
-        lo, hi = widen(n["estimate"], n["ci"], factor, min_relative, log_scale=True)
-        out[key] = IdentifiedRange(key, n["estimate"], n["ci"], lo, hi, unit,
-                                   src + f" [{n['ci'][0]:.4g}, {n['ci'][1]:.4g}]; widened x{factor:g} "
-                                   "on a log scale")
+        estimate, ci, source = n["estimate"], n["ci"], src + f" [{n['ci'][0]:.4g}, {n['ci'][1]:.4g}]"
+        notes = [] if n.get("check") is None else [f"{n['check'].status}: {n['check'].note}"]
+        if stiffness_check is not None and not stiffness_check.ok:
+            # The fit contradicts the data: the model misses something the contact took up.
+            if key == "damping":
+                continue  # fitted with the wrong stiffness: the stress range applies
+            if stiffness_check.direct is None or stiffness_check.direct_ci is None:
+                continue
+            estimate, ci = stiffness_check.direct, tuple(stiffness_check.direct_ci)
+            source = (f"{stiffness_check.method} [{ci[0]:.4g}, {ci[1]:.4g}] (the nuisance fit "
+                      f"{n['estimate']:.4g} disagreed with it)")
+        lo, hi = widen(estimate, ci, factor, min_relative, log_scale=True)
+        out[key] = IdentifiedRange(key, estimate, ci, lo, hi, unit,
+                                   source + f"; widened x{factor:g} on a log scale", notes)
     if "stiffness" in out and "damping" in out:
         per_wheel_mass = log.mass / log.n_wheels
 
@@ -239,5 +252,13 @@ def identify_sets(log: Log, *, factor: float = 2.0, min_relative: float = 0.1, f
         notes.append("contact stiffness and damping not fitted (fit_contact=False): the stress ranges apply")
     ranges = {"mu": _friction(log, nuisance.get("mu"), factor, min_relative)}
     ranges.update(_contact(log, nuisance, factor, min_relative, max_windows))
+    friction_check = nuisance.get("mu", {}).get("check")
+    if friction_check is not None and not friction_check.ok:
+        caution = ("the same nuisance fit's friction disagrees with the FT estimate: the model misses "
+                   "something the contact parameters may have taken up")
+        notes.append(f"contact stiffness and damping: {caution}")
+        for key in ("stiffness", "damping", "damping_ratio"):
+            if key in ranges:
+                ranges[key].checks.append(caution)
     ranges["push_shortfall"] = _push_shortfall(log, factor)
     return IdentifiedSets(ranges, where, factor, min_relative, notes)
