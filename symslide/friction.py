@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from .bootstrap import ratio_of_sums, time_blocks
 from .io.log import Log, LogError
 
 __all__ = ["FrictionEstimate", "sliding_friction", "sliding_samples", "full_contact", "tip_velocity_body", "DIRECTIONS"]
@@ -65,23 +66,11 @@ class FrictionEstimate:
                 "settings": dict(self.settings)}
 
 
-def _rotations(log: Log) -> np.ndarray:
-    w, x, y, z = (log[c] for c in ("quat_w", "quat_x", "quat_y", "quat_z"))
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-
-
 def tip_velocity_body(log: Log) -> np.ndarray:
     """Return the velocity of the end-effector tip (0, 0, h) in B, (n, 3), from pose and twist."""
-    rot = _rotations(log)
-    v_w = np.stack([log["vel_x"], log["vel_y"], log["vel_z"]], -1)
-    v_b = np.einsum("nji,nj->ni", rot, v_w)
-    omega = np.stack([log["omega_x"], log["omega_y"], log["omega_z"]], -1)
+    v_b = np.einsum("nji,nj->ni", log.rotation(), log.velocity())  # R^T v_W
     tip = np.array([0.0, 0.0, log.geometry.tip_height])
-    return v_b + np.cross(omega, tip)
+    return v_b + np.cross(log.omega(), tip)
 
 
 def sliding_samples(log: Log, min_speed: float = 0.02, min_push: float | None = None) -> np.ndarray:
@@ -125,31 +114,6 @@ def full_contact(log: Log, delta_F: float = 1.0) -> np.ndarray:
     if log.has(*pressure):
         return np.all(np.stack([log[c] for c in pressure]) > delta_F, axis=0)
     return np.ones(len(log), dtype=bool)
-
-
-def _blocks(mask: np.ndarray, t: np.ndarray, block_s: float) -> list[np.ndarray]:
-    """Group the samples where `mask` holds by consecutive time windows of `block_s` seconds.
-
-    Windows of time, not runs of samples: the sliding samples come in short runs (the speed dips
-    below the threshold at every reversal, a wheel's contact flickers), and the noise is correlated
-    across those gaps, so a block must keep the neighbours of a gap together.
-    """
-    idx = np.flatnonzero(mask)
-    if idx.size == 0:
-        return []
-    window = np.floor((t[idx] - t[0]) / block_s).astype(np.int64)
-    return np.split(idx, np.flatnonzero(np.diff(window)) + 1)
-
-
-def _ratio(resist: np.ndarray, push: np.ndarray, blocks: list[np.ndarray], rng: np.random.Generator,
-           n_boot: int) -> tuple[float, tuple[float, float]]:
-    sums = np.array([[resist[b].sum(), push[b].sum()] for b in blocks])
-    mu = float(sums[:, 0].sum() / sums[:, 1].sum())
-    draws = rng.integers(0, len(blocks), size=(n_boot, len(blocks)))
-    picked = sums[draws]  # (n_boot, n_blocks, 2)
-    boot = picked[..., 0].sum(1) / picked[..., 1].sum(1)
-    lo, hi = np.percentile(boot, [2.5, 97.5])
-    return mu, (float(lo), float(hi))
 
 
 def sliding_friction(log: Log, *, min_speed: float = 0.02, min_push: float | None = None,
@@ -202,14 +166,14 @@ def sliding_friction(log: Log, *, min_speed: float = 0.02, min_push: float | Non
     resist = -np.einsum("ni,ni->n", f_t, unit)
     push = -np.asarray(log["ft_fz"], dtype=float)
     rng = np.random.default_rng(seed)
-    mu, ci = _ratio(resist, push, _blocks(mask, log.t, block_s), rng, n_boot)
+    mu, ci = ratio_of_sums(resist, push, time_blocks(mask, log.t, block_s), rng, n_boot)
     axis = np.argmax(np.abs(unit), axis=1)
     sign = np.sign(unit[np.arange(len(unit)), axis])
     per_direction = {}
     for name, (ax, sg) in zip(DIRECTIONS, ((0, 1), (0, -1), (1, 1), (1, -1))):
         sub = mask & (axis == ax) & (sign == sg)
         if sub.sum() >= min_samples:
-            m, c = _ratio(resist, push, _blocks(sub, log.t, block_s), rng, n_boot)
+            m, c = ratio_of_sums(resist, push, time_blocks(sub, log.t, block_s), rng, n_boot)
             per_direction[name] = {"mu": m, "ci": c, "samples": int(sub.sum())}
     settings = {"min_speed": min_speed, "min_push": min_push, "block_s": block_s, "n_boot": n_boot, "seed": seed}
     return FrictionEstimate(mu, ci, per_direction, int(mask.sum()), settings)

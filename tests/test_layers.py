@@ -47,6 +47,7 @@ LAYER_NAMES = ("vocabulary", "model", "blocks", "loop", "studies/front")
 LAYERS = {
     "symslide.vocabulary": VOCABULARY, "symslide.geometry": VOCABULARY, "symslide.errors": VOCABULARY,
     "symslide.output": VOCABULARY, "symslide.plausibility": VOCABULARY, "symslide.progress": VOCABULARY,
+    "symslide.bootstrap": VOCABULARY,
     "symslide.data": MODEL,
     "symslide.symbolic": MODEL, "symslide.model": MODEL, "symslide.stability": MODEL, "symslide.io": MODEL,
     "symslide.friction": MODEL,

@@ -33,6 +33,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..bootstrap import ratio_of_sums, time_blocks
 from ..friction import sliding_friction, tip_velocity_body
 from ..io.log import Log, LogError
 from .results import Effect
@@ -133,14 +134,9 @@ def static_stiffness(log: Log, point: Sequence[float], normal: Sequence[float], 
         raise LogError(f"{where}: {int(static.sum())} static samples with every wheel loaded "
                        f"(tip speed < {max_speed} m/s, f_n > {min_force} N, penetrating); the stiffness "
                        f"estimate needs {min_samples}")
-    idx = np.flatnonzero(static)
-    block = np.floor((log.t[idx] - log.t[0]) / block_s).astype(np.int64)
-    sums = np.array([[fn[b].sum(), pen[b].sum()] for b in np.split(idx, np.flatnonzero(np.diff(block)) + 1)])
-    k = float(sums[:, 0].sum() / sums[:, 1].sum())
-    draws = np.random.default_rng(seed).integers(0, len(sums), size=(n_boot, len(sums)))
-    boot = sums[draws, 0].sum(1) / sums[draws, 1].sum(1)
-    lo, hi = np.percentile(boot, [2.5, 97.5])
-    return DirectEstimate(k, (float(lo), float(hi)), int(static.sum()),
+    k, ci = ratio_of_sums(fn.sum(axis=1), pen.sum(axis=1), time_blocks(static, log.t, block_s),
+                          np.random.default_rng(seed), n_boot)
+    return DirectEstimate(k, ci, int(static.sum()),
                           "static penetration: sum f_n / sum penetration over static samples, every wheel loaded")
 
 

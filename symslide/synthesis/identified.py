@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from ..bootstrap import ratio_of_sums, time_blocks
 from ..friction import sliding_friction
 from ..io.log import Log
 from ..uncertainty import identify
@@ -196,17 +197,13 @@ def _contact(log: Log, nuisance: dict[str, dict[str, Any]], factor: float, min_r
 def _push_shortfall(log: Log, factor: float) -> IdentifiedRange:
     ident = identify(log, settle=0.1)
     values = ident.values[:, 2]
-    bias = float(ident.bias[2])
-    # Moving blocks of 0.5 s for the interval of the mean (the error is coloured).
-    dt = float(np.median(np.diff(log.t)))
-    block = max(1, int(round(0.5 / dt)))
-    means = np.array([values[i:i + block].mean() for i in range(0, values.size - block + 1, block)])
-    half = 1.96 * means.std(ddof=1) / np.sqrt(max(means.size, 1)) if means.size > 1 else abs(bias)
-    ci = (bias - half, bias + half)
-    lo, hi = bias - factor * half, bias + factor * half
+    # The mean of a coloured error: a ratio of sums with unit weights, blocks of 0.5 s.
+    blocks = time_blocks(np.ones(values.size, bool), ident.t, 0.5)
+    bias, ci = ratio_of_sums(values, np.ones(values.size), blocks, np.random.default_rng(0))
+    lo, hi = widen(bias, ci, factor, 0.0)
     source = (f"identified F_unc,z = F_meas,z - F_est,z bias over {ident.n_samples} in-contact samples "
-              f"({ident.contact_rule}); the surface receives f_d - {bias:.3g} N; 95 % CI of the mean over "
-              f"0.5 s blocks, widened x{factor:g}")
+              f"({ident.contact_rule}); the surface receives f_d - {bias:.3g} N; 95 % moving-block bootstrap "
+              f"interval of the mean over 0.5 s blocks, widened x{factor:g}")
     return IdentifiedRange("push_shortfall", bias, ci, lo, hi, "N", source)
 
 
