@@ -24,9 +24,23 @@ import numpy as np
 
 from .lcp import LCPError, LCPResult, complementarity_residual, solve_lcp
 
-__all__ = ["Surface", "ContactParams", "ContactProblem", "ContactSolution", "MODES", "friction_polygon"]
+__all__ = ["Surface", "ContactParams", "ContactProblem", "ContactSolution", "MODES", "friction_polygon",
+           "damping_for_ratio", "damping_ratio"]
 
 MODES = ("separated", "sticking", "sliding")
+
+
+def damping_for_ratio(stiffness, zeta, mass, n_wheels: int):
+    """Return the per-wheel damping c = 2 zeta sqrt(k m / N): each wheel's normal mode carries m / N.
+
+    Every argument but ``n_wheels`` may be an array (broadcast); :func:`damping_ratio` is the inverse.
+    """
+    return 2.0 * zeta * np.sqrt(stiffness * mass / n_wheels)
+
+
+def damping_ratio(damping, stiffness, mass, n_wheels: int):
+    """Return zeta = c / (2 sqrt(k m / N)), the damping ratio of each wheel's normal mode."""
+    return damping / (2.0 * np.sqrt(stiffness * mass / n_wheels))
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..sim.contact import damping_for_ratio
+
 __all__ = ["SCALES", "AXIAL_SCALES", "PAPER_AXIAL_SCALE", "STIFFNESS", "scale_variant", "stiffness_variant",
            "axial_variant", "seed_runs", "probability",
            "phase_curves",
@@ -43,7 +45,7 @@ def stiffness_variant(sc, stiffness, zeta: float):
     k = float(stiffness)
     n = sc.geometry.n_wheels
     return sc.replace(contact={"mode": "compliant", "stiffness": k,
-                               "damping": float(2.0 * zeta * np.sqrt(k * sc.vehicle.mass / n))})
+                               "damping": float(damping_for_ratio(k, zeta, sc.vehicle.mass, n))})
 
 
 def scale_variant(sc, s: float, stiffness=None, zeta: float = 0.5):

@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from ..output import save_figure
+from ..sim.contact import damping_for_ratio
+from ..sim.contact import damping_ratio as contact_damping_ratio
 from ..sim.scenario import load_scenario
 from .paper_style import paper_level_runs, paper_level_summary, recovery_figure, traces_figure
 from .phase import (
@@ -119,7 +121,7 @@ def damping_ratio(sc) -> float:
     n = sc.geometry.n_wheels
     k = float(sc.contact.per_wheel("stiffness", n).mean())
     c = float(sc.contact.per_wheel("damping", n).mean())
-    return c / (2.0 * np.sqrt(k * sc.vehicle.mass / n))
+    return float(contact_damping_ratio(c, k, sc.vehicle.mass, n))
 
 
 def _value_key(value) -> str:
@@ -210,14 +212,14 @@ def loop_margins(stiffness_values, zeta: float, k_n: float = 0.5) -> dict:
     loop = SampledLoop(LoopParameters.from_scenario(sc3))
     m, n = sc3.vehicle.mass, sc3.geometry.n_wheels
     ks = [float(k) for k in stiffness_values if k != "rigid"]
-    thetas = np.stack([LoopParameters.from_scenario(sc3, stiffness=k, damping=2 * zeta * np.sqrt(k * m / n)).theta()
+    thetas = np.stack([LoopParameters.from_scenario(sc3, stiffness=k, damping=damping_for_ratio(k, zeta, m, n)).theta()
                        for k in ks])
     lins = loop.linearize(thetas, k_n=k_n, strict=False)
     out["three_wheel_spectral_radius"] = {f"{k:g}": (None if lin is None else lin.spectral_radius(k_n))
                                           for k, lin in zip(ks, lins)}
 
     def rho(k: float) -> float:
-        th = LoopParameters.from_scenario(sc3, stiffness=k, damping=2 * zeta * np.sqrt(k * m / n)).theta()
+        th = LoopParameters.from_scenario(sc3, stiffness=k, damping=damping_for_ratio(k, zeta, m, n)).theta()
         lin = loop.linearize(th[None], k_n=k_n, strict=False)[0]
         return np.inf if lin is None else lin.spectral_radius(k_n)
 
@@ -320,7 +322,7 @@ def summarize_analysis(rows, baseline_cases: dict, zeta: float, margins: dict | 
 
 def _damping(k: float, zeta: float) -> float:
     sc = load_scenario("paper-a")
-    return float(2.0 * zeta * np.sqrt(k * sc.vehicle.mass / sc.geometry.n_wheels))
+    return float(damping_for_ratio(k, zeta, sc.vehicle.mass, sc.geometry.n_wheels))
 
 
 def friction_thresholds() -> dict:

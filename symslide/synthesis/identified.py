@@ -29,6 +29,7 @@ import numpy as np
 from ..bootstrap import ratio_of_sums, time_blocks
 from ..friction import sliding_friction
 from ..io.log import Log
+from ..sim.contact import damping_ratio
 from ..uncertainty import identify
 
 __all__ = ["IdentifiedRange", "IdentifiedSets", "identify_sets", "STRESS", "STRESS_SOURCE", "widen"]
@@ -176,10 +177,8 @@ def _contact(log: Log, nuisance: dict[str, dict[str, Any]], factor: float, min_r
         out[key] = IdentifiedRange(key, estimate, ci, lo, hi, unit,
                                    source + f"; widened x{factor:g} on a log scale", notes)
     if "stiffness" in out and "damping" in out:
-        per_wheel_mass = log.mass / log.n_wheels
-
         def zeta(c: float, k: float) -> float:
-            return c / (2.0 * np.sqrt(k * per_wheel_mass))
+            return float(damping_ratio(c, k, log.mass, log.n_wheels))
 
         k, c = out["stiffness"], out["damping"]
         est = float(zeta(c.estimate, k.estimate))

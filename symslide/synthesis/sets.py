@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from ..sim.contact import damping_for_ratio
 from .closed_loop import THETA, LoopParameters
 
 __all__ = ["UncertaintySets", "Samples", "Disturbance", "identified_wrench"]
@@ -182,7 +183,7 @@ class UncertaintySets:
         k = 10 ** rng.uniform(np.log10(self.stiffness[0]), np.log10(self.stiffness[1]), n)
         mass = base.vehicle.mass * u(self.mass_scale)
         theta[:, col["stiffness"]] = k
-        theta[:, col["damping"]] = 2 * u(self.damping_ratio) * np.sqrt(k * mass / N)
+        theta[:, col["damping"]] = damping_for_ratio(k, u(self.damping_ratio), mass, N)
         # The set is the measured effective sliding friction; the 120 deg layout slides on
         # (mu_roll + mu_lateral) / 2, so an isotropic law with mu_roll = mu_lateral = mu reproduces it.
         theta[:, col["mu_roll"]] = theta[:, col["mu_lateral"]] = u(self.mu)

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from ..output import atomic_write_text, save_figure, write_json
+from ..sim.contact import damping_for_ratio
 from .certify import MonteCarlo, sample_scenario
 from .closed_loop import THETA, SampledLoop
 from .robust import RobustTuner
@@ -34,7 +35,7 @@ def stability_map(tuner: RobustTuner, pressure_filter: float, stiffness=None, ga
     for zeta in damping_ratios:
         th = np.tile(base.theta(), (len(stiffness), 1))
         th[:, THETA.index("stiffness")] = stiffness
-        th[:, THETA.index("damping")] = 2 * zeta * np.sqrt(stiffness * base.vehicle.mass / base.geometry.n_wheels)
+        th[:, THETA.index("damping")] = damping_for_ratio(stiffness, zeta, base.vehicle.mass, base.geometry.n_wheels)
         th[:, THETA.index("pressure_filter")] = pressure_filter if pressure_filter > 0 else 1.0
         lins = loop.linearize(th, k_n=0.02)
         rho = np.array([[lin.spectral_radius(k) for k in gains] for lin in lins])
