@@ -19,7 +19,7 @@ import time
 import traceback
 import warnings
 from pathlib import Path
-from typing import Any, Iterator, NoReturn, Sequence
+from typing import Any, Callable, Iterator, NoReturn, Sequence
 
 import numpy as np
 
@@ -505,25 +505,41 @@ def cmd_discrepancy(args: argparse.Namespace) -> int:
 
 
 # --- parser ------------------------------------------------------------------------------
+_Options = Callable[[argparse.ArgumentParser], None]  # adds one command's options to its parser
 FORCE_HELP = "write into an output folder that holds files symslide did not write (they may be overwritten)"
 
 
-def _add_derive(sub: Any, common: argparse.ArgumentParser) -> None:
-    """Add the ``derive`` command to ``sub``."""
-    p = sub.add_parser("derive", parents=[common],
-                       help="derive the symbolic models and regenerate the library's artifacts",
-                       description="Run the sympy derivations in derivations/ and write the serialized "
-                                   "casadi Functions, generated numpy modules and derivations/out/*.md.")
+def _add_force(p: argparse.ArgumentParser) -> None:
+    """Add ``--force``, taken by every command that writes an output folder (see ``OutputFolder``)."""
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
+
+
+# The commands in the order of `symslide --help`: name, the function that runs it, help, description, options.
+_COMMANDS: list[tuple[str, Callable[[argparse.Namespace], int], str, str, _Options]] = []
+
+
+def _command(name: str, func: Callable[[argparse.Namespace], int], *, help: str,
+             description: str) -> Callable[[_Options], _Options]:
+    """Declare the command ``name``, run by ``func``, whose options the decorated function adds."""
+    def declare(options: _Options) -> _Options:
+        _COMMANDS.append((name, func, help, description, options))
+        return options
+
+    return declare
+
+
+@_command("derive", cmd_derive, help="derive the symbolic models and regenerate the library's artifacts",
+          description="Run the sympy derivations in derivations/ and write the serialized "
+                      "casadi Functions, generated numpy modules and derivations/out/*.md.")
+def _derive_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", nargs="+", metavar="NAME", help=f"derive only these ({', '.join(DERIVATIONS)})")
     p.add_argument("--json", metavar="PATH", help="write timings and artifact paths here")
-    p.set_defaults(func=cmd_derive)
 
 
-def _add_stability(sub: Any, common: argparse.ArgumentParser) -> None:
-    """Add the ``stability`` command to ``sub``."""
-    p = sub.add_parser("stability", parents=[common], help="force-angle measure and contact criterion on a log",
-                       description="Compute the force-angle tip-over stability measure alpha over a log "
-                                   "(CSV or Parquet, symslide log format) from its commanded wrench.")
+@_command("stability", cmd_stability, help="force-angle measure and contact criterion on a log",
+          description="Compute the force-angle tip-over stability measure alpha over a log "
+                      "(CSV or Parquet, symslide log format) from its commanded wrench.")
+def _stability_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", help="log file (NAME.csv or NAME.parquet with NAME.meta.json)")
     p.add_argument("--json", metavar="PATH", help="write the numbers here")
     p.add_argument("--figure", metavar="PNG", help="plot alpha over time with the predicted tip-over intervals")
@@ -533,14 +549,12 @@ def _add_stability(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--h-scale", type=POSITIVE, default=1.0, help="scale the tip height h (design what-if; > 0)")
     p.add_argument("--delta-f", type=NONNEGATIVE, default=1.0,
                    help="contact margin delta_F for the normal-force criterion, N (>= 0)")
-    p.set_defaults(func=cmd_stability)
 
 
-def _add_simulate(sub: Any, common: argparse.ArgumentParser) -> None:
-    """Add the ``simulate`` command to ``sub``."""
-    p = sub.add_parser("simulate", parents=[common], help="simulate a scenario in closed loop and write its log",
-                       description="Simulate a scenario (a TOML file or a preset) with the complementarity-"
-                                   "contact plant, the low-level system, the sensors and a controller.")
+@_command("simulate", cmd_simulate, help="simulate a scenario in closed loop and write its log",
+          description="Simulate a scenario (a TOML file or a preset) with the complementarity-"
+                      "contact plant, the low-level system, the sensors and a controller.")
+def _simulate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario TOML file or preset name (see symslide.sim.scenario.PRESET_NAMES)")
     p.add_argument("--controller", choices=["normal-force", "impedance", "generated-c"],
                    help="override the scenario's controller (generated-c: the generated C normal-force controller)")
@@ -554,18 +568,15 @@ def _add_simulate(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="LOG", help="write the log here (.csv or .parquet, plus .meta.json)")
     p.add_argument("--json", metavar="PATH", help="write the summary (tip-over intervals, max |e_n|, residual)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_simulate)
 
 
-def _add_codegen(sub: Any, common: argparse.ArgumentParser) -> None:
-    """Add the ``codegen`` command to ``sub``."""
+@_command("codegen", cmd_codegen, help="generate the C controller, check it is current, prove it against Python",
+          description="Generate the C99 normal-force controller from the derived model (DIR/"
+                      "symslide_controller.h/.c, generated laws, Makefile, README, C tests); --verify "
+                      "runs the differential test and the closed loops against the Python controller.")
+def _codegen_options(p: argparse.ArgumentParser) -> None:
     from .codegen.verify import CLOSED_LOOP_DURATION, CLOSED_LOOP_SCENARIOS
 
-    p = sub.add_parser("codegen", parents=[common],
-                       help="generate the C controller, check it is current, prove it against Python",
-                       description="Generate the C99 normal-force controller from the derived model (DIR/"
-                                   "symslide_controller.h/.c, generated laws, Makefile, README, C tests); --verify "
-                                   "runs the differential test and the closed loops against the Python controller.")
     p.add_argument("--out", metavar="DIR", help="write the generated controller here (then `make -C DIR`)")
     p.add_argument("--wheels", type=int, nargs="+", default=[2, 3, 4, 5, 6], metavar="N",
                    help="wheel counts to serve (2 = planar; default 2 3 4 5 6)")
@@ -582,44 +593,36 @@ def _add_codegen(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--cases", type=COUNT, default=8000, help="differential cases per wheel count and parameter set")
     p.add_argument("--seed", type=NONNEGATIVE_INT, default=0, help="seed of the differential cases")
     p.add_argument("--jobs", type=COUNT, default=2, help="parallel processes for the closed loops (>= 1)")
-    p.add_argument("--force", action="store_true", help=FORCE_HELP)
+    _add_force(p)
     p.add_argument("--quiet", action="store_true", help="no progress lines")
-    p.set_defaults(func=cmd_codegen)
 
 
-def _add_study(sub: Any, common: argparse.ArgumentParser) -> None:
-    """Add the ``study`` command to ``sub``."""
-    p = sub.add_parser("study", parents=[common],
-                       help="run one study of the paper", description="Run one study; see `reproduce` for all.")
+@_command("study", cmd_study, help="run one study of the paper", description="Run one study; see `reproduce` for all.")
+def _study_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("name", help="study name (force-angle, design-guidelines, ...)")
     p.add_argument("--out", default="study-out", help="output folder for figures")
     p.add_argument("--log", help="log to analyse (default: the embedded virtual experiment)")
     p.add_argument("--quick", action="store_true", help="a smaller, faster version")
     p.add_argument("--json", metavar="PATH", help="write the study's numbers here")
-    p.add_argument("--force", action="store_true", help=FORCE_HELP)
-    p.set_defaults(func=cmd_study)
+    _add_force(p)
 
 
-def _add_reproduce(sub: Any, common: argparse.ArgumentParser) -> None:
-    """Add the ``reproduce`` command to ``sub``."""
-    p = sub.add_parser("reproduce", parents=[common],
-                       help="run every study and write DIR/index.html and DIR/summary.json",
-                       description="Run every study on the embedded defaults and write an HTML page with "
-                                   "the figures and tables, and summary.json.")
+@_command("reproduce", cmd_reproduce, help="run every study and write DIR/index.html and DIR/summary.json",
+          description="Run every study on the embedded defaults and write an HTML page with "
+                      "the figures and tables, and summary.json.")
+def _reproduce_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--quick", action="store_true", help="a smaller, faster version")
     p.add_argument("--log", help="log to analyse instead of the embedded virtual experiment")
     p.add_argument("--json", metavar="PATH", help="also write the summary here")
-    p.add_argument("--force", action="store_true", help=FORCE_HELP)
-    p.set_defaults(func=cmd_reproduce)
+    _add_force(p)
 
 
-def _add_discrepancy(sub: Any, common: argparse.ArgumentParser) -> None:
-    """Add the ``discrepancy`` command to ``sub``."""
-    p = sub.add_parser("discrepancy", parents=[common], help="find, name and fix the gap between the model and a log",
-                       description="Multi-step-ahead replay of a log through the model, localization of the "
-                                   "gap, fit and greedy selection of candidate effects (held-out scored), "
-                                   "the augmented model configuration and an HTML report.")
+@_command("discrepancy", cmd_discrepancy, help="find, name and fix the gap between the model and a log",
+          description="Multi-step-ahead replay of a log through the model, localization of the "
+                      "gap, fit and greedy selection of candidate effects (held-out scored), "
+                      "the augmented model configuration and an HTML report.")
+def _discrepancy_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", help="log file (NAME.csv or NAME.parquet with NAME.meta.json)")
     p.add_argument("--model", metavar="CONFIG", help="model configuration: a scenario TOML (optionally with a "
                                                      "[discrepancy] table) or preset; default: the log's metadata")
@@ -629,31 +632,26 @@ def _add_discrepancy(sub: Any, common: argparse.ArgumentParser) -> None:
                                                         "(default DIR/augmented.toml)")
     p.add_argument("--candidates", nargs="+", metavar="EFFECT", help="consider only these effects")
     p.add_argument("--quick", action="store_true", help="fewer windows, at most two effects")
-    p.add_argument("--force", action="store_true", help=FORCE_HELP)
-    p.set_defaults(func=cmd_discrepancy)
+    _add_force(p)
 
 
-def _add_import(sub: Any, common: argparse.ArgumentParser) -> None:
-    """Add the ``import`` command to ``sub``."""
-    p = sub.add_parser("import", parents=[common], help="convert a ROS 1 or ROS 2 bag to a log (CSV or Parquet)",
-                       description="Convert a ROS bag (ROS 1 .bag file or ROS 2 bag directory) to the symslide "
-                                   "log format: topics, units and frames as the mapping TOML says "
-                                   "(see symslide.io.rosbag), resampled onto one time base.")
+@_command("import", cmd_import, help="convert a ROS 1 or ROS 2 bag to a log (CSV or Parquet)",
+          description="Convert a ROS bag (ROS 1 .bag file or ROS 2 bag directory) to the symslide "
+                      "log format: topics, units and frames as the mapping TOML says "
+                      "(see symslide.io.rosbag), resampled onto one time base.")
+def _import_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("bag", help="ROS 1 .bag file or ROS 2 bag directory")
     p.add_argument("--map", required=True, metavar="MAPPING.toml", help="topic -> channel mapping")
     p.add_argument("--out", required=True, metavar="LOG", help="output log (.csv or .parquet, plus .meta.json)")
     p.add_argument("--json", metavar="PATH", help="write what was converted (topics, samples, span) here")
-    p.set_defaults(func=cmd_import)
 
 
-def _add_campaign(sub: Any, common: argparse.ArgumentParser) -> None:
-    """Add the ``campaign`` command to ``sub``."""
-    p = sub.add_parser("campaign", parents=[common],
-                       help="run a grid or random design of simulations and aggregate tip-over rates",
-                       description="Run a campaign (TOML spec: scenarios x parameters x seeds, see "
-                                   "symslide.campaign) on a local process pool or a Dask cluster; resumable: "
-                                   "finished runs in OUT/runs are kept. Writes OUT/results.parquet and "
-                                   "OUT/summary.json.")
+@_command("campaign", cmd_campaign, help="run a grid or random design of simulations and aggregate tip-over rates",
+          description="Run a campaign (TOML spec: scenarios x parameters x seeds, see "
+                      "symslide.campaign) on a local process pool or a Dask cluster; resumable: "
+                      "finished runs in OUT/runs are kept. Writes OUT/results.parquet and "
+                      "OUT/summary.json.")
+def _campaign_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", help="campaign spec (TOML)")
     p.add_argument("--out", metavar="DIR", help="output folder (default: ./NAME-campaign for SPEC NAME.toml)")
     p.add_argument("--json", metavar="PATH", help="also write the summary here")
@@ -664,20 +662,17 @@ def _add_campaign(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--reuse-stale", action="store_true",
                    help="keep finished runs computed by another version of the simulator/model (default: redo them)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--force", action="store_true", help=FORCE_HELP)
-    p.set_defaults(func=cmd_campaign)
+    _add_force(p)
 
 
-def _add_tune(sub: Any, common: argparse.ArgumentParser) -> None:
-    """Add the ``tune`` command to ``sub``."""
-    p = sub.add_parser("tune", parents=[common],
-                       help="robust synthesis of k_n, tau_max and the pressure filter, with a certificate",
-                       description="Worst-case synthesis over sampled models of the uncertainty sets identified "
-                                   "from a log (sampled closed loop linearized from the model; ipopt epigraph) for "
-                                   "the extended law and the paper's, the stress set beside them, the scenario "
-                                   "statement with discarded models, a Monte Carlo certificate per arm in the "
-                                   "compiled closed loop (k_n = 0.5, paper tuned, extended tuned), python-control "
-                                   "analysis, and the HTML report.")
+@_command("tune", cmd_tune, help="robust synthesis of k_n, tau_max and the pressure filter, with a certificate",
+          description="Worst-case synthesis over sampled models of the uncertainty sets identified "
+                      "from a log (sampled closed loop linearized from the model; ipopt epigraph) for "
+                      "the extended law and the paper's, the stress set beside them, the scenario "
+                      "statement with discarded models, a Monte Carlo certificate per arm in the "
+                      "compiled closed loop (k_n = 0.5, paper tuned, extended tuned), python-control "
+                      "analysis, and the HTML report.")
+def _tune_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper-3wheel", help="scenario giving the loop's structure (preset or TOML)")
     p.add_argument("--scenarios", type=_number(int, lo=10), default=1000, metavar="N",
                    help="sampled models (>= 10; default 1000)")
@@ -691,8 +686,7 @@ def _add_tune(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the certificate")
     p.add_argument("--seed", type=NONNEGATIVE_INT, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    p.add_argument("--force", action="store_true", help=FORCE_HELP)
-    p.set_defaults(func=cmd_tune)
+    _add_force(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -709,9 +703,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="show the traceback of a failure (also SYMSLIDE_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for add in (_add_derive, _add_stability, _add_simulate, _add_codegen, _add_study, _add_reproduce,
-                _add_discrepancy, _add_import, _add_campaign, _add_tune):
-        add(sub, common)
+    for name, func, help_, description, options in _COMMANDS:
+        p = sub.add_parser(name, parents=[common], help=help_, description=description)
+        options(p)
+        p.set_defaults(func=func)
     return parser
 
 
