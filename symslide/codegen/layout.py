@@ -1,11 +1,14 @@
 """The C controller's data layout.
 
-One list of parameter, measurement and output fields serves the header, the bindings and the twin.
+One list of parameter, measurement and output fields serves the header, the bindings and the twin;
+the members themselves are the table ``templates/layout.toml``.
 """
 
 from __future__ import annotations
 
+import tomllib
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -51,81 +54,30 @@ class Field:
     limit: str = ""
 
 
-PARAMS: tuple[Field, ...] = (
-    Field("n_wheels", 1, "-", "number of wheels: 2 selects the planar model, 3..6 the spatial one", "int", "wheels"),
-    Field("k_p", 3, "N/m", "position gains along x_B, y_B, z_B (planar: [0] and [2])", rule="nonneg"),
-    Field("k_d", 3, "N s/m", "velocity gains along x_B, y_B, z_B (planar: [0] and [2])", rule="nonneg"),
-    Field("k_R", 3, "N m/rad", "attitude gains about x_B, y_B, z_B (planar: [1])", rule="nonneg"),
-    Field("k_w", 3, "N m s/rad", "angular-rate gains about x_B, y_B, z_B (planar: [1])", rule="nonneg"),
-    Field("k_f", 1, "N/N", "axial force proportional gain", rule="nonneg"),
-    Field("k_I", 1, "1/s", "axial force integral gain (N per N s)", rule="nonneg"),
-    Field("k_n", MAX_WHEELS, "N m/N",
-          "normal-force gain per plane: planar [0]; N wheels [0..N-1], plane i joins wheel i+1 to i+2", rule="planes"),
-    Field("tau_max", 3, "N m", "torque saturation about x_B, y_B, z_B (planar: [1])", rule="positive"),
-    Field("delta_F", 1, "N", "contact margin: wheel i counts as in contact when pressure[i] >= delta_F", rule="finite"),
-    Field("dt", 1, "s", "control period: the step of the force integral", rule="positive"),
-    Field("mass", 1, "kg", "nominal vehicle mass", rule="positive"),
-    Field("gravity", 1, "m/s^2", "gravitational acceleration (along -z_W)", rule="nonneg"),
-    Field("inertia", 6, "kg m^2", "J_xx, J_yy, J_zz, J_xy, J_xz, J_yz about the nominal CoM, in B", rule="inertia"),
-    Field("points", 3 * MAX_WHEELS, "m",
-          "wheel contact points in B, x y z per wheel, counter-clockwise about z_B (unused by the planar model)",
-          rule="points"),
-    Field("force_max", 1, "N", "output force saturation per axis (the torque saturates at tau_max)", rule="positive"),
-    Field("position_max", 1, "m", "plausible |position|, |ref_position| per component", rule="positive"),
-    Field("velocity_max", 1, "m/s", "plausible |velocity|, |ref_velocity| per component", rule="positive"),
-    Field("acceleration_max", 1, "m/s^2", "plausible |ref_acceleration| per component", rule="positive"),
-    Field("omega_max", 1, "rad/s", "plausible |omega| per component", rule="positive"),
-    Field("quaternion_max", 1, "-", "plausible |quaternion|, |ref_quaternion| per component", rule="positive"),
-    Field("wrench_max", 1, "N, N m", "plausible |est_wrench| per component", rule="positive"),
-    Field("pressure_max", 1, "N", "plausible |pressure| per wheel", rule="positive"),
-    Field("force_ref_max", 1, "N", "plausible |ref_force|", rule="positive"),
-    # The extended law (issue 16); zero (k_n_recovery = k_n) is the paper's law.
-    Field("k_n_recovery", MAX_WHEELS, "N m/N", "normal-force gain per plane in tip-over (recovery) mode",
-          rule="planes"),
-    Field("k_rate", 1, "N m s/rad", "tilt-rate damping in full contact: tau_xy -= k_rate omega_xy", rule="nonneg"),
-    Field("k_In", 1, "N m/(N s)", "integral gain on e_n per plane (anti-windup at tau_max)", rule="nonneg"),
-    Field("mu_hat", 1, "-", "friction of the feedforward h mu_hat f_d (e_z x v_hat); 0: none", rule="nonneg"),
-    Field("slide_speed_eps", 1, "m/s", "smoothing of v_hat = v_t / sqrt(|v_t|^2 + eps^2)", rule="positive"),
-    Field("hysteresis", 1, "N", "band around delta_F: load at delta_F + band, unload below delta_F - band",
-          rule="nonneg"),
-)
+def _read_structs() -> dict[str, tuple[Field, ...]]:
+    """Read the struct members of ``templates/layout.toml`` (package data, beside the C templates)."""
+    text = (Path(__file__).resolve().parent / "templates" / "layout.toml").read_text(encoding="utf-8")
+    structs = {}
+    for struct, members in tomllib.loads(text).items():
+        fields = []
+        for member in members:
+            member = dict(member)
+            per_wheel = member.pop("per_wheel", 0)
+            size = per_wheel * MAX_WHEELS if per_wheel else member.pop("size", 1)
+            fields.append(Field(size=size, **member))
+        structs[struct] = tuple(fields)
+    return structs
 
-MEASUREMENTS: tuple[Field, ...] = (
-    Field("position", 3, "m", "position of O_B in W (state estimator)", limit="position_max"),
-    Field("quaternion", 4, "-", "attitude B -> W as (w, x, y, z) (state estimator)", limit="quaternion_max"),
-    Field("velocity", 3, "m/s", "velocity of O_B in W (state estimator)", limit="velocity_max"),
-    Field("omega", 3, "rad/s", "angular velocity in B (gyroscope / estimator)", limit="omega_max"),
-    Field("est_wrench", 6, "N, N m",
-          "external wrench estimate in B (force then torque); the pushing force is -est_wrench[2]",
-          limit="wrench_max"),
-    Field("pressure", MAX_WHEELS, "N", "wheel pressure-sensor readings, wheel i at [i-1]; entries >= n_wheels unused",
-          limit="pressure_max"),
-    Field("ref_position", 3, "m", "position reference in W", limit="position_max"),
-    Field("ref_velocity", 3, "m/s", "velocity reference in W", limit="velocity_max"),
-    Field("ref_acceleration", 3, "m/s^2", "acceleration reference in W", limit="acceleration_max"),
-    Field("ref_quaternion", 4, "-", "attitude reference B -> W as (w, x, y, z)", limit="quaternion_max"),
-    Field("ref_force", 1, "N", "pushing-force reference along z_B (> 0 pushes)", limit="force_ref_max"),
-)
 
-OUTPUTS: tuple[Field, ...] = (
-    Field("wrench", 6, "N, N m",
-          "wrench for the low-level system in B about O_B, force then torque, gravity compensation included"),
-    Field("mode", 1, "-", "0 free flight, 1 tip-over (recovery), 2 full contact (avoidance)", "int"),
-    Field("contact_mask", 1, "-", "bit i-1 set where wheel i is judged in contact", "unsigned int"),
-    Field("fault", 1, "-", "SYMSLIDE_FAULT_* bits; 0 when every input was finite and in range", "unsigned int"),
-    Field("beta", 1, "-", "planar model only: -2 free flight, -1 only wheel 1, +1 only wheel 2, 0 full contact",
-          "int"),
-    Field("e_n", MAX_WHEELS, "N", "normal-force error per plane (planar: [0] = f_n1 - f_n2)"),
-    Field("integral", 1, "N s", "the force integral after this step (reset in free flight)"),
-    Field("integral_n", MAX_WHEELS, "N s", "the e_n integral per plane after this step (planar: [0])"),
-)
-
+_STRUCTS = _read_structs()
+#: The parameter struct ``symslide_params_t``, member by member.
+PARAMS: tuple[Field, ...] = _STRUCTS["params"]
+#: The measurement struct ``symslide_measurements_t``.
+MEASUREMENTS: tuple[Field, ...] = _STRUCTS["measurements"]
+#: The output struct ``symslide_output_t``.
+OUTPUTS: tuple[Field, ...] = _STRUCTS["outputs"]
 #: The controller's state, flat, as the differential test sets it per case.
-STATE: tuple[Field, ...] = (
-    Field("integral", 1, "N s", "the axial force integral"),
-    Field("integral_n", MAX_WHEELS, "N s", "the integral of e_n per plane (planar: [0])"),
-    Field("contact_prev", MAX_WHEELS, "-", "the previous step's contact flags (1 loaded), for the hysteresis"),
-)
+STATE: tuple[Field, ...] = _STRUCTS["state"]
 
 #: Fault bits of ``symslide_output_t.fault``.
 FAULTS = {
