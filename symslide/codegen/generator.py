@@ -152,21 +152,6 @@ def _arg_expr(name: str, planar: bool) -> str:
     return table[name]
 
 
-_PLANAR_LOCALS = """\
-  /* the planar model's coordinates (as symslide.control.laws): angle about -y_B from the quaternion */
-  double pose[3], velocity[3], ref_pose[3], ref_v[2], ref_a[2], gains[8];
-  pose[0] = m->position[0]; pose[1] = m->position[2];
-  pose[2] = -2.0 * atan2(m->quaternion[2], m->quaternion[0]);
-  velocity[0] = m->velocity[0]; velocity[1] = m->velocity[2]; velocity[2] = -m->omega[1];
-  ref_pose[0] = m->ref_position[0]; ref_pose[1] = m->ref_position[2];
-  ref_pose[2] = -2.0 * atan2(m->ref_quaternion[2], m->ref_quaternion[0]);
-  ref_v[0] = m->ref_velocity[0]; ref_v[1] = m->ref_velocity[2];
-  ref_a[0] = m->ref_acceleration[0]; ref_a[1] = m->ref_acceleration[2];
-  gains[0] = p->k_p[0]; gains[1] = p->k_p[2]; gains[2] = p->k_d[0]; gains[3] = p->k_d[2];
-  gains[4] = p->k_R[1]; gains[5] = p->k_w[1]; gains[6] = p->k_f; gains[7] = p->k_I;
-"""
-
-
 def _law(n: int, fn: ca.Function) -> str:
     planar = n == 2
     tag = "planar" if planar else str(n)
@@ -186,7 +171,7 @@ def _law(n: int, fn: ca.Function) -> str:
     lines.append("  int i;")
     lines.append(f"  for (i = 0; i < {1 if planar else n}; ++i) dk_n_rec[i] = p->k_n_recovery[i] - p->k_n[i];")
     if planar:
-        lines.append(_PLANAR_LOCALS.rstrip("\n"))
+        lines.append(_fill("planar_locals.c.in", {}).rstrip("\n"))
     else:
         lines.append("  k_force[0] = p->k_f; k_force[1] = p->k_I;")
     if fn.sz_arg() > fn.n_in():
