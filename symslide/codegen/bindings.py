@@ -26,6 +26,14 @@ _LOCK = threading.RLock()
 _LIBS: dict[str, "ControllerLibrary"] = {}
 
 
+def _flat(fields):
+    """Yield each of ``fields`` with the index of its first double in their flat packing."""
+    k = 0
+    for f in fields:
+        yield f, k
+        k += f.size
+
+
 def c_unpack(fields, var: str, src: str, to_int: str = "symslide_bind_int", access: str = "->") -> str:
     """Return C statements that fill the struct ``*var`` from a flat double array.
 
@@ -34,8 +42,8 @@ def c_unpack(fields, var: str, src: str, to_int: str = "symslide_bind_int", acce
     caller declares. ``access`` joins ``var`` and a member: ``"->"`` for a pointer, ``"."``
     for a struct.
     """
-    lines, k = [], 0
-    for f in fields:
+    lines = []
+    for f, k in _flat(fields):
         member = f"{var}{access}{f.name}"
         if f.ctype == "int":
             lines.append(f"  {member} = {to_int}({src}[{k}]);")
@@ -43,7 +51,6 @@ def c_unpack(fields, var: str, src: str, to_int: str = "symslide_bind_int", acce
             lines.append(f"  {member} = {src}[{k}];")
         else:
             lines.append(f"  for (i = 0; i < {f.size}; ++i) {member}[i] = {src}[{k} + i];")
-        k += f.size
     return "\n".join(lines)
 
 
@@ -52,14 +59,9 @@ def _glue() -> str:
     unpack = c_unpack
 
     def pack(fields, var, dst):
-        lines, k = [], 0
-        for f in fields:
-            if f.size == 1:
-                lines.append(f"  {dst}[{k}] = (double){var}->{f.name};")
-            else:
-                lines.append(f"  for (i = 0; i < {f.size}; ++i) {dst}[{k} + i] = {var}->{f.name}[i];")
-            k += f.size
-        return "\n".join(lines)
+        return "\n".join(f"  {dst}[{k}] = (double){var}->{f.name};" if f.size == 1
+                         else f"  for (i = 0; i < {f.size}; ++i) {dst}[{k} + i] = {var}->{f.name}[i];"
+                         for f, k in _flat(fields))
 
     nm, no, ns = layout.flat_size(MEASUREMENTS), layout.flat_size(OUTPUTS), layout.flat_size(layout.STATE)
     return f"""/* symslide ctypes glue (symslide.codegen.bindings): flat double arrays <-> the structs. */
@@ -218,28 +220,19 @@ class ControllerLibrary:
         """Return the C message of an error code."""
         return self.lib.symslide_bind_error_string(code).decode()
 
-    def init(self, state: np.ndarray, params: dict) -> None:
+    def init(self, state: np.ndarray, params: dict, *, keep_state: bool = False) -> None:
         """Initialize the controller memory ``state`` with ``params`` (field name -> array).
 
-        Raises
-        ------
-        ValueError
-            When the C shell rejects the parameters (its message).
-        """
-        self._with_params(self.lib.symslide_bind_init, state, params)
-
-    def set_params(self, state: np.ndarray, params: dict) -> None:
-        """Change the parameters of an initialized controller, keeping its state.
+        With ``keep_state``, change the parameters of an initialized controller and keep its
+        state (integrals, contact flags, mode).
 
         Raises
         ------
         ValueError
             When the C shell rejects the parameters (its message).
         """
-        self._with_params(self.lib.symslide_bind_set_params, state, params)
-
-    def _with_params(self, c_function, state: np.ndarray, params: dict) -> None:
         flat = np.ascontiguousarray(layout.pack_params(params))
+        c_function = self.lib.symslide_bind_set_params if keep_state else self.lib.symslide_bind_init
         rc = c_function(state.ctypes.data, flat.ctypes.data)
         if rc:
             raise ValueError(f"generated controller: {self.error(rc)}")
@@ -338,7 +331,7 @@ class GeneratedController(Controller):
             if key not in params:
                 raise ValueError(f"params.{key}: unknown field; known: {sorted(params)}")
             params[key] = np.broadcast_to(np.asarray(value, dtype=float), params[key].shape).copy()
-        self.library.set_params(self._state, params)
+        self.library.init(self._state, params, keep_state=True)
         self.params = params
 
     def __call__(self, meas: Measurements) -> ControlOutput:
