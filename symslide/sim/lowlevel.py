@@ -42,6 +42,19 @@ class Port:
     description: str = ""
 
 
+def _ports(*declared: tuple[str, int | str, str]) -> property:
+    """Return a block's ``input_ports`` or ``output_ports`` property: one (name, size, description) per port.
+
+    A size that is a string names the block's attribute holding it (``"n_axes"``).
+    """
+    def ports(self) -> tuple[Port, ...]:
+        return tuple(Port(name, size if isinstance(size, int) else getattr(self, size), description)
+                     for name, size, description in declared)
+
+    ports.__doc__ = "The block's ports: " + ", ".join(f"``{name}``" for name, _, _ in declared) + "."
+    return property(ports)
+
+
 # ---------------------------------------------------------------------------------------------
 # Validation and randomness shared by the blocks (and by ``sensors``).
 
@@ -73,9 +86,11 @@ def _positive(name: str, value) -> float:
     return value
 
 
-def _count(name: str, value) -> int:
+def _count(name: str, value, minimum: int = 0) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
         raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name}: must be >= {minimum}, got {value}")
     return int(value)
 
 
@@ -352,24 +367,28 @@ class WrenchUncertainty:
 # Elementary blocks.
 
 
-class _SignalPorts:
-    """The ports of a signal block: one input ``u`` and one output ``y`` of ``size`` entries."""
+@dataclass(eq=False)
+class _SignalBlock:
+    """A signal block: one input ``u`` and one output ``y`` of ``size`` entries, starting at ``initial``.
+
+    ``initial`` is keyword-only and broadcast to ``size``; a subclass checks its own fields after
+    ``super().__post_init__()``.
+    """
 
     size: int
+    initial: float | tuple | np.ndarray = field(default=0.0, kw_only=True)
 
-    @property
-    def input_ports(self):
-        """The block's input: ``u`` (size)."""
-        return (Port("u", self.size),)
+    input_ports = _ports(("u", "size", ""))
+    output_ports = _ports(("y", "size", ""))
 
-    @property
-    def output_ports(self):
-        """The block's output: ``y`` (size)."""
-        return (Port("y", self.size),)
+    def __post_init__(self):
+        block = type(self).__name__
+        self.size = _count(f"{block}.size", self.size)
+        self.initial = _per_axis(f"{block}.initial", self.initial, self.size)
 
 
 @dataclass(eq=False)
-class FirstOrderLag(_SignalPorts):
+class FirstOrderLag(_SignalBlock):
     """y' = (u - y) / T per axis, discretized exactly for an input held over each step.
 
     ``step(u)`` advances one ``dt`` and returns y at the end of the step:
@@ -380,24 +399,21 @@ class FirstOrderLag(_SignalPorts):
     Inputs: ``u`` (size). Outputs: ``y`` (size). State: y.
     """
 
-    size: int
     dt: float = 1e-3
     time_constant: float | tuple | np.ndarray = 0.0
     lower: float | tuple | np.ndarray = -np.inf
     upper: float | tuple | np.ndarray = np.inf
-    initial: float | tuple | np.ndarray = 0.0
     _a: np.ndarray = field(init=False, repr=False)
     state: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
-        self.size = _count("FirstOrderLag.size", self.size)
+        super().__post_init__()
         self.dt = _positive("FirstOrderLag.dt", self.dt)
         self.time_constant = _per_axis("FirstOrderLag.time_constant", self.time_constant, self.size, minimum=0.0)
         self.lower = _per_axis("FirstOrderLag.lower", self.lower, self.size, allow_inf=True)
         self.upper = _per_axis("FirstOrderLag.upper", self.upper, self.size, allow_inf=True)
         if np.any(self.lower > self.upper):
             raise ValueError(f"FirstOrderLag.lower: must be <= upper on every axis, got {self.lower} > {self.upper}")
-        self.initial = _per_axis("FirstOrderLag.initial", self.initial, self.size)
         with np.errstate(divide="ignore"):
             self._a = np.where(self.time_constant > 0, np.exp(-self.dt / self.time_constant), 0.0)
         self.reset()
@@ -420,7 +436,7 @@ class FirstOrderLag(_SignalPorts):
 
 
 @dataclass(eq=False)
-class DelayLine(_SignalPorts):
+class DelayLine(_SignalBlock):
     """Pure delay of ``steps`` samples.
 
     The output at call k is the input of call k - steps (``initial`` before that). ``steps = 0``
@@ -429,16 +445,13 @@ class DelayLine(_SignalPorts):
     Inputs: ``u`` (size). Outputs: ``y`` (size). State: the last ``steps`` inputs.
     """
 
-    size: int
     steps: int = 0
-    initial: float | tuple | np.ndarray = 0.0
     _buffer: np.ndarray = field(init=False, repr=False)
     _head: int = field(init=False, repr=False)
 
     def __post_init__(self):
-        self.size = _count("DelayLine.size", self.size)
+        super().__post_init__()
         self.steps = _count("DelayLine.steps", self.steps)
-        self.initial = _per_axis("DelayLine.initial", self.initial, self.size)
         self.reset()
 
     def reset(self) -> None:
@@ -458,7 +471,7 @@ class DelayLine(_SignalPorts):
 
 
 @dataclass(eq=False)
-class ZeroOrderHold(_SignalPorts):
+class ZeroOrderHold(_SignalBlock):
     """Holds a slower block's output for ``period_steps`` plant steps.
 
     A controller at 100 Hz on a 1 kHz plant is held for 10. ``due`` says whether the next
@@ -467,18 +480,13 @@ class ZeroOrderHold(_SignalPorts):
     Inputs: ``u`` (size, read only when due). Outputs: ``y`` (size). State: held value, counter.
     """
 
-    size: int
     period_steps: int = 10
-    initial: float | tuple | np.ndarray = 0.0
     held: np.ndarray = field(init=False, repr=False)
     _k: int = field(init=False, repr=False)
 
     def __post_init__(self):
-        self.size = _count("ZeroOrderHold.size", self.size)
-        self.period_steps = _count("ZeroOrderHold.period_steps", self.period_steps)
-        if self.period_steps < 1:
-            raise ValueError(f"ZeroOrderHold.period_steps: must be >= 1, got {self.period_steps}")
-        self.initial = _per_axis("ZeroOrderHold.initial", self.initial, self.size)
+        super().__post_init__()
+        self.period_steps = _count("ZeroOrderHold.period_steps", self.period_steps, minimum=1)
         self.reset()
 
     @classmethod
@@ -571,15 +579,8 @@ class ActuatorModel:
         limit[slice(3, 6) if n_axes == 6 else slice(2, 3)] = tau_max
         return cls(n_axes=n_axes, lower=-limit, upper=limit, **kw)
 
-    @property
-    def input_ports(self):
-        """The block's input: the commanded wrench."""
-        return (Port("command", self.n_axes, "commanded wrench in B, gravity compensation included"),)
-
-    @property
-    def output_ports(self):
-        """The block's output: the produced wrench."""
-        return (Port("produced", self.n_axes, "wrench produced by the propulsion, in B"),)
+    input_ports = _ports(("command", "n_axes", "commanded wrench in B, gravity compensation included"))
+    output_ports = _ports(("produced", "n_axes", "wrench produced by the propulsion, in B"))
 
     @property
     def produced(self) -> np.ndarray:
@@ -665,13 +666,9 @@ class LowLevelSystem:
         """The system's input: the actuator's commanded wrench."""
         return self.actuator.input_ports
 
-    @property
-    def output_ports(self):
-        """The system's outputs: applied, produced and injected wrenches."""
-        n = self.n_axes
-        return (Port("applied", n, "wrench acting on the plant, in B"),
-                Port("produced", n, "actuator output before the uncertainty"),
-                Port("injected", n, "mask * uncertainty subtracted this step"))
+    output_ports = _ports(("applied", "n_axes", "wrench acting on the plant, in B"),
+                          ("produced", "n_axes", "actuator output before the uncertainty"),
+                          ("injected", "n_axes", "mask * uncertainty subtracted this step"))
 
     def reset(self, initial=None) -> None:
         """Restart the actuator (its lag at ``initial``, default zero) and the uncertainty."""

@@ -9,7 +9,18 @@ import numpy as np
 from .. import model
 from ..geometry import EndEffector
 from ..vocabulary import matvec
-from .lowlevel import DelayLine, FirstOrderLag, Port, _count, _n_axes, _per_axis, _positive, from_planar, to_planar
+from .lowlevel import (
+    DelayLine,
+    FirstOrderLag,
+    Port,
+    _count,
+    _n_axes,
+    _per_axis,
+    _ports,
+    _positive,
+    from_planar,
+    to_planar,
+)
 from .noise import CounterNormal
 from .plant import StepInfo, Vehicle
 
@@ -96,9 +107,7 @@ class PressureSensors(_NoiseStreamMixin):
     _rng: np.random.Generator = field(init=False, repr=False)
 
     def __post_init__(self):
-        n = self.n_wheels = _count("PressureSensors.n_wheels", self.n_wheels)
-        if n < 1:
-            raise ValueError(f"PressureSensors.n_wheels: must be >= 1, got {n}")
+        n = self.n_wheels = _count("PressureSensors.n_wheels", self.n_wheels, minimum=1)
         self.dt = _positive("PressureSensors.dt", self.dt)
         self.gain = _per_axis("PressureSensors.gain", self.gain, n)
         self.bias = _per_axis("PressureSensors.bias", self.bias, n)
@@ -115,15 +124,8 @@ class PressureSensors(_NoiseStreamMixin):
         """Build the sensors of a geometry's wheels (``kw``: the other fields)."""
         return cls(geometry.n_wheels, **kw)
 
-    @property
-    def input_ports(self):
-        """The block's input: the wheels' true normal forces."""
-        return (Port("normal_forces", self.n_wheels, "true normal force per wheel, N"),)
-
-    @property
-    def output_ports(self):
-        """The block's output: the pressure readings."""
-        return (Port("pressure", self.n_wheels, "measured normal force per wheel, N, >= 0"),)
+    input_ports = _ports(("normal_forces", "n_wheels", "true normal force per wheel, N"))
+    output_ports = _ports(("pressure", "n_wheels", "measured normal force per wheel, N, >= 0"))
 
     def reset(self) -> None:
         """Restart the noise, empty the filter and the delay line."""
@@ -193,15 +195,8 @@ class FTSensor(_NoiseStreamMixin):
         """The mounting point in B, (0, 0, -h_ft)."""
         return np.array([0.0, 0.0, self.ft_offset])
 
-    @property
-    def input_ports(self):
-        """The block's input: the plant's step info (contact forces and points)."""
-        return (Port("contact", 1, "the plant step's StepInfo"),)
-
-    @property
-    def output_ports(self):
-        """The block's output: the measured wrench at the CoM."""
-        return (Port("wrench", self.n_axes, "contact wrench about the mounting point, B axes"),)
+    input_ports = _ports(("contact", 1, "the plant step's StepInfo"))
+    output_ports = _ports(("wrench", "n_axes", "contact wrench about the mounting point, B axes"))
 
     def reset(self) -> None:
         """Restart the noise."""
