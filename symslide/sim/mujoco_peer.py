@@ -215,6 +215,7 @@ class _MujocoPeer:
     (MuJoCo's state and applied forces for a symslide state and wrench, returning R B -> W).
     """
 
+    n_dof: int  # 6 spatial, 3 planar
     geometry: EndEffector
     contact: ContactParams
     dt: float
@@ -299,6 +300,24 @@ class _MujocoPeer:
             out["damping_start"] = (-solref[:, 1] - imp / h) / ((1 - imp) * A)
             out["implicitness"] = out["damping_end"] / (out["damping_end"] + out["damping_start"])
         return out
+
+    def _checked(self, x, wrench, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Return the state ``x`` and the ``wrench`` of step ``k`` as float arrays, checked.
+
+        Raises
+        ------
+        SimulationError
+            When the state is not finite or not of the peer's shape (13 spatial, 6 planar), or
+            the wrench is not finite (planar: not three entries).
+        """
+        x, wrench = np.asarray(x, dtype=float), np.asarray(wrench, dtype=float)
+        planar = self.n_dof == 3
+        shape = (6,) if planar else (13,)
+        if x.shape != shape or not np.all(np.isfinite(x)):
+            raise SimulationError(f"step {k}: expected a finite {'planar ' * planar}state of shape {shape}, got {x!r}")
+        if (planar and wrench.shape != (3,)) or not np.all(np.isfinite(wrench)):
+            raise SimulationError(f"step {k}: non-finite {'or non-planar ' * planar}actuation wrench {wrench!r}")
+        return x, wrench
 
     def _advance(self, x: np.ndarray, wrench: np.ndarray, k: int) -> np.ndarray:
         """Take one MuJoCo step from ``x`` under ``wrench``; return R B -> W at the start state.
@@ -481,12 +500,7 @@ class MujocoPlant(_MujocoPeer):
         ``k`` is the step index, quoted in error messages. The contact forces reported are those
         MuJoCo applied during the step (computed at the start state, as SpatialPlant's).
         """
-        x = np.asarray(x, dtype=float)
-        wrench = np.asarray(wrench, dtype=float)
-        if x.shape != (13,) or not np.all(np.isfinite(x)):
-            raise SimulationError(f"step {k}: expected a finite state of shape (13,), got {x!r}")
-        if not np.all(np.isfinite(wrench)):
-            raise SimulationError(f"step {k}: non-finite actuation wrench {wrench!r}")
+        x, wrench = self._checked(x, wrench, k)
         R = self._advance(x, wrench, k)
         d = self.data
         x_next = np.concatenate([d.qpos, self._rot(d.qpos[3:7]).T @ d.qvel[:3], d.qvel[3:6]])

@@ -63,7 +63,7 @@ from ..geometry import EndEffector
 from . import mujoco_peer as _peer  # raises ImportError with the install hint without MuJoCo
 from .contact import ContactParams, Surface
 from .mujoco_peer import DEFAULT_IMPLICITNESS, MujocoStepInfo
-from .plant import PlanarPlant, SimulationError, Vehicle
+from .plant import PlanarPlant, Vehicle
 
 mujoco = _peer.mujoco
 
@@ -210,12 +210,7 @@ class MujocoPlanarPlant(_peer._MujocoPeer):
         ``k`` is the step index, quoted in error messages. The contact forces reported are those
         MuJoCo applied during the step (computed at the start state, as PlanarPlant's).
         """
-        x = np.asarray(x, dtype=float)
-        wrench = np.asarray(wrench, dtype=float)
-        if x.shape != (6,) or not np.all(np.isfinite(x)):
-            raise SimulationError(f"step {k}: expected a finite planar state of shape (6,), got {x!r}")
-        if wrench.shape != (3,) or not np.all(np.isfinite(wrench)):
-            raise SimulationError(f"step {k}: non-finite or non-planar actuation wrench {wrench!r}")
+        x, wrench = self._checked(x, wrench, k)
         R = self._advance(x, wrench, k)
         return self.from_mujoco(self.data.qpos, self.data.qvel), self._info(x, R)
 
