@@ -114,24 +114,20 @@ __all__ = [
     "code_fingerprint",
 ]
 
+# The parameter shortcuts by scenario section: shortcut -> the key or keys of the section it sets.
+_SHORTCUTS: dict[str, dict[str, tuple[str, ...]]] = {
+    "geometry": {"r_d": ("wheel_distance",), "h": ("tip_height",)},
+    "controller": {"k_n": ("k_n",), "tau_max": ("tau_max",), "delta_F": ("delta_F",)},
+    "contact": {"stiffness": ("stiffness",), "contact_stiffness": ("stiffness",), "damping": ("damping",),
+                "mu": ("mu_roll", "mu_lateral")},
+    "reference": {"push_force": ("push_force",), "a_max": ("a_max",)},
+    "actuator": {"delay_steps": ("delay_steps",), "time_constant": ("time_constant",)},
+    "uncertainty": {"uncertainty_scale": ("scale",)},
+    "sensors": {"pressure_noise": ("pressure_noise",)},
+}
 #: Shortcut -> (section, key or keys) of the scenario it sets.
 PARAMETERS: dict[str, tuple[str, tuple[str, ...]]] = {
-    "r_d": ("geometry", ("wheel_distance",)),
-    "h": ("geometry", ("tip_height",)),
-    "k_n": ("controller", ("k_n",)),
-    "tau_max": ("controller", ("tau_max",)),
-    "delta_F": ("controller", ("delta_F",)),
-    "stiffness": ("contact", ("stiffness",)),
-    "contact_stiffness": ("contact", ("stiffness",)),
-    "damping": ("contact", ("damping",)),
-    "mu": ("contact", ("mu_roll", "mu_lateral")),
-    "push_force": ("reference", ("push_force",)),
-    "a_max": ("reference", ("a_max",)),
-    "delay_steps": ("actuator", ("delay_steps",)),
-    "time_constant": ("actuator", ("time_constant",)),
-    "uncertainty_scale": ("uncertainty", ("scale",)),
-    "pressure_noise": ("sensors", ("pressure_noise",)),
-}
+    shortcut: (section, keys) for section, shortcuts in _SHORTCUTS.items() for shortcut, keys in shortcuts.items()}
 
 #: Per-run outcome columns (besides the identification and the parameters).
 METRICS = ("status", "tipover", "detached", "unstable", "full_contact_reached", "first_full_contact_t",
