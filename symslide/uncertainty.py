@@ -28,6 +28,7 @@ __all__ = [
     "autocorrelation",
     "Ellipsoid",
     "AR1NoiseModel",
+    "wrench_axes",
     "IdentifiedUncertainty",
     "identify",
 ]
@@ -416,12 +417,35 @@ class AR1NoiseModel:
         noise = np.column_stack([signal.lfilter([1.0], [1.0, -model.phi[j]], e[:, j]) for j in range(6)])
         return model.bias + noise
 
+    def wrench_part(self) -> "AR1NoiseModel":
+        """Return the part a low level can produce as a wrench: the bias, and the noise of axes with phi > 0.
+
+        A wrench the rotors make passes through their lag, so it is correlated from one sample
+        to the next; an axis whose identified error is not (phi <= 0) is the FT sensor's noise
+        in F_meas - F_est, not a wrench: its noise is dropped (phi, innovation std 0), its bias
+        kept. The synthesis's disturbance model uses the same rule (:func:`wrench_axes`).
+        """
+        keep = wrench_axes(self.phi)
+        return AR1NoiseModel(self.bias, np.where(keep, self.phi, 0.0), np.where(keep, self.innovation_std, 0.0),
+                             self.dt, self.innovation_corr, self.phi_stderr, self.n_pairs)
+
     def to_dict(self) -> dict:
         """JSON-able parameters."""
         return {"dt": self.dt, "bias": self.bias.tolist(), "phi": self.phi.tolist(),
                 "phi_stderr": self.phi_stderr.tolist(), "innovation_std": self.innovation_std.tolist(),
                 "std": self.std.tolist(), "correlation_time_s": self.correlation_time.tolist(),
                 "innovation_corr": self.innovation_corr.tolist(), "n_pairs": self.n_pairs}
+
+
+def wrench_axes(phi) -> np.ndarray:
+    """Return which axes of an identified AR(1) error are a wrench on the vehicle: those with phi > 0.
+
+    Examples
+    --------
+    >>> wrench_axes([0.9, 0.88, 0.53, -0.15, -0.2, 0.85]).tolist()
+    [True, True, True, False, False, True]
+    """
+    return np.asarray(phi, dtype=float) > 0
 
 
 # --- the estimator -------------------------------------------------------------------------
@@ -690,12 +714,14 @@ class IdentifiedUncertainty:
 
         Parameters
         ----------
-        kind : {"series", "constant", "bounded", "ar1"}
+        kind : {"series", "constant", "bounded", "ar1", "ar1-wrench"}
             ``series``: the identified samples, interpolated in time (the paper's resampling).
             ``constant``: the bias. ``bounded``: a member of ``bounds(quantile)`` drawn from
             ``seed`` (``bounded_kind`` as in ``WrenchUncertainty.bounded``). ``ar1``: a fresh
             realization of ``noise_model()`` drawn from ``seed``, lasting ``duration``
             (default: the span of the samples used) at period ``dt`` (default: the fitted one).
+            ``ar1-wrench``: the same of ``noise_model().wrench_part()`` (bias on every axis, noise
+            only where it is correlated one sample apart).
         mask : array_like of 6 bool, "all", "planar", or None
             Axes injected (None: all six).
         seed : int
@@ -716,8 +742,8 @@ class IdentifiedUncertainty:
         if kind == "bounded":
             lower, upper = self.bounds(quantile)
             return WrenchUncertainty.bounded(lower, upper, seed=seed, kind=bounded_kind, mask=mask)
-        if kind == "ar1":
-            model = self.noise_model()
+        if kind in ("ar1", "ar1-wrench"):
+            model = self.noise_model() if kind == "ar1" else self.noise_model().wrench_part()
             period = model.dt if dt is None else float(dt)
             span = float(self.t[-1] - self.t[0]) if duration is None else float(duration)
             if not (np.isfinite(span) and span >= 0 and np.isfinite(period) and period > 0):
@@ -726,7 +752,8 @@ class IdentifiedUncertainty:
             rng = np.random.default_rng([int(seed), zlib.crc32(b"AR1NoiseModel")])
             times = (0.0 if t0 is None else float(t0)) + period * np.arange(n)
             return WrenchUncertainty.series(times, model.sample(n, period, rng), interpolation, outside, mask=mask)
-        raise ValueError(f"to_wrench_uncertainty: kind must be 'series', 'constant', 'bounded' or 'ar1', got {kind!r}")
+        raise ValueError("to_wrench_uncertainty: kind must be 'series', 'constant', 'bounded', 'ar1' or 'ar1-wrench', "
+                         f"got {kind!r}")
 
     def save_csv(self, path: str | os.PathLike) -> Path:
         """Write ``t`` and the six columns (header ``t,f_x,f_y,f_z,tau_x,tau_y,tau_z``) as CSV.

@@ -25,6 +25,7 @@ from symslide.uncertainty import (
     contact_samples,
     ft_wrench_at_com,
     identify,
+    wrench_axes,
 )
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -322,6 +323,27 @@ def test_wrench_uncertainty_conversions(meta):
     assert not np.array_equal(draw, u.to_wrench_uncertainty("ar1", seed=2, duration=200.0).value(times))
     with pytest.raises(ValueError, match="kind"):
         u.to_wrench_uncertainty("gaussian")
+
+
+def test_wrench_part_keeps_every_bias_and_only_the_correlated_noise(meta):
+    """kind "ar1-wrench": axes with phi <= 0 (sensor noise) keep their bias and lose their noise."""
+    model = AR1NoiseModel(bias=np.arange(6.0), phi=np.array([0.9, 0.8, 0.5, -0.2, 0.0, 0.7]),
+                          innovation_std=np.full(6, 0.1), dt=DT)
+    part = model.wrench_part()
+    keep = np.array([True, True, True, False, False, True])
+    np.testing.assert_array_equal(part.bias, model.bias)
+    np.testing.assert_array_equal(part.innovation_std > 0, keep)
+    np.testing.assert_allclose(part.std[keep], model.std[keep])
+    draw = part.sample(20000, rng=3)
+    np.testing.assert_array_equal(draw[:, ~keep], np.tile(model.bias[~keep], (20000, 1)))
+    np.testing.assert_allclose(draw[:, keep].std(axis=0), model.std[keep], rtol=0.1)
+    log, _ = make_log(meta, n=3000, n_free=100, phi=[0.9, 0.9, 0.5, -0.3, -0.3, 0.8])
+    u = identify(log)
+    times = np.arange(0, 50.0, DT)
+    wrench = u.to_wrench_uncertainty("ar1-wrench", seed=1, duration=50.0).value(times)
+    white = ~wrench_axes(u.noise_model().phi)
+    assert white.any()  # the fixture's white axes (the FT sensor's noise)
+    np.testing.assert_allclose(wrench[:, white], np.tile(u.bias[white], (len(times), 1)))
 
 
 def test_to_dict_is_strict_json(meta):

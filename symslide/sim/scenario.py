@@ -13,8 +13,8 @@ are errors that name the key, and the paper's scenarios ship as presets
 [uncertainty] source ("none" | "constant" | "series" | "bounded" | "identified"), axes
              ("planar" | "all"), scale (multiplies the uncertainty: one factor or six), bias, file (CSV with t and
              six wrench columns), lower, upper, kind; identified: log ("embedded" or a path; FT
-             and estimator channels), kind ("series" | "constant" | "bounded" | "ar1"), quantile, settle (s
-             dropped after each touchdown, default 0.1: the impact is the estimator's lag)
+             and estimator channels), kind ("series" | "constant" | "bounded" | "ar1" | "ar1-wrench"), quantile,
+             settle (s dropped after each touchdown, default 0.1: the impact is the estimator's lag)
 [sensors]    pressure_noise, pressure_gain, pressure_bias, pressure_time_constant,
              pressure_delay_steps, observer_gain, ft_noise
 [reference]  PushSlideReference fields
@@ -40,7 +40,7 @@ from .contact import ContactParams, Surface
 from .plant import Vehicle
 from .reference import PushSlideReference
 
-__all__ = ["ScenarioError", "Scenario", "load_scenario", "scenario_from_dict", "PRESET_NAMES"]
+__all__ = ["ScenarioError", "Scenario", "load_scenario", "scenario_from_dict", "PRESET_NAMES", "IDENTIFIED_KINDS"]
 
 SECTIONS = {
     "scenario": {"name", "model", "duration", "dt", "seed", "description"},
@@ -57,6 +57,11 @@ SECTIONS = {
                   - {"tip_height", "surface_point", "surface_normal", "wheel_radius"}),
     "controller": {"name", "rate_hz"} | {f.name for f in fields(Gains)},
 }
+
+#: ``uncertainty.kind`` of source ``"identified"``: the samples replayed, their mean, a member of
+#: their box, a fresh AR(1) realization, or one of only its wrench part (noise on the axes correlated
+#: one period apart; see :meth:`symslide.uncertainty.AR1NoiseModel.wrench_part`).
+IDENTIFIED_KINDS: tuple[str, ...] = ("series", "constant", "bounded", "ar1", "ar1-wrench")
 
 _PRESET_DIR = "scenarios"
 
@@ -303,8 +308,8 @@ def scenario_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Scenar
     if unc.get("source", "none") not in ("none", "constant", "series", "bounded", "identified"):
         raise ScenarioError(f"{source}: uncertainty.source: expected none, constant, series, bounded or identified, "
                             f"got {unc['source']!r}")
-    if unc.get("source") == "identified" and unc.get("kind", "series") not in ("series", "constant", "bounded", "ar1"):
-        raise ScenarioError(f"{source}: uncertainty.kind: expected series, constant, bounded or ar1, "
+    if unc.get("source") == "identified" and unc.get("kind", "series") not in IDENTIFIED_KINDS:
+        raise ScenarioError(f"{source}: uncertainty.kind: expected one of {list(IDENTIFIED_KINDS)}, "
                             f"got {unc['kind']!r}")
     scale = unc.get("scale", 1.0)
     values = scale if isinstance(scale, (list, tuple)) else [scale]
