@@ -5,10 +5,10 @@ equation; the planar angle theta and torque are positive about -y_B (see
 ``symslide.symbolic.rigid_body.PLANAR_SELECTION``), which makes tau_1 = k_n e_n restoring.
 """
 
-import casadi as ca
 import sympy as sp
 
 from symslide.symbolic.contact import unit_wrench, wheel_contact
+from symslide.symbolic.dynamics import forward_dynamics
 from symslide.symbolic.export import Derivation
 from symslide.symbolic.frames import norm, rot_y
 from symslide.symbolic.program import Program
@@ -111,12 +111,8 @@ def derivation() -> Derivation:
     d.add(kinematics_program())
     d.add(wheel_contact_program())
     d.add(normal_force_program())
-    nu, th, m, J, r_c, g, w = (ca.SX.sym(k, s) for k, s in
-                               [("nu", 3), ("theta", 1), ("m", 1), ("J", 1), ("r_c", 2), ("g", 1), ("w", 3)])
-    M, Cv, G = rb(nu, th, m, J, r_c, g)
-    fd = ca.Function("forward_dynamics_planar", [nu, th, m, J, r_c, g, w],
-                     [ca.solve(M, w - Cv - G)], ["nu", "theta", "m", "J", "r_c", "g", "w"], ["nu_dot"])
-    d.add_function(fd, "Planar forward dynamics $\\dot\\nu_S = M_S^{-1}(w - C_S\\nu_S - g_S)$.")
+    d.add_function(forward_dynamics(rb, "forward_dynamics_planar"),
+                   "Planar forward dynamics $\\dot\\nu_S = M_S^{-1}(w - C_S\\nu_S - g_S)$.")
     return d
 
 

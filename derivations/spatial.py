@@ -5,10 +5,10 @@ per-wheel contact terms (gap, normal, rolling tangents, contact Jacobians) and t
 normal-force distribution in full contact for layouts of 2 to 6 wheels.
 """
 
-import casadi as ca
 import sympy as sp
 
 from symslide.symbolic.contact import unit_wrench, wheel_contact
+from symslide.symbolic.dynamics import forward_dynamics
 from symslide.symbolic.export import Derivation
 from symslide.symbolic.frames import norm, quat_to_rot, vec
 from symslide.symbolic.program import Program
@@ -139,13 +139,9 @@ def derivation() -> Derivation:
     for n in range(2, 7):
         d.add(normal_force_program(n))
     # Forward dynamics nu' = M^-1 (w - C nu - g), composed in casadi from the derived terms.
-    nu, quat, m, J, r_c, g, w = (ca.SX.sym(k, s) for k, s in
-                                 [("nu", 6), ("quat", 4), ("m", 1), ("J", 6), ("r_c", 3), ("g", 1), ("w", 6)])
-    M, Cv, G = rb(nu, quat, m, J, r_c, g)
-    fd = ca.Function("forward_dynamics_spatial", [nu, quat, m, J, r_c, g, w],
-                     [ca.solve(M, w - Cv - G)], ["nu", "quat", "m", "J", "r_c", "g", "w"], ["nu_dot"])
-    d.add_function(fd, "Forward dynamics $\\dot\\nu = M^{-1}(w - C\\nu - g)$ for the total applied "
-                       "wrench w (actuation + contact) at O_B, in B.")
+    d.add_function(forward_dynamics(rb, "forward_dynamics_spatial"),
+                   "Forward dynamics $\\dot\\nu = M^{-1}(w - C\\nu - g)$ for the total applied "
+                   "wrench w (actuation + contact) at O_B, in B.")
     return d
 
 
