@@ -211,6 +211,38 @@ def test_pressure_gain_is_named_fast(pgain_fit, tmp_path):
     assert sc.sensors["pressure_gain"][0] == pytest.approx(e.parameters["wheel_1"])
 
 
+def test_dynamics_candidates_not_named_say_why(logs, tmp_path):
+    """A log without actuator dynamics (hidden: a pressure gain): ``actuator_lag`` and
+    ``pressure_delay`` are searched, not named, and each gets its identifiability record (value,
+    CI, held-out change against the selected model, verdict) in the summary, the JSON and the
+    report; the truth (no lag, no delay) is inside both intervals."""
+    from symslide.discrepancy.identifiability import VERDICTS
+    from symslide.discrepancy.report import write_report
+
+    d = Discrepancy(candidates=["pressure_gain", "actuator_lag", "pressure_delay"], max_effects=1, n_full=1,
+                    max_windows=20).fit(logs("pgain", **PGAIN))
+    assert _names(d) == ["pressure_gain"]
+    records = {r.name: r for r in d.identifiability_}
+    assert set(records) == {"actuator_lag", "pressure_delay"}  # actuator_delay was not searched
+    for name, param in (("actuator_lag", "tau"), ("pressure_delay", "delay")):
+        r = records[name]
+        assert r.verdict in VERDICTS and r.verdict != "named"
+        assert r.ci[param][0] <= 0.0 <= r.ci[param][1], r.to_dict()
+        assert r.held_out_change is not None and r.delta_bic is not None
+        assert len(r.profile["values"]) == len(r.profile["training_change"]) >= 5
+        assert r.rounds and r.rounds[0]["round"] == 1
+    result = json.loads(json.dumps(d.to_dict()))
+    assert result["identifiability"] == json.loads(json.dumps([r.to_dict() for r in d.identifiability_]))
+    assert {"effects", "gap_before", "gap_after", "unexplained", "nuisance", "nuisance_checks", "candidates",
+            "unconfirmed", "held_out_cost"} <= set(result)
+    text = d.summary()
+    assert "Identifiability of the dynamics candidates" in text
+    assert all(f"{name}: " in text and records[name].verdict in text for name in records)
+    write_report(d, tmp_path, quick=True)
+    page = (tmp_path / "index.html").read_text()
+    assert "Identifiability of the dynamics effects" in page and records["actuator_lag"].verdict in page
+
+
 def test_cli_rejects_bad_input(logs, tmp_path):
     from symslide.cli import main
 
@@ -541,6 +573,18 @@ def test_virtual_experiment_runs_and_reports_honestly(tmp_path):
                 assert value == e.nominal[p.name] and e.ci[p.name] == [None, None]
             else:
                 assert p.lower < value < p.upper, (e.name, p.name, value)
+    # Every dynamics candidate is named or says why not, with its numbers (issue 20: "names an
+    # actuator effect, or the report says why the data cannot tell it apart").
+    from symslide.discrepancy.identifiability import VERDICTS
+
+    ident = {r.name: r for r in d.identifiability_}
+    assert set(ident) == {"actuator_lag", "actuator_delay", "pressure_delay"}
+    for r in ident.values():
+        assert r.verdict in VERDICTS and r.name in d.summary() and r.why
+        if r.verdict != "named":
+            assert r.held_out_change is not None and r.delta_bic is not None
+            assert all(x is not None for ci in r.ci.values() for x in ci), r.to_dict()
+    assert [r["name"] for r in d.to_dict()["identifiability"]] == list(ident)
     # Nuisance parameters on a bound are reported (not pinned: the model needs a value).
     for e in d.nuisance_:
         if e.name in ("contact_stiffness", "contact_damping", "friction"):  # not baked: knob = value

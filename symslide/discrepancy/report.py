@@ -160,6 +160,12 @@ def write_report(d, out_dir: Path, quick: bool = False, extra_note: str = "") ->
                  f"{100 * (1 - res['gap_after'][c] / max(res['gap_before'][c], 1e-300)):.0f} %"]
                 for c in res["gap_before"]]
     un = res["unexplained"]
+    ident = res.get("identifiability", [])
+    ident_html = (_table([[r["name"], p, _fmt(v), r["units"][p], f"[{_fmt(r['ci'][p][0])}, {_fmt(r['ci'][p][1])}]",
+                           "-" if r["held_out_change"] is None else f"{100 * r['held_out_change']:+.1f} %",
+                           r["verdict"], r["why"]] for r in ident for p, v in r["parameters"].items()],
+                         ["effect", "parameter", "value", "unit", "95 % CI", "held-out change", "verdict", "why"])
+                  if ident else "<p>No dynamics effect (actuator lag, delay, pressure delay) was in the search.</p>")
     parts = [
         "<!doctype html><meta charset='utf-8'><title>symslide discrepancy</title>",
         "<style>body{font-family:serif;max-width:60em;margin:auto}table{border-collapse:collapse}"
@@ -170,13 +176,17 @@ def write_report(d, out_dir: Path, quick: bool = False, extra_note: str = "") ->
         _table(eff_rows, ["effect", "parameter", "value", "unit", "95 % CI", "nominal", "note"]) if eff_rows else
         "<p>No effect: nothing in the library lowers the held-out gap significantly.</p>",
         "<h2>Confounded (what the data cannot tell apart)</h2>", conf_html, drop_html,
+        "<h2>Identifiability of the dynamics effects</h2>",
+        "<p>Each dynamics candidate not named, refitted on the selected model (its parameter alone): its value, "
+        "the held-out cost change against the selected model (+ is worse) and why it is not named.</p>"
+        + ident_html,
         "<h2>Unexplained</h2>",
         _table([[u["channel"], _fmt(u["ratio"]), _fmt(u["gap"]), u["unit"], "; ".join(u["regions"])] for u in un],
                ["channel", "gap / floor", "gap", "unit", "where"]) if un else "<p>Nothing: every channel's held-out "
         f"gap is below {d.z_unexplained:g} x its noise floor.</p>",
         "<h2>Nuisance parameters</h2>",
-        f"<p>{html.escape(res['nuisance_note'])}</p>" + (_table(nuis_rows, ["effect", "parameter", "value", "unit",
-                                                                            "95 % CI", "note"]) if nuis_rows else "")
+        f"<p>{html.escape(res['nuisance_note'])}</p>"
+        + (_table(nuis_rows, ["effect", "parameter", "value", "unit", "95 % CI", "note"]) if nuis_rows else "")
         + (_table(check_rows, ["effect", "parameter", "check", "fitted", "direct", "direct 95 % CI", "why"])
            if check_rows else ""),
         "<h2>Held-out gap per channel</h2>",

@@ -165,6 +165,8 @@ def _gap_rows(d: Discrepancy) -> list[list[str]]:
 
 def summary_text(d: Discrepancy) -> str:
     """Return the readable summary of a fitted estimator (named effects, gaps, what is left)."""
+    from .identifiability import identifiability_lines  # it builds on this module's records
+
     w = d.windows_
     cost = d.held_out_cost_
     lines = [f"Discrepancy of {d.log_.path or 'a log'}: {len(w['fit'])} fit and {len(w['held_out'])} held-out "
@@ -193,5 +195,6 @@ def summary_text(d: Discrepancy) -> str:
                          ("Dropped", d.dropped_)):
         if items:
             lines.append(f"{label}: " + ", ".join(x["name"] for x in items))
+    lines += identifiability_lines(getattr(d, "identifiability_", []))
     lines.append(f"Final fit: {d.final_fit_}")
     return "\n".join(lines)

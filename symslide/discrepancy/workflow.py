@@ -72,6 +72,12 @@ model; ``FinalModel``) and :meth:`Discrepancy.confirm` (gaps before / after, loc
    the final model's (the configuration written), and "unexplained" lists channels whose held-out
    gap is still above ``z_unexplained`` times their noise floor (with the regions where it
    lives), instead of forcing a fit.
+6. Identifiability of the dynamics effects (``identifiability_``,
+   :mod:`~symslide.discrepancy.identifiability`): each of ``actuator_lag``, ``actuator_delay`` and
+   ``pressure_delay`` in the search that is not named is refitted on the final model (its
+   parameter alone) and profiled along its parameter, and the record says why it is not named:
+   the cost is flat within noise (the data cannot tell it), or the fit windows want it and the
+   held-out windows get worse (the data contradict it), with the numbers.
 """
 
 from __future__ import annotations
@@ -89,6 +95,7 @@ from .base import RESOLUTION, DiscrepancyError, ModelConfig, config_from_log, no
 from .checks import NuisanceWarning, check_nuisance, direct_estimates
 from .effects import CandidateEffect, apply_effects, library
 from .fit import FitResult, Objective, gauss_newton, window_weights
+from .identifiability import Thresholds, identify
 from .localize import REGIMES, gap_per_channel, localize, window_regimes
 from .replay import WindowPredictor, measured_channels
 from .results import Effect, UnexplainedChannel, effect_results, summary_text
@@ -187,6 +194,14 @@ class Discrepancy:
         {start, t, regime, cost_over_median, worst_channel}: held-out windows that the augmented
         model predicts worse than 10x its median window (their cost counts logarithmically in the
         held-out scores: windows the model cannot predict, an impact a sample early, say).
+    identifiability_ : list of Identifiability
+        Every dynamics candidate of the search (``actuator_lag``, ``actuator_delay``,
+        ``pressure_delay``; :mod:`~symslide.discrepancy.identifiability`): named, or refitted on
+        the selected model (its parameter alone) with its value, 95 % interval, the training and held-out cost change
+        against the selected model, its cost profile and a verdict (``contradicted``: the fit
+        windows want it and the held-out cost rises; ``not_identifiable``: the cost is flat within
+        noise; ...). It says why an effect is not named: the data cannot tell it, or they
+        contradict it.
     config_ : ModelConfig
         The augmented configuration.
     candidates_ : list of dict
@@ -263,6 +278,8 @@ class Discrepancy:
         final = self.augment(ws, null, selection)
         confirmation = self.confirm(ws, null, final)
         self._store(problem, null, selection, final, confirmation)
+        self.identifiability_ = identify(ws, final.knobs, null.tau, self.effects_, selection.tried, Thresholds(
+            self.min_improvement, self.min_channel_drop, self.max_iterations, self._channel_drop))
         self.seconds_ = time.perf_counter() - t0
         return self
 
@@ -710,6 +727,7 @@ class Discrepancy:
             "gap_ratio_after_unweighted": self.localization_after_["overall_unweighted"],
             "held_out_window_scale": self.held_out_tau_,
             "outlier_windows": self.outlier_windows_,
+            "identifiability": [r.to_dict() for r in self.identifiability_],
             "seconds": self.seconds_,
             "method": ("multi-step-ahead prediction over short windows from measured states with the logged "
                        "command; Gauss-Newton with central finite-difference Jacobians (the contact plant is "
