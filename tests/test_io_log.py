@@ -427,6 +427,17 @@ def test_getitem_lists_present_columns():
         log["nope"]
 
 
+def test_where_names_the_file_or_says_in_memory(tmp_path):
+    """``Log.where`` (public: the discrepancy package's messages start with it) is the table file's
+    path, or ``<in-memory log>``; a slice is in memory."""
+    write_log((make_meta(), make_data()), tmp_path / "run.csv")
+    log = read_log(tmp_path / "run.csv")
+    assert log.where == str(tmp_path / "run.csv")
+    assert Log(make_meta(), make_data()).where == "<in-memory log>" == log.slice(0.0, 1.0).where
+    with pytest.raises(KeyError, match=f"{log.where}: no column 'nope'"):
+        log["nope"]
+
+
 def test_slice_selects_a_closed_time_window():
     log = Log(make_meta(), make_data(10))
     part = log.slice(1.0, 2.5)

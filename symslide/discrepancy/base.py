@@ -196,11 +196,11 @@ def _surface_from_log(log: Log) -> tuple[list, list]:
     R = log.rotation()
     p = log.position()
     if fn is None:
-        raise DiscrepancyError(f"{log._where}: the log has no surface in its metadata and no fn_* "
+        raise DiscrepancyError(f"{log.where}: the log has no surface in its metadata and no fn_* "
                                "columns to find it from")
     contact = np.all(fn > 1.0, axis=1)
     if contact.sum() < 10:
-        raise DiscrepancyError(f"{log._where}: the log has no surface in its metadata and fewer than 10 "
+        raise DiscrepancyError(f"{log.where}: the log has no surface in its metadata and fewer than 10 "
                                "samples with every wheel loaded (fn > 1 N) to estimate it from")
     # Lowest point of each wheel along z_B (toward the surface): centre + radius z_B.
     centres = np.asarray(g.wheel_centres, dtype=float)
@@ -271,6 +271,6 @@ def config_from_log(log: Log, planar: bool | None = None) -> ModelConfig:
         raw["geometry"]["preset"] = "planar"
         for k in ("n_wheels", "rolling_angles_deg"):
             raw["geometry"].pop(k, None)
-    cfg = ModelConfig(raw, f"{log._where} (metadata)", tuple(estimated))
+    cfg = ModelConfig(raw, f"{log.where} (metadata)", tuple(estimated))
     cfg.scenario()
     return cfg

@@ -240,7 +240,7 @@ class WindowPredictor:
         self.knobs = Knobs.of(config)
         self.n = sc.geometry.n_wheels
         if log.n_wheels != self.n:
-            raise DiscrepancyError(f"{log._where}: {log.n_wheels} wheels in the log, {self.n} in the model "
+            raise DiscrepancyError(f"{log.where}: {log.n_wheels} wheels in the log, {self.n} in the model "
                                    f"configuration {config.source}")
         rate = float(log.meta["sample_rate_hz"])
         self.n_sub = int(round(1.0 / (rate * sc.dt)))
@@ -258,9 +258,9 @@ class WindowPredictor:
         self.starts = np.asarray(starts, dtype=int)
         T = log.n_samples
         if len(self.starts) == 0:
-            raise DiscrepancyError(f"{log._where}: no prediction windows (the log has {T} samples)")
+            raise DiscrepancyError(f"{log.where}: no prediction windows (the log has {T} samples)")
         if self.starts.min() < self.warm or self.starts.max() + self.horizon >= T:
-            raise DiscrepancyError(f"{log._where}: windows need samples {self.starts.min() - self.warm} .. "
+            raise DiscrepancyError(f"{log.where}: windows need samples {self.starts.min() - self.warm} .. "
                                    f"{self.starts.max() + self.horizon}; the log has {T}")
         cls = PlanarPlant if self.planar else SpatialPlant
         self.template = cls(sc.geometry, sc.vehicle, sc.surface, sc.contact, sc.dt)
@@ -676,7 +676,7 @@ def closed_loop(log: Log, config: ModelConfig, t_end: float | None = None, backe
     refs = {k: np.column_stack([log[f"ref_{a}"] for a in names]) if log.has(*[f"ref_{a}" for a in names]) else None
             for k, names in (("p", "xyz"), ("v", ("vx", "vy", "vz")), ("a", ("ax", "ay", "az")))}
     if refs["p"] is None:
-        raise DiscrepancyError(f"{log._where}: closed-loop replay needs the ref_x, ref_y, ref_z columns")
+        raise DiscrepancyError(f"{log.where}: closed-loop replay needs the ref_x, ref_y, ref_z columns")
     ref_fz = log["ref_fz"] if "ref_fz" in log else np.zeros(len(t))
     q_ref = _reference_attitude(log)
     if backend == "compiled":

@@ -320,7 +320,7 @@ class Discrepancy:
         first, last = self.warm, T - self.horizon - 1
         n_fit_min = 4
         if last - first < 2 * n_fit_min * self.horizon:
-            raise DiscrepancyError(f"{log._where}: {T} samples; the workflow needs at least "
+            raise DiscrepancyError(f"{log.where}: {T} samples; the workflow needs at least "
                                    f"{self.warm + 2 * n_fit_min * self.horizon + self.horizon + 1} "
                                    f"({self.warm} warm-up + {2 * n_fit_min} windows of {self.horizon})")
         starts = np.arange(first, last + 1, self.horizon)

@@ -461,7 +461,12 @@ class Log:
 
     # --- columns ------------------------------------------------------------------------
     @property
-    def _where(self) -> str:
+    def where(self) -> str:
+        """Where the log came from, for messages: its table file's path, or ``<in-memory log>``.
+
+        Errors about a log (a missing column, an empty slice, a log the discrepancy workflow
+        cannot use) start with it, so that a failure names the file.
+        """
         return str(self.path) if self.path is not None else _IN_MEMORY
 
     @property
@@ -486,7 +491,7 @@ class Log:
         try:
             return self.data[name]
         except KeyError:
-            raise KeyError(f"{self._where}: no column {name!r}; present: {self.columns}") from None
+            raise KeyError(f"{self.where}: no column {name!r}; present: {self.columns}") from None
 
     def __contains__(self, name: object) -> bool:
         return name in self.data
@@ -508,7 +513,7 @@ class Log:
         missing = [c for c in columns if c not in self.data]
         if missing:
             raise LogError(
-                f"{self._where}: {analysis} needs column(s) {', '.join(missing)}, "
+                f"{self.where}: {analysis} needs column(s) {', '.join(missing)}, "
                 f"which this log does not have"
             )
 
@@ -617,7 +622,7 @@ class Log:
             keep &= self.t <= t1
         if not keep.any():
             raise LogError(
-                f"{self._where}: slice({t0}, {t1}): no samples in that range; the log spans "
+                f"{self.where}: slice({t0}, {t1}): no samples in that range; the log spans "
                 f"t = {float(self.t[0])!r} .. {float(self.t[-1])!r}"
             )
         data = {name: arr[keep] for name, arr in self.data.items()}
