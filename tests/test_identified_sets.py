@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 import symslide as ss
+from symslide.discrepancy.checks import check_nuisance, direct_estimates
+from symslide.discrepancy.results import Effect
 from symslide.synthesis.identified import STRESS, IdentifiedRange, _friction, identify_sets, widen
 
 
@@ -51,12 +53,16 @@ def test_virtual_experiment_sets_without_the_contact_fit(experiment):
             assert entry["lo"] <= entry["hi"] and entry["source"]
 
 
-@pytest.mark.parametrize("fitted, word", [({"estimate": 0.041, "ci": (0.035, 0.045)}, "overlaps"),
-                                          ({"estimate": 0.019, "ci": (0.012, 0.026)}, "DISAGREES")])
-def test_friction_fit_is_checked_against_the_direct_estimate(experiment, fitted, word):
-    r = _friction(experiment, fitted, 2.0, 0.1)
+@pytest.mark.parametrize("fitted, ci, word", [(0.041, [0.035, 0.045], "agrees with the direct estimate"),
+                                              (0.019, [0.012, 0.026], "DISAGREES")])
+def test_friction_fit_is_checked_against_the_direct_estimate(experiment, fitted, ci, word):
+    # The discrepancy workflow's check of a friction fit (the nuisance checks of its JSON).
+    fit = Effect(name="friction", parameters={"mu": fitted}, units={"mu": "1"}, ci={"mu": ci}, nominal={},
+                 pinned=[], pinned_at_bound={}, at_bound={}, identifiability={}, fit={})
+    [check] = check_nuisance([fit], direct_estimates(experiment, None))
+    r = _friction(experiment, check, 2.0, 0.1)
     assert isinstance(r, IdentifiedRange)
-    assert len(r.checks) == 1 and word in r.checks[0]
+    assert len(r.checks) == 1 and word in r.checks[0] and f"fitted {fitted:.4g}" in r.checks[0]
     assert r.estimate == pytest.approx(0.04, abs=0.002)  # the direct one is used either way
 
 

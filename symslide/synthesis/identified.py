@@ -5,7 +5,8 @@ log (the embedded virtual experiment, or any log the user passes):
 
 - friction while sliding: the FT sensor's lateral over axial force (:func:`symslide.friction.
   sliding_friction`, block-bootstrap interval), cross-checked against the discrepancy workflow's
-  fitted friction (a fit outside the direct estimate's interval is reported, not used);
+  fitted friction by the workflow's own :class:`~symslide.discrepancy.checks.NuisanceCheck` (a fit
+  that disagrees is reported, not used);
 - contact stiffness and damping: the discrepancy workflow's nuisance fit (touch-down, press and
   sliding windows of the log; cluster-robust intervals), damping as a ratio of each wheel's
   normal mode, zeta = c / (2 sqrt(k m / N));
@@ -22,7 +23,7 @@ nothing was measured; the report runs both.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -31,6 +32,9 @@ from ..friction import sliding_friction
 from ..io.log import Log
 from ..sim.contact import damping_ratio
 from ..uncertainty import identify
+
+if TYPE_CHECKING:
+    from ..discrepancy.checks import NuisanceCheck
 
 __all__ = ["IdentifiedRange", "IdentifiedSets", "identify_sets", "STRESS", "STRESS_SOURCE", "widen"]
 
@@ -121,17 +125,22 @@ class IdentifiedSets:
         return {"identified": identified, "stress": stress}
 
 
-def _friction(log: Log, fitted: dict[str, Any] | None, factor: float, min_relative: float) -> IdentifiedRange:
+#: How the friction range reports the workflow's check of its fitted friction (NuisanceCheck.status).
+_FRICTION_VERDICT = {"agrees": "agrees with the direct estimate",
+                     "disagrees": "DISAGREES with the direct estimate: the direct one is used",
+                     "at_bound": "ends on a bound of its range: the direct estimate is used",
+                     "no direct estimate": "was not checked (no direct estimate)"}
+
+
+def _friction(log: Log, check: NuisanceCheck | None, factor: float, min_relative: float) -> IdentifiedRange:
+    """Return the friction range of the direct (FT) estimate; ``check``: the workflow's check of its fit."""
     est = sliding_friction(log)
     lo, hi = widen(est.mu, est.ci, factor, min_relative)
     directions = ", ".join(f"{k} {v['mu']:.4f}" for k, v in est.per_direction.items())
     checks = []
-    if fitted is not None:
-        f_mu, (f_lo, f_hi) = fitted["estimate"], fitted["ci"]
-        agree = f_lo <= est.ci[1] and est.ci[0] <= f_hi
-        checks.append(f"discrepancy workflow's fitted friction {f_mu:.4f} [{f_lo:.4f}, {f_hi:.4f}] "
-                      + ("overlaps the direct estimate" if agree else
-                         "DISAGREES with the direct estimate beyond both intervals: the direct one is used"))
+    if check is not None:
+        checks.append(f"discrepancy workflow's fitted friction {_FRICTION_VERDICT.get(check.status, check.status)} "
+                      f"({check.note})")
     source = (f"FT lateral/axial force while sliding, {est.samples} samples, 95 % block bootstrap "
               f"[{est.ci[0]:.4f}, {est.ci[1]:.4f}] (per direction: {directions}); widened x{factor:g}, "
               f"at least +-{min_relative:.0%}")
@@ -246,9 +255,9 @@ def identify_sets(log: Log, *, factor: float = 2.0, min_relative: float = 0.1, f
         nuisance = _nuisance(log, max_windows)
     else:
         notes.append("contact stiffness and damping not fitted (fit_contact=False): the stress ranges apply")
-    ranges = {"mu": _friction(log, nuisance.get("mu"), factor, min_relative)}
-    ranges.update(_contact(log, nuisance, factor, min_relative, max_windows))
     friction_check = nuisance.get("mu", {}).get("check")
+    ranges = {"mu": _friction(log, friction_check, factor, min_relative)}
+    ranges.update(_contact(log, nuisance, factor, min_relative, max_windows))
     if friction_check is not None and not friction_check.ok:
         caution = ("the same nuisance fit's friction disagrees with the FT estimate: the model misses "
                    "something the contact parameters may have taken up")
