@@ -100,6 +100,7 @@ __all__ = [
     "CampaignRun",
     "CampaignResult",
     "PARAMETERS",
+    "CAMPAIGN_KEYS",
     "METRICS",
     "load_spec",
     "expand",
@@ -136,7 +137,8 @@ METRICS = ("status", "tipover", "detached", "unstable", "full_contact_reached", 
 _ID_COLUMNS = ("run_id", "index", "scenario", "seed", "controller", "plant", "duration")
 _HASH_VERSION = 1  # bump when run_one's outputs change meaning: old stored rows are then redone
 
-_CAMPAIGN_KEYS = {"name", "scenarios", "design", "samples", "seed", "seeds", "replicates", "controller", "plant",
+#: The keys of a spec's ``[campaign]`` table (docs/campaign-format.md documents each).
+CAMPAIGN_KEYS = {"name", "scenarios", "design", "samples", "seed", "seeds", "replicates", "controller", "plant",
                   "duration", "description"}
 
 
@@ -631,7 +633,7 @@ def load_spec(spec: str | Path | Mapping[str, Any], source: str | None = None) -
         Naming the spec file and the key (and the scenario where a value does not fit it).
     """
     raw, where, base = _read_spec(spec, source)
-    check_tables(raw, {"campaign": _CAMPAIGN_KEYS, "overrides": None, "parameters": None}, where, CampaignError)
+    check_tables(raw, {"campaign": CAMPAIGN_KEYS, "overrides": None, "parameters": None}, where, CampaignError)
     if "campaign" not in raw:
         raise _err(where, "campaign", "missing: a [campaign] table with at least scenarios = [...]")
     camp = raw["campaign"]

@@ -15,16 +15,15 @@ the code:
   default equal to :func:`code_cells`'s rendering of the code, and the presets table equal to
   ``PRESET_NAMES`` with each preset's own description; the complete example loads;
 * the campaign spec (``docs/campaign-format.md``): the ``[campaign]`` keys
-  (``symslide.campaign._CAMPAIGN_KEYS``) and the parameter shortcuts (``PARAMETERS``); the
+  (``symslide.campaign.CAMPAIGN_KEYS``) and the parameter shortcuts (``PARAMETERS``); the
   rosbag mapping (``docs/rosbag-mapping.md``): every section and key of
-  ``symslide.io.rosbag._SECTIONS`` (key sets only: those modules keep no types or defaults).
+  ``symslide.io.rosbag.SECTIONS`` (key sets only: those modules keep no types or defaults).
 
 Every failure says which key and what to write. ``python tests/test_docs_format.py`` prints the
 ``type`` and ``default`` cells the code implies, one row per key, for whoever edits the docs.
 
-The private names read here (``_field_shapes``, ``_NUMERIC_SECTIONS``, ``_CAMPAIGN_KEYS``,
-``_SECTIONS``) are used by this test only, until they are public. :func:`code_cells` reads the
-shapes from ``_field_shapes()`` and ``_NUMERIC_SECTIONS``, the defaults from the
+:func:`code_cells` reads the shapes from ``symslide.sim.scenario.field_shapes()`` and
+``NUMERIC_SECTIONS``, the defaults from the
 dataclasses (Vehicle, ContactParams, PushSlideReference, Gains) and, for the keys the loader
 and the closed loop read out of a section's table, from the literal defaults of their
 ``.get(key, default)`` / ``.pop(key, default)`` calls (parsed with :mod:`ast` from
@@ -74,7 +73,7 @@ LOADER_MODULES = (REPO / "symslide" / "sim" / "scenario.py", REPO / "symslide" /
 DATACLASSES: dict[str, type] = {"vehicle": Vehicle, "contact": ContactParams, "reference": PushSlideReference,
                                 "controller": Gains}
 
-#: The loader's shape rules (``_field_shapes``) in the words of the docs.
+#: The loader's shape rules (``field_shapes``) in the words of the docs.
 TYPE_WORDS = {"scalar": "number", "int": "integer", "str": "string", "list": "list of numbers",
               "scalar-or-list": "number or list of numbers", "3x3": "3x3 matrix"}
 
@@ -288,7 +287,7 @@ def code_cells() -> dict[tuple[str, str], tuple[str | None, str]]:
 
     Cached: treat the result as read-only.
     """
-    shapes = scenario_module._field_shapes()
+    shapes = scenario_module.field_shapes()
     reads = loader_reads()
     cells: dict[tuple[str, str], tuple[str | None, str]] = {}
     for section, keys in scenario_module.SECTIONS.items():
@@ -302,7 +301,7 @@ def code_cells() -> dict[tuple[str, str], tuple[str | None, str]]:
                 default = _loader_default(section, key, reads)
                 value = _literal(default.split(" / ")[0])
             rule = shapes.get((section, key))
-            if rule is None and section in scenario_module._NUMERIC_SECTIONS:
+            if rule is None and section in scenario_module.NUMERIC_SECTIONS:
                 rule = "scalar-or-list"
             cells[(section, key)] = (_type_word(rule, value), default)
     return cells
@@ -406,8 +405,8 @@ def key_set_problems(doc: str, text: str, expected: dict[str, set[str]]) -> list
 
 
 def campaign_doc_problems(text: str) -> list[str]:
-    """The ``[campaign]`` keys (``_CAMPAIGN_KEYS``) and the shortcuts (``PARAMETERS``) of the campaign doc."""
-    problems = key_set_problems("campaign", text, {"campaign": set(campaign._CAMPAIGN_KEYS)})
+    """The ``[campaign]`` keys (``CAMPAIGN_KEYS``) and the shortcuts (``PARAMETERS``) of the campaign doc."""
+    problems = key_set_problems("campaign", text, {"campaign": set(campaign.CAMPAIGN_KEYS)})
     rows = {_plain(row.get("parameter", "")): _code_spans(row.get("sets", ""))
             for row in _table(text, "Parameter shortcuts")}
     for name, (section, keys) in campaign.PARAMETERS.items():
@@ -578,16 +577,16 @@ def test_campaign_doc_matches_the_code():
 
 
 def test_rosbag_mapping_doc_matches_the_code():
-    problems = key_set_problems("rosbag-mapping", MAPPING_DOC.read_text(encoding="utf-8"), rosbag._SECTIONS)
+    problems = key_set_problems("rosbag-mapping", MAPPING_DOC.read_text(encoding="utf-8"), rosbag.SECTIONS)
     assert not problems, "docs/rosbag-mapping.md disagrees with symslide/io/rosbag.py:\n" + "\n".join(problems)
 
 
 def test_key_set_checks_catch_a_missing_and_an_extra_row():
     text = MAPPING_DOC.read_text(encoding="utf-8")
-    problems = key_set_problems("m", _without_row(text, "max_gap"), rosbag._SECTIONS)
+    problems = key_set_problems("m", _without_row(text, "max_gap"), rosbag.SECTIONS)
     assert problems == ["m [time] max_gap: not documented; add the row | `max_gap` | DEFAULT | MEANING |"]
     extra = text.replace("| `stamps` |", "| `stomps` | | x |\n| `stamps` |")
-    assert key_set_problems("m", extra, rosbag._SECTIONS) == ["m [bag] stomps: not a key of the code's: remove the row"]
+    assert key_set_problems("m", extra, rosbag.SECTIONS) == ["m [bag] stomps: not a key of the code's: remove the row"]
     text = CAMPAIGN_DOC.read_text(encoding="utf-8")
     assert any("[campaign] seeds: not documented" in p for p in campaign_doc_problems(_without_row(text, "seeds")))
     assert any("shortcut mu" in p for p in campaign_doc_problems(text.replace("`contact.mu_lateral`", "")))

@@ -114,6 +114,7 @@ __all__ = [
     "BagError",
     "Mapping",
     "load_mapping",
+    "SECTIONS",
     "read_topics",
     "import_bag",
     "export_bag",
@@ -167,7 +168,8 @@ _DEFAULT_META = {
     "gravity": 9.81,
 }
 
-_SECTIONS: dict[str, set[str]] = {
+#: The mapping's sections and the keys each may hold (docs/rosbag-mapping.md documents each).
+SECTIONS: dict[str, set[str]] = {
     "bag": {"stamps", "typestore"},
     "time": {"rate_hz", "start", "end", "max_gap"},
     "frames": {"body_axes", "com", "world"},
@@ -406,7 +408,7 @@ def load_mapping(mapping: str | Path | TMapping[str, Any], source: str | None = 
         raw, where = read_toml(path, "mapping file", BagError), str(path)
     else:
         raw, where = dict(mapping), source or "<mapping>"
-    check_tables(raw, _SECTIONS, where, BagError)
+    check_tables(raw, SECTIONS, where, BagError)
     if "pose" not in raw:
         raise _err(where, "pose", "missing: the log needs the pose (nav_msgs/Odometry or PoseStamped)")
     if "cmd" not in raw:

@@ -40,7 +40,8 @@ from .contact import ContactParams, Surface
 from .plant import Vehicle
 from .reference import PushSlideReference
 
-__all__ = ["ScenarioError", "Scenario", "load_scenario", "scenario_from_dict", "PRESET_NAMES", "IDENTIFIED_KINDS"]
+__all__ = ["ScenarioError", "Scenario", "load_scenario", "scenario_from_dict", "PRESET_NAMES", "IDENTIFIED_KINDS",
+           "NUMERIC_SECTIONS", "field_shapes"]
 
 SECTIONS = {
     "scenario": {"name", "model", "duration", "dt", "seed", "description"},
@@ -105,8 +106,9 @@ class Scenario:
 #: Keys where +-inf is meaningful ("no limit"); NaN is refused everywhere.
 _INF_ALLOWED = {("actuator", "torque_limit"), ("actuator", "force_limit"), ("uncertainty", "lower"),
                 ("uncertainty", "upper")}
-#: Sections made of numbers only.
-_NUMERIC_SECTIONS = {"actuator", "sensors"}
+#: Sections made of numbers only: a key without a shape of its own (``field_shapes``) takes a
+#: number or a list of numbers (one per axis or wheel).
+NUMERIC_SECTIONS = {"actuator", "sensors"}
 
 
 _PLAUSIBILITY_LABELS = {"wheel_distance": "geometry.wheel_distance", "tip_height": "geometry.tip_height",
@@ -135,8 +137,14 @@ _SHAPES: dict[tuple[str, str], Any] = {
 }
 
 
-def _field_shapes() -> dict[tuple[str, str], Any]:
-    """Per (section, key), the shape its value must have (from the dataclass defaults and types)."""
+def field_shapes() -> dict[tuple[str, str], Any]:
+    """Return per (section, key) the shape its value must have (from the dataclass defaults and types).
+
+    A shape is ``"scalar"``, ``"int"``, ``"str"``, ``"list"`` (flat numbers), ``"scalar-or-list"``,
+    ``"3x3"`` or n (exactly n numbers); keys not listed are checked only as numbers where
+    :data:`NUMERIC_SECTIONS` says so. The scenario loader checks values with it, and
+    ``tests/test_docs_format.py`` renders the ``type`` cells of ``docs/scenario-format.md`` from it.
+    """
     out: dict[tuple[str, str], Any] = {}
     for section, cls in (("vehicle", Vehicle), ("contact", ContactParams), ("reference", PushSlideReference),
                          ("controller", Gains)):
@@ -163,7 +171,7 @@ def _check_values(raw: Mapping[str, Any], where: str) -> None:
     and ended the run at its first step, ``mass = "heavy"`` gave a numpy ufunc message and
     ``tilt_deg = 0`` a Python unpacking error.
     """
-    shapes = _field_shapes()
+    shapes = field_shapes()
 
     def walk(value: Any, section: str, key: str, label: str) -> None:
         if isinstance(value, list):
@@ -201,7 +209,7 @@ def _check_values(raw: Mapping[str, Any], where: str) -> None:
         for key, value in table.items():
             label = f"{section}.{key}"
             rule = shapes.get((section, key))
-            if rule is None and section in _NUMERIC_SECTIONS:
+            if rule is None and section in NUMERIC_SECTIONS:
                 rule = "scalar-or-list"
             if rule is not None:
                 shape(value, rule, label)
