@@ -83,23 +83,27 @@ def _extension_inputs(n_wheels: int, planes: int) -> dict[str, sp.Matrix]:
             "hysteresis": sp.Matrix([sp.Symbol("H", real=True)])}
 
 
-def _extension_torque(P, ext, v_b, omega, f_d, points, directions, full, contact) -> list:
+def _extension_torque(P, ext, v_b, omega, f_d, points, directions, contact) -> list:
     """Torque terms beyond the paper's (x, y): friction-couple feedforward, tilt-rate damping, e_n integral.
 
     The Coulomb force -mu F v_hat at the tip (0, 0, h) has the moment -h mu F (e_z x v_hat) about
     O_B; the feedforward adds h mu_hat f_d (e_z x v_hat) with the smoothed unit sliding direction
-    v_hat = v_t / sqrt(|v_t|^2 + eps^2) of the measured tangential velocity v_t in B.
+    v_hat = v_t / sqrt(|v_t|^2 + eps^2) of the measured tangential velocity v_t in B. The rate
+    damping -k_rate omega acts whenever a wheel is in contact: in full contact it damps the
+    rocking mode (the contact damping alone barely does), in tip-over it keeps the push's moment
+    on the loaded wheels (f_d r_d, more than tau_max often) from spinning the vehicle up, so the
+    other wheels come into contact slowly instead of bouncing off.
     """
     h = P.let("htip", sum(c[2] for c in points) / len(points),
               "Extended law: friction-couple feedforward (tip height h from the contact points), "
-              "tilt-rate damping in full contact, integral of e_n per plane.")
+              "tilt-rate damping in contact, integral of e_n per plane.")
     speed = sp.Max(sp.sqrt(v_b[0] ** 2 + v_b[1] ** 2 + ext["slide_eps"][0] ** 2), SPEED_FLOOR)
     v_hat = P.let("vhat", sp.Matrix([v_b[0] / speed, v_b[1] / speed]))
     gain = h * ext["mu_hat"][0] * f_d
     tau_ff = P.let("tauff", sp.Matrix([-gain * v_hat[1], gain * v_hat[0]]))
     tau_i = P.let("tauI", ext["k_In"][0] * sum((i_n * d for i_n, d in zip(ext["integral_n"], directions)),
                                                sp.zeros(2, 1)))
-    return [contact * (tau_ff[i] + tau_i[i]) - full * ext["k_rate"][0] * omega[i] for i in range(2)]
+    return [contact * (tau_ff[i] + tau_i[i] - ext["k_rate"][0] * omega[i]) for i in range(2)]
 
 
 def _integral_growth(P, e_n, directions, commanded, tau_max) -> list:
@@ -183,7 +187,7 @@ def spatial_program(n_wheels: int | None) -> Program:
     f = P.let("fn_", sp.Matrix([*f_lat, contact * axial + none * pd[2]]),
               "Hybrid motion/force law per mode (full contact, tip-over, free flight).")
     if normal_force:
-        tau_x = _extension_torque(P, ext, R.T * v_w, omega, f_d, points, directions, full, contact)
+        tau_x = _extension_torque(P, ext, R.T * v_w, omega, f_d, points, directions, contact)
         tau = sp.Matrix([contact * tau_n[i] + tau_x[i] + none * att[i] for i in range(2)] + [att[2]])
     else:
         tau = sp.Matrix(att)
@@ -267,7 +271,7 @@ def planar_program(normal_force: bool) -> Program:
         h = P.let("htip", (points[0][2] + points[1][2]) / 2)
         v_hat = P.let("vhat", nu_b[0] / sp.Max(sp.sqrt(nu_b[0] ** 2 + ext["slide_eps"][0] ** 2), SPEED_FLOOR))
         tau_x = contact * (-h * ext["mu_hat"][0] * f_d * v_hat + ext["k_In"][0] * ext["integral_n"][0])
-        tau = contact * k_mode * e_n + (tau_x - full * ext["k_rate"][0] * w) + none * att
+        tau = contact * k_mode * e_n + (tau_x - contact * ext["k_rate"][0] * w) + none * att
     else:
         tau = att
     sub = {**dict(zip(rb.nu, [nu_b[0], nu_b[1], w])), rb.attitude[0]: th, rb.params["m"][0]: m,

@@ -48,15 +48,18 @@ def test_feedforward_torque_is_h_mu_fd_ez_cross_vhat():
     assert ff.mode == 2 and np.abs(expected).max() > 0.15  # 0.3 * 0.07 * 10 * 0.93 (not a vanishing term)
 
 
-def test_rate_damping_acts_in_full_contact_only():
+def test_rate_damping_acts_in_contact_not_in_free_flight():
     w = np.array([0.3, -0.2, 0.1])
-    full = _meas(EVEN, omega=w)
-    d_full = _torque(Gains(k_rate=1.5), full)[0].wrench[3:] - _torque(Gains(), full)[0].wrench[3:]
-    np.testing.assert_allclose(d_full, [-1.5 * 0.3, 1.5 * 0.2, 0.0], rtol=0, atol=1e-13)
-    tip = _meas((4.0, 0.2, 4.0), omega=w)  # wheel 2 below delta_F: tip-over
-    out = _torque(Gains(k_rate=1.5), tip)[0]
-    assert out.mode == 1
-    np.testing.assert_array_equal(out.wrench, _torque(Gains(), tip)[0].wrench)
+    expected = [-1.5 * 0.3, 1.5 * 0.2, 0.0]
+    for forces, mode in ((EVEN, 2), ((4.0, 0.2, 4.0), 1)):  # full contact; wheel 2 below delta_F: tip-over
+        m = _meas(forces, omega=w)
+        out, base = _torque(Gains(k_rate=1.5), m)[0], _torque(Gains(), m)[0]
+        assert out.mode == mode
+        np.testing.assert_allclose(out.wrench[3:] - base.wrench[3:], expected, rtol=0, atol=1e-13)
+    free = _meas((0.0, 0.0, 0.0), omega=w)
+    out = _torque(Gains(k_rate=1.5), free)[0]
+    assert out.mode == 0
+    np.testing.assert_array_equal(out.wrench, _torque(Gains(), free)[0].wrench)
 
 
 def test_recovery_gain_is_used_in_tipover_only():

@@ -17,7 +17,7 @@ class Gains:
     Motion, force and attitude gains follow the baseline impedance controller of the paper's
     platform (the virtual experiment's metadata); k_n = 0.5, tau_max = 5 N m and delta_F = 1 N
     are the paper's. The extended law's terms (issue 16) default to the paper's law:
-    ``k_n_recovery`` (k_n in tip-over; None: k_n), ``k_rate`` (tilt-rate damping in full contact,
+    ``k_n_recovery`` (k_n in tip-over; None: k_n), ``k_rate`` (tilt-rate damping in contact,
     N m s/rad), ``k_In`` (integral of e_n per plane, anti-windup at tau_max, 1/s), ``mu_hat``
     (friction-couple feedforward h mu_hat f_d (e_z x v_hat)), ``slide_speed_eps`` (m/s, the smoothing
     of v_hat = v_t / sqrt(|v_t|^2 + eps^2)) and ``hysteresis`` (N, the band around delta_F).

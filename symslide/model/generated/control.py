@@ -106,8 +106,8 @@ def normal_force_controller_planar(fn, pose, velocity, est_fz, ref_pose, ref_v, 
     comp_x = g*m*numpy.sin(theta) - m*nuB_1*omega
     comp_y = g*m*numpy.cos(theta) + m*nuB_0*omega
     comp_z = 0
-    sat_0 = -numpy.select([numpy.less_equal(tau_max, -comp_z - en*knm*(1 - free) - free*(-eth*k_R - k_w*omega) + full*k_rate*omega - (1 - free)*(I_n1*k_In - f_d*htip*mu_hat*vhat)),True], [1,0], default=numpy.nan) + numpy.select([numpy.less_equal(tau_max, comp_z + en*knm*(1 - free) + free*(-eth*k_R - k_w*omega) - full*k_rate*omega + (1 - free)*(I_n1*k_In - f_d*htip*mu_hat*vhat)),True], [1,0], default=numpy.nan)
-    wrench = numpy.stack([numpy.broadcast_to(comp_x - ed_0*k_dx*tip + free*(adB_0*m - ed_0*k_dx - ep_0*k_px) + full*(adB_0*m - ed_0*k_dx - ep_0*k_px), _shape), numpy.broadcast_to(comp_y + free*(adB_1*m - ed_1*k_dz - ep_1*k_pz) + (1 - free)*(-I_f*k_I - ef*k_f + f_d), _shape), numpy.broadcast_to(numpy.maximum(-tau_max, numpy.minimum(tau_max, comp_z + en*knm*(1 - free) + free*(-eth*k_R - k_w*omega) - full*k_rate*omega + (1 - free)*(I_n1*k_In - f_d*htip*mu_hat*vhat))), _shape)], axis=-1)
+    sat_0 = -numpy.select([numpy.less_equal(tau_max, -comp_z - en*knm*(1 - free) - free*(-eth*k_R - k_w*omega) + k_rate*omega*(1 - free) - (1 - free)*(I_n1*k_In - f_d*htip*mu_hat*vhat)),True], [1,0], default=numpy.nan) + numpy.select([numpy.less_equal(tau_max, comp_z + en*knm*(1 - free) + free*(-eth*k_R - k_w*omega) - k_rate*omega*(1 - free) + (1 - free)*(I_n1*k_In - f_d*htip*mu_hat*vhat)),True], [1,0], default=numpy.nan)
+    wrench = numpy.stack([numpy.broadcast_to(comp_x - ed_0*k_dx*tip + free*(adB_0*m - ed_0*k_dx - ep_0*k_px) + full*(adB_0*m - ed_0*k_dx - ep_0*k_px), _shape), numpy.broadcast_to(comp_y + free*(adB_1*m - ed_1*k_dz - ep_1*k_pz) + (1 - free)*(-I_f*k_I - ef*k_f + f_d), _shape), numpy.broadcast_to(numpy.maximum(-tau_max, numpy.minimum(tau_max, comp_z + en*knm*(1 - free) + free*(-eth*k_R - k_w*omega) - k_rate*omega*(1 - free) + (1 - free)*(I_n1*k_In - f_d*htip*mu_hat*vhat))), _shape)], axis=-1)
     integral_next = numpy.array(numpy.broadcast_to((1 - free)*(I_f + dt*ef), _shape), dtype=float)
     beta = numpy.array(numpy.broadcast_to(-cf_0*(1 - cf_1) + cf_1*(1 - cf_0) - 2*free, _shape), dtype=float)
     e_n = numpy.array(numpy.broadcast_to(en, _shape), dtype=float)
@@ -371,8 +371,8 @@ def normal_force_controller_3(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     tauff_1 = f_d*htip*mu_hat*vhat_0
     tauI_0 = k_In*(I_n1*nd1_0 + I_n2*nd2_0 + I_n3*nd3_0)
     tauI_1 = k_In*(I_n1*nd1_1 + I_n2*nd2_1 + I_n3*nd3_1)
-    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) - full*k_rate*w_x + taun_x*(1 - free) + (1 - free)*(tauI_0 + tauff_0)
-    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) - full*k_rate*w_y + taun_y*(1 - free) + (1 - free)*(tauI_1 + tauff_1)
+    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) + taun_x*(1 - free) + (1 - free)*(-k_rate*w_x + tauI_0 + tauff_0)
+    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) + taun_y*(1 - free) + (1 - free)*(-k_rate*w_y + tauI_1 + tauff_1)
     taw_z = -eR_z*k_R_z - k_w_z*w_z
     nuB_0 = R_00*v_w_x + R_10*v_w_y + R_20*v_w_z
     nuB_1 = R_01*v_w_x + R_11*v_w_y + R_21*v_w_z
@@ -603,8 +603,8 @@ def normal_force_controller_4(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     tauff_1 = f_d*htip*mu_hat*vhat_0
     tauI_0 = k_In*(I_n1*nd1_0 + I_n2*nd2_0 + I_n3*nd3_0 + I_n4*nd4_0)
     tauI_1 = k_In*(I_n1*nd1_1 + I_n2*nd2_1 + I_n3*nd3_1 + I_n4*nd4_1)
-    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) - full*k_rate*w_x + taun_x*(1 - free) + (1 - free)*(tauI_0 + tauff_0)
-    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) - full*k_rate*w_y + taun_y*(1 - free) + (1 - free)*(tauI_1 + tauff_1)
+    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) + taun_x*(1 - free) + (1 - free)*(-k_rate*w_x + tauI_0 + tauff_0)
+    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) + taun_y*(1 - free) + (1 - free)*(-k_rate*w_y + tauI_1 + tauff_1)
     taw_z = -eR_z*k_R_z - k_w_z*w_z
     nuB_0 = R_00*v_w_x + R_10*v_w_y + R_20*v_w_z
     nuB_1 = R_01*v_w_x + R_11*v_w_y + R_21*v_w_z
@@ -848,8 +848,8 @@ def normal_force_controller_5(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     tauff_1 = f_d*htip*mu_hat*vhat_0
     tauI_0 = k_In*(I_n1*nd1_0 + I_n2*nd2_0 + I_n3*nd3_0 + I_n4*nd4_0 + I_n5*nd5_0)
     tauI_1 = k_In*(I_n1*nd1_1 + I_n2*nd2_1 + I_n3*nd3_1 + I_n4*nd4_1 + I_n5*nd5_1)
-    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) - full*k_rate*w_x + taun_x*(1 - free) + (1 - free)*(tauI_0 + tauff_0)
-    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) - full*k_rate*w_y + taun_y*(1 - free) + (1 - free)*(tauI_1 + tauff_1)
+    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) + taun_x*(1 - free) + (1 - free)*(-k_rate*w_x + tauI_0 + tauff_0)
+    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) + taun_y*(1 - free) + (1 - free)*(-k_rate*w_y + tauI_1 + tauff_1)
     taw_z = -eR_z*k_R_z - k_w_z*w_z
     nuB_0 = R_00*v_w_x + R_10*v_w_y + R_20*v_w_z
     nuB_1 = R_01*v_w_x + R_11*v_w_y + R_21*v_w_z
@@ -1106,8 +1106,8 @@ def normal_force_controller_6(fn, p, quat, v, omega, est_fz, ref_p, ref_v, ref_a
     tauff_1 = f_d*htip*mu_hat*vhat_0
     tauI_0 = k_In*(I_n1*nd1_0 + I_n2*nd2_0 + I_n3*nd3_0 + I_n4*nd4_0 + I_n5*nd5_0 + I_n6*nd6_0)
     tauI_1 = k_In*(I_n1*nd1_1 + I_n2*nd2_1 + I_n3*nd3_1 + I_n4*nd4_1 + I_n5*nd5_1 + I_n6*nd6_1)
-    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) - full*k_rate*w_x + taun_x*(1 - free) + (1 - free)*(tauI_0 + tauff_0)
-    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) - full*k_rate*w_y + taun_y*(1 - free) + (1 - free)*(tauI_1 + tauff_1)
+    taw_x = free*(-eR_x*k_R_x - k_w_x*w_x) + taun_x*(1 - free) + (1 - free)*(-k_rate*w_x + tauI_0 + tauff_0)
+    taw_y = free*(-eR_y*k_R_y - k_w_y*w_y) + taun_y*(1 - free) + (1 - free)*(-k_rate*w_y + tauI_1 + tauff_1)
     taw_z = -eR_z*k_R_z - k_w_z*w_z
     nuB_0 = R_00*v_w_x + R_10*v_w_y + R_20*v_w_z
     nuB_1 = R_01*v_w_x + R_11*v_w_y + R_21*v_w_z
