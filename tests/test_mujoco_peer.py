@@ -7,6 +7,7 @@ rigid); the tip-over threshold under a slowly growing lateral force; sliding fri
 
 import numpy as np
 import pytest
+from lateral_ramp import lateral_ramp  # tests/lateral_ramp.py
 
 mujoco = pytest.importorskip("mujoco")
 
@@ -226,24 +227,8 @@ def test_quasi_static_normal_forces_agree_under_an_uneven_load(mode):
 def _lateral_ramp(plant, vehicle, rate=1.0, t0=0.2, f_max=1.6):
     """A lateral force toward -y_B at the CoM, growing at ``rate`` N/s after ``t0``: the force
     at which a wheel's normal force first drops below 1 N, and at which a wheel first lifts off."""
-    g = _gravity_compensation(vehicle)
-    x = plant.resting_state(standoff=-1e-5)
-    below_1N = lift = None
-    all_in_contact_until = 0.0
-    for k in range(int((t0 + f_max / rate) / DT)):
-        f = max(0.0, (k * DT - t0) * rate)
-        x, info = plant.step(x, g(x) + np.array([0, -f, PUSH, 0, 0, 0]), k)
-        if k * DT <= t0:  # settling under the push
-            continue
-        if below_1N is None and info.normal_forces.min() < 1.0:
-            below_1N = (f, int(np.argmin(info.normal_forces)))
-        if lift is None:
-            if np.any(info.mode == 0):
-                lift = (f, int(np.flatnonzero(info.mode == 0)[0]))
-            else:
-                all_in_contact_until = f
-    return below_1N, lift, all_in_contact_until
-
+    return lateral_ramp(plant, lambda f: np.array([0, -f, PUSH, 0, 0, 0]), _gravity_compensation(vehicle), DT,
+                        rate, t0, f_max)
 
 def test_tip_over_threshold_agrees():
     vehicle = Vehicle()

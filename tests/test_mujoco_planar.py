@@ -8,6 +8,7 @@ under a slowly growing lateral force; a closed-loop run of the preset paper-a th
 
 import numpy as np
 import pytest
+from lateral_ramp import lateral_ramp  # tests/lateral_ramp.py
 
 mujoco = pytest.importorskip("mujoco")
 
@@ -202,24 +203,8 @@ def test_planar_torque_shifts_the_normal_forces(surface):
 def _lateral_ramp(plant, rate=2.0, t0=0.2, f_max=3.2):
     """A lateral force along +x_B at O_B growing at ``rate`` N/s after ``t0``: the force at which
     a wheel's normal force first drops below 1 N, and at which a wheel first lifts off."""
-    below_1N = lift = None
-    all_in_contact_until = 0.0
-    g = _gravity_compensation(plant.vehicle)
-    x = plant.resting_state(standoff=-1e-5)
-    for k in range(int((t0 + f_max / rate) / DT)):
-        f = max(0.0, (k * DT - t0) * rate)
-        x, info = plant.step(x, g(x) + np.array([f, PUSH, 0.0]), k)
-        if k * DT <= t0:
-            continue
-        if below_1N is None and info.normal_forces.min() < 1.0:
-            below_1N = (f, int(np.argmin(info.normal_forces)))
-        if lift is None:
-            if np.any(info.mode == 0):
-                lift = (f, int(np.flatnonzero(info.mode == 0)[0]))
-            else:
-                all_in_contact_until = f
-    return below_1N, lift, all_in_contact_until
-
+    return lateral_ramp(plant, lambda f: np.array([f, PUSH, 0.0]), _gravity_compensation(plant.vehicle), DT,
+                        rate, t0, f_max)
 
 def test_lateral_force_loses_a_wheel_at_the_same_threshold():
     f_lift = PUSH * R_D / H  # moment balance about wheel 2's contact: 2.8 N
