@@ -8,7 +8,7 @@ import pytest
 
 from symslide.geometry import preset
 from symslide.synthesis import RobustTuner, UncertaintySets, clopper_pearson
-from symslide.synthesis.certify import CAUSES, cause, tally
+from symslide.synthesis.certify import CAUSES, MonteCarlo, cause, tally
 from symslide.synthesis.robust import discarding_bound, discarding_epsilon, scenario_bound
 
 
@@ -92,6 +92,36 @@ def test_causes_are_exclusive_and_tallied():
     assert tally(np.zeros(0, bool))["violation_rate"] is None
 
 
+def test_certificate_draws_the_sets_wrench_model_or_replays_the_scenarios():
+    sets = UncertaintySets()
+    drawn = MonteCarlo(sets, runs=3, seed=5, progress=False).scenarios(0.1, 1.0, 0.0)
+    assert [sc.uncertainty["kind"] for sc in drawn] == ["ar1-wrench"] * 3
+    assert len({sc.seed for sc in drawn}) == 3  # a fresh realization per run
+    replayed = MonteCarlo(sets, runs=3, seed=5, disturbance="replay", progress=False).scenarios(0.1, 1.0, 0.0)
+    assert [sc.uncertainty.get("kind", "series") for sc in replayed] == ["series"] * 3
+    with pytest.raises(ValueError, match="disturbance"):
+        MonteCarlo(sets, disturbance="recorded")
+    assert UncertaintySets(noise_axes="all").scenario_uncertainty()["kind"] == "ar1"
+    assert UncertaintySets(wrench_model="bounded").scenario_uncertainty()["kind"] == "bounded"
+
+
+def test_rigid_contact_is_in_the_stress_set_only():
+    from symslide.synthesis.identified import IdentifiedRange, IdentifiedSets
+    from symslide.synthesis.tune import STRESS_RIGID_FRACTION, uncertainty_sets
+
+    def rng(name, lo, hi):
+        return IdentifiedRange(name, (lo + hi) / 2, (lo, hi), lo, hi, "", f"{name} from a test")
+
+    ident = IdentifiedSets({"mu": rng("mu", 0.03, 0.05), "stiffness": rng("stiffness", 1e3, 5e3),
+                            "damping_ratio": rng("damping_ratio", 0.3, 1.0),
+                            "push_shortfall": rng("push_shortfall", 2.0, 2.5)}, log="test", factor=2, min_relative=0.1)
+    identified, stress = uncertainty_sets(ident, "identified"), uncertainty_sets(ident, "stress")
+    assert identified.rigid_fraction == 0.0 and identified.stiffness == (1e3, 5e3)
+    assert "outside the identified stiffness [1000, 5000]" in identified.sources["rigid_fraction"]
+    assert stress.rigid_fraction == STRESS_RIGID_FRACTION > 0
+    assert not identified.sample(200, RobustTuner().base(), seed=1).rigid.any()
+
+
 def test_static_requirement_numbers_of_the_issue():
     from symslide.synthesis.tune import static_requirement
 
@@ -131,3 +161,9 @@ def test_tune_json_has_the_issue_keys(tmp_path):
         assert sum(b["runs"] for b in a["per_stiffness_bin"].values()) == 4
     assert arms["extended_tuned"]["gains"]["mu_hat"] == pytest.approx(d["sets"]["mu"]["estimate"])
     assert {"identified/extended", "identified/paper", "stress/extended"} == set(d["laws"])
+    mc = d["monte_carlo"]
+    assert arms["extended_tuned"]["per_stiffness_bin"]["rigid"]["runs"] == 0  # rigid is outside the identified set
+    for side in ("replayed_series", "stress"):
+        assert set(mc[side]["arms"]) == {"extended_tuned", "paper_k_n_0.5"}
+        assert all(a["runs"] == 4 for a in mc[side]["arms"].values())
+    assert (mc["replayed_series"]["disturbance"], mc["stress"]["sets"]) == ("replay", "stress")

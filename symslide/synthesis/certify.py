@@ -1,9 +1,10 @@
 """Monte Carlo certificate of tuned gains in the complementarity-contact simulator, against a baseline.
 
 Fresh samples of the uncertainty sets (a seed the synthesis did not use), each a full closed-loop
-run of the nonlinear plant with mode switching (rigid or compliant contact, the identified
-low-level uncertainty replayed, 10 % pressure noise, an initial contact angle to recover from,
-then push and slide), once with the tuned gains and once with the baseline on the same sample.
+run of the nonlinear plant with mode switching (compliant contact, or rigid in the share the set
+gives it; a fresh draw of the set's low-level wrench model, or the identified series replayed as
+the paper's simulations do; 10 % pressure noise; an initial contact angle to recover from, then
+push and slide), once per arm (tuned gains, baselines) on the same sample.
 A violation is any tip-over after full contact was first reached, an unstable run, or a run that
 never reached full contact. With ``backend="compiled"`` (the default) every run of an arm is an
 instance of one batch of the compiled closed loop (:func:`symslide.loop.simulate_batch`: no
@@ -24,7 +25,8 @@ from ..sim.scenario import Scenario, load_scenario
 from .closed_loop import THETA, LoopParameters
 from .sets import UncertaintySets
 
-__all__ = ["MonteCarlo", "clopper_pearson", "violated", "cause", "CAUSES", "sample_scenario", "tally"]
+__all__ = ["MonteCarlo", "clopper_pearson", "violated", "cause", "CAUSES", "DISTURBANCES", "sample_scenario",
+           "tally"]
 
 #: Why a run violates, in the order a run is assigned to one (the first that applies).
 CAUSES = ("error", "unstable", "no_full_contact", "tipover_sliding")
@@ -78,10 +80,11 @@ def tally(bad: np.ndarray, confidence: float = 0.95) -> dict:
 
 def sample_scenario(sc: Scenario, samples, i: int, k_n: float, tau_max: float, pressure_filter: float,
                     pressure_noise: float = 0.10, seed: int = 0, duration: float | None = None,
-                    law: dict | None = None) -> Scenario:
+                    law: dict | None = None, uncertainty: dict | None = None) -> Scenario:
     """Return the simulator scenario of sampled model i with the given gains.
 
-    ``law``: further ``[controller]`` entries (the extended law's gains, :data:`LAW_KEYS`).
+    ``law``: further ``[controller]`` entries (the extended law's gains, :data:`LAW_KEYS`);
+    ``uncertainty``: ``[uncertainty]`` entries (default: the scenario's own).
     """
     col = {k: j for j, k in enumerate(THETA)}
     th = samples.theta[i]
@@ -99,12 +102,22 @@ def sample_scenario(sc: Scenario, samples, i: int, k_n: float, tau_max: float, p
                  "pressure_time_constant": float(pressure_filter), "pressure_noise": float(pressure_noise)},
         reference={"push_force": float(th[col["push_force"]]), "a_max": float(samples.a_max[i]),
                    "attitude_error_deg": [float(a) for a in samples.contact_angle_deg[i]]},
-        controller={"k_n": float(k_n), "tau_max": float(tau_max), **(law or {})})
+        controller={"k_n": float(k_n), "tau_max": float(tau_max), **(law or {})}, uncertainty=uncertainty or {})
+
+
+#: Where a certificate's low-level wrench comes from (:attr:`MonteCarlo.disturbance`).
+DISTURBANCES = ("model", "replay")
 
 
 @dataclass
 class MonteCarlo:
-    """Certificate runs: ``runs`` fresh samples, tuned gains and baseline side by side."""
+    """Certificate runs: ``runs`` fresh samples, tuned gains and baseline side by side.
+
+    ``disturbance``: ``"model"`` draws the set's low-level wrench model afresh in every run
+    (:meth:`~symslide.synthesis.sets.UncertaintySets.scenario_uncertainty`: what the synthesis
+    ranges over); ``"replay"`` keeps the scenario's own, for the paper's presets the identified
+    series replayed from the push start, the same in every run (its white torque noise included).
+    """
 
     sets: UncertaintySets
     scenario: str | Scenario = "paper-3wheel"
@@ -116,6 +129,11 @@ class MonteCarlo:
     scheduler: object = None
     progress: bool = True
     backend: str = "compiled"
+    disturbance: str = "model"
+
+    def __post_init__(self):
+        if self.disturbance not in DISTURBANCES:
+            raise ValueError(f"MonteCarlo.disturbance: one of {list(DISTURBANCES)}, got {self.disturbance!r}")
 
     def base(self) -> Scenario:
         """Return the scenario the samples vary: the given one with one reference cycle."""
@@ -129,8 +147,10 @@ class MonteCarlo:
         sc = self.base()
         samples = self.sets.sample(runs, LoopParameters.from_scenario(sc), seed=self.seed)
         self.samples_ = samples
+        unc = self.sets.scenario_uncertainty() if self.disturbance == "model" else None
         return [sample_scenario(sc, samples, i, k_n, tau_max, pressure_filter, self.sets.pressure_noise,
-                                seed=self.seed + i, duration=self.duration, law=law) for i in range(runs)]
+                                seed=self.seed + i, duration=self.duration, law=law, uncertainty=unc)
+                for i in range(runs)]
 
     def verdicts(self, gains: dict, runs: int | None = None) -> dict:
         """Run one arm on the compiled closed loop: sample, simulate as one batch, judge.

@@ -16,7 +16,7 @@ program (an epigraph: the max over models is a constraint, not a non-smooth obje
     s.t.      t <= m_s(k)                      for every sampled model s
               tau_max >= peak torque demand_s  (saturation inactive in full contact)
               k <= K_stab / gain_margin        (every sampled model stable with that gain margin)
-              tau_recover <= tau_max <= tau_physical
+              tau_recover <= tau_max <= tau_physical  (tau_recover: 1.5 (f_d r_d + static moment))
 
 is solved with ipopt on a working set of models (cutting planes: the models that bind), checked
 against every model after each solve, re-linearized at the solution, and repeated for each
@@ -670,10 +670,17 @@ class RobustTuner:
                 "models_holding": float(np.mean(final["margin"] >= 0.0))}
 
     def _recovery_torque(self, samples: Samples, base: LoopParameters) -> float:
-        """tau_max must beat the worst static tip-over moment, so that recovery can restore contact."""
+        """Return the least tau_max: 1.5 times the largest moment recovery has to hold, capped at tau_physical.
+
+        In tip-over the whole push reacts on the loaded wheels, a moment up to f_d r_d about the
+        tip axis (r_d the wheel distance), on top of the static disturbance moment (bias and
+        box). A smaller limit lets that moment spin the vehicle up until the other wheels hit
+        and bounce off.
+        """
         dist = self.sets.disturbance(samples, base.geometry, mu_hat=self.mu_hat)
-        moment = np.abs(dist.bias[:, 3:5]) + dist.half_width[:, 3:5]
-        return float(min(1.5 * moment.max(), self.tau_physical))
+        moment = (np.abs(dist.bias[:, 3:5]) + dist.half_width[:, 3:5]).max(axis=1)
+        r_d = float(np.linalg.norm(base.geometry.contact_points[:, :2], axis=1).max())
+        return float(min(1.5 * (moment + samples.column("push_force") * r_d).max(), self.tau_physical))
 
     def _cutting_planes(self, L: LinearModels, k_max: float, tau_bounds, delta_F: float, k_start: float) -> dict:
         k_lo = min(1e-3, k_max / 2)

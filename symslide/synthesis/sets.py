@@ -7,12 +7,17 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..sim.contact import damping_for_ratio
+from ..uncertainty import wrench_axes
 from .closed_loop import THETA, LoopParameters
 
 __all__ = ["UncertaintySets", "Samples", "Disturbance", "identified_wrench"]
 
 
-def identified_wrench(quantile: float = 0.005, settle: float = 0.1, period: float = 0.01) -> dict:
+#: Quantiles of the identified wrench box (lower q, upper 1 - q).
+WRENCH_QUANTILE = 0.005
+
+
+def identified_wrench(quantile: float = WRENCH_QUANTILE, settle: float = 0.1, period: float = 0.01) -> dict:
     """Bias and per-axis variation bounds of the low-level wrench uncertainty, from the embedded log.
 
     The paper's identification (F_unc = F_meas - F_est, tau_unc = tau_meas + F_meas x p_ft -
@@ -172,6 +177,18 @@ class UncertaintySets:
         return {k: {"value": list(v) if isinstance(v, tuple) else v, "source": self.sources.get(k, "")}
                 for k, v in d.items()}
 
+    def scenario_uncertainty(self) -> dict:
+        """Return the simulator's ``[uncertainty]`` that draws this set's low-level wrench model afresh per seed.
+
+        The identified wrench of the embedded log as the synthesis models it: bias plus coloured
+        noise on the axes that are a wrench (``noise_axes = "correlated"``: ``kind = "ar1-wrench"``;
+        ``"all"``: ``"ar1"``), or a member of the identified box (``wrench_model = "bounded"``).
+        """
+        if self.wrench_model == "bounded":
+            return {"source": "identified", "log": "embedded", "kind": "bounded", "quantile": WRENCH_QUANTILE}
+        return {"source": "identified", "log": "embedded",
+                "kind": "ar1-wrench" if self.noise_axes == "correlated" else "ar1"}
+
     # --- sampling ---------------------------------------------------------------------------
     def sample(self, n: int, base: LoopParameters, seed: int = 0) -> Samples:
         """N independent models around ``base`` (its structure: geometry, believed vehicle, gains)."""
@@ -249,7 +266,7 @@ class UncertaintySets:
                 # An error uncorrelated from one controller period to the next (phi <= 0) is not
                 # something the rotors produce through their lag: it is the FT sensor's noise in the
                 # identification (F_meas - F_est), not a wrench on the vehicle.
-                keep = phi > 0
+                keep = wrench_axes(phi)
                 cov = cov * np.outer(keep, keep)
                 phi = np.where(keep, phi, 0.0)
             stationary = np.diag(cov)[:2] / np.maximum(1.0 - phi[:2] ** 2, 1e-12)

@@ -20,6 +20,8 @@ __all__ = ["tune", "stability_map", "loop_analysis", "write_report", "identified
            "static_requirement", "budget_terms", "extended_gains", "choose_rate_gain", "certificate"]
 
 BASELINE = {"k_n": 0.5, "tau_max": 5.0, "pressure_filter": 0.0}
+#: Share of the stress set's certificate runs with rigid contact.
+STRESS_RIGID_FRACTION = 0.25
 
 
 def stability_map(tuner: RobustTuner, pressure_filter: float, stiffness=None, gains=None,
@@ -140,14 +142,22 @@ def uncertainty_sets(ident, which: str) -> UncertaintySets:
     """Return the ``identified`` or ``stress`` :class:`UncertaintySets` of identified ranges ``ident``.
 
     Both take the wrench and the push shortfall from the log; ``stress`` replaces friction and
-    contact by DESIGN.md's assumed ranges (:data:`~symslide.synthesis.identified.STRESS`).
+    contact by DESIGN.md's assumed ranges (:data:`~symslide.synthesis.identified.STRESS`) and adds
+    rigid contact (:data:`STRESS_RIGID_FRACTION` of its certificate runs), which no identified
+    stiffness range holds.
     """
     from .identified import STRESS, STRESS_SOURCE
 
     short = ident.ranges["push_shortfall"]
     ranges = ident.overrides() if which == "identified" else dict(STRESS)
-    sets = UncertaintySets.identified(push_shortfall=(short.lo, short.hi), **ranges)
+    # Rigid contact is a stiffness beyond any identified range: it belongs to the stress set only.
+    rigid = 0.0 if which == "identified" else STRESS_RIGID_FRACTION
+    sets = UncertaintySets.identified(push_shortfall=(short.lo, short.hi), rigid_fraction=rigid, **ranges)
     sets.sources["push_shortfall"] = short.source
+    lo, hi = sets.stiffness
+    sets.sources["rigid_fraction"] = (f"none: rigid contact lies outside the identified stiffness [{lo:.0f}, {hi:.0f}] "
+                                      "N/m (it is in the stress set)" if which == "identified"
+                                      else f"assumption: {rigid:.0%} of the stress set's runs")
     for name in ranges:
         sets.sources[name] = ident.ranges[name].source if which == "identified" else STRESS_SOURCE
     if "mu" in ranges:
@@ -192,7 +202,7 @@ def _fit(sets: UncertaintySets, mu_hat: float, **kw) -> tuple[RobustTuner, dict]
     return tuner, tuner.to_dict()
 
 
-RATE_GRID = (0.0, 0.3, 1.0)  # N m s/rad: the extended law's tilt-rate gains tried
+RATE_GRID = (0.0, 1.0, 3.0)  # N m s/rad: the extended law's tilt-rate gains tried
 
 
 def choose_rate_gain(sets: UncertaintySets, mu_hat: float, scenario, n_scenarios: int, seed: int,
@@ -253,14 +263,43 @@ def _compliant(bins: dict) -> dict:
             "ci": clopper_pearson(bad, runs)}
 
 
-def certificate(sets: UncertaintySets, scenario, arms: dict, runs: int, seed: int, work: Path, **kw) -> dict:
-    """Run the certificate per arm on fresh samples, in the JSON's shape (the earlier keys kept)."""
+#: How the certificate on the identified set draws the low-level wrench (for the JSON and report).
+DISTURBANCE_NOTE = ("each run draws the identified wrench model afresh (seeded per run): the bias on every axis, "
+                    "AR(1) noise on the axes correlated one controller period apart (f_x, f_y, f_z, tau_z); tau_x "
+                    "and tau_y (phi < 0) are the FT sensor's noise in F_meas - F_est, not a wrench (a wrench the "
+                    "rotors make passes through their lag); replayed_series applies the identified series as "
+                    "recorded, as the paper's simulations do")
+
+
+CERTIFICATE_KEYS = ("runs", "violations", "violation_rate", "ci", "per_cause", "per_stiffness_bin")
+
+
+def _arms_json(cert: dict, arms: dict) -> dict:
+    return {name: {**{k: a[k] for k in CERTIFICATE_KEYS}, "gains": dict(arms[name]),
+                   "compliant": _compliant(a["per_stiffness_bin"])} for name, a in cert["arms"].items()}
+
+
+def certificate(sets: UncertaintySets, scenario, arms: dict, runs: int, seed: int, work: Path,
+                stress: UncertaintySets | None = None, **kw) -> dict:
+    """Run the certificate per arm on fresh samples, in the JSON's shape (the earlier keys kept).
+
+    On ``sets`` (the identified set) every arm, each run drawing the set's low-level wrench model
+    afresh. Beside it, for the extended law and k_n = 0.5 on the same seed: the identified set
+    with the identified series replayed instead (``replayed_series``: the paper's simulation
+    practice, its white torque noise applied as a wrench) and, with ``stress``, the stress set
+    with rigid contact (``stress``), each reported whatever it shows.
+    """
     mc = MonteCarlo(sets, scenario, runs=runs, seed=1000 + seed, **kw)
     cert = mc.certify(arms, work)
-    keep = ("runs", "violations", "violation_rate", "ci", "per_cause", "per_stiffness_bin")
-    out_arms = {name: {**{k: a[k] for k in keep}, "gains": {k: v for k, v in arms[name].items()},
-                       "compliant": _compliant(a["per_stiffness_bin"])}
-                for name, a in cert["arms"].items()}
+    out_arms = _arms_json(cert, arms)
+    pair = {k: arms[k] for k in ("extended_tuned", "paper_k_n_0.5")}
+    beside = {"replayed_series": (sets, "replay")} | ({"stress": (stress, "model")} if stress is not None else {})
+    extra = {}
+    for name, (s, disturbance) in beside.items():
+        side = MonteCarlo(s, scenario, runs=runs, seed=1000 + seed, disturbance=disturbance, **kw)
+        run = side.certify(pair, work / name)
+        extra[name] = {"sets": "stress" if s is stress else "identified", "disturbance": disturbance,
+                       "seconds": run["seconds"], "arms": _arms_json(run, pair)}
     ext, base = cert["arms"]["extended_tuned"], cert["arms"]["paper_k_n_0.5"]
     # The must-show's comparison: bins where either arm has violations and the extended law is not below.
     not_below = [name for name, v in base["per_stiffness_bin"].items()
@@ -275,7 +314,8 @@ def certificate(sets: UncertaintySets, scenario, arms: dict, runs: int, seed: in
             "by_stiffness": {"tuned": ext["per_stiffness_bin"], "baseline": base["per_stiffness_bin"]},
             "baseline_better_in": better, "extended_not_below_baseline_in": not_below, "arms": out_arms,
             "tuned_counts": {k: ext[k] for k in ("tipovers", "unstable", "errors")},
-            "baseline_counts": {k: base[k] for k in ("tipovers", "unstable", "errors")}}
+            "baseline_counts": {k: base[k] for k in ("tipovers", "unstable", "errors")},
+            "disturbance": DISTURBANCE_NOTE, **extra}
 
 
 def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, report_dir=None, quick: bool = False,
@@ -376,7 +416,7 @@ def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, re
                                 "pressure_filter": paper.pressure_filter_},
                 "extended_tuned": ext["gains"]}
         work = Path(report_dir or ".symslide-tune") / "monte-carlo"
-        out["monte_carlo"] = certificate(sets, scenario, arms, mc_runs, seed, work, workers=workers,
+        out["monte_carlo"] = certificate(sets, scenario, arms, mc_runs, seed, work, stress=stress, workers=workers,
                                          scheduler=scheduler, progress=progress,
                                          backend="campaign" if scheduler is not None else "compiled")
         out["monte_carlo"]["extended_choice"] = ext
@@ -533,9 +573,7 @@ def _certificate_sections(m: dict | None) -> list[str]:
     if not m:
         return []
     arms = m["arms"]
-
-    def cell(t):
-        return f"{t['violations']}/{t['runs']} [{_fmt(t['ci'][0])}, {_fmt(t['ci'][1])}]"
+    cell = _cell
 
     causes = list(next(iter(arms.values()))["per_cause"])
     bins = list(next(iter(arms.values()))["per_stiffness_bin"])
@@ -558,11 +596,35 @@ def _certificate_sections(m: dict | None) -> list[str]:
     if m.get("extended_not_below_baseline_in"):
         parts.append(f"<p class='failed'>The extended law is not below k_n = 0.5 in: "
                      f"{', '.join(m['extended_not_below_baseline_in'])}.</p>")
-    upper, soft = arms["extended_tuned"]["ci"][1], arms["extended_tuned"]["compliant"]["ci"][1]
-    parts.append(f"<p class='{'meta' if upper <= 0.05 else 'failed'}'>Extended law: upper 95 % bound "
-                 f"{upper:.3f} (target 0.05); compliant contact only {soft:.3f}; "
-                 "rigid contact (25 % of the samples, outside the identified stiffness set) is its own bin.</p>")
+    upper = arms["extended_tuned"]["ci"][1]
+    parts.append(f"<p class='{'meta' if upper <= 0.05 else 'failed'}'>Extended law on the identified set: upper "
+                 f"95 % bound {upper:.3f} (target 0.05). The low-level wrench: {html.escape(m['disturbance'])}.</p>")
+    return parts + _beside_sections(m, causes)
+
+
+def _beside_sections(m: dict, causes: list) -> list[str]:
+    """Render the runs beside the certificate: the replayed identified series, the stress set with rigid contact."""
+    titles = {"replayed_series": "Identified set, the identified series replayed as recorded",
+              "stress": f"Stress set (DESIGN.md's assumed ranges, rigid contact in {STRESS_RIGID_FRACTION:.0%})"}
+    parts = []
+    for key, title in titles.items():
+        side = m.get(key)
+        if not side:
+            continue
+        arms = side["arms"]
+        bins = list(next(iter(arms.values()))["per_stiffness_bin"])
+        parts += [f"<h3>Beside the certificate: {html.escape(title)}</h3>",
+                  f"<p>The same seed, {m['runs']} runs per arm, {side['seconds']:.0f} s; reported whatever it "
+                  "shows.</p>",
+                  _table([(name, _cell(a), *(_cell(a["per_cause"][c]) for c in causes)) for name, a in arms.items()],
+                         ["arm", "all", *causes]),
+                  _table([(b, *(_cell(a["per_stiffness_bin"][b]) for a in arms.values())) for b in bins],
+                         ["contact", *arms])]
     return parts
+
+
+def _cell(t: dict) -> str:
+    return f"{t['violations']}/{t['runs']} [{_fmt(t['ci'][0])}, {_fmt(t['ci'][1])}]"
 
 
 def write_report(out: Path, payload: dict, tuner: RobustTuner, quick: bool = False) -> Path:
