@@ -327,6 +327,32 @@ def test_config_from_log_without_surface_estimates_it(logs):
     assert cfg.raw["surface"]["point"][2] == pytest.approx(2.0, abs=0.005)
 
 
+def test_partial_contact_surface_is_estimated_from_the_loaded_wheels_and_the_pose():
+    """Issue 20, item 3: a log in which a wheel never touches is a regime, not an error. The
+    packaged virtual experiment (3 wheels, no surface in its metadata) with wheel 1's reading
+    zeroed: the surface comes from wheels 2 and 3 and the attitude's -z_B (the plane through their
+    line nearest it), close to the full-contact plane; it says how. A log with no wheel loaded
+    (and no surface in its metadata) is still refused."""
+    log = read_log(Path(__file__).resolve().parents[1] / "symslide" / "data" / "push-and-slide-1.csv")
+    full = config_from_log(log)
+    assert full.surface_estimate["full_contact"] and full.surface_estimate["wheels"] == [1, 2, 3]
+    data = {k: v.copy() for k, v in log.data.items()}
+    data["fn_1"][:] = 0.0
+    cfg = config_from_log(Log(meta=log.meta, data=data))
+    est = cfg.surface_estimate
+    assert "surface" in cfg.estimated and not est["full_contact"] and est["wheels"] == [2, 3]
+    assert est["samples"] >= 10 and "partial contact" in est["how"]
+    n_full, n = np.asarray(full.raw["surface"]["normal"]), np.asarray(cfg.raw["surface"]["normal"])
+    assert np.degrees(np.arccos(min(1.0, float(n @ n_full)))) < 3.0
+    # The plane holds wheels 2 and 3's mean contact points (its tilt about their line is the fit's).
+    point = np.asarray(cfg.raw["surface"]["point"])
+    assert abs(float(n @ (np.asarray(full.raw["surface"]["point"]) - point))) < 0.01
+    for i in (2, 3):
+        data[f"fn_{i}"][:] = 0.0
+    with pytest.raises(DiscrepancyError, match="no wheel loaded"):
+        config_from_log(Log(meta=log.meta, data=data))
+
+
 def test_config_from_log_takes_stated_contact_values(logs):
     """A contact value the metadata states is believed, not estimated; the others stay nuisance."""
     log = logs("pgain", **PGAIN)
@@ -396,6 +422,34 @@ def test_predictor_paths_agree(logs):
     for c in moved:
         np.testing.assert_allclose(moved[c], rebuilt[c], rtol=1e-9, atol=1e-12)
     assert np.abs(moved["ft_ty"] - held["ft_ty"][:1]).max() > 1e-4  # the knob acts
+
+
+def test_surface_offset_knob_is_the_moved_surface(logs):
+    """The surface-offset knob (the nuisance of a surface estimated in partial contact) predicts
+    what the configuration with the surface moved along its normal by apply_effects predicts, in
+    the planar model here; alone and after a tilt."""
+    from symslide.discrepancy import WindowPredictor, apply_effects
+
+    log = logs("pgain", **PGAIN)
+    cfg = config_from_log(log)
+    wp = WindowPredictor(log, cfg, [70, 245, 420], 25, 3, 20)
+    kn = wp.knobs
+    K = np.tile(kn.nominal, (2, 1))
+    K[:, kn.index("surface_offset")] = 0.002
+    K[1, kn.index("tilt_y")] = 0.02
+    moved = wp.predict(K).residuals
+    base = wp.predict(kn.nominal[None]).residuals
+    for row, effects in enumerate(({"surface_offset": {"offset": 0.002}},
+                                   {"surface_tilt": {"about_y": 0.02}, "surface_offset": {"offset": 0.002}})):
+        cfg2 = apply_effects(cfg, effects)
+        wp2 = WindowPredictor(log, cfg2, [70, 245, 420], 25, 3, 20)
+        rebuilt = wp2.predict(wp2.knobs.nominal[None]).residuals
+        for c in moved:
+            np.testing.assert_allclose(moved[c][row], rebuilt[c][0], rtol=1e-6, atol=1e-9, err_msg=c)
+    n = np.asarray(cfg.raw["surface"]["normal"], float)
+    shifted = apply_effects(cfg, {"surface_offset": {"offset": 0.002}}).raw["surface"]["point"]
+    assert np.asarray(shifted) - np.asarray(cfg.raw["surface"]["point"]) == pytest.approx(0.002 * n / np.linalg.norm(n))
+    assert np.abs(moved["fn_1"][0] - base["fn_1"][0]).max() > 0.1  # the knob acts
 
 
 def test_robust_window_cost():

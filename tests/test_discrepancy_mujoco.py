@@ -16,7 +16,18 @@ Cases (truth -> what is asserted):
 - actuator lag 30 ms -> ``actuator_lag`` named, tau within 30 %, nuisance checks pass;
 - noise only -> no dynamics effect named (lag, delay, pressure delay);
 - surface tilted 4 deg about x that the metadata does not state -> ``surface_tilt`` named within
-  1 deg, the board recovered.
+  1 deg, the board recovered;
+- partial contact, a wheel that never touches (issue 20, item 3): the controller believes the
+  level ceiling 6 deg off about x_B (``reference.attitude_error_deg = [-6, 0]``) and the metadata
+  gives no surface; wheels 2 and 3 carry the push for the whole log, wheel 1 is never loaded ->
+  the surface estimated from wheels 2, 3 and the pose, its offset along the normal fitted with the
+  board, ``surface_tilt`` named, the augmented surface within 1 deg of the truth.
+
+A tilted ``surface`` section alone (``tilt_deg``) never leaves a wheel unloaded: the controller's
+reference is built from the scenario's surface, so it pushes along the tilted normal (at 6 and
+8 deg the pressure readings equalled the level board's to the printed digits); what the controller
+does not know is ``reference.attitude_error_deg``. With it at -4 deg, wheel 1 was loaded in 1 sample; at -6 and
+-8 deg in none (default gains; 60 N m/rad attitude gains give the same at -4 deg).
 """
 
 from __future__ import annotations
@@ -35,9 +46,9 @@ pytest.importorskip("mujoco")
 DYNAMICS = ["actuator_lag", "actuator_delay", "pressure_delay"]
 
 
-def _mujoco_log(tmp_path_factory, name: str, seed: int = 1, **sections) -> Log:
+def _mujoco_log(tmp_path_factory, name: str, seed: int = 1, surface: bool = True, **sections) -> Log:
     """Run the closed loop in MuJoCo with ``sections`` changed; the metadata keeps the level
-    ceiling and drops the board (what the experimenter knows)."""
+    ceiling (``surface=False``: drops it too) and drops the board (what the experimenter knows)."""
     from symslide.loop.python import simulate
     from symslide.sim.mujoco_peer import corpus_scenario
     from symslide.sim.scenario import scenario_from_dict
@@ -46,6 +57,8 @@ def _mujoco_log(tmp_path_factory, name: str, seed: int = 1, **sections) -> Log:
     assert result.error is None
     result.log.meta.pop("contact", None)
     result.log.meta["surface"] = {"point": [0.0, 0.0, 2.0], "normal": [0.0, 0.0, -1.0]}
+    if not surface:
+        result.log.meta.pop("surface")
     path = tmp_path_factory.mktemp("mujoco") / f"{name}.csv"
     write_log(result.log, path)
     return read_log(path)
@@ -56,7 +69,10 @@ CASES: dict[str, tuple[int, dict]] = {
     "lag30": (1, {"actuator": {"time_constant": 0.03}}),
     "noise": (1, {}),
     "tilt4": (2, {"surface": {"height": 2.0, "tilt_deg": [4.0, 0.0]}}),
+    "partial6": (2, {"reference": {"attitude_error_deg": [-6.0, 0.0]}}),
 }
+#: Cases whose metadata gives no surface (the experimenter does not know where the board is).
+NO_SURFACE = {"partial6"}
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +81,7 @@ def corpus(tmp_path_factory):
     @functools.cache
     def log_of(name: str) -> Log:
         seed, sections = CASES[name]
-        return _mujoco_log(tmp_path_factory, name, seed, **sections)
+        return _mujoco_log(tmp_path_factory, name, seed, surface=name not in NO_SURFACE, **sections)
 
     return log_of
 
@@ -105,3 +121,38 @@ def test_mujoco_unknown_surface_tilt_is_named(corpus):
     board = {e.name: e.parameters for e in d.nuisance_}
     assert board["contact_stiffness"]["stiffness"] == pytest.approx(1500.0, rel=0.2)
     assert d.held_out_cost_["augmented"] < 0.1 * d.held_out_cost_["nominal"]
+
+
+@pytest.mark.slow
+def test_mujoco_partial_contact_tilt_is_named(corpus):
+    """Issue 20, item 3: the controller believes the level ceiling 6 deg off about x_B (reference
+    ``attitude_error_deg``), so the impedance baseline pushes the whole log on wheels 2 and 3 and
+    wheel 1 never touches; the metadata gives no surface. The workflow treats it as a regime: the
+    surface from wheels 2 and 3 and the pose, its position along the normal fitted with the board
+    (nuisance), ``surface_tilt`` named, the surface within 1 deg of the truth."""
+    log = corpus("partial6")
+    fn = log.normal_forces()
+    assert np.all(fn > 1.0, axis=1).sum() < 10 and (fn[:, 0] > 1.0).sum() < 10  # one wheel never loaded
+    d = Discrepancy(candidates=["surface_tilt", "com_offset"], max_effects=1, max_windows=40).fit(log)
+    print(d.summary())
+    est = d.config_in_.surface_estimate
+    assert not est["full_contact"] and est["wheels"] == [2, 3]
+    assert "surface" in d.config_in_.estimated and "surface.offset" in d.config_in_.estimated
+    truth = np.array([0.0, 0.0, -1.0])
+
+    def angle_deg(n):
+        n = np.asarray(n, float)
+        return float(np.degrees(np.arccos(np.clip(n @ truth / np.linalg.norm(n), -1.0, 1.0))))
+
+    assert [e.name for e in d.effects_] == ["surface_tilt"], d.candidates_
+    tilt = d.effects_[0].parameters
+    # Named within 1 deg: the tilt fitted from the estimated plane is its angle to the truth, and
+    # the augmented surface is the true one.
+    assert np.degrees(np.hypot(tilt["about_x"], tilt["about_y"])) == pytest.approx(
+        angle_deg(d.config_in_.raw["surface"]["normal"]), abs=1.0)
+    assert angle_deg(d.config_.raw["surface"]["normal"]) < 1.0
+    board = {e.name: e.parameters for e in d.nuisance_}
+    assert board["contact_stiffness"]["stiffness"] == pytest.approx(1500.0, rel=0.2)
+    assert board["surface_offset"]["offset"] > 0  # the contact points sit inside the board
+    assert d.held_out_cost_["augmented"] < 0.1 * d.held_out_cost_["nominal"]
+    assert d.to_dict()["surface_estimate"] == est

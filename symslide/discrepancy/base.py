@@ -9,6 +9,7 @@ learned: the augmented configuration is the nominal one with the fitted effects 
 from __future__ import annotations
 
 import copy
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -104,6 +105,7 @@ class ModelConfig:
     raw: dict
     source: str = "<config>"
     estimated: tuple = ()
+    surface_estimate: dict | None = None  #: how the surface was estimated from the log ({how, wheels, samples})
 
     @property
     def planar(self) -> bool:
@@ -127,7 +129,8 @@ class ModelConfig:
 
     def copy(self) -> "ModelConfig":
         """Return a deep copy."""
-        return ModelConfig(copy.deepcopy(self.raw), self.source, tuple(self.estimated))
+        return ModelConfig(copy.deepcopy(self.raw), self.source, tuple(self.estimated),
+                           copy.deepcopy(self.surface_estimate))
 
     def write(self, path: Path) -> Path:
         """Write the configuration as TOML (readable by :func:`load_config`)."""
@@ -189,8 +192,36 @@ def load_config(path: str | Path) -> ModelConfig:
     return cfg
 
 
-def _surface_from_log(log: Log) -> tuple[list, list]:
-    """Fit the work surface to the wheel contact points of the in-contact samples."""
+def _loaded_set(fn: np.ndarray, minimum: int = 10) -> tuple[tuple[int, ...], np.ndarray]:
+    """Return the wheels loaded together most often (largest set first) and its samples.
+
+    Of the sets of wheels loaded (fn > 1 N) in at least ``minimum`` samples, the largest, and of
+    those the one loaded in the most samples; ``()`` when no wheel is loaded that often.
+    """
+    loaded = fn > 1.0
+    n = fn.shape[1]
+    for size in range(n, 0, -1):
+        best: tuple[tuple[int, ...], np.ndarray] = ((), np.zeros(len(fn), bool))
+        for wheels in itertools.combinations(range(n), size):
+            mask = np.all(loaded[:, list(wheels)], axis=1)
+            if mask.sum() >= minimum and mask.sum() > best[1].sum():
+                best = (wheels, mask)
+        if best[0]:
+            return best
+    return (), np.zeros(len(fn), bool)
+
+
+def _surface_from_log(log: Log) -> tuple[list, list, dict]:
+    """Fit the work surface to the wheel contact points of the in-contact samples.
+
+    With at least 10 samples of every wheel loaded (full contact), the plane through all the
+    wheels' contact points. Otherwise (partial contact: the paper's failure, a wheel that never
+    touches) the surface is estimated from the wheels that are loaded together most often and
+    the pose: the plane through their contact points whose normal is nearest the nominal one,
+    -z_B of the measured attitude over those samples (two wheels: the plane through their line;
+    one: the plane through its point); the tilt about that line is left to the fit
+    (``surface_tilt``). Returns point, outward normal and how ({how, wheels, samples}).
+    """
     fn = log.normal_forces() if log.has(*[f"fn_{i + 1}" for i in range(log.n_wheels)]) else None
     g = log.geometry
     R = log.rotation()
@@ -198,29 +229,47 @@ def _surface_from_log(log: Log) -> tuple[list, list]:
     if fn is None:
         raise DiscrepancyError(f"{log.where}: the log has no surface in its metadata and no fn_* "
                                "columns to find it from")
-    contact = np.all(fn > 1.0, axis=1)
-    if contact.sum() < 10:
-        raise DiscrepancyError(f"{log.where}: the log has no surface in its metadata and fewer than 10 "
-                               "samples with every wheel loaded (fn > 1 N) to estimate it from")
+    wheels, contact = _loaded_set(fn)
+    if not wheels:
+        raise DiscrepancyError(f"{log.where}: the log has no surface in its metadata and no wheel loaded "
+                               "(fn > 1 N) in 10 samples or more to estimate it from")
+    full = len(wheels) == g.n_wheels
     # Lowest point of each wheel along z_B (toward the surface): centre + radius z_B.
     centres = np.asarray(g.wheel_centres, dtype=float)
     per_wheel = []
-    for i in range(g.n_wheels):
+    for i in wheels:
         local = centres[i] + np.array([0.0, 0.0, g.wheel_radius])
         per_wheel.append(p[contact] + np.einsum("tij,j->ti", R[contact], local))
     pts = np.concatenate(per_wheel)
     c = pts.mean(axis=0)
+    nominal = -np.mean(R[contact][:, :, 2], axis=0)  # -z_B: from the surface toward the vehicle
     if g.n_wheels == 2:
+        nominal[1] = 0.0
+    nominal /= np.linalg.norm(nominal)
+    if full and g.n_wheels == 2:
         # Planar: the contact points span a line in the (x, z) plane; the normal is in that plane.
         _, _, vt = np.linalg.svd((pts - c)[:, [0, 2]])
         n = np.array([vt[-1][0], 0.0, vt[-1][1]])
-    else:
+    elif full or len(wheels) >= 3:
         _, _, vt = np.linalg.svd(pts - c)
         n = vt[-1]
+    elif len(wheels) == 2 and g.n_wheels > 2:
+        u = per_wheel[1].mean(axis=0) - per_wheel[0].mean(axis=0)
+        u /= np.linalg.norm(u)
+        n = nominal - (nominal @ u) * u
+        n /= np.linalg.norm(n)
+    else:
+        n = nominal
     # Outward normal points toward the vehicle (from the surface to the CoM).
     if n @ (p[contact].mean(axis=0) - c) < 0:
         n = -n
-    return [float(x) for x in c], [float(x) for x in n]
+    names = ", ".join(str(i + 1) for i in wheels)
+    how = ("full contact: the plane through every wheel's contact points" if full else
+           f"partial contact (wheel(s) {names} loaded, the others never in 10 samples together): the plane "
+           "through their contact points nearest the attitude's -z_B; its tilt about them is fitted "
+           "(surface_tilt)")
+    info = {"how": how, "wheels": [i + 1 for i in wheels], "samples": int(contact.sum()), "full_contact": full}
+    return [float(x) for x in c], [float(x) for x in n], info
 
 
 def config_from_log(log: Log, planar: bool | None = None) -> ModelConfig:
@@ -245,11 +294,16 @@ def config_from_log(log: Log, planar: bool | None = None) -> ModelConfig:
     known = {k: float(v) for k, v in dict(meta.get("contact") or {}).items()
              if k in ("stiffness", "damping", "mu_roll", "mu_lateral")}
     estimated = [f"contact.{k}" for k in ("stiffness", "damping", "mu_roll") if k not in known]
+    surface_estimate = None
     if "surface" in meta:
         point, normal = list(meta["surface"]["point"]), list(meta["surface"]["normal"])
     else:
-        point, normal = _surface_from_log(log)
+        point, normal, surface_estimate = _surface_from_log(log)
         estimated.append("surface")
+        if not surface_estimate["full_contact"]:
+            # The plane runs through the loaded wheels' contact points, which sit inside the board
+            # by their penetration: its position along the normal is fitted (nuisance).
+            estimated.append("surface.offset")
     ctrl = dict(meta.get("controller", {}))
     raw = {
         "scenario": {"name": "discrepancy-nominal", "model": "planar" if planar else "spatial",
@@ -271,6 +325,6 @@ def config_from_log(log: Log, planar: bool | None = None) -> ModelConfig:
         raw["geometry"]["preset"] = "planar"
         for k in ("n_wheels", "rolling_angles_deg"):
             raw["geometry"].pop(k, None)
-    cfg = ModelConfig(raw, f"{log.where} (metadata)", tuple(estimated))
+    cfg = ModelConfig(raw, f"{log.where} (metadata)", tuple(estimated), surface_estimate)
     cfg.scenario()
     return cfg

@@ -8,7 +8,8 @@ of the simulator where one exists, else the ``[discrepancy]`` table that
 on them): ``com_offset``, ``force_scale``, ``force_bias``, ``actuator_lag``, ``actuator_delay``,
 ``contact_stiffness``, ``contact_damping``, ``friction``, ``friction_anisotropy``,
 ``surface_tilt``, ``pressure_gain``, ``pressure_bias``, ``pressure_delay``, ``mass_error``,
-``inertia_error``, ``wheel_distance_error``.
+``inertia_error``, ``wheel_distance_error``; and, only where the surface was estimated from a log
+in partial contact, the nuisance ``surface_offset``.
 """
 
 from __future__ import annotations
@@ -66,6 +67,10 @@ class CandidateEffect:
 #: nuisance absorbs from zero (a softer, more damped board) is found from one of them.
 TILT_GRID = (-0.1, -0.05, 0.05, 0.1)
 
+#: Coarse start values of a surface offset (m): a loaded wheel's penetration into a board, from a
+#: stiff one (1 mm) to a soft one (8 mm), and the other side.
+OFFSET_GRID = (-0.002, 0.001, 0.002, 0.004, 0.008)
+
 EFFECT_NAMES = ("com_offset", "force_scale", "force_bias", "actuator_lag", "actuator_delay",
                 "contact_stiffness", "contact_damping", "friction", "friction_anisotropy", "surface_tilt",
                 "pressure_gain", "pressure_bias", "pressure_delay", "mass_error", "inertia_error",
@@ -73,13 +78,17 @@ EFFECT_NAMES = ("com_offset", "force_scale", "force_bias", "actuator_lag", "actu
 
 
 def library(planar: bool, n_wheels: int, max_pressure_delay: float = 0.02,
-            wheel_distance: float | None = None) -> dict[str, CandidateEffect]:
+            wheel_distance: float | None = None, surface_offset: bool = False) -> dict[str, CandidateEffect]:
     """Return the candidate effects for a planar or spatial model with ``n_wheels`` wheels.
 
     Planar models have no y axis (CoM y, force y, tilt about x) and no lateral friction
     (anisotropy); those parameters are left out, and ``friction_anisotropy`` is unavailable.
     ``wheel_distance`` (the model's r_d, m) bounds the wheel-distance error: the true r_d is
-    kept above half the nominal one (default bound: -0.05 m).
+    kept above half the nominal one (default bound: -0.05 m). ``surface_offset`` adds the
+    ``surface_offset`` nuisance (the surface's position along its normal, configuration key
+    ``surface.offset``): the workflow asks for it where the surface was estimated from a log in
+    partial contact (:func:`~symslide.discrepancy.base.config_from_log`), whose contact points
+    give the plane only up to the loaded wheels' penetration into it.
     """
     wd_lower = -0.05 if wheel_distance is None else max(-0.05, -0.5 * float(wheel_distance))
     axes = "xz" if planar else "xyz"
@@ -125,6 +134,11 @@ def library(planar: bool, n_wheels: int, max_pressure_delay: float = 0.02,
         E("wheel_distance_error", (P("delta", "wheel_delta", "m", 0.005, wd_lower, 0.05),),
                "true wheel distance r_d - nominal (same wheel angles, tip height and rim radius)"),
     ]
+    if surface_offset:
+        effects.insert(0, E("surface_offset", (P("offset", "surface_offset", "m", 0.001, -0.02, 0.02,
+                                                 grid=OFFSET_GRID),),
+                            "displacement of the surface along its normal, toward the vehicle",
+                            nuisance_key="surface.offset"))
     return {e.name: e for e in effects}
 
 
@@ -178,7 +192,14 @@ def apply_effects(config: ModelConfig, effects: dict[str, dict[str, float]], nom
             Rx = np.array([[1, 0, 0], [0, np.cos(rx), -np.sin(rx)], [0, np.sin(rx), np.cos(rx)]])
             Ry = np.array([[np.cos(ry), 0, np.sin(ry)], [0, 1, 0], [-np.sin(ry), 0, np.cos(ry)]])
             nrm = Ry @ Rx @ sc.surface.unit_normal
-            raw["surface"] = {"point": list(map(float, sc.surface.point)), "normal": list(map(float, nrm))}
+            point = raw.get("surface", {}).get("point", sc.surface.point)  # an offset folded in before
+            raw["surface"] = {"point": list(map(float, point)), "normal": list(map(float, nrm))}
+        elif name == "surface_offset":
+            surf = raw.get("surface", {})
+            nrm = np.asarray(surf.get("normal", sc.surface.unit_normal), float)
+            nrm = nrm / np.linalg.norm(nrm)
+            point = np.asarray(surf.get("point", sc.surface.point), float) + values["offset"] * nrm
+            raw["surface"] = {"point": list(map(float, point)), "normal": list(map(float, nrm))}
         elif name in ("pressure_gain", "pressure_bias"):
             key = "pressure_gain" if name == "pressure_gain" else "pressure_bias"
             base = np.broadcast_to(np.asarray(sc.sensors.get(key, 1.0 if key == "pressure_gain" else 0.0),

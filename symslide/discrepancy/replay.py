@@ -28,6 +28,8 @@ derived model, nothing re-derived here):
   contact as well; only the inertia difference to that scaled vehicle stays approximate there.
 * surface tilt: the world is rotated so that the tilted surface becomes the baked one, and the
   gravity difference is applied the same way through G of the derived model.
+* surface offset (a surface estimated from the log, along its normal): the world is translated
+  so that the true surface becomes the baked one (after the tilt's rotation).
 
 :func:`closed_loop` re-simulates the whole log with the configured controller driven by the
 logged references, through the simulator's own blocks (:func:`symslide.loop.python.build_loop`).
@@ -51,7 +53,8 @@ __all__ = ["KNOBS", "Knobs", "WindowPredictor", "Prediction", "closed_loop", "me
 def _knob_names(n_wheels: int) -> list[str]:
     names = ["com_x", "com_y", "com_z", "mass_delta", "inertia_xx", "inertia_yy", "inertia_zz",
              "lag_tau", "delay", "fscale_x", "fscale_y", "fscale_z", "fbias_x", "fbias_y", "fbias_z",
-             "stiffness", "damping", "mu", "mu_ratio", "tilt_x", "tilt_y", "pdelay", "wheel_delta"]
+             "stiffness", "damping", "mu", "mu_ratio", "tilt_x", "tilt_y", "pdelay", "wheel_delta",
+             "surface_offset"]
     names += [f"pgain_{i + 1}" for i in range(n_wheels)] + [f"pbias_{i + 1}" for i in range(n_wheels)]
     return names
 
@@ -186,7 +189,8 @@ class _Run:
     """One batched run of the windows: B = V x W instances (knob vector, window).
 
     ``applied`` is the wrench at every plant step (B, S, n_dof); ``mass_scale`` s = m / m_0 per
-    instance; ``R_tilt`` the surface tilt per instance (None: no instance tilted); ``vehicle``
+    instance; ``R_tilt`` the surface tilt per instance (None: no instance tilted); ``shift`` the
+    translation (B, 3) applied after the tilt for a surface offset (None: none); ``vehicle``
     the (mass, principal inertias, CoM) per instance when they differ from the baked vehicle;
     ``held_rows`` the log rows whose plant steps hold one wrench (one C call; None: step by step).
     """
@@ -200,6 +204,7 @@ class _Run:
     vehicle: tuple[np.ndarray, np.ndarray, np.ndarray] | None
     held_rows: np.ndarray | None
     n_vectors: int
+    shift: np.ndarray | None = None  #: (B, 3) world shift that maps the true surface onto the baked one
 
 
 class WindowPredictor:
@@ -405,6 +410,8 @@ class WindowPredictor:
         run = self._run_inputs(K)
         Xs, fn_hist, ft = self._step_windows(run)
         self.evaluations += len(K)
+        if run.shift is not None:
+            Xs = self._translate_states(Xs, -run.shift[:, None, :])
         if run.R_tilt is not None:
             B, H = Xs.shape[:2]
             Xs = self._rotate_states(Xs.reshape(B * H, -1), np.repeat(run.R_tilt, H, axis=0),
@@ -454,6 +461,13 @@ class WindowPredictor:
             if self.planar and np.any(K[:, kn.index("tilt_x")] != 0):
                 raise DiscrepancyError("surface_tilt.about_x: the planar model tilts about y only")
             X = self._rotate_states(X, np.repeat(Rt.transpose(0, 2, 1), W, axis=0), s_pt)
+        # Surface offset (an estimated surface's position along its normal): the world shifted by
+        # -offset n so that the true surface becomes the baked one (after the tilt's rotation).
+        offset = K[:, kn.index("surface_offset")]
+        shift = None
+        if np.any(offset != 0):
+            shift = per_instance(-offset[:, None] * np.asarray(self.sc.surface.unit_normal, float)[None, :])
+            X = self._translate_states(X, shift)
         vm, vJ, vr = self._vehicle_args(K)
         v0 = self.sc.vehicle
         vehicle_on = bool(np.any(np.abs(vm - v0.mass) > 0) or np.any(vr != np.asarray(v0.com_offset))
@@ -466,7 +480,7 @@ class WindowPredictor:
             blocks = applied.reshape(B, H, ns, -1)
             held_rows = np.all(blocks == blocks[:, :, :1], axis=(0, 2, 3))  # (H,)
         return _Run(applied=applied, batch=batch, X0=X, mass_scale=per_instance(s_m),
-                    R_tilt=np.repeat(Rt, W, axis=0) if tilted else None, surface_point=s_pt,
+                    R_tilt=np.repeat(Rt, W, axis=0) if tilted else None, surface_point=s_pt, shift=shift,
                     vehicle=(per_instance(vm), per_instance(vJ), per_instance(vr)) if vehicle_on else None,
                     held_rows=held_rows, n_vectors=V)
 
@@ -623,6 +637,16 @@ class WindowPredictor:
                                                                np.asarray(v.com_offset), v.gravity)
             self._gravity_fn = ca.Function("gravity", [x], [G])
         return self._gravity_fn
+
+    def _translate_states(self, X: np.ndarray, shift: np.ndarray) -> np.ndarray:
+        """States (..., n_x) with the world translated by ``shift`` (..., 3); attitude and twists stay."""
+        X = np.array(X, dtype=float)
+        if self.planar:
+            X[..., 0] += shift[..., 0]
+            X[..., 1] += shift[..., 2]
+        else:
+            X[..., :3] += shift
+        return X
 
     def _rotate_states(self, X: np.ndarray, R: np.ndarray, point: np.ndarray) -> np.ndarray:
         """States with the world rotated by R (B, 3, 3) about ``point``; body-frame twists stay."""

@@ -186,6 +186,8 @@ def write_report(d, out_dir: Path, quick: bool = False, extra_note: str = "") ->
         f"gap is below {d.z_unexplained:g} x its noise floor.</p>",
         "<h2>Nuisance parameters</h2>",
         f"<p>{html.escape(res['nuisance_note'])}</p>"
+        + (f"<p>Surface estimated from the log ({res['surface_estimate']['samples']} samples): "
+           f"{html.escape(res['surface_estimate']['how'])}.</p>" if res.get("surface_estimate") else "")
         + (_table(nuis_rows, ["effect", "parameter", "value", "unit", "95 % CI", "note"]) if nuis_rows else "")
         + (_table(check_rows, ["effect", "parameter", "check", "fitted", "direct", "direct 95 % CI", "why"])
            if check_rows else ""),

@@ -175,6 +175,9 @@ def summary_text(d: Discrepancy) -> str:
     lines.append(f"Named effects ({len(d.effects_)}):")
     lines += _columns(_effect_rows(d.effects_)) if d.effects_ else ["  none: nothing in the library lowers the "
                                                                     "held-out gap significantly"]
+    est = d.config_in_.surface_estimate
+    if est:
+        lines += ["", f"Surface estimated from the log ({est['samples']} samples): {est['how']}"]
     if d.nuisance_:
         lines += ["", "Nuisance (estimated first: " + ", ".join(d.config_in_.estimated) + "):"]
         lines += _columns(_effect_rows(d.nuisance_))

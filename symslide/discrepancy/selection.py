@@ -51,14 +51,14 @@ def _unscale(offset: float) -> Callable[[float], float]:
 #: a rebase the knob is relative to the rebased value; each maps the rebased (reported) offset to
 #: the conversion knob -> reported value.
 BAKED: dict[str, Callable[[float], Callable[[float], float]]] = {
-    "mass_delta": _shift, "wheel_delta": _shift, "tilt_x": _shift, "tilt_y": _shift,
+    "mass_delta": _shift, "wheel_delta": _shift, "tilt_x": _shift, "tilt_y": _shift, "surface_offset": _shift,
     "inertia_xx": _scale, "inertia_yy": _scale, "inertia_zz": _scale,
 }
 
 #: Inverse of :data:`BAKED`: baked offset -> (reported value -> knob).
 BAKED_INVERSE: dict[str, Callable[[float], Callable[[float], float]]] = {
     "mass_delta": _unshift, "wheel_delta": _unshift, "tilt_x": _unshift, "tilt_y": _unshift,
-    "inertia_xx": _unscale, "inertia_yy": _unscale, "inertia_zz": _unscale,
+    "surface_offset": _unshift, "inertia_xx": _unscale, "inertia_yy": _unscale, "inertia_zz": _unscale,
 }
 
 

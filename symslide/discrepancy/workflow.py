@@ -292,7 +292,7 @@ class Discrepancy:
         sc = cfg.scenario()
         max_pdelay = (self.skip * int(round(1 / (float(log.meta["sample_rate_hz"]) * sc.dt))) - 1) * sc.dt
         lib = library(cfg.planar, log.n_wheels, max_pressure_delay=max_pdelay,
-                      wheel_distance=sc.geometry.wheel_distance)
+                      wheel_distance=sc.geometry.wheel_distance, surface_offset="surface.offset" in cfg.estimated)
         train = WindowPredictor(log, cfg, train_s, self.horizon, self.skip, self.warm, self.threads)
         WindowPredictor(log, cfg, test_s, self.horizon, self.skip, self.warm, self.threads)  # checks the windows
         measured = measured_channels(log, cfg.planar)
@@ -728,6 +728,7 @@ class Discrepancy:
             "held_out_window_scale": self.held_out_tau_,
             "outlier_windows": self.outlier_windows_,
             "identifiability": [r.to_dict() for r in self.identifiability_],
+            "surface_estimate": self.config_in_.surface_estimate,
             "seconds": self.seconds_,
             "method": ("multi-step-ahead prediction over short windows from measured states with the logged "
                        "command; Gauss-Newton with central finite-difference Jacobians (the contact plant is "
