@@ -509,20 +509,16 @@ _Options = Callable[[argparse.ArgumentParser], None]  # adds one command's optio
 FORCE_HELP = "write into an output folder that holds files symslide did not write (they may be overwritten)"
 
 
-def _add_force(p: argparse.ArgumentParser) -> None:
-    """Add ``--force``, taken by every command that writes an output folder (see ``OutputFolder``)."""
-    p.add_argument("--force", action="store_true", help=FORCE_HELP)
+# The commands in the order of `symslide --help`: name, the function that runs it, help, description,
+# options, and whether it writes an output folder (then it takes --force, see ``OutputFolder``).
+_COMMANDS: list[tuple[str, Callable[[argparse.Namespace], int], str, str, _Options, bool]] = []
 
 
-# The commands in the order of `symslide --help`: name, the function that runs it, help, description, options.
-_COMMANDS: list[tuple[str, Callable[[argparse.Namespace], int], str, str, _Options]] = []
-
-
-def _command(name: str, func: Callable[[argparse.Namespace], int], *, help: str,
-             description: str) -> Callable[[_Options], _Options]:
+def _command(name: str, func: Callable[[argparse.Namespace], int], *, help: str, description: str,
+             writes_folder: bool = False) -> Callable[[_Options], _Options]:
     """Declare the command ``name``, run by ``func``, whose options the decorated function adds."""
     def declare(options: _Options) -> _Options:
-        _COMMANDS.append((name, func, help, description, options))
+        _COMMANDS.append((name, func, help, description, options, writes_folder))
         return options
 
     return declare
@@ -573,7 +569,8 @@ def _simulate_options(p: argparse.ArgumentParser) -> None:
 @_command("codegen", cmd_codegen, help="generate the C controller, check it is current, prove it against Python",
           description="Generate the C99 normal-force controller from the derived model (DIR/"
                       "symslide_controller.h/.c, generated laws, Makefile, README, C tests); --verify "
-                      "runs the differential test and the closed loops against the Python controller.")
+                      "runs the differential test and the closed loops against the Python controller.",
+          writes_folder=True)
 def _codegen_options(p: argparse.ArgumentParser) -> None:
     from .codegen.verify import CLOSED_LOOP_DURATION, CLOSED_LOOP_SCENARIOS
 
@@ -593,35 +590,33 @@ def _codegen_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cases", type=COUNT, default=8000, help="differential cases per wheel count and parameter set")
     p.add_argument("--seed", type=NONNEGATIVE_INT, default=0, help="seed of the differential cases")
     p.add_argument("--jobs", type=COUNT, default=2, help="parallel processes for the closed loops (>= 1)")
-    _add_force(p)
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
-@_command("study", cmd_study, help="run one study of the paper", description="Run one study; see `reproduce` for all.")
+@_command("study", cmd_study, help="run one study of the paper", description="Run one study; see `reproduce` for all.",
+          writes_folder=True)
 def _study_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("name", help="study name (force-angle, design-guidelines, ...)")
     p.add_argument("--out", default="study-out", help="output folder for figures")
     p.add_argument("--log", help="log to analyse (default: the embedded virtual experiment)")
     p.add_argument("--quick", action="store_true", help="a smaller, faster version")
     p.add_argument("--json", metavar="PATH", help="write the study's numbers here")
-    _add_force(p)
 
 
 @_command("reproduce", cmd_reproduce, help="run every study and write DIR/index.html and DIR/summary.json",
           description="Run every study on the embedded defaults and write an HTML page with "
-                      "the figures and tables, and summary.json.")
+                      "the figures and tables, and summary.json.", writes_folder=True)
 def _reproduce_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--quick", action="store_true", help="a smaller, faster version")
     p.add_argument("--log", help="log to analyse instead of the embedded virtual experiment")
     p.add_argument("--json", metavar="PATH", help="also write the summary here")
-    _add_force(p)
 
 
 @_command("discrepancy", cmd_discrepancy, help="find, name and fix the gap between the model and a log",
           description="Multi-step-ahead replay of a log through the model, localization of the "
                       "gap, fit and greedy selection of candidate effects (held-out scored), "
-                      "the augmented model configuration and an HTML report.")
+                      "the augmented model configuration and an HTML report.", writes_folder=True)
 def _discrepancy_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", help="log file (NAME.csv or NAME.parquet with NAME.meta.json)")
     p.add_argument("--model", metavar="CONFIG", help="model configuration: a scenario TOML (optionally with a "
@@ -632,7 +627,6 @@ def _discrepancy_options(p: argparse.ArgumentParser) -> None:
                                                         "(default DIR/augmented.toml)")
     p.add_argument("--candidates", nargs="+", metavar="EFFECT", help="consider only these effects")
     p.add_argument("--quick", action="store_true", help="fewer windows, at most two effects")
-    _add_force(p)
 
 
 @_command("import", cmd_import, help="convert a ROS 1 or ROS 2 bag to a log (CSV or Parquet)",
@@ -650,7 +644,7 @@ def _import_options(p: argparse.ArgumentParser) -> None:
           description="Run a campaign (TOML spec: scenarios x parameters x seeds, see "
                       "symslide.campaign) on a local process pool or a Dask cluster; resumable: "
                       "finished runs in OUT/runs are kept. Writes OUT/results.parquet and "
-                      "OUT/summary.json.")
+                      "OUT/summary.json.", writes_folder=True)
 def _campaign_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", help="campaign spec (TOML)")
     p.add_argument("--out", metavar="DIR", help="output folder (default: ./NAME-campaign for SPEC NAME.toml)")
@@ -662,7 +656,6 @@ def _campaign_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reuse-stale", action="store_true",
                    help="keep finished runs computed by another version of the simulator/model (default: redo them)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_force(p)
 
 
 @_command("tune", cmd_tune, help="robust synthesis of k_n, tau_max and the pressure filter, with a certificate",
@@ -671,13 +664,13 @@ def _campaign_options(p: argparse.ArgumentParser) -> None:
                       "the extended law and the paper's, the stress set beside them, the scenario "
                       "statement with discarded models, a Monte Carlo certificate per arm in the "
                       "compiled closed loop (k_n = 0.5, paper tuned, extended tuned), python-control "
-                      "analysis, and the HTML report.")
+                      "analysis, and the HTML report.", writes_folder=True)
 def _tune_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper-3wheel", help="scenario giving the loop's structure (preset or TOML)")
     p.add_argument("--scenarios", type=_number(int, lo=10), default=1000, metavar="N",
                    help="sampled models (>= 10; default 1000)")
-    p.add_argument("--monte-carlo", type=NONNEGATIVE_INT, default=60, metavar="N",
-                   help="certificate runs per arm (0: none; default 60)")
+    p.add_argument("--monte-carlo", type=NONNEGATIVE_INT, default=500, metavar="N",
+                   help="certificate runs per arm (0: none; default 500)")
     p.add_argument("--log", metavar="PATH", help="identify the sets from this log (default: the virtual experiment)")
     p.add_argument("--report", metavar="DIR", help="write DIR/index.html and its figures")
     p.add_argument("--json", metavar="OUT", help="write the numbers here")
@@ -686,7 +679,6 @@ def _tune_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the certificate")
     p.add_argument("--seed", type=NONNEGATIVE_INT, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    _add_force(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -703,9 +695,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="show the traceback of a failure (also SYMSLIDE_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name, func, help_, description, options in _COMMANDS:
+    for name, func, help_, description, options, writes_folder in _COMMANDS:
         p = sub.add_parser(name, parents=[common], help=help_, description=description)
         options(p)
+        if writes_folder:
+            p.add_argument("--force", action="store_true", help=FORCE_HELP)
         p.set_defaults(func=func)
     return parser
 
