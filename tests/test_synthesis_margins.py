@@ -82,11 +82,13 @@ def test_push_shortfall_enters_the_couple_and_the_equilibrium():
 
 
 def test_causes_are_exclusive_and_tallied():
-    rows = [{"status": "error", "unstable": True}, {"status": "ok", "unstable": True, "full_contact_reached": True},
-            {"status": "ok", "full_contact_reached": False, "tipover": True},
+    rows = [{"status": "error", "unstable": True},
+            {"status": "ok", "full_contact_reached": False, "unstable": True, "tipover": True},  # recovery failed
+            {"status": "ok", "unstable": True, "full_contact_reached": True},
             {"status": "ok", "full_contact_reached": True, "tipover": True},
             {"status": "ok", "full_contact_reached": True, "tipover": False}]
     assert [cause(r) for r in rows] == [*CAUSES, None]
+    assert CAUSES[1:3] == ("no_full_contact", "unstable")
     t = tally(np.array([cause(r) is not None for r in rows]))
     assert t["runs"] == 5 and t["violations"] == 4 and t["ci"] == clopper_pearson(4, 5)
     assert tally(np.zeros(0, bool))["violation_rate"] is None
@@ -167,3 +169,23 @@ def test_tune_json_has_the_issue_keys(tmp_path):
         assert set(mc[side]["arms"]) == {"extended_tuned", "paper_k_n_0.5"}
         assert all(a["runs"] == 4 for a in mc[side]["arms"].values())
     assert (mc["replayed_series"]["disturbance"], mc["stress"]["sets"]) == ("replay", "stress")
+
+
+@pytest.mark.slow
+def test_the_extended_law_is_certified_on_the_identified_set(tmp_path):
+    """Issue 16's bar: margin >= 0 over 1000 models; 500 runs per arm, upper bound <= 5 %, below k_n = 0.5 per bin."""
+    from symslide.synthesis.tune import tune
+
+    out = tune(n_scenarios=1000, mc_runs=500, report_dir=tmp_path / "report", progress=False)
+    assert out["scenarios"] == 1000 and out["law"]["name"] == "extended" and out["worst_case_margin"] >= 0
+    mc = out["monte_carlo"]
+    ext, base = mc["arms"]["extended_tuned"], mc["arms"]["paper_k_n_0.5"]
+    assert ext["runs"] == base["runs"] == 500 and ext["ci"][1] <= 0.05
+    assert mc["extended_not_below_baseline_in"] == []
+    for name, b in base["per_stiffness_bin"].items():
+        if b["violations"] or ext["per_stiffness_bin"][name]["violations"]:
+            assert ext["per_stiffness_bin"][name]["violations"] < b["violations"], name
+    page = (tmp_path / "report" / "index.html").read_text()
+    for section in ("Where the margin goes", "Stability region", "Worst case found", "Monte Carlo certificate",
+                    "Beside the certificate", "Identified from"):
+        assert section in page, section

@@ -17,7 +17,7 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> 
     from ..synthesis import tune
 
     report = Path(out_dir) / "synthesis"
-    n, runs = (200, 4) if quick else (1000, 40)
+    n, runs = (200, 4) if quick else (1000, 500)
     result = tune(n_scenarios=n, mc_runs=runs, report_dir=report, quick=quick, progress=False)
     figures = []
     for name in ("stability-region.png", "margins.png", "worst-case.png"):
@@ -33,6 +33,10 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> 
         notes.append(f"{name}: {arm['violations']}/{arm['runs']} violations, 95 % CI [{arm['ci'][0]:.3f}, "
                      f"{arm['ci'][1]:.3f}] (compliant contact only {arm['compliant']['violations']}/"
                      f"{arm['compliant']['runs']}).")
+    for side in ("replayed_series", "stress"):
+        for name, arm in mc.get(side, {}).get("arms", {}).items():
+            notes.append(f"beside it, {side.replace('_', ' ')}: {name} {arm['violations']}/{arm['runs']}, 95 % CI "
+                         f"[{arm['ci'][0]:.3f}, {arm['ci'][1]:.3f}].")
     for name, law in result.get("laws", {}).items():
         notes.append(f"{name}: worst-case margin {law['worst_case_margin']:.3f} N, "
                      f"{law['models_holding_count']} of {result['scenarios']} models hold.")

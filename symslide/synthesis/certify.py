@@ -29,7 +29,7 @@ __all__ = ["MonteCarlo", "clopper_pearson", "violated", "cause", "CAUSES", "DIST
            "tally"]
 
 #: Why a run violates, in the order a run is assigned to one (the first that applies).
-CAUSES = ("error", "unstable", "no_full_contact", "tipover_sliding")
+CAUSES = ("error", "no_full_contact", "unstable", "tipover_sliding")
 #: The gains an arm sets besides k_n, tau_max and the pressure filter (the extended law's).
 LAW_KEYS = ("k_n_recovery", "k_rate", "k_In", "mu_hat", "slide_speed_eps", "hysteresis")
 
@@ -56,16 +56,17 @@ def violated(row: dict) -> bool:
 def cause(row: dict) -> str | None:
     """Return the cause of a violation (one of :data:`CAUSES`), or None for a run that holds.
 
-    error: the run ended in an error; unstable: the simulator flagged instability; no_full_contact:
-    full contact was never reached; tipover_sliding: a tip-over after full contact was first
-    reached (while pushing and sliding).
+    error: the run ended in an error; no_full_contact: full contact was never reached (recovery
+    failed; the simulator's summary also flags such a run unstable); unstable: it diverged after
+    full contact; tipover_sliding: a tip-over after full contact was first reached (while pushing
+    and sliding).
     """
     if row.get("status") != "ok":
         return "error"
-    if row.get("unstable"):
-        return "unstable"
     if not row.get("full_contact_reached"):
         return "no_full_contact"
+    if row.get("unstable"):
+        return "unstable"
     if row.get("tipover"):
         return "tipover_sliding"
     return None

@@ -79,13 +79,16 @@ def loop_analysis(tuner: RobustTuner, k_n: float, pressure_filter: float) -> dic
 
 def _worst_trace(tuner: RobustTuner, k_n: float, tau_max: float, pressure_filter: float, duration: float,
                  law: dict | None = None) -> dict:
-    """Simulate the synthesis's worst model with the tuned gains (and ``law``'s): e_n and tilt over time."""
+    """Simulate the synthesis's worst model with the tuned gains (and ``law``'s): e_n and tilt over time.
+
+    The low-level wrench is drawn from the set's model, as in the certificate.
+    """
     from ..loop.python import simulate
 
     i = tuner.best_["worst_model"]
     sc = MonteCarlo(tuner.sets, tuner.scenario).base()
     sc = sample_scenario(sc, tuner.samples_, i, k_n, tau_max, pressure_filter, tuner.sets.pressure_noise,
-                         seed=0, duration=duration, law=law)
+                         seed=0, duration=duration, law=law, uncertainty=tuner.sets.scenario_uncertainty())
     res = simulate(sc, plant="compiled")
     log = res.log
     fn = log.normal_forces(true=True)
@@ -318,7 +321,7 @@ def certificate(sets: UncertaintySets, scenario, arms: dict, runs: int, seed: in
             "disturbance": DISTURBANCE_NOTE, **extra}
 
 
-def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 60, report_dir=None, quick: bool = False,
+def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 500, report_dir=None, quick: bool = False,
          workers=None, scheduler=None, progress: bool = True, seed: int = 0, filters=(0.0, 0.02),
          log=None) -> dict:
     """Worst-case tuning of k_n, tau_max and the pressure filter, with a Monte Carlo certificate.
