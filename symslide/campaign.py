@@ -92,7 +92,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .errors import InputError, check_keys, check_tables, read_toml
+from .errors import InputError, check_keys, check_tables, read_tables
 from .output import write_json
 
 __all__ = [
@@ -498,10 +498,8 @@ def _scenario_raw(entry: Any, base: Path, where: str, i: int) -> tuple[str, dict
 
 def _read_spec(spec: str | Path | Mapping[str, Any], source: str | None) -> tuple[dict, str, Path]:
     """Return the parsed spec, its name for messages, and the folder its scenario paths are relative to."""
-    if isinstance(spec, (str, Path)):
-        path = Path(spec)
-        return read_toml(path, "campaign spec", CampaignError), str(path), path.parent
-    return copy.deepcopy(dict(spec)), source or "<campaign spec>", Path.cwd()
+    raw, where = read_tables(spec, "campaign spec", source, CampaignError)
+    return raw, where, Path(spec).parent if isinstance(spec, (str, Path)) else Path.cwd()
 
 
 def _whole(camp: Mapping[str, Any], key: str, where: str, least: int, message: str) -> int:
@@ -618,9 +616,10 @@ def load_spec(spec: str | Path | Mapping[str, Any], source: str | None = None) -
     Parameters
     ----------
     spec : str, path or mapping
-        A TOML file, or its content as dicts.
+        The campaign TOML (``docs/campaign-format.md``), or its tables as dicts; the scenario files
+        it names are relative to its folder (to the working folder for dicts).
     source : str, optional
-        Name for messages when ``spec`` is a dict.
+        Name for messages when ``spec`` is a dict (default ``<campaign spec>``).
 
     Returns
     -------

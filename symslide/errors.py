@@ -29,6 +29,7 @@ with a "did you mean" for a misspelt one) and :func:`finite_number` (a value).
 
 from __future__ import annotations
 
+import copy
 import difflib
 import math
 import tomllib
@@ -38,7 +39,7 @@ from typing import Any, Collection, Mapping
 __all__ = [
     "EXIT_OK", "EXIT_RUN_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERRUPTED",
     "SymslideError", "InputError", "OutputError", "RunError", "SymslideWarning", "PlausibilityWarning",
-    "did_you_mean", "check_keys", "check_tables", "read_toml", "finite_number",
+    "did_you_mean", "check_keys", "check_tables", "read_toml", "read_tables", "finite_number",
 ]
 
 EXIT_OK = 0
@@ -149,6 +150,18 @@ def read_toml(path: str | Path, what: str, error: type[Exception] = InputError) 
         raise error(f"{path}: not valid TOML: {exc}") from None
     except UnicodeDecodeError as exc:
         raise error(f"{path}: not UTF-8 text (TOML is UTF-8) at byte {exc.start}") from None
+
+
+def read_tables(source: Any, what: str, name: str | None = None,
+                error: type[Exception] = InputError) -> tuple[dict[str, Any], str]:
+    """Return the tables of a TOML input given as a file or as dicts, and its name for messages.
+
+    ``source`` is a path (read with :func:`read_toml`) or the parsed tables (deep-copied, so the
+    caller's dicts are never changed); ``name`` names a dict input (default ``<what>``).
+    """
+    if isinstance(source, (str, Path)):
+        return read_toml(source, what, error), str(source)
+    return copy.deepcopy(dict(source)), name or f"<{what}>"
 
 
 def finite_number(name: str, value: Any, error: type[Exception] = InputError) -> float:

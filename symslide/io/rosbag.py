@@ -107,7 +107,7 @@ from typing import Mapping as TMapping
 
 import numpy as np
 
-from ..errors import InputError, check_tables, read_toml
+from ..errors import InputError, check_tables, read_tables
 from .log import Log, LogError, write_log
 
 __all__ = [
@@ -390,24 +390,21 @@ def load_mapping(mapping: str | Path | TMapping[str, Any], source: str | None = 
     Parameters
     ----------
     mapping : str, path or mapping
-        A TOML file, or its content as dicts.
+        The mapping TOML (``docs/rosbag-mapping.md``), or its tables as dicts.
     source : str, optional
-        Name used in messages for a dict mapping.
+        Name used in messages for a dict mapping (default ``<mapping>``).
 
     Returns
     -------
     Mapping
+        Topics, message types, units and frames, every default filled in.
 
     Raises
     ------
     BagError
         Naming the mapping file and ``section.key`` of the first problem.
     """
-    if isinstance(mapping, (str, Path)):
-        path = Path(mapping)
-        raw, where = read_toml(path, "mapping file", BagError), str(path)
-    else:
-        raw, where = dict(mapping), source or "<mapping>"
+    raw, where = read_tables(mapping, "mapping file", source or "<mapping>", BagError)
     check_tables(raw, SECTIONS, where, BagError)
     if "pose" not in raw:
         raise _err(where, "pose", "missing: the log needs the pose (nav_msgs/Odometry or PoseStamped)")

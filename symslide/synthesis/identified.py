@@ -22,7 +22,7 @@ nothing was measured; the report runs both.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -61,9 +61,10 @@ class IdentifiedRange:
     checks: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
-        """Return the range as JSON-ready data: ``lo``, ``hi``, ``source`` and how they came about."""
-        return {"lo": self.lo, "hi": self.hi, "source": self.source, "estimate": self.estimate,
-                "ci": list(self.ci), "unit": self.unit, "checks": list(self.checks)}
+        """Return the range as JSON-ready data: ``lo``, ``hi``, ``source``, then how they came about (no name)."""
+        how = asdict(self)
+        del how["name"]
+        return {"lo": how.pop("lo"), "hi": how.pop("hi"), "source": how.pop("source"), **how, "ci": list(self.ci)}
 
 
 def widen(estimate: float, ci: tuple[float, float], factor: float, min_relative: float,
