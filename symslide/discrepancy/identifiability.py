@@ -163,8 +163,9 @@ def verdict(rec: Identifiability, e: CandidateEffect, at_bound: dict, dead: list
             return "not_identifiable", (f"{val}: the training cost is flat within noise (rises by less than the "
                                         f"penalty {penalty:.3g}) from {_number(min(grid))} to {_number(max(grid))} "
                                         f"{unit}; {costs}")
-        return "not_supported", (f"{val}: the data put it at its nominal value {_number(nom)} (the interval "
-                                 f"{'contains it' if lo <= nom <= hi else 'is not supported by BIC'}; the training "
+        why = ("the interval contains it" if lo <= nom <= hi else
+               f"delta BIC {dbic:+.3g} >= 0" if dbic >= 0 else "the parameter moves the cost by < 1 noise unit")
+        return "not_supported", (f"{val}: the data put it at its nominal value {_number(nom)} ({why}; the training "
                                  f"cost rises by more than the penalty {penalty:.3g} from {_number(res)} {unit} "
                                  f"off); {costs}")
     if held > 0:
