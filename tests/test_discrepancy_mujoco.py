@@ -17,6 +17,8 @@ Cases (truth -> what is asserted):
 - noise only -> no dynamics effect named (lag, delay, pressure delay);
 - surface tilted 4 deg about x that the metadata does not state -> ``surface_tilt`` named within
   1 deg, the board recovered;
+- a 3 N, 1.5 Hz sine along x_B (outside the library) -> nothing named, the x channels
+  unexplained with their regions;
 - partial contact, a wheel that never touches (issue 20, item 3): the controller believes the
   level ceiling 6 deg off about x_B (``reference.attitude_error_deg = [-6, 0]``) and the metadata
   gives no surface; wheels 2 and 3 carry the push for the whole log, wheel 1 is never loaded ->
@@ -94,6 +96,8 @@ def test_mujoco_actuator_lag_is_named(corpus):
     print(d.summary())
     assert [e.name for e in d.effects_] == ["actuator_lag"], d.candidates_
     assert d.effects_[0].parameters["tau"] == pytest.approx(0.03, rel=0.3)
+    ident = {r.name: r.verdict for r in d.identifiability_}
+    assert ident["actuator_lag"] == "named" and set(ident) == set(DYNAMICS), ident
     assert d.held_out_cost_["augmented"] < 0.7 * d.held_out_cost_["nominal"]
     stiffness = {c.effect: c for c in d.nuisance_checks_}["contact_stiffness"]
     assert stiffness.status == "agrees" and stiffness.direct == pytest.approx(1500.0, rel=0.05), stiffness
@@ -105,6 +109,10 @@ def test_mujoco_noise_only_names_no_dynamics(corpus):
     d = Discrepancy(candidates=DYNAMICS, max_effects=1, max_windows=40).fit(corpus("noise"))
     print(d.summary())
     assert d.effects_ == [], [(e.name, e.parameters) for e in d.effects_]
+    # Each says why: none of them passes against the selected (null) model.
+    ident = {r.name: r for r in d.identifiability_}
+    assert set(ident) == set(DYNAMICS)
+    assert all(r.verdict not in ("named", "not_selected") for r in ident.values()), [r.why for r in ident.values()]
 
 
 @pytest.mark.slow
@@ -156,3 +164,25 @@ def test_mujoco_partial_contact_tilt_is_named(corpus):
     assert board["surface_offset"]["offset"] > 0  # the contact points sit inside the board
     assert d.held_out_cost_["augmented"] < 0.1 * d.held_out_cost_["nominal"]
     assert d.to_dict()["surface_estimate"] == est
+
+
+@pytest.mark.slow
+def test_mujoco_outside_the_library_is_unexplained(tmp_path_factory):
+    """An effect the library does not have: a 3 N, 1.5 Hz sine along x_B added to the produced
+    wrench (the low level's series uncertainty). Nothing is named (the dynamics candidates that
+    could stand in for it are refused with their reasons), and the x channels are reported as
+    unexplained with the regions where the gap lives."""
+    t = np.arange(0.0, 10.01, 0.01)
+    values = np.zeros((len(t), 6))
+    values[:, 0] = 3.0 * np.sin(2 * np.pi * 1.5 * t)
+    path = tmp_path_factory.mktemp("series") / "sine.csv"
+    np.savetxt(path, np.column_stack([t, values]), delimiter=",", header="t,fx,fy,fz,tx,ty,tz", comments="")
+    log = _mujoco_log(tmp_path_factory, "sine", 1, uncertainty={"source": "series", "file": str(path)})
+    d = Discrepancy(candidates=DYNAMICS + ["force_bias", "com_offset"], max_effects=1, max_windows=40).fit(log)
+    print(d.summary())
+    assert d.effects_ == [], [(e.name, e.parameters) for e in d.effects_]
+    unexplained = {u.channel: u for u in d.unexplained_}
+    assert {"pos_x", "vel_x"} <= set(unexplained), list(unexplained)
+    assert all(u.regions for u in d.unexplained_)
+    assert {r.name for r in d.identifiability_} == set(DYNAMICS)
+    assert all(r.verdict != "named" for r in d.identifiability_)
