@@ -48,9 +48,9 @@ pytest.importorskip("mujoco")
 DYNAMICS = ["actuator_lag", "actuator_delay", "pressure_delay"]
 
 
-def _mujoco_log(tmp_path_factory, name: str, seed: int = 1, surface: bool = True, **sections) -> Log:
+def _mujoco_log(tmp_path_factory, name: str, seed: int = 1, surface_known: bool = True, **sections) -> Log:
     """Run the closed loop in MuJoCo with ``sections`` changed; the metadata keeps the level
-    ceiling (``surface=False``: drops it too) and drops the board (what the experimenter knows)."""
+    ceiling (``surface_known=False``: drops it too) and drops the board (what the experimenter knows)."""
     from symslide.loop.python import simulate
     from symslide.sim.mujoco_peer import corpus_scenario
     from symslide.sim.scenario import scenario_from_dict
@@ -59,7 +59,7 @@ def _mujoco_log(tmp_path_factory, name: str, seed: int = 1, surface: bool = True
     assert result.error is None
     result.log.meta.pop("contact", None)
     result.log.meta["surface"] = {"point": [0.0, 0.0, 2.0], "normal": [0.0, 0.0, -1.0]}
-    if not surface:
+    if not surface_known:
         result.log.meta.pop("surface")
     path = tmp_path_factory.mktemp("mujoco") / f"{name}.csv"
     write_log(result.log, path)
@@ -83,7 +83,7 @@ def corpus(tmp_path_factory):
     @functools.cache
     def log_of(name: str) -> Log:
         seed, sections = CASES[name]
-        return _mujoco_log(tmp_path_factory, name, seed, surface=name not in NO_SURFACE, **sections)
+        return _mujoco_log(tmp_path_factory, name, seed, surface_known=name not in NO_SURFACE, **sections)
 
     return log_of
 
