@@ -442,7 +442,10 @@ class RobustTuner:
     filters : tuple of float
         Pressure-filter time constants to choose from, s (0: none).
     gain_margin : float
-        Every sampled model must stay stable for k_n up to gain_margin times the chosen gain.
+        Every sampled model must stay stable for k_n up to gain_margin times the chosen gain
+        (default 2, the classical 6 dB: the loop is linearized in the sticking state at v = 0,
+        where the regularized friction damps the tip's tangential motion; while sliding that
+        damping is gone and the nonlinear loop rocks itself off at a lower gain).
     tau_physical : float
         The platform's torque limit, N m (upper bound of tau_max).
     horizon : int
@@ -471,7 +474,7 @@ class RobustTuner:
     n_scenarios: int = 1000
     epsilon: float = 0.02
     filters: tuple = (0.0, 0.02)
-    gain_margin: float = 1.5
+    gain_margin: float = 2.0
     tau_physical: float = 5.0
     horizon: int = 300
     seed: int = 0
