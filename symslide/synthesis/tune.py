@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import html
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -205,6 +206,30 @@ def _fit(sets: UncertaintySets, mu_hat: float, **kw) -> tuple[RobustTuner, dict]
     return tuner, tuner.to_dict()
 
 
+def _comparison(job: tuple[UncertaintySets, float, dict]) -> dict:
+    """Run one comparison synthesis (in a worker process): its JSON."""
+    sets, mu_hat, kw = job
+    return _fit(sets, mu_hat, **kw)[1]
+
+
+def _fit_beside(sets: UncertaintySets, mu_hat: float, main: dict,
+                comparisons: list[tuple[UncertaintySets, float, dict]]) -> tuple[RobustTuner, dict, list[dict]]:
+    """Run the main synthesis here while the comparisons run one after another in a worker process.
+
+    A synthesis is one core's work: on two cores the comparisons take no wall time beyond the
+    main one's; on one core they run here, after it.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+
+    if (os.cpu_count() or 1) < 2:
+        tuner, synth = _fit(sets, mu_hat, **main)
+        return tuner, synth, [_comparison(job) for job in comparisons]
+    with ProcessPoolExecutor(max_workers=1) as pool:
+        futures = [pool.submit(_comparison, job) for job in comparisons]
+        tuner, synth = _fit(sets, mu_hat, **main)
+        return tuner, synth, [f.result() for f in futures]
+
+
 RATE_GRID = (0.0, 1.0, 3.0)  # N m s/rad: the extended law's tilt-rate gains tried
 
 
@@ -384,12 +409,13 @@ def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 500, r
     common = dict(scenario=scenario, n_scenarios=n_scenarios, seed=seed, progress=progress)
     rate = choose_rate_gain(sets, mu_hat, scenario, max(10, n_scenarios // 10), 30000 + seed, progress)
     law = {"k_rate": rate["k_rate"]}
-    tuner, synth = _fit(sets, mu_hat, law=law, filters=filters, sequential_passes=2 if quick else 4, **common)
-    # The comparisons: one filter (the winner's), one pass (optimized on the loop linearized at
-    # k_n = 0.02, its margins on the loop linearized at its answer).
-    side = dict(filters=(tuner.pressure_filter_,), sequential_passes=1, **common)
-    paper, paper_synth = _fit(sets, 0.0, **side)
-    _, stress_synth = _fit(stress, mu_hat, law=law, **side)
+    # The comparisons, beside the main synthesis: no pressure filter (the paper's law has none), one
+    # pass (optimized on the loop linearized at k_n = 0.02, its margins linearized at its answer).
+    side = dict(filters=(0.0,), sequential_passes=1, **{**common, "progress": False})
+    tuner, synth, (paper_synth, stress_synth) = _fit_beside(
+        sets, mu_hat, dict(law=law, filters=filters, sequential_passes=2 if quick else 4, **common),
+        [(sets, 0.0, side), (stress, mu_hat, {**side, "law": law})])
+    paper = RobustTuner(sets=sets, mu_hat=0.0, scenario=scenario)  # the paper law's loop, for its analysis
     out = {k: synth[k] for k in ("k_n", "tau_max", "worst_case_margin", "stability_margin", "scenarios", "epsilon",
                                  "beta", "models_holding", "models_holding_count", "law", "discarded")}
     out["pressure_filter"] = synth["pressure_filter"]
@@ -415,8 +441,7 @@ def tune(scenario="paper-3wheel", n_scenarios: int = 1000, mc_runs: int = 500, r
                  "mu_hat": mu_hat, **law}
         ext = extended_gains(sets, scenario, tuned, 10 if quick else 100, 50000 + seed, progress)
         arms = {"paper_k_n_0.5": dict(BASELINE),
-                "paper_tuned": {"k_n": paper.k_n_, "tau_max": paper.tau_max_,
-                                "pressure_filter": paper.pressure_filter_},
+                "paper_tuned": {k: paper_synth[k] for k in ("k_n", "tau_max", "pressure_filter")},
                 "extended_tuned": ext["gains"]}
         work = Path(report_dir or ".symslide-tune") / "monte-carlo"
         out["monte_carlo"] = certificate(sets, scenario, arms, mc_runs, seed, work, stress=stress, workers=workers,
