@@ -221,7 +221,8 @@ def _fit_beside(sets: UncertaintySets, mu_hat: float, main: dict,
     """
     from concurrent.futures import ProcessPoolExecutor
 
-    if (os.cpu_count() or 1) < 2:
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if cores < 2:
         tuner, synth = _fit(sets, mu_hat, **main)
         return tuner, synth, [_comparison(job) for job in comparisons]
     with ProcessPoolExecutor(max_workers=1) as pool:
