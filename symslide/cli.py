@@ -498,7 +498,13 @@ def cmd_discrepancy(args: argparse.Namespace) -> int:
     # A nuisance fit its direct estimate contradicts is said here, not only in the JSON.
     suspect = ", ".join(f"{c['effect']}.{c['parameter']} {c['status']}"
                         for c in result["nuisance_checks"] if not c["ok"])
+    # Why a dynamics effect is not named (contradicted, not identifiable, ...) is part of the answer.
+    unnamed = ", ".join(f"{r['name']} {r['verdict']}" for r in result.get("identifiability", [])
+                        if r["verdict"] != "named")
+    surface = result.get("surface_estimate") or {}
     print(f"discrepancy: effects {named}; unexplained {unexplained}"
+          + (f"; not named: {unnamed}" if unnamed else "")
+          + (f"; surface from partial contact ({surface['how']})" if surface.get("full_contact") is False else "")
           + (f"; nuisance checks failed: {suspect}" if suspect else "")
           + (f"; report {Path(args.report) / 'index.html'}" if args.report else ""))
     return 0

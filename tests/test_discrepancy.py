@@ -317,6 +317,20 @@ def test_cli_writes_json_and_report(logs, tmp_path):
         assert (rep / fig).exists()
 
 
+def test_cli_line_says_why_a_searched_dynamics_effect_is_not_named(logs, tmp_path, capsys):
+    from symslide.cli import main
+
+    log_path = tmp_path / "pgain.csv"
+    write_log(logs("pgain", **PGAIN), log_path)
+    out = tmp_path / "out.json"
+    assert main(["discrepancy", str(log_path), "--json", str(out), "--candidates", "pressure_gain",
+                 "actuator_lag"]) == 0
+    records = {r["name"]: r["verdict"] for r in json.loads(out.read_text())["identifiability"]}
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "actuator_lag" in records and records["actuator_lag"] != "named"
+    assert f"not named: actuator_lag {records['actuator_lag']}" in line
+
+
 def test_config_from_log_without_surface_estimates_it(logs):
     log = logs("pgain", **PGAIN)
     meta = {k: v for k, v in log.meta.items() if k != "surface"}
