@@ -134,14 +134,14 @@ def derivation() -> Derivation:
     """Build the spatial N-wheel derivation: rigid body, kinematics, contacts, normal forces."""
     d = Derivation("spatial", __file__, "Spatial vehicle with N wheel contacts", INTRO)
     rb = d.add(rigid_body_program())
-    d.add(kinematics_program())
-    d.add(wheel_contact_program())
-    for n in range(2, 7):
-        d.add(normal_force_program(n))
     # Forward dynamics nu' = M^-1 (w - C nu - g), composed in casadi from the derived terms.
     d.add_function(forward_dynamics(rb, "forward_dynamics_spatial"),
                    "Forward dynamics $\\dot\\nu = M^{-1}(w - C\\nu - g)$ for the total applied "
                    "wrench w (actuation + contact) at O_B, in B.")
+    d.add(kinematics_program())
+    d.add(wheel_contact_program())
+    for n in range(2, 7):
+        d.add(normal_force_program(n))
     return d
 
 

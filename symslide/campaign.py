@@ -268,6 +268,7 @@ def run_one(run: CampaignRun) -> dict[str, Any]:
     Parameters
     ----------
     run : CampaignRun
+        One point of the design: its scenario, the parameters set on it, the seed and the plant.
 
     Returns
     -------

@@ -18,6 +18,7 @@ import sys
 import time
 import traceback
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, NoReturn, Sequence
 
@@ -515,16 +516,27 @@ _Options = Callable[[argparse.ArgumentParser], None]  # adds one command's optio
 FORCE_HELP = "write into an output folder that holds files symslide did not write (they may be overwritten)"
 
 
-# The commands in the order of `symslide --help`: name, the function that runs it, help, description,
-# options, and whether it writes an output folder (then it takes --force, see ``OutputFolder``).
-_COMMANDS: list[tuple[str, Callable[[argparse.Namespace], int], str, str, _Options, bool]] = []
+@dataclass(frozen=True)
+class _Command:
+    """One subcommand: what runs it, its help, its options and the options every such command takes."""
+
+    name: str
+    func: Callable[[argparse.Namespace], int]
+    help: str
+    description: str
+    options: _Options
+    writes_folder: bool  # takes --force (see ``OutputFolder``)
+    json: str | None  # help of its --json option: every command that computes numbers writes them
+
+
+_COMMANDS: list[_Command] = []  # in the order of `symslide --help`
 
 
 def _command(name: str, func: Callable[[argparse.Namespace], int], *, help: str, description: str,
-             writes_folder: bool = False) -> Callable[[_Options], _Options]:
+             writes_folder: bool = False, json: str | None = None) -> Callable[[_Options], _Options]:
     """Declare the command ``name``, run by ``func``, whose options the decorated function adds."""
     def declare(options: _Options) -> _Options:
-        _COMMANDS.append((name, func, help, description, options, writes_folder))
+        _COMMANDS.append(_Command(name, func, help, description, options, writes_folder, json))
         return options
 
     return declare
@@ -532,18 +544,17 @@ def _command(name: str, func: Callable[[argparse.Namespace], int], *, help: str,
 
 @_command("derive", cmd_derive, help="derive the symbolic models and regenerate the library's artifacts",
           description="Run the sympy derivations in derivations/ and write the serialized "
-                      "casadi Functions, generated numpy modules and derivations/out/*.md.")
+                      "casadi Functions, generated numpy modules and derivations/out/*.md.",
+          json="write timings and artifact paths here")
 def _derive_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", nargs="+", metavar="NAME", help=f"derive only these ({', '.join(DERIVATIONS)})")
-    p.add_argument("--json", metavar="PATH", help="write timings and artifact paths here")
 
 
 @_command("stability", cmd_stability, help="force-angle measure and contact criterion on a log",
-          description="Compute the force-angle tip-over stability measure alpha over a log "
-                      "(CSV or Parquet, symslide log format) from its commanded wrench.")
+          json="write the numbers here", description="Compute the force-angle tip-over stability measure "
+          "alpha over a log (CSV or Parquet, symslide log format) from its commanded wrench.")
 def _stability_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", help="log file (NAME.csv or NAME.parquet with NAME.meta.json)")
-    p.add_argument("--json", metavar="PATH", help="write the numbers here")
     p.add_argument("--figure", metavar="PNG", help="plot alpha over time with the predicted tip-over intervals")
     p.add_argument("--inertial", action="store_true",
                    help="subtract the measured inertia (d'Alembert) from the commanded wrench")
@@ -555,7 +566,8 @@ def _stability_options(p: argparse.ArgumentParser) -> None:
 
 @_command("simulate", cmd_simulate, help="simulate a scenario in closed loop and write its log",
           description="Simulate a scenario (a TOML file or a preset) with the complementarity-"
-                      "contact plant, the low-level system, the sensors and a controller.")
+                      "contact plant, the low-level system, the sensors and a controller.",
+          json="write the summary (tip-over intervals, max |e_n|, residual)")
 def _simulate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario TOML file or preset name (see symslide.sim.scenario.PRESET_NAMES)")
     p.add_argument("--controller", choices=["normal-force", "impedance", "generated-c"],
@@ -568,7 +580,6 @@ def _simulate_options(p: argparse.ArgumentParser) -> None:
                         "or the MuJoCo peer")
     p.add_argument("--duration", type=POSITIVE, help="override the scenario's duration, s (> 0)")
     p.add_argument("--out", metavar="LOG", help="write the log here (.csv or .parquet, plus .meta.json)")
-    p.add_argument("--json", metavar="PATH", help="write the summary (tip-over intervals, max |e_n|, residual)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -576,7 +587,7 @@ def _simulate_options(p: argparse.ArgumentParser) -> None:
           description="Generate the C99 normal-force controller from the derived model (DIR/"
                       "symslide_controller.h/.c, generated laws, Makefile, README, C tests); --verify "
                       "runs the differential test and the closed loops against the Python controller.",
-          writes_folder=True)
+          writes_folder=True, json="write the verification (or generation) report here")
 def _codegen_options(p: argparse.ArgumentParser) -> None:
     from .codegen.verify import CLOSED_LOOP_DURATION, CLOSED_LOOP_SCENARIOS
 
@@ -585,7 +596,6 @@ def _codegen_options(p: argparse.ArgumentParser) -> None:
                    help="wheel counts to serve (2 = planar; default 2 3 4 5 6)")
     p.add_argument("--check", metavar="DIR", help="fail (exit 1) when DIR is stale against the derived model")
     p.add_argument("--verify", action="store_true", help="differential test and closed loops (DIR's C if --out)")
-    p.add_argument("--json", metavar="PATH", help="write the verification (or generation) report here")
     p.add_argument("--scenarios", nargs="+", default=list(CLOSED_LOOP_SCENARIOS), metavar="NAME",
                    help="closed-loop scenarios (default: the paper's)")
     p.add_argument("--plants", nargs="+", default=["symslide", "mujoco"], choices=["symslide", "compiled", "mujoco"],
@@ -600,34 +610,33 @@ def _codegen_options(p: argparse.ArgumentParser) -> None:
 
 
 @_command("study", cmd_study, help="run one study of the paper", description="Run one study; see `reproduce` for all.",
-          writes_folder=True)
+          writes_folder=True, json="write the study's numbers here")
 def _study_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("name", help="study name (force-angle, design-guidelines, ...)")
     p.add_argument("--out", default="study-out", help="output folder for figures")
     p.add_argument("--log", help="log to analyse (default: the embedded virtual experiment)")
     p.add_argument("--quick", action="store_true", help="a smaller, faster version")
-    p.add_argument("--json", metavar="PATH", help="write the study's numbers here")
 
 
 @_command("reproduce", cmd_reproduce, help="run every study and write DIR/index.html and DIR/summary.json",
           description="Run every study on the embedded defaults and write an HTML page with "
-                      "the figures and tables, and summary.json.", writes_folder=True)
+                      "the figures and tables, and summary.json.", writes_folder=True,
+          json="also write the summary here")
 def _reproduce_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--quick", action="store_true", help="a smaller, faster version")
     p.add_argument("--log", help="log to analyse instead of the embedded virtual experiment")
-    p.add_argument("--json", metavar="PATH", help="also write the summary here")
 
 
 @_command("discrepancy", cmd_discrepancy, help="find, name and fix the gap between the model and a log",
           description="Multi-step-ahead replay of a log through the model, localization of the "
                       "gap, fit and greedy selection of candidate effects (held-out scored), "
-                      "the augmented model configuration and an HTML report.", writes_folder=True)
+                      "the augmented model configuration and an HTML report.", writes_folder=True,
+          json="write effects, gap_before, gap_after, unexplained here")
 def _discrepancy_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", help="log file (NAME.csv or NAME.parquet with NAME.meta.json)")
     p.add_argument("--model", metavar="CONFIG", help="model configuration: a scenario TOML (optionally with a "
                                                      "[discrepancy] table) or preset; default: the log's metadata")
-    p.add_argument("--json", metavar="OUT", help="write effects, gap_before, gap_after, unexplained here")
     p.add_argument("--report", metavar="DIR", help="write the HTML report and figures here")
     p.add_argument("--config-out", metavar="TOML", help="write the augmented configuration here "
                                                         "(default DIR/augmented.toml)")
@@ -638,23 +647,22 @@ def _discrepancy_options(p: argparse.ArgumentParser) -> None:
 @_command("import", cmd_import, help="convert a ROS 1 or ROS 2 bag to a log (CSV or Parquet)",
           description="Convert a ROS bag (ROS 1 .bag file or ROS 2 bag directory) to the symslide "
                       "log format: topics, units and frames as the mapping TOML says "
-                      "(see symslide.io.rosbag), resampled onto one time base.")
+                      "(see symslide.io.rosbag), resampled onto one time base.",
+          json="write what was converted (topics, samples, span) here")
 def _import_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("bag", help="ROS 1 .bag file or ROS 2 bag directory")
     p.add_argument("--map", required=True, metavar="MAPPING.toml", help="topic -> channel mapping")
     p.add_argument("--out", required=True, metavar="LOG", help="output log (.csv or .parquet, plus .meta.json)")
-    p.add_argument("--json", metavar="PATH", help="write what was converted (topics, samples, span) here")
 
 
 @_command("campaign", cmd_campaign, help="run a grid or random design of simulations and aggregate tip-over rates",
           description="Run a campaign (TOML spec: scenarios x parameters x seeds, see "
                       "symslide.campaign) on a local process pool or a Dask cluster; resumable: "
                       "finished runs in OUT/runs are kept. Writes OUT/results.parquet and "
-                      "OUT/summary.json.", writes_folder=True)
+                      "OUT/summary.json.", writes_folder=True, json="also write the summary here")
 def _campaign_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", help="campaign spec (TOML)")
     p.add_argument("--out", metavar="DIR", help="output folder (default: ./NAME-campaign for SPEC NAME.toml)")
-    p.add_argument("--json", metavar="PATH", help="also write the summary here")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="Dask scheduler address (tcp://host:8786); default: local pool")
     p.add_argument("--workers", type=COUNT, help="local pool size (default: all cores; >= 1); 1 runs in this process")
@@ -670,7 +678,7 @@ def _campaign_options(p: argparse.ArgumentParser) -> None:
                       "the extended law and the paper's, the stress set beside them, the scenario "
                       "statement with discarded models, a Monte Carlo certificate per arm in the "
                       "compiled closed loop (k_n = 0.5, paper tuned, extended tuned), python-control "
-                      "analysis, and the HTML report.", writes_folder=True)
+                      "analysis, and the HTML report.", writes_folder=True, json="write the numbers here")
 def _tune_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper-3wheel", help="scenario giving the loop's structure (preset or TOML)")
     p.add_argument("--scenarios", type=_number(int, lo=10), default=1000, metavar="N",
@@ -679,7 +687,6 @@ def _tune_options(p: argparse.ArgumentParser) -> None:
                    help="certificate runs per arm (0: none; default 500)")
     p.add_argument("--log", metavar="PATH", help="identify the sets from this log (default: the virtual experiment)")
     p.add_argument("--report", metavar="DIR", help="write DIR/index.html and its figures")
-    p.add_argument("--json", metavar="OUT", help="write the numbers here")
     p.add_argument("--quick", action="store_true", help="200 models, 10 certificate runs, one pass")
     p.add_argument("--workers", type=COUNT, help="local pool size for the certificate (>= 1)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the certificate")
@@ -701,12 +708,14 @@ def build_parser() -> argparse.ArgumentParser:
                         help="show the traceback of a failure (also SYMSLIDE_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name, func, help_, description, options, writes_folder in _COMMANDS:
-        p = sub.add_parser(name, parents=[common], help=help_, description=description)
-        options(p)
-        if writes_folder:
+    for command in _COMMANDS:
+        p = sub.add_parser(command.name, parents=[common], help=command.help, description=command.description)
+        command.options(p)
+        if command.json:
+            p.add_argument("--json", metavar="PATH", help=command.json)
+        if command.writes_folder:
             p.add_argument("--force", action="store_true", help=FORCE_HELP)
-        p.set_defaults(func=func)
+        p.set_defaults(func=command.func)
     return parser
 
 

@@ -9,7 +9,7 @@ JSON shape of ``symslide discrepancy --json``. :func:`summary_text` is the reada
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
 from .effects import CandidateEffect
@@ -83,12 +83,11 @@ class UnexplainedChannel:
     ratio: float
     gap: float
     unit: str
-    regions: list[str] = field(default_factory=list)
+    regions: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
-        """Return the channel as the CLI's JSON writes it (``unexplained`` entries)."""
-        return {"channel": self.channel, "ratio": self.ratio, "gap": self.gap, "unit": self.unit,
-                "regions": self.regions}
+        """Return the channel as the CLI's JSON writes it (``unexplained`` entries: the fields, in order)."""
+        return {**asdict(self), "regions": list(self.regions)}
 
 
 def effect_results(effects: list[CandidateEffect], values: dict, ci: dict, fit: FitResult,

@@ -603,7 +603,7 @@ class Discrepancy:
             localization_before=loc_b, localization_after=loc_a,
             outlier_windows=self._outlier_windows(pr, res_a, ca),
             unexplained=[UnexplainedChannel(c, ratio, gap_after[c], unit_of(c),
-                                            [d["region"] for d in loc_a["significant"] if d["channel"] == c][:3])
+                                            tuple([d["region"] for d in loc_a["significant"] if d["channel"] == c][:3]))
                          for c, ratio in loc_a["overall"].items() if ratio > self.z_unexplained])
 
     def _outlier_windows(self, pr: Problem, res_a: dict[str, np.ndarray], costs: np.ndarray) -> list[dict]:

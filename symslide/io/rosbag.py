@@ -886,6 +886,8 @@ def default_mapping(log: Log) -> dict[str, Any]:
     Parameters
     ----------
     log : Log
+        The log the bag is written from: its metadata (mass, inertia, geometry, controller, surface)
+        goes into the mapping's ``[meta]``, its channels decide which topics are mapped.
 
     Returns
     -------
