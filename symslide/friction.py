@@ -2,12 +2,18 @@
 
 While the end-effector slides in full contact, the force-torque sensor between vehicle and
 end-effector reads the contact force of the surface on the wheels (log format: ``ft_*`` at
-(0, 0, h_ft) in B). Its component against the sliding velocity over its axial component is the
-friction coefficient the wheels show in that direction,
+(0, 0, h_ft) in B). Rotated into W by the logged pose and split along the surface normal n (the
+metadata's ``surface.normal``, pointing at the vehicle; without one, minus the mean z_B over the
+full-contact samples), its tangential component against the tip's tangential velocity over its
+normal component is the friction coefficient the wheels show in that direction,
 
-    mu = sum_k -(f_t,k · v̂_k) / sum_k N_k,      N_k = -ft_fz,k  (z_B points at the surface),
+    mu = sum_k -(f_t,k · v̂_k) / sum_k N_k,      f_k = R_k f_FT,k,  N_k = f_k · n,  f_t,k = f_k - N_k n,
 
-a ratio of sums, which noise in N does not bias the way a mean of ratios would. Its confidence
+a ratio of sums, which noise in N does not bias the way a mean of ratios would. The split is in the
+surface's frame, not the body's: on a compliant board the body tilts in full contact (the friction
+couple presses the wheels unevenly), and the body-frame lateral reading then carries tan(tilt) of
+the push (a 0.5 deg pitch read 0.0696 on a MuJoCo board of 0.060, which the surface frame gives to
+four digits). Its confidence
 interval comes from a moving-block bootstrap over the sliding samples (the samples are strongly
 correlated in time; resampling them one by one would give an interval far too narrow).
 
@@ -27,7 +33,8 @@ import numpy as np
 from .bootstrap import ratio_of_sums, time_blocks
 from .io.log import Log, LogError
 
-__all__ = ["FrictionEstimate", "sliding_friction", "sliding_samples", "full_contact", "tip_velocity_body", "DIRECTIONS"]
+__all__ = ["FrictionEstimate", "sliding_friction", "sliding_samples", "full_contact", "tip_velocity_body",
+           "surface_normal", "DIRECTIONS"]
 
 #: Sliding directions in the body frame, by the dominant axis of the tip's tangential velocity.
 DIRECTIONS = ("+x", "-x", "+y", "-y")
@@ -71,6 +78,37 @@ def tip_velocity_body(log: Log) -> np.ndarray:
     v_b = np.einsum("nji,nj->ni", log.rotation(), log.velocity())  # R^T v_W
     tip = np.array([0.0, 0.0, log.geometry.tip_height])
     return v_b + np.cross(log.omega(), tip)
+
+
+def surface_normal(log: Log, contact: np.ndarray) -> np.ndarray:
+    """Return the unit surface normal in W, pointing at the vehicle.
+
+    The metadata's ``surface.normal``, else minus the mean z_B over the samples of ``contact``
+    (in full contact the body lies along the surface, to within the wheels' differential
+    penetration, which averages out over the slide).
+    """
+    surface = log.meta.get("surface") or {}
+    if "normal" in surface:
+        n = np.asarray(surface["normal"], dtype=float)
+    else:
+        n = -log.rotation()[contact][:, :, 2].mean(axis=0)
+    return n / np.linalg.norm(n)
+
+
+def _surface_components(log: Log, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return the friction force against the tip's tangential velocity and the normal force, N.
+
+    Per sample: the FT force in W split along the surface normal.
+    """
+    R = log.rotation()
+    n = surface_normal(log, mask)
+    f = np.einsum("nij,nj->ni", R, np.stack([log[c] for c in _FT], -1))
+    v = np.einsum("nij,nj->ni", R, tip_velocity_body(log))
+    push = f @ n
+    f_t = f - push[:, None] * n
+    v_t = v - (v @ n)[:, None] * n
+    unit = v_t / np.maximum(np.linalg.norm(v_t, axis=1, keepdims=True), 1e-12)
+    return -np.einsum("ni,ni->n", f_t, unit), push
 
 
 def sliding_samples(log: Log, min_speed: float = 0.02, min_push: float | None = None) -> np.ndarray:
@@ -160,15 +198,12 @@ def sliding_friction(log: Log, *, min_speed: float = 0.02, min_push: float | Non
         where = str(log.path) if log.path is not None else "<in-memory log>"
         raise LogError(f"{where}: {int(mask.sum())} samples slide in full contact (tip speed >= "
                        f"{min_speed} m/s, axial force >= min_push); the friction estimate needs {min_samples}")
-    v_t = tip_velocity_body(log)[:, :2]
-    unit = v_t / np.maximum(np.linalg.norm(v_t, axis=1, keepdims=True), 1e-12)
-    f_t = np.stack([log["ft_fx"], log["ft_fy"]], -1)
-    resist = -np.einsum("ni,ni->n", f_t, unit)
-    push = -np.asarray(log["ft_fz"], dtype=float)
+    resist, push = _surface_components(log, mask)
     rng = np.random.default_rng(seed)
     mu, ci = ratio_of_sums(resist, push, time_blocks(mask, log.t, block_s), rng, n_boot)
-    axis = np.argmax(np.abs(unit), axis=1)
-    sign = np.sign(unit[np.arange(len(unit)), axis])
+    v_body = tip_velocity_body(log)[:, :2]  # the direction labels are body axes
+    axis = np.argmax(np.abs(v_body), axis=1)
+    sign = np.sign(v_body[np.arange(len(v_body)), axis])
     per_direction = {}
     for name, (ax, sg) in zip(DIRECTIONS, ((0, 1), (0, -1), (1, 1), (1, -1))):
         sub = mask & (axis == ax) & (sign == sg)

@@ -239,6 +239,8 @@ def main(argv: list[str] | None = None) -> int:
     with ProcessPoolExecutor(args.workers) as pool:
         for record in pool.map(run_case, names, [args.logs] * len(names)):
             records.append(record)
+            if args.json:  # after every case: a long run interrupted keeps what it did
+                Path(args.json).write_text(json.dumps({"cases": records}, indent=1))
             params = "; ".join(f"{k} {_number(v['fitted'])} (truth {v['truth']:.4g}{'' if v['ok'] else ', OFF'})"
                                for k, v in record.get("parameters", {}).items())
             print(f"{record['case']:18s} {'ok  ' if record['ok'] else 'FAIL'} named {record.get('named')} "

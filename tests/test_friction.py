@@ -111,3 +111,26 @@ def test_full_contact_without_contact_sensing_uses_the_pressure_sensors(experime
     assert sliding_friction(blind).mu == pytest.approx(sliding_friction(experiment).mu, rel=0.05)
     no_sensors = Log(meta=experiment.meta, data={k: v for k, v in data.items() if not k.startswith("fn_")})
     assert full_contact(no_sensors).all()
+
+
+def test_mujoco_board_friction_is_recovered_in_the_surface_frame():
+    """MuJoCo (another engine) slides on a soft board of mu = 0.06: the body pitches about 0.5 deg
+    while sliding (the friction couple presses the wheels unevenly), so the body-frame force
+    ratio reads about 0.07; split along the surface normal it is the board's 0.06."""
+    pytest.importorskip("mujoco")
+    from symslide.loop.python import simulate
+    from symslide.sim.mujoco_peer import corpus_scenario
+    from symslide.sim.scenario import scenario_from_dict
+
+    raw = corpus_scenario(1)
+    raw["scenario"]["duration"] = 7.0
+    log = simulate(scenario_from_dict(raw), plant="mujoco").log
+    est = sliding_friction(log)
+    assert est.mu == pytest.approx(raw["contact"]["mu_roll"], rel=0.01), est
+    mask = sliding_samples(log)
+    pitch = np.degrees(np.abs(np.arcsin(log.rotation()[mask][:, 0, 2])))
+    assert np.median(pitch) > 0.3
+    v = tip_velocity_body(log)[mask, :2]
+    body_ratio = (-np.einsum("ni,ni->n", np.stack([log["ft_fx"], log["ft_fy"]], -1)[mask],
+                             v / np.linalg.norm(v, axis=1, keepdims=True)).sum() / -log["ft_fz"][mask].sum())
+    assert body_ratio > 1.1 * est.mu
