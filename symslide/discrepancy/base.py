@@ -19,6 +19,7 @@ import numpy as np
 from ..errors import InputError, read_toml
 from ..io.log import Log
 from ..output import atomic_write_text
+from ..sim.contact import body_axis_offsets
 
 __all__ = ["DiscrepancyError", "ModelConfig", "config_from_log", "load_config", "channel_names",
            "RESOLUTION", "noise_floor", "unit_of", "toml_dumps"]
@@ -320,6 +321,13 @@ def config_from_log(log: Log, planar: bool | None = None) -> ModelConfig:
     if "mu_roll" in known and "mu_lateral" not in known:
         c["mu_lateral"] = known["mu_roll"]  # isotropic unless the metadata says otherwise
     c.update(known)
+    if not planar:
+        # The log is real friction (a Coulomb ellipse, or whatever the engine that made it has):
+        # the replay's polygon gets vertices along the body axes, the directions the task slides
+        # in, so that its corners put no side force and yaw moment into a slide the log does not
+        # have (8 directions from the rolling direction: 0.037 N rms lateral FT force and 4e-3
+        # rad/s yaw rate against MuJoCo's 0 on the corpus slide along x; along the axes: 0).
+        c["polygon_offset_deg"] = list(body_axis_offsets(g.rolling_directions))
     if planar:
         raw["geometry"].pop("wheel_angles_deg", None)
         raw["geometry"]["preset"] = "planar"

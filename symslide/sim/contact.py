@@ -25,7 +25,7 @@ import numpy as np
 from .lcp import LCPError, LCPResult, complementarity_residual, solve_lcp
 
 __all__ = ["Surface", "ContactParams", "ContactProblem", "ContactSolution", "MODES", "friction_polygon",
-           "damping_for_ratio", "damping_ratio"]
+           "body_axis_offsets", "damping_for_ratio", "damping_ratio"]
 
 MODES = ("separated", "sticking", "sliding")
 
@@ -79,6 +79,13 @@ class ContactParams:
         resists little either way; a plain wheel resists much more across).
     friction_directions : int
         Edges of the friction polygon per wheel (spatial; the planar model uses 2).
+    polygon_offset_deg : float or per-wheel sequence
+        Spatial: rotation of each wheel's friction polygon from its rolling direction, deg (0: the
+        first vertex along it). Sliding along a vertex meets the full coefficient straight
+        against the motion; between two vertices the force leans to the nearer one, a side force
+        and a yaw moment the Coulomb ellipse does not have (up to sin(180/K deg) of the friction).
+        :func:`body_axis_offsets` puts vertices along the body axes, the directions a
+        push-and-slide task slides in.
     stabilization : float
         Rigid mode: fraction of the gap closed per step (1: no penetration at the next step).
     activation_margin : float
@@ -91,6 +98,7 @@ class ContactParams:
     mu_roll: float | tuple = 0.05
     mu_lateral: float | tuple = 0.05
     friction_directions: int = 8
+    polygon_offset_deg: float | tuple = 0.0
     stabilization: float = 1.0
     activation_margin: float = 0.01
 
@@ -103,6 +111,8 @@ class ContactParams:
                 raise ValueError(f"contact.{key}: must be finite and >= 0, got {getattr(self, key)!r}")
         if self.mode == "compliant" and np.any(np.atleast_1d(self.stiffness) <= 0):
             raise ValueError(f"contact.stiffness: must be > 0 in compliant mode, got {self.stiffness!r}")
+        if not np.all(np.isfinite(np.atleast_1d(np.asarray(self.polygon_offset_deg, dtype=float)))):
+            raise ValueError(f"contact.polygon_offset_deg: must be finite, got {self.polygon_offset_deg!r}")
         if self.friction_directions < 2 or self.friction_directions % 2:
             raise ValueError(f"contact.friction_directions: an even number >= 2, got {self.friction_directions}")
         if not 0 < self.stabilization <= 1:
@@ -144,12 +154,32 @@ def friction_polygon(params: ContactParams, n_wheels: int, n_tangents: int) -> n
     contact (T = 1) uses the two directions +-t1.
     """
     if n_tangents == 1:
-        phi = np.array([0.0, np.pi])
+        phi = np.broadcast_to(np.array([0.0, np.pi]), (n_wheels, 2))
     else:
-        phi = np.arange(params.friction_directions) * 2 * np.pi / params.friction_directions
+        K = params.friction_directions
+        offset = np.deg2rad(params.per_wheel("polygon_offset_deg", n_wheels))
+        phi = offset[:, None] + np.arange(K)[None, :] * 2 * np.pi / K
     mu = np.stack([params.per_wheel("mu_roll", n_wheels), params.per_wheel("mu_lateral", n_wheels)], axis=1)
-    unit = np.stack([np.cos(phi), np.sin(phi)], axis=1)[:, :n_tangents]  # (K, T)
-    return mu[:, None, :n_tangents] * unit[None, :, :]
+    unit = np.stack([np.cos(phi), np.sin(phi)], axis=-1)[:, :, :n_tangents]  # (N, K, T)
+    return mu[:, None, :n_tangents] * unit
+
+
+def body_axis_offsets(rolling_directions: np.ndarray, friction_directions: int = 8,
+                      detune_deg: float = 0.5) -> tuple[float, ...]:
+    """Return per-wheel ``polygon_offset_deg`` that put polygon vertices next to the body axes.
+
+    ``rolling_directions`` (N, 3) in B. With K a multiple of 4, +-x_B and +-y_B are then vertices
+    of every wheel's polygon (for isotropic friction), so a slide along a body axis meets almost
+    no side force from the polygon's corners. Wheel i's polygon is turned a further
+    ``i * detune_deg``: directions exactly parallel on two wheels make the contact LCP degenerate
+    (Lemke's solution missed its verification at 6e-9 on a MuJoCo corpus log), and half a degree
+    leaves a side force below 1 % of the friction. The polygon's angle, in the wheel's tangents (t1
+    the rolling direction, t2 = n x t1 with n the surface normal toward the vehicle, i.e. -z_B),
+    runs against the body's angle about z_B: a vertex at phi lies at body angle a - phi.
+    """
+    step = 360.0 / friction_directions
+    angles = np.degrees(np.arctan2(rolling_directions[:, 1], rolling_directions[:, 0]))
+    return tuple(float(a % step + i * detune_deg) for i, a in enumerate(angles))
 
 
 @dataclass
