@@ -305,3 +305,35 @@ def test_interface_and_errors():
         MujocoPlant(GEOMETRY, Vehicle(), CEILING, ContactParams(), DT, friction="min")
     with pytest.raises(ValueError, match="implicitness"):
         MujocoPlant(GEOMETRY, Vehicle(), CEILING, COMPLIANT, DT, implicitness=0.0)
+
+
+def test_a_polygon_turned_to_the_body_axes_slides_like_mujocos_ellipse():
+    """Closed loop, the corpus slide along x_B on MuJoCo's soft board (isotropic mu = 0.06). The
+    compiled plant's 8-direction polygon from the rolling directions (+-60 deg on two wheels)
+    leans the friction to a vertex 15 deg off the slide: a lateral FT force and a yaw rate MuJoCo
+    does not have. Turned by ``body_axis_offsets`` it slides as MuJoCo does."""
+    from symslide.friction import sliding_samples
+    from symslide.loop.python import simulate
+    from symslide.sim.contact import body_axis_offsets
+    from symslide.sim.mujoco_peer import corpus_scenario
+    from symslide.sim.scenario import scenario_from_dict
+
+    def slide(plant: str, offsets=None):
+        raw = corpus_scenario(1)
+        raw["scenario"]["duration"] = 7.0
+        raw["sensors"]["pressure_noise"] = 0.0
+        if offsets is not None:
+            raw["contact"]["polygon_offset_deg"] = list(offsets)
+        log = simulate(scenario_from_dict(raw), plant=plant).log
+        m = sliding_samples(log)
+        assert m.sum() > 100
+        return np.sqrt(np.mean(log["ft_fy"][m] ** 2)), np.mean(np.abs(log["omega_z"][m])), np.mean(log["ft_fx"][m])
+
+    offsets = body_axis_offsets(three_wheel().rolling_directions)
+    lateral_mj, yaw_mj, push_mj = slide("mujoco")
+    lateral_0, yaw_0, _ = slide("compiled")
+    lateral_b, yaw_b, push_b = slide("compiled", offsets)
+    assert lateral_mj < 1e-3 and yaw_mj < 1e-4
+    assert lateral_0 > 0.02 and yaw_0 > 1e-3
+    assert lateral_b < 0.01 and yaw_b < 3e-4
+    assert push_b == pytest.approx(push_mj, rel=0.01)
