@@ -393,10 +393,9 @@ def test_pressure_noise_floor_ignores_lifted_samples():
 
 def test_predictor_paths_agree(logs):
     """The predictor's shortcuts give the reference results: held runs of a log sample (one C call)
-    and a reused batched plant bit for bit as one call per plant step on a new one; the
-    vehicle-equivalent and gravity wrenches in numpy
-    (the derived model's generated module) as the casadi Functions of the same model; a
-    wheel-distance knob as the configuration with that distance written by apply_effects."""
+    and a reused batched plant bit for bit as one call per plant step on a new one; the gravity
+    wrench in numpy (the derived model's generated module) as the casadi Function of the same
+    model; vehicle and wheel-distance knobs as the configuration apply_effects writes for them."""
     from symslide.discrepancy import WindowPredictor, apply_effects
 
     log = logs("pgain", **PGAIN)
@@ -419,13 +418,20 @@ def test_predictor_paths_agree(logs):
         np.testing.assert_array_equal(first[c], held[c])
     rng = np.random.default_rng(0)
     X = wp.X0 + 0.01 * rng.standard_normal(wp.X0.shape)
-    W = 5 * rng.standard_normal((len(X), 3))
-    m, J, rc = 4.5, np.array([0.08, 0.1, 0.15]), np.array([0.01, 0.0, -0.005])
-    ref = np.array([np.asarray(wp._vehicle()(x, w, m, J, rc)).ravel() for x, w in zip(X, W)])
-    np.testing.assert_allclose(wp._vehicle_wrench(X, W, np.full(len(X), m), np.tile(J, (len(X), 1)),
-                                                  np.tile(rc, (len(X), 1))), ref, rtol=1e-12, atol=1e-12)
     ref = np.array([np.asarray(wp._gravity()(x)).ravel() for x in X])
     np.testing.assert_allclose(wp._gravity_wrench(X), ref, rtol=1e-12, atol=1e-12)
+    # Vehicle knobs: the same prediction as a predictor built on the configuration they stand for.
+    Kv = kn.nominal.copy()
+    Kv[[kn.index("com_x"), kn.index("com_z"), kn.index("mass_delta"), kn.index("inertia_yy")]] = \
+        [0.012, -0.004, 0.3, 0.25]
+    varied = wp.predict(Kv[None]).residuals
+    wpv = WindowPredictor(log, apply_effects(cfg, {"com_offset": {"x": 0.012, "z": -0.004},
+                                                   "mass_error": {"delta": 0.3},
+                                                   "inertia_error": {"yy": 0.25}}), [70, 245, 420], 25, 3, 20)
+    rebuilt = wpv.predict(wpv.knobs.nominal[None]).residuals
+    for c in varied:
+        np.testing.assert_allclose(varied[c], rebuilt[c], rtol=1e-9, atol=1e-12)
+    assert np.abs(varied["ft_fz"] - held["ft_fz"][:1]).max() > 1e-3  # the knobs act
     Kd = kn.nominal.copy()
     Kd[kn.index("wheel_delta")] = 0.006
     moved = wp.predict(Kd[None]).residuals

@@ -18,16 +18,12 @@ derived model, nothing re-derived here):
   ``wheel_delta``: true minus configured r_d, m): per-instance contact parameters and wheel
   geometry of the batched plant;
 * pressure-sensor gain, bias and delay: the sensor model applied to the predicted normal forces;
-* CoM offset, mass and inertia error: the compiled plant bakes the vehicle into its model terms,
-  so a vehicle different from the baked one is applied as the wrench that gives the same free
-  acceleration, w_eq = b_0 + M_0 M^-1 (w - b), with M and b = C nu + G of the derived model
-  (``rigid_body_*``) for both vehicles. This is exact in free flight; in contact the impulses are
-  computed with the baked inertia (a model-form approximation, second order in the offset)
-  except for the mass: the contact stiffness and damping are divided by s = m / m_0 and the
-  contact forces multiplied by it, which makes a vehicle scaled by s (mass and inertia) exact in
-  contact as well; only the inertia difference to that scaled vehicle stays approximate there.
+* CoM offset, mass and inertia error: each instance of the batched plant carries its own
+  vehicle (the vehicle is an input of the compiled model terms,
+  :meth:`~symslide.sim.compiled_plant.BatchedPlant.set_vehicles`), so a vehicle different from
+  the configured one is exact, in free flight and in contact.
 * surface tilt: the world is rotated so that the tilted surface becomes the baked one, and the
-  gravity difference is applied the same way through G of the derived model.
+  gravity difference is applied as a wrench through G of the derived model (``rigid_body_*``).
 * surface offset (a surface estimated from the log, along its normal): the world is translated
   so that the true surface becomes the baked one (after the tilt's rotation).
 
@@ -37,7 +33,7 @@ logged references, through the simulator's own blocks (:func:`symslide.loop.pyth
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -188,20 +184,19 @@ class Prediction:
 class _Run:
     """One batched run of the windows: B = V x W instances (knob vector, window).
 
-    ``applied`` is the wrench at every plant step (B, S, n_dof); ``mass_scale`` s = m / m_0 per
-    instance; ``R_tilt`` the surface tilt per instance (None: no instance tilted); ``shift`` the
-    translation (B, 3) applied after the tilt for a surface offset (None: none); ``vehicle``
-    the (mass, principal inertias, CoM) per instance when they differ from the baked vehicle;
+    ``applied`` is the wrench at every plant step (B, S, n_dof); ``R_tilt`` the surface tilt per
+    instance (None: no instance tilted); ``shift`` the translation (B, 3) applied after the tilt
+    for a surface offset (None: none); ``vehicle`` the (mass, principal inertias, CoM) per
+    instance (the batch's vehicles; their gravity wrench enters the tilt correction);
     ``held_rows`` the log rows whose plant steps hold one wrench (one C call; None: step by step).
     """
 
     applied: np.ndarray
     batch: Any
     X0: np.ndarray
-    mass_scale: np.ndarray
     R_tilt: np.ndarray | None
     surface_point: np.ndarray
-    vehicle: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    vehicle: tuple[np.ndarray, np.ndarray, np.ndarray]
     held_rows: np.ndarray | None
     n_vectors: int
     shift: np.ndarray | None = None  #: (B, 3) world shift that maps the true surface onto the baked one
@@ -275,7 +270,6 @@ class WindowPredictor:
         self.cmd = np.column_stack([log.cmd_force(), log.cmd_torque()])
         self.X0 = log_state(log, self.starts, self.planar)
         self.R_meas, self.p_meas = log.rotation(), log.position()
-        self._vehicle_fn = None
         self._gravity_fn = None
         self._batches: dict = {}  # recent batched plants by their contact / geometry arrays
         self.evaluations = 0
@@ -320,31 +314,6 @@ class WindowPredictor:
         return out
 
     # --- vehicle and surface differences through the derived model --------------------------
-    def _vehicle(self):
-        if self._vehicle_fn is None:
-            import casadi as ca
-
-            v = self.sc.vehicle
-            nx, nd = (6, 3) if self.planar else (13, 6)
-            x, w = ca.SX.sym("x", nx), ca.SX.sym("w", nd)
-            m, Jd, rc = ca.SX.sym("m"), ca.SX.sym("J", 3), ca.SX.sym("rc", 3)
-            J0 = v.inertia_entries
-            if self.planar:
-                rb = model.function("rigid_body_planar")
-                nu, att = x[3:], x[2]
-                a0 = (v.mass, J0[1], np.asarray(v.com_offset)[[0, 2]], v.gravity)
-                a1 = (m, Jd[1], ca.vertcat(rc[0], rc[2]), v.gravity)
-            else:
-                rb = model.function("rigid_body_spatial")
-                nu, att = x[7:], x[3:7]
-                a0 = (v.mass, J0, np.asarray(v.com_offset), v.gravity)
-                a1 = (m, ca.vertcat(Jd, J0[3:]), rc, v.gravity)
-            M0, C0, G0 = rb(nu, att, *a0)
-            M1, C1, G1 = rb(nu, att, *a1)
-            weq = C0 + G0 + ca.mtimes(M0, ca.solve(M1, w - C1 - G1))
-            self._vehicle_fn = ca.Function("vehicle_equivalent", [x, w, m, Jd, rc], [weq])
-        return self._vehicle_fn
-
     def _rigid_body(self, X: np.ndarray, m, J, rc):
         """Return (M, C nu, G) of the derived model at the rows of X.
 
@@ -365,29 +334,36 @@ class WindowPredictor:
         J6 = np.concatenate([J, np.broadcast_to(np.asarray(v.inertia_entries[3:], float), (B, 3))], axis=1)
         return rb(X[:, 7:], X[:, 3:7], m, J6, rc, g)
 
-    def _vehicle_wrench(self, X: np.ndarray, W: np.ndarray, m, J, rc) -> np.ndarray:
-        """Return b_0 + M_0 M^-1 (w - b) (b = C nu + G) at states X (B, n_x), wrenches W (B, n_dof).
+    def _gravity_wrench(self, X: np.ndarray, m=None, J=None, rc=None) -> np.ndarray:
+        """G at states X (B, n_x) of vehicles (m, J, rc) per row; default the configured vehicle.
 
-        It is the wrench on the baked vehicle that gives the free acceleration of the vehicle
-        (m, J, rc) (the same expression as :meth:`_vehicle`, evaluated in numpy).
+        The numpy form of :meth:`_gravity`, for per-row vehicles as :meth:`_rigid_body` takes them.
         """
         v = self.sc.vehicle
-        M0, C0, G0 = self._rigid_body(X, v.mass, np.asarray(v.inertia_entries[:3], float),
-                                      np.asarray(v.com_offset, float))
-        M1, C1, G1 = self._rigid_body(X, m, J, rc)
-        return C0 + G0 + np.einsum("bij,bj->bi", M0, np.linalg.solve(M1, (W - C1 - G1)[..., None])[..., 0])
+        m = v.mass if m is None else m
+        J = np.asarray(v.inertia_entries[:3], float) if J is None else J
+        rc = np.asarray(v.com_offset, float) if rc is None else rc
+        return self._rigid_body(X, m, J, rc)[2]
 
-    def _gravity_wrench(self, X: np.ndarray) -> np.ndarray:
-        """G of the baked vehicle at states X (B, n_x) (numpy form of :meth:`_gravity`)."""
+    def _vehicles(self, m: np.ndarray, J: np.ndarray, rc: np.ndarray) -> np.ndarray:
+        """Return the Vehicle of each knob vector's (mass, principal inertias, CoM), an object array (V,)."""
         v = self.sc.vehicle
-        return self._rigid_body(X, v.mass, np.asarray(v.inertia_entries[:3], float),
-                                np.asarray(v.com_offset, float))[2]
+        J0 = np.asarray(v.inertia, float)
+        out = np.empty(len(m), dtype=object)
+        for i in range(len(m)):
+            Ji = J0.copy()
+            Ji[np.diag_indices(3)] = J[i]
+            out[i] = replace(v, mass=float(m[i]), inertia=tuple(map(tuple, Ji)),
+                             com_offset=tuple(float(c) for c in rc[i]))
+        return out
 
     def _vehicle_args(self, K: np.ndarray):
         kn, v = self.knobs, self.sc.vehicle
         J0 = v.inertia_entries
-        m = v.mass + K[:, kn.index("mass_delta")]
-        Jd = np.stack([J0[i] * (1 + K[:, kn.index(f"inertia_{a}")]) for i, a in enumerate(("xx", "yy", "zz"))], 1)
+        # floored at a thousandth of the nominal: a Gauss-Newton step may overshoot below zero
+        m = np.maximum(v.mass + K[:, kn.index("mass_delta")], 1e-3 * v.mass)
+        Jd = np.stack([J0[i] * np.maximum(1 + K[:, kn.index(f"inertia_{a}")], 1e-3)
+                       for i, a in enumerate(("xx", "yy", "zz"))], 1)
         rc = np.stack([K[:, kn.index(f"com_{a}")] for a in "xyz"], 1)
         return m, Jd, rc
 
@@ -432,14 +408,6 @@ class WindowPredictor:
 
         mu = np.maximum(K[:, kn.index("mu")], 0.0)
         mu_l = mu * np.maximum(K[:, kn.index("mu_ratio")], 0.0)
-        # Mass error: the true vehicle is taken as the baked one scaled by s = m / m_0 (every
-        # inertia with it) plus the rest of the difference (the baked inertia minus s times it,
-        # CoM) applied as an equivalent wrench below. A scaled vehicle is exact in contact too:
-        # the step's equations are homogeneous in (M, wrench, contact stiffness and damping,
-        # contact force), so the baked plant with the wrench, stiffness and damping divided by s
-        # moves like the scaled one, and its contact forces times s are the true ones.
-        s_m = (self.sc.vehicle.mass + K[:, kn.index("mass_delta")]) / self.sc.vehicle.mass  # (V,)
-        s_m = np.maximum(s_m, 1e-3)
         geometry = {}
         r_delta = K[:, kn.index("wheel_delta")]
         if np.any(r_delta != 0):
@@ -447,10 +415,11 @@ class WindowPredictor:
             # (the batched plant's per-instance wheel geometry; the contact points follow it).
             r_d = float(self.sc.geometry.wheel_distance)
             geometry["wheel_distance"] = per_instance(np.maximum(r_d + r_delta, 0.05 * r_d))
-        contact = dict(stiffness=per_instance(np.maximum(K[:, kn.index("stiffness")], 1.0) / s_m),
-                       damping=per_instance(np.maximum(K[:, kn.index("damping")], 0.0) / s_m),
+        contact = dict(stiffness=per_instance(np.maximum(K[:, kn.index("stiffness")], 1.0)),
+                       damping=per_instance(np.maximum(K[:, kn.index("damping")], 0.0)),
                        mu_roll=per_instance(mu), mu_lateral=per_instance(mu_l), **geometry)
-        batch = self._batch(B, contact)
+        vm, vJ, vr = self._vehicle_args(K)
+        batch = self._batch(B, contact, np.repeat(self._vehicles(vm, vJ, vr), W).tolist())
         X = np.tile(self.X0, (V, 1))
         # Surface tilt: work in the world rotated by R_t^T about the surface point (the true
         # surface becomes the baked one); gravity is corrected through the derived G below.
@@ -468,28 +437,23 @@ class WindowPredictor:
         if np.any(offset != 0):
             shift = per_instance(-offset[:, None] * np.asarray(self.sc.surface.unit_normal, float)[None, :])
             X = self._translate_states(X, shift)
-        vm, vJ, vr = self._vehicle_args(K)
-        v0 = self.sc.vehicle
-        vehicle_on = bool(np.any(np.abs(vm - v0.mass) > 0) or np.any(vr != np.asarray(v0.com_offset))
-                          or np.any(vJ != v0.inertia_entries[:3]))
         # Where the wrench is held over a log sample for every instance and nothing depends on
-        # the state within it (no vehicle or tilt wrench) and no reading needs the plant steps
-        # inside the sample (no pressure delay), the sample's plant steps are one C call.
+        # the state within it (no tilt wrench) and no reading needs the plant steps inside the
+        # sample (no pressure delay), the sample's plant steps are one C call.
         held_rows = None
-        if self.hold_runs and not (vehicle_on or tilted) and not np.any(K[:, kn.index("pdelay")] > 0):
+        if self.hold_runs and not tilted and not np.any(K[:, kn.index("pdelay")] > 0):
             blocks = applied.reshape(B, H, ns, -1)
             held_rows = np.all(blocks == blocks[:, :, :1], axis=(0, 2, 3))  # (H,)
-        return _Run(applied=applied, batch=batch, X0=X, mass_scale=per_instance(s_m),
+        return _Run(applied=applied, batch=batch, X0=X,
                     R_tilt=np.repeat(Rt, W, axis=0) if tilted else None, surface_point=s_pt, shift=shift,
-                    vehicle=(per_instance(vm), per_instance(vJ), per_instance(vr)) if vehicle_on else None,
+                    vehicle=(per_instance(vm), per_instance(vJ), per_instance(vr)),
                     held_rows=held_rows, n_vectors=V)
 
     def _step_windows(self, run: _Run) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Step the batched plant over the windows.
 
         Returns the states at the log rows (B, H, n_x), the normal forces at every plant step
-        (B, H n_sub, n) and the FT wrench at the log rows (B, H, 6), contact forces scaled back
-        to the true vehicle.
+        (B, H n_sub, n) and the FT wrench at the log rows (B, H, 6).
         """
         from ..sim.plant import SimulationError
 
@@ -500,7 +464,6 @@ class WindowPredictor:
         Xs = np.zeros((B, H, X.shape[1]))
         ft = np.zeros((B, H, 6))
         ft_point = np.asarray(self.sc.geometry.ft_point, float)
-        s_b = run.mass_scale  # (B,)
         s = 0
         while s < H * ns:
             n_run = ns if run.held_rows is not None and s % ns == 0 and run.held_rows[s // ns] else 1
@@ -512,30 +475,23 @@ class WindowPredictor:
                                        f"(batch of {run.n_vectors} parameter vectors x {len(self.starts)} windows "
                                        f"starting at samples {self.starts.tolist()}): {exc}") from exc
             s += n_run
-            fn_hist[:, s - 1] = info.normal_forces * s_b[:, None]  # (steps inside a run: not read)
+            fn_hist[:, s - 1] = info.normal_forces  # (steps inside a run: not read)
             if s % ns == 0:
                 j = s // ns - 1
                 Xs[:, j] = X
-                f = info.contact_forces * s_b[:, None, None]
+                f = info.contact_forces
                 r = info.contact_points - ft_point
                 ft[:, j, :3] = f.sum(axis=1)
                 ft[:, j, 3:] = np.cross(r, f).sum(axis=1)
         return Xs, fn_hist, ft
 
     def _step_wrench(self, run: _Run, X: np.ndarray, s: int) -> np.ndarray:
-        """Return the wrench on the baked plant at plant step ``s`` (vehicle and tilt differences added)."""
+        """Return the wrench on the baked plant at plant step ``s`` (the tilt's gravity difference added)."""
         Wt = run.applied[:, s]
-        if run.vehicle is None and run.R_tilt is None:
+        if run.R_tilt is None:
             return Wt
-        # The true world's state:
-        Xt = self._rotate_states(X, run.R_tilt, run.surface_point) if run.R_tilt is not None else X
-        if run.vehicle is not None:
-            # The vehicle difference at the true state, applied as a wrench: b_0 +
-            # M_0 M^-1 (w - b) is also the wrench of the scaled vehicle divided by s.
-            Wt = self._vehicle_wrench(Xt, Wt, *run.vehicle)
-        if run.R_tilt is not None:
-            Wt = Wt + self._gravity_wrench(X) - self._gravity_wrench(Xt)
-        return Wt
+        Xt = self._rotate_states(X, run.R_tilt, run.surface_point)  # the true world's state
+        return Wt + self._gravity_wrench(X, *run.vehicle) - self._gravity_wrench(Xt, *run.vehicle)
 
     def _readings(self, K: np.ndarray, Xs: np.ndarray, fn_hist: np.ndarray, ft: np.ndarray) -> Prediction:
         """Return the predicted channels of the scored log rows and their residuals."""
@@ -602,12 +558,13 @@ class WindowPredictor:
             out.append(np.maximum(g[:, None, None] * val + b[:, None, None], 0.0))
         return out
 
-    def _batch(self, B: int, contact: dict):
-        """Return the batched plant with these per-instance contact and geometry arrays.
+    def _batch(self, B: int, contact: dict, vehicles: list):
+        """Return the batched plant with these per-instance contact and geometry arrays and vehicles.
 
         It is built once and reused (its remembered bases reset, which makes it a fresh batch) while the arrays repeat,
         as they do across the Gauss-Newton batches of an effect fitted alone (building the B
-        instances' contact parameters costs about as much as stepping them).
+        instances' contact parameters costs about as much as stepping them); the vehicles are
+        set on it each time (one environment vector per knob vector).
         """
         from ..sim.compiled_plant import BatchedPlant
 
@@ -617,6 +574,7 @@ class WindowPredictor:
             batch = BatchedPlant.from_arrays(self.template, size=B, threads=self.threads, **contact)
         else:
             batch.reset_warm_start()
+        batch.set_vehicles(vehicles)
         self._batches[key] = batch  # most recent last
         while len(self._batches) > 4:
             self._batches.pop(next(iter(self._batches)))

@@ -884,6 +884,7 @@ class BatchedPlant(_SolverCounters):
 
     # set by _make, the one constructor both __init__ and from_arrays go through
     _model: _Model
+    _surfaces: list
     _template: SpatialPlant | PlanarPlant
     isa: str
     n: int
@@ -916,7 +917,7 @@ class BatchedPlant(_SolverCounters):
                 raise ValueError(f"plants[{i}]: its model terms differ from plants[0]'s")
         geometry = _WheelGeometry.of_plants(plants)
         made = self._make(p0, [p.contact for p in plants], threads, warm_start, isa, geometry,
-                          np.stack([p.env for p in plants]))
+                          [p.vehicle for p in plants], [p.surface for p in plants])
         self.__dict__.update(made.__dict__)
 
     @classmethod
@@ -990,13 +991,14 @@ class BatchedPlant(_SolverCounters):
             geometry = _WheelGeometry.of_plants([plant] * B)
         vehicles = [plant.vehicle] * B if vehicles is None else list(vehicles)
         surfaces = [plant.surface] * B if surfaces is None else list(surfaces)
-        env = np.stack([type(plant).env_vector(v, s, plant.dt) for v, s in zip(vehicles, surfaces)])
-        return cls._make(plant, contacts, threads, warm_start, isa, geometry, env)
+        return cls._make(plant, contacts, threads, warm_start, isa, geometry, vehicles, surfaces)
 
     @classmethod
     def _make(cls, plant, contacts, threads, warm_start, isa, geometry: "_WheelGeometry",
-              env: np.ndarray) -> "BatchedPlant":
+              vehicles: list, surfaces: list) -> "BatchedPlant":
         self = cls.__new__(cls)
+        self._surfaces = list(surfaces)
+        env = self._env_vectors(plant, vehicles, self._surfaces)
         self._model = _model(plant, contacts)
         self._template = plant
         self.isa = self._model.isa(isa)
@@ -1044,6 +1046,35 @@ class BatchedPlant(_SolverCounters):
     @warm_start.setter
     def warm_start(self, value) -> None:
         self._params[:, self._model.P["WARM"]] = np.broadcast_to(np.asarray(value, dtype=bool), (self.n,))
+
+    def set_vehicles(self, vehicles=None) -> None:
+        """Give each instance a new vehicle (mass, inertia, CoM offset, gravity), keeping the rest.
+
+        Parameters
+        ----------
+        vehicles : sequence of B Vehicle, optional
+            Each instance's vehicle; None gives every instance the template plant's. The
+            vehicle is an input of the model terms, so this is exact (the same as a batch built
+            with these vehicles) and costs one environment vector per distinct vehicle object.
+        """
+        vehicles = [self._template.vehicle] * self.n if vehicles is None else list(vehicles)
+        if len(vehicles) != self.n:
+            raise ValueError(f"vehicles: expected {self.n}, got {len(vehicles)}")
+        env = self._env_vectors(self._template, vehicles, self._surfaces)
+        self._env = env
+        self._params[:, self._model.P["ENV"]:] = env
+
+    @staticmethod
+    def _env_vectors(plant, vehicles: list, surfaces: list) -> np.ndarray:
+        """Return the (B, n_env) environment vectors, one computed per distinct (vehicle, surface) pair."""
+        made: dict[tuple[int, int], np.ndarray] = {}
+        rows = []
+        for v, s in zip(vehicles, surfaces):
+            key = (id(v), id(s))
+            if key not in made:
+                made[key] = type(plant).env_vector(v, s, plant.dt)
+            rows.append(made[key])
+        return np.stack(rows)
 
     def resting_state(self, *args, **kwargs) -> np.ndarray:
         """Return the template plant's resting state for each instance, (B, n_x).
