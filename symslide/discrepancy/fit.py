@@ -14,6 +14,7 @@ correlations above 0.95.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -125,22 +126,35 @@ def _from_u(p, u):
     return np.exp(u * p.scale) if p.log else u * p.scale
 
 
-def grid_start(objective: Objective, K0: np.ndarray, params: list[tuple[CandidateEffect, Parameter]]) -> np.ndarray:
-    """Return K0 with each parameter that has a ``grid`` moved to the best of its grid values.
+#: The largest product grid of one effect's parameters that :func:`grid_start` searches jointly.
+MAX_PRODUCT_GRID = 64
 
-    One parameter after the other, each to the best of its grid values and its current value
-    (each parameter's values in one batch).
+
+def grid_start(objective: Objective, K0: np.ndarray, params: list[tuple[CandidateEffect, Parameter]]) -> np.ndarray:
+    """Return K0 with the parameters that have a ``grid`` moved to the best of their grid values.
+
+    The gridded parameters of one effect are searched jointly, on the product of their grids
+    (with each one's current value), when it has at most ``MAX_PRODUCT_GRID`` points: one axis of a
+    surface tilt searched alone takes up part of the other's (a 2 deg tilt about y found as 6 deg
+    about x, a local minimum the fit does not leave). Effects, and larger products, one parameter
+    after the other. Each set of trial values is one batch.
     """
     kn = objective.predictor.knobs
     K = np.array(K0, dtype=float)
-    for _, p in params:
-        if not p.grid:
-            continue
-        i = kn.index(p.knob)
-        vals = [K[i]] + [g for g in p.grid if p.lower <= g <= p.upper and not np.isclose(g, K[i])]
-        trial = np.tile(K, (len(vals), 1))
-        trial[:, i] = vals
-        K[i] = vals[int(np.argmin(objective.cost(trial)))]
+    by_effect: dict[str, list[Parameter]] = {}
+    for e, p in params:
+        if p.grid:
+            by_effect.setdefault(e.name, []).append(p)
+    for group in by_effect.values():
+        axes = [[K[kn.index(p.knob)]] + [g for g in p.grid if p.lower <= g <= p.upper
+                                         and not np.isclose(g, K[kn.index(p.knob)])] for p in group]
+        joint = int(np.prod([len(a) for a in axes])) <= MAX_PRODUCT_GRID
+        for subset in ([list(range(len(group)))] if joint else [[j] for j in range(len(group))]):
+            index = [kn.index(group[j].knob) for j in subset]
+            values = np.array(list(itertools.product(*[axes[j] for j in subset])))
+            trial = np.tile(K, (len(values), 1))
+            trial[:, index] = values
+            K[index] = values[int(np.argmin(objective.cost(trial)))]
     return K
 
 
