@@ -192,6 +192,9 @@ def assess(case: Case, d) -> dict[str, Any]:
             "held_out_cost": dict(d.held_out_cost_),
             "unexplained": [u.channel for u in d.unexplained_],
             "nuisance_checks": {f"{c.effect}.{c.parameter}": c.status for c in d.nuisance_checks_},
+            # Detectability: the null model's held-out gap over the noise floor, worst channel
+            # (about 1 and below: the hidden effect leaves the held-out windows at their noise).
+            "held_out_gap_floor_before": max(d.localization_before_["overall"].values()),
             "worst_channel_change": max((gap_a[c] / gap_b[c] - 1.0 for c in gap_b if gap_b[c] > 0), default=0.0),
             "best_channel_shrink": max((gap_b[c] / gap_a[c] for c in gap_b if gap_a[c] > 0), default=1.0)}
 

@@ -80,3 +80,14 @@ def test_records_are_json_and_summary_lines():
     lines = identifiability_lines([rec])
     assert any("actuator_lag" in line and "+16.0 %" in line and "contradicted" in line for line in lines)
     assert identifiability_lines([]) == []
+
+
+def test_a_held_out_change_within_the_margin_is_unconfirmed_not_contradicted():
+    # The MuJoCo corpus's pressure delays: the fit windows find 15 ms (delta BIC -618), the
+    # held-out windows move by +0.03 %; a rise that small is no contradiction.
+    for held in (0.0003, -0.0003, 0.029):
+        rec = _record(0.015, [0.0144, 0.0153], held=held, dbic=-618.0)
+        key, why = verdict(rec, LAG, {}, [], PENALTY, TH)
+        assert key == "unconfirmed" and "delta BIC -618" in why and "either way" in why
+    rec = _record(0.015, [0.0144, 0.0153], held=0.031, dbic=-618.0)
+    assert verdict(rec, LAG, {}, [], PENALTY, TH)[0] == "contradicted"

@@ -8,7 +8,10 @@ the report must be able to tell apart:
 - the data *cannot tell* the effect apart: the cost is flat in the parameter within the noise
   (the information criterion's penalty), its interval contains the nominal value;
 - the data *contradict* it: the fit windows want a value (a lag of 80 ms, say), but the same
-  value makes the held-out windows worse.
+  value makes the held-out windows worse by more than the significance margin;
+- the held-out windows *cannot confirm* it: the fit windows want a value, the held-out cost
+  moves within the margin either way (an effect seen only where the load changes, with few
+  such moments held out).
 
 After the final model is fitted, each dynamics candidate of the search that was not named is
 fitted once more *on the selected model* (the named effects and the fitted nuisance folded in,
@@ -44,11 +47,12 @@ DYNAMICS = ("actuator_lag", "actuator_delay", "pressure_delay")
 #: Verdict keys and what they mean.
 VERDICTS = {
     "named": "named: the held-out windows confirm it",
-    "contradicted": "contradicted by held-out data: the fit windows want it, the held-out cost rises",
+    "contradicted": ("contradicted by held-out data: the fit windows want it, the held-out cost rises by more "
+                     "than the significance margin"),
     "not_identifiable": "not identifiable: cost flat within noise",
     "not_supported": "not supported: the data put it at its nominal value (the cost rises away from it)",
     "at_bound": "fitted on a bound of its range: no interior optimum",
-    "unconfirmed": "not confirmed: the held-out improvement is within the significance margin",
+    "unconfirmed": "not confirmed: the held-out cost changes within the significance margin either way",
     "below_noise": "not confirmed: the held-out improvement is below the noise floors",
     "not_selected": "passes against the selected model but was not named",
 }
@@ -168,7 +172,7 @@ def verdict(rec: Identifiability, e: CandidateEffect, at_bound: dict, dead: list
         return "not_supported", (f"{val}: the data put it at its nominal value {_number(nom)} ({why}; the training "
                                  f"cost rises by more than the penalty {penalty:.3g} from {_number(res)} {unit} "
                                  f"off); {costs}")
-    if held > 0:
+    if held >= th.min_improvement:
         hb, hc = rec.profile.get("held_out_best"), rec.profile.get("held_out_best_change", 0.0)
         along = ("" if hb is None or hc >= 0 or np.isclose(hb, nom) else
                  f"; along the profile (nuisance held) the held-out cost is lowest at {p} = {_number(hb)} {unit} "
@@ -176,7 +180,11 @@ def verdict(rec: Identifiability, e: CandidateEffect, at_bound: dict, dead: list
         return "contradicted", (f"{val}: the fit windows support it (delta BIC {dbic:+.3g}) but the held-out cost "
                                 f"rises {_percent(held)} against the selected model{along}")
     if -held < th.min_improvement:
-        return "unconfirmed", f"{val}: {costs}, within the significance margin {th.min_improvement:g}"
+        # The held-out windows barely move: they carry too little of what the fit windows see (a
+        # pressure delay shows only where the load changes), which is not a contradiction.
+        return "unconfirmed", (f"{val}: the fit windows support it (delta BIC {dbic:+.3g}); the held-out cost "
+                               f"changes {_percent(held)}, within the significance margin "
+                               f"{th.min_improvement:g} either way")
     if drop < th.min_channel_drop:
         return "below_noise", (f"{val}: {costs}, but the held-out channel drop {drop:.3g} < "
                                f"{th.min_channel_drop:g} noise units")
