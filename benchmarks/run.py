@@ -736,19 +736,15 @@ def pipeline_seconds_clean(args) -> list[Result]:
 
 
 # --- discrepancy_false_positives ---------------------------------------------------------------
-#: Candidates of the false-positive benchmark: the effects the issue saw named on noise (a 5 ms
-#: actuator lag) and the other dynamics and surface effects (the whole library costs ~2-5 min a log).
-_FP_CANDIDATES = ["actuator_lag", "actuator_delay", "pressure_delay", "surface_tilt"]
-
-
 @benchmark("discrepancy_false_positives")
 def discrepancy_false_positives(args) -> list[Result]:
     """How often the discrepancy workflow names anything on noise-only MuJoCo logs (issue 20, item 5).
 
     Seeds 0..9 (0..3 with ``--quick``) of the corpus scenario
     (:func:`symslide.sim.mujoco_peer.corpus_scenario`: MuJoCo, impedance baseline, 10 % pressure
-    noise, ideal low level, the board left out of the metadata), each fitted with the
-    ``_FP_CANDIDATES``; the rate is the fraction of seeds with at least one named effect.
+    noise, ideal low level, the board left out of the metadata), each fitted with the whole
+    library and the defaults, as ``symslide discrepancy`` fits a log; the rate is the fraction of
+    seeds with at least one named effect.
     """
     from symslide.discrepancy import Discrepancy
     from symslide.io import read_log, write_log
@@ -765,10 +761,10 @@ def discrepancy_false_positives(args) -> list[Result]:
             result.log.meta.pop("contact", None)
             path = Path(tmp) / f"noise-{seed}.csv"
             write_log(result.log, path)
-            d = Discrepancy(candidates=_FP_CANDIDATES, max_effects=2, max_windows=40).fit(read_log(path))
+            d = Discrepancy().fit(read_log(path))
             named[seed] = [e.name for e in d.effects_]
     rate = sum(bool(v) for v in named.values()) / len(named)
-    _notes["discrepancy_false_positives"] = {"candidates": _FP_CANDIDATES, "named_per_seed": named,
+    _notes["discrepancy_false_positives"] = {"candidates": "the whole library", "named_per_seed": named,
                                              "seconds": round(time.perf_counter() - t0, 1)}
     return [Result("discrepancy_false_positive_rate", rate, "1", "-", None, None,
                    "<= 0.1 of >= 10 noise-only MuJoCo logs name anything")]

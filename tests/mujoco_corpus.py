@@ -195,6 +195,12 @@ def assess(case: Case, d) -> dict[str, Any]:
             # Detectability: the null model's held-out gap over the noise floor, worst channel
             # (about 1 and below: the hidden effect leaves the held-out windows at their noise).
             "held_out_gap_floor_before": max(d.localization_before_["overall"].values()),
+            # Channels the null model predicts to within half their noise floor may move by any
+            # fraction of that noise; "no channel more than 10 % worse" is read on the others.
+            "worst_channel_change_above_half_floor": max(
+                (gap_a[c] / gap_b[c] - 1.0 for c in gap_b if gap_b[c] > 0
+                 and max(d.localization_before_["overall"][c], d.localization_after_["overall"][c]) >= 0.5),
+                default=0.0),
             "worst_channel_change": max((gap_a[c] / gap_b[c] - 1.0 for c in gap_b if gap_b[c] > 0), default=0.0),
             "best_channel_shrink": max((gap_b[c] / gap_a[c] for c in gap_b if gap_a[c] > 0), default=1.0)}
 
