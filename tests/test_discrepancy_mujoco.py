@@ -6,10 +6,11 @@ board and sliding along x (10 s), 10 % pressure noise, and the board's stiffness
 friction left out of the metadata (nuisance). No wrench disturbance: the scenario's coloured one (a bounded random walk)
 starts at a uniform draw in its set, so that each seed carries a bias, which the workflow rightly
 names (``force_bias`` -0.26 N on a +-0.3 N walk, measured), not noise.
-Each case hides one effect in the low level (or none). The fits use reduced candidate sets, the
-effects that compete for the same channels, for time: the whole library on one such log takes
-about 320 s on 2 cores (measured with the +-0.3 N walk: the 30 ms lag named at 30.8 ms, with a
-force bias for the walk and a 0.5 mm CoM offset).
+Each case hides one effect in the low level (or none). Most fits use reduced candidate sets, the
+effects that compete for the same channels, so that each test asserts one thing; two cases of the
+acceptance corpus (``tests/mujoco_corpus.py``, the whole library on every effect at two sizes,
+recorded in ``benchmarks/mujoco_corpus.json``) are fitted here with the whole library, 30-45 s
+each on 2 cores.
 
 Cases (truth -> what is asserted):
 
@@ -186,3 +187,22 @@ def test_mujoco_outside_the_library_is_unexplained(tmp_path_factory):
     assert all(u.regions for u in d.unexplained_)
     assert {r.name for r in d.identifiability_} == set(DYNAMICS)
     assert all(r.verdict != "named" for r in d.identifiability_)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["com_x10", "tilt_y2"])
+def test_mujoco_corpus_case_with_the_whole_library(name):
+    """Two acceptance-corpus cases (``tests/mujoco_corpus.py``) fitted with the whole library and
+    the defaults, as ``symslide discrepancy`` fits a log: a 10 mm CoM offset along x (the replay's
+    vehicle of each instance is exact: an equivalent wrench let inertia and com_z take it up) and
+    a 2 deg tilt about y of a board slid along x (one effect's two tilt axes searched jointly
+    from the grid: x first took 6 deg against a softened board). Named alone, within 30 % or 1 mm /
+    1 deg, and the held-out gap of the best channel shrinks at least 1.5x."""
+    from mujoco_corpus import run_case
+
+    record = run_case(name)
+    print(record.get("summary", record))
+    assert record.get("error") is None, record["error"]
+    assert record["named"] == record["hidden"] and record["ok"], record["parameters"]
+    assert record["best_channel_shrink"] >= 1.5
+    assert record["worst_channel_change_above_half_floor"] <= 0.1
