@@ -791,11 +791,11 @@ BASE3 = {**copy.deepcopy(BASE),  # the planar test's flight on the 3-wheel tip, 
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "regime-aware split: the CoM offset, named first, is fitted on windows that take up part of the "
-    "gain's load pattern (x 9.7, y -8.5 mm vs 10, -8); the pressure gain (1.115) then lowers the "
-    "held-out cost by 5 % (delta BIC -123) and fn_1's mean squared normalized residual by 0.39, but "
-    "the other channels' rise by 0.34: the net drop 0.06 < min_channel_drop 0.5, so it is listed as "
-    "unconfirmed, not named (with split_by='time' both are named: gain 1.152)"))
+    "the CoM offset, named first (x 9.7, y -8.7 mm vs 10, -8), takes up part of the gain's load "
+    "pattern; the pressure gain, then fitted at 1.089 (truth 1.15), lowers the held-out cost by 2.7 % "
+    "< min_improvement 3 % (delta BIC -53) and the channels' net mean squared normalized residual by "
+    "0.17 < min_channel_drop 0.5, so it is listed as unconfirmed, not named (split_by='time': 1.094, "
+    "-5.9 %, net drop 0.31, unconfirmed too)"))
 def test_three_wheel_com_offset_and_pressure_gain(logs):
     """Spatial (3-wheel) log with a CoM offset in the tip plane and a pressure gain on wheel 1.
     Reduced candidate set, two rounds, two full fits per round (time: the spatial predictor costs
