@@ -61,7 +61,11 @@ def regions(log: Log, n_segments: int = 6, delta_F: float = 1.0) -> dict[str, np
 
 
 #: Window regimes of :func:`window_regimes`, in the order they are reported.
-REGIMES = ("touch-down / lift-off", "free flight", "partial contact", "contact, static", "contact, sliding")
+REGIMES = ("touch-down / lift-off", "free flight", "partial contact", "contact, static", "contact, sliding",
+           "contact, load change")
+
+#: Rows averaged at each end of a window to tell a load change from pressure noise.
+_END_ROWS = 5
 
 
 def window_regimes(log: Log, starts, horizon: int, delta_F: float = 1.0, v_slide: float = SLIDE_SPEED) -> list[str]:
@@ -72,7 +76,11 @@ def window_regimes(log: Log, starts, horizon: int, delta_F: float = 1.0, v_slide
     moves around ``delta_F`` from counting); otherwise the wheels' loading decides ("free
     flight": none above ``delta_F``, "partial contact": some) and, with every wheel loaded, the
     median tangential speed of the window ("contact, sliding" from ``v_slide`` m/s, else
-    "contact, static"). A log without pressure columns is taken to be in contact throughout.
+    "contact, static"), unless some wheel's load moves by more than ``delta_F`` from the window's
+    first rows to its last (the means of :data:`_END_ROWS` rows; "contact, load change": a push
+    onset, a slide starting, reversing or stopping, where contact damping and a pressure delay
+    act, so that the split holds some of them out). A log without pressure columns is taken to be
+    in contact throughout.
     """
     starts = np.asarray(starts, dtype=int)
     names = [f"fn_{i + 1}" for i in range(log.n_wheels)]
@@ -92,6 +100,9 @@ def window_regimes(log: Log, starts, horizon: int, delta_F: float = 1.0, v_slide
                 continue
             if not loaded.all():
                 out.append(REGIMES[2])
+                continue
+            if np.any(np.abs(f[-_END_ROWS:].mean(axis=0) - f[:_END_ROWS].mean(axis=0)) > delta_F):
+                out.append(REGIMES[5])
                 continue
         out.append(REGIMES[4] if np.median(speed[rows]) >= v_slide else REGIMES[3])
     return out
