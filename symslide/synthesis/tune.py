@@ -108,22 +108,24 @@ def identified_sets(log=None):
     """``identify_sets`` of ``log`` (default: the embedded virtual experiment), cached per content hash.
 
     In memory and on disk (``identified/<hash>.json`` beside the kernel cache): the key is the
-    log's columns and the source of the identification (so a changed estimator is not served a
-    stale answer); the contact fit is most of tune's fixed cost.
+    log's columns and the package's Python sources (the contact sets come from the discrepancy
+    workflow's nuisance fit on the replay, so a change anywhere in the estimator, the replay or
+    the plant is not served a stale answer); the contact fit is most of tune's fixed cost.
     """
     import hashlib
     import json
     from dataclasses import asdict
 
-    from .. import data, friction
+    from .. import data
     from ..model.compiled import cache_dir
-    from . import identified
     from .identified import IdentifiedRange, IdentifiedSets, identify_sets
 
     log = data.virtual_experiment() if log is None else log
     h = hashlib.sha256()
-    for module in (identified, friction):
-        h.update(Path(str(module.__file__)).read_bytes())
+    package = Path(__file__).resolve().parents[1]
+    for source in sorted(package.rglob("*.py")):
+        h.update(str(source.relative_to(package)).encode())
+        h.update(source.read_bytes())
     for name in sorted(log.data):
         h.update(name.encode())
         h.update(np.ascontiguousarray(log.data[name]).tobytes())
