@@ -52,7 +52,7 @@ friction_anisotropy   3-wheel, mu_lateral / mu_roll = 2, metadata   0.1
 ====================  ===========================================  =========================
 
 The split is regime-aware (the default): of each contact regime (touch-down / lift-off, static
-contact, sliding) the latest windows are held out. Contact damping acts only in touch-down
+contact, sliding, load change) the latest windows are held out. Contact damping acts only in touch-down
 transients; with the plain time split (``split_by="time"``) every touch-down of these logs falls in
 the fit part (the first 60 % in time), the fit finds the damping but the held-out windows
 (quasi-static sliding) cannot confirm it, and it is listed in ``unconfirmed_`` with the reason,

@@ -12,7 +12,7 @@ model; ``FinalModel``) and :meth:`Discrepancy.confirm` (gaps before / after, loc
 1. Windows: non-overlapping prediction windows over the log, split into fitting and held-out
    windows by time, never at random. The default split is *regime-aware* (``split_by="regime"``):
    every window is labelled by its contact regime (a touch-down or lift-off inside it, free
-   flight, partial contact, full contact static or sliding;
+   flight, partial contact, full contact static, sliding or with a wheel load moving;
    :func:`~symslide.discrepancy.localize.window_regimes`), and of each regime the earliest
    ``split`` of its windows fit and the latest are held out (a regime with a single window fits).
    A plain time split (the first ``split`` of all windows fit, ``split_by="time"``) puts every

@@ -70,8 +70,8 @@ def run(out_dir: Path, *, log_path: Path | None = None, quick: bool = False) -> 
         "Full report: discrepancy/index.html.",
         "Gap: RMS of the multi-step-ahead prediction error (0.25 s windows from measured states, logged "
         "command) on the held-out windows (the latest 40 % of the windows of each contact regime: touch-down "
-        "/ lift-off, static contact, sliding; whole windows, never random); ratios are gap / noise floor "
-        "estimated from the data. Held-out scores compress a window's cost above the median window's "
+        "/ lift-off, static contact, sliding, load change; whole windows, never random); ratios are gap / "
+        "noise floor estimated from the data. Held-out scores compress a window's cost above the median window's "
         "(logarithmically), so that a window the model cannot predict at all (an impact a sample early) does "
         "not decide the selection alone; such windows are listed as outlier windows.",
         "Nuisance first: " + res["nuisance_note"],
