@@ -391,6 +391,24 @@ def test_pressure_noise_floor_ignores_lifted_samples():
     assert noise_floor(np.zeros(400), "fn_1") == pytest.approx(0.1)  # the resolution
 
 
+def _casadi_gravity(wp):
+    """G of the configured vehicle as a casadi Function of the state (the derived model's Function)."""
+    import casadi as ca
+
+    from symslide import model
+
+    v = wp.sc.vehicle
+    if wp.planar:
+        x = ca.SX.sym("x", 6)
+        G = model.function("rigid_body_planar")(ca.DM.zeros(3), x[2], v.mass, v.inertia_entries[1],
+                                                np.asarray(v.com_offset)[[0, 2]], v.gravity)[2]
+    else:
+        x = ca.SX.sym("x", 13)
+        G = model.function("rigid_body_spatial")(ca.DM.zeros(6), x[3:7], v.mass, v.inertia_entries,
+                                                 np.asarray(v.com_offset), v.gravity)[2]
+    return ca.Function("gravity", [x], [G])
+
+
 def test_predictor_paths_agree(logs):
     """The predictor's shortcuts give the reference results: held runs of a log sample (one C call)
     and a reused batched plant bit for bit as one call per plant step on a new one; the gravity
@@ -418,8 +436,10 @@ def test_predictor_paths_agree(logs):
         np.testing.assert_array_equal(first[c], held[c])
     rng = np.random.default_rng(0)
     X = wp.X0 + 0.01 * rng.standard_normal(wp.X0.shape)
-    ref = np.array([np.asarray(wp._gravity()(x)).ravel() for x in X])
-    np.testing.assert_allclose(wp._gravity_wrench(X), ref, rtol=1e-12, atol=1e-12)
+    ref = np.array([np.asarray(_casadi_gravity(wp)(x)).ravel() for x in X])
+    v = wp.sc.vehicle
+    G = wp._gravity_wrench(X, v.mass, np.asarray(v.inertia_entries[:3]), np.asarray(v.com_offset))
+    np.testing.assert_allclose(G, ref, rtol=1e-12, atol=1e-12)
     # Vehicle knobs: the same prediction as a predictor built on the configuration they stand for.
     Kv = kn.nominal.copy()
     Kv[[kn.index("com_x"), kn.index("com_z"), kn.index("mass_delta"), kn.index("inertia_yy")]] = \

@@ -146,15 +146,16 @@ def grid_start(objective: Objective, K0: np.ndarray, params: list[tuple[Candidat
         if p.grid:
             by_effect.setdefault(e.name, []).append(p)
     for group in by_effect.values():
-        axes = [[K[kn.index(p.knob)]] + [g for g in p.grid if p.lower <= g <= p.upper
-                                         and not np.isclose(g, K[kn.index(p.knob)])] for p in group]
+        index = [kn.index(p.knob) for p in group]
+        axes = [[K[i]] + [g for g in p.grid if p.lower <= g <= p.upper and not np.isclose(g, K[i])]
+                for p, i in zip(group, index)]
         joint = int(np.prod([len(a) for a in axes])) <= MAX_PRODUCT_GRID
         for subset in ([list(range(len(group)))] if joint else [[j] for j in range(len(group))]):
-            index = [kn.index(group[j].knob) for j in subset]
+            cols = [index[j] for j in subset]
             values = np.array(list(itertools.product(*[axes[j] for j in subset])))
             trial = np.tile(K, (len(values), 1))
-            trial[:, index] = values
-            K[index] = values[int(np.argmin(objective.cost(trial)))]
+            trial[:, cols] = values
+            K[cols] = values[int(np.argmin(objective.cost(trial)))]
     return K
 
 

@@ -270,7 +270,6 @@ class WindowPredictor:
         self.cmd = np.column_stack([log.cmd_force(), log.cmd_torque()])
         self.X0 = log_state(log, self.starts, self.planar)
         self.R_meas, self.p_meas = log.rotation(), log.position()
-        self._gravity_fn = None
         self._batches: dict = {}  # recent batched plants by their contact / geometry arrays
         self.evaluations = 0
 
@@ -334,15 +333,8 @@ class WindowPredictor:
         J6 = np.concatenate([J, np.broadcast_to(np.asarray(v.inertia_entries[3:], float), (B, 3))], axis=1)
         return rb(X[:, 7:], X[:, 3:7], m, J6, rc, g)
 
-    def _gravity_wrench(self, X: np.ndarray, m=None, J=None, rc=None) -> np.ndarray:
-        """G at states X (B, n_x) of vehicles (m, J, rc) per row; default the configured vehicle.
-
-        The numpy form of :meth:`_gravity`, for per-row vehicles as :meth:`_rigid_body` takes them.
-        """
-        v = self.sc.vehicle
-        m = v.mass if m is None else m
-        J = np.asarray(v.inertia_entries[:3], float) if J is None else J
-        rc = np.asarray(v.com_offset, float) if rc is None else rc
+    def _gravity_wrench(self, X: np.ndarray, m, J, rc) -> np.ndarray:
+        """Return G of the derived model at states X (B, n_x) for the vehicles (m, J, rc) of the rows."""
         return self._rigid_body(X, m, J, rc)[2]
 
     def _vehicles(self, m: np.ndarray, J: np.ndarray, rc: np.ndarray) -> np.ndarray:
@@ -579,22 +571,6 @@ class WindowPredictor:
         while len(self._batches) > 4:
             self._batches.pop(next(iter(self._batches)))
         return batch
-
-    def _gravity(self):
-        if self._gravity_fn is None:
-            import casadi as ca
-
-            v = self.sc.vehicle
-            if self.planar:
-                x = ca.SX.sym("x", 6)
-                _, _, G = model.function("rigid_body_planar")(ca.DM.zeros(3), x[2], v.mass, v.inertia_entries[1],
-                                                              np.asarray(v.com_offset)[[0, 2]], v.gravity)
-            else:
-                x = ca.SX.sym("x", 13)
-                _, _, G = model.function("rigid_body_spatial")(ca.DM.zeros(6), x[3:7], v.mass, v.inertia_entries,
-                                                               np.asarray(v.com_offset), v.gravity)
-            self._gravity_fn = ca.Function("gravity", [x], [G])
-        return self._gravity_fn
 
     def _translate_states(self, X: np.ndarray, shift: np.ndarray) -> np.ndarray:
         """States (..., n_x) with the world translated by ``shift`` (..., 3); attitude and twists stay."""
